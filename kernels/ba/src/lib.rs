@@ -1,0 +1,1 @@
+//! Dense bundle adjustment: Jacobians, Schur complement, sparse solve.

@@ -1,0 +1,1 @@
+//! Classical dense correspondence (the weights-free flow operator).

@@ -1,0 +1,1 @@
+//! Image kernels: resizing, undistortion, pyramids, gradients (pure numerics, no I/O).

@@ -1,0 +1,228 @@
+//! Message types exchanged between hislam actors.
+//!
+//! Every message is a [`Message`]: metadata ([`Meta`]) plus a typed [`Payload`]. Ports declare the
+//! [`MsgType`] they carry and the graph checker refuses edges whose types differ.
+//!
+//! Large payloads (images, depth maps) sit behind an [`Arc`], so fan-out and in-process hops never
+//! copy pixels. The wire encoding (recording, shared memory) is [postcard] over serde, see
+//! [`Payload::encode`]; it is specified in `docs/wire-protocol.md`.
+//!
+//! Conventions used throughout:
+//! - Poses are camera-to-world `T_wc` (TUM convention) unless a type says otherwise; translation in
+//!   metres (or the run's arbitrary monocular scale), quaternions in **xyzw** order, unit norm.
+//! - Pixel `(u, v)` has its centre at integer coordinates; `u` grows right, `v` down (OpenCV).
+//! - Images are row-major, interleaved RGB, 8 bits per channel.
+
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+
+/// Metadata carried by every message.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+pub struct Meta {
+    /// Sequence number of the message on its output port, assigned by the runtime, from 0.
+    pub seq: u64,
+    /// Index of the input frame this message derives from (0-based order of the input stream).
+    pub frame: u64,
+    /// Time of validity of that frame in nanoseconds since the dataset's epoch (for TUM: the
+    /// timestamp in `rgb.txt`; for datasets without timestamps: `frame * period`).
+    pub stamp_ns: i64,
+}
+
+impl Meta {
+    /// Time of validity in seconds.
+    pub fn stamp_s(&self) -> f64 {
+        self.stamp_ns as f64 * 1e-9
+    }
+}
+
+/// A message: metadata plus payload.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Message {
+    pub meta: Meta,
+    pub payload: Payload,
+}
+
+/// Pinhole camera with optional radial-tangential distortion, in pixels of the image it describes.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Camera {
+    pub width: u32,
+    pub height: u32,
+    /// Focal lengths in pixels.
+    pub fx: f64,
+    pub fy: f64,
+    /// Principal point in pixels (pixel centres at integer coordinates).
+    pub cx: f64,
+    pub cy: f64,
+    /// OpenCV radial-tangential coefficients `k1 k2 p1 p2 [k3]`; empty when undistorted.
+    pub distortion: Vec<f64>,
+}
+
+/// An 8-bit RGB image, row-major, interleaved (`data.len() == width * height * 3`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ImageRgb8 {
+    pub width: u32,
+    pub height: u32,
+    #[serde(with = "serde_bytes")]
+    pub data: Vec<u8>,
+}
+
+/// A single-channel f32 image, row-major (`data.len() == width * height`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ImageF32 {
+    pub width: u32,
+    pub height: u32,
+    pub data: Vec<f32>,
+}
+
+/// A camera frame from a source or a preprocessing actor.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Frame {
+    pub image: ImageRgb8,
+    pub camera: Camera,
+}
+
+/// A rigid transform camera-to-world `T_wc`: `x_world = R(q) x_cam + t`.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Pose {
+    /// Translation in world units.
+    pub t: [f64; 3],
+    /// Unit quaternion, **xyzw**.
+    pub q: [f64; 4],
+}
+
+impl Pose {
+    pub const IDENTITY: Pose = Pose {
+        t: [0.0; 3],
+        q: [0.0, 0.0, 0.0, 1.0],
+    };
+}
+
+/// A pose at a time (the message's [`Meta`] carries frame index and stamp).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PoseStamped {
+    /// Time in seconds (copy of the meta stamp, kept for TUM output precision).
+    pub stamp_s: f64,
+    pub pose: Pose,
+}
+
+/// Message payloads. The variant name is the message type name used in port declarations.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Payload {
+    /// A camera frame.
+    Frame(Arc<Frame>),
+    /// Ground-truth camera pose, for evaluation sinks only: algorithm actors never declare it.
+    GtPose(PoseStamped),
+    /// Estimated camera pose of one frame.
+    Pose(PoseStamped),
+    /// A dense depth map in metres, 0 where invalid, aligned with a frame.
+    Depth(Arc<ImageF32>),
+    /// A scalar, for tests and simple diagnostics.
+    Scalar(f64),
+    /// Opaque bytes, for transport tests and benchmarks.
+    Bytes(#[serde(with = "serde_bytes")] Vec<u8>),
+}
+
+/// The type of a payload, as named in port declarations and in `graph.toml` diagnostics.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+pub enum MsgType {
+    Frame,
+    GtPose,
+    Pose,
+    Depth,
+    Scalar,
+    Bytes,
+}
+
+impl MsgType {
+    /// All message types, in declaration order.
+    pub const ALL: &'static [MsgType] = &[
+        MsgType::Frame,
+        MsgType::GtPose,
+        MsgType::Pose,
+        MsgType::Depth,
+        MsgType::Scalar,
+        MsgType::Bytes,
+    ];
+
+    /// The type's name (same as the [`Payload`] variant).
+    pub fn name(self) -> &'static str {
+        match self {
+            MsgType::Frame => "Frame",
+            MsgType::GtPose => "GtPose",
+            MsgType::Pose => "Pose",
+            MsgType::Depth => "Depth",
+            MsgType::Scalar => "Scalar",
+            MsgType::Bytes => "Bytes",
+        }
+    }
+}
+
+impl std::fmt::Display for MsgType {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Errors of the wire encoding.
+#[derive(Debug, thiserror::Error)]
+pub enum CodecError {
+    #[error("cannot encode message: {0}")]
+    Encode(postcard::Error),
+    #[error("cannot decode message: {0}")]
+    Decode(postcard::Error),
+}
+
+impl Payload {
+    /// The payload's message type.
+    pub fn msg_type(&self) -> MsgType {
+        match self {
+            Payload::Frame(_) => MsgType::Frame,
+            Payload::GtPose(_) => MsgType::GtPose,
+            Payload::Pose(_) => MsgType::Pose,
+            Payload::Depth(_) => MsgType::Depth,
+            Payload::Scalar(_) => MsgType::Scalar,
+            Payload::Bytes(_) => MsgType::Bytes,
+        }
+    }
+
+    /// Encodes the payload with postcard (deterministic: the same value gives the same bytes).
+    pub fn encode(&self) -> Result<Vec<u8>, CodecError> {
+        postcard::to_stdvec(self).map_err(CodecError::Encode)
+    }
+
+    /// Decodes a payload written by [`Payload::encode`].
+    pub fn decode(bytes: &[u8]) -> Result<Payload, CodecError> {
+        postcard::from_bytes(bytes).map_err(CodecError::Decode)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn payload_roundtrip_and_type() {
+        let p = Payload::Frame(Arc::new(Frame {
+            image: ImageRgb8 {
+                width: 2,
+                height: 1,
+                data: vec![1, 2, 3, 4, 5, 6],
+            },
+            camera: Camera {
+                width: 2,
+                height: 1,
+                fx: 1.0,
+                fy: 1.0,
+                cx: 0.5,
+                cy: 0.0,
+                distortion: vec![],
+            },
+        }));
+        let bytes = p.encode().unwrap();
+        assert_eq!(Payload::decode(&bytes).unwrap(), p);
+        assert_eq!(p.msg_type(), MsgType::Frame);
+        assert_eq!(bytes, p.encode().unwrap());
+        assert!(Payload::decode(&bytes[..bytes.len() - 1]).is_err());
+    }
+}

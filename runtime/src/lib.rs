@@ -1,0 +1,12 @@
+//! hislam's dataflow runtime.
+//!
+//! The runtime is the only part of hislam that knows about threads, processes, channels
+//! (crossbeam, iceoryx2) and recordings (MCAP). Actors implement [`Actor`] and are registered in a
+//! [`Registry`]; the runtime builds them from `graph.toml`, wires them and runs them.
+
+pub mod actor;
+
+pub use actor::{
+    Actor, ActorError, ActorFactory, BuildCtx, Ctx, ParamError, PortSpec, Registry, parse_params,
+};
+pub use hislam_msgs as msgs;
