@@ -82,6 +82,21 @@ pub struct Frame {
     pub camera: Camera,
 }
 
+/// A camera frame as the source file stores it (JPEG or PNG bytes, not decoded), so that
+/// recordings stay small and viewers (Foxglove `CompressedImage`) can show them. The `decode` actor
+/// turns it into a [`Frame`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EncodedFrame {
+    /// `"jpeg"` or `"png"`.
+    pub format: String,
+    #[serde(with = "serde_bytes")]
+    pub data: Vec<u8>,
+    /// Calibration of the image as stored (before any resize or undistortion).
+    pub camera: Camera,
+    /// Where the image came from (a path relative to the dataset root), for error messages.
+    pub origin: String,
+}
+
 /// A rigid transform camera-to-world `T_wc`: `x_world = R(q) x_cam + t`.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Pose {
@@ -109,8 +124,10 @@ pub struct PoseStamped {
 /// Message payloads. The variant name is the message type name used in port declarations.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum Payload {
-    /// A camera frame.
+    /// A camera frame, decoded.
     Frame(Arc<Frame>),
+    /// A camera frame as stored by the dataset (compressed).
+    EncodedFrame(Arc<EncodedFrame>),
     /// Ground-truth camera pose, for evaluation sinks only: algorithm actors never declare it.
     GtPose(PoseStamped),
     /// Estimated camera pose of one frame.
@@ -127,6 +144,7 @@ pub enum Payload {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 pub enum MsgType {
     Frame,
+    EncodedFrame,
     GtPose,
     Pose,
     Depth,
@@ -138,6 +156,7 @@ impl MsgType {
     /// All message types, in declaration order.
     pub const ALL: &'static [MsgType] = &[
         MsgType::Frame,
+        MsgType::EncodedFrame,
         MsgType::GtPose,
         MsgType::Pose,
         MsgType::Depth,
@@ -149,6 +168,7 @@ impl MsgType {
     pub fn name(self) -> &'static str {
         match self {
             MsgType::Frame => "Frame",
+            MsgType::EncodedFrame => "EncodedFrame",
             MsgType::GtPose => "GtPose",
             MsgType::Pose => "Pose",
             MsgType::Depth => "Depth",
@@ -178,6 +198,7 @@ impl Payload {
     pub fn msg_type(&self) -> MsgType {
         match self {
             Payload::Frame(_) => MsgType::Frame,
+            Payload::EncodedFrame(_) => MsgType::EncodedFrame,
             Payload::GtPose(_) => MsgType::GtPose,
             Payload::Pose(_) => MsgType::Pose,
             Payload::Depth(_) => MsgType::Depth,

@@ -227,6 +227,8 @@ pub struct BuildCtx {
     pub graph_dir: PathBuf,
     /// The run's INPUT argument (dataset directory or recording), for source actors.
     pub input: Option<PathBuf>,
+    /// The run's output directory (`--out`), for sinks; relative sink paths resolve against it.
+    pub out_dir: Option<PathBuf>,
 }
 
 /// A problem with an actor's `[params]`.
