@@ -255,9 +255,8 @@ pub fn parse_params<T: DeserializeOwned>(table: &toml::Table) -> Result<T, Param
     let value = toml::Value::Table(table.clone());
     let mut unknown: Vec<String> = Vec::new();
     // First pass: find unknown keys.
-    let first: Result<T, _> = serde_ignored::deserialize(value.clone(), |path| {
-        unknown.push(path.to_string())
-    });
+    let first: Result<T, _> =
+        serde_ignored::deserialize(value.clone(), |path| unknown.push(path.to_string()));
     if let Some(key) = unknown.into_iter().min() {
         return Err(ParamError::new(Some(&key), "unknown parameter"));
     }
@@ -333,6 +332,31 @@ impl Registry {
     pub fn iter(&self) -> impl Iterator<Item = &ActorFactory> {
         self.factories.values()
     }
+}
+
+/// What the runtime knows about an actor placed in another process (`process = "..."`).
+#[derive(Debug)]
+pub struct RemoteSpawn<'a> {
+    /// The actor's id in the graph.
+    pub actor_id: &'a str,
+    /// Its type name (the remote process builds it from its own registry).
+    pub type_name: &'a str,
+    /// The process name from `graph.toml`; actors with the same name share one OS process.
+    pub process: &'a str,
+    /// The actor's params table, as written in `graph.toml`.
+    pub params: &'a toml::Table,
+    /// The factory of the type in this binary (for its port declarations).
+    pub factory: &'a ActorFactory,
+    /// The run seed (the remote actor derives its rng exactly as a local one would).
+    pub seed: u64,
+    pub build: &'a BuildCtx,
+}
+
+/// Builds the local stand-in (a proxy [`Actor`]) of an actor placed in another process. The proxy
+/// forwards each input over the process boundary and returns that actor's outputs, so executors,
+/// the recorder and replay treat it like any local actor.
+pub trait RemoteHost: Send + Sync {
+    fn spawn(&self, request: &RemoteSpawn) -> Result<Box<dyn Actor>, ActorError>;
 }
 
 #[cfg(test)]

@@ -7,6 +7,7 @@
 pub mod actor;
 
 pub use actor::{
-    Actor, ActorError, ActorFactory, BuildCtx, Ctx, ParamError, PortSpec, Registry, parse_params,
+    Actor, ActorError, ActorFactory, BuildCtx, Ctx, Emitted, ParamError, PortSpec, Registry,
+    RemoteHost, RemoteSpawn, parse_params,
 };
 pub use hislam_msgs as msgs;
