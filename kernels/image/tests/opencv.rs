@@ -1,0 +1,116 @@
+//! Compares the kernels with reference outputs of OpenCV 5.1 (`cv2.resize` INTER_LINEAR and
+//! `cv2.undistort`), generated once by `fixtures/make_fixtures.py`. The inputs are integer formulas
+//! recomputed here, so the fixtures hold only outputs.
+
+use hislam_image::{Distortion, Intrinsics, UndistortMap, resize_bilinear_f32, resize_bilinear_u8};
+
+fn fixture(name: &str) -> (usize, usize, usize, Vec<f64>) {
+    let path = format!("{}/tests/fixtures/{name}", env!("CARGO_MANIFEST_DIR"));
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{path}: {e}"));
+    let mut lines = text.lines();
+    let head: Vec<usize> = lines
+        .next()
+        .unwrap()
+        .split_whitespace()
+        .map(|v| v.parse().unwrap())
+        .collect();
+    let vals: Vec<f64> = lines.map(|l| l.trim().parse().unwrap()).collect();
+    assert_eq!(vals.len(), head[0] * head[1] * head[2], "{path}");
+    (head[0], head[1], head[2], vals)
+}
+
+fn hash_pattern(w: usize, h: usize, c: usize) -> Vec<u8> {
+    let mut v = Vec::new();
+    for y in 0..h {
+        for x in 0..w {
+            for k in 0..c {
+                v.push(((x * 37 + y * 91 + k * 53 + x * y * 7) % 256) as u8);
+            }
+        }
+    }
+    v
+}
+
+fn smooth_pattern(w: usize, h: usize, c: usize) -> Vec<u8> {
+    let mut v = Vec::new();
+    for y in 0..h {
+        for x in 0..w {
+            for k in 0..c {
+                v.push((2 * x + 2 * y + 30 * k + (x * y) / 16) as u8);
+            }
+        }
+    }
+    v
+}
+
+#[test]
+fn resize_matches_opencv() {
+    let src = hash_pattern(13, 7, 3);
+    let srcf: Vec<f32> = src.iter().map(|&v| f32::from(v)).collect();
+    for (dw, dh) in [(5, 4), (29, 15), (8, 8)] {
+        let (w, h, c, want) = fixture(&format!("resize_f32_13x7_to_{dw}x{dh}.txt"));
+        assert_eq!((w, h, c), (dw, dh, 3));
+        let got = resize_bilinear_f32(&srcf, 13, 7, 3, dw, dh).unwrap();
+        for (i, (g, r)) in got.iter().zip(&want).enumerate() {
+            assert!(
+                (f64::from(*g) - r).abs() < 1e-3,
+                "f32 {dw}x{dh} [{i}]: {g} vs {r}"
+            );
+        }
+        // OpenCV's 8-bit path uses fixed-point weights: allow one grey level, and require that
+        // nearly all pixels agree exactly.
+        let (_, _, _, want) = fixture(&format!("resize_u8_13x7_to_{dw}x{dh}.txt"));
+        let got = resize_bilinear_u8(&src, 13, 7, 3, dw, dh).unwrap();
+        let mut exact = 0;
+        for (i, (g, r)) in got.iter().zip(&want).enumerate() {
+            let d = (f64::from(*g) - r).abs();
+            assert!(d <= 1.0, "u8 {dw}x{dh} [{i}]: {g} vs {r}");
+            exact += usize::from(d == 0.0);
+        }
+        assert!(
+            exact * 100 >= got.len() * 85,
+            "only {exact} of {} exact",
+            got.len()
+        );
+    }
+}
+
+#[test]
+fn undistort_matches_opencv() {
+    let src = smooth_pattern(32, 24, 3);
+    let (w, h, c, want) = fixture("undistort_32x24.txt");
+    assert_eq!((w, h, c), (32, 24, 3));
+    let k = Intrinsics {
+        fx: 30.0,
+        fy: 28.0,
+        cx: 15.3,
+        cy: 11.7,
+    };
+    let d = Distortion::from_coeffs(&[0.262383, -0.953104, -0.005358, 0.002628, 1.163314]).unwrap();
+    let map = UndistortMap::new(k, &d, 32, 24).unwrap();
+    let got = map.apply_u8(&src, 3).unwrap();
+    // OpenCV quantises the map to 1/32 pixel. Inside the image the pattern's gradient is at most
+    // ~5 levels/pixel (error well under 1); at the black border the step is ~100 levels/pixel.
+    let (mut worst_inside, mut worst, mut sum) = (0.0f64, 0.0f64, 0.0);
+    for (i, (g, r)) in got.iter().zip(&want).enumerate() {
+        let e = (f64::from(*g) - r).abs();
+        let p = i / 3;
+        let [su, sv] = map.map[p];
+        if su >= 0.0 && sv >= 0.0 && su <= 31.0 && sv <= 23.0 {
+            worst_inside = worst_inside.max(e);
+        }
+        worst = worst.max(e);
+        sum += e;
+    }
+    let mean = sum / got.len() as f64;
+    assert!(
+        worst_inside <= 1.0,
+        "max abs difference inside {worst_inside}"
+    );
+    assert!(worst <= 4.0, "max abs difference at the border {worst}");
+    assert!(mean < 0.2, "mean abs difference {mean}");
+    // Black outside: OpenCV and we agree on which pixels are fully outside.
+    for (g, r) in got.iter().zip(&want) {
+        assert_eq!(*g == 0, *r == 0.0);
+    }
+}
