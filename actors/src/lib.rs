@@ -3,6 +3,14 @@
 
 use hislam_runtime::Registry;
 
+// Sources, decoding, preprocessing and sinks (dataset input and trajectory output).
+pub mod decode;
+pub mod preprocess;
+pub mod sinks;
+pub mod source;
+#[cfg(test)]
+pub(crate) mod testutil;
+
 /// A registry holding every actor type of this crate.
 pub fn registry() -> Registry {
     let mut r = Registry::new();
@@ -11,4 +19,10 @@ pub fn registry() -> Registry {
 }
 
 /// Registers every actor type of this crate.
-pub fn register(_registry: &mut Registry) {}
+pub fn register(registry: &mut Registry) {
+    // Sources, decoding, preprocessing and sinks.
+    registry.register(source::FACTORY);
+    registry.register(decode::FACTORY);
+    registry.register(preprocess::FACTORY);
+    registry.register(sinks::TRAJECTORY_TUM);
+}

@@ -1,0 +1,176 @@
+//! Sinks that write run outputs.
+//!
+//! `sink.trajectory_tum`: inputs `poses: Pose` (required) and `gt: GtPose` (optional). At `stop`
+//! it writes `path` (default `trajectory.tum`) and, when any ground truth arrived, `gt_path`
+//! (default `groundtruth.tum`), both relative to the run's output directory (`--out`; the current
+//! directory when none). TUM format: one line per frame, `stamp tx ty tz qx qy qz qw` (stamp in
+//! seconds from the message's time of validity, 9 decimals; translation and quaternion xyzw, 9
+//! decimals), sorted by frame index; a later pose for the same frame replaces the earlier one.
+//! Files are written atomically (temporary file, then rename).
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use hislam_msgs::{Message, MsgType, Payload, Pose};
+use hislam_runtime::{
+    Actor, ActorError, ActorFactory, BuildCtx, Ctx, ParamError, PortSpec, parse_params,
+};
+use serde::{Deserialize, Serialize};
+
+/// Parameters of `sink.trajectory_tum`.
+#[derive(Clone, Debug, PartialEq, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct TrajectoryParams {
+    /// Output file for the estimated poses, relative to the run's output directory.
+    #[serde(default = "default_path")]
+    pub path: PathBuf,
+    /// Output file for the ground truth, relative to the run's output directory.
+    #[serde(default = "default_gt_path")]
+    pub gt_path: PathBuf,
+}
+
+fn default_path() -> PathBuf {
+    PathBuf::from("trajectory.tum")
+}
+fn default_gt_path() -> PathBuf {
+    PathBuf::from("groundtruth.tum")
+}
+
+const INPUTS: &[PortSpec] = &[
+    PortSpec::required("poses", MsgType::Pose),
+    PortSpec::optional("gt", MsgType::GtPose),
+];
+
+/// The `sink.trajectory_tum` actor type.
+pub const TRAJECTORY_TUM: ActorFactory = ActorFactory {
+    type_name: "sink.trajectory_tum",
+    doc: "Writes estimated (and ground-truth) poses in TUM format at the end of the run",
+    inputs: INPUTS,
+    outputs: &[],
+    params_schema: || schemars::schema_for!(TrajectoryParams),
+    build: |table, ctx| Ok(Box::new(TrajectorySink::from_params(table, ctx)?)),
+};
+
+/// Poses by frame index: `(stamp_ns, pose)`.
+type Track = BTreeMap<u64, (i64, Pose)>;
+
+/// The `sink.trajectory_tum` actor.
+#[derive(Debug)]
+pub struct TrajectorySink {
+    path: PathBuf,
+    gt_path: PathBuf,
+    state: SinkState,
+}
+
+#[derive(Debug, Default, Serialize, Deserialize)]
+struct SinkState {
+    poses: Track,
+    gt: Track,
+}
+
+impl TrajectorySink {
+    pub fn from_params(table: &toml::Table, ctx: &BuildCtx) -> Result<TrajectorySink, ParamError> {
+        let p: TrajectoryParams = parse_params(table)?;
+        let base = ctx.out_dir.clone().unwrap_or_else(|| PathBuf::from("."));
+        let at = |q: &Path| {
+            if q.is_absolute() {
+                q.to_path_buf()
+            } else {
+                base.join(q)
+            }
+        };
+        Ok(TrajectorySink {
+            path: at(&p.path),
+            gt_path: at(&p.gt_path),
+            state: SinkState::default(),
+        })
+    }
+}
+
+/// Formats a time stamp in nanoseconds as seconds with 9 decimals, exactly.
+pub fn format_stamp(ns: i64) -> String {
+    let sign = if ns < 0 { "-" } else { "" };
+    let a = ns.unsigned_abs();
+    format!("{sign}{}.{:09}", a / 1_000_000_000, a % 1_000_000_000)
+}
+
+/// The TUM text of a track (one line per frame, in frame order).
+fn tum_text(track: &Track) -> String {
+    let mut s = String::new();
+    for (stamp, p) in track.values() {
+        s.push_str(&format!(
+            "{} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9}\n",
+            format_stamp(*stamp),
+            p.t[0],
+            p.t[1],
+            p.t[2],
+            p.q[0],
+            p.q[1],
+            p.q[2],
+            p.q[3]
+        ));
+    }
+    s
+}
+
+/// Writes `text` to `path` atomically: a temporary file beside it, then a rename.
+pub fn write_atomic(path: &Path, text: &str) -> Result<(), ActorError> {
+    let io = |source| ActorError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(io)?;
+    }
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    let mut f = std::fs::File::create(&tmp).map_err(io)?;
+    f.write_all(text.as_bytes()).map_err(io)?;
+    f.sync_all().map_err(io)?;
+    drop(f);
+    std::fs::rename(&tmp, path).map_err(io)
+}
+
+impl Actor for TrajectorySink {
+    fn step(&mut self, port: &str, msg: &Message, _ctx: &mut Ctx) -> Result<(), ActorError> {
+        let (track, ps) = match (port, &msg.payload) {
+            ("poses", Payload::Pose(ps)) => (&mut self.state.poses, ps),
+            ("gt", Payload::GtPose(ps)) => (&mut self.state.gt, ps),
+            _ => {
+                return Err(ActorError::input(
+                    port,
+                    format!("unexpected {} message", msg.payload.msg_type()),
+                ));
+            }
+        };
+        let p = ps.pose;
+        if p.t.iter().chain(p.q.iter()).any(|v| !v.is_finite()) {
+            return Err(ActorError::input(
+                port,
+                format!("frame {}: pose is not finite: {p:?}", msg.meta.frame),
+            ));
+        }
+        track.insert(msg.meta.frame, (msg.meta.stamp_ns, p));
+        Ok(())
+    }
+
+    fn stop(&mut self, _ctx: &mut Ctx) -> Result<(), ActorError> {
+        write_atomic(&self.path, &tum_text(&self.state.poses))?;
+        if !self.state.gt.is_empty() {
+            write_atomic(&self.gt_path, &tum_text(&self.state.gt))?;
+        }
+        Ok(())
+    }
+
+    fn snapshot(&self) -> Result<Vec<u8>, ActorError> {
+        serde_json::to_vec(&self.state).map_err(|e| ActorError::Snapshot(e.to_string()))
+    }
+
+    fn restore(&mut self, state: &[u8]) -> Result<(), ActorError> {
+        self.state =
+            serde_json::from_slice(state).map_err(|e| ActorError::Snapshot(e.to_string()))?;
+        Ok(())
+    }
+}
