@@ -131,3 +131,11 @@ impl Harness {
         self.factory.outputs[e.port].name
     }
 }
+
+/// The error of a build that must fail.
+pub fn build_err(f: &ActorFactory, params: &str, ctx: &BuildCtx) -> String {
+    match build(f, params, ctx) {
+        Ok(_) => panic!("{} built with params {params:?}", f.type_name),
+        Err(e) => e,
+    }
+}
