@@ -122,3 +122,170 @@ impl Actor for Decode {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use hislam_msgs::{Camera, EncodedFrame, Payload};
+    use hislam_runtime::{BuildCtx, Emitted};
+
+    use super::FACTORY;
+    use crate::testutil::{Harness, build, data_dir};
+
+    fn decoder() -> Harness {
+        Harness::new(FACTORY, build(&FACTORY, "", &BuildCtx::default()).unwrap())
+    }
+
+    fn cam(w: u32, h: u32) -> Camera {
+        Camera {
+            width: w,
+            height: h,
+            fx: 10.0,
+            fy: 10.0,
+            cx: 1.0,
+            cy: 1.0,
+            distortion: vec![],
+        }
+    }
+
+    fn encoded(format: &str, data: Vec<u8>, w: u32, h: u32, origin: &str, frame: u64) -> Emitted {
+        Emitted {
+            port: 0,
+            frame,
+            stamp_ns: frame as i64 * 10,
+            payload: Payload::EncodedFrame(Arc::new(EncodedFrame {
+                format: format.into(),
+                data,
+                camera: cam(w, h),
+                origin: origin.into(),
+            })),
+        }
+    }
+
+    fn png_rgb(w: u32, h: u32, seed: u8) -> (Vec<u8>, Vec<u8>) {
+        let raw: Vec<u8> = (0..w * h * 3)
+            .map(|i| (i as u8).wrapping_mul(31).wrapping_add(seed))
+            .collect();
+        let img = image::RgbImage::from_raw(w, h, raw.clone()).unwrap();
+        let mut bytes = Vec::new();
+        img.write_to(
+            &mut std::io::Cursor::new(&mut bytes),
+            image::ImageFormat::Png,
+        )
+        .unwrap();
+        (bytes, raw)
+    }
+
+    #[test]
+    fn png_is_lossless_and_meta_kept() {
+        let (bytes, raw) = png_rgb(5, 4, 3);
+        let mut d = decoder();
+        let out = d
+            .step("frames", &encoded("png", bytes, 5, 4, "a.png", 7))
+            .unwrap();
+        assert_eq!(out.len(), 1);
+        assert_eq!((out[0].frame, out[0].stamp_ns), (7, 70));
+        let Payload::Frame(f) = &out[0].payload else {
+            panic!()
+        };
+        assert_eq!((f.image.width, f.image.height), (5, 4));
+        assert_eq!(f.image.data, raw);
+        assert_eq!(f.camera, cam(5, 4));
+    }
+
+    #[test]
+    fn real_jpeg_decodes() {
+        let root = data_dir("tum_fr1_rpy");
+        let name = "rgb/1305031229.528748.jpg";
+        let bytes = std::fs::read(root.join(name)).unwrap();
+        let mut d = decoder();
+        let out = d
+            .step("frames", &encoded("jpeg", bytes, 640, 480, name, 0))
+            .unwrap();
+        let Payload::Frame(f) = &out[0].payload else {
+            panic!()
+        };
+        assert_eq!(f.image.data.len(), 640 * 480 * 3);
+        let mean =
+            f.image.data.iter().map(|&v| f64::from(v)).sum::<f64>() / f.image.data.len() as f64;
+        assert!((20.0..235.0).contains(&mean), "mean {mean}");
+    }
+
+    #[test]
+    fn bad_corrupt_jpeg() {
+        let root = data_dir("tum_fr1_rpy");
+        let name = "rgb/1305031229.528748.jpg";
+        let mut bytes = std::fs::read(root.join(name)).unwrap();
+        // Destroy the start-of-image marker and the headers.
+        for b in bytes.iter_mut().take(200) {
+            *b = 0x5a;
+        }
+        let e = decoder()
+            .step("frames", &encoded("jpeg", bytes, 640, 480, name, 0))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with(&format!("{name}: cannot decode jpeg image: ")),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn bad_truncated_png() {
+        let (bytes, _) = png_rgb(16, 16, 1);
+        let cut = bytes[..bytes.len() / 2].to_vec();
+        let e = decoder()
+            .step("frames", &encoded("png", cut, 16, 16, "images/0001.png", 0))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with("images/0001.png: cannot decode png image: "),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn bad_frames_of_different_sizes() {
+        let mut d = decoder();
+        let (a, _) = png_rgb(4, 3, 0);
+        let (b, _) = png_rgb(5, 3, 0);
+        d.step("frames", &encoded("png", a, 4, 3, "a.png", 0))
+            .unwrap();
+        let e = d
+            .step("frames", &encoded("png", b.clone(), 4, 3, "b.png", 1))
+            .unwrap_err()
+            .to_string();
+        assert_eq!(e, "b.png: image is 5x3 but the first frame (a.png) is 4x3");
+        // A fresh decoder refuses an image that disagrees with its own camera.
+        let e = decoder()
+            .step("frames", &encoded("png", b, 4, 3, "b.png", 0))
+            .unwrap_err()
+            .to_string();
+        assert_eq!(e, "b.png: image is 5x3 but its camera is 4x3");
+        let e = decoder()
+            .step("frames", &encoded("gif", vec![1, 2], 4, 3, "c.gif", 0))
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            "c.gif: unsupported image format `gif` (expected jpeg or png)"
+        );
+    }
+
+    #[test]
+    fn snapshot_keeps_first_size() {
+        let mut d = decoder();
+        let (a, _) = png_rgb(4, 3, 0);
+        let (b, _) = png_rgb(5, 3, 0);
+        d.step("frames", &encoded("png", a, 4, 3, "a.png", 0))
+            .unwrap();
+        let snap = d.actor.snapshot().unwrap();
+        let mut d2 = decoder();
+        d2.actor.restore(&snap).unwrap();
+        assert!(
+            d2.step("frames", &encoded("png", b, 5, 3, "b.png", 1))
+                .is_err()
+        );
+    }
+}

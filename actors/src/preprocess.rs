@@ -226,3 +226,263 @@ impl Actor for Preprocess {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use hislam_msgs::{Camera, Frame, ImageRgb8, Payload};
+    use hislam_runtime::{BuildCtx, Emitted};
+
+    use super::FACTORY;
+    use crate::testutil::{Harness, build, build_err, data_dir};
+
+    fn pre(params: &str) -> Harness {
+        Harness::new(
+            FACTORY,
+            build(&FACTORY, params, &BuildCtx::default()).unwrap(),
+        )
+    }
+
+    fn frame(image: ImageRgb8, camera: Camera) -> Emitted {
+        Emitted {
+            port: 0,
+            frame: 3,
+            stamp_ns: 99,
+            payload: Payload::Frame(Arc::new(Frame { image, camera })),
+        }
+    }
+
+    fn out_frame(e: &[Emitted]) -> Arc<Frame> {
+        match &e[0].payload {
+            Payload::Frame(f) => f.clone(),
+            _ => panic!(),
+        }
+    }
+
+    fn pattern(w: u32, h: u32) -> ImageRgb8 {
+        let mut data = Vec::new();
+        for y in 0..h {
+            for x in 0..w {
+                for k in 0..3 {
+                    data.push((x * 2 + y * 2 + 40 * k + (x * y) / 32) as u8);
+                }
+            }
+        }
+        ImageRgb8 {
+            width: w,
+            height: h,
+            data,
+        }
+    }
+
+    fn cam(w: u32, h: u32, distortion: Vec<f64>) -> Camera {
+        Camera {
+            width: w,
+            height: h,
+            fx: 60.0,
+            fy: 58.0,
+            cx: 31.2,
+            cy: 23.9,
+            distortion,
+        }
+    }
+
+    const TUM_DIST: [f64; 5] = [0.262383, -0.953104, -0.005358, 0.002628, 1.163314];
+
+    /// Against OpenCV running the reference's steps (undistort, crop, resize): see
+    /// `actors/tests/fixtures/make_preprocess_fixture.py`.
+    #[test]
+    fn matches_opencv_reference_pipeline() {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/fixtures/preprocess_64x48_crop2_res1000.txt"
+        );
+        let text = std::fs::read_to_string(path).unwrap();
+        let want: Vec<f64> = text.lines().skip(1).map(|l| l.parse().unwrap()).collect();
+        assert_eq!(text.lines().next().unwrap(), "32 24 3");
+        let mut p = pre("crop = 2\ntarget_pixels = 1000");
+        let out = p
+            .step(
+                "frames",
+                &frame(pattern(64, 48), cam(64, 48, TUM_DIST.to_vec())),
+            )
+            .unwrap();
+        assert_eq!((out[0].frame, out[0].stamp_ns), (3, 99));
+        let f = out_frame(&out);
+        assert_eq!((f.image.width, f.image.height), (32, 24));
+        let mut worst = 0.0f64;
+        let mut sum = 0.0;
+        for (g, r) in f.image.data.iter().zip(&want) {
+            let e = (f64::from(*g) - r).abs();
+            worst = worst.max(e);
+            sum += e;
+        }
+        let mean = sum / want.len() as f64;
+        // Differences come from OpenCV's 1/32-pixel map and fixed-point weights, and are largest
+        // where the black border is blended in.
+        assert!(mean < 0.3, "mean abs difference {mean}");
+        assert!(worst <= 6.0, "max abs difference {worst}");
+        // Intrinsics: crop then anisotropic scale, no distortion left.
+        let c = &f.camera;
+        assert!(c.distortion.is_empty());
+        assert!((c.fx - 60.0 * 32.0 / 60.0).abs() < 1e-12);
+        assert!((c.fy - 58.0 * 24.0 / 44.0).abs() < 1e-12);
+        assert!((c.cx - 29.2 * 32.0 / 60.0).abs() < 1e-12);
+        assert!((c.cy - 21.9 * 24.0 / 44.0).abs() < 1e-12);
+        assert!(p.warnings.is_empty());
+    }
+
+    #[test]
+    fn replica_real_frame_to_spec_size() {
+        let root = data_dir("replica_room0_20");
+        let bytes = std::fs::read(root.join("results/frame000000.jpg")).unwrap();
+        let image = crate::decode::decode_rgb8("jpeg", &bytes, "frame000000.jpg").unwrap();
+        let camera = Camera {
+            width: 1200,
+            height: 680,
+            fx: 600.0,
+            fy: 600.0,
+            cx: 599.5,
+            cy: 339.5,
+            distortion: vec![],
+        };
+        let src = image.clone();
+        let f = out_frame(&pre("").step("frames", &frame(image, camera)).unwrap());
+        assert_eq!((f.camera.width, f.camera.height), (616, 344));
+        assert_eq!(f.image.data.len(), 616 * 344 * 3);
+        assert!((f.camera.fx - 308.0).abs() < 1e-9);
+        assert!((f.camera.fy - 303.53).abs() < 5e-3);
+        assert!((f.camera.cx - 307.74).abs() < 5e-3);
+        assert!((f.camera.cy - 171.75).abs() < 5e-3);
+        let want = hislam_image::resize_bilinear_u8(&src.data, 1200, 680, 3, 616, 344).unwrap();
+        assert_eq!(f.image.data, want);
+    }
+
+    #[test]
+    fn explicit_size_and_undistort_off() {
+        let mut p = pre("width = 16\nheight = 8\nundistort = false");
+        let f = out_frame(
+            &p.step(
+                "frames",
+                &frame(pattern(64, 48), cam(64, 48, TUM_DIST.to_vec())),
+            )
+            .unwrap(),
+        );
+        assert_eq!((f.image.width, f.image.height), (16, 8));
+        assert!(f.camera.distortion.is_empty());
+        assert_eq!(p.warnings.len(), 1, "{:?}", p.warnings);
+        let want =
+            hislam_image::resize_bilinear_u8(&pattern(64, 48).data, 64, 48, 3, 16, 8).unwrap();
+        assert_eq!(f.image.data, want);
+    }
+
+    #[test]
+    fn bad_params_and_cameras() {
+        let b = BuildCtx::default();
+        assert_eq!(
+            build_err(&FACTORY, "width = 10", &b),
+            "param `height`: set together with `width`"
+        );
+        assert_eq!(
+            build_err(&FACTORY, "target_pixels = 0", &b),
+            "param `target_pixels`: must be positive"
+        );
+        for (camera, want) in [
+            (
+                Camera {
+                    fx: 0.0,
+                    ..cam(64, 48, vec![])
+                },
+                "focal lengths must be positive, got fx 0 fy 58",
+            ),
+            (
+                Camera {
+                    fy: -1.0,
+                    ..cam(64, 48, vec![])
+                },
+                "focal lengths must be positive, got fx 60 fy -1",
+            ),
+            (
+                Camera {
+                    cx: f64::NAN,
+                    ..cam(64, 48, vec![])
+                },
+                "intrinsics must be finite",
+            ),
+            (
+                cam(64, 48, vec![0.1, 0.2, 0.3]),
+                "expected 0, 4 or 5 distortion coefficients",
+            ),
+            (
+                cam(64, 48, vec![0.1, f64::NAN, 0.0, 0.0]),
+                "distortion coefficients must be finite",
+            ),
+        ] {
+            let e = pre("")
+                .step("frames", &frame(pattern(64, 48), camera))
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.starts_with("input port `frames`: camera: invalid camera parameters: "),
+                "{e}"
+            );
+            assert!(e.contains(want), "{e}");
+        }
+        let e = pre("")
+            .step("frames", &frame(pattern(64, 48), cam(32, 48, vec![])))
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            "input port `frames`: frame 3: image 64x48 (9216 bytes) does not match its camera 32x48"
+        );
+        let e = pre("crop = 24")
+            .step("frames", &frame(pattern(64, 48), cam(64, 48, vec![])))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("crop of 24 pixels per side leaves nothing"),
+            "{e}"
+        );
+    }
+
+    /// source.dataset -> decode -> preprocess on real TUM frames (distorted, 640x480).
+    #[test]
+    fn tum_chain() {
+        let root = data_dir("tum_fr1_rpy");
+        let src = build(
+            &crate::source::FACTORY,
+            &format!("path = '{}'\nmax_frames = 2", root.display()),
+            &BuildCtx::default(),
+        )
+        .unwrap();
+        let mut s = Harness::new(crate::source::FACTORY, src);
+        s.start().unwrap();
+        let frames: Vec<Emitted> = s
+            .drain(10)
+            .unwrap()
+            .into_iter()
+            .filter(|e| e.port == 0)
+            .collect();
+        let mut d = Harness::new(
+            crate::decode::FACTORY,
+            build(&crate::decode::FACTORY, "", &BuildCtx::default()).unwrap(),
+        );
+        let mut p = pre("");
+        for e in &frames {
+            let dec = d.step("frames", e).unwrap();
+            let out = p.step("frames", &dec[0]).unwrap();
+            assert_eq!((out[0].frame, out[0].stamp_ns), (e.frame, e.stamp_ns));
+            let f = out_frame(&out);
+            assert_eq!((f.camera.width, f.camera.height), (536, 400));
+            assert!((f.camera.fx - 517.306408 * 536.0 / 640.0).abs() < 1e-9);
+            assert!((f.camera.cy - 255.313989 * 400.0 / 480.0).abs() < 1e-9);
+            assert!(f.camera.distortion.is_empty());
+            // Undistortion with strong k1 leaves black corners only.
+            assert_eq!(&f.image.data[..3], &[0, 0, 0]);
+            let centre = (200 * 536 + 268) * 3;
+            assert!(f.image.data[centre..centre + 3].iter().any(|&v| v > 0));
+        }
+    }
+}

@@ -174,3 +174,115 @@ impl Actor for TrajectorySink {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use hislam_msgs::{Payload, Pose, PoseStamped};
+    use hislam_runtime::{BuildCtx, Emitted};
+
+    use super::{TRAJECTORY_TUM, format_stamp};
+    use crate::testutil::{Harness, TempDir, build};
+
+    fn pose(frame: u64, stamp_ns: i64, x: f64, gt: bool) -> Emitted {
+        let ps = PoseStamped {
+            stamp_s: stamp_ns as f64 * 1e-9,
+            pose: Pose {
+                t: [x, -2.5, 1.0 / 3.0],
+                q: [0.0, 0.0, 0.0, 1.0],
+            },
+        };
+        Emitted {
+            port: 0,
+            frame,
+            stamp_ns,
+            payload: if gt {
+                Payload::GtPose(ps)
+            } else {
+                Payload::Pose(ps)
+            },
+        }
+    }
+
+    fn sink(dir: &TempDir, params: &str) -> Harness {
+        let ctx = BuildCtx {
+            out_dir: Some(dir.path().join("out")),
+            ..Default::default()
+        };
+        Harness::new(
+            TRAJECTORY_TUM,
+            build(&TRAJECTORY_TUM, params, &ctx).unwrap(),
+        )
+    }
+
+    #[test]
+    fn sorted_by_frame_last_duplicate_wins() {
+        let dir = TempDir::new("sink");
+        let mut s = sink(&dir, "");
+        s.step("poses", &pose(2, 1_305_031_229_596_000_000, 3.0, false))
+            .unwrap();
+        s.step("poses", &pose(0, 1_305_031_229_528_748_000, 1.0, false))
+            .unwrap();
+        s.step("poses", &pose(1, 1_305_031_229_564_425_000, 2.0, false))
+            .unwrap();
+        s.step("poses", &pose(1, 1_305_031_229_564_425_000, 2.5, false))
+            .unwrap();
+        s.stop().unwrap();
+        let text = std::fs::read_to_string(dir.path().join("out/trajectory.tum")).unwrap();
+        assert_eq!(
+            text,
+            "1305031229.528748000 1.000000000 -2.500000000 0.333333333 0.000000000 0.000000000 0.000000000 1.000000000\n\
+             1305031229.564425000 2.500000000 -2.500000000 0.333333333 0.000000000 0.000000000 0.000000000 1.000000000\n\
+             1305031229.596000000 3.000000000 -2.500000000 0.333333333 0.000000000 0.000000000 0.000000000 1.000000000\n"
+        );
+        assert!(!dir.path().join("out/groundtruth.tum").exists());
+        assert!(!dir.path().join("out/trajectory.tum.tmp").exists());
+    }
+
+    #[test]
+    fn gt_file_custom_paths_and_snapshot() {
+        let dir = TempDir::new("sink-gt");
+        let mut s = sink(&dir, "path = 'est/a.txt'\ngt_path = 'gt.txt'");
+        s.step("poses", &pose(0, 5, 1.0, false)).unwrap();
+        s.step("gt", &pose(0, 5, 9.0, true)).unwrap();
+        let snap = s.actor.snapshot().unwrap();
+        let mut s2 = sink(&dir, "path = 'est/a.txt'\ngt_path = 'gt.txt'");
+        s2.actor.restore(&snap).unwrap();
+        s2.stop().unwrap();
+        let est = std::fs::read_to_string(dir.path().join("out/est/a.txt")).unwrap();
+        let gt = std::fs::read_to_string(dir.path().join("out/gt.txt")).unwrap();
+        assert!(est.starts_with("0.000000005 1.000000000 "), "{est}");
+        assert!(gt.starts_with("0.000000005 9.000000000 "), "{gt}");
+    }
+
+    #[test]
+    fn bad_input() {
+        let dir = TempDir::new("sink-bad");
+        let mut s = sink(&dir, "");
+        let mut p = pose(4, 0, f64::NAN, false);
+        let e = s.step("poses", &p).unwrap_err().to_string();
+        assert!(
+            e.starts_with("input port `poses`: frame 4: pose is not finite"),
+            "{e}"
+        );
+        p = pose(4, 0, 1.0, true);
+        let e = s.step("poses", &p).unwrap_err().to_string();
+        assert_eq!(e, "input port `poses`: unexpected GtPose message");
+        // An output path that cannot be created names the file.
+        std::fs::write(dir.path().join("out"), "a file, not a directory").unwrap();
+        let e = s.stop().unwrap_err().to_string();
+        assert!(
+            e.starts_with(&format!(
+                "{}: ",
+                dir.path().join("out/trajectory.tum").display()
+            )),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn stamps_format_exactly() {
+        assert_eq!(format_stamp(0), "0.000000000");
+        assert_eq!(format_stamp(33_333_333), "0.033333333");
+        assert_eq!(format_stamp(-1_500_000_000), "-1.500000000");
+    }
+}

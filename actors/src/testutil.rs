@@ -125,11 +125,6 @@ impl Harness {
     pub fn stop(&mut self) -> Result<Vec<Emitted>, ActorError> {
         self.call(|a, c| a.stop(c)).map(|(_, e)| e)
     }
-
-    /// Names of the ports of `emitted`.
-    pub fn port_name(&self, e: &Emitted) -> &'static str {
-        self.factory.outputs[e.port].name
-    }
 }
 
 /// The error of a build that must fail.
