@@ -361,7 +361,7 @@ fn tum(root: &Path, opts: &OpenOptions) -> Result<Indexed, ActorError> {
 /// A pose from translation and an xyzw quaternion, refusing a zero quaternion.
 fn pose_tq(path: &Path, line: usize, t: [f64; 3], q: [f64; 4]) -> Result<Pose, ActorError> {
     let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
-    if !(n > 1e-6) {
+    if n.is_nan() || n <= 1e-6 {
         return Err(ActorError::data(
             path,
             Some(line),

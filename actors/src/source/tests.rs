@@ -18,7 +18,7 @@ fn run(params: &str) -> Result<Vec<Emitted>, String> {
     h.drain(10_000).map_err(|e| e.to_string())
 }
 
-fn on<'a>(emitted: &'a [Emitted], port: usize) -> Vec<&'a Emitted> {
+fn on(emitted: &[Emitted], port: usize) -> Vec<&Emitted> {
     emitted.iter().filter(|e| e.port == port).collect()
 }
 
@@ -78,8 +78,8 @@ fn tum_real_frames_gt_and_depth() {
         };
         assert_eq!(ps.pose.t, [best[1], best[2], best[3]]);
         let q = normalize_quat([best[4], best[5], best[6], best[7]]);
-        for k in 0..4 {
-            assert!((ps.pose.q[k] - q[k]).abs() < 1e-12);
+        for (a, b) in ps.pose.q.iter().zip(q) {
+            assert!((a - b).abs() < 1e-12);
         }
     }
     let depth = on(&out, 2);
