@@ -1,0 +1,331 @@
+//! Linearisation (normal equations per edge), Schur complement onto the poses, dense Cholesky
+//! solve and depth back-substitution (spec §6.5).
+
+use crate::reproject::{EdgeGeometry, pixel_jacobian};
+use crate::BaProblem;
+use faer::Mat;
+use faer::prelude::Solve;
+use std::collections::BTreeMap;
+
+/// The depth-side blocks of one source keyframe: its pixels' inverse depths couple to the source
+/// pose and to the target pose of every edge leaving it ("slots").
+#[derive(Clone, Debug, PartialEq)]
+pub struct SourceBlock {
+    /// Keyframe whose inverse depths these are.
+    pub keyframe: usize,
+    /// Free-pose index (0-based from `t0`) of each slot.
+    pub slots: Vec<usize>,
+    /// `E` blocks `J_kᵀ Ω J_d`, laid out `[slot][pixel][6]`.
+    pub e: Vec<f64>,
+    /// Damped depth diagonal `C' = C + η` per pixel.
+    pub c: Vec<f64>,
+    /// Depth gradient `b = J_dᵀ Ω r` per pixel.
+    pub b: Vec<f64>,
+}
+
+/// Normal equations of the full problem, with the depth block kept in per-source form.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Linearization {
+    /// Pixels per keyframe.
+    pub hw: usize,
+    /// Number of free poses `t1 − t0`.
+    pub free: usize,
+    /// Pose Hessian `H` (6·free square, row-major).
+    pub h: Vec<f64>,
+    /// Pose gradient `g = Σ Jᵀ Ω r` (6·free).
+    pub g: Vec<f64>,
+    /// Depth blocks per source keyframe, ascending keyframe order (empty in motion-only mode).
+    pub sources: Vec<SourceBlock>,
+    /// Weighted cost `Σ ω r²` at the linearisation point.
+    pub cost: f64,
+    /// Edge-pixels that contributed.
+    pub valid_pixels: usize,
+    /// Edge-pixels whose target or weight was not finite.
+    pub nonfinite_inputs: usize,
+}
+
+fn add_block(h: &mut [f64], n: usize, r0: usize, c0: usize, blk: &[[f64; 6]; 6]) {
+    for (a, row) in blk.iter().enumerate() {
+        let base = (r0 + a) * n + c0;
+        for (b, v) in row.iter().enumerate() {
+            h[base + b] += v;
+        }
+    }
+}
+
+/// Builds the normal equations at the current state. Poses `k ∈ [t0, t1)` are free; `ω =
+/// weight_scale · w`. With `motion_only`, no depth blocks are built. Inputs must have been
+/// validated ([`BaProblem::validate`]).
+pub fn linearize(
+    p: &BaProblem,
+    t0: usize,
+    t1: usize,
+    weight_scale: f64,
+    motion_only: bool,
+) -> Linearization {
+    let hw = p.h * p.w;
+    let free = t1.saturating_sub(t0);
+    let n = 6 * free;
+    let local = |k: usize| (k >= t0 && k < t1).then(|| k - t0);
+    let mut lin = Linearization {
+        hw,
+        free,
+        h: vec![0.0; n * n],
+        g: vec![0.0; n],
+        sources: Vec::new(),
+        cost: 0.0,
+        valid_pixels: 0,
+        nonfinite_inputs: 0,
+    };
+    let mut by_source: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
+    for (k, e) in p.edges.iter().enumerate() {
+        by_source.entry(e.i).or_default().push(k);
+    }
+    let k = &p.intrinsics;
+    for (&src, edge_ids) in &by_source {
+        let mut slots: Vec<usize> = Vec::new();
+        if let Some(l) = local(src) {
+            slots.push(l);
+        }
+        for &ei in edge_ids {
+            let j = p.edges[ei].j;
+            if j != src
+                && let Some(l) = local(j)
+                && !slots.contains(&l)
+            {
+                slots.push(l);
+            }
+        }
+        let slot_of = |l: usize| slots.iter().position(|&s| s == l);
+        let with_depth = !motion_only;
+        let mut e_blk = if with_depth {
+            vec![0.0; slots.len() * hw * 6]
+        } else {
+            Vec::new()
+        };
+        let mut c = if with_depth {
+            p.eta[src].iter().map(|&v| v as f64).collect()
+        } else {
+            Vec::new()
+        };
+        let mut b = if with_depth { vec![0.0; hw] } else { Vec::new() };
+        let disp = &p.disps[src];
+        for &ei in edge_ids {
+            let edge = &p.edges[ei];
+            let pose_terms = edge.i != edge.j;
+            let geo = EdgeGeometry::new(&p.poses[edge.i], &p.poses[edge.j]);
+            let li = if pose_terms { local(edge.i) } else { None };
+            let lj = if pose_terms { local(edge.j) } else { None };
+            let si = li.and_then(slot_of);
+            let sj = lj.and_then(slot_of);
+            let mut hjj = [[0.0f64; 6]; 6];
+            let mut gj = [0.0f64; 6];
+            let adt = geo.ad.transpose();
+            for px in 0..hw {
+                let t = edge.target[px];
+                let w = edge.weight[px];
+                if !(t[0].is_finite() && t[1].is_finite() && w[0].is_finite() && w[1].is_finite()) {
+                    lin.nonfinite_inputs += 1;
+                    continue;
+                }
+                if !(w[0] > 0.0 || w[1] > 0.0) {
+                    continue;
+                }
+                let (u, v) = ((px % p.w) as f64, (px / p.w) as f64);
+                let Some(jac) = pixel_jacobian(&geo, k, u, v, disp[px] as f64) else {
+                    continue;
+                };
+                lin.valid_pixels += 1;
+                let mut ejp = [0.0f64; 6];
+                for cc in 0..2 {
+                    let om = weight_scale * w[cc].max(0.0) as f64;
+                    if om <= 0.0 {
+                        continue;
+                    }
+                    let r = t[cc] as f64 - jac.uv[cc];
+                    let jrow = &jac.jj[cc];
+                    let jd = jac.jd[cc];
+                    lin.cost += om * r * r;
+                    for a in 0..6 {
+                        let oa = om * jrow[a];
+                        gj[a] += oa * r;
+                        ejp[a] += oa * jd;
+                        for bb in 0..6 {
+                            hjj[a][bb] += oa * jrow[bb];
+                        }
+                    }
+                    if with_depth {
+                        c[px] += om * jd * jd;
+                        b[px] += om * jd * r;
+                    }
+                }
+                if with_depth {
+                    if let Some(s) = sj {
+                        let o = (s * hw + px) * 6;
+                        for a in 0..6 {
+                            e_blk[o + a] += ejp[a];
+                        }
+                    }
+                    if let Some(s) = si {
+                        // E_i = −Adᵀ E_j
+                        let o = (s * hw + px) * 6;
+                        for a in 0..6 {
+                            let mut acc = 0.0;
+                            for bb in 0..6 {
+                                acc += adt[(a, bb)] * ejp[bb];
+                            }
+                            e_blk[o + a] -= acc;
+                        }
+                    }
+                }
+            }
+            // Pose blocks from the J_j accumulation: J_i = −J_j Ad.
+            let hj = nalgebra::Matrix6::from_fn(|a, bb| hjj[a][bb]);
+            let gjv = nalgebra::Vector6::from_fn(|a, _| gj[a]);
+            let to_arr = |m: &nalgebra::Matrix6<f64>| {
+                let mut out = [[0.0; 6]; 6];
+                for (a, row) in out.iter_mut().enumerate() {
+                    for (bb, v) in row.iter_mut().enumerate() {
+                        *v = m[(a, bb)];
+                    }
+                }
+                out
+            };
+            if let Some(l) = lj {
+                add_block(&mut lin.h, n, 6 * l, 6 * l, &hjj);
+                for a in 0..6 {
+                    lin.g[6 * l + a] += gj[a];
+                }
+            }
+            if let Some(l) = li {
+                let hii = adt * hj * geo.ad;
+                add_block(&mut lin.h, n, 6 * l, 6 * l, &to_arr(&hii));
+                let gi = -(adt * gjv);
+                for a in 0..6 {
+                    lin.g[6 * l + a] += gi[a];
+                }
+            }
+            if let (Some(a), Some(bl)) = (li, lj) {
+                let hij = -(adt * hj);
+                add_block(&mut lin.h, n, 6 * a, 6 * bl, &to_arr(&hij));
+                add_block(&mut lin.h, n, 6 * bl, 6 * a, &to_arr(&hij.transpose()));
+            }
+        }
+        if with_depth {
+            lin.sources.push(SourceBlock {
+                keyframe: src,
+                slots,
+                e: e_blk,
+                c,
+                b,
+            });
+        }
+    }
+    lin
+}
+
+/// Inverse of a damped depth diagonal entry; 0 where it is not positive (an unobserved pixel with
+/// no damping), so such a pixel neither moves nor enters the Schur complement.
+#[inline]
+fn inv_c(c: f64) -> f64 {
+    if c > 1e-300 { 1.0 / c } else { 0.0 }
+}
+
+/// The reduced camera system `S = H − E C'⁻¹ Eᵀ`, `rhs = g − E C'⁻¹ b` (undamped; row-major).
+pub fn reduced_system(lin: &Linearization) -> (Vec<f64>, Vec<f64>) {
+    let n = 6 * lin.free;
+    let hw = lin.hw;
+    let mut s = lin.h.clone();
+    let mut rhs = lin.g.clone();
+    for sb in &lin.sources {
+        let q: Vec<f64> = sb.c.iter().map(|&c| inv_c(c)).collect();
+        let m = sb.slots.len();
+        for a in 0..m {
+            let ea = &sb.e[a * hw * 6..(a + 1) * hw * 6];
+            let mut ra = [0.0f64; 6];
+            for px in 0..hw {
+                let f = q[px] * sb.b[px];
+                for c in 0..6 {
+                    ra[c] += ea[px * 6 + c] * f;
+                }
+            }
+            let la = sb.slots[a];
+            for c in 0..6 {
+                rhs[6 * la + c] -= ra[c];
+            }
+            for bb in a..m {
+                let eb = &sb.e[bb * hw * 6..(bb + 1) * hw * 6];
+                let mut blk = [[0.0f64; 6]; 6];
+                for px in 0..hw {
+                    let qa = q[px];
+                    if qa == 0.0 {
+                        continue;
+                    }
+                    let va = &ea[px * 6..px * 6 + 6];
+                    let vb = &eb[px * 6..px * 6 + 6];
+                    for r in 0..6 {
+                        let f = va[r] * qa;
+                        for c in 0..6 {
+                            blk[r][c] += f * vb[c];
+                        }
+                    }
+                }
+                let lb = sb.slots[bb];
+                for r in 0..6 {
+                    for c in 0..6 {
+                        s[(6 * la + r) * n + 6 * lb + c] -= blk[r][c];
+                        if a != bb {
+                            s[(6 * lb + c) * n + 6 * la + r] -= blk[r][c];
+                        }
+                    }
+                }
+            }
+        }
+    }
+    (s, rhs)
+}
+
+/// Solves the damped reduced system `(S + diag(ε + λ diag S)) Δξ = rhs` by dense Cholesky.
+/// Returns the pose update (6 per free pose) and whether the factorisation succeeded (on failure
+/// the update is zero).
+pub(crate) fn solve_poses(lin: &Linearization, eps: f64, lambda: f64) -> (Vec<f64>, bool) {
+    let n = 6 * lin.free;
+    if n == 0 {
+        return (Vec::new(), true);
+    }
+    let (mut s, rhs) = reduced_system(lin);
+    for k in 0..n {
+        s[k * n + k] += eps + lambda * s[k * n + k];
+    }
+    let a = Mat::<f64>::from_fn(n, n, |r, c| s[r * n + c]);
+    let bvec = Mat::<f64>::from_fn(n, 1, |r, _| rhs[r]);
+    match a.llt(faer::Side::Lower) {
+        Ok(llt) => {
+            let x = llt.solve(&bvec);
+            let out: Vec<f64> = (0..n).map(|r| x[(r, 0)]).collect();
+            if out.iter().all(|v| v.is_finite()) {
+                (out, true)
+            } else {
+                (vec![0.0; n], false)
+            }
+        }
+        Err(_) => (vec![0.0; n], false),
+    }
+}
+
+/// Depth back-substitution `Δd = C'⁻¹ (b − Eᵀ Δξ)` for one source keyframe (all slots, including
+/// the first free pose: the reference skips it, spec §6.5 [BUG?]).
+pub fn depth_update(sb: &SourceBlock, dxi: &[f64], hw: usize) -> Vec<f64> {
+    let mut out = Vec::with_capacity(hw);
+    for px in 0..hw {
+        let mut acc = sb.b[px];
+        for (a, &l) in sb.slots.iter().enumerate() {
+            let o = (a * hw + px) * 6;
+            for c in 0..6 {
+                acc -= sb.e[o + c] * dxi[6 * l + c];
+            }
+        }
+        out.push(inv_c(sb.c[px]) * acc);
+    }
+    out
+}
