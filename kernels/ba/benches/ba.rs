@@ -12,7 +12,9 @@ use std::time::Instant;
 
 fn lcg(state: &mut u64) -> f64 {
     // Deterministic, dependency-free noise in [0, 1).
-    *state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    *state = state
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
     ((*state >> 11) as f64) / ((1u64 << 53) as f64)
 }
 
@@ -23,12 +25,23 @@ fn problem() -> BaProblem {
     let gt: Vec<Se3> = (0..n)
         .map(|i| {
             let c = Vec3::new(0.05 * i as f64, 0.02 * (i as f64).sin(), 0.01 * i as f64);
-            let r = Se3::exp(&Vec6::new(0.0, 0.0, 0.0, 0.03 * i as f64, -0.04 * i as f64, 0.02));
+            let r = Se3::exp(&Vec6::new(
+                0.0,
+                0.0,
+                0.0,
+                0.03 * i as f64,
+                -0.04 * i as f64,
+                0.02,
+            ));
             Se3::new(r.rot, -(r.rot * c))
         })
         .collect();
     let disps: Vec<Vec<f32>> = (0..n)
-        .map(|_| (0..h * w).map(|_| (0.3 + 0.4 * lcg(&mut s)) as f32).collect())
+        .map(|_| {
+            (0..h * w)
+                .map(|_| (0.3 + 0.4 * lcg(&mut s)) as f32)
+                .collect()
+        })
         .collect();
     let mut edges = Vec::new();
     for i in 0..n {
@@ -40,20 +53,37 @@ fn problem() -> BaProblem {
                 let g = gt[j] * gt[i].inverse();
                 for p in 0..h * w {
                     let (u, v) = ((p % w) as f64, (p / w) as f64);
-                    let x = g.act_h(&Vec4::new((u - k.cx) / k.fx, (v - k.cy) / k.fy, 1.0, disps[i][p] as f64));
+                    let x = g.act_h(&Vec4::new(
+                        (u - k.cx) / k.fx,
+                        (v - k.cy) / k.fy,
+                        1.0,
+                        disps[i][p] as f64,
+                    ));
                     target.push([
                         (k.fx * x.x / x.z + k.cx + 0.2 * (lcg(&mut s) - 0.5)) as f32,
                         (k.fy * x.y / x.z + k.cy + 0.2 * (lcg(&mut s) - 0.5)) as f32,
                     ]);
                     weight.push([lcg(&mut s) as f32, lcg(&mut s) as f32]);
                 }
-                edges.push(Edge { i, j, target, weight });
+                edges.push(Edge {
+                    i,
+                    j,
+                    target,
+                    weight,
+                });
             }
         }
     }
     let mut poses = gt;
     for (i, p) in poses.iter_mut().enumerate().skip(2) {
-        *p = p.retract(&Vec6::new(0.01, -0.01, 0.005, 0.003 * i as f64, 0.002, -0.002));
+        *p = p.retract(&Vec6::new(
+            0.01,
+            -0.01,
+            0.005,
+            0.003 * i as f64,
+            0.002,
+            -0.002,
+        ));
     }
     BaProblem {
         h,
@@ -111,5 +141,8 @@ fn main() {
     let step = median_ms(t_step);
     let lin = median_ms(t_lin);
     println!("ba_step (2 iterations)            median {step:8.3} ms over {reps} runs");
-    println!("baseline: one linearisation pass  median {lin:8.3} ms (ba_step = {:.2}x it)", step / lin);
+    println!(
+        "baseline: one linearisation pass  median {lin:8.3} ms (ba_step = {:.2}x it)",
+        step / lin
+    );
 }

@@ -101,6 +101,9 @@ pub struct BaOptions {
     pub disp_max: Option<f32>,
     /// Motion-only: depths are fixed, only poses move (trajectory filler).
     pub motion_only: bool,
+    /// Reproduce the reference's back-substitution quirk (spec §6.5 [BUG?]): the first free pose's
+    /// update is left out of `Eᵀ Δξ`. Off by default; only for comparisons with the reference.
+    pub compat_skip_first_pose_backsub: bool,
 }
 
 impl Default for BaOptions {
@@ -115,6 +118,7 @@ impl Default for BaOptions {
             disp_min: 0.001,
             disp_max: None,
             motion_only: false,
+            compat_skip_first_pose_backsub: false,
         }
     }
 }
@@ -188,7 +192,11 @@ impl BaProblem {
         let hw = self.h * self.w;
         for (what, got) in [("disps", self.disps.len()), ("eta", self.eta.len())] {
             if got != n {
-                return Err(BaError::KeyframeCount { what, got, poses: n });
+                return Err(BaError::KeyframeCount {
+                    what,
+                    got,
+                    poses: n,
+                });
             }
         }
         let k = &self.intrinsics;
@@ -322,7 +330,8 @@ pub fn ba_step(problem: &mut BaProblem, opts: &BaOptions) -> Result<BaStats, BaE
         if !opts.motion_only {
             for sb in &lin.sources {
                 let disp = &mut problem.disps[sb.keyframe];
-                let step = solve::depth_update(sb, &dxi, lin.hw);
+                let step =
+                    solve::depth_update(sb, &dxi, lin.hw, opts.compat_skip_first_pose_backsub);
                 for (d, dd) in disp.iter_mut().zip(step) {
                     stats.max_disp_step = stats.max_disp_step.max(dd.abs());
                     let mut nd = (*d as f64 + dd) as f32;

@@ -1,8 +1,8 @@
 //! Linearisation (normal equations per edge), Schur complement onto the poses, dense Cholesky
 //! solve and depth back-substitution (spec §6.5).
 
-use crate::reproject::{EdgeGeometry, pixel_jacobian};
 use crate::BaProblem;
+use crate::reproject::{EdgeGeometry, pixel_jacobian};
 use faer::Mat;
 use faer::prelude::Solve;
 use std::collections::BTreeMap;
@@ -108,7 +108,11 @@ pub fn linearize(
         } else {
             Vec::new()
         };
-        let mut b = if with_depth { vec![0.0; hw] } else { Vec::new() };
+        let mut b = if with_depth {
+            vec![0.0; hw]
+        } else {
+            Vec::new()
+        };
         let disp = &p.disps[src];
         for &ei in edge_ids {
             let edge = &p.edges[ei];
@@ -314,12 +318,15 @@ pub(crate) fn solve_poses(lin: &Linearization, eps: f64, lambda: f64) -> (Vec<f6
 }
 
 /// Depth back-substitution `Δd = C'⁻¹ (b − Eᵀ Δξ)` for one source keyframe (all slots, including
-/// the first free pose: the reference skips it, spec §6.5 [BUG?]).
-pub fn depth_update(sb: &SourceBlock, dxi: &[f64], hw: usize) -> Vec<f64> {
+/// the first free pose: the reference skips it, spec §6.5 [BUG?]; `skip_first` reproduces that).
+pub fn depth_update(sb: &SourceBlock, dxi: &[f64], hw: usize, skip_first: bool) -> Vec<f64> {
     let mut out = Vec::with_capacity(hw);
     for px in 0..hw {
         let mut acc = sb.b[px];
         for (a, &l) in sb.slots.iter().enumerate() {
+            if skip_first && l == 0 {
+                continue;
+            }
             let o = (a * hw + px) * 6;
             for c in 0..6 {
                 acc -= sb.e[o + c] * dxi[6 * l + c];

@@ -25,7 +25,12 @@ fn rand_twist(r: &mut ChaCha8Rng, t: f64, rot: f64) -> Vec6 {
 /// geometry crate (independent of the BA kernel).
 fn reproject(ti: &Se3, tj: &Se3, u: f64, v: f64, d: f64) -> [f64; 2] {
     let g = *tj * ti.inverse();
-    let x = g.act_h(&hislam_geom::Vec4::new((u - K.cx) / K.fx, (v - K.cy) / K.fy, 1.0, d));
+    let x = g.act_h(&hislam_geom::Vec4::new(
+        (u - K.cx) / K.fx,
+        (v - K.cy) / K.fy,
+        1.0,
+        d,
+    ));
     [K.fx * x.x / x.z + K.cx, K.fy * x.y / x.z + K.cy]
 }
 
@@ -56,8 +61,14 @@ fn pixel_jacobians_match_finite_differences() {
             for c in 0..2 {
                 let fdj = (pj[c] - mj[c]) / (2.0 * h);
                 let fdi = (pi[c] - mi[c]) / (2.0 * h);
-                assert!((fdj - jac.jj[c][a]).abs() < 1e-5 * (1.0 + fdj.abs()), "Jj[{c}][{a}]");
-                assert!((fdi - ji[c][a]).abs() < 1e-5 * (1.0 + fdi.abs()), "Ji[{c}][{a}]");
+                assert!(
+                    (fdj - jac.jj[c][a]).abs() < 1e-5 * (1.0 + fdj.abs()),
+                    "Jj[{c}][{a}]"
+                );
+                assert!(
+                    (fdi - ji[c][a]).abs() < 1e-5 * (1.0 + fdi.abs()),
+                    "Ji[{c}][{a}]"
+                );
             }
         }
         let pd = reproject(&ti, &tj, u, v, d + h);
@@ -74,12 +85,25 @@ fn pixel_jacobians_match_finite_differences() {
 }
 
 /// A small random problem with noisy targets.
-fn small_problem(seed: u64, n: usize, h: usize, w: usize, noise: f64) -> (BaProblem, Vec<Se3>, Vec<Vec<f32>>) {
+fn small_problem(
+    seed: u64,
+    n: usize,
+    h: usize,
+    w: usize,
+    noise: f64,
+) -> (BaProblem, Vec<Se3>, Vec<Vec<f32>>) {
     let mut r = ChaCha8Rng::seed_from_u64(seed);
     let gt: Vec<Se3> = (0..n)
         .map(|k| {
             let c = Vec3::new(0.25 * k as f64, 0.05 * (k as f64).sin(), 0.0);
-            let rot = Se3::exp(&Vec6::new(0.0, 0.0, 0.0, 0.02 * k as f64, -0.03 * k as f64, 0.01));
+            let rot = Se3::exp(&Vec6::new(
+                0.0,
+                0.0,
+                0.0,
+                0.02 * k as f64,
+                -0.03 * k as f64,
+                0.01,
+            ));
             // T_cw = [R | −R c]
             Se3::new(rot.rot, -(rot.rot * c))
         })
@@ -94,14 +118,25 @@ fn small_problem(seed: u64, n: usize, h: usize, w: usize, noise: f64) -> (BaProb
                 let mut target = Vec::with_capacity(h * w);
                 let mut weight = Vec::with_capacity(h * w);
                 for p in 0..h * w {
-                    let uv = reproject(&gt[i], &gt[j], (p % w) as f64, (p / w) as f64, gt_disp[i][p] as f64);
+                    let uv = reproject(
+                        &gt[i],
+                        &gt[j],
+                        (p % w) as f64,
+                        (p / w) as f64,
+                        gt_disp[i][p] as f64,
+                    );
                     target.push([
                         (uv[0] + noise * r.random_range(-1.0..1.0)) as f32,
                         (uv[1] + noise * r.random_range(-1.0..1.0)) as f32,
                     ]);
                     weight.push([r.random_range(0.2..1.0), r.random_range(0.2..1.0)]);
                 }
-                edges.push(Edge { i, j, target, weight });
+                edges.push(Edge {
+                    i,
+                    j,
+                    target,
+                    weight,
+                });
             }
         }
     }
@@ -136,9 +171,18 @@ fn residuals(p: &BaProblem) -> Vec<(f64, f64)> {
     let mut out = Vec::new();
     for e in &p.edges {
         for px in 0..p.h * p.w {
-            let uv = reproject(&p.poses[e.i], &p.poses[e.j], (px % p.w) as f64, (px / p.w) as f64, p.disps[e.i][px] as f64);
+            let uv = reproject(
+                &p.poses[e.i],
+                &p.poses[e.j],
+                (px % p.w) as f64,
+                (px / p.w) as f64,
+                p.disps[e.i][px] as f64,
+            );
             for c in 0..2 {
-                out.push((e.target[px][c] as f64 - uv[c], 0.001 * e.weight[px][c] as f64));
+                out.push((
+                    e.target[px][c] as f64 - uv[c],
+                    0.001 * e.weight[px][c] as f64,
+                ));
             }
         }
     }
@@ -180,7 +224,13 @@ fn schur_step_equals_dense_solve_of_full_system() {
                         if e.i == kf && pp == px {
                             d += sgn * step;
                         }
-                        let uv = reproject(&q.poses[e.i], &q.poses[e.j], (pp % w) as f64, (pp / w) as f64, d);
+                        let uv = reproject(
+                            &q.poses[e.i],
+                            &q.poses[e.j],
+                            (pp % w) as f64,
+                            (pp / w) as f64,
+                            d,
+                        );
                         for c in 0..2 {
                             out.push((e.target[pp][c] as f64 - uv[c], 0.0));
                         }
@@ -239,7 +289,11 @@ fn schur_step_equals_dense_solve_of_full_system() {
         }
         let expect = p.poses[kf].retract(&xi);
         let err = (expect.inverse() * q.poses[kf]).log().norm();
-        assert!(err < 1e-6 * (1.0 + xi.norm()), "pose {kf}: {err} (step {})", xi.norm());
+        assert!(
+            err < 1e-6 * (1.0 + xi.norm()),
+            "pose {kf}: {err} (step {})",
+            xi.norm()
+        );
     }
     let mut worst: f64 = 0.0;
     for kf in 0..n {
@@ -250,6 +304,28 @@ fn schur_step_equals_dense_solve_of_full_system() {
     }
     // f32 storage of the inverse depths limits the agreement.
     assert!(worst < 1e-5, "depth step differs by {worst}");
+    // The reference's back-substitution (first free pose left out, spec §6.5 [BUG?]) does not
+    // solve the same system: its depth steps are off by far more than the tolerance above.
+    let mut quirk = p.clone();
+    ba_step(
+        &mut quirk,
+        &BaOptions {
+            compat_skip_first_pose_backsub: true,
+            ..opts
+        },
+    )
+    .expect("valid");
+    let mut worst_quirk: f64 = 0.0;
+    for kf in 0..n {
+        for px in 0..h * w {
+            let want = p.disps[kf][px] as f64 + delta[(np + kf * h * w + px, 0)];
+            worst_quirk = worst_quirk.max((quirk.disps[kf][px] as f64 - want).abs());
+        }
+    }
+    assert!(
+        worst_quirk > 100.0 * worst.max(1e-6),
+        "quirk {worst_quirk} vs exact {worst}"
+    );
 }
 
 #[test]
@@ -269,7 +345,18 @@ fn converges_on_synthetic_scene_and_is_deterministic() {
         assert_eq!(s.solve_failures, 0);
         costs.push(s.final_cost);
     }
-    assert!(costs[0] < ba_step(&mut start.clone(), &BaOptions { iterations: 0, ..opts }).expect("ok").final_cost);
+    assert!(
+        costs[0]
+            < ba_step(
+                &mut start.clone(),
+                &BaOptions {
+                    iterations: 0,
+                    ..opts
+                }
+            )
+            .expect("ok")
+            .final_cost
+    );
     for k in 0..n {
         let err = (gt[k].inverse() * p.poses[k]).log().norm();
         assert!(err < 1e-4, "pose {k} error {err}");
@@ -317,14 +404,26 @@ fn depth_bounds_and_bad_input() {
     for d in p.disps[1].iter_mut() {
         *d = 1e-5;
     }
-    let opts = BaOptions { iterations: 1, disp_max: Some(0.5), ..Default::default() };
+    let opts = BaOptions {
+        iterations: 1,
+        disp_max: Some(0.5),
+        ..Default::default()
+    };
     ba_step(&mut p, &opts).expect("valid");
-    assert!(p.disps.iter().flatten().all(|&d| (0.001..=0.5).contains(&d)));
+    assert!(
+        p.disps
+            .iter()
+            .flatten()
+            .all(|&d| (0.001..=0.5).contains(&d))
+    );
 
     let mut bad = p.clone();
     bad.edges[0].target.pop();
     let e = ba_step(&mut bad, &opts).unwrap_err();
-    assert!(matches!(e, BaError::PixelCount { what: "target", .. }), "{e}");
+    assert!(
+        matches!(e, BaError::PixelCount { what: "target", .. }),
+        "{e}"
+    );
     assert!(e.to_string().contains("edge 0"), "{e}");
     let mut bad = p.clone();
     bad.disps[2][3] = f32::NAN;
@@ -332,10 +431,16 @@ fn depth_bounds_and_bad_input() {
     assert!(e.to_string().contains("keyframe 2"), "{e}");
     let mut bad = p.clone();
     bad.edges[1].j = 9;
-    assert!(matches!(ba_step(&mut bad, &opts), Err(BaError::EdgeIndex { edge: 1, .. })));
+    assert!(matches!(
+        ba_step(&mut bad, &opts),
+        Err(BaError::EdgeIndex { edge: 1, .. })
+    ));
     let mut bad = p.clone();
     bad.eta.pop();
-    assert!(matches!(ba_step(&mut bad, &opts), Err(BaError::KeyframeCount { what: "eta", .. })));
+    assert!(matches!(
+        ba_step(&mut bad, &opts),
+        Err(BaError::KeyframeCount { what: "eta", .. })
+    ));
     let e = ba_step(&mut p.clone(), &BaOptions { t0: 4, ..opts }).unwrap_err();
     assert!(matches!(e, BaError::Range { .. }), "{e}");
     // Non-finite targets switch pixels off instead of poisoning the solve.
@@ -363,12 +468,21 @@ fn frame_distance_and_induced_coords() {
     let mean_flow: f64 = coords
         .iter()
         .enumerate()
-        .map(|(p, c)| ((c[0] as f64 - (p % w) as f64).powi(2) + (c[1] as f64 - (p / w) as f64).powi(2)).sqrt())
+        .map(|(p, c)| {
+            ((c[0] as f64 - (p % w) as f64).powi(2) + (c[1] as f64 - (p / w) as f64).powi(2)).sqrt()
+        })
         .sum::<f64>()
         / (h * w) as f64;
     let dr = frame_distance_directed(&id, &rz, &disp, &K, h, w, 0.3);
-    assert!((dr - 0.3 * mean_flow).abs() < 1e-4, "{dr} vs {}", 0.3 * mean_flow);
+    assert!(
+        (dr - 0.3 * mean_flow).abs() < 1e-4,
+        "{dr} vs {}",
+        0.3 * mean_flow
+    );
     // Everything behind the camera: invalid.
     let behind = Se3::new(Default::default(), Vec3::new(0.0, 0.0, -10.0));
-    assert_eq!(frame_distance_directed(&id, &behind, &disp, &K, h, w, 0.3), 1000.0);
+    assert_eq!(
+        frame_distance_directed(&id, &behind, &disp, &K, h, w, 0.3),
+        1000.0
+    );
 }

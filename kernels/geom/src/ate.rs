@@ -28,7 +28,9 @@ impl std::str::FromStr for Align {
             "sim3" => Ok(Align::Sim3),
             "se3" => Ok(Align::Se3),
             "none" => Ok(Align::None),
-            o => Err(format!("unknown alignment `{o}` (expected sim3, se3 or none)")),
+            o => Err(format!(
+                "unknown alignment `{o}` (expected sim3, se3 or none)"
+            )),
         }
     }
 }
@@ -121,7 +123,11 @@ pub fn associate(gt: &[StampedPose], est: &[StampedPose], max_dt: f64) -> Vec<(u
                 // First index with a stamp > s, clamped (numpy searchsorted side="right").
                 let ub = stamps.partition_point(|&x| x <= s).min(stamps.len() - 1);
                 let d_ub = stamps[ub] - s;
-                let d_lb = if ub > 0 { s - stamps[ub - 1] } else { f64::INFINITY };
+                let d_lb = if ub > 0 {
+                    s - stamps[ub - 1]
+                } else {
+                    f64::INFINITY
+                };
                 if d_ub <= max_dt && d_ub < d_lb {
                     Some(ub)
                 } else if d_lb <= max_dt && d_lb <= d_ub {

@@ -117,7 +117,8 @@ impl Se3 {
         let r = self.rotation_matrix();
         let mut a = Mat6::zeros();
         a.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
-        a.fixed_view_mut::<3, 3>(0, 3).copy_from(&(hat(&self.t) * r));
+        a.fixed_view_mut::<3, 3>(0, 3)
+            .copy_from(&(hat(&self.t) * r));
         a.fixed_view_mut::<3, 3>(3, 3).copy_from(&r);
         a
     }

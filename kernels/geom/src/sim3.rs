@@ -146,7 +146,8 @@ impl Sim3 {
         let r = self.rotation_matrix();
         let mut a = Mat7::zeros();
         a.fixed_view_mut::<3, 3>(0, 0).copy_from(&(r * self.s));
-        a.fixed_view_mut::<3, 3>(0, 3).copy_from(&(hat(&self.t) * r));
+        a.fixed_view_mut::<3, 3>(0, 3)
+            .copy_from(&(hat(&self.t) * r));
         a.fixed_view_mut::<3, 1>(0, 6).copy_from(&(-self.t));
         a.fixed_view_mut::<3, 3>(3, 3).copy_from(&r);
         a[(6, 6)] = 1.0;

@@ -56,8 +56,8 @@ pub fn parse(text: &str) -> Result<Vec<StampedPose>, TumError> {
             v[n] = x;
         }
         let data = [v[1], v[2], v[3], v[4], v[5], v[6], v[7]];
-        let pose = Se3::from_data(&data)
-            .ok_or_else(|| err("quaternion has zero norm".to_string()))?;
+        let pose =
+            Se3::from_data(&data).ok_or_else(|| err("quaternion has zero norm".to_string()))?;
         if let Some(prev) = out.last()
             && v[0] <= prev.stamp
         {

@@ -51,7 +51,9 @@ pub fn umeyama(x: &[Vec3], y: &[Vec3], with_scale: bool) -> Result<Sim3, Umeyama
         cov += (b - my) * (a - mx).transpose();
     }
     cov /= nf;
-    let svd = cov.try_svd(true, true, 1e-15, 1000).ok_or(UmeyamaError::Svd)?;
+    let svd = cov
+        .try_svd(true, true, 1e-15, 1000)
+        .ok_or(UmeyamaError::Svd)?;
     let (u, vt) = match (svd.u, svd.v_t) {
         (Some(u), Some(vt)) => (u, vt),
         _ => return Err(UmeyamaError::Svd),

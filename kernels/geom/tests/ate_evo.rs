@@ -7,7 +7,8 @@ fn fixture(name: &str) -> String {
     let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests/fixtures")
         .join(name);
-    std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("cannot read fixture {}: {e}", p.display()))
+    std::fs::read_to_string(&p)
+        .unwrap_or_else(|e| panic!("cannot read fixture {}: {e}", p.display()))
 }
 
 #[test]
@@ -21,7 +22,11 @@ fn matches_evo_to_1e4() {
     assert_eq!(results.len(), 6);
     for r in results {
         let est = tum::parse(&fixture(r["est"].as_str().expect("est"))).expect("est parses");
-        let align: Align = r["align"].as_str().expect("align").parse().expect("align name");
+        let align: Align = r["align"]
+            .as_str()
+            .expect("align")
+            .parse()
+            .expect("align name");
         let rep = evaluate(&gt, &est, align, DEFAULT_MAX_DT).expect("evaluates");
         let f = |k: &str| r[k].as_f64().unwrap_or(f64::NAN);
         assert_eq!(rep.pairs as u64, r["pairs"].as_u64().unwrap_or(0), "{r}");
@@ -33,11 +38,23 @@ fn matches_evo_to_1e4() {
             ("min", rep.min),
             ("max", rep.max),
         ] {
-            assert!((ours - f(name)).abs() < 1e-4, "{name}: ours {ours} evo {} ({r})", f(name));
+            assert!(
+                (ours - f(name)).abs() < 1e-4,
+                "{name}: ours {ours} evo {} ({r})",
+                f(name)
+            );
             // In fact they agree to rounding.
-            assert!((ours - f(name)).abs() < 1e-9, "{name}: ours {ours} evo {} ({r})", f(name));
+            assert!(
+                (ours - f(name)).abs() < 1e-9,
+                "{name}: ours {ours} evo {} ({r})",
+                f(name)
+            );
         }
-        assert!((rep.transform.s - f("scale")).abs() < 1e-9, "scale {} vs {r}", rep.transform.s);
+        assert!(
+            (rep.transform.s - f("scale")).abs() < 1e-9,
+            "scale {} vs {r}",
+            rep.transform.s
+        );
         let text = rep.to_string();
         assert!(text.contains("rmse") && text.contains("scale"), "{text}");
     }
@@ -45,7 +62,9 @@ fn matches_evo_to_1e4() {
 
 #[test]
 fn umeyama_recovers_a_known_similarity() {
-    let truth = Sim3::exp(&Vec7::from_column_slice(&[0.5, -0.2, 1.0, 0.3, -0.6, 0.9, -0.8]));
+    let truth = Sim3::exp(&Vec7::from_column_slice(&[
+        0.5, -0.2, 1.0, 0.3, -0.6, 0.9, -0.8,
+    ]));
     let x: Vec<Vec3> = (0..30)
         .map(|k| {
             let a = k as f64;
@@ -69,7 +88,15 @@ fn umeyama_recovers_a_known_similarity() {
 #[test]
 fn perfect_estimate_has_zero_error_and_recovers_scale() {
     let gt = tum::parse(&fixture("gt_fr1_rpy_excerpt.txt")).expect("gt parses");
-    let s = Sim3::exp(&Vec7::from_column_slice(&[1.0, 2.0, 3.0, 0.1, 0.2, 0.3, 0.5f64.ln()]));
+    let s = Sim3::exp(&Vec7::from_column_slice(&[
+        1.0,
+        2.0,
+        3.0,
+        0.1,
+        0.2,
+        0.3,
+        0.5f64.ln(),
+    ]));
     let est: Vec<_> = gt
         .iter()
         .map(|p| tum::StampedPose {
@@ -88,10 +115,16 @@ fn perfect_estimate_has_zero_error_and_recovers_scale() {
     // Time offset beyond max_dt: nothing matches, clear error.
     let late: Vec<_> = gt
         .iter()
-        .map(|p| tum::StampedPose { stamp: p.stamp + 100.0, pose: p.pose })
+        .map(|p| tum::StampedPose {
+            stamp: p.stamp + 100.0,
+            pose: p.pose,
+        })
         .collect();
     let e = evaluate(&gt, &late, Align::Sim3, DEFAULT_MAX_DT).unwrap_err();
-    assert!(matches!(e, AteError::TooFewMatches { matched: 0, .. }), "{e}");
+    assert!(
+        matches!(e, AteError::TooFewMatches { matched: 0, .. }),
+        "{e}"
+    );
     assert!(e.to_string().contains("only 0 pose pairs"), "{e}");
 }
 
@@ -100,7 +133,10 @@ fn tum_errors_name_the_line() {
     let ok = "# c\n\n1.0 0 0 0 0 0 0 1\n2.0\t1 2 3 0 0 0 2\n";
     let p = tum::parse(ok).expect("parses");
     assert_eq!(p.len(), 2);
-    assert!((p[1].pose.rot.quaternion().w - 1.0).abs() < 1e-15, "normalised");
+    assert!(
+        (p[1].pose.rot.quaternion().w - 1.0).abs() < 1e-15,
+        "normalised"
+    );
     let cases = [
         ("1 0 0 0 0 0 0 1\n2 0 0 0 0 0 1\n", 2, "expected 8 fields"),
         ("# h\n1 0 0 0 0 0 0 1\n2 0 0 x 0 0 0 1\n", 3, "not a number"),

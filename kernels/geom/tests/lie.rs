@@ -40,7 +40,10 @@ fn se3_exp_log_roundtrip() {
                 xi.fixed_rows_mut::<3>(3).scale_mut(3.0 / n);
             }
             let back = Se3::exp(&xi).log();
-            assert!((back - xi).norm() < 1e-9 * (1.0 + xi.norm()), "{xi} vs {back}");
+            assert!(
+                (back - xi).norm() < 1e-9 * (1.0 + xi.norm()),
+                "{xi} vs {back}"
+            );
             let x = Se3::exp(&xi);
             assert!(close_se3(&Se3::exp(&x.log()), &x, 1e-10));
         }
@@ -71,9 +74,20 @@ fn se3_group_laws_and_data_layout() {
     let p = Vec3::new(0.3, -1.0, 2.0);
     assert!(((a * b).act(&p) - a.act(&b.act(&p))).norm() < 1e-12);
     let d = a.to_data();
-    assert!(close_se3(&Se3::from_data(&d).unwrap_or_default(), &a, 1e-15));
+    assert!(close_se3(
+        &Se3::from_data(&d).unwrap_or_default(),
+        &a,
+        1e-15
+    ));
     // xyzw layout: a rotation of 90° about z has q = (0, 0, sin45°, cos45°).
-    let rz = Se3::exp(&Vec6::new(0.0, 0.0, 0.0, 0.0, 0.0, std::f64::consts::FRAC_PI_2));
+    let rz = Se3::exp(&Vec6::new(
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        std::f64::consts::FRAC_PI_2,
+    ));
     let dz = rz.to_data();
     assert!((dz[5] - 0.5f64.sqrt()).abs() < 1e-12 && (dz[6] - 0.5f64.sqrt()).abs() < 1e-12);
     assert!(Se3::from_data(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]).is_none());
@@ -92,7 +106,12 @@ fn se3_adjoint_identity() {
         // Ad(a b) = Ad(a) Ad(b), Ad(a⁻¹) = Ad(a)⁻¹
         let u = Se3::exp(&rand_vec6(&mut r, 1.0));
         assert!(((t * u).adjoint() - t.adjoint() * u.adjoint()).abs().max() < 1e-11);
-        assert!((t.inverse().adjoint() * t.adjoint() - hislam_geom::Mat6::identity()).abs().max() < 1e-11);
+        assert!(
+            (t.inverse().adjoint() * t.adjoint() - hislam_geom::Mat6::identity())
+                .abs()
+                .max()
+                < 1e-11
+        );
     }
 }
 
@@ -120,7 +139,10 @@ fn homogeneous_action_jacobian_vs_finite_differences() {
             w[k - 3] = 1.0;
             -hat(&xp) * w
         };
-        assert!((fd - expected).norm() < 1e-7, "col {k}: fd {fd} vs {expected}");
+        assert!(
+            (fd - expected).norm() < 1e-7,
+            "col {k}: fd {fd} vs {expected}"
+        );
     }
 }
 
@@ -132,11 +154,13 @@ fn sim3_exp_log_roundtrip_and_matrix_exponential() {
             let xi = rand_vec7(&mut r, scale);
             let x = Sim3::exp(&xi);
             let back = x.log();
-            assert!((back - xi).norm() < 1e-9 * (1.0 + xi.norm()), "{xi} vs {back}");
+            assert!(
+                (back - xi).norm() < 1e-9 * (1.0 + xi.norm()),
+                "{xi} vs {back}"
+            );
             let mut g = nalgebra::Matrix4::zeros();
             g.fixed_view_mut::<3, 3>(0, 0).copy_from(
-                &(hat(&xi.fixed_rows::<3>(3).into_owned())
-                    + nalgebra::Matrix3::identity() * xi[6]),
+                &(hat(&xi.fixed_rows::<3>(3).into_owned()) + nalgebra::Matrix3::identity() * xi[6]),
             );
             g.fixed_view_mut::<3, 1>(0, 3)
                 .copy_from(&xi.fixed_rows::<3>(0));
@@ -151,8 +175,18 @@ fn sim3_group_laws_adjoint_and_action() {
     for _ in 0..20 {
         let a = Sim3::exp(&rand_vec7(&mut r, 1.0));
         let b = Sim3::exp(&rand_vec7(&mut r, 1.0));
-        assert!((sim3_matrix(&(a * b)) - sim3_matrix(&a) * sim3_matrix(&b)).abs().max() < 1e-11);
-        assert!((sim3_matrix(&(a * a.inverse())) - nalgebra::Matrix4::identity()).abs().max() < 1e-12);
+        assert!(
+            (sim3_matrix(&(a * b)) - sim3_matrix(&a) * sim3_matrix(&b))
+                .abs()
+                .max()
+                < 1e-11
+        );
+        assert!(
+            (sim3_matrix(&(a * a.inverse())) - nalgebra::Matrix4::identity())
+                .abs()
+                .max()
+                < 1e-12
+        );
         let xi = rand_vec7(&mut r, 0.5);
         let lhs = a * Sim3::exp(&xi) * a.inverse();
         let rhs = Sim3::exp(&(a.adjoint() * xi));
