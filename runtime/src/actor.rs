@@ -285,6 +285,9 @@ pub fn parse_params<T: DeserializeOwned>(table: &toml::Table) -> Result<T, Param
     }
 }
 
+/// Builds an actor from its params table.
+pub type BuildFn = fn(&toml::Table, &BuildCtx) -> Result<Box<dyn Actor>, ParamError>;
+
 /// How to build an actor type.
 #[derive(Clone, Copy)]
 pub struct ActorFactory {
@@ -297,7 +300,7 @@ pub struct ActorFactory {
     /// JSON Schema of the params table.
     pub params_schema: fn() -> schemars::Schema,
     /// Builds the actor from its params table.
-    pub build: fn(&toml::Table, &BuildCtx) -> Result<Box<dyn Actor>, ParamError>,
+    pub build: BuildFn,
 }
 
 impl std::fmt::Debug for ActorFactory {

@@ -7,7 +7,7 @@
 pub mod actor;
 
 pub use actor::{
-    Actor, ActorError, ActorFactory, BuildCtx, Ctx, Emitted, ParamError, PortSpec, Registry,
+    Actor, ActorError, ActorFactory, BuildCtx, BuildFn, Ctx, Emitted, ParamError, PortSpec, Registry,
     RemoteHost, RemoteSpawn, parse_params,
 };
 pub use hislam_msgs as msgs;
