@@ -5,6 +5,8 @@
 //!
 //! cargo bench -p hislam-ba --bench ba
 
+#![allow(clippy::needless_range_loop)]
+
 use hislam_ba::{BaOptions, BaProblem, Edge, Intrinsics, ba_step, linearize};
 use hislam_geom::{Se3, Vec3, Vec4, Vec6};
 use std::hint::black_box;

@@ -6,6 +6,9 @@
 //! State units: coarse pixels for coordinates and intrinsics, inverse depth in 1/world units.
 //! Pixel `p = y·w + x` of a keyframe has coordinates `(u, v) = (x, y)`.
 
+// Small fixed-size index loops (6×6 blocks, 2 coordinates) read more clearly as index loops.
+#![allow(clippy::needless_range_loop)]
+
 pub mod distance;
 pub mod reproject;
 mod solve;
@@ -282,7 +285,7 @@ impl BaProblem {
             for p in 0..(self.h * self.w).min(e.target.len()).min(e.weight.len()) {
                 let (u, v) = ((p % self.w) as f64, (p / self.w) as f64);
                 let x = g.transform(k, u, v, disp[p] as f64);
-                if !(x[2] >= MIN_DEPTH) {
+                if x[2].is_nan() || x[2] < MIN_DEPTH {
                     continue;
                 }
                 let uv = reproject::project(k, &x);

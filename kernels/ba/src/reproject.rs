@@ -83,7 +83,7 @@ pub fn pixel_jacobian(
 ) -> Option<PixelJacobian> {
     let p = g.transform(k, u, v, d);
     let (x, y, z) = (p[0], p[1], p[2]);
-    if !(z >= MIN_DEPTH) {
+    if z.is_nan() || z < MIN_DEPTH {
         return None;
     }
     let iz = 1.0 / z;

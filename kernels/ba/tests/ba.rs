@@ -1,6 +1,8 @@
 //! Dense BA: Jacobians vs finite differences, Schur step vs a dense solve of the full system,
 //! convergence on a synthetic scene, motion-only mode, determinism, input validation.
 
+#![allow(clippy::needless_range_loop)]
+
 use hislam_ba::reproject::jacobian_i;
 use hislam_ba::{
     BaError, BaOptions, BaProblem, Edge, EdgeGeometry, Intrinsics, ba_step, frame_distance,

@@ -1,5 +1,7 @@
 //! ATE against numbers computed by evo (see fixtures/make_evo_fixture.py), and TUM parsing errors.
 
+#![allow(clippy::needless_range_loop)]
+
 use hislam_geom::ate::DEFAULT_MAX_DT;
 use hislam_geom::{Align, AteError, Se3, Sim3, Vec3, Vec7, evaluate, tum, umeyama};
 

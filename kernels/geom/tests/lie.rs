@@ -1,5 +1,7 @@
 //! Lie-group identities and Jacobians against finite differences.
 
+#![allow(clippy::needless_range_loop)]
+
 use hislam_geom::{Se3, Sim3, Vec3, Vec4, Vec6, Vec7, hat};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
