@@ -217,3 +217,53 @@ pub fn evaluate(
         errors,
     })
 }
+
+/// Error of [`evaluate_tum`]: a file that does not parse, or the evaluation itself.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum EvalError {
+    /// A TUM file has a bad line.
+    #[error("{file}: {source}")]
+    Parse {
+        /// The file's name as the user gave it.
+        file: String,
+        /// The bad line.
+        source: crate::tum::TumError,
+    },
+    /// A TUM file holds no poses.
+    #[error("{file}: no poses")]
+    Empty {
+        /// The file's name as the user gave it.
+        file: String,
+    },
+    /// Association or alignment failed.
+    #[error(transparent)]
+    Ate(#[from] AteError),
+}
+
+/// `hislam eval ate` logic on file contents: parses both TUM texts (errors name the file and
+/// line), associates within `max_dt` seconds, aligns and returns the report. The caller reads the
+/// files; `gt_name`/`est_name` are only used in error messages.
+pub fn evaluate_tum(
+    gt_name: &str,
+    gt_text: &str,
+    est_name: &str,
+    est_text: &str,
+    align: Align,
+    max_dt: f64,
+) -> Result<AteReport, EvalError> {
+    let read = |name: &str, text: &str| -> Result<Vec<StampedPose>, EvalError> {
+        let poses = crate::tum::parse(text).map_err(|source| EvalError::Parse {
+            file: name.to_string(),
+            source,
+        })?;
+        if poses.is_empty() {
+            return Err(EvalError::Empty {
+                file: name.to_string(),
+            });
+        }
+        Ok(poses)
+    };
+    let gt = read(gt_name, gt_text)?;
+    let est = read(est_name, est_text)?;
+    Ok(evaluate(&gt, &est, align, max_dt)?)
+}

@@ -17,7 +17,7 @@ pub mod so3;
 pub mod tum;
 pub mod umeyama;
 
-pub use ate::{Align, AteError, AteReport, associate, evaluate};
+pub use ate::{Align, AteError, AteReport, EvalError, associate, evaluate, evaluate_tum};
 pub use se3::Se3;
 pub use sim3::Sim3;
 pub use tum::{StampedPose, TumError};

@@ -157,3 +157,29 @@ fn tum_errors_name_the_line() {
     let e = evaluate(&few, &few, Align::Sim3, DEFAULT_MAX_DT).unwrap_err();
     assert!(e.to_string().contains("need at least 3"), "{e}");
 }
+
+#[test]
+fn evaluate_tum_names_the_file() {
+    let gt = fixture("gt_fr1_rpy_excerpt.txt");
+    let est = fixture("est_short.txt");
+    let rep =
+        hislam_geom::evaluate_tum("gt.txt", &gt, "est.txt", &est, Align::Sim3, DEFAULT_MAX_DT)
+            .expect("evaluates");
+    assert_eq!(rep.pairs, 99);
+    let e = hislam_geom::evaluate_tum("gt.txt", &gt, "est.txt", "1 2 3\n", Align::Sim3, 0.01)
+        .unwrap_err();
+    assert_eq!(
+        e.to_string(),
+        "est.txt: line 1: expected 8 fields `timestamp tx ty tz qx qy qz qw`, found 3"
+    );
+    let e = hislam_geom::evaluate_tum(
+        "gt.txt",
+        "# only a comment\n",
+        "est.txt",
+        &est,
+        Align::Sim3,
+        0.01,
+    )
+    .unwrap_err();
+    assert_eq!(e.to_string(), "gt.txt: no poses");
+}
