@@ -98,9 +98,29 @@ fn problem() -> BaProblem {
     }
 }
 
-fn median_ms(mut v: Vec<f64>) -> f64 {
+/// (median, minimum) in ms; the minimum is the more stable figure on a shared machine.
+fn stats_ms(mut v: Vec<f64>) -> (f64, f64) {
     v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
+    (v[v.len() / 2], v[0])
+}
+
+/// This thread's user+system CPU time in clock ticks (Linux `/proc`, usually 100 per second).
+/// Under a loaded machine wall time is mostly waiting; CPU time is what the code costs.
+fn cpu_ticks() -> Option<u64> {
+    let stat = std::fs::read_to_string("/proc/thread-self/stat").ok()?;
+    let rest = stat.rsplit_once(')')?.1;
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    // After the command name: state is field 3 of the file; utime and stime are fields 14 and 15.
+    Some(f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?)
+}
+
+fn cpu_ms_per_call(reps: usize, mut f: impl FnMut()) -> Option<f64> {
+    let t0 = cpu_ticks()?;
+    for _ in 0..reps {
+        f();
+    }
+    let t1 = cpu_ticks()?;
+    Some((t1 - t0) as f64 * 10.0 / reps as f64)
 }
 
 fn main() {
@@ -118,7 +138,7 @@ fn main() {
         opts.iterations,
         opts.t0
     );
-    let reps = 15;
+    let reps = 30;
     let mut t_step = Vec::new();
     let mut t_lin = Vec::new();
     let mut last = None;
@@ -140,11 +160,27 @@ fn main() {
         Some(Err(e)) => println!("BA failed: {e}"),
         None => {}
     }
-    let step = median_ms(t_step);
-    let lin = median_ms(t_lin);
-    println!("ba_step (2 iterations)            median {step:8.3} ms over {reps} runs");
+    let (step, step_min) = stats_ms(t_step);
+    let (lin, lin_min) = stats_ms(t_lin);
     println!(
-        "baseline: one linearisation pass  median {lin:8.3} ms (ba_step = {:.2}x it)",
+        "ba_step (2 iterations)            median {step:8.3} ms, min {step_min:8.3} ms over {reps} runs"
+    );
+    println!(
+        "baseline: one linearisation pass  median {lin:8.3} ms, min {lin_min:8.3} ms (ba_step = {:.2}x it)",
         step / lin
     );
+    let cpu_reps = 60;
+    let step_cpu = cpu_ms_per_call(cpu_reps, || {
+        let mut p = base.clone();
+        black_box(ba_step(&mut p, &opts).ok());
+    });
+    let lin_cpu = cpu_ms_per_call(cpu_reps, || {
+        black_box(linearize(black_box(&base), 2, 8, 0.001, false));
+    });
+    if let (Some(a), Some(b)) = (step_cpu, lin_cpu) {
+        println!(
+            "CPU time per call (/proc, 10 ms ticks, {cpu_reps} calls): ba_step {a:.1} ms, \
+             linearisation baseline {b:.1} ms"
+        );
+    }
 }

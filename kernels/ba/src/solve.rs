@@ -3,8 +3,12 @@
 
 use crate::BaProblem;
 use crate::reproject::{EdgeGeometry, pixel_jacobian};
-use faer::Mat;
-use faer::prelude::Solve;
+use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::linalg::cholesky::llt::factor::{cholesky_in_place, cholesky_in_place_scratch};
+use faer::linalg::triangular_solve::{
+    solve_lower_triangular_in_place, solve_upper_triangular_in_place,
+};
+use faer::{Mat, Par};
 use std::collections::BTreeMap;
 
 /// The depth-side blocks of one source keyframe: its pixels' inverse depths couple to the source
@@ -154,7 +158,8 @@ pub fn linearize(
                         let oa = om * jrow[a];
                         gj[a] += oa * r;
                         ejp[a] += oa * jd;
-                        for bb in 0..6 {
+                        // Upper triangle only; mirrored once per edge below.
+                        for bb in a..6 {
                             hjj[a][bb] += oa * jrow[bb];
                         }
                     }
@@ -181,6 +186,11 @@ pub fn linearize(
                             e_blk[o + a] -= acc;
                         }
                     }
+                }
+            }
+            for a in 1..6 {
+                for bb in 0..a {
+                    hjj[a][bb] = hjj[bb][a];
                 }
             }
             // Pose blocks from the J_j accumulation: J_i = −J_j Ad.
@@ -267,10 +277,19 @@ pub fn reduced_system(lin: &Linearization) -> (Vec<f64>, Vec<f64>) {
                     }
                     let va = &ea[px * 6..px * 6 + 6];
                     let vb = &eb[px * 6..px * 6 + 6];
+                    // Diagonal slot blocks are symmetric: upper triangle only.
+                    let lo = usize::from(a == bb);
                     for r in 0..6 {
                         let f = va[r] * qa;
-                        for c in 0..6 {
+                        for c in (r * lo)..6 {
                             blk[r][c] += f * vb[c];
+                        }
+                    }
+                }
+                if a == bb {
+                    for r in 1..6 {
+                        for c in 0..r {
+                            blk[r][c] = blk[c][r];
                         }
                     }
                 }
@@ -301,20 +320,37 @@ pub(crate) fn solve_poses(lin: &Linearization, eps: f64, lambda: f64) -> (Vec<f6
     for k in 0..n {
         s[k * n + k] += eps + lambda * s[k * n + k];
     }
-    let a = Mat::<f64>::from_fn(n, n, |r, c| s[r * n + c]);
-    let bvec = Mat::<f64>::from_fn(n, 1, |r, _| rhs[r]);
-    match a.llt(faer::Side::Lower) {
-        Ok(llt) => {
-            let x = llt.solve(&bvec);
-            let out: Vec<f64> = (0..n).map(|r| x[(r, 0)]).collect();
-            if out.iter().all(|v| v.is_finite()) {
-                (out, true)
-            } else {
-                (vec![0.0; n], false)
-            }
-        }
-        Err(_) => (vec![0.0; n], false),
+    match cholesky_solve(n, &s, &rhs) {
+        Some(x) => (x, true),
+        None => (vec![0.0; n], false),
     }
+}
+
+/// Solves `A x = b` for a symmetric positive definite `A` (n×n, row-major; the lower triangle is
+/// read) by faer's dense LLᵀ, sequentially (no thread pool: deterministic and friendly to the other
+/// actors on the machine). `None` if `A` is not positive definite or the result is not finite.
+pub fn cholesky_solve(n: usize, a: &[f64], b: &[f64]) -> Option<Vec<f64>> {
+    let mut l = Mat::<f64>::from_fn(n, n, |r, c| a[r * n + c]);
+    let mut mem = MemBuffer::new(cholesky_in_place_scratch::<f64>(
+        n,
+        Par::Seq,
+        Default::default(),
+    ));
+    let stack = MemStack::new(&mut mem);
+    cholesky_in_place(
+        l.as_mut(),
+        Default::default(),
+        Par::Seq,
+        stack,
+        Default::default(),
+    )
+    .ok()?;
+    let mut x = Mat::<f64>::from_fn(n, 1, |r, _| b[r]);
+    // L y = b, then Lᵀ x = y (only L's lower triangle is read either way).
+    solve_lower_triangular_in_place(l.as_ref(), x.as_mut(), Par::Seq);
+    solve_upper_triangular_in_place(l.as_ref().transpose(), x.as_mut(), Par::Seq);
+    let out: Vec<f64> = (0..n).map(|r| x[(r, 0)]).collect();
+    out.iter().all(|v| v.is_finite()).then_some(out)
 }
 
 /// Depth back-substitution `Δd = C'⁻¹ (b − Eᵀ Δξ)` for one source keyframe (all slots, including

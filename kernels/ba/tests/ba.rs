@@ -488,3 +488,29 @@ fn frame_distance_and_induced_coords() {
         1000.0
     );
 }
+
+#[test]
+fn cholesky_solve_rejects_indefinite_systems() {
+    let x = hislam_ba::cholesky_solve(2, &[4.0, 1.0, 1.0, 3.0], &[1.0, 2.0]).expect("SPD");
+    assert!((4.0 * x[0] + x[1] - 1.0).abs() < 1e-14 && (x[0] + 3.0 * x[1] - 2.0).abs() < 1e-14);
+    assert!(hislam_ba::cholesky_solve(2, &[1.0, 2.0, 2.0, 1.0], &[1.0, 2.0]).is_none());
+    assert!(hislam_ba::cholesky_solve(2, &[0.0, 0.0, 0.0, 0.0], &[1.0, 2.0]).is_none());
+    // A BA call whose reduced system is singular (no damping, no observations of a free pose)
+    // reports the failure and leaves that pose where it was.
+    let (mut p, _, _) = small_problem(41, 3, 4, 4, 0.0);
+    p.edges.retain(|e| e.i != 2 && e.j != 2);
+    let before = p.poses[2];
+    let s = ba_step(
+        &mut p,
+        &BaOptions {
+            t0: 1,
+            iterations: 1,
+            eps: 0.0,
+            lambda: 0.0,
+            ..Default::default()
+        },
+    )
+    .expect("valid");
+    assert_eq!(s.solve_failures, 1);
+    assert_eq!(p.poses[2], before);
+}
