@@ -83,7 +83,9 @@ pub fn damping_from_operator(eta_net: f32) -> f32 {
     0.2 * eta_net + 1e-7
 }
 
-/// Solver settings. Defaults are the frontend's (spec §6.6).
+/// Solver settings. Defaults: the initialisation/frontend damping of spec §6.6 (ε = 0.1, λ = 1e-4,
+/// 2 iterations) with only pose 0 fixed (`t0 = 1`, the initialisation gauge); set `t0` per call
+/// site (frontend: `max(2, oldest active source + 1)`; global BA: 10).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct BaOptions {
     /// First optimised pose; poses `< t0` are fixed (gauge).
