@@ -14,7 +14,10 @@ pub mod reproject;
 mod solve;
 
 pub use distance::{frame_distance, frame_distance_directed};
-pub use reproject::{EdgeGeometry, MIN_DEPTH, PixelJacobian, induced_coords, pixel_jacobian};
+pub use reproject::{
+    EdgeGeometry, MIN_DEPTH, PixelJacobian, Sim3PixelJacobian, induced_coords, pixel_jacobian,
+    sim3_pixel_jacobian,
+};
 pub use solve::{Linearization, SourceBlock, cholesky_solve, linearize, reduced_system};
 
 use hislam_geom::{Se3, Vec6};

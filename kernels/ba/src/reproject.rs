@@ -151,3 +151,86 @@ pub fn induced_coords(
     }
     (coords, valid)
 }
+
+/// Linearisation of one pixel's reprojection under Sim(3) poses (spec §9.3, PGBA).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Sim3PixelJacobian {
+    /// Projected coordinates in image j (coarse pixels).
+    pub uv: [f64; 2],
+    /// Depth of the point in camera j.
+    pub z: f64,
+    /// `∂π/∂ξ_j`, `ξ = (τ, φ, σ)`, left perturbation `Exp(ξ)·S_j` (2×7; the σ column is 0 for a
+    /// pinhole, since projection ignores a uniform scaling of the point).
+    pub jj: [[f64; 7]; 2],
+    /// `∂π/∂ξ_i = −J_j · Ad_Sim3(G_ij)` with the **exact** adjoint (2×7). Its σ column is
+    /// `d·Jp·t_ij`, not the zero of the reference kernel (spec §9.3 [BUG?]).
+    pub ji: [[f64; 7]; 2],
+    /// `∂π/∂d_i(p) = Jp · t_ij`.
+    pub jd: [f64; 2],
+}
+
+/// Reprojection and Jacobians of coarse pixel `(u, v)` with inverse depth `d` of keyframe i into
+/// keyframe j, for world→camera similarities `S_i`, `S_j`: `x' = s_ij R_ij X₀:₃ + d t_ij` with
+/// `G_ij = S_j S_i⁻¹`. `None` below [`MIN_DEPTH`].
+pub fn sim3_pixel_jacobian(
+    si: &hislam_geom::Sim3,
+    sj: &hislam_geom::Sim3,
+    k: &Intrinsics,
+    u: f64,
+    v: f64,
+    d: f64,
+) -> Option<Sim3PixelJacobian> {
+    let g = sj.compose(&si.inverse());
+    let xh = g.act_h(&hislam_geom::Vec4::new(
+        (u - k.cx) / k.fx,
+        (v - k.cy) / k.fy,
+        1.0,
+        d,
+    ));
+    let (x, y, z) = (xh.x, xh.y, xh.z);
+    if z.is_nan() || z < MIN_DEPTH {
+        return None;
+    }
+    let iz = 1.0 / z;
+    let (a, c) = (k.fx * iz, -k.fx * x * iz * iz);
+    let (b, e) = (k.fy * iz, -k.fy * y * iz * iz);
+    let jj = [
+        [
+            d * a,
+            0.0,
+            d * c,
+            c * y,
+            a * z - c * x,
+            -a * y,
+            a * x + c * z,
+        ],
+        [
+            0.0,
+            d * b,
+            d * e,
+            -b * z + e * y,
+            -e * x,
+            b * x,
+            b * y + e * z,
+        ],
+    ];
+    let ad = g.adjoint();
+    let mut ji = [[0.0; 7]; 2];
+    for (row, o) in jj.iter().zip(ji.iter_mut()) {
+        for (col, oc) in o.iter_mut().enumerate() {
+            let mut s = 0.0;
+            for (kk, rk) in row.iter().enumerate() {
+                s += rk * ad[(kk, col)];
+            }
+            *oc = -s;
+        }
+    }
+    let jd = [a * g.t.x + c * g.t.z, b * g.t.y + e * g.t.z];
+    Some(Sim3PixelJacobian {
+        uv: [a * x + k.cx, b * y + k.cy],
+        z,
+        jj,
+        ji,
+        jd,
+    })
+}

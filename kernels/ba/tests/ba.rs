@@ -514,3 +514,73 @@ fn cholesky_solve_rejects_indefinite_systems() {
     assert_eq!(s.solve_failures, 1);
     assert_eq!(p.poses[2], before);
 }
+
+#[test]
+fn sim3_jacobians_match_finite_differences_and_constrain_source_scale() {
+    use hislam_geom::{Sim3, Vec7};
+    let proj = |si: &Sim3, sj: &Sim3, u: f64, v: f64, d: f64| {
+        let x = (*sj * si.inverse()).act_h(&hislam_geom::Vec4::new(
+            (u - K.cx) / K.fx,
+            (v - K.cy) / K.fy,
+            1.0,
+            d,
+        ));
+        [K.fx * x.x / x.z + K.cx, K.fy * x.y / x.z + K.cy]
+    };
+    let mut r = ChaCha8Rng::seed_from_u64(51);
+    let mut max_sigma_i: f64 = 0.0;
+    for _ in 0..20 {
+        let rv = |r: &mut ChaCha8Rng| {
+            Vec7::from_fn(|k, _| r.random_range(-1.0..1.0) * if k < 3 { 0.3 } else { 0.15 })
+        };
+        let si = Sim3::exp(&rv(&mut r));
+        let sj = Sim3::exp(&rv(&mut r));
+        let (u, v, d) = (
+            r.random_range(0.0..32.0),
+            r.random_range(0.0..24.0),
+            r.random_range(0.2..1.0),
+        );
+        let jac = hislam_ba::sim3_pixel_jacobian(&si, &sj, &K, u, v, d).expect("in front");
+        let uv = proj(&si, &sj, u, v, d);
+        assert!((jac.uv[0] - uv[0]).abs() < 1e-10 && (jac.uv[1] - uv[1]).abs() < 1e-10);
+        let h = 1e-6;
+        for a in 0..7 {
+            let mut e = Vec7::zeros();
+            e[a] = h;
+            let (pj, mj) = (
+                proj(&si, &sj.retract(&e), u, v, d),
+                proj(&si, &sj.retract(&(-e)), u, v, d),
+            );
+            let (pi, mi) = (
+                proj(&si.retract(&e), &sj, u, v, d),
+                proj(&si.retract(&(-e)), &sj, u, v, d),
+            );
+            for c in 0..2 {
+                let fdj = (pj[c] - mj[c]) / (2.0 * h);
+                let fdi = (pi[c] - mi[c]) / (2.0 * h);
+                assert!(
+                    (fdj - jac.jj[c][a]).abs() < 1e-5 * (1.0 + fdj.abs()),
+                    "Jj[{c}][{a}] {fdj} vs {}",
+                    jac.jj[c][a]
+                );
+                assert!(
+                    (fdi - jac.ji[c][a]).abs() < 1e-5 * (1.0 + fdi.abs()),
+                    "Ji[{c}][{a}] {fdi} vs {}",
+                    jac.ji[c][a]
+                );
+            }
+        }
+        let (pd, md) = (proj(&si, &sj, u, v, d + h), proj(&si, &sj, u, v, d - h));
+        for c in 0..2 {
+            assert!(((pd[c] - md[c]) / (2.0 * h) - jac.jd[c]).abs() < 1e-5);
+            // σ_i column = d·J_d (exact adjoint); the reference kernel's is identically zero.
+            assert!((jac.ji[c][6] - d * jac.jd[c]).abs() < 1e-9);
+            max_sigma_i = max_sigma_i.max(jac.ji[c][6].abs());
+            assert!(jac.jj[c][6].abs() < 1e-9, "projection is scale invariant");
+        }
+    }
+    assert!(
+        max_sigma_i > 1.0,
+        "source-scale column should constrain s_i: {max_sigma_i}"
+    );
+}
