@@ -149,7 +149,7 @@ fn main() {
         t_step.push(t.elapsed().as_secs_f64() * 1e3);
         last = Some(s);
         let t = Instant::now();
-        black_box(linearize(black_box(&base), 2, 8, 0.001, false));
+        black_box(linearize(black_box(&base), 2, 8, 0.001, false).ok());
         t_lin.push(t.elapsed().as_secs_f64() * 1e3);
     }
     match last {
@@ -175,7 +175,7 @@ fn main() {
         black_box(ba_step(&mut p, &opts).ok());
     });
     let lin_cpu = cpu_ms_per_call(cpu_reps, || {
-        black_box(linearize(black_box(&base), 2, 8, 0.001, false));
+        black_box(linearize(black_box(&base), 2, 8, 0.001, false).ok());
     });
     if let (Some(a), Some(b)) = (step_cpu, lin_cpu) {
         println!(

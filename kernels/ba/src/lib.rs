@@ -18,7 +18,7 @@ pub use reproject::{
     EdgeGeometry, MIN_DEPTH, PixelJacobian, Sim3PixelJacobian, induced_coords, pixel_jacobian,
     sim3_pixel_jacobian,
 };
-pub use solve::{Linearization, SourceBlock, cholesky_solve, linearize, reduced_system};
+pub use solve::{Linearization, SourceBlock, cholesky_solve, linearize};
 
 use hislam_geom::{Se3, Vec6};
 
@@ -318,7 +318,8 @@ pub fn ba_step(problem: &mut BaProblem, opts: &BaOptions) -> Result<BaStats, BaE
     let t1 = opts.t1.unwrap_or(problem.poses.len());
     let mut stats = BaStats::default();
     for it in 0..opts.iterations {
-        let lin = linearize(problem, opts.t0, t1, opts.weight_scale, opts.motion_only);
+        let lin =
+            solve::linearize_unchecked(problem, opts.t0, t1, opts.weight_scale, opts.motion_only);
         if it == 0 {
             stats.initial_cost = lin.cost;
         }

@@ -58,9 +58,26 @@ fn add_block(h: &mut [f64], n: usize, r0: usize, c0: usize, blk: &[[f64; 6]; 6])
 }
 
 /// Builds the normal equations at the current state. Poses `k ∈ [t0, t1)` are free; `ω =
-/// weight_scale · w`. With `motion_only`, no depth blocks are built. Inputs must have been
-/// validated ([`BaProblem::validate`]).
+/// weight_scale · w`. With `motion_only`, no depth blocks are built. Checks the problem first
+/// ([`BaProblem::validate`]).
 pub fn linearize(
+    p: &BaProblem,
+    t0: usize,
+    t1: usize,
+    weight_scale: f64,
+    motion_only: bool,
+) -> Result<Linearization, crate::BaError> {
+    let opts = crate::BaOptions {
+        t0,
+        t1: Some(t1),
+        ..Default::default()
+    };
+    p.validate(&opts)?;
+    Ok(linearize_unchecked(p, t0, t1, weight_scale, motion_only))
+}
+
+/// [`linearize`] without the input checks (the caller has validated `p` for this range).
+pub(crate) fn linearize_unchecked(
     p: &BaProblem,
     t0: usize,
     t1: usize,
@@ -246,7 +263,7 @@ fn inv_c(c: f64) -> f64 {
 }
 
 /// The reduced camera system `S = H − E C'⁻¹ Eᵀ`, `rhs = g − E C'⁻¹ b` (undamped; row-major).
-pub fn reduced_system(lin: &Linearization) -> (Vec<f64>, Vec<f64>) {
+pub(crate) fn reduced_system(lin: &Linearization) -> (Vec<f64>, Vec<f64>) {
     let n = 6 * lin.free;
     let hw = lin.hw;
     let mut s = lin.h.clone();
@@ -328,8 +345,12 @@ pub(crate) fn solve_poses(lin: &Linearization, eps: f64, lambda: f64) -> (Vec<f6
 
 /// Solves `A x = b` for a symmetric positive definite `A` (n×n, row-major; the lower triangle is
 /// read) by faer's dense LLᵀ, sequentially (no thread pool: deterministic and friendly to the other
-/// actors on the machine). `None` if `A` is not positive definite or the result is not finite.
+/// actors on the machine). `None` if the sizes disagree, `A` is not positive definite or the
+/// result is not finite.
 pub fn cholesky_solve(n: usize, a: &[f64], b: &[f64]) -> Option<Vec<f64>> {
+    if a.len() != n * n || b.len() != n {
+        return None;
+    }
     let mut l = Mat::<f64>::from_fn(n, n, |r, c| a[r * n + c]);
     let mut mem = MemBuffer::new(cholesky_in_place_scratch::<f64>(
         n,
@@ -355,7 +376,7 @@ pub fn cholesky_solve(n: usize, a: &[f64], b: &[f64]) -> Option<Vec<f64>> {
 
 /// Depth back-substitution `Δd = C'⁻¹ (b − Eᵀ Δξ)` for one source keyframe (all slots, including
 /// the first free pose: the reference skips it, spec §6.5 [BUG?]; `skip_first` reproduces that).
-pub fn depth_update(sb: &SourceBlock, dxi: &[f64], hw: usize, skip_first: bool) -> Vec<f64> {
+pub(crate) fn depth_update(sb: &SourceBlock, dxi: &[f64], hw: usize, skip_first: bool) -> Vec<f64> {
     let mut out = Vec::with_capacity(hw);
     for px in 0..hw {
         let mut acc = sb.b[px];

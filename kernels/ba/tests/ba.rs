@@ -495,6 +495,7 @@ fn cholesky_solve_rejects_indefinite_systems() {
     assert!((4.0 * x[0] + x[1] - 1.0).abs() < 1e-14 && (x[0] + 3.0 * x[1] - 2.0).abs() < 1e-14);
     assert!(hislam_ba::cholesky_solve(2, &[1.0, 2.0, 2.0, 1.0], &[1.0, 2.0]).is_none());
     assert!(hislam_ba::cholesky_solve(2, &[0.0, 0.0, 0.0, 0.0], &[1.0, 2.0]).is_none());
+    assert!(hislam_ba::cholesky_solve(3, &[4.0, 1.0, 1.0, 3.0], &[1.0, 2.0]).is_none());
     // A BA call whose reduced system is singular (no damping, no observations of a free pose)
     // reports the failure and leaves that pose where it was.
     let (mut p, _, _) = small_problem(41, 3, 4, 4, 0.0);
@@ -583,4 +584,19 @@ fn sim3_jacobians_match_finite_differences_and_constrain_source_scale() {
         max_sigma_i > 1.0,
         "source-scale column should constrain s_i: {max_sigma_i}"
     );
+}
+
+#[test]
+fn linearize_checks_its_input() {
+    let (mut p, _, _) = small_problem(61, 3, 4, 4, 0.0);
+    assert!(hislam_ba::linearize(&p, 1, 3, 0.001, false).is_ok());
+    assert!(matches!(
+        hislam_ba::linearize(&p, 1, 4, 0.001, false),
+        Err(BaError::Range { .. })
+    ));
+    p.edges[0].weight.truncate(3);
+    assert!(matches!(
+        hislam_ba::linearize(&p, 1, 3, 0.001, false),
+        Err(BaError::PixelCount { what: "weight", .. })
+    ));
 }
