@@ -1,1 +1,64 @@
 //! Classical dense correspondence (the weights-free flow operator).
+//!
+//! This crate is the classical replacement of DROID-SLAM's learned update operator (spec §5.5,
+//! §5.6): coarse-to-fine patch matching on Gaussian image pyramids (ZNCC search at 1/8 resolution,
+//! inverse-compositional Lucas-Kanade at 1/4, 1/2 and 1), with a per-coordinate confidence from
+//! match correlation, forward-backward consistency and texture per axis.
+//!
+//! Conventions (spec §2.4, reference convention kept): the tracking image has `H x W` pixels, the
+//! coarse grid `h x w = H/8 x W/8`; coarse pixel `(u, v)` is the full-resolution point `(8u, 8v)`
+//! (pixel-centre coordinates, pixel index = coordinate of its centre). All flow coordinates
+//! (`coords1`, `target`) are in coarse pixels, `x` (column) first.
+//!
+//! Pure numerics: no I/O, no threads, no global state; identical input gives bit-identical output.
+
+pub mod flow;
+pub mod gt;
+pub mod image;
+pub mod lk;
+
+pub use flow::{
+    EtaParams, FlowParams, FlowResult, MotionFlow, coarse_size, eta_from_weights, flow_between,
+    flow_update, identity_coords,
+};
+pub use image::{GrayImage, Pyramid, tracking_size};
+
+/// Errors of the flow kernel.
+#[derive(Debug, thiserror::Error)]
+pub enum FlowError {
+    /// An image buffer does not match its declared size.
+    #[error("{what}: image {width}x{height} does not fit a buffer of {len} values")]
+    ImageSize {
+        /// The function that rejected the image.
+        what: &'static str,
+        /// Declared width.
+        width: usize,
+        /// Declared height.
+        height: usize,
+        /// Actual buffer length.
+        len: usize,
+    },
+    /// Source and destination pyramids differ in size.
+    #[error("flow: source image {0}x{1} and destination image {2}x{3} differ in size")]
+    SizeMismatch(usize, usize, usize, usize),
+    /// `coords1` (or a weight list) has the wrong length for the coarse grid.
+    #[error("flow: {what} has {got} entries, the {w}x{h} coarse grid needs {need}")]
+    GridLength {
+        /// Which argument.
+        what: &'static str,
+        /// Its length.
+        got: usize,
+        /// Required length.
+        need: usize,
+        /// Coarse width.
+        w: usize,
+        /// Coarse height.
+        h: usize,
+    },
+    /// Invalid parameters.
+    #[error("flow parameters: {0}")]
+    Params(String),
+    /// Geometry input (camera, pose, depth) is invalid.
+    #[error("ground-truth flow: {0}")]
+    Geometry(String),
+}
