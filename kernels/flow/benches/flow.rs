@@ -1,0 +1,260 @@
+//! `cargo bench -p hislam-flow --bench flow`: our classical flow against OpenCV DIS on the shared TUM
+//! fr1/rpy and Replica room0 data, end-point error against ground-truth flow from GT depth + poses,
+//! and time per pair, in one run. DIS runs through `bench/dis_flow.py` (python3 +
+//! opencv-python-headless); env `HISLAM_DIS_PRESET` (default `medium`), `HISLAM_PYTHON` (default
+//! `python3`).
+
+#[path = "../tests/common/data.rs"]
+mod data;
+
+use data::{Pair, Replica, Tum, epe};
+use hislam_flow::{FlowParams, Pyramid, flow_between, flow_update, identity_coords};
+use std::process::Command;
+use std::time::Instant;
+
+const REPEAT: usize = 3;
+
+struct Row {
+    dataset: &'static str,
+    gap: usize,
+    n_valid: usize,
+    ours: f64,
+    ours_conf: f64,
+    frac_conf: f64,
+    dis: Option<f64>,
+    dis_on_conf: Option<f64>,
+    ours_ms: f64,
+    pyr_ms: f64,
+    dis_ms: Option<f64>,
+    edge_init: f64,
+    edge_after: f64,
+    edge_conf: f64,
+    edge_ms: f64,
+}
+
+fn best_of<T>(mut f: impl FnMut() -> T) -> (T, f64) {
+    let mut best = f64::INFINITY;
+    let mut out = None;
+    for _ in 0..REPEAT {
+        let t0 = Instant::now();
+        let r = f();
+        best = best.min(t0.elapsed().as_secs_f64() * 1e3);
+        out = Some(r);
+    }
+    (out.expect("REPEAT > 0"), best)
+}
+
+/// Deterministic uniform noise in [-a, a] (LCG; no RNG dependency needed for a benchmark).
+fn noise(state: &mut u64, a: f32) -> f32 {
+    *state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    ((*state >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * a
+}
+
+fn run_dis(pairs: &[Pair]) -> Result<Vec<(Vec<[f32; 2]>, f64)>, String> {
+    let dir = std::env::temp_dir().join(format!("hislam-flow-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).map_err(|e| e.to_string())?;
+    let mut jobs = String::new();
+    for (k, p) in pairs.iter().enumerate() {
+        jobs.push_str(&format!(
+            "{}\t{}\t{}\t{}\t{}\n",
+            p.path_a.display(),
+            p.path_b.display(),
+            p.a.width,
+            p.a.height,
+            dir.join(format!("{k}.f32")).display()
+        ));
+    }
+    let jf = dir.join("jobs.tsv");
+    std::fs::write(&jf, jobs).map_err(|e| e.to_string())?;
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/bench/dis_flow.py");
+    let py = std::env::var("HISLAM_PYTHON").unwrap_or_else(|_| "python3".into());
+    let preset = std::env::var("HISLAM_DIS_PRESET").unwrap_or_else(|_| "medium".into());
+    let out = Command::new(&py)
+        .arg(script)
+        .arg(&jf)
+        .arg(&preset)
+        .arg(REPEAT.to_string())
+        .output()
+        .map_err(|e| format!("cannot run {py}: {e}"))?;
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    if stdout.contains("NO_OPENCV") {
+        return Err("OpenCV for Python is not installed: pip install opencv-python-headless".into());
+    }
+    if !out.status.success() {
+        return Err(format!(
+            "dis_flow.py failed: {stdout} {}",
+            String::from_utf8_lossy(&out.stderr)
+        ));
+    }
+    if let Some(l) = stdout.lines().next() {
+        println!("baseline: {l}, cv2.setNumThreads(1)");
+    }
+    let mut res = Vec::new();
+    for (k, p) in pairs.iter().enumerate() {
+        let ms: f64 = stdout
+            .lines()
+            .find_map(|l| {
+                let v: Vec<&str> = l.split_whitespace().collect();
+                (v.len() == 3 && v[0] == "ms" && v[1] == k.to_string()).then(|| v[2].parse().ok())?
+            })
+            .ok_or(format!("no timing for pair {k}"))?;
+        let bytes = std::fs::read(dir.join(format!("{k}.f32"))).map_err(|e| e.to_string())?;
+        let n = p.gt.flow.len();
+        if bytes.len() != n * 8 {
+            return Err(format!("pair {k}: DIS output has {} bytes, need {}", bytes.len(), n * 8));
+        }
+        let f: Vec<[f32; 2]> = bytes
+            .chunks_exact(8)
+            .map(|c| {
+                [
+                    f32::from_le_bytes([c[0], c[1], c[2], c[3]]),
+                    f32::from_le_bytes([c[4], c[5], c[6], c[7]]),
+                ]
+            })
+            .collect();
+        res.push((f, ms));
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(res)
+}
+
+fn main() {
+    let t_load = Instant::now();
+    let tum = Tum::new();
+    let rep = Replica::new();
+    let mut pairs = Vec::new();
+    for start in [0, 60, 120, 200, 300, 400, 500, 600, 700] {
+        for gap in [1, 2, 4] {
+            if start + gap < tum.len() {
+                pairs.push(tum.pair(start, gap));
+            }
+        }
+    }
+    for start in [0, 6, 12] {
+        for gap in [1, 2, 4] {
+            pairs.push(rep.pair(start, gap));
+        }
+    }
+    println!(
+        "loaded {} pairs (GT flow from GT depth + poses) in {:.1} s",
+        pairs.len(),
+        t_load.elapsed().as_secs_f64()
+    );
+    let dis = run_dis(&pairs);
+    if let Err(e) = &dis {
+        println!("DIS baseline skipped: {e}");
+    }
+    let mf = FlowParams::motion_filter();
+    let ep = FlowParams::default();
+    let mut rows = Vec::new();
+    for (k, p) in pairs.iter().enumerate() {
+        let ((pa, pb), pyr_ms) = best_of(|| {
+            (
+                Pyramid::new(&p.a).expect("pyramid"),
+                Pyramid::new(&p.b).expect("pyramid"),
+            )
+        });
+        let (m, ours_ms) = best_of(|| flow_between(&pa, &pb, 10, &mf).expect("flow"));
+        let conf: Vec<bool> = m.weight.iter().map(|w| 0.5 * (w[0] + w[1]) > 0.5).collect();
+        let e_all = epe(&m.flow, &p.gt, None);
+        let e_conf = epe(&m.flow, &p.gt, Some(&conf));
+        let (dis_all, dis_conf, dis_ms) = match &dis {
+            Ok(d) => (
+                Some(epe(&d[k].0, &p.gt, None).all),
+                Some(epe(&d[k].0, &p.gt, Some(&conf)).all),
+                Some(d[k].1),
+            ),
+            Err(_) => (None, None, None),
+        };
+        // Edge mode: a BA-like prediction = GT + uniform noise of +-1.5 coarse px, one call.
+        let (h, w) = (p.a.height / 8, p.a.width / 8);
+        let c0 = identity_coords(h, w);
+        let mut st = 0x9e3779b97f4a7c15u64 ^ k as u64;
+        let c1: Vec<[f32; 2]> = c0
+            .iter()
+            .zip(&p.gt.flow)
+            .map(|(c, g)| [c[0] + g[0] + noise(&mut st, 1.5), c[1] + g[1] + noise(&mut st, 1.5)])
+            .collect();
+        let (r, edge_ms) = best_of(|| flow_update(&pa, &pb, &c1, &ep).expect("flow_update"));
+        let f_init: Vec<[f32; 2]> = c1.iter().zip(&c0).map(|(a, c)| [a[0] - c[0], a[1] - c[1]]).collect();
+        let f_after: Vec<[f32; 2]> =
+            r.target.iter().zip(&c0).map(|(a, c)| [a[0] - c[0], a[1] - c[1]]).collect();
+        let econf: Vec<bool> = r.weight.iter().map(|w| 0.5 * (w[0] + w[1]) > 0.5).collect();
+        let nconf = conf.iter().zip(&p.gt.valid).filter(|(c, v)| **c && **v).count();
+        rows.push(Row {
+            dataset: p.dataset,
+            gap: p.gap,
+            n_valid: e_all.n,
+            ours: e_all.all,
+            ours_conf: e_conf.all,
+            frac_conf: nconf as f64 / e_all.n.max(1) as f64,
+            dis: dis_all,
+            dis_on_conf: dis_conf,
+            ours_ms,
+            pyr_ms,
+            dis_ms,
+            edge_init: epe(&f_init, &p.gt, None).all,
+            edge_after: epe(&f_after, &p.gt, None).all,
+            edge_conf: epe(&f_after, &p.gt, Some(&econf)).all,
+            edge_ms,
+        });
+        let last = &rows[rows.len() - 1];
+        println!(
+            "{:<14} valid {:4}  ours EPE {:6.3} (w>0.5: {:6.3}, {:4.1}% of px)  DIS {:>6} (on our w>0.5 px {:>6})  ours {:5.2} ms + pyr {:5.2} ms, DIS {:>6} ms | edge: {:5.3} -> {:5.3} (w>0.5 {:5.3}) {:4.2} ms",
+            p.name,
+            last.n_valid,
+            last.ours,
+            last.ours_conf,
+            100.0 * last.frac_conf,
+            fmt(last.dis),
+            fmt(last.dis_on_conf),
+            last.ours_ms,
+            last.pyr_ms,
+            fmt(last.dis_ms),
+            last.edge_init,
+            last.edge_after,
+            last.edge_conf,
+            last.edge_ms
+        );
+    }
+    println!("\nsummary (EPE in coarse px = 8 full-res px of the tracking resolution; mean over pairs)");
+    println!(
+        "{:<8} {:>3} {:>6} | {:>8} {:>9} {:>6} | {:>8} {:>9} | {:>8} {:>8} {:>8} | {:>9} {:>9} {:>9} {:>8}",
+        "data", "gap", "pairs", "ours", "ours w>.5", "frac", "DIS", "DIS w>.5", "ours ms", "pyr ms",
+        "DIS ms", "edge init", "edge out", "edge w>.5", "edge ms"
+    );
+    for ds in ["tum", "replica"] {
+        for gap in [1, 2, 4] {
+            let g: Vec<&Row> = rows.iter().filter(|r| r.dataset == ds && r.gap == gap).collect();
+            if g.is_empty() {
+                continue;
+            }
+            let mean = |f: &dyn Fn(&Row) -> f64| g.iter().map(|r| f(r)).sum::<f64>() / g.len() as f64;
+            let mean_o = |f: &dyn Fn(&Row) -> Option<f64>| {
+                g.iter().map(|r| f(r)).sum::<Option<f64>>().map(|s| s / g.len() as f64)
+            };
+            println!(
+                "{:<8} {:>3} {:>6} | {:>8.3} {:>9.3} {:>5.1}% | {:>8} {:>9} | {:>8.2} {:>8.2} {:>8} | {:>9.3} {:>9.3} {:>9.3} {:>8.2}",
+                ds,
+                gap,
+                g.len(),
+                mean(&|r| r.ours),
+                mean(&|r| r.ours_conf),
+                100.0 * mean(&|r| r.frac_conf),
+                fmt(mean_o(&|r| r.dis)),
+                fmt(mean_o(&|r| r.dis_on_conf)),
+                mean(&|r| r.ours_ms),
+                mean(&|r| r.pyr_ms),
+                fmt(mean_o(&|r| r.dis_ms)),
+                mean(&|r| r.edge_init),
+                mean(&|r| r.edge_after),
+                mean(&|r| r.edge_conf),
+                mean(&|r| r.edge_ms),
+            );
+        }
+    }
+}
+
+fn fmt(v: Option<f64>) -> String {
+    v.map_or("n/a".into(), |x| format!("{x:.3}"))
+}
