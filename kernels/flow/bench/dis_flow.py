@@ -45,12 +45,11 @@ def main():
             sys.exit(4)
         a = cv2.resize(a, (w, h), interpolation=cv2.INTER_LINEAR)
         b = cv2.resize(b, (w, h), interpolation=cv2.INTER_LINEAR)
-        best = float("inf")
         flow = None
+        t0 = time.thread_time()
         for _ in range(repeat):
-            t0 = time.perf_counter()
             flow = dis.calc(a, b, None)
-            best = min(best, time.perf_counter() - t0)
+        best = (time.thread_time() - t0) / repeat
         coarse = flow[0:(h // 8) * 8:8, 0:(w // 8) * 8:8, :] / 8.0
         np.ascontiguousarray(coarse, dtype="<f4").tofile(out)
         print(f"ms {idx} {best * 1000.0:.3f}")

@@ -12,7 +12,9 @@ use hislam_flow::{FlowParams, Pyramid, flow_between, flow_update, identity_coord
 use std::process::Command;
 use std::time::Instant;
 
-const REPEAT: usize = 3;
+/// Runs per measurement; times are the mean thread CPU time per run (the kernel's CPU clock of a
+/// thread advances in scheduler ticks, so single runs would be quantised).
+const REPEAT: usize = 8;
 
 struct Row {
     dataset: &'static str,
@@ -32,16 +34,23 @@ struct Row {
     edge_ms: f64,
 }
 
+/// CPU time of this thread in ms (`/proc/thread-self/schedstat`, Linux): robust to other jobs on a
+/// shared machine, unlike wall time. Falls back to wall time elsewhere.
+fn thread_ms(wall0: Instant) -> f64 {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()
+        .and_then(|s| s.split_whitespace().next().and_then(|v| v.parse::<f64>().ok()))
+        .map_or_else(|| wall0.elapsed().as_secs_f64() * 1e3, |ns| ns * 1e-6)
+}
+
 fn best_of<T>(mut f: impl FnMut() -> T) -> (T, f64) {
-    let mut best = f64::INFINITY;
     let mut out = None;
+    let w0 = Instant::now();
+    let t0 = thread_ms(w0);
     for _ in 0..REPEAT {
-        let t0 = Instant::now();
-        let r = f();
-        best = best.min(t0.elapsed().as_secs_f64() * 1e3);
-        out = Some(r);
+        out = Some(f());
     }
-    (out.expect("REPEAT > 0"), best)
+    (out.expect("REPEAT > 0"), (thread_ms(w0) - t0) / REPEAT as f64)
 }
 
 /// Deterministic uniform noise in [-a, a] (LCG; no RNG dependency needed for a benchmark).
@@ -87,7 +96,7 @@ fn run_dis(pairs: &[Pair]) -> Result<Vec<(Vec<[f32; 2]>, f64)>, String> {
         ));
     }
     if let Some(l) = stdout.lines().next() {
-        println!("baseline: {l}, cv2.setNumThreads(1)");
+        println!("baseline: {l}, cv2.setNumThreads(1); times are mean thread CPU time over {REPEAT} runs");
     }
     let mut res = Vec::new();
     for (k, p) in pairs.iter().enumerate() {
@@ -118,6 +127,33 @@ fn run_dis(pairs: &[Pair]) -> Result<Vec<(Vec<[f32; 2]>, f64)>, String> {
     Ok(res)
 }
 
+/// `HISLAM_FLOW_SET="search_radius=0,lk_iters0=5"` overrides parameters (for tuning).
+fn apply_overrides(p: &mut FlowParams) {
+    let Ok(spec) = std::env::var("HISLAM_FLOW_SET") else {
+        return;
+    };
+    for kv in spec.split(',').filter(|s| !s.is_empty()) {
+        let (k, v) = kv.split_once('=').unwrap_or_else(|| panic!("bad override {kv}"));
+        let f: f32 = v.parse().unwrap_or_else(|_| panic!("bad value in {kv}"));
+        match k {
+            "search_level" => p.search_level = f as usize,
+            "search_radius" => p.search_radius = f as i32,
+            "search_patch_radius" => p.search_patch_radius = f as usize,
+            "search_margin" => p.search_margin = f,
+            "lk_top_level" => p.lk_top_level = f as usize,
+            "r0" | "r1" | "r2" | "r3" => p.patch_radius[k[1..].parse::<usize>().unwrap_or(0)] = f as usize,
+            "it0" | "it1" | "it2" | "it3" => p.lk_iters[k[2..].parse::<usize>().unwrap_or(0)] = f as usize,
+            "lk_eps" => p.lk_eps = f,
+            "zncc_lo" => p.zncc_lo = f,
+            "zncc_span" => p.zncc_span = f,
+            "fb_sigma" => p.fb_sigma = f,
+            "fb_iters" => p.fb_iters = f as usize,
+            "tex_tau" => p.tex_tau = f,
+            _ => panic!("unknown parameter {k}"),
+        }
+    }
+}
+
 fn main() {
     let t_load = Instant::now();
     let tum = Tum::new();
@@ -140,12 +176,22 @@ fn main() {
         pairs.len(),
         t_load.elapsed().as_secs_f64()
     );
+    if std::env::var_os("HISLAM_FLOW_QUICK").is_some() {
+        let mut i = 0;
+        pairs.retain(|_| {
+            i += 1;
+            i % 4 == 1
+        });
+    }
     let dis = run_dis(&pairs);
     if let Err(e) = &dis {
         println!("DIS baseline skipped: {e}");
     }
-    let mf = FlowParams::motion_filter();
-    let ep = FlowParams::default();
+    let mut mf = FlowParams::motion_filter();
+    let mut ep = FlowParams::default();
+    apply_overrides(&mut mf);
+    apply_overrides(&mut ep);
+    println!("motion-filter params: {mf:?}");
     let mut rows = Vec::new();
     for (k, p) in pairs.iter().enumerate() {
         let ((pa, pb), pyr_ms) = best_of(|| {
@@ -200,9 +246,11 @@ fn main() {
         });
         let last = &rows[rows.len() - 1];
         println!(
-            "{:<14} valid {:4}  ours EPE {:6.3} (w>0.5: {:6.3}, {:4.1}% of px)  DIS {:>6} (on our w>0.5 px {:>6})  ours {:5.2} ms + pyr {:5.2} ms, DIS {:>6} ms | edge: {:5.3} -> {:5.3} (w>0.5 {:5.3}) {:4.2} ms",
+            "{:<14} valid {:4} med ours {:5.3} DIS {:>5}  ours EPE {:6.3} (w>0.5: {:6.3}, {:4.1}% of px)  DIS {:>6} (on our w>0.5 px {:>6})  ours {:5.2} ms + pyr {:5.2} ms, DIS {:>6} ms | edge: {:5.3} -> {:5.3} (w>0.5 {:5.3}) {:4.2} ms",
             p.name,
             last.n_valid,
+            e_all.median,
+            fmt(dis.as_ref().ok().map(|d| epe(&d[k].0, &p.gt, None).median)),
             last.ours,
             last.ours_conf,
             100.0 * last.frac_conf,

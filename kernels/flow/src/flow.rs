@@ -15,6 +15,8 @@ pub struct FlowParams {
     pub search_radius: i32,
     /// Patch radius of the search template (side `2r+1`).
     pub search_patch_radius: usize,
+    /// The search moves the estimate only if its best ZNCC beats the prediction's by this margin.
+    pub search_margin: f32,
     /// Coarsest level refined by Lucas-Kanade (the refinement runs from here down to level 0).
     pub lk_top_level: usize,
     /// LK patch radius per level (index = level).
@@ -47,6 +49,7 @@ impl Default for FlowParams {
             search_level: 3,
             search_radius: 2,
             search_patch_radius: 2,
+            search_margin: 0.1,
             lk_top_level: 2,
             patch_radius: [3, 3, 3, 2],
             lk_iters: [3, 3, 4, 4],
@@ -78,10 +81,10 @@ impl FlowParams {
         }
         if self.search_patch_radius > MAX_R || self.patch_radius.iter().any(|&r| r > MAX_R || r == 0)
         {
-            return bad("patch radii must be in 1..=5");
+            return bad("patch radii must be in 1..=4");
         }
-        if self.search_radius < 0 || self.search_radius > 16 {
-            return bad("search_radius must be in 0..=16");
+        if self.search_radius < 0 || self.search_radius > crate::lk::MAX_SEARCH as i32 {
+            return bad("search_radius must be in 0..=8");
         }
         if !(self.zncc_span > 0.0 && self.fb_sigma > 0.0 && self.tex_tau > 0.0) {
             return bad("zncc_span, fb_sigma and tex_tau must be > 0");
@@ -186,9 +189,13 @@ fn track_pixel(
             p.search_patch_radius,
         );
         if tpl.ok {
-            let (bx, by, _) = search(&tpl, &dst.levels[l], qx / s, qy / s, p.search_radius);
-            qx = bx * s;
-            qy = by * s;
+            let (bx, by, zb, zc) = search(&tpl, &dst.levels[l], qx / s, qy / s, p.search_radius);
+            // Leave the prediction only for a clearly better match (repetitive texture and flat
+            // regions otherwise attract the search).
+            if zb > zc + p.search_margin {
+                qx = bx * s;
+                qy = by * s;
+            }
         }
     }
     let mut tpl0 = None;
@@ -221,6 +228,11 @@ fn track_pixel(
         t = [c1[0] + dx * p.max_delta / dn, c1[1] + dy * p.max_delta / dn];
         qx = 8.0 * t[0];
         qy = 8.0 * t[1];
+    }
+    // Coarse pixels on the first row/column sit on the image edge: half of their level-0 patch is
+    // border-replicated, which biases LK towards zero motion. They get weight 0.
+    if u == 0 || v == 0 {
+        return (t, [0.0, 0.0]);
     }
     let inside = qx >= p.border
         && qy >= p.border

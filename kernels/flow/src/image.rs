@@ -152,9 +152,9 @@ pub struct Level {
     /// Intensities.
     pub img: GrayImage,
     /// `dI/dx` in intensity per pixel of this level.
-    pub gx: Vec<f32>,
+    pub gx: GrayImage,
     /// `dI/dy` in intensity per pixel of this level.
-    pub gy: Vec<f32>,
+    pub gy: GrayImage,
 }
 
 impl Level {
@@ -175,7 +175,16 @@ impl Level {
                 gy[y * w + x] = (d[yp * w + x] - d[ym * w + x]) / dy;
             }
         }
-        Self { img, gx, gy }
+        let g = |data| GrayImage {
+            width: w,
+            height: h,
+            data,
+        };
+        Self {
+            gx: g(gx),
+            gy: g(gy),
+            img,
+        }
     }
 
     /// Width in pixels of this level.
@@ -298,7 +307,7 @@ mod tests {
             let x = 48.0 / s;
             let v = lev.img.sample(x, 3.0);
             assert!((v - 0.48).abs() < 1e-5, "level {l}: {v}");
-            let gx = lev.gx[3 * lev.width() + (x as usize)];
+            let gx = lev.gx.data[3 * lev.width() + (x as usize)];
             assert!((gx - s / 100.0).abs() < 1e-5);
         }
     }

@@ -5,9 +5,11 @@
 use crate::image::{GrayImage, Level};
 
 /// Largest supported patch radius (patch side `2 * MAX_R + 1`).
-pub const MAX_R: usize = 5;
+pub const MAX_R: usize = 4;
 /// Largest number of patch samples.
 pub const MAX_N: usize = (2 * MAX_R + 1) * (2 * MAX_R + 1);
+/// Largest supported search radius.
+pub const MAX_SEARCH: usize = 8;
 
 /// Samples the `(2r+1)^2` patch of `img` centred at `(x, y)` bilinearly (border clamped) into `out`
 /// (row-major). All samples share the same fractional weights (translation only), which gives a
@@ -48,13 +50,61 @@ pub fn sample_patch(img: &GrayImage, x: f32, y: f32, r: usize, out: &mut [f32]) 
     }
 }
 
-/// Mean and standard deviation of `v` (population).
+/// Moments of the bilinearly sampled patch `p` of `img` at `(x, y)` (same geometry as
+/// [`sample_patch`]) against two weight patches: `(Σp, Σp², Σ a·p, Σ b·p)`. Fused so that LK and
+/// ZNCC need no intermediate buffer.
 #[inline]
-fn mean_std(v: &[f32]) -> (f32, f32) {
-    let n = v.len() as f32;
-    let mean = v.iter().sum::<f32>() / n;
-    let var = v.iter().map(|a| (a - mean) * (a - mean)).sum::<f32>() / n;
-    (mean, var.max(0.0).sqrt())
+pub fn patch_moments(img: &GrayImage, x: f32, y: f32, r: usize, a: &[f32], b: &[f32]) -> [f32; 4] {
+    let n = 2 * r + 1;
+    let fx0 = x.floor();
+    let fy0 = y.floor();
+    let ax = x - fx0;
+    let ay = y - fy0;
+    let ix = fx0 as isize - r as isize;
+    let iy = fy0 as isize - r as isize;
+    let w = img.width as isize;
+    let h = img.height as isize;
+    let (w00, w10, w01, w11) = ((1.0 - ax) * (1.0 - ay), ax * (1.0 - ay), (1.0 - ax) * ay, ax * ay);
+    let (mut s, mut s2, mut sa, mut sb) = (0.0f32, 0.0f32, 0.0f32, 0.0f32);
+    if ix >= 0 && iy >= 0 && ix + n as isize + 1 <= w && iy + n as isize + 1 <= h {
+        let (ix, iy, wu) = (ix as usize, iy as usize, img.width);
+        for j in 0..n {
+            let r0 = &img.data[(iy + j) * wu + ix..(iy + j) * wu + ix + n + 1];
+            let r1 = &img.data[(iy + j + 1) * wu + ix..(iy + j + 1) * wu + ix + n + 1];
+            let aj = &a[j * n..(j + 1) * n];
+            let bj = &b[j * n..(j + 1) * n];
+            for i in 0..n {
+                let p = w00 * r0[i] + w10 * r0[i + 1] + w01 * r1[i] + w11 * r1[i + 1];
+                s += p;
+                s2 += p * p;
+                sa += aj[i] * p;
+                sb += bj[i] * p;
+            }
+        }
+    } else {
+        for j in 0..n {
+            for i in 0..n {
+                let xx = ix + i as isize;
+                let yy = iy + j as isize;
+                let p = w00 * img.at_clamped(xx, yy)
+                    + w10 * img.at_clamped(xx + 1, yy)
+                    + w01 * img.at_clamped(xx, yy + 1)
+                    + w11 * img.at_clamped(xx + 1, yy + 1);
+                s += p;
+                s2 += p * p;
+                sa += a[j * n + i] * p;
+                sb += b[j * n + i] * p;
+            }
+        }
+    }
+    [s, s2, sa, sb]
+}
+
+/// Standard deviation from `(Σp, Σp²)` over `n` samples.
+#[inline]
+fn std_from(s: f32, s2: f32, n: f32) -> (f32, f32) {
+    let m = s / n;
+    (m, (s2 / n - m * m).max(0.0).sqrt())
 }
 
 /// Smallest intensity standard deviation of a patch that is still treated as textured (in units of
@@ -74,6 +124,8 @@ pub struct Template {
     pub gy: [f32; MAX_N],
     /// Inverse of the 2x2 Gauss-Newton matrix `[a b; b c]`, stored `(a, b, c)`.
     pub hinv: [f32; 3],
+    /// `(Σ gx·t, Σ gy·t)` of the normalised template (constant part of the LK right-hand side).
+    pub gt: [f32; 2],
     /// Raw mean squared gradients `(mean gx^2, mean gy^2)` of the unnormalised patch (intensity^2 /
     /// px^2): the per-axis texture measure.
     pub energy: [f32; 2],
@@ -85,78 +137,102 @@ impl Template {
     /// Template at integer position `(cx, cy)` of `lev` (border clamped).
     pub fn at_integer(lev: &Level, cx: isize, cy: isize, r: usize) -> Self {
         let n = 2 * r + 1;
-        let mut t = [0.0; MAX_N];
-        let mut gx = [0.0; MAX_N];
-        let mut gy = [0.0; MAX_N];
+        let mut tpl = Self::empty(r);
         let w = lev.width() as isize;
         let h = lev.height() as isize;
-        for j in 0..n {
-            let yy = (cy + j as isize - r as isize).clamp(0, h - 1) as usize;
-            for i in 0..n {
-                let xx = (cx + i as isize - r as isize).clamp(0, w - 1) as usize;
-                let k = yy * lev.width() + xx;
-                t[j * n + i] = lev.img.data[k];
-                gx[j * n + i] = lev.gx[k];
-                gy[j * n + i] = lev.gy[k];
+        let (x0, y0) = (cx - r as isize, cy - r as isize);
+        if x0 >= 0 && y0 >= 0 && x0 + n as isize <= w && y0 + n as isize <= h {
+            let (x0, y0, wu) = (x0 as usize, y0 as usize, lev.width());
+            for j in 0..n {
+                let k0 = (y0 + j) * wu + x0;
+                tpl.t[j * n..(j + 1) * n].copy_from_slice(&lev.img.data[k0..k0 + n]);
+                tpl.gx[j * n..(j + 1) * n].copy_from_slice(&lev.gx.data[k0..k0 + n]);
+                tpl.gy[j * n..(j + 1) * n].copy_from_slice(&lev.gy.data[k0..k0 + n]);
+            }
+        } else {
+            for j in 0..n {
+                let yy = (y0 + j as isize).clamp(0, h - 1) as usize;
+                for i in 0..n {
+                    let xx = (x0 + i as isize).clamp(0, w - 1) as usize;
+                    let k = yy * lev.width() + xx;
+                    tpl.t[j * n + i] = lev.img.data[k];
+                    tpl.gx[j * n + i] = lev.gx.data[k];
+                    tpl.gy[j * n + i] = lev.gy.data[k];
+                }
             }
         }
-        Self::finish(r, t, gx, gy)
+        tpl.finish();
+        tpl
     }
 
     /// Template at sub-pixel position `(x, y)` of `lev` (bilinear).
     pub fn at(lev: &Level, x: f32, y: f32, r: usize) -> Self {
-        let mut t = [0.0; MAX_N];
-        let mut gx = [0.0; MAX_N];
-        let mut gy = [0.0; MAX_N];
+        let mut tpl = Self::empty(r);
         let n = (2 * r + 1) * (2 * r + 1);
-        sample_patch(&lev.img, x, y, r, &mut t[..n]);
+        sample_patch(&lev.img, x, y, r, &mut tpl.t[..n]);
         // Gradients: sample the gradient images with the same weights.
-        sample_slice(&lev.gx, lev.width(), lev.height(), x, y, r, &mut gx[..n]);
-        sample_slice(&lev.gy, lev.width(), lev.height(), x, y, r, &mut gy[..n]);
-        Self::finish(r, t, gx, gy)
+        sample_patch(&lev.gx, x, y, r, &mut tpl.gx[..n]);
+        sample_patch(&lev.gy, x, y, r, &mut tpl.gy[..n]);
+        tpl.finish();
+        tpl
     }
 
-    fn finish(r: usize, mut t: [f32; MAX_N], mut gx: [f32; MAX_N], mut gy: [f32; MAX_N]) -> Self {
-        let n = (2 * r + 1) * (2 * r + 1);
+    fn empty(r: usize) -> Self {
+        Self {
+            r,
+            t: [0.0; MAX_N],
+            gx: [0.0; MAX_N],
+            gy: [0.0; MAX_N],
+            hinv: [0.0; 3],
+            gt: [0.0; 2],
+            energy: [0.0; 2],
+            ok: false,
+        }
+    }
+
+    /// Normalises the raw patch in place and computes the Hessian (two passes).
+    fn finish(&mut self) {
+        let n = self.n();
         let nf = n as f32;
-        let (m, s) = mean_std(&t[..n]);
-        let energy = [
-            gx[..n].iter().map(|g| g * g).sum::<f32>() / nf,
-            gy[..n].iter().map(|g| g * g).sum::<f32>() / nf,
-        ];
+        let (t, gx, gy) = (&mut self.t[..n], &mut self.gx[..n], &mut self.gy[..n]);
+        let (mut st, mut st2, mut sx, mut sy, mut ex, mut ey) = (0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32);
+        for k in 0..n {
+            st += t[k];
+            st2 += t[k] * t[k];
+            sx += gx[k];
+            sy += gy[k];
+            ex += gx[k] * gx[k];
+            ey += gy[k] * gy[k];
+        }
+        let (m, s) = std_from(st, st2, nf);
+        self.energy = [ex / nf, ey / nf];
         let ok = s > MIN_STD;
         let inv = if ok { 1.0 / s } else { 0.0 };
-        let mgx = gx[..n].iter().sum::<f32>() / nf;
-        let mgy = gy[..n].iter().sum::<f32>() / nf;
-        let (mut a, mut b, mut c) = (0.0f32, 0.0f32, 0.0f32);
+        let (mgx, mgy) = (sx / nf, sy / nf);
+        let (mut a, mut b, mut c, mut gtx, mut gty) = (0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32);
         for k in 0..n {
-            t[k] = (t[k] - m) * inv;
-            gx[k] = (gx[k] - mgx) * inv;
-            gy[k] = (gy[k] - mgy) * inv;
-            a += gx[k] * gx[k];
-            b += gx[k] * gy[k];
-            c += gy[k] * gy[k];
+            let tk = (t[k] - m) * inv;
+            let xk = (gx[k] - mgx) * inv;
+            let yk = (gy[k] - mgy) * inv;
+            t[k] = tk;
+            gx[k] = xk;
+            gy[k] = yk;
+            a += xk * xk;
+            b += xk * yk;
+            c += yk * yk;
+            gtx += xk * tk;
+            gty += yk * tk;
         }
         // Small Tikhonov term keeps edge-only patches (rank one) from producing huge steps along the
         // edge: the update along the edge direction is then ~0.
         let reg = 1e-3 * (a + c) + 1e-6;
         let (a, c) = (a + reg, c + reg);
         let det = a * c - b * b;
-        let ok = ok && det > 0.0 && det.is_finite();
-        let hinv = if ok {
-            [c / det, -b / det, a / det]
-        } else {
-            [0.0; 3]
-        };
-        Self {
-            r,
-            t,
-            gx,
-            gy,
-            hinv,
-            energy,
-            ok,
+        self.ok = ok && det > 0.0 && det.is_finite();
+        if self.ok {
+            self.hinv = [c / det, -b / det, a / det];
         }
+        self.gt = [gtx, gty];
     }
 
     /// Number of samples.
@@ -169,9 +245,13 @@ impl Template {
     /// is flat.
     pub fn zncc(&self, img: &GrayImage, x: f32, y: f32) -> f32 {
         let n = self.n();
-        let mut p = [0.0; MAX_N];
-        sample_patch(img, x, y, self.r, &mut p[..n]);
-        zncc_with(&self.t[..n], &p[..n])
+        let [s, s2, st, _] = patch_moments(img, x, y, self.r, &self.t[..n], &self.t[..n]);
+        let (_, sd) = std_from(s, s2, n as f32);
+        if sd <= MIN_STD {
+            return 0.0;
+        }
+        // The template is zero-mean, so Σ t (p - m) = Σ t p.
+        (st / (sd * n as f32)).clamp(-1.0, 1.0)
     }
 
     /// Inverse-compositional LK from `(x, y)` in `lev`: at most `iters` Gauss-Newton steps, stopping
@@ -182,21 +262,17 @@ impl Template {
             return (x, y);
         }
         let n = self.n();
-        let mut p = [0.0; MAX_N];
         let maxstep = self.r as f32;
         for _ in 0..iters {
-            sample_patch(&lev.img, x, y, self.r, &mut p[..n]);
-            let (m, s) = mean_std(&p[..n]);
-            if s <= MIN_STD {
+            let [s, s2, sx, sy] = patch_moments(&lev.img, x, y, self.r, &self.gx[..n], &self.gy[..n]);
+            let (_, sd) = std_from(s, s2, n as f32);
+            if sd <= MIN_STD {
                 break;
             }
-            let inv = 1.0 / s;
-            let (mut bx, mut by) = (0.0f32, 0.0f32);
-            for k in 0..n {
-                let e = (p[k] - m) * inv - self.t[k];
-                bx += self.gx[k] * e;
-                by += self.gy[k] * e;
-            }
+            // Σ g (p̂ - t) with p̂ = (p - m) / sd and Σ g = 0 (centred gradients).
+            let inv = 1.0 / sd;
+            let bx = sx * inv - self.gt[0];
+            let by = sy * inv - self.gt[1];
             let [ia, ib, ic] = self.hinv;
             let mut dx = ia * bx + ib * by;
             let mut dy = ib * bx + ic * by;
@@ -218,66 +294,46 @@ impl Template {
     }
 }
 
-/// Bilinear patch sampling from a raw slice (same geometry as [`sample_patch`]).
-fn sample_slice(data: &[f32], w: usize, h: usize, x: f32, y: f32, r: usize, out: &mut [f32]) {
-    let n = 2 * r + 1;
-    let fx0 = x.floor();
-    let fy0 = y.floor();
-    let ax = x - fx0;
-    let ay = y - fy0;
-    let ix = fx0 as isize - r as isize;
-    let iy = fy0 as isize - r as isize;
-    let at = |xx: isize, yy: isize| {
-        let xc = xx.clamp(0, w as isize - 1) as usize;
-        let yc = yy.clamp(0, h as isize - 1) as usize;
-        data[yc * w + xc]
-    };
-    for j in 0..n {
-        for i in 0..n {
-            let xx = ix + i as isize;
-            let yy = iy + j as isize;
-            let top = at(xx, yy) + (at(xx + 1, yy) - at(xx, yy)) * ax;
-            let bot = at(xx, yy + 1) + (at(xx + 1, yy + 1) - at(xx, yy + 1)) * ax;
-            out[j * n + i] = top + (bot - top) * ay;
-        }
-    }
-}
-
-/// ZNCC of a normalised template `t` (zero mean, unit variance) with a raw patch `p`.
-#[inline]
-fn zncc_with(t: &[f32], p: &[f32]) -> f32 {
-    let (m, s) = mean_std(p);
-    if s <= MIN_STD {
-        return 0.0;
-    }
-    let mut acc = 0.0f32;
-    for (a, b) in t.iter().zip(p) {
-        acc += a * (b - m);
-    }
-    (acc / (s * t.len() as f32)).clamp(-1.0, 1.0)
-}
-
 /// Exhaustive ZNCC search of template `tpl` in `lev` over integer offsets `[-rad, rad]^2` around the
-/// (possibly fractional) position `(x0, y0)`. Returns the best position and its ZNCC. The centre is
-/// tested first and ties keep the earlier candidate in raster order (deterministic, prefers the
-/// prediction).
-pub fn search(tpl: &Template, lev: &Level, x0: f32, y0: f32, rad: i32) -> (f32, f32, f32) {
-    let n = tpl.n();
-    let mut p = [0.0; MAX_N];
-    sample_patch(&lev.img, x0, y0, tpl.r, &mut p[..n]);
-    let mut best = (x0, y0, zncc_with(&tpl.t[..n], &p[..n]));
-    for dy in -rad..=rad {
-        for dx in -rad..=rad {
-            if dx == 0 && dy == 0 {
+/// (possibly fractional) position `(x0, y0)`. The region is sampled once (all candidates share the
+/// fractional weights). Returns `(x, y, zncc_best, zncc_centre)`. The centre is tested first and ties
+/// keep the earlier candidate in raster order (deterministic, prefers the prediction).
+pub fn search(tpl: &Template, lev: &Level, x0: f32, y0: f32, rad: i32) -> (f32, f32, f32, f32) {
+    let r = tpl.r;
+    let rad = rad.max(0) as usize;
+    let big = r + rad;
+    let side = 2 * big + 1;
+    let mut buf = [0.0f32; (2 * (MAX_R + MAX_SEARCH) + 1) * (2 * (MAX_R + MAX_SEARCH) + 1)];
+    sample_patch(&lev.img, x0, y0, big, &mut buf[..side * side]);
+    let n = 2 * r + 1;
+    let nf = (n * n) as f32;
+    let score = |ox: usize, oy: usize| -> f32 {
+        let (mut s, mut s2, mut st) = (0.0f32, 0.0f32, 0.0f32);
+        for j in 0..n {
+            let row = &buf[(oy + j) * side + ox..(oy + j) * side + ox + n];
+            let tj = &tpl.t[j * n..(j + 1) * n];
+            for i in 0..n {
+                let p = row[i];
+                s += p;
+                s2 += p * p;
+                st += tj[i] * p;
+            }
+        }
+        let (_, sd) = std_from(s, s2, nf);
+        if sd <= MIN_STD { 0.0 } else { (st / (sd * nf)).clamp(-1.0, 1.0) }
+    };
+    let zc = score(rad, rad);
+    let mut best = (x0, y0, zc);
+    for oy in 0..=2 * rad {
+        for ox in 0..=2 * rad {
+            if ox == rad && oy == rad {
                 continue;
             }
-            let (x, y) = (x0 + dx as f32, y0 + dy as f32);
-            sample_patch(&lev.img, x, y, tpl.r, &mut p[..n]);
-            let z = zncc_with(&tpl.t[..n], &p[..n]);
+            let z = score(ox, oy);
             if z > best.2 {
-                best = (x, y, z);
+                best = (x0 + ox as f32 - rad as f32, y0 + oy as f32 - rad as f32, z);
             }
         }
     }
-    best
+    (best.0, best.1, best.2, zc)
 }

@@ -209,22 +209,27 @@ impl Replica {
 pub struct Epe {
     /// Mean EPE over valid GT pixels.
     pub all: f64,
+    /// Median EPE.
+    pub median: f64,
     /// Number of valid GT pixels.
     pub n: usize,
 }
 
 /// Mean EPE (coarse px) over GT-valid pixels where `mask` (if given) is true.
 pub fn epe(flow: &[[f32; 2]], gt: &GtFlow, mask: Option<&[bool]>) -> Epe {
-    let (mut s, mut n) = (0.0f64, 0usize);
+    let mut e = Vec::new();
     for (k, (f, g)) in flow.iter().zip(&gt.flow).enumerate() {
         if !gt.valid[k] || mask.is_some_and(|m| !m[k]) {
             continue;
         }
-        s += f64::from(((f[0] - g[0]).powi(2) + (f[1] - g[1]).powi(2)).sqrt());
-        n += 1;
+        e.push(f64::from(((f[0] - g[0]).powi(2) + (f[1] - g[1]).powi(2)).sqrt()));
     }
+    let n = e.len();
+    let all = if n > 0 { e.iter().sum::<f64>() / n as f64 } else { f64::NAN };
+    e.sort_by(f64::total_cmp);
     Epe {
-        all: if n > 0 { s / n as f64 } else { f64::NAN },
+        all,
+        median: if n > 0 { e[n / 2] } else { f64::NAN },
         n,
     }
 }
