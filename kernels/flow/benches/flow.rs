@@ -39,7 +39,11 @@ struct Row {
 fn thread_ms(wall0: Instant) -> f64 {
     std::fs::read_to_string("/proc/thread-self/schedstat")
         .ok()
-        .and_then(|s| s.split_whitespace().next().and_then(|v| v.parse::<f64>().ok()))
+        .and_then(|s| {
+            s.split_whitespace()
+                .next()
+                .and_then(|v| v.parse::<f64>().ok())
+        })
         .map_or_else(|| wall0.elapsed().as_secs_f64() * 1e3, |ns| ns * 1e-6)
 }
 
@@ -50,12 +54,17 @@ fn best_of<T>(mut f: impl FnMut() -> T) -> (T, f64) {
     for _ in 0..REPEAT {
         out = Some(f());
     }
-    (out.expect("REPEAT > 0"), (thread_ms(w0) - t0) / REPEAT as f64)
+    (
+        out.expect("REPEAT > 0"),
+        (thread_ms(w0) - t0) / REPEAT as f64,
+    )
 }
 
 /// Deterministic uniform noise in [-a, a] (LCG; no RNG dependency needed for a benchmark).
 fn noise(state: &mut u64, a: f32) -> f32 {
-    *state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    *state = state
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
     ((*state >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * a
 }
 
@@ -87,7 +96,9 @@ fn run_dis(pairs: &[Pair]) -> Result<Vec<(Vec<[f32; 2]>, f64)>, String> {
         .map_err(|e| format!("cannot run {py}: {e}"))?;
     let stdout = String::from_utf8_lossy(&out.stdout);
     if stdout.contains("NO_OPENCV") {
-        return Err("OpenCV for Python is not installed: pip install opencv-python-headless".into());
+        return Err(
+            "OpenCV for Python is not installed: pip install opencv-python-headless".into(),
+        );
     }
     if !out.status.success() {
         return Err(format!(
@@ -96,7 +107,9 @@ fn run_dis(pairs: &[Pair]) -> Result<Vec<(Vec<[f32; 2]>, f64)>, String> {
         ));
     }
     if let Some(l) = stdout.lines().next() {
-        println!("baseline: {l}, cv2.setNumThreads(1); times are mean thread CPU time over {REPEAT} runs");
+        println!(
+            "baseline: {l}, cv2.setNumThreads(1); times are mean thread CPU time over {REPEAT} runs"
+        );
     }
     let mut res = Vec::new();
     for (k, p) in pairs.iter().enumerate() {
@@ -104,13 +117,18 @@ fn run_dis(pairs: &[Pair]) -> Result<Vec<(Vec<[f32; 2]>, f64)>, String> {
             .lines()
             .find_map(|l| {
                 let v: Vec<&str> = l.split_whitespace().collect();
-                (v.len() == 3 && v[0] == "ms" && v[1] == k.to_string()).then(|| v[2].parse().ok())?
+                (v.len() == 3 && v[0] == "ms" && v[1] == k.to_string())
+                    .then(|| v[2].parse().ok())?
             })
             .ok_or(format!("no timing for pair {k}"))?;
         let bytes = std::fs::read(dir.join(format!("{k}.f32"))).map_err(|e| e.to_string())?;
         let n = p.gt.flow.len();
         if bytes.len() != n * 8 {
-            return Err(format!("pair {k}: DIS output has {} bytes, need {}", bytes.len(), n * 8));
+            return Err(format!(
+                "pair {k}: DIS output has {} bytes, need {}",
+                bytes.len(),
+                n * 8
+            ));
         }
         let f: Vec<[f32; 2]> = bytes
             .chunks_exact(8)
@@ -133,16 +151,24 @@ fn apply_overrides(p: &mut FlowParams) {
         return;
     };
     for kv in spec.split(',').filter(|s| !s.is_empty()) {
-        let (k, v) = kv.split_once('=').unwrap_or_else(|| panic!("bad override {kv}"));
+        let (k, v) = kv
+            .split_once('=')
+            .unwrap_or_else(|| panic!("bad override {kv}"));
         let f: f32 = v.parse().unwrap_or_else(|_| panic!("bad value in {kv}"));
         match k {
             "search_level" => p.search_level = f as usize,
             "search_radius" => p.search_radius = f as i32,
             "search_patch_radius" => p.search_patch_radius = f as usize,
             "search_margin" => p.search_margin = f,
+            "retry_radius" => p.retry_radius = f as i32,
+            "retry_below" => p.retry_below = f,
             "lk_top_level" => p.lk_top_level = f as usize,
-            "r0" | "r1" | "r2" | "r3" => p.patch_radius[k[1..].parse::<usize>().unwrap_or(0)] = f as usize,
-            "it0" | "it1" | "it2" | "it3" => p.lk_iters[k[2..].parse::<usize>().unwrap_or(0)] = f as usize,
+            "r0" | "r1" | "r2" | "r3" => {
+                p.patch_radius[k[1..].parse::<usize>().unwrap_or(0)] = f as usize
+            }
+            "it0" | "it1" | "it2" | "it3" => {
+                p.lk_iters[k[2..].parse::<usize>().unwrap_or(0)] = f as usize
+            }
             "lk_eps" => p.lk_eps = f,
             "zncc_lo" => p.zncc_lo = f,
             "zncc_span" => p.zncc_span = f,
@@ -219,14 +245,31 @@ fn main() {
         let c1: Vec<[f32; 2]> = c0
             .iter()
             .zip(&p.gt.flow)
-            .map(|(c, g)| [c[0] + g[0] + noise(&mut st, 1.5), c[1] + g[1] + noise(&mut st, 1.5)])
+            .map(|(c, g)| {
+                [
+                    c[0] + g[0] + noise(&mut st, 1.5),
+                    c[1] + g[1] + noise(&mut st, 1.5),
+                ]
+            })
             .collect();
         let (r, edge_ms) = best_of(|| flow_update(&pa, &pb, &c1, &ep).expect("flow_update"));
-        let f_init: Vec<[f32; 2]> = c1.iter().zip(&c0).map(|(a, c)| [a[0] - c[0], a[1] - c[1]]).collect();
-        let f_after: Vec<[f32; 2]> =
-            r.target.iter().zip(&c0).map(|(a, c)| [a[0] - c[0], a[1] - c[1]]).collect();
+        let f_init: Vec<[f32; 2]> = c1
+            .iter()
+            .zip(&c0)
+            .map(|(a, c)| [a[0] - c[0], a[1] - c[1]])
+            .collect();
+        let f_after: Vec<[f32; 2]> = r
+            .target
+            .iter()
+            .zip(&c0)
+            .map(|(a, c)| [a[0] - c[0], a[1] - c[1]])
+            .collect();
         let econf: Vec<bool> = r.weight.iter().map(|w| 0.5 * (w[0] + w[1]) > 0.5).collect();
-        let nconf = conf.iter().zip(&p.gt.valid).filter(|(c, v)| **c && **v).count();
+        let nconf = conf
+            .iter()
+            .zip(&p.gt.valid)
+            .filter(|(c, v)| **c && **v)
+            .count();
         rows.push(Row {
             dataset: p.dataset,
             gap: p.gap,
@@ -265,21 +308,43 @@ fn main() {
             last.edge_ms
         );
     }
-    println!("\nsummary (EPE in coarse px = 8 full-res px of the tracking resolution; mean over pairs)");
+    println!(
+        "\nsummary (EPE in coarse px = 8 full-res px of the tracking resolution; mean over pairs)"
+    );
     println!(
         "{:<8} {:>3} {:>6} | {:>8} {:>9} {:>6} | {:>8} {:>9} | {:>8} {:>8} {:>8} | {:>9} {:>9} {:>9} {:>8}",
-        "data", "gap", "pairs", "ours", "ours w>.5", "frac", "DIS", "DIS w>.5", "ours ms", "pyr ms",
-        "DIS ms", "edge init", "edge out", "edge w>.5", "edge ms"
+        "data",
+        "gap",
+        "pairs",
+        "ours",
+        "ours w>.5",
+        "frac",
+        "DIS",
+        "DIS w>.5",
+        "ours ms",
+        "pyr ms",
+        "DIS ms",
+        "edge init",
+        "edge out",
+        "edge w>.5",
+        "edge ms"
     );
     for ds in ["tum", "replica"] {
         for gap in [1, 2, 4] {
-            let g: Vec<&Row> = rows.iter().filter(|r| r.dataset == ds && r.gap == gap).collect();
+            let g: Vec<&Row> = rows
+                .iter()
+                .filter(|r| r.dataset == ds && r.gap == gap)
+                .collect();
             if g.is_empty() {
                 continue;
             }
-            let mean = |f: &dyn Fn(&Row) -> f64| g.iter().map(|r| f(r)).sum::<f64>() / g.len() as f64;
+            let mean =
+                |f: &dyn Fn(&Row) -> f64| g.iter().map(|r| f(r)).sum::<f64>() / g.len() as f64;
             let mean_o = |f: &dyn Fn(&Row) -> Option<f64>| {
-                g.iter().map(|r| f(r)).sum::<Option<f64>>().map(|s| s / g.len() as f64)
+                g.iter()
+                    .map(|r| f(r))
+                    .sum::<Option<f64>>()
+                    .map(|s| s / g.len() as f64)
             };
             println!(
                 "{:<8} {:>3} {:>6} | {:>8.3} {:>9.3} {:>5.1}% | {:>8} {:>9} | {:>8.2} {:>8.2} {:>8} | {:>9.3} {:>9.3} {:>9.3} {:>8.2}",

@@ -17,6 +17,11 @@ pub struct FlowParams {
     pub search_patch_radius: usize,
     /// The search moves the estimate only if its best ZNCC beats the prediction's by this margin.
     pub search_margin: f32,
+    /// Radius of the second, wider search tried when the first match has a level-0 ZNCC below
+    /// `retry_below` (no retry if not larger than `search_radius`).
+    pub retry_radius: i32,
+    /// See `retry_radius`.
+    pub retry_below: f32,
     /// Coarsest level refined by Lucas-Kanade (the refinement runs from here down to level 0).
     pub lk_top_level: usize,
     /// LK patch radius per level (index = level).
@@ -49,9 +54,11 @@ impl Default for FlowParams {
             search_level: 3,
             search_radius: 2,
             search_patch_radius: 2,
-            search_margin: 0.1,
+            search_margin: 0.05,
+            retry_radius: 0,
+            retry_below: 0.7,
             lk_top_level: 2,
-            patch_radius: [3, 3, 3, 2],
+            patch_radius: [4, 3, 3, 2],
             lk_iters: [3, 3, 4, 4],
             lk_eps: 0.02,
             max_delta: 4.0,
@@ -66,10 +73,13 @@ impl Default for FlowParams {
 }
 
 impl FlowParams {
-    /// Parameters of the motion filter's dense flow: no clamp on the correction.
+    /// Parameters of the motion filter's dense flow: no clamp on the correction, and a wider
+    /// second search (radius 5 at 1/8 resolution) for pixels whose first match is poor, since the
+    /// start is only the identity plus a global shift.
     pub fn motion_filter() -> Self {
         Self {
             max_delta: f32::INFINITY,
+            retry_radius: 5,
             ..Self::default()
         }
     }
@@ -79,12 +89,14 @@ impl FlowParams {
         if self.search_level >= PYRAMID_LEVELS || self.lk_top_level >= PYRAMID_LEVELS {
             return bad("search_level and lk_top_level must be < 4");
         }
-        if self.search_patch_radius > MAX_R || self.patch_radius.iter().any(|&r| r > MAX_R || r == 0)
+        if self.search_patch_radius > MAX_R
+            || self.patch_radius.iter().any(|&r| r > MAX_R || r == 0)
         {
             return bad("patch radii must be in 1..=4");
         }
-        if self.search_radius < 0 || self.search_radius > crate::lk::MAX_SEARCH as i32 {
-            return bad("search_radius must be in 0..=8");
+        let max_s = crate::lk::MAX_SEARCH as i32;
+        if !(0..=max_s).contains(&self.search_radius) || !(0..=max_s).contains(&self.retry_radius) {
+            return bad("search_radius and retry_radius must be in 0..=8");
         }
         if !(self.zncc_span > 0.0 && self.fb_sigma > 0.0 && self.tex_tau > 0.0) {
             return bad("zncc_span, fb_sigma and tex_tau must be > 0");
@@ -112,7 +124,9 @@ pub fn coarse_size(p: &Pyramid) -> (usize, usize) {
 
 /// The identity grid `coords0`: coarse pixel `(u, v)` at `[u, v]`, row-major `h x w`.
 pub fn identity_coords(h: usize, w: usize) -> Vec<[f32; 2]> {
-    (0..h * w).map(|k| [(k % w) as f32, (k / w) as f32]).collect()
+    (0..h * w)
+        .map(|k| [(k % w) as f32, (k / w) as f32])
+        .collect()
 }
 
 /// One call of the classical flow operator for an edge `src -> dst` (spec §5.5).
@@ -150,13 +164,25 @@ pub fn flow_update(
     }
     let mut target = Vec::with_capacity(h * w);
     let mut weight = Vec::with_capacity(h * w);
+    let mut scratch = Scratch {
+        search: Template::empty(1),
+        level: Template::empty(1),
+        back: Template::empty(1),
+    };
     for (k, c1) in coords1.iter().enumerate() {
         let (u, v) = (k % w, k / w);
-        let (t, wt) = track_pixel(src, dst, u, v, *c1, params);
+        let (t, wt) = track_pixel(src, dst, u, v, *c1, params, &mut scratch);
         target.push(t);
         weight.push(wt);
     }
     Ok(FlowResult { target, weight })
+}
+
+/// Template buffers reused across pixels.
+struct Scratch {
+    search: Template,
+    level: Template,
+    back: Template,
 }
 
 /// Tracks one source coarse pixel; returns `(target, weight)` in coarse px.
@@ -167,6 +193,7 @@ fn track_pixel(
     v: usize,
     c1: [f32; 2],
     p: &FlowParams,
+    sc: &mut Scratch,
 ) -> ([f32; 2], [f32; 2]) {
     let own = [u as f32, v as f32];
     if !(c1[0].is_finite() && c1[1].is_finite()) {
@@ -179,44 +206,19 @@ fn track_pixel(
     if qx < -wf || qx > 2.0 * wf || qy < -hf || qy > 2.0 * hf {
         return (c1, [0.0, 0.0]);
     }
-    if p.search_radius > 0 {
-        let l = p.search_level;
-        let s = (1u32 << l) as f32;
-        let tpl = Template::at_integer(
-            &src.levels[l],
-            (fu >> l) as isize,
-            (fv >> l) as isize,
-            p.search_patch_radius,
-        );
-        if tpl.ok {
-            let (bx, by, zb, zc) = search(&tpl, &dst.levels[l], qx / s, qy / s, p.search_radius);
-            // Leave the prediction only for a clearly better match (repetitive texture and flat
-            // regions otherwise attract the search).
-            if zb > zc + p.search_margin {
-                qx = bx * s;
-                qy = by * s;
+    (qx, qy) = match_from(src, dst, fu, fv, qx, qy, p.search_radius, p, sc);
+    if p.retry_radius > p.search_radius {
+        // A poor match gets a second, wider search from the same prediction; keep the better one.
+        let z1 = sc.level.zncc(&dst.levels[0].img, qx, qy);
+        if z1 < p.retry_below {
+            let (q0x, q0y) = (8.0 * c1[0], 8.0 * c1[1]);
+            let (rx, ry) = match_from(src, dst, fu, fv, q0x, q0y, p.retry_radius, p, sc);
+            if sc.level.zncc(&dst.levels[0].img, rx, ry) > z1 {
+                (qx, qy) = (rx, ry);
             }
         }
     }
-    let mut tpl0 = None;
-    for l in (0..=p.lk_top_level).rev() {
-        let s = (1u32 << l) as f32;
-        let tpl = Template::at_integer(
-            &src.levels[l],
-            (fu >> l) as isize,
-            (fv >> l) as isize,
-            p.patch_radius[l],
-        );
-        let (x, y) = tpl.track(&dst.levels[l], qx / s, qy / s, p.lk_iters[l], p.lk_eps);
-        qx = x * s;
-        qy = y * s;
-        if l == 0 {
-            tpl0 = Some(tpl);
-        }
-    }
-    let Some(tpl0) = tpl0 else {
-        return (c1, [0.0, 0.0]);
-    };
+    let tpl0 = &sc.level;
     // Clamp the correction.
     let mut t = [qx / 8.0, qy / 8.0];
     let (dx, dy) = (t[0] - c1[0], t[1] - c1[1]);
@@ -234,10 +236,8 @@ fn track_pixel(
     if u == 0 || v == 0 {
         return (t, [0.0, 0.0]);
     }
-    let inside = qx >= p.border
-        && qy >= p.border
-        && qx <= wf - 1.0 - p.border
-        && qy <= hf - 1.0 - p.border;
+    let inside =
+        qx >= p.border && qy >= p.border && qx <= wf - 1.0 - p.border && qy <= hf - 1.0 - p.border;
     if !inside || !tpl0.ok {
         return (t, [0.0, 0.0]);
     }
@@ -246,7 +246,8 @@ fn track_pixel(
     let s_fb = if p.fb_iters == 0 || s_corr == 0.0 {
         if s_corr == 0.0 { 0.0 } else { 1.0 }
     } else {
-        let back = Template::at(&dst.levels[0], qx, qy, p.patch_radius[0]);
+        let back = &mut sc.back;
+        back.fill_at(&dst.levels[0], qx, qy, p.patch_radius[0]);
         if back.ok {
             let (bx, by) = back.track(&src.levels[0], fu as f32, fv as f32, p.fb_iters, p.lk_eps);
             let e2 = (bx - fu as f32).powi(2) + (by - fv as f32).powi(2);
@@ -258,8 +259,66 @@ fn track_pixel(
     let sc = s_corr * s_fb;
     let wx = sc * (tpl0.energy[0] / p.tex_tau).min(1.0);
     let wy = sc * (tpl0.energy[1] / p.tex_tau).min(1.0);
-    let clean = |x: f32| if x.is_finite() { x.clamp(0.0, 1.0) } else { 0.0 };
+    let clean = |x: f32| {
+        if x.is_finite() {
+            x.clamp(0.0, 1.0)
+        } else {
+            0.0
+        }
+    };
     (t, [clean(wx), clean(wy)])
+}
+
+/// ZNCC search at `search_level` with `radius`, then LK from `lk_top_level` down to level 0, from
+/// the full-res estimate `(qx, qy)`. Leaves the level-0 template in `sc.level`.
+#[allow(clippy::too_many_arguments)]
+fn match_from(
+    src: &Pyramid,
+    dst: &Pyramid,
+    fu: usize,
+    fv: usize,
+    mut qx: f32,
+    mut qy: f32,
+    radius: i32,
+    p: &FlowParams,
+    sc: &mut Scratch,
+) -> (f32, f32) {
+    if radius > 0 {
+        let l = p.search_level;
+        let s = (1u32 << l) as f32;
+        let tpl = &mut sc.search;
+        tpl.fill_integer(
+            &src.levels[l],
+            (fu >> l) as isize,
+            (fv >> l) as isize,
+            p.search_patch_radius,
+        );
+        if tpl.ok {
+            let (bx, by, zb, zc) = search(tpl, &dst.levels[l], qx / s, qy / s, radius);
+            // Leave the prediction only for a clearly better match (repetitive texture and flat
+            // regions otherwise attract the search).
+            if zb > zc + p.search_margin {
+                qx = bx * s;
+                qy = by * s;
+            }
+        }
+    }
+    // LK from the coarsest refined level down to level 0; the level-0 template stays in
+    // `sc.level` for the confidence.
+    for l in (0..=p.lk_top_level).rev() {
+        let s = (1u32 << l) as f32;
+        let tpl = &mut sc.level;
+        tpl.fill_integer(
+            &src.levels[l],
+            (fu >> l) as isize,
+            (fv >> l) as isize,
+            p.patch_radius[l],
+        );
+        let (x, y) = tpl.track(&dst.levels[l], qx / s, qy / s, p.lk_iters[l], p.lk_eps);
+        qx = x * s;
+        qy = y * s;
+    }
+    (qx, qy)
 }
 
 /// Dense flow of the motion filter (spec §3.2 with §5.6): from frame `a` to frame `b`.
@@ -290,12 +349,20 @@ pub fn flow_between(
     params: &FlowParams,
 ) -> Result<MotionFlow, FlowError> {
     if a.width() != b.width() || a.height() != b.height() {
-        return Err(FlowError::SizeMismatch(a.width(), a.height(), b.width(), b.height()));
+        return Err(FlowError::SizeMismatch(
+            a.width(),
+            a.height(),
+            b.width(),
+            b.height(),
+        ));
     }
     let shift = global_shift(a, b, global_radius.clamp(0, 32));
     let (h, w) = coarse_size(a);
     let c0 = identity_coords(h, w);
-    let c1: Vec<[f32; 2]> = c0.iter().map(|c| [c[0] + shift[0], c[1] + shift[1]]).collect();
+    let c1: Vec<[f32; 2]> = c0
+        .iter()
+        .map(|c| [c[0] + shift[0], c[1] + shift[1]])
+        .collect();
     let r = flow_update(a, b, &c1, params)?;
     let flow: Vec<[f32; 2]> = r
         .target
@@ -417,7 +484,11 @@ pub fn eta_from_weights(
         }
         for (a, wt) in acc.iter_mut().zip(ew.iter()) {
             let m = 0.5 * (wt[0] + wt[1]);
-            *a += if m.is_finite() { m.clamp(0.0, 1.0) } else { 0.0 };
+            *a += if m.is_finite() {
+                m.clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
         }
     }
     let ne = edge_weights.len().max(1) as f32;

@@ -108,9 +108,21 @@ impl Pose {
         let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
         let [x, y, z, w] = [q[0] / n, q[1] / n, q[2] / n, q[3] / n];
         let r = [
-            [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - z * w), 2.0 * (x * z + y * w)],
-            [2.0 * (x * y + z * w), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - x * w)],
-            [2.0 * (x * z - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (x * x + y * y)],
+            [
+                1.0 - 2.0 * (y * y + z * z),
+                2.0 * (x * y - z * w),
+                2.0 * (x * z + y * w),
+            ],
+            [
+                2.0 * (x * y + z * w),
+                1.0 - 2.0 * (x * x + z * z),
+                2.0 * (y * z - x * w),
+            ],
+            [
+                2.0 * (x * z - y * w),
+                2.0 * (y * z + x * w),
+                1.0 - 2.0 * (x * x + y * y),
+            ],
         ];
         Self { r, t }
     }
@@ -196,7 +208,11 @@ pub fn interpolate_tum(traj: &[TumSample], t: f64, max_gap: f64) -> Option<Pose>
     if b.0 - a.0 > max_gap {
         return None;
     }
-    let s = if b.0 > a.0 { (t - a.0) / (b.0 - a.0) } else { 0.0 };
+    let s = if b.0 > a.0 {
+        (t - a.0) / (b.0 - a.0)
+    } else {
+        0.0
+    };
     let tr = [
         a.1[0] + s * (b.1[0] - a.1[0]),
         a.1[1] + s * (b.1[1] - a.1[1]),
@@ -247,7 +263,12 @@ pub fn parse_replica_traj(text: &str) -> Result<Vec<Pose>, FlowError> {
 /// Re-renders a depth map (metres, raw resolution of `cam`) captured at pose `t_wd` into the same
 /// camera at pose `t_wc` by forward splatting with a z-buffer (nearest pixel). Used to bring a TUM
 /// depth frame to the time of an RGB frame (they are up to 20 ms apart). Holes are 0.
-pub fn warp_depth(depth: &[f32], cam: &Camera, t_wd: &Pose, t_wc: &Pose) -> Result<Vec<f32>, FlowError> {
+pub fn warp_depth(
+    depth: &[f32],
+    cam: &Camera,
+    t_wd: &Pose,
+    t_wc: &Pose,
+) -> Result<Vec<f32>, FlowError> {
     let (w, h) = (cam.width, cam.height);
     if depth.len() != w * h {
         return Err(FlowError::Geometry(format!(
@@ -391,7 +412,10 @@ mod tests {
         for &(u, v) in &[(0.0, 0.0), (320.0, 240.0), (639.0, 479.0), (100.0, 400.0)] {
             let [x, y] = cam.unproject(u, v);
             let [u2, v2] = cam.project([x, y, 1.0]).unwrap();
-            assert!((u - u2).abs() < 1e-3 && (v - v2).abs() < 1e-3, "{u} {v} -> {u2} {v2}");
+            assert!(
+                (u - u2).abs() < 1e-3 && (v - v2).abs() < 1e-3,
+                "{u} {v} -> {u2} {v2}"
+            );
         }
     }
 

@@ -227,7 +227,11 @@ impl Pyramid {
         levels.push(Level::new(separable(img, &[0.25, 0.5, 0.25], 1)));
         for _ in 1..PYRAMID_LEVELS {
             let prev = &levels[levels.len() - 1].img;
-            let next = separable(prev, &[1.0 / 16.0, 4.0 / 16.0, 6.0 / 16.0, 4.0 / 16.0, 1.0 / 16.0], 2);
+            let next = separable(
+                prev,
+                &[1.0 / 16.0, 4.0 / 16.0, 6.0 / 16.0, 4.0 / 16.0, 1.0 / 16.0],
+                2,
+            );
             levels.push(Level::new(next));
         }
         Ok(Self { levels })

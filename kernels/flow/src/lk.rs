@@ -25,7 +25,12 @@ pub fn sample_patch(img: &GrayImage, x: f32, y: f32, r: usize, out: &mut [f32]) 
     let iy = fy0 as isize - r as isize;
     let w = img.width as isize;
     let h = img.height as isize;
-    let (w00, w10, w01, w11) = ((1.0 - ax) * (1.0 - ay), ax * (1.0 - ay), (1.0 - ax) * ay, ax * ay);
+    let (w00, w10, w01, w11) = (
+        (1.0 - ax) * (1.0 - ay),
+        ax * (1.0 - ay),
+        (1.0 - ax) * ay,
+        ax * ay,
+    );
     if ix >= 0 && iy >= 0 && ix + n as isize + 1 <= w && iy + n as isize + 1 <= h {
         let (ix, iy, wu) = (ix as usize, iy as usize, img.width);
         for j in 0..n {
@@ -64,7 +69,12 @@ pub fn patch_moments(img: &GrayImage, x: f32, y: f32, r: usize, a: &[f32], b: &[
     let iy = fy0 as isize - r as isize;
     let w = img.width as isize;
     let h = img.height as isize;
-    let (w00, w10, w01, w11) = ((1.0 - ax) * (1.0 - ay), ax * (1.0 - ay), (1.0 - ax) * ay, ax * ay);
+    let (w00, w10, w01, w11) = (
+        (1.0 - ax) * (1.0 - ay),
+        ax * (1.0 - ay),
+        (1.0 - ax) * ay,
+        ax * ay,
+    );
     let (mut s, mut s2, mut sa, mut sb) = (0.0f32, 0.0f32, 0.0f32, 0.0f32);
     if ix >= 0 && iy >= 0 && ix + n as isize + 1 <= w && iy + n as isize + 1 <= h {
         let (ix, iy, wu) = (ix as usize, iy as usize, img.width);
@@ -136,8 +146,16 @@ pub struct Template {
 impl Template {
     /// Template at integer position `(cx, cy)` of `lev` (border clamped).
     pub fn at_integer(lev: &Level, cx: isize, cy: isize, r: usize) -> Self {
-        let n = 2 * r + 1;
         let mut tpl = Self::empty(r);
+        tpl.fill_integer(lev, cx, cy, r);
+        tpl
+    }
+
+    /// In-place version of [`Template::at_integer`] (reuses the buffers; no copy of the struct).
+    pub fn fill_integer(&mut self, lev: &Level, cx: isize, cy: isize, r: usize) {
+        self.r = r;
+        let tpl = self;
+        let n = 2 * r + 1;
         let w = lev.width() as isize;
         let h = lev.height() as isize;
         let (x0, y0) = (cx - r as isize, cy - r as isize);
@@ -162,22 +180,29 @@ impl Template {
             }
         }
         tpl.finish();
-        tpl
     }
 
     /// Template at sub-pixel position `(x, y)` of `lev` (bilinear).
     pub fn at(lev: &Level, x: f32, y: f32, r: usize) -> Self {
         let mut tpl = Self::empty(r);
+        tpl.fill_at(lev, x, y, r);
+        tpl
+    }
+
+    /// In-place version of [`Template::at`].
+    pub fn fill_at(&mut self, lev: &Level, x: f32, y: f32, r: usize) {
+        self.r = r;
+        let tpl = self;
         let n = (2 * r + 1) * (2 * r + 1);
         sample_patch(&lev.img, x, y, r, &mut tpl.t[..n]);
         // Gradients: sample the gradient images with the same weights.
         sample_patch(&lev.gx, x, y, r, &mut tpl.gx[..n]);
         sample_patch(&lev.gy, x, y, r, &mut tpl.gy[..n]);
         tpl.finish();
-        tpl
     }
 
-    fn empty(r: usize) -> Self {
+    /// A zeroed template of radius `r` (`ok == false`).
+    pub fn empty(r: usize) -> Self {
         Self {
             r,
             t: [0.0; MAX_N],
@@ -195,7 +220,8 @@ impl Template {
         let n = self.n();
         let nf = n as f32;
         let (t, gx, gy) = (&mut self.t[..n], &mut self.gx[..n], &mut self.gy[..n]);
-        let (mut st, mut st2, mut sx, mut sy, mut ex, mut ey) = (0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32);
+        let (mut st, mut st2, mut sx, mut sy, mut ex, mut ey) =
+            (0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32);
         for k in 0..n {
             st += t[k];
             st2 += t[k] * t[k];
@@ -229,9 +255,11 @@ impl Template {
         let (a, c) = (a + reg, c + reg);
         let det = a * c - b * b;
         self.ok = ok && det > 0.0 && det.is_finite();
-        if self.ok {
-            self.hinv = [c / det, -b / det, a / det];
-        }
+        self.hinv = if self.ok {
+            [c / det, -b / det, a / det]
+        } else {
+            [0.0; 3]
+        };
         self.gt = [gtx, gty];
     }
 
@@ -264,7 +292,8 @@ impl Template {
         let n = self.n();
         let maxstep = self.r as f32;
         for _ in 0..iters {
-            let [s, s2, sx, sy] = patch_moments(&lev.img, x, y, self.r, &self.gx[..n], &self.gy[..n]);
+            let [s, s2, sx, sy] =
+                patch_moments(&lev.img, x, y, self.r, &self.gx[..n], &self.gy[..n]);
             let (_, sd) = std_from(s, s2, n as f32);
             if sd <= MIN_STD {
                 break;
@@ -320,7 +349,11 @@ pub fn search(tpl: &Template, lev: &Level, x0: f32, y0: f32, rad: i32) -> (f32, 
             }
         }
         let (_, sd) = std_from(s, s2, nf);
-        if sd <= MIN_STD { 0.0 } else { (st / (sd * nf)).clamp(-1.0, 1.0) }
+        if sd <= MIN_STD {
+            0.0
+        } else {
+            (st / (sd * nf)).clamp(-1.0, 1.0)
+        }
     };
     let zc = score(rad, rad);
     let mut best = (x0, y0, zc);

@@ -128,7 +128,10 @@ impl Tum {
         let (_, _, d) = load_depth(&self.root.join(&self.depth[k].1), 5000.0);
         let tw_rgb = self.pose(t);
         let tw_d = self.pose(self.depth[k].0);
-        (warp_depth(&d, &self.cam, &tw_d, &tw_rgb).expect("warp"), tw_rgb)
+        (
+            warp_depth(&d, &self.cam, &tw_d, &tw_rgb).expect("warp"),
+            tw_rgb,
+        )
     }
 
     pub fn pair(&self, i: usize, gap: usize) -> Pair {
@@ -137,7 +140,8 @@ impl Tum {
         let (db, pb) = self.depth_at_rgb(j);
         let a = self.gray(i);
         let b = self.gray(j);
-        let gt = gt_flow_coarse(&self.cam, &da, &db, &pa, &pb, a.width, a.height, 0.05).expect("gt");
+        let gt =
+            gt_flow_coarse(&self.cam, &da, &db, &pa, &pb, a.width, a.height, 0.05).expect("gt");
         Pair {
             name: format!("tum {i}+{gap}"),
             dataset: "tum",
@@ -178,7 +182,8 @@ impl Replica {
 
     pub fn pair(&self, i: usize, gap: usize) -> Pair {
         let j = i + gap;
-        let dep = |k: usize| load_depth(&self.root.join(format!("results/depth{k:06}.png")), 6553.5).2;
+        let dep =
+            |k: usize| load_depth(&self.root.join(format!("results/depth{k:06}.png")), 6553.5).2;
         let a = self.gray(i);
         let b = self.gray(j);
         let gt = gt_flow_coarse(
@@ -222,10 +227,16 @@ pub fn epe(flow: &[[f32; 2]], gt: &GtFlow, mask: Option<&[bool]>) -> Epe {
         if !gt.valid[k] || mask.is_some_and(|m| !m[k]) {
             continue;
         }
-        e.push(f64::from(((f[0] - g[0]).powi(2) + (f[1] - g[1]).powi(2)).sqrt()));
+        e.push(f64::from(
+            ((f[0] - g[0]).powi(2) + (f[1] - g[1]).powi(2)).sqrt(),
+        ));
     }
     let n = e.len();
-    let all = if n > 0 { e.iter().sum::<f64>() / n as f64 } else { f64::NAN };
+    let all = if n > 0 {
+        e.iter().sum::<f64>() / n as f64
+    } else {
+        f64::NAN
+    };
     e.sort_by(f64::total_cmp);
     Epe {
         all,
