@@ -8,7 +8,9 @@
 mod data;
 
 use data::{Pair, Replica, Tum, epe};
-use hislam_flow::{FlowParams, Pyramid, flow_between, flow_update, identity_coords};
+use hislam_flow::{
+    FlowParams, Pyramid, flow_between, flow_between_strided, flow_update, identity_coords,
+};
 use std::process::Command;
 use std::time::Instant;
 
@@ -32,6 +34,10 @@ struct Row {
     edge_after: f64,
     edge_conf: f64,
     edge_ms: f64,
+    mag: f64,
+    mag2: f64,
+    gt_mag: f64,
+    mf2_ms: f64,
 }
 
 /// CPU time of this thread in ms (`/proc/thread-self/schedstat`, Linux): robust to other jobs on a
@@ -227,6 +233,7 @@ fn main() {
             )
         });
         let (m, ours_ms) = best_of(|| flow_between(&pa, &pb, 10, &mf).expect("flow"));
+        let (m2, mf2_ms) = best_of(|| flow_between_strided(&pa, &pb, 10, &mf, 2).expect("flow"));
         let conf: Vec<bool> = m.weight.iter().map(|w| 0.5 * (w[0] + w[1]) > 0.5).collect();
         let e_all = epe(&m.flow, &p.gt, None);
         let e_conf = epe(&m.flow, &p.gt, Some(&conf));
@@ -286,6 +293,19 @@ fn main() {
             edge_after: epe(&f_after, &p.gt, None).all,
             edge_conf: epe(&f_after, &p.gt, Some(&econf)).all,
             edge_ms,
+            mag: f64::from(m.mean_magnitude),
+            mag2: f64::from(m2.mean_magnitude),
+            gt_mag: {
+                let v: Vec<f64> =
+                    p.gt.flow
+                        .iter()
+                        .zip(&p.gt.valid)
+                        .filter(|(_, v)| **v)
+                        .map(|(f, _)| f64::from((f[0] * f[0] + f[1] * f[1]).sqrt()))
+                        .collect();
+                v.iter().sum::<f64>() / v.len().max(1) as f64
+            },
+            mf2_ms,
         });
         let last = &rows[rows.len() - 1];
         println!(
@@ -307,6 +327,28 @@ fn main() {
             last.edge_conf,
             last.edge_ms
         );
+    }
+    println!(
+        "\nmotion filter: mean |flow| (coarse px), ours dense / ours stride 2 / GT, and stride-2 time"
+    );
+    for ds in ["tum", "replica"] {
+        for gap in [1, 2, 4] {
+            let g: Vec<&Row> = rows
+                .iter()
+                .filter(|r| r.dataset == ds && r.gap == gap)
+                .collect();
+            if g.is_empty() {
+                continue;
+            }
+            let n = g.len() as f64;
+            println!(
+                "{ds:<8} gap {gap}: {:6.3} / {:6.3} / {:6.3}   stride-2 {:5.2} ms (+ pyramids)",
+                g.iter().map(|r| r.mag).sum::<f64>() / n,
+                g.iter().map(|r| r.mag2).sum::<f64>() / n,
+                g.iter().map(|r| r.gt_mag).sum::<f64>() / n,
+                g.iter().map(|r| r.mf2_ms).sum::<f64>() / n,
+            );
+        }
     }
     println!(
         "\nsummary (EPE in coarse px = 8 full-res px of the tracking resolution; mean over pairs)"

@@ -143,7 +143,21 @@ pub fn flow_update(
     coords1: &[[f32; 2]],
     params: &FlowParams,
 ) -> Result<FlowResult, FlowError> {
+    flow_update_strided(src, dst, coords1, params, 1)
+}
+
+/// [`flow_update`] on the coarse pixels with `u % stride == stride / 2` and
+/// `v % stride == stride / 2` only; the others keep `target = coords1` (or `(u, v)` if not finite)
+/// with weight 0.
+fn flow_update_strided(
+    src: &Pyramid,
+    dst: &Pyramid,
+    coords1: &[[f32; 2]],
+    params: &FlowParams,
+    stride: usize,
+) -> Result<FlowResult, FlowError> {
     params.validate()?;
+    let stride = stride.max(1);
     if src.width() != dst.width() || src.height() != dst.height() {
         return Err(FlowError::SizeMismatch(
             src.width(),
@@ -171,7 +185,13 @@ pub fn flow_update(
     };
     for (k, c1) in coords1.iter().enumerate() {
         let (u, v) = (k % w, k / w);
-        let (t, wt) = track_pixel(src, dst, u, v, *c1, params, &mut scratch);
+        let (t, wt) = if u % stride == stride / 2 && v % stride == stride / 2 {
+            track_pixel(src, dst, u, v, *c1, params, &mut scratch)
+        } else if c1[0].is_finite() && c1[1].is_finite() {
+            (*c1, [0.0, 0.0])
+        } else {
+            ([u as f32, v as f32], [0.0, 0.0])
+        };
         target.push(t);
         weight.push(wt);
     }
@@ -333,7 +353,7 @@ pub struct MotionFlow {
     /// Confidence-weighted mean of `|flow|` over coarse pixels (coarse px): `m_t` of §3.2. Falls
     /// back to `|global_shift|` when no pixel has weight (then `valid_fraction == 0`).
     pub mean_magnitude: f32,
-    /// Fraction of coarse pixels whose mean weight is above 0.5.
+    /// Fraction of the evaluated coarse pixels whose mean weight is above 0.5.
     pub valid_fraction: f32,
 }
 
@@ -341,13 +361,29 @@ pub struct MotionFlow {
 ///
 /// First a global integer translation of the 1/8 images (±`global_radius` coarse px, mean absolute
 /// difference of the globally normalised images over their overlap), then [`flow_update`] from
-/// `coords0 + shift` with `params` (use [`FlowParams::motion_filter`]).
+/// `coords0 + shift` with `params` (use [`FlowParams::motion_filter`]). Equivalent to
+/// [`flow_between_strided`] with stride 1.
 pub fn flow_between(
     a: &Pyramid,
     b: &Pyramid,
     global_radius: i32,
     params: &FlowParams,
 ) -> Result<MotionFlow, FlowError> {
+    flow_between_strided(a, b, global_radius, params, 1)
+}
+
+/// [`flow_between`] evaluated on every `stride`-th coarse pixel in x and y (the one at offset
+/// `stride / 2` in each block), which is enough for the mean magnitude of the motion filter and
+/// `stride^2` times cheaper. Unevaluated pixels have `flow = global_shift` and weight 0; the mean
+/// magnitude and valid fraction are over the evaluated pixels.
+pub fn flow_between_strided(
+    a: &Pyramid,
+    b: &Pyramid,
+    global_radius: i32,
+    params: &FlowParams,
+    stride: usize,
+) -> Result<MotionFlow, FlowError> {
+    let stride = stride.max(1);
     if a.width() != b.width() || a.height() != b.height() {
         return Err(FlowError::SizeMismatch(
             a.width(),
@@ -363,7 +399,7 @@ pub fn flow_between(
         .iter()
         .map(|c| [c[0] + shift[0], c[1] + shift[1]])
         .collect();
-    let r = flow_update(a, b, &c1, params)?;
+    let r = flow_update_strided(a, b, &c1, params, stride)?;
     let flow: Vec<[f32; 2]> = r
         .target
         .iter()
@@ -371,7 +407,12 @@ pub fn flow_between(
         .map(|(t, c)| [t[0] - c[0], t[1] - c[1]])
         .collect();
     let (mut sw, mut swm, mut valid) = (0.0f64, 0.0f64, 0usize);
-    for (f, wt) in flow.iter().zip(&r.weight) {
+    let mut evaluated = 0usize;
+    for (k, (f, wt)) in flow.iter().zip(&r.weight).enumerate() {
+        if (k % w) % stride != stride / 2 || (k / w) % stride != stride / 2 {
+            continue;
+        }
+        evaluated += 1;
         let m = 0.5 * (wt[0] + wt[1]);
         sw += f64::from(m);
         swm += f64::from(m) * f64::from((f[0] * f[0] + f[1] * f[1]).sqrt());
@@ -389,7 +430,7 @@ pub fn flow_between(
         weight: r.weight,
         global_shift: shift,
         mean_magnitude,
-        valid_fraction: valid as f32 / (h * w).max(1) as f32,
+        valid_fraction: valid as f32 / evaluated.max(1) as f32,
     })
 }
 

@@ -164,15 +164,22 @@ impl Level {
         let mut gx = vec![0.0; w * h];
         let mut gy = vec![0.0; w * h];
         for y in 0..h {
-            for x in 0..w {
-                let xm = x.saturating_sub(1);
-                let xp = (x + 1).min(w - 1);
-                let ym = y.saturating_sub(1);
-                let yp = (y + 1).min(h - 1);
-                let dx = (xp - xm).max(1) as f32;
-                let dy = (yp - ym).max(1) as f32;
-                gx[y * w + x] = (d[y * w + xp] - d[y * w + xm]) / dx;
-                gy[y * w + x] = (d[yp * w + x] - d[ym * w + x]) / dy;
+            let row = &d[y * w..(y + 1) * w];
+            let gxr = &mut gx[y * w..(y + 1) * w];
+            // Central differences inside, one-sided at the two ends.
+            for x in 1..w.saturating_sub(1) {
+                gxr[x] = 0.5 * (row[x + 1] - row[x - 1]);
+            }
+            if w > 1 {
+                gxr[0] = row[1] - row[0];
+                gxr[w - 1] = row[w - 1] - row[w - 2];
+            }
+            let ym = y.saturating_sub(1);
+            let yp = (y + 1).min(h - 1);
+            let scale = if yp - ym == 2 { 0.5 } else { 1.0 };
+            let (rm, rp) = (&d[ym * w..(ym + 1) * w], &d[yp * w..(yp + 1) * w]);
+            for ((g, a), b) in gy[y * w..(y + 1) * w].iter_mut().zip(rp).zip(rm) {
+                *g = scale * (a - b);
             }
         }
         let g = |data| GrayImage {
@@ -263,9 +270,16 @@ fn separable(img: &GrayImage, k: &[f32], step: usize) -> GrayImage {
         for ox in 0..ow {
             let x = (ox * step) as isize;
             let mut acc = 0.0;
-            for (t, &kv) in k.iter().enumerate() {
-                let xx = (x + t as isize - r).clamp(0, w as isize - 1) as usize;
-                acc += kv * row[xx];
+            if x >= r && x + r < w as isize {
+                let x0 = (x - r) as usize;
+                for (&kv, &p) in k.iter().zip(&row[x0..x0 + k.len()]) {
+                    acc += kv * p;
+                }
+            } else {
+                for (t, &kv) in k.iter().enumerate() {
+                    let xx = (x + t as isize - r).clamp(0, w as isize - 1) as usize;
+                    acc += kv * row[xx];
+                }
             }
             tmp[y * ow + ox] = acc;
         }

@@ -19,7 +19,7 @@ pub mod lk;
 
 pub use flow::{
     EtaParams, FlowParams, FlowResult, MotionFlow, coarse_size, eta_from_weights, flow_between,
-    flow_update, identity_coords,
+    flow_between_strided, flow_update, identity_coords,
 };
 pub use image::{GrayImage, Pyramid, tracking_size};
 
