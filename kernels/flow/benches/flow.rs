@@ -74,7 +74,10 @@ fn noise(state: &mut u64, a: f32) -> f32 {
     ((*state >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * a
 }
 
-fn run_dis(pairs: &[Pair]) -> Result<Vec<(Vec<[f32; 2]>, f64)>, String> {
+/// DIS flow per pair (coarse px) and its time (ms).
+type DisOut = Vec<(Vec<[f32; 2]>, f64)>;
+
+fn run_dis(pairs: &[Pair]) -> Result<DisOut, String> {
     let dir = std::env::temp_dir().join(format!("hislam-flow-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).map_err(|e| e.to_string())?;
     let mut jobs = String::new();

@@ -308,6 +308,15 @@ pub fn warp_depth(
     Ok(out)
 }
 
+/// A depth map (raw resolution, metres, 0 = invalid) and the camera-to-world pose it is seen from.
+#[derive(Clone, Copy, Debug)]
+pub struct DepthView<'a> {
+    /// Depth, row-major.
+    pub depth: &'a [f32],
+    /// Camera-to-world pose.
+    pub t_wc: Pose,
+}
+
 /// Ground-truth flow on the coarse grid of the tracking resolution.
 #[derive(Clone, Debug, PartialEq)]
 pub struct GtFlow {
@@ -322,19 +331,17 @@ pub struct GtFlow {
 /// `track_w x track_h` (coarse `(u, v)` = tracking pixel `(8u, 8v)`, mapped to raw pixels with the
 /// OpenCV resize rule `raw = (x + 0.5) * w0 / w1 - 0.5`).
 ///
-/// `depth_a`, `depth_b`: raw-resolution depth (metres) seen from the poses `t_wa`, `t_wb` (use
+/// `a.depth`, `b.depth`: raw-resolution depth (metres) seen from the poses `a.t_wc`, `b.t_wc` (use
 /// [`warp_depth`] first when depth and RGB timestamps differ). A point is occluded when its depth
 /// in b differs from b's depth map by more than `occl_rel * Z + 0.02 m`.
 pub fn gt_flow_coarse(
     cam: &Camera,
-    depth_a: &[f32],
-    depth_b: &[f32],
-    t_wa: &Pose,
-    t_wb: &Pose,
-    track_w: usize,
-    track_h: usize,
+    a: &DepthView<'_>,
+    b: &DepthView<'_>,
+    (track_w, track_h): (usize, usize),
     occl_rel: f64,
 ) -> Result<GtFlow, FlowError> {
+    let (depth_a, depth_b, t_wa, t_wb) = (a.depth, b.depth, &a.t_wc, &b.t_wc);
     let (w0, h0) = (cam.width, cam.height);
     if depth_a.len() != w0 * h0 || depth_b.len() != w0 * h0 {
         return Err(FlowError::Geometry(format!(
@@ -446,13 +453,19 @@ mod tests {
         let d = vec![2.0f32; 64 * 48];
         let a = Pose::from_tq([0.0; 3], [0.0, 0.0, 0.0, 1.0]);
         let b = Pose::from_tq([0.1, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]);
-        let g = gt_flow_coarse(&cam, &d, &d, &a, &b, 64, 48, 0.05).unwrap();
+        let va = DepthView { depth: &d, t_wc: a };
+        let vb = DepthView { depth: &d, t_wc: b };
+        let g = gt_flow_coarse(&cam, &va, &vb, (64, 48), 0.05).unwrap();
         let k = 2 * 8 + 4;
         assert!(g.valid[k]);
         assert!((g.flow[k][0] + 5.0 / 8.0).abs() < 1e-6 && g.flow[k][1].abs() < 1e-6);
         // Occluded if b sees something nearer.
         let near = vec![1.0f32; 64 * 48];
-        let g2 = gt_flow_coarse(&cam, &d, &near, &a, &b, 64, 48, 0.05).unwrap();
+        let vn = DepthView {
+            depth: &near,
+            t_wc: b,
+        };
+        let g2 = gt_flow_coarse(&cam, &va, &vn, (64, 48), 0.05).unwrap();
         assert!(!g2.valid[k]);
         // Splatting the depth to pose b keeps the plane at 2 m.
         let wd = warp_depth(&d, &cam, &a, &b).unwrap();

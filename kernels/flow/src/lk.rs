@@ -31,7 +31,7 @@ pub fn sample_patch(img: &GrayImage, x: f32, y: f32, r: usize, out: &mut [f32]) 
         (1.0 - ax) * ay,
         ax * ay,
     );
-    if ix >= 0 && iy >= 0 && ix + n as isize + 1 <= w && iy + n as isize + 1 <= h {
+    if ix >= 0 && iy >= 0 && ix + (n as isize) < w && iy + (n as isize) < h {
         let (ix, iy, wu) = (ix as usize, iy as usize, img.width);
         for j in 0..n {
             let r0 = &img.data[(iy + j) * wu + ix..(iy + j) * wu + ix + n + 1];
@@ -76,7 +76,7 @@ pub fn patch_moments(img: &GrayImage, x: f32, y: f32, r: usize, a: &[f32], b: &[
         ax * ay,
     );
     let (mut s, mut s2, mut sa, mut sb) = (0.0f32, 0.0f32, 0.0f32, 0.0f32);
-    if ix >= 0 && iy >= 0 && ix + n as isize + 1 <= w && iy + n as isize + 1 <= h {
+    if ix >= 0 && iy >= 0 && ix + (n as isize) < w && iy + (n as isize) < h {
         let (ix, iy, wu) = (ix as usize, iy as usize, img.width);
         for j in 0..n {
             let r0 = &img.data[(iy + j) * wu + ix..(iy + j) * wu + ix + n + 1];

@@ -4,8 +4,8 @@
 #![allow(dead_code)]
 
 use hislam_flow::gt::{
-    Camera, GtFlow, Pose, TumSample, gt_flow_coarse, interpolate_tum, parse_replica_traj,
-    parse_tum_trajectory, warp_depth,
+    Camera, DepthView, GtFlow, Pose, TumSample, gt_flow_coarse, interpolate_tum,
+    parse_replica_traj, parse_tum_trajectory, warp_depth,
 };
 use hislam_flow::{GrayImage, tracking_size};
 use std::path::{Path, PathBuf};
@@ -140,8 +140,20 @@ impl Tum {
         let (db, pb) = self.depth_at_rgb(j);
         let a = self.gray(i);
         let b = self.gray(j);
-        let gt =
-            gt_flow_coarse(&self.cam, &da, &db, &pa, &pb, a.width, a.height, 0.05).expect("gt");
+        let gt = gt_flow_coarse(
+            &self.cam,
+            &DepthView {
+                depth: &da,
+                t_wc: pa,
+            },
+            &DepthView {
+                depth: &db,
+                t_wc: pb,
+            },
+            (a.width, a.height),
+            0.05,
+        )
+        .expect("gt");
         Pair {
             name: format!("tum {i}+{gap}"),
             dataset: "tum",
@@ -186,14 +198,18 @@ impl Replica {
             |k: usize| load_depth(&self.root.join(format!("results/depth{k:06}.png")), 6553.5).2;
         let a = self.gray(i);
         let b = self.gray(j);
+        let (di, dj) = (dep(i), dep(j));
         let gt = gt_flow_coarse(
             &self.cam,
-            &dep(i),
-            &dep(j),
-            &self.poses[i],
-            &self.poses[j],
-            a.width,
-            a.height,
+            &DepthView {
+                depth: &di,
+                t_wc: self.poses[i],
+            },
+            &DepthView {
+                depth: &dj,
+                t_wc: self.poses[j],
+            },
+            (a.width, a.height),
             0.05,
         )
         .expect("gt");
