@@ -211,6 +211,14 @@ fn main() {
         pairs.len(),
         t_load.elapsed().as_secs_f64()
     );
+    // Global-shift search radius of the motion filter, coarse px.
+    let global: i32 = std::env::var("HISLAM_FLOW_GLOBAL")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(10);
+    if let Ok(only) = std::env::var("HISLAM_FLOW_ONLY") {
+        pairs.retain(|p| only.split(',').any(|o| p.name == o));
+    }
     if std::env::var_os("HISLAM_FLOW_QUICK").is_some() {
         let mut i = 0;
         pairs.retain(|_| {
@@ -226,7 +234,7 @@ fn main() {
     let mut ep = FlowParams::default();
     apply_overrides(&mut mf);
     apply_overrides(&mut ep);
-    println!("motion-filter params: {mf:?}");
+    println!("motion-filter params: {mf:?}, global shift radius {global} coarse px");
     let mut rows = Vec::new();
     for (k, p) in pairs.iter().enumerate() {
         let ((pa, pb), pyr_ms) = best_of(|| {
@@ -235,8 +243,31 @@ fn main() {
                 Pyramid::new(&p.b).expect("pyramid"),
             )
         });
-        let (m, ours_ms) = best_of(|| flow_between(&pa, &pb, 10, &mf).expect("flow"));
-        let (m2, mf2_ms) = best_of(|| flow_between_strided(&pa, &pb, 10, &mf, 2).expect("flow"));
+        let (m, ours_ms) = best_of(|| flow_between(&pa, &pb, global, &mf).expect("flow"));
+        let (m2, mf2_ms) =
+            best_of(|| flow_between_strided(&pa, &pb, global, &mf, 2).expect("flow"));
+        if std::env::var_os("HISLAM_FLOW_DEBUG").is_some() {
+            let (mut gx, mut gy, mut n) = (0.0f64, 0.0f64, 0.0f64);
+            let (mut ox, mut oy) = (0.0f64, 0.0f64);
+            for ((g, v), f) in p.gt.flow.iter().zip(&p.gt.valid).zip(&m.flow) {
+                if *v {
+                    gx += f64::from(g[0]);
+                    gy += f64::from(g[1]);
+                    ox += f64::from(f[0]);
+                    oy += f64::from(f[1]);
+                    n += 1.0;
+                }
+            }
+            println!(
+                "{}: global shift {:?}, mean GT flow ({:.2}, {:.2}), mean ours ({:.2}, {:.2})",
+                p.name,
+                m.global_shift,
+                gx / n,
+                gy / n,
+                ox / n,
+                oy / n
+            );
+        }
         let conf: Vec<bool> = m.weight.iter().map(|w| 0.5 * (w[0] + w[1]) > 0.5).collect();
         let e_all = epe(&m.flow, &p.gt, None);
         let e_conf = epe(&m.flow, &p.gt, Some(&conf));

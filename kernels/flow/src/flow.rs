@@ -434,20 +434,15 @@ pub fn flow_between_strided(
     })
 }
 
-/// Integer translation (level-3 px = coarse px) that best maps `a` onto `b` at 1/8 resolution.
+/// Integer translation (level-3 px = coarse px) that best maps `a` onto `b` at 1/8 resolution:
+/// the largest ZNCC of the two images over their overlap (every second row and column, overlap at
+/// least half of each side). ZNCC with per-overlap statistics is insensitive to exposure changes
+/// and to the intensity bias a shrinking overlap would otherwise introduce.
 fn global_shift(a: &Pyramid, b: &Pyramid, rad: i32) -> [f32; 2] {
     let la = &a.levels[3].img;
     let lb = &b.levels[3].img;
     let (w, h) = (la.width as i32, la.height as i32);
-    let norm = |d: &[f32]| {
-        let n = d.len() as f32;
-        let m = d.iter().sum::<f32>() / n;
-        let s = (d.iter().map(|x| (x - m) * (x - m)).sum::<f32>() / n).sqrt();
-        let inv = if s > 1e-4 { 1.0 / s } else { 0.0 };
-        d.iter().map(|x| (x - m) * inv).collect::<Vec<f32>>()
-    };
-    let (na, nb) = (norm(&la.data), norm(&lb.data));
-    let mut best = ([0.0f32, 0.0f32], f32::INFINITY);
+    let mut best = ([0.0f32, 0.0f32], f32::NEG_INFINITY);
     // Centre first so that ties prefer no motion.
     let mut cands = vec![(0, 0)];
     for dy in -rad..=rad {
@@ -465,19 +460,33 @@ fn global_shift(a: &Pyramid, b: &Pyramid, rad: i32) -> [f32; 2] {
         if (x1 - x0) * 2 < w || (y1 - y0) * 2 < h {
             continue;
         }
-        let mut acc = 0.0f32;
-        for y in y0..y1 {
-            let ra = &na[(y * w) as usize..((y + 1) * w) as usize];
-            let rb = &nb[((y + dy) * w) as usize..((y + dy + 1) * w) as usize];
-            let (xa0, xa1) = (x0 as usize, x1 as usize);
+        let (mut sa, mut sb, mut saa, mut sbb, mut sab, mut n) =
+            (0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32);
+        for y in (y0..y1).step_by(2) {
+            let ra = &la.data[(y * w) as usize..((y + 1) * w) as usize];
+            let rb = &lb.data[((y + dy) * w) as usize..((y + dy + 1) * w) as usize];
             let xb0 = (x0 + dx) as usize;
-            for (p, q) in ra[xa0..xa1].iter().zip(&rb[xb0..]) {
-                acc += (p - q).abs();
+            for (p, q) in ra[x0 as usize..x1 as usize]
+                .iter()
+                .zip(&rb[xb0..])
+                .step_by(2)
+            {
+                sa += p;
+                sb += q;
+                saa += p * p;
+                sbb += q * q;
+                sab += p * q;
+                n += 1.0;
             }
         }
-        let cost = acc / ((x1 - x0) * (y1 - y0)) as f32;
-        if cost < best.1 {
-            best = ([dx as f32, dy as f32], cost);
+        let va = saa - sa * sa / n;
+        let vb = sbb - sb * sb / n;
+        if va <= 0.0 || vb <= 0.0 {
+            continue;
+        }
+        let z = (sab - sa * sb / n) / (va * vb).sqrt();
+        if z > best.1 {
+            best = ([dx as f32, dy as f32], z);
         }
     }
     best.0
