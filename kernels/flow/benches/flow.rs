@@ -38,6 +38,10 @@ struct Row {
     mag2: f64,
     gt_mag: f64,
     mf2_ms: f64,
+    ref_init: f64,
+    ref_after: f64,
+    ref_conf: f64,
+    ref_ms: f64,
 }
 
 /// CPU time of this thread in ms (`/proc/thread-self/schedstat`, Linux): robust to other jobs on a
@@ -305,6 +309,35 @@ fn main() {
             .zip(&c0)
             .map(|(a, c)| [a[0] - c[0], a[1] - c[1]])
             .collect();
+        // Refine mode: a nearly converged prediction (GT + U(-0.3, 0.3)), FlowParams::refine().
+        let c1r: Vec<[f32; 2]> = c0
+            .iter()
+            .zip(&p.gt.flow)
+            .map(|(c, g)| {
+                [
+                    c[0] + g[0] + noise(&mut st, 0.3),
+                    c[1] + g[1] + noise(&mut st, 0.3),
+                ]
+            })
+            .collect();
+        let rp = FlowParams::refine();
+        let (rr, refine_ms) = best_of(|| flow_update(&pa, &pb, &c1r, &rp).expect("flow_update"));
+        let fr_init: Vec<[f32; 2]> = c1r
+            .iter()
+            .zip(&c0)
+            .map(|(a, c)| [a[0] - c[0], a[1] - c[1]])
+            .collect();
+        let fr_after: Vec<[f32; 2]> = rr
+            .target
+            .iter()
+            .zip(&c0)
+            .map(|(a, c)| [a[0] - c[0], a[1] - c[1]])
+            .collect();
+        let rconf: Vec<bool> = rr
+            .weight
+            .iter()
+            .map(|w| 0.5 * (w[0] + w[1]) > 0.5)
+            .collect();
         let econf: Vec<bool> = r.weight.iter().map(|w| 0.5 * (w[0] + w[1]) > 0.5).collect();
         let nconf = conf
             .iter()
@@ -340,6 +373,10 @@ fn main() {
                 v.iter().sum::<f64>() / v.len().max(1) as f64
             },
             mf2_ms,
+            ref_init: epe(&fr_init, &p.gt, None).all,
+            ref_after: epe(&fr_after, &p.gt, None).all,
+            ref_conf: epe(&fr_after, &p.gt, Some(&rconf)).all,
+            ref_ms: refine_ms,
         });
         let last = &rows[rows.len() - 1];
         println!(
@@ -361,6 +398,28 @@ fn main() {
             last.edge_conf,
             last.edge_ms
         );
+    }
+    println!(
+        "\nrefine mode (FlowParams::refine(), prediction GT + U(-0.3, 0.3) coarse px): EPE before -> after (w>0.5), ms per edge"
+    );
+    for ds in ["tum", "replica"] {
+        for gap in [1, 2, 4] {
+            let g: Vec<&Row> = rows
+                .iter()
+                .filter(|r| r.dataset == ds && r.gap == gap)
+                .collect();
+            if g.is_empty() {
+                continue;
+            }
+            let n = g.len() as f64;
+            println!(
+                "{ds:<8} gap {gap}: {:6.3} -> {:6.3} ({:6.3})  {:5.2} ms",
+                g.iter().map(|r| r.ref_init).sum::<f64>() / n,
+                g.iter().map(|r| r.ref_after).sum::<f64>() / n,
+                g.iter().map(|r| r.ref_conf).sum::<f64>() / n,
+                g.iter().map(|r| r.ref_ms).sum::<f64>() / n,
+            );
+        }
     }
     println!(
         "\nmotion filter: mean |flow| (coarse px), ours dense / ours stride 2 / GT, and stride-2 time"

@@ -84,6 +84,19 @@ impl FlowParams {
         }
     }
 
+    /// Cheaper parameters for repeated calls on an edge whose prediction is already within about
+    /// half a coarse pixel (after the first call and a BA step): no search, LK on levels 1 and 0
+    /// only, one backward iteration.
+    pub fn refine() -> Self {
+        Self {
+            search_radius: 0,
+            lk_top_level: 1,
+            lk_iters: [2, 2, 0, 0],
+            fb_iters: 1,
+            ..Self::default()
+        }
+    }
+
     fn validate(&self) -> Result<(), FlowError> {
         let bad = |m: &str| Err(FlowError::Params(m.to_string()));
         if self.search_level >= PYRAMID_LEVELS || self.lk_top_level >= PYRAMID_LEVELS {
