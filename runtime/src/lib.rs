@@ -5,9 +5,12 @@
 //! [`Registry`]; the runtime builds them from `graph.toml`, wires them and runs them.
 
 pub mod actor;
+pub mod ipc;
+pub mod rng;
 
 pub use actor::{
     Actor, ActorError, ActorFactory, BuildCtx, Ctx, Emitted, ParamError, PortSpec, Registry,
     RemoteHost, RemoteSpawn, parse_params,
 };
 pub use hislam_msgs as msgs;
+pub use rng::actor_rng;

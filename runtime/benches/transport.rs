@@ -1,0 +1,268 @@
+//! Transport benchmark: per-hop latency and throughput of 640x480 RGB frames (`Payload::Frame`)
+//! (a) in-process over crossbeam channels (Arc payload, the threaded executor's path) and
+//! (b) across processes over iceoryx2 through the real proxy (`IceoryxHost`, a child OS process
+//! hosting an echo actor). Both are ping-pong: a hop is half a round trip. A memcpy of one frame
+//! is printed as the baseline for "one copy".
+//!
+//! Run: `cargo bench -p hislam-runtime --bench transport [-- FRAMES]` (default 2000 after 200
+//! warm-up frames). This binary is also the actor host of (b) (`transport actor-host ...`).
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use hislam_runtime::ipc::{HostArgs, IceoryxHost, host_main};
+use hislam_runtime::msgs::{Camera, Frame, ImageRgb8, Message, Meta, MsgType, Payload};
+use hislam_runtime::{
+    Actor, ActorError, ActorFactory, BuildCtx, Ctx, Emitted, PortSpec, Registry, RemoteHost,
+    RemoteSpawn, actor_rng,
+};
+
+const W: u32 = 640;
+const H: u32 = 480;
+const WARMUP: usize = 200;
+
+const IN: &[PortSpec] = &[PortSpec::required("in", MsgType::Frame)];
+const OUT: &[PortSpec] = &[PortSpec::required("out", MsgType::Frame)];
+
+/// Emits every input frame unchanged.
+struct Echo;
+
+impl Actor for Echo {
+    fn step(&mut self, _: &str, msg: &Message, ctx: &mut Ctx) -> Result<(), ActorError> {
+        ctx.emit("out", &msg.meta, msg.payload.clone())
+    }
+    fn snapshot(&self) -> Result<Vec<u8>, ActorError> {
+        Ok(vec![])
+    }
+    fn restore(&mut self, _: &[u8]) -> Result<(), ActorError> {
+        Ok(())
+    }
+}
+
+fn echo_factory() -> ActorFactory {
+    ActorFactory {
+        type_name: "bench.echo",
+        doc: "echoes frames",
+        inputs: IN,
+        outputs: OUT,
+        params_schema: || schemars::json_schema!({ "type": "object" }),
+        build: |_, _| Ok(Box::new(Echo)),
+    }
+}
+
+fn frame(i: u64) -> Message {
+    let data = (0..(W * H * 3) as usize).map(|k| (k as u64 ^ i) as u8).collect();
+    Message {
+        meta: Meta {
+            seq: i,
+            frame: i,
+            stamp_ns: i as i64 * 33_000_000,
+        },
+        payload: Payload::Frame(Arc::new(Frame {
+            image: ImageRgb8 {
+                width: W,
+                height: H,
+                data,
+            },
+            camera: Camera {
+                width: W,
+                height: H,
+                fx: 525.0,
+                fy: 525.0,
+                cx: 319.5,
+                cy: 239.5,
+                distortion: vec![],
+            },
+        })),
+    }
+}
+
+struct Row {
+    name: &'static str,
+    /// Per-hop times.
+    hops: Vec<Duration>,
+    /// Wall time of the measured loop.
+    total: Duration,
+    /// Hops made in `total`.
+    n_hops: usize,
+}
+
+fn pct(sorted: &[Duration], p: f64) -> f64 {
+    let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
+    sorted[i].as_secs_f64() * 1e6
+}
+
+fn print(rows: &mut [Row], frame_bytes: usize) {
+    println!(
+        "{:<44} {:>9} {:>9} {:>9} {:>11} {:>8}",
+        "path (640x480 RGB frame, 1 hop)", "p50 us", "p90 us", "p99 us", "frames/s", "GB/s"
+    );
+    for r in rows.iter_mut() {
+        r.hops.sort();
+        let per_s = r.n_hops as f64 / r.total.as_secs_f64();
+        println!(
+            "{:<44} {:>9.2} {:>9.2} {:>9.2} {:>11.0} {:>8.2}",
+            r.name,
+            pct(&r.hops, 0.5),
+            pct(&r.hops, 0.9),
+            pct(&r.hops, 0.99),
+            per_s,
+            per_s * frame_bytes as f64 / 1e9
+        );
+    }
+}
+
+fn bench_memcpy(n: usize, src: &[u8]) -> Row {
+    let mut dst = vec![0u8; src.len()];
+    let mut hops = Vec::with_capacity(n);
+    let t0 = Instant::now();
+    for i in 0..n + WARMUP {
+        let t = Instant::now();
+        dst.copy_from_slice(src);
+        std::hint::black_box(&mut dst);
+        if i >= WARMUP {
+            hops.push(t.elapsed());
+        }
+    }
+    let total = t0.elapsed();
+    Row {
+        name: "baseline: memcpy of the pixels (one copy)",
+        hops,
+        total: total.mul_f64(n as f64 / (n + WARMUP) as f64),
+        n_hops: n,
+    }
+}
+
+fn bench_crossbeam(n: usize, msgs: &[Message]) -> Row {
+    let (to_tx, to_rx) = crossbeam_channel::bounded::<Message>(1);
+    let (back_tx, back_rx) = crossbeam_channel::bounded::<Message>(1);
+    let echo = std::thread::spawn(move || {
+        while let Ok(m) = to_rx.recv() {
+            if back_tx.send(m).is_err() {
+                break;
+            }
+        }
+    });
+    let mut hops = Vec::with_capacity(n);
+    let mut t0 = Instant::now();
+    for i in 0..n + WARMUP {
+        if i == WARMUP {
+            t0 = Instant::now();
+        }
+        let m = msgs[i % msgs.len()].clone(); // Arc clone: no pixel copy
+        let t = Instant::now();
+        if to_tx.send(m).is_err() {
+            break;
+        }
+        let back = back_rx.recv();
+        let rtt = t.elapsed();
+        std::hint::black_box(&back);
+        if i >= WARMUP {
+            hops.push(rtt / 2);
+        }
+    }
+    let total = t0.elapsed();
+    drop(to_tx);
+    let _ = echo.join();
+    Row {
+        name: "(a) crossbeam, in-process (Arc payload)",
+        hops,
+        total,
+        n_hops: 2 * n,
+    }
+}
+
+fn bench_iceoryx(n: usize, msgs: &[Message]) -> Result<Row, String> {
+    let exe = std::env::current_exe().map_err(|e| e.to_string())?;
+    let host = IceoryxHost::new(exe);
+    let f = echo_factory();
+    let params = toml::Table::new();
+    let mut proxy = host
+        .spawn(&RemoteSpawn {
+            actor_id: "echo",
+            type_name: f.type_name,
+            process: "bench",
+            params: &params,
+            factory: &f,
+            seed: 0,
+            build: &BuildCtx::default(),
+        })
+        .map_err(|e| e.to_string())?;
+    let mut rng = actor_rng(0, "echo");
+    let mut emitted: Vec<Emitted> = Vec::with_capacity(1);
+    let mut warnings = Vec::new();
+    let mut hops = Vec::with_capacity(n);
+    let mut t0 = Instant::now();
+    for i in 0..n + WARMUP {
+        if i == WARMUP {
+            t0 = Instant::now();
+        }
+        let m = &msgs[i % msgs.len()];
+        emitted.clear();
+        let t = Instant::now();
+        {
+            let mut ctx = Ctx::new("echo", OUT, &mut emitted, &mut rng, &mut warnings);
+            proxy.step("in", m, &mut ctx).map_err(|e| e.to_string())?;
+        }
+        let rtt = t.elapsed();
+        if emitted.len() != 1 || emitted[0].payload != m.payload {
+            return Err(format!("frame {i}: echo differs"));
+        }
+        if i >= WARMUP {
+            hops.push(rtt / 2);
+        }
+    }
+    let total = t0.elapsed();
+    Ok(Row {
+        name: "(b) iceoryx2, cross-process (proxy + echo)",
+        hops,
+        total,
+        n_hops: 2 * n,
+    })
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    if args.get(1).map(String::as_str) == Some("actor-host") {
+        let mut registry = Registry::new();
+        registry.register(echo_factory());
+        let code = match HostArgs::parse(&args[2..]).and_then(|a| host_main(a, &registry)) {
+            Ok(()) => 0,
+            Err(e) => {
+                eprintln!("actor-host: {e}");
+                2
+            }
+        };
+        std::process::exit(code);
+    }
+    let n: usize = args
+        .iter()
+        .skip(1)
+        .find_map(|a| a.parse().ok())
+        .unwrap_or(2000);
+    let msgs: Vec<Message> = (0..4).map(frame).collect();
+    let bytes = match &msgs[0].payload {
+        Payload::Frame(f) => f.image.data.clone(),
+        _ => Vec::new(),
+    };
+    let wire_len = msgs[0].payload.encode().map(|v| v.len()).unwrap_or(0);
+    println!(
+        "transport: {n} frames after {WARMUP} warm-up, {} cores available, frame {} B on the wire",
+        std::thread::available_parallelism().map_or(0, |p| p.get()),
+        wire_len
+    );
+    let mut rows = vec![bench_memcpy(n, &bytes), bench_crossbeam(n, &msgs)];
+    match bench_iceoryx(n, &msgs) {
+        Ok(r) => rows.push(r),
+        Err(e) => {
+            eprintln!("iceoryx2 benchmark failed: {e}");
+            std::process::exit(1);
+        }
+    }
+    print(&mut rows, bytes.len());
+    println!(
+        "hop = half a ping-pong round trip; frames/s = hops per second of the measured loop; \
+         GB/s = frames/s x {} B of pixels",
+        bytes.len()
+    );
+}

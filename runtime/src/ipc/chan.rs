@@ -1,0 +1,213 @@
+//! One side of a request/reply pair of iceoryx2 publish-subscribe services on `[u8]` slices.
+
+use std::fmt::Debug;
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::{BackpressureAction, BackpressureInfo};
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use serde::Serialize;
+
+use super::IpcError;
+use super::wire::{self, MAGIC, VERSION, WireHeader};
+
+/// The iceoryx2 service flavour: inter-process, ports usable from any thread.
+pub(crate) type Svc = ipc_threadsafe::Service;
+type Pub = iceoryx2::port::publisher::Publisher<Svc, [u8], WireHeader>;
+type Sub = iceoryx2::port::subscriber::Subscriber<Svc, [u8], WireHeader>;
+type Factory = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], WireHeader>;
+/// A received sample (its payload lives in shared memory until dropped).
+pub(crate) type InSample = Sample<Svc, [u8], WireHeader>;
+
+/// Slots in a receiver's queue. The protocol has at most one request in flight per channel, so
+/// request queues never fill; a reply queue fills when an actor emits more than this many
+/// messages in one call faster than the proxy reads them, and then the sender blocks (never drops).
+pub(crate) const QUEUE: usize = 8;
+/// First slice size of a publisher's data segment; it grows by powers of two on demand.
+const INITIAL_SLICE: usize = 4096;
+
+/// Creates an iceoryx2 node for this process with iceoryx2's own signal handling disabled (the
+/// `hislam` binary keeps its normal Ctrl-C behaviour).
+pub(crate) fn node() -> Result<Node<Svc>, IpcError> {
+    NodeBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Svc>()
+        .map_err(|e| IpcError::iceoryx("create node", e))
+}
+
+fn service_name(name: &str) -> Result<ServiceName, IpcError> {
+    ServiceName::new(name).map_err(|e| IpcError::iceoryx(&format!("service name `{name}`"), e))
+}
+
+/// Creates (`create = true`, the proxy side) or opens a service.
+fn service(node: &Node<Svc>, name: &str, create: bool) -> Result<Factory, IpcError> {
+    let sn = service_name(name)?;
+    let b = node
+        .service_builder(&sn)
+        .publish_subscribe::<[u8]>()
+        .user_header::<WireHeader>();
+    if create {
+        b.enable_safe_overflow(false)
+            .history_size(0)
+            .subscriber_max_buffer_size(QUEUE)
+            .max_publishers(1)
+            .max_subscribers(1)
+            .create()
+            .map_err(|e| IpcError::iceoryx(&format!("create service `{name}`"), e))
+    } else {
+        b.open()
+            .map_err(|e| IpcError::iceoryx(&format!("open service `{name}`"), e))
+    }
+}
+
+/// Sends on one service and receives on another.
+pub(crate) struct Duplex {
+    /// Service handles, kept so the services live as long as the ports.
+    _services: [Factory; 2],
+    publisher: Pub,
+    subscriber: Sub,
+    /// The outgoing service's name, for error messages.
+    pub(crate) out_name: String,
+}
+
+impl Duplex {
+    /// Opens (or creates) `out` for sending and `inp` for receiving. `alive` is consulted while a
+    /// send is blocked on a full queue: when it returns false, the send fails instead of waiting.
+    pub(crate) fn new(
+        node: &Node<Svc>,
+        out: &str,
+        inp: &str,
+        create: bool,
+        alive: impl Fn() -> bool + Send + 'static,
+    ) -> Result<Duplex, IpcError> {
+        let out_service = service(node, out, create)?;
+        let in_service = service(node, inp, create)?;
+        let publisher = out_service
+            .publisher_builder()
+            .initial_max_slice_len(INITIAL_SLICE)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(move |info: &BackpressureInfo| {
+                // Check the peer every ~1000 retries; give up once it is gone.
+                if info.retries % 1024 == 1023 && !alive() {
+                    BackpressureAction::DiscardDataAndFail
+                } else {
+                    BackpressureAction::Retry
+                }
+            })
+            .create()
+            .map_err(|e| IpcError::iceoryx(&format!("publisher on `{out}`"), e))?;
+        let subscriber = in_service
+            .subscriber_builder()
+            .buffer_size(QUEUE)
+            .create()
+            .map_err(|e| IpcError::iceoryx(&format!("subscriber on `{inp}`"), e))?;
+        Ok(Duplex {
+            _services: [out_service, in_service],
+            publisher,
+            subscriber,
+            out_name: out.to_string(),
+        })
+    }
+
+    /// Sends a sample whose payload is the postcard encoding of `value`, written straight into
+    /// the loaned shared memory. Returns the number of receivers reached.
+    pub(crate) fn send_ser<T: Serialize + ?Sized>(
+        &self,
+        header: WireHeader,
+        value: &T,
+    ) -> Result<usize, IpcError> {
+        let n = wire::encoded_len(value).map_err(IpcError::Codec)?;
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(n)
+            .map_err(|e| IpcError::iceoryx(&format!("loan {n} bytes on `{}`", self.out_name), e))?;
+        *sample.user_header_mut() = header;
+        let written = wire::encode_into(value, sample.payload_mut()).map_err(IpcError::Codec)?;
+        if written != n {
+            return Err(IpcError::Protocol(format!(
+                "postcard wrote {written} bytes, sized {n}"
+            )));
+        }
+        // SAFETY: `encode_into` initialised all `n` bytes of the slice (checked just above).
+        let sample = unsafe { sample.assume_init() };
+        sample
+            .send()
+            .map_err(|e| IpcError::iceoryx(&format!("send on `{}`", self.out_name), e))
+    }
+
+    /// Sends a sample whose payload is `bytes` (one copy into shared memory).
+    pub(crate) fn send_raw(&self, header: WireHeader, bytes: &[u8]) -> Result<usize, IpcError> {
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(bytes.len())
+            .map_err(|e| {
+                IpcError::iceoryx(
+                    &format!("loan {} bytes on `{}`", bytes.len(), self.out_name),
+                    e,
+                )
+            })?;
+        *sample.user_header_mut() = header;
+        let sample = sample.write_from_slice(bytes);
+        sample
+            .send()
+            .map_err(|e| IpcError::iceoryx(&format!("send on `{}`", self.out_name), e))
+    }
+
+    /// Takes the next received sample, if any, after checking magic and version.
+    pub(crate) fn try_recv(&self) -> Result<Option<InSample>, IpcError> {
+        let Some(s) = self
+            .subscriber
+            .receive()
+            .map_err(|e| IpcError::iceoryx("receive", e))?
+        else {
+            return Ok(None);
+        };
+        let h = s.user_header();
+        if h.magic != MAGIC || h.version != VERSION {
+            return Err(IpcError::Protocol(format!(
+                "sample with magic {:#x} version {} (want {MAGIC:#x} version {VERSION})",
+                h.magic, h.version
+            )));
+        }
+        Ok(Some(s))
+    }
+}
+
+/// Polling wait: spins (yielding the core) for the first 50 microseconds, then sleeps with
+/// exponential back-off up to 1 ms. A peer idle for long thus costs ~1000 wake-ups per second and
+/// the first request after an idle period up to 1 ms of latency.
+pub(crate) struct Backoff {
+    since: Instant,
+    sleep: Duration,
+}
+
+impl Backoff {
+    pub(crate) fn new() -> Backoff {
+        Backoff {
+            since: Instant::now(),
+            sleep: Duration::from_micros(10),
+        }
+    }
+    /// Waits a little; returns true when past the spinning phase (a good time for slow checks).
+    pub(crate) fn wait(&mut self) -> bool {
+        if self.since.elapsed() < Duration::from_micros(50) {
+            std::thread::yield_now();
+            false
+        } else {
+            std::thread::sleep(self.sleep);
+            self.sleep = (self.sleep * 2).min(Duration::from_millis(1));
+            true
+        }
+    }
+    pub(crate) fn reset(&mut self) {
+        self.since = Instant::now();
+        self.sleep = Duration::from_micros(10);
+    }
+}
+
+impl IpcError {
+    pub(crate) fn iceoryx(what: &str, e: impl Debug) -> IpcError {
+        IpcError::Iceoryx(format!("{what}: {e:?}"))
+    }
+}

@@ -1,0 +1,614 @@
+//! Cross-process actors over iceoryx2 (harness = false).
+//!
+//! This binary is both the test runner and the actor host: started as `ipc actor-host ...` by
+//! [`IceoryxHost`] it serves the test actors below from its own registry.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use hislam_runtime::ipc::{HostArgs, IceoryxHost, host_main};
+use hislam_runtime::msgs::{Camera, Frame, ImageRgb8, Message, Meta, MsgType, Payload};
+use hislam_runtime::{
+    Actor, ActorError, ActorFactory, BuildCtx, Ctx, Emitted, ParamError, PortSpec, Registry,
+    RemoteHost, RemoteSpawn, actor_rng, parse_params,
+};
+use rand::Rng;
+
+// ---------------------------------------------------------------------------------------------
+// Test actors
+
+/// Adds seeded noise to each frame, emits it and a running pixel sum; warns every third frame.
+struct Noise {
+    gain: u8,
+    count: u64,
+    total: f64,
+}
+
+#[derive(serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct NoiseParams {
+    gain: u8,
+}
+
+const NOISE_IN: &[PortSpec] = &[
+    PortSpec::required("frame", MsgType::Frame),
+    PortSpec::optional("bias", MsgType::Scalar),
+];
+const NOISE_OUT: &[PortSpec] = &[
+    PortSpec::required("frame", MsgType::Frame),
+    PortSpec::required("sum", MsgType::Scalar),
+];
+
+impl Actor for Noise {
+    fn start(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
+        ctx.emit_at("sum", 0, 0, Payload::Scalar(-1.0))
+    }
+    fn step(&mut self, port: &str, msg: &Message, ctx: &mut Ctx) -> Result<(), ActorError> {
+        match (&msg.payload, port) {
+            (Payload::Scalar(b), "bias") => {
+                if b.is_nan() {
+                    return Err(ActorError::input("bias", "NaN bias"));
+                }
+                self.total += b;
+                Ok(())
+            }
+            (Payload::Frame(f), "frame") => {
+                let mut out = (**f).clone();
+                for p in &mut out.image.data {
+                    *p = p.wrapping_add(ctx.rng().random_range(0..=self.gain));
+                }
+                self.total += out.image.data.iter().map(|&v| f64::from(v)).sum::<f64>();
+                self.count += 1;
+                if self.count % 3 == 0 {
+                    ctx.warn(format!("frame {}: third frame", msg.meta.frame));
+                }
+                ctx.emit("frame", &msg.meta, Payload::Frame(Arc::new(out)))?;
+                ctx.emit("sum", &msg.meta, Payload::Scalar(self.total))
+            }
+            _ => Err(ActorError::input(port, "unexpected message")),
+        }
+    }
+    fn stop(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
+        ctx.emit_at("sum", self.count, 0, Payload::Scalar(self.total))
+    }
+    fn snapshot(&self) -> Result<Vec<u8>, ActorError> {
+        let mut v = self.count.to_le_bytes().to_vec();
+        v.extend_from_slice(&self.total.to_le_bytes());
+        Ok(v)
+    }
+    fn restore(&mut self, state: &[u8]) -> Result<(), ActorError> {
+        if state.len() != 16 {
+            return Err(ActorError::Snapshot(format!("{} bytes, want 16", state.len())));
+        }
+        let (a, b) = state.split_at(8);
+        self.count = u64::from_le_bytes(a.try_into().map_err(ActorError::failed)?);
+        self.total = f64::from_le_bytes(b.try_into().map_err(ActorError::failed)?);
+        Ok(())
+    }
+}
+
+/// Sleeps `ms` milliseconds in each step (to be killed mid-call), then echoes.
+struct Slow {
+    ms: u64,
+}
+
+#[derive(serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SlowParams {
+    ms: u64,
+}
+
+const SCALAR_IN: &[PortSpec] = &[PortSpec::required("in", MsgType::Scalar)];
+const SCALAR_OUT: &[PortSpec] = &[PortSpec::required("out", MsgType::Scalar)];
+
+impl Actor for Slow {
+    fn step(&mut self, _port: &str, msg: &Message, ctx: &mut Ctx) -> Result<(), ActorError> {
+        std::thread::sleep(Duration::from_millis(self.ms));
+        ctx.emit("out", &msg.meta, msg.payload.clone())
+    }
+    fn snapshot(&self) -> Result<Vec<u8>, ActorError> {
+        Ok(vec![])
+    }
+    fn restore(&mut self, _: &[u8]) -> Result<(), ActorError> {
+        Ok(())
+    }
+}
+
+/// A source counting to `n`.
+struct Count {
+    n: u64,
+    i: u64,
+}
+
+#[derive(serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CountParams {
+    n: u64,
+}
+
+impl Actor for Count {
+    fn poll(&mut self, ctx: &mut Ctx) -> Result<bool, ActorError> {
+        if self.i >= self.n {
+            return Ok(false);
+        }
+        ctx.emit_at("out", self.i, self.i as i64 * 10, Payload::Scalar(self.i as f64))?;
+        self.i += 1;
+        Ok(true)
+    }
+    fn step(&mut self, port: &str, _: &Message, _: &mut Ctx) -> Result<(), ActorError> {
+        Err(ActorError::input(port, "a source has no inputs"))
+    }
+    fn snapshot(&self) -> Result<Vec<u8>, ActorError> {
+        Err(ActorError::Snapshot("count does not snapshot".into()))
+    }
+    fn restore(&mut self, _: &[u8]) -> Result<(), ActorError> {
+        Ok(())
+    }
+}
+
+fn schema() -> schemars::Schema {
+    schemars::json_schema!({ "type": "object" })
+}
+
+fn noise_factory() -> ActorFactory {
+    ActorFactory {
+        type_name: "test.noise",
+        doc: "adds seeded noise",
+        inputs: NOISE_IN,
+        outputs: NOISE_OUT,
+        params_schema: schema,
+        build: |t, _| {
+            let p: NoiseParams = parse_params(t)?;
+            Ok(Box::new(Noise {
+                gain: p.gain,
+                count: 0,
+                total: 0.0,
+            }))
+        },
+    }
+}
+
+fn registry() -> Registry {
+    let mut r = Registry::new();
+    r.register(noise_factory());
+    r.register(ActorFactory {
+        type_name: "test.slow",
+        doc: "sleeps",
+        inputs: SCALAR_IN,
+        outputs: SCALAR_OUT,
+        params_schema: schema,
+        build: |t, _| {
+            let p: SlowParams = parse_params(t)?;
+            Ok(Box::new(Slow { ms: p.ms }))
+        },
+    });
+    r.register(ActorFactory {
+        type_name: "test.count",
+        doc: "counts",
+        inputs: &[],
+        outputs: SCALAR_OUT,
+        params_schema: schema,
+        build: |t, _| {
+            let p: CountParams = parse_params(t)?;
+            Ok(Box::new(Count { n: p.n, i: 0 }))
+        },
+    });
+    r
+}
+
+/// A factory the parent knows but the host executable does not.
+fn parent_only_factory() -> ActorFactory {
+    ActorFactory {
+        type_name: "test.parent_only",
+        doc: "not in the host registry",
+        inputs: SCALAR_IN,
+        outputs: SCALAR_OUT,
+        params_schema: schema,
+        build: |_, _| Err(ParamError::new(None, "parent only")),
+    }
+}
+
+/// The factory of the external example's `scale` actor (ports only; it only runs remotely).
+fn scale_factory() -> ActorFactory {
+    ActorFactory {
+        type_name: "scale",
+        doc: "multiplies scalars (examples/external_scale.rs)",
+        inputs: SCALAR_IN,
+        outputs: SCALAR_OUT,
+        params_schema: schema,
+        build: |_, _| Err(ParamError::new(None, "runs in examples/external_scale only")),
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Helpers
+
+fn table(s: &str) -> toml::Table {
+    s.parse().expect("test params parse")
+}
+
+fn host() -> IceoryxHost {
+    IceoryxHost::new(std::env::current_exe().expect("current exe"))
+}
+
+fn spawn(
+    host: &IceoryxHost,
+    factory: &ActorFactory,
+    id: &str,
+    process: &str,
+    params: &toml::Table,
+) -> Result<Box<dyn Actor>, ActorError> {
+    host.spawn(&RemoteSpawn {
+        actor_id: id,
+        type_name: factory.type_name,
+        process,
+        params,
+        factory,
+        seed: 42,
+        build: &BuildCtx::default(),
+    })
+}
+
+/// Runs one call with a fresh context; returns (emitted encoded, warnings).
+type Out = (Vec<(usize, u64, i64, Vec<u8>)>, Vec<String>);
+
+fn run(
+    id: &str,
+    outputs: &[PortSpec],
+    rng: &mut rand_chacha::ChaCha8Rng,
+    f: impl FnOnce(&mut Ctx) -> Result<(), ActorError>,
+) -> Result<Out, ActorError> {
+    let mut emitted: Vec<Emitted> = Vec::new();
+    let mut warnings = Vec::new();
+    let mut ctx = Ctx::new(id, outputs, &mut emitted, rng, &mut warnings);
+    f(&mut ctx)?;
+    let enc = emitted
+        .into_iter()
+        .map(|e| (e.port, e.frame, e.stamp_ns, e.payload.encode().expect("encode")))
+        .collect();
+    Ok((enc, warnings))
+}
+
+fn frame_msg(i: u64, w: u32, h: u32) -> Message {
+    let data = (0..w * h * 3).map(|k| (k as u64 * 7 + i) as u8).collect();
+    Message {
+        meta: Meta {
+            seq: i,
+            frame: i,
+            stamp_ns: 1_000_000 * i as i64,
+        },
+        payload: Payload::Frame(Arc::new(Frame {
+            image: ImageRgb8 {
+                width: w,
+                height: h,
+                data,
+            },
+            camera: Camera {
+                width: w,
+                height: h,
+                fx: 500.0,
+                fy: 500.0,
+                cx: w as f64 / 2.0,
+                cy: h as f64 / 2.0,
+                distortion: vec![],
+            },
+        })),
+    }
+}
+
+fn scalar_msg(i: u64, v: f64) -> Message {
+    Message {
+        meta: Meta {
+            seq: i,
+            frame: i,
+            stamp_ns: i as i64,
+        },
+        payload: Payload::Scalar(v),
+    }
+}
+
+/// Services whose names start with `prefix` that still exist.
+fn services_with_prefix(prefix: &str) -> Vec<String> {
+    use iceoryx2::prelude::*;
+    let mut names = Vec::new();
+    let _ = ipc_threadsafe::Service::list(Config::global_config(), |s| {
+        let n = s.static_details.name().to_string();
+        if n.starts_with(prefix) {
+            names.push(n);
+        }
+        CallbackProgression::Continue
+    });
+    names.sort();
+    names
+}
+
+fn is_reaped(pid: u32) -> bool {
+    // A zombie keeps its /proc entry until reaped.
+    !PathBuf::from(format!("/proc/{pid}")).exists()
+}
+
+// ---------------------------------------------------------------------------------------------
+// Tests
+
+/// Same inputs, same bytes: a remote actor emits exactly what the same actor emits in-process,
+/// including rng draws, warnings, start/stop messages, snapshot and restore.
+fn remote_outputs_equal_local() {
+    let f = noise_factory();
+    let params = table("gain = 9");
+    let host = host();
+    let mut remote = spawn(&host, &f, "noise", "worker", &params).expect("spawn");
+    let mut local = (f.build)(&params, &BuildCtx::default()).expect("build");
+    let mut lrng = actor_rng(42, "noise");
+    let mut rrng = actor_rng(0, "unused-by-the-proxy");
+    let id = "noise";
+
+    let l = run(id, f.outputs, &mut lrng, |c| local.start(c)).expect("local start");
+    let r = run(id, f.outputs, &mut rrng, |c| remote.start(c)).expect("remote start");
+    assert_eq!(l, r);
+    for i in 0..5 {
+        // Frames of the benchmark size on the first call, small ones after.
+        let (w, h) = if i == 0 { (640, 480) } else { (32, 24) };
+        let msg = frame_msg(i, w, h);
+        let l = run(id, f.outputs, &mut lrng, |c| local.step("frame", &msg, c)).expect("local");
+        let r = run(id, f.outputs, &mut rrng, |c| remote.step("frame", &msg, c)).expect("remote");
+        assert_eq!(l.0.len(), 2);
+        assert_eq!(l, r, "call {i}");
+    }
+    let snap = local.snapshot().expect("local snapshot");
+    assert_eq!(snap, remote.snapshot().expect("remote snapshot"));
+    // Diverge the remote state, then restore it from the local snapshot.
+    let bias = scalar_msg(9, 1000.0);
+    run(id, f.outputs, &mut rrng, |c| remote.step("bias", &bias, c)).expect("bias");
+    assert_ne!(snap, remote.snapshot().expect("snapshot"));
+    remote.restore(&snap).expect("restore");
+    assert_eq!(snap, remote.snapshot().expect("snapshot"));
+    assert!(remote.restore(&[1, 2, 3]).is_err());
+    let l = run(id, f.outputs, &mut lrng, |c| local.stop(c)).expect("local stop");
+    let r = run(id, f.outputs, &mut rrng, |c| remote.stop(c)).expect("remote stop");
+    assert_eq!(l, r);
+    // A remote actor error comes back as an error naming actor and process; the actor lives on.
+    let nan = scalar_msg(10, f64::NAN);
+    let e = run(id, f.outputs, &mut rrng, |c| remote.step("bias", &nan, c)).unwrap_err();
+    let s = e.to_string();
+    assert!(s.contains("NaN bias") && s.contains("noise") && s.contains("worker"), "{s}");
+    assert!(remote.snapshot().is_ok());
+    // Unknown input port: refused locally.
+    assert!(run(id, f.outputs, &mut rrng, |c| remote.step("nope", &nan, c)).is_err());
+    let prefix = host.prefix().to_string();
+    let pid = host.child_pid("worker").expect("running");
+    drop(remote);
+    drop(host);
+    assert!(is_reaped(pid), "child {pid} not reaped");
+    assert_eq!(services_with_prefix(&prefix), Vec::<String>::new());
+}
+
+/// Actors with the same process name share one child; other names get their own.
+fn processes_are_shared_by_name() {
+    let host = host();
+    let count = registry().get("test.count").copied().expect("count");
+    let params = table("n = 3");
+    let mut a = spawn(&host, &count, "a", "p1", &params).expect("a");
+    let pid1 = host.child_pid("p1").expect("p1");
+    let mut b = spawn(&host, &count, "b", "p1", &params).expect("b");
+    assert_eq!(host.child_pid("p1"), Some(pid1));
+    let mut c = spawn(&host, &count, "c", "p2", &params).expect("c");
+    let pid2 = host.child_pid("p2").expect("p2");
+    assert_ne!(pid1, pid2);
+    let mut rng = actor_rng(1, "x");
+    // Sources: poll until exhausted; interleave the actors.
+    let mut seen = Vec::new();
+    for actor in [&mut a, &mut b, &mut c] {
+        loop {
+            let mut more = false;
+            let out = run("s", SCALAR_OUT, &mut rng, |ctx| {
+                more = actor.poll(ctx)?;
+                Ok(())
+            })
+            .expect("poll");
+            seen.push(out.0.len());
+            if !more {
+                break;
+            }
+        }
+    }
+    assert_eq!(seen, [1, 1, 1, 0, 1, 1, 1, 0, 1, 1, 1, 0]);
+    // The source's snapshot error comes through.
+    let e = a.snapshot().unwrap_err().to_string();
+    assert!(e.contains("count does not snapshot"), "{e}");
+    drop((a, b));
+    // p1 is gone once its last proxy is dropped; p2 still runs.
+    assert!(host.child_pid("p1").is_none());
+    assert!(is_reaped(pid1));
+    assert_eq!(host.child_pid("p2"), Some(pid2));
+    drop(c);
+    assert!(is_reaped(pid2));
+}
+
+/// Build errors in the child come back as spawn errors naming the actor.
+fn build_errors_are_reported() {
+    let host = host();
+    let e = spawn(&host, &parent_only_factory(), "orphan", "p", &table(""))
+        .err()
+        .expect("unknown type must fail")
+        .to_string();
+    assert!(e.contains("orphan") && e.contains("test.parent_only"), "{e}");
+    let e = spawn(&host, &noise_factory(), "n", "p", &table("gain = 1\nbogus = 2"))
+        .err()
+        .expect("bad params must fail")
+        .to_string();
+    assert!(e.contains("bogus") && e.contains("`n`"), "{e}");
+    // The process still serves other actors.
+    assert!(spawn(&host, &noise_factory(), "n2", "p", &table("gain = 1")).is_ok());
+    let bad = IceoryxHost::new("/nonexistent/hislam-host");
+    let e = spawn(&bad, &noise_factory(), "n", "p", &table("gain = 1"))
+        .err()
+        .expect("missing exe")
+        .to_string();
+    assert!(e.contains("/nonexistent/hislam-host"), "{e}");
+}
+
+/// kill -9 of the child during a call: the proxy reports actor, process and signal promptly.
+fn killed_child_is_reported() {
+    let host = host();
+    let slow = registry().get("test.slow").copied().expect("slow");
+    let mut a = spawn(&host, &slow, "sleepy", "doomed", &table("ms = 3000")).expect("spawn");
+    let pid = host.child_pid("doomed").expect("pid");
+    let killer = std::thread::spawn(move || {
+        std::thread::sleep(Duration::from_millis(150));
+        std::process::Command::new("kill")
+            .args(["-9", &pid.to_string()])
+            .status()
+            .expect("kill")
+    });
+    let mut rng = actor_rng(1, "sleepy");
+    let t0 = Instant::now();
+    let e = run("sleepy", SCALAR_OUT, &mut rng, |c| {
+        a.step("in", &scalar_msg(0, 1.0), c)
+    })
+    .unwrap_err()
+    .to_string();
+    let took = t0.elapsed();
+    assert!(killer.join().expect("killer").success());
+    assert!(
+        e.contains("sleepy") && e.contains("doomed") && e.contains("signal 9"),
+        "{e}"
+    );
+    assert!(took < Duration::from_millis(1500), "noticed after {took:?}");
+    // Later calls fail at once with the same cause.
+    let t0 = Instant::now();
+    let e2 = a.snapshot().unwrap_err().to_string();
+    assert!(e2.contains("signal 9"), "{e2}");
+    assert!(t0.elapsed() < Duration::from_millis(100));
+    let prefix = host.prefix().to_string();
+    drop(a);
+    drop(host);
+    assert!(is_reaped(pid));
+    assert_eq!(services_with_prefix(&prefix), Vec::<String>::new());
+}
+
+/// A call timeout bounds the wait even when the child lives.
+fn call_timeout_is_enforced() {
+    let host = host().with_call_timeout(Some(Duration::from_millis(200)));
+    let slow = registry().get("test.slow").copied().expect("slow");
+    let mut a = spawn(&host, &slow, "late", "p", &table("ms = 1500")).expect("spawn");
+    let mut rng = actor_rng(1, "late");
+    let t0 = Instant::now();
+    let e = run("late", SCALAR_OUT, &mut rng, |c| a.step("in", &scalar_msg(0, 1.0), c))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("no reply within") && e.contains("late"), "{e}");
+    assert!(t0.elapsed() < Duration::from_millis(1000));
+}
+
+/// The external actor (examples/external_scale.rs: iceoryx2 + hislam-msgs only, no runtime) runs
+/// in a second OS process behind the ordinary proxy.
+fn external_example_actor() {
+    let exe = std::env::current_exe().expect("exe");
+    let dir = exe.parent().and_then(|d| d.parent()).expect("target dir");
+    let example = dir.join("examples").join("external_scale");
+    assert!(
+        example.exists(),
+        "{} is missing: build it with `cargo build -p hislam-runtime --example external_scale` \
+         (plain `cargo test` builds it)",
+        example.display()
+    );
+    let host = IceoryxHost::new(&example);
+    let f = scale_factory();
+    let mut a = spawn(&host, &f, "triple", "ext", &table("factor = 3.0")).expect("spawn");
+    let mut rng = actor_rng(1, "triple");
+    let mut got = Vec::new();
+    for (i, v) in [1.0, -2.5, 1e10].into_iter().enumerate() {
+        let out = run("triple", SCALAR_OUT, &mut rng, |c| {
+            a.step("in", &scalar_msg(i as u64, v), c)
+        })
+        .expect("step");
+        assert!(out.1.is_empty());
+        for (port, frame, stamp, bytes) in out.0 {
+            assert_eq!((port, frame, stamp), (0, i as u64, i as i64));
+            got.push(Payload::decode(&bytes).expect("decode"));
+        }
+    }
+    assert_eq!(
+        got,
+        [
+            Payload::Scalar(3.0),
+            Payload::Scalar(-7.5),
+            Payload::Scalar(3e10)
+        ]
+    );
+    // NaN: the example emits nothing and warns.
+    let out = run("triple", SCALAR_OUT, &mut rng, |c| {
+        a.step("in", &scalar_msg(3, f64::NAN), c)
+    })
+    .expect("nan step");
+    assert!(out.0.is_empty());
+    assert_eq!(out.1, ["frame 3: NaN input dropped"]);
+    // Its state is the count of values scaled.
+    assert_eq!(a.snapshot().expect("snapshot"), 3u64.to_le_bytes());
+    let e = spawn(&host, &f, "bad", "ext", &table("factor = \"x\""))
+        .err()
+        .expect("bad params")
+        .to_string();
+    assert!(e.contains("factor"), "{e}");
+}
+
+fn host_args_parse() {
+    let a = HostArgs::parse(&["--process", "p", "--service", "hislam/1-0", "--parent", "7"])
+        .expect("parse");
+    assert_eq!(a.parent, Some(7));
+    assert_eq!(HostArgs::parse(&a.to_args()).expect("roundtrip"), a);
+    for bad in [
+        &["--process", "p"][..],
+        &["--service", "s"][..],
+        &["--process", "p", "--service", "s", "--parent", "x"][..],
+        &["--process", "p", "--service", "s", "--bogus", "1"][..],
+        &["--process"][..],
+    ] {
+        assert!(HostArgs::parse(bad).is_err(), "{bad:?}");
+    }
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    if args.get(1).map(String::as_str) == Some("actor-host") {
+        let code = match HostArgs::parse(&args[2..]).and_then(|a| host_main(a, &registry())) {
+            Ok(()) => 0,
+            Err(e) => {
+                eprintln!("actor-host: {e}");
+                2
+            }
+        };
+        std::process::exit(code);
+    }
+    let tests: &[(&str, fn())] = &[
+        ("host_args_parse", host_args_parse),
+        ("remote_outputs_equal_local", remote_outputs_equal_local),
+        ("processes_are_shared_by_name", processes_are_shared_by_name),
+        ("build_errors_are_reported", build_errors_are_reported),
+        ("killed_child_is_reported", killed_child_is_reported),
+        ("call_timeout_is_enforced", call_timeout_is_enforced),
+        ("external_example_actor", external_example_actor),
+    ];
+    let filters: Vec<&String> = args[1..].iter().filter(|a| !a.starts_with('-')).collect();
+    let mut failed = Vec::new();
+    for (name, t) in tests {
+        if !filters.is_empty() && !filters.iter().any(|f| name.contains(f.as_str())) {
+            continue;
+        }
+        let t0 = Instant::now();
+        let ok = std::panic::catch_unwind(t).is_ok();
+        println!(
+            "test {name} ... {} ({:.2} s)",
+            if ok { "ok" } else { "FAILED" },
+            t0.elapsed().as_secs_f64()
+        );
+        if !ok {
+            failed.push(*name);
+        }
+    }
+    if !failed.is_empty() {
+        println!("failed: {failed:?}");
+        std::process::exit(1);
+    }
+}
