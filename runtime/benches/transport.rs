@@ -115,8 +115,11 @@ fn print(rows: &mut [Row], frame_bytes: usize) {
 fn bench_memcpy(n: usize, src: &[u8]) -> Row {
     let mut dst = vec![0u8; src.len()];
     let mut hops = Vec::with_capacity(n);
-    let t0 = Instant::now();
+    let mut t0 = Instant::now();
     for i in 0..n + WARMUP {
+        if i == WARMUP {
+            t0 = Instant::now();
+        }
         let t = Instant::now();
         dst.copy_from_slice(src);
         std::hint::black_box(&mut dst);
@@ -128,7 +131,7 @@ fn bench_memcpy(n: usize, src: &[u8]) -> Row {
     Row {
         name: "baseline: memcpy of the pixels (one copy)",
         hops,
-        total: total.mul_f64(n as f64 / (n + WARMUP) as f64),
+        total,
         n_hops: n,
     }
 }

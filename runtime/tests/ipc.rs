@@ -446,6 +446,23 @@ fn build_errors_are_reported() {
         .expect("missing exe")
         .to_string();
     assert!(e.contains("/nonexistent/hislam-host"), "{e}");
+    // An executable that does not speak the protocol: it exits, and spawn says so at once.
+    let not_a_host = IceoryxHost::new("/bin/true");
+    let t0 = Instant::now();
+    let e = spawn(&not_a_host, &noise_factory(), "n", "p", &table("gain = 1"))
+        .err()
+        .expect("not a host")
+        .to_string();
+    assert!(e.contains("`n`") && e.contains("exited with status 0"), "{e}");
+    assert!(t0.elapsed() < Duration::from_secs(2));
+    // A host whose parent is not the given pid refuses to run.
+    let args = HostArgs {
+        process: "p".into(),
+        service: "hislam/test-orphan".into(),
+        parent: Some(u32::MAX),
+    };
+    let e = host_main(args, &registry()).unwrap_err().to_string();
+    assert!(e.contains("parent"), "{e}");
 }
 
 /// kill -9 of the child during a call: the proxy reports actor, process and signal promptly.
@@ -489,16 +506,16 @@ fn killed_child_is_reported() {
 
 /// A call timeout bounds the wait even when the child lives.
 fn call_timeout_is_enforced() {
-    let host = host().with_call_timeout(Some(Duration::from_millis(200)));
+    let host = host().with_call_timeout(Some(Duration::from_millis(100)));
     let slow = registry().get("test.slow").copied().expect("slow");
-    let mut a = spawn(&host, &slow, "late", "p", &table("ms = 1500")).expect("spawn");
+    let mut a = spawn(&host, &slow, "late", "p", &table("ms = 500")).expect("spawn");
     let mut rng = actor_rng(1, "late");
     let t0 = Instant::now();
     let e = run("late", SCALAR_OUT, &mut rng, |c| a.step("in", &scalar_msg(0, 1.0), c))
         .unwrap_err()
         .to_string();
     assert!(e.contains("no reply within") && e.contains("late"), "{e}");
-    assert!(t0.elapsed() < Duration::from_millis(1000));
+    assert!(t0.elapsed() < Duration::from_millis(400));
 }
 
 /// The external actor (examples/external_scale.rs: iceoryx2 + hislam-msgs only, no runtime) runs
@@ -513,7 +530,35 @@ fn external_example_actor() {
          (plain `cargo test` builds it)",
         example.display()
     );
-    let host = IceoryxHost::new(&example);
+    check_scale_actor(IceoryxHost::new(&example));
+}
+
+/// The same actor in Python (examples/external_scale.py, iceoryx2's Python bindings only).
+/// Runs when `python3 -c "import iceoryx2"` works; with `HISLAM_TEST_PYTHON=1` a missing Python
+/// or binding is a failure instead of a skip.
+fn external_python_actor() {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
+    let script = root.join("examples").join("external_scale.py");
+    assert!(script.exists(), "{} is missing", script.display());
+    let have = std::process::Command::new("python3")
+        .args(["-c", "import iceoryx2"])
+        .stderr(std::process::Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if !have {
+        assert!(
+            std::env::var("HISLAM_TEST_PYTHON").as_deref() != Ok("1"),
+            "HISLAM_TEST_PYTHON=1 but `python3 -c 'import iceoryx2'` fails: \
+             pip install iceoryx2==0.10.0"
+        );
+        println!("  skipped: python3 with the iceoryx2 bindings is not installed");
+        return;
+    }
+    check_scale_actor(IceoryxHost::new(&script));
+}
+
+/// Drives the `scale` actor of the external examples through a proxy.
+fn check_scale_actor(host: IceoryxHost) {
     let f = scale_factory();
     let mut a = spawn(&host, &f, "triple", "ext", &table("factor = 3.0")).expect("spawn");
     let mut rng = actor_rng(1, "triple");
@@ -551,6 +596,15 @@ fn external_example_actor() {
         .expect("bad params")
         .to_string();
     assert!(e.contains("factor"), "{e}");
+    a.restore(&7u64.to_le_bytes()).expect("restore");
+    assert_eq!(a.snapshot().expect("snapshot"), 7u64.to_le_bytes());
+    assert!(a.restore(&[1]).is_err());
+    let pid = host.child_pid("ext").expect("running");
+    let prefix = host.prefix().to_string();
+    drop(a);
+    drop(host);
+    assert!(is_reaped(pid));
+    assert_eq!(services_with_prefix(&prefix), Vec::<String>::new());
 }
 
 fn host_args_parse() {
@@ -589,6 +643,7 @@ fn main() {
         ("killed_child_is_reported", killed_child_is_reported),
         ("call_timeout_is_enforced", call_timeout_is_enforced),
         ("external_example_actor", external_example_actor),
+        ("external_python_actor", external_python_actor),
     ];
     let filters: Vec<&String> = args[1..].iter().filter(|a| !a.starts_with('-')).collect();
     let mut failed = Vec::new();

@@ -23,12 +23,19 @@ pub(crate) type InSample = Sample<Svc, [u8], WireHeader>;
 /// request queues never fill; a reply queue fills when an actor emits more than this many
 /// messages in one call faster than the proxy reads them, and then the sender blocks (never drops).
 pub(crate) const QUEUE: usize = 8;
+/// Longest a send waits on a full queue before failing.
+const SEND_GIVE_UP: Duration = Duration::from_secs(10);
 /// First slice size of a publisher's data segment; it grows by powers of two on demand.
 const INITIAL_SLICE: usize = 4096;
 
 /// Creates an iceoryx2 node for this process with iceoryx2's own signal handling disabled (the
 /// `hislam` binary keeps its normal Ctrl-C behaviour).
+///
+/// iceoryx2's own log output is limited to errors unless `IOX2_LOG_LEVEL` says otherwise (it
+/// otherwise warns on every start that no iceoryx2 config file exists, which is normal here).
 pub(crate) fn node() -> Result<Node<Svc>, IpcError> {
+    static QUIET: std::sync::Once = std::sync::Once::new();
+    QUIET.call_once(|| set_log_level_from_env_or(LogLevel::Error));
     NodeBuilder::new()
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Svc>()
@@ -88,8 +95,12 @@ impl Duplex {
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
             .set_backpressure_handler(move |info: &BackpressureInfo| {
-                // Check the peer every ~1000 retries; give up once it is gone.
-                if info.retries % 1024 == 1023 && !alive() {
+                // Check the peer every ~1000 retries; give up once it is gone, or when it has
+                // not taken a sample for SEND_GIVE_UP (a peer that reads its queue never
+                // blocks a sender that long; this only fires when the peer is stuck).
+                if info.retries % 1024 == 1023
+                    && (!alive() || info.elapsed_time > SEND_GIVE_UP)
+                {
                     BackpressureAction::DiscardDataAndFail
                 } else {
                     BackpressureAction::Retry
@@ -174,24 +185,29 @@ impl Duplex {
     }
 }
 
-/// Polling wait: spins (yielding the core) for the first 50 microseconds, then sleeps with
-/// exponential back-off up to 1 ms. A peer idle for long thus costs ~1000 wake-ups per second and
-/// the first request after an idle period up to 1 ms of latency.
+/// Polling wait: spins (yielding the core to other threads) for the first [`SPIN`], then sleeps
+/// with exponential back-off from 20 us up to 1 ms. Back-to-back calls are thus picked up while
+/// spinning; a peer idle for long costs ~1000 wake-ups per second, and the first request after
+/// an idle period waits up to 1 ms.
 pub(crate) struct Backoff {
     since: Instant,
     sleep: Duration,
 }
 
+/// How long [`Backoff`] spins before it sleeps.
+const SPIN: Duration = Duration::from_micros(500);
+const FIRST_SLEEP: Duration = Duration::from_micros(20);
+
 impl Backoff {
     pub(crate) fn new() -> Backoff {
         Backoff {
             since: Instant::now(),
-            sleep: Duration::from_micros(10),
+            sleep: FIRST_SLEEP,
         }
     }
     /// Waits a little; returns true when past the spinning phase (a good time for slow checks).
     pub(crate) fn wait(&mut self) -> bool {
-        if self.since.elapsed() < Duration::from_micros(50) {
+        if self.since.elapsed() < SPIN {
             std::thread::yield_now();
             false
         } else {
@@ -202,7 +218,7 @@ impl Backoff {
     }
     pub(crate) fn reset(&mut self) {
         self.since = Instant::now();
-        self.sleep = Duration::from_micros(10);
+        self.sleep = FIRST_SLEEP;
     }
 }
 

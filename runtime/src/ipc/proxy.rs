@@ -73,12 +73,12 @@ impl IceoryxHost {
         procs.get(process)?.upgrade().map(|p| p.pid)
     }
 
-    fn process(&self, name: &str) -> Result<Arc<HostProcess>, IpcError> {
+    fn process(&self, name: &str, actor: &str) -> Result<Arc<HostProcess>, IpcError> {
         let mut procs = self.processes.lock().map_err(|_| IpcError::Poisoned)?;
         if let Some(p) = procs.get(name).and_then(Weak::upgrade) {
             return Ok(p);
         }
-        let p = Arc::new(HostProcess::start(self, name)?);
+        let p = Arc::new(HostProcess::start(self, name, actor)?);
         procs.insert(name.to_string(), Arc::downgrade(&p));
         Ok(p)
     }
@@ -101,7 +101,7 @@ fn path_str(p: &Path, what: &str) -> Result<String, ActorError> {
 
 impl RemoteHost for IceoryxHost {
     fn spawn(&self, request: &RemoteSpawn) -> Result<Box<dyn Actor>, ActorError> {
-        let process = self.process(request.process)?;
+        let process = self.process(request.process, request.actor_id)?;
         let spec = BuildSpec {
             actor_id: request.actor_id.to_string(),
             type_name: request.type_name.to_string(),
@@ -178,8 +178,11 @@ fn describe(status: ExitStatus) -> String {
 }
 
 impl HostProcess {
-    fn start(host: &IceoryxHost, name: &str) -> Result<HostProcess, IpcError> {
+    /// Starts the child for process `name` (on behalf of actor `actor`, for error messages).
+    fn start(host: &IceoryxHost, name: &str, actor: &str) -> Result<HostProcess, IpcError> {
         let node = node()?;
+        // Remove what crashed or killed runs left behind (their nodes are dead).
+        let _ = node.try_cleanup_dead_nodes();
         let names = Names::new(&host.prefix, name);
         let control = Duplex::new(
             &node,
@@ -215,7 +218,7 @@ impl HostProcess {
         };
         {
             let c = p.control.lock().map_err(|_| IpcError::Poisoned)?;
-            let (h, _) = p.await_done(&c.chan, 0, "-", Some(host.start_timeout), |_| {
+            let (h, _) = p.await_done(&c.chan, 0, actor, Some(host.start_timeout), |_| {
                 Err(IpcError::Protocol("unexpected reply before ready".into()))
             })?;
             if h.kind != wire::CTL_READY {

@@ -187,9 +187,7 @@ impl postcard::ser_flavors::Flavor for UninitSlice<'_> {
             .buf
             .get_mut(self.pos..end)
             .ok_or(postcard::Error::SerializeBufferFull)?;
-        for (d, s) in dst.iter_mut().zip(data) {
-            d.write(*s);
-        }
+        dst.write_copy_of_slice(data);
         self.pos = end;
         Ok(())
     }
