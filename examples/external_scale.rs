@@ -94,7 +94,15 @@ fn ports(node: &Node<Svc>, send_to: &str, recv_from: &str) -> Result<Ports, Erro
     Ok(Ports { tx, rx })
 }
 
-fn send(tx: &Pub, kind: u16, call: u64, port: u32, frame: u64, stamp_ns: i64, body: &[u8]) -> Result<(), Error> {
+fn send(
+    tx: &Pub,
+    kind: u16,
+    call: u64,
+    port: u32,
+    frame: u64,
+    stamp_ns: i64,
+    body: &[u8],
+) -> Result<(), Error> {
     let mut s = tx.loan_slice_uninit(body.len())?;
     *s.user_header_mut() = Header {
         magic: MAGIC,
@@ -124,7 +132,9 @@ fn main() -> Result<(), Error> {
             .and_then(|i| args.get(i + 1).cloned())
     };
     if args.get(1).map(String::as_str) != Some("actor-host") {
-        return Err("usage: external_scale actor-host --process P --service S [--parent PID]".into());
+        return Err(
+            "usage: external_scale actor-host --process P --service S [--parent PID]".into(),
+        );
     }
     let (Some(process), Some(service)) = (arg("--process"), arg("--service")) else {
         return Err("--process and --service are required".into());
@@ -135,7 +145,11 @@ fn main() -> Result<(), Error> {
     let node = NodeBuilder::new()
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Svc>()?;
-    let control = ports(&node, &format!("{base}/control/rep"), &format!("{base}/control/req"))?;
+    let control = ports(
+        &node,
+        &format!("{base}/control/rep"),
+        &format!("{base}/control/req"),
+    )?;
     send(&control.tx, CTL_READY, 0, 0, 0, 0, &[])?;
     let mut actors: Vec<Scale> = Vec::new();
     let mut idle = 0u32;
@@ -148,7 +162,10 @@ fn main() -> Result<(), Error> {
                 CTL_BUILD => {
                     let spec: BuildSpec = postcard::from_bytes(s.payload())?;
                     let built = if spec.type_name != "scale" {
-                        Err(format!("type `{}` unknown to external_scale", spec.type_name))
+                        Err(format!(
+                            "type `{}` unknown to external_scale",
+                            spec.type_name
+                        ))
                     } else {
                         toml::from_str::<Params>(&spec.params_toml)
                             .map_err(|e| format!("actor `{}`: params: {e}", spec.actor_id))
@@ -157,7 +174,11 @@ fn main() -> Result<(), Error> {
                         Ok(p) => {
                             let a = format!("{base}/actor/{}", spec.actor_id);
                             let ports = ports(&node, &format!("{a}/rep"), &format!("{a}/req"))?;
-                            actors.push(Scale { factor: p.factor, count: 0, ports });
+                            actors.push(Scale {
+                                factor: p.factor,
+                                count: 0,
+                                ports,
+                            });
                             send(&control.tx, REP_DONE, h.call, 0, 0, 0, &[])?;
                         }
                         Err(msg) => send(&control.tx, REP_ERROR, h.call, 0, 0, 0, msg.as_bytes())?,
@@ -171,7 +192,9 @@ fn main() -> Result<(), Error> {
             }
         }
         for a in &mut actors {
-            let Some(s) = a.ports.rx.receive()? else { continue };
+            let Some(s) = a.ports.rx.receive()? else {
+                continue;
+            };
             busy = true;
             let h = *s.user_header();
             let tx = &a.ports.tx;
@@ -188,7 +211,15 @@ fn main() -> Result<(), Error> {
                         send(tx, REP_EMIT, h.call, 0, h.frame, h.stamp_ns, &out)?;
                         send(tx, REP_DONE, h.call, 0, 0, 0, &[])?;
                     }
-                    _ => send(tx, REP_ERROR, h.call, 0, 0, 0, b"input `in`: expected a Scalar")?,
+                    _ => send(
+                        tx,
+                        REP_ERROR,
+                        h.call,
+                        0,
+                        0,
+                        0,
+                        b"input `in`: expected a Scalar",
+                    )?,
                 },
                 REQ_SNAPSHOT => send(tx, REP_DONE, h.call, 0, 0, 0, &a.count.to_le_bytes())?,
                 REQ_RESTORE => match <[u8; 8]>::try_from(s.payload()) {

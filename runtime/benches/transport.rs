@@ -51,7 +51,9 @@ fn echo_factory() -> ActorFactory {
 }
 
 fn frame(i: u64) -> Message {
-    let data = (0..(W * H * 3) as usize).map(|k| (k as u64 ^ i) as u8).collect();
+    let data = (0..(W * H * 3) as usize)
+        .map(|k| (k as u64 ^ i) as u8)
+        .collect();
     Message {
         meta: Meta {
             seq: i,

@@ -60,7 +60,7 @@ impl Actor for Noise {
                 }
                 self.total += out.image.data.iter().map(|&v| f64::from(v)).sum::<f64>();
                 self.count += 1;
-                if self.count % 3 == 0 {
+                if self.count.is_multiple_of(3) {
                     ctx.warn(format!("frame {}: third frame", msg.meta.frame));
                 }
                 ctx.emit("frame", &msg.meta, Payload::Frame(Arc::new(out)))?;
@@ -79,7 +79,10 @@ impl Actor for Noise {
     }
     fn restore(&mut self, state: &[u8]) -> Result<(), ActorError> {
         if state.len() != 16 {
-            return Err(ActorError::Snapshot(format!("{} bytes, want 16", state.len())));
+            return Err(ActorError::Snapshot(format!(
+                "{} bytes, want 16",
+                state.len()
+            )));
         }
         let (a, b) = state.split_at(8);
         self.count = u64::from_le_bytes(a.try_into().map_err(ActorError::failed)?);
@@ -132,7 +135,12 @@ impl Actor for Count {
         if self.i >= self.n {
             return Ok(false);
         }
-        ctx.emit_at("out", self.i, self.i as i64 * 10, Payload::Scalar(self.i as f64))?;
+        ctx.emit_at(
+            "out",
+            self.i,
+            self.i as i64 * 10,
+            Payload::Scalar(self.i as f64),
+        )?;
         self.i += 1;
         Ok(true)
     }
@@ -217,7 +225,12 @@ fn scale_factory() -> ActorFactory {
         inputs: SCALAR_IN,
         outputs: SCALAR_OUT,
         params_schema: schema,
-        build: |_, _| Err(ParamError::new(None, "runs in examples/external_scale only")),
+        build: |_, _| {
+            Err(ParamError::new(
+                None,
+                "runs in examples/external_scale only",
+            ))
+        },
     }
 }
 
@@ -265,7 +278,14 @@ fn run(
     f(&mut ctx)?;
     let enc = emitted
         .into_iter()
-        .map(|e| (e.port, e.frame, e.stamp_ns, e.payload.encode().expect("encode")))
+        .map(|e| {
+            (
+                e.port,
+                e.frame,
+                e.stamp_ns,
+                e.payload.encode().expect("encode"),
+            )
+        })
         .collect();
     Ok((enc, warnings))
 }
@@ -371,7 +391,10 @@ fn remote_outputs_equal_local() {
     let nan = scalar_msg(10, f64::NAN);
     let e = run(id, f.outputs, &mut rrng, |c| remote.step("bias", &nan, c)).unwrap_err();
     let s = e.to_string();
-    assert!(s.contains("NaN bias") && s.contains("noise") && s.contains("worker"), "{s}");
+    assert!(
+        s.contains("NaN bias") && s.contains("noise") && s.contains("worker"),
+        "{s}"
+    );
     assert!(remote.snapshot().is_ok());
     // Unknown input port: refused locally.
     assert!(run(id, f.outputs, &mut rrng, |c| remote.step("nope", &nan, c)).is_err());
@@ -432,11 +455,20 @@ fn build_errors_are_reported() {
         .err()
         .expect("unknown type must fail")
         .to_string();
-    assert!(e.contains("orphan") && e.contains("test.parent_only"), "{e}");
-    let e = spawn(&host, &noise_factory(), "n", "p", &table("gain = 1\nbogus = 2"))
-        .err()
-        .expect("bad params must fail")
-        .to_string();
+    assert!(
+        e.contains("orphan") && e.contains("test.parent_only"),
+        "{e}"
+    );
+    let e = spawn(
+        &host,
+        &noise_factory(),
+        "n",
+        "p",
+        &table("gain = 1\nbogus = 2"),
+    )
+    .err()
+    .expect("bad params must fail")
+    .to_string();
     assert!(e.contains("bogus") && e.contains("`n`"), "{e}");
     // The process still serves other actors.
     assert!(spawn(&host, &noise_factory(), "n2", "p", &table("gain = 1")).is_ok());
@@ -453,7 +485,10 @@ fn build_errors_are_reported() {
         .err()
         .expect("not a host")
         .to_string();
-    assert!(e.contains("`n`") && e.contains("exited with status 0"), "{e}");
+    assert!(
+        e.contains("`n`") && e.contains("exited with status 0"),
+        "{e}"
+    );
     assert!(t0.elapsed() < Duration::from_secs(2));
     // A host whose parent is not the given pid refuses to run.
     let args = HostArgs {
@@ -511,9 +546,11 @@ fn call_timeout_is_enforced() {
     let mut a = spawn(&host, &slow, "late", "p", &table("ms = 500")).expect("spawn");
     let mut rng = actor_rng(1, "late");
     let t0 = Instant::now();
-    let e = run("late", SCALAR_OUT, &mut rng, |c| a.step("in", &scalar_msg(0, 1.0), c))
-        .unwrap_err()
-        .to_string();
+    let e = run("late", SCALAR_OUT, &mut rng, |c| {
+        a.step("in", &scalar_msg(0, 1.0), c)
+    })
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("no reply within") && e.contains("late"), "{e}");
     assert!(t0.elapsed() < Duration::from_millis(400));
 }

@@ -15,7 +15,8 @@ use super::wire::{self, MAGIC, VERSION, WireHeader};
 pub(crate) type Svc = ipc_threadsafe::Service;
 type Pub = iceoryx2::port::publisher::Publisher<Svc, [u8], WireHeader>;
 type Sub = iceoryx2::port::subscriber::Subscriber<Svc, [u8], WireHeader>;
-type Factory = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], WireHeader>;
+type Factory =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], WireHeader>;
 /// A received sample (its payload lives in shared memory until dropped).
 pub(crate) type InSample = Sample<Svc, [u8], WireHeader>;
 
@@ -98,9 +99,7 @@ impl Duplex {
                 // Check the peer every ~1000 retries; give up once it is gone, or when it has
                 // not taken a sample for SEND_GIVE_UP (a peer that reads its queue never
                 // blocks a sender that long; this only fires when the peer is stuck).
-                if info.retries % 1024 == 1023
-                    && (!alive() || info.elapsed_time > SEND_GIVE_UP)
-                {
+                if info.retries % 1024 == 1023 && (!alive() || info.elapsed_time > SEND_GIVE_UP) {
                     BackpressureAction::DiscardDataAndFail
                 } else {
                     BackpressureAction::Retry
@@ -149,15 +148,12 @@ impl Duplex {
 
     /// Sends a sample whose payload is `bytes` (one copy into shared memory).
     pub(crate) fn send_raw(&self, header: WireHeader, bytes: &[u8]) -> Result<usize, IpcError> {
-        let mut sample = self
-            .publisher
-            .loan_slice_uninit(bytes.len())
-            .map_err(|e| {
-                IpcError::iceoryx(
-                    &format!("loan {} bytes on `{}`", bytes.len(), self.out_name),
-                    e,
-                )
-            })?;
+        let mut sample = self.publisher.loan_slice_uninit(bytes.len()).map_err(|e| {
+            IpcError::iceoryx(
+                &format!("loan {} bytes on `{}`", bytes.len(), self.out_name),
+                e,
+            )
+        })?;
         *sample.user_header_mut() = header;
         let sample = sample.write_from_slice(bytes);
         sample

@@ -177,7 +177,8 @@ fn build(
         input: spec.input.as_ref().map(PathBuf::from),
         out_dir: spec.out_dir.as_ref().map(PathBuf::from),
     };
-    let actor = (factory.build)(&params, &ctx).map_err(|e| format!("actor `{}`: {e}", spec.actor_id))?;
+    let actor =
+        (factory.build)(&params, &ctx).map_err(|e| format!("actor `{}`: {e}", spec.actor_id))?;
     let chan = Duplex::new(
         node,
         &names.actor_rep(&spec.actor_id),
@@ -212,7 +213,10 @@ fn serve(a: &mut Hosted, s: InSample) -> Result<(), IpcError> {
         );
         match h.kind {
             wire::REQ_START => a.actor.start(&mut ctx),
-            wire::REQ_POLL => a.actor.poll(&mut ctx).map(|more| done.port = u32::from(more)),
+            wire::REQ_POLL => a
+                .actor
+                .poll(&mut ctx)
+                .map(|more| done.port = u32::from(more)),
             wire::REQ_STEP => match a.factory.inputs.get(h.port as usize) {
                 None => Err(ActorError::failed(format!(
                     "step on input port index {} (the type has {})",

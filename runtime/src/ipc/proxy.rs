@@ -467,7 +467,10 @@ impl Actor for Proxy {
 
     fn step(&mut self, port: &str, msg: &Message, ctx: &mut Ctx) -> Result<(), ActorError> {
         let Some(idx) = self.inputs.iter().position(|p| p.name == port) else {
-            return Err(ActorError::input(port, "the actor type declares no such input"));
+            return Err(ActorError::input(
+                port,
+                "the actor type declares no such input",
+            ));
         };
         let mut h = WireHeader::new(wire::REQ_STEP, 0);
         h.port = u32::try_from(idx).map_err(|_| ActorError::input(port, "port index"))?;
@@ -489,7 +492,11 @@ impl Actor for Proxy {
     }
 
     fn restore(&mut self, state: &[u8]) -> Result<(), ActorError> {
-        self.call(WireHeader::new(wire::REQ_RESTORE, 0), Body::Raw(state), None)?;
+        self.call(
+            WireHeader::new(wire::REQ_RESTORE, 0),
+            Body::Raw(state),
+            None,
+        )?;
         Ok(())
     }
 }

@@ -266,9 +266,6 @@ mod tests {
             data: vec![1.0],
         }));
         // tag 4, width 200 as varint [0xc8, 0x01], height 1, len 1, f32 LE.
-        assert_eq!(
-            d.encode().unwrap(),
-            [4, 0xc8, 0x01, 1, 1, 0, 0, 0x80, 0x3f]
-        );
+        assert_eq!(d.encode().unwrap(), [4, 0xc8, 0x01, 1, 1, 0, 0, 0x80, 0x3f]);
     }
 }
