@@ -96,6 +96,9 @@ class Ports:
             .create()
         )
         self.rx = self.in_service.subscriber_builder().buffer_size(8).create()
+        # Wakes the proxy waiting on `send_to` (the event service of the same name).
+        self.wake_service = node.service_builder(iox2.ServiceName.new(send_to)).event().open()
+        self.wake = self.wake_service.notifier_builder().create()
 
     def send(self, kind, call, body=b"", port=0, frame=0, stamp_ns=0):
         sample = self.tx.loan_slice_uninit(len(body))
@@ -104,6 +107,7 @@ class Ports:
         if body:
             ctypes.memmove(sample.payload_ptr, body, len(body))
         sample.assume_init().send()
+        self.wake.notify()
 
     def receive(self):
         """Returns (header copy, payload bytes) or None."""

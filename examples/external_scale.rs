@@ -68,12 +68,23 @@ type Pub = Publisher<Svc, [u8], Header>;
 type Sub = Subscriber<Svc, [u8], Header>;
 type Error = Box<dyn std::error::Error>;
 
+type Notifier = iceoryx2::port::notifier::Notifier<Svc>;
+
 struct Ports {
     tx: Pub,
     rx: Sub,
+    /// Wakes the proxy waiting on `send_to` (the event service of the same name).
+    wake: Notifier,
 }
 
 fn ports(node: &Node<Svc>, send_to: &str, recv_from: &str) -> Result<Ports, Error> {
+    let wake = node
+        .service_builder(&ServiceName::new(send_to)?)
+        .event()
+        .open()
+        .map_err(|e| format!("open event `{send_to}`: {e:?}"))?
+        .notifier_builder()
+        .create()?;
     let open = |name: &str| {
         node.service_builder(&ServiceName::new(name)?)
             .publish_subscribe::<[u8]>()
@@ -91,11 +102,11 @@ fn ports(node: &Node<Svc>, send_to: &str, recv_from: &str) -> Result<Ports, Erro
         .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
         .create()?;
     let rx = inp.subscriber_builder().buffer_size(8).create()?;
-    Ok(Ports { tx, rx })
+    Ok(Ports { tx, rx, wake })
 }
 
 fn send(
-    tx: &Pub,
+    p: &Ports,
     kind: u16,
     call: u64,
     port: u32,
@@ -103,7 +114,7 @@ fn send(
     stamp_ns: i64,
     body: &[u8],
 ) -> Result<(), Error> {
-    let mut s = tx.loan_slice_uninit(body.len())?;
+    let mut s = p.tx.loan_slice_uninit(body.len())?;
     *s.user_header_mut() = Header {
         magic: MAGIC,
         version: 1,
@@ -115,6 +126,7 @@ fn send(
         ..Header::default()
     };
     s.write_from_slice(body).send()?;
+    p.wake.notify()?;
     Ok(())
 }
 
@@ -150,7 +162,7 @@ fn main() -> Result<(), Error> {
         &format!("{base}/control/rep"),
         &format!("{base}/control/req"),
     )?;
-    send(&control.tx, CTL_READY, 0, 0, 0, 0, &[])?;
+    send(&control, CTL_READY, 0, 0, 0, 0, &[])?;
     let mut actors: Vec<Scale> = Vec::new();
     let mut idle = 0u32;
     while parent_alive() {
@@ -179,13 +191,13 @@ fn main() -> Result<(), Error> {
                                 count: 0,
                                 ports,
                             });
-                            send(&control.tx, REP_DONE, h.call, 0, 0, 0, &[])?;
+                            send(&control, REP_DONE, h.call, 0, 0, 0, &[])?;
                         }
-                        Err(msg) => send(&control.tx, REP_ERROR, h.call, 0, 0, 0, msg.as_bytes())?,
+                        Err(msg) => send(&control, REP_ERROR, h.call, 0, 0, 0, msg.as_bytes())?,
                     }
                 }
                 CTL_SHUTDOWN => {
-                    send(&control.tx, REP_DONE, h.call, 0, 0, 0, &[])?;
+                    send(&control, REP_DONE, h.call, 0, 0, 0, &[])?;
                     return Ok(());
                 }
                 k => return Err(format!("unknown control kind {k}").into()),
@@ -197,7 +209,7 @@ fn main() -> Result<(), Error> {
             };
             busy = true;
             let h = *s.user_header();
-            let tx = &a.ports.tx;
+            let tx = &a.ports;
             match h.kind {
                 REQ_STEP => match Payload::decode(s.payload()) {
                     Ok(Payload::Scalar(x)) if x.is_nan() => {

@@ -17,6 +17,9 @@ type Pub = iceoryx2::port::publisher::Publisher<Svc, [u8], WireHeader>;
 type Sub = iceoryx2::port::subscriber::Subscriber<Svc, [u8], WireHeader>;
 type Factory =
     iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], WireHeader>;
+pub(crate) type EventFactory = iceoryx2::service::port_factory::event::PortFactory<Svc>;
+type Notifier = iceoryx2::port::notifier::Notifier<Svc>;
+type Listener = iceoryx2::port::listener::Listener<Svc>;
 /// A received sample (its payload lives in shared memory until dropped).
 pub(crate) type InSample = Sample<Svc, [u8], WireHeader>;
 
@@ -68,26 +71,88 @@ fn service(node: &Node<Svc>, name: &str, create: bool) -> Result<Factory, IpcErr
     }
 }
 
+/// Notifiers allowed on a wake-up event (one per actor of a process, plus control).
+const MAX_NOTIFIERS: usize = 256;
+
+/// Creates (proxy side) or opens the event service `name`.
+pub(crate) fn event_service(node: &Node<Svc>, name: &str, create: bool) -> Result<EventFactory, IpcError> {
+    let sn = service_name(name)?;
+    let b = node.service_builder(&sn).event();
+    if create {
+        b.max_notifiers(MAX_NOTIFIERS)
+            .max_listeners(1)
+            .create()
+            .map_err(|e| IpcError::iceoryx(&format!("create event `{name}`"), e))
+    } else {
+        b.open()
+            .map_err(|e| IpcError::iceoryx(&format!("open event `{name}`"), e))
+    }
+}
+
+/// The listening end of a wake-up event: a receiver blocks on it instead of polling.
+pub(crate) struct Wake {
+    _service: EventFactory,
+    listener: Listener,
+}
+
+impl Wake {
+    pub(crate) fn new(node: &Node<Svc>, name: &str, create: bool) -> Result<Wake, IpcError> {
+        let service = event_service(node, name, create)?;
+        let listener = service
+            .listener_builder()
+            .create()
+            .map_err(|e| IpcError::iceoryx(&format!("listener on `{name}`"), e))?;
+        Ok(Wake {
+            _service: service,
+            listener,
+        })
+    }
+
+    /// Blocks until a notification arrives or `timeout` passes; drains pending notifications.
+    fn wait(&self, timeout: Duration) -> Result<(), IpcError> {
+        self.listener
+            .timed_wait(|_| {}, timeout)
+            .map(|_| ())
+            .map_err(|e| IpcError::iceoryx("wait for wake-up", e))
+    }
+}
+
 /// Sends on one service and receives on another.
 pub(crate) struct Duplex {
     /// Service handles, kept so the services live as long as the ports.
     _services: [Factory; 2],
     publisher: Pub,
     subscriber: Sub,
+    /// Wakes the receiver of `out` after each send.
+    _wake_service: EventFactory,
+    notifier: Notifier,
+    /// Where this side waits for samples on `inp` (None: the owner waits on a shared [`Wake`]).
+    pub(crate) wake: Option<Wake>,
     /// The outgoing service's name, for error messages.
     pub(crate) out_name: String,
 }
 
 impl Duplex {
-    /// Opens (or creates) `out` for sending and `inp` for receiving. `alive` is consulted while a
-    /// send is blocked on a full queue: when it returns false, the send fails instead of waiting.
+    /// Opens (or creates) `out` for sending and `inp` for receiving. After each send the event
+    /// `wake_out` is notified (it is created by whoever listens on it); `wake_in`, when given,
+    /// is the event this side waits on (created here when `create`). `alive` is consulted while
+    /// a send is blocked on a full queue: when it returns false, the send fails.
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn new(
         node: &Node<Svc>,
         out: &str,
         inp: &str,
         create: bool,
+        wake_out: &str,
+        wake_in: Option<&str>,
         alive: impl Fn() -> bool + Send + 'static,
     ) -> Result<Duplex, IpcError> {
+        let wake = wake_in.map(|w| Wake::new(node, w, create)).transpose()?;
+        let wake_service = event_service(node, wake_out, false)?;
+        let notifier = wake_service
+            .notifier_builder()
+            .create()
+            .map_err(|e| IpcError::iceoryx(&format!("notifier on `{wake_out}`"), e))?;
         let out_service = service(node, out, create)?;
         let in_service = service(node, inp, create)?;
         let publisher = out_service
@@ -116,6 +181,9 @@ impl Duplex {
             _services: [out_service, in_service],
             publisher,
             subscriber,
+            _wake_service: wake_service,
+            notifier,
+            wake,
             out_name: out.to_string(),
         })
     }
@@ -141,9 +209,18 @@ impl Duplex {
         }
         // SAFETY: `encode_into` initialised all `n` bytes of the slice (checked just above).
         let sample = unsafe { sample.assume_init() };
-        sample
+        let n = sample
             .send()
-            .map_err(|e| IpcError::iceoryx(&format!("send on `{}`", self.out_name), e))
+            .map_err(|e| IpcError::iceoryx(&format!("send on `{}`", self.out_name), e))?;
+        self.notify()?;
+        Ok(n)
+    }
+
+    fn notify(&self) -> Result<(), IpcError> {
+        self.notifier
+            .notify()
+            .map(|_| ())
+            .map_err(|e| IpcError::iceoryx(&format!("notify for `{}`", self.out_name), e))
     }
 
     /// Sends a sample whose payload is `bytes` (one copy into shared memory).
@@ -156,9 +233,11 @@ impl Duplex {
         })?;
         *sample.user_header_mut() = header;
         let sample = sample.write_from_slice(bytes);
-        sample
+        let n = sample
             .send()
-            .map_err(|e| IpcError::iceoryx(&format!("send on `{}`", self.out_name), e))
+            .map_err(|e| IpcError::iceoryx(&format!("send on `{}`", self.out_name), e))?;
+        self.notify()?;
+        Ok(n)
     }
 
     /// Takes the next received sample, if any, after checking magic and version.
@@ -181,40 +260,40 @@ impl Duplex {
     }
 }
 
-/// Polling wait: spins (yielding the core to other threads) for the first [`SPIN`], then sleeps
-/// with exponential back-off from 20 us up to 1 ms. Back-to-back calls are thus picked up while
-/// spinning; a peer idle for long costs ~1000 wake-ups per second, and the first request after
-/// an idle period waits up to 1 ms.
+/// Waiting for samples: spins (yielding the core) for the first [`SPIN`], then blocks on the
+/// wake-up event for at most [`TICK`] at a time, so callers can run slow checks (is the peer
+/// alive? timed out?) at least once per tick. A peer that does not notify is still served, with
+/// up to one tick of extra latency.
 pub(crate) struct Backoff {
     since: Instant,
-    sleep: Duration,
 }
 
-/// How long [`Backoff`] spins before it sleeps.
-const SPIN: Duration = Duration::from_micros(500);
-const FIRST_SLEEP: Duration = Duration::from_micros(20);
+/// How long [`Backoff`] spins before it blocks.
+const SPIN: Duration = Duration::from_micros(20);
+/// Longest single block on a wake-up event.
+pub(crate) const TICK: Duration = Duration::from_millis(1);
 
 impl Backoff {
     pub(crate) fn new() -> Backoff {
         Backoff {
             since: Instant::now(),
-            sleep: FIRST_SLEEP,
         }
     }
     /// Waits a little; returns true when past the spinning phase (a good time for slow checks).
-    pub(crate) fn wait(&mut self) -> bool {
+    pub(crate) fn wait(&mut self, wake: Option<&Wake>) -> Result<bool, IpcError> {
         if self.since.elapsed() < SPIN {
             std::thread::yield_now();
-            false
+            Ok(false)
         } else {
-            std::thread::sleep(self.sleep);
-            self.sleep = (self.sleep * 2).min(Duration::from_millis(1));
-            true
+            match wake {
+                Some(w) => w.wait(TICK)?,
+                None => std::thread::sleep(TICK),
+            }
+            Ok(true)
         }
     }
     pub(crate) fn reset(&mut self) {
         self.since = Instant::now();
-        self.sleep = FIRST_SLEEP;
     }
 }
 

@@ -7,7 +7,7 @@ use hislam_msgs::{Message, Meta, Payload};
 use rand_chacha::ChaCha8Rng;
 
 use super::IpcError;
-use super::chan::{Backoff, Duplex, InSample, Svc, node};
+use super::chan::{Backoff, Duplex, InSample, Svc, Wake, node};
 use super::wire::{self, BuildSpec, Names, WireHeader};
 use crate::actor::{Actor, ActorError, ActorFactory, BuildCtx, Ctx, Emitted, Registry};
 use crate::rng::actor_rng;
@@ -92,11 +92,14 @@ pub fn host_main(args: HostArgs, registry: &Registry) -> Result<(), IpcError> {
         return Err(IpcError::ParentGone);
     }
     let node = node()?;
+    let wake = Wake::new(&node, &names.host_wake(), false)?;
     let control = Duplex::new(
         &node,
         &names.control_rep(),
         &names.control_req(),
         false,
+        &names.control_rep(),
+        None,
         move || parent_alive(parent),
     )?;
     let reached = control.send_raw(WireHeader::new(wire::CTL_READY, 0), &[])?;
@@ -146,7 +149,7 @@ pub fn host_main(args: HostArgs, registry: &Registry) -> Result<(), IpcError> {
         }
         if busy {
             backoff.reset();
-        } else if backoff.wait() && !parent_alive(parent) {
+        } else if backoff.wait(Some(&wake))? && !parent_alive(parent) {
             return Err(IpcError::ParentGone);
         }
     }
@@ -179,11 +182,14 @@ fn build(
     };
     let actor =
         (factory.build)(&params, &ctx).map_err(|e| format!("actor `{}`: {e}", spec.actor_id))?;
+    let rep = names.actor_rep(&spec.actor_id);
     let chan = Duplex::new(
         node,
-        &names.actor_rep(&spec.actor_id),
+        &rep,
         &names.actor_req(&spec.actor_id),
         false,
+        &rep,
+        None,
         move || parent_alive(parent),
     )
     .map_err(|e| format!("actor `{}`: {e}", spec.actor_id))?;
