@@ -138,6 +138,35 @@ fn bench_memcpy(n: usize, src: &[u8]) -> Row {
     }
 }
 
+/// The two copies a cross-process hop makes, without any transport: postcard-encode the frame
+/// into a reused buffer, then decode it into a fresh `Payload`.
+fn bench_codec(n: usize, msgs: &[Message]) -> Result<Row, String> {
+    let mut buf: Vec<u8> = Vec::new();
+    let mut hops = Vec::with_capacity(n);
+    let mut t0 = Instant::now();
+    for i in 0..n + WARMUP {
+        if i == WARMUP {
+            t0 = Instant::now();
+        }
+        let m = &msgs[i % msgs.len()];
+        let t = Instant::now();
+        buf.clear();
+        postcard::to_io(&m.payload, &mut buf).map_err(|e| e.to_string())?;
+        let back = Payload::decode(&buf).map_err(|e| e.to_string())?;
+        let dt = t.elapsed();
+        std::hint::black_box(&back);
+        if i >= WARMUP {
+            hops.push(dt);
+        }
+    }
+    Ok(Row {
+        name: "baseline: postcard encode + decode (2 copies)",
+        hops,
+        total: t0.elapsed(),
+        n_hops: n,
+    })
+}
+
 fn bench_crossbeam(n: usize, msgs: &[Message]) -> Row {
     let (to_tx, to_rx) = crossbeam_channel::bounded::<Message>(1);
     let (back_tx, back_rx) = crossbeam_channel::bounded::<Message>(1);
@@ -256,12 +285,18 @@ fn main() {
         std::thread::available_parallelism().map_or(0, |p| p.get()),
         wire_len
     );
-    let mut rows = vec![bench_memcpy(n, &bytes), bench_crossbeam(n, &msgs)];
-    match bench_iceoryx(n, &msgs) {
-        Ok(r) => rows.push(r),
-        Err(e) => {
-            eprintln!("iceoryx2 benchmark failed: {e}");
-            std::process::exit(1);
+    let mut rows = vec![bench_memcpy(n, &bytes)];
+    for r in [
+        bench_codec(n, &msgs),
+        Ok(bench_crossbeam(n, &msgs)),
+        bench_iceoryx(n, &msgs),
+    ] {
+        match r {
+            Ok(r) => rows.push(r),
+            Err(e) => {
+                eprintln!("transport benchmark failed: {e}");
+                std::process::exit(1);
+            }
         }
     }
     print(&mut rows, bytes.len());

@@ -75,7 +75,11 @@ fn service(node: &Node<Svc>, name: &str, create: bool) -> Result<Factory, IpcErr
 const MAX_NOTIFIERS: usize = 256;
 
 /// Creates (proxy side) or opens the event service `name`.
-pub(crate) fn event_service(node: &Node<Svc>, name: &str, create: bool) -> Result<EventFactory, IpcError> {
+pub(crate) fn event_service(
+    node: &Node<Svc>,
+    name: &str,
+    create: bool,
+) -> Result<EventFactory, IpcError> {
     let sn = service_name(name)?;
     let b = node.service_builder(&sn).event();
     if create {
