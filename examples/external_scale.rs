@@ -154,6 +154,7 @@ fn main() -> Result<(), Error> {
     let parent: Option<u32> = arg("--parent").map(|p| p.parse()).transpose()?;
     let parent_alive = || parent.is_none_or(|p| std::os::unix::process::parent_id() == p);
     let base = format!("{service}/{process}");
+    set_log_level_from_env_or(LogLevel::Error);
     let node = NodeBuilder::new()
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Svc>()?;

@@ -644,6 +644,60 @@ fn check_scale_actor(host: IceoryxHost) {
     assert_eq!(services_with_prefix(&prefix), Vec::<String>::new());
 }
 
+/// Whether process `pid` has exited (gone, or a zombie nobody reaps: in containers pid 1 may not).
+fn has_exited(pid: u32) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Err(_) => true,
+        Ok(stat) => stat
+            .rsplit_once(')')
+            .is_some_and(|(_, rest)| rest.trim_start().starts_with('Z')),
+    }
+}
+
+/// Runner mode of this binary for [`runner_killed_leaves_no_orphans`]: spawns one remote actor,
+/// prints its host's pid and prefix, then waits to be killed.
+fn orphan_runner() -> ! {
+    let host = host();
+    let f = noise_factory();
+    let actor = spawn(&host, &f, "orphan", "left", &table("gain = 1"));
+    match (&actor, host.child_pid("left")) {
+        (Ok(_), Some(pid)) => println!("{pid} {}", host.prefix()),
+        _ => println!("spawn failed"),
+    }
+    std::thread::sleep(Duration::from_secs(30));
+    std::process::exit(3)
+}
+
+/// SIGKILL of the runner: its host notices the parent is gone and exits; the next runner's
+/// start-up removes the services the killed runner left behind.
+fn runner_killed_leaves_no_orphans() {
+    use std::io::BufRead;
+    let mut runner = std::process::Command::new(std::env::current_exe().expect("exe"))
+        .arg("orphan-runner")
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("start runner");
+    let mut line = String::new();
+    std::io::BufReader::new(runner.stdout.take().expect("stdout"))
+        .read_line(&mut line)
+        .expect("read runner output");
+    let mut it = line.split_whitespace();
+    let pid: u32 = it.next().and_then(|p| p.parse().ok()).expect("host pid");
+    let prefix = it.next().expect("prefix").to_string();
+    runner.kill().expect("kill runner");
+    runner.wait().expect("reap runner");
+    let t0 = Instant::now();
+    while !has_exited(pid) && t0.elapsed() < Duration::from_secs(3) {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert!(has_exited(pid), "host {pid} outlived its killed runner");
+    // Whatever the killed runner left (iceoryx2 may already have removed it once the host's
+    // node went away) is gone once a new runner has started a child (it cleans up dead nodes).
+    let host = host();
+    let _a = spawn(&host, &noise_factory(), "n", "p", &table("gain = 1")).expect("spawn");
+    assert_eq!(services_with_prefix(&prefix), Vec::<String>::new());
+}
+
 fn host_args_parse() {
     let a = HostArgs::parse(&["--process", "p", "--service", "hislam/1-0", "--parent", "7"])
         .expect("parse");
@@ -672,6 +726,10 @@ fn main() {
         };
         std::process::exit(code);
     }
+    if args.get(1).map(String::as_str) == Some("orphan-runner") {
+        orphan_runner();
+    }
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     let tests: &[(&str, fn())] = &[
         ("host_args_parse", host_args_parse),
         ("remote_outputs_equal_local", remote_outputs_equal_local),
@@ -679,6 +737,10 @@ fn main() {
         ("build_errors_are_reported", build_errors_are_reported),
         ("killed_child_is_reported", killed_child_is_reported),
         ("call_timeout_is_enforced", call_timeout_is_enforced),
+        (
+            "runner_killed_leaves_no_orphans",
+            runner_killed_leaves_no_orphans,
+        ),
         ("external_example_actor", external_example_actor),
         ("external_python_actor", external_python_actor),
     ];
