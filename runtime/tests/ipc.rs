@@ -448,6 +448,45 @@ fn processes_are_shared_by_name() {
     assert!(is_reaped(pid2));
 }
 
+/// Two actors in one process, called from two threads at once, run in parallel (each hosted
+/// actor has its own thread), and each gets its own outputs.
+fn actors_in_one_process_run_in_parallel() {
+    let host = host();
+    let slow = registry().get("test.slow").copied().expect("slow");
+    let a = spawn(&host, &slow, "s1", "shared", &table("ms = 400")).expect("s1");
+    let b = spawn(&host, &slow, "s2", "shared", &table("ms = 400")).expect("s2");
+    let t0 = Instant::now();
+    let threads: Vec<_> = [(a, 1.0), (b, 2.0)]
+        .into_iter()
+        .map(|(mut actor, v)| {
+            std::thread::spawn(move || {
+                let mut rng = actor_rng(1, "s");
+                let out = run("s", SCALAR_OUT, &mut rng, |c| {
+                    actor.step("in", &scalar_msg(0, v), c)
+                })
+                .expect("step");
+                (out, actor)
+            })
+        })
+        .collect();
+    let outs: Vec<_> = threads
+        .into_iter()
+        .map(|t| t.join().expect("join"))
+        .collect();
+    let took = t0.elapsed();
+    assert!(
+        took < Duration::from_millis(750),
+        "took {took:?}: calls were serialised"
+    );
+    for ((out, _), v) in outs.iter().zip([1.0, 2.0]) {
+        assert_eq!(out.0.len(), 1);
+        assert_eq!(
+            Payload::decode(&out.0[0].3).expect("decode"),
+            Payload::Scalar(v)
+        );
+    }
+}
+
 /// Build errors in the child come back as spawn errors naming the actor.
 fn build_errors_are_reported() {
     let host = host();
@@ -735,6 +774,10 @@ fn main() {
         ("remote_outputs_equal_local", remote_outputs_equal_local),
         ("processes_are_shared_by_name", processes_are_shared_by_name),
         ("build_errors_are_reported", build_errors_are_reported),
+        (
+            "actors_in_one_process_run_in_parallel",
+            actors_in_one_process_run_in_parallel,
+        ),
         ("killed_child_is_reported", killed_child_is_reported),
         ("call_timeout_is_enforced", call_timeout_is_enforced),
         (

@@ -17,7 +17,7 @@ type Pub = iceoryx2::port::publisher::Publisher<Svc, [u8], WireHeader>;
 type Sub = iceoryx2::port::subscriber::Subscriber<Svc, [u8], WireHeader>;
 type Factory =
     iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], WireHeader>;
-pub(crate) type EventFactory = iceoryx2::service::port_factory::event::PortFactory<Svc>;
+type EventFactory = iceoryx2::service::port_factory::event::PortFactory<Svc>;
 type Notifier = iceoryx2::port::notifier::Notifier<Svc>;
 type Listener = iceoryx2::port::listener::Listener<Svc>;
 /// A received sample (its payload lives in shared memory until dropped).
@@ -71,15 +71,11 @@ fn service(node: &Node<Svc>, name: &str, create: bool) -> Result<Factory, IpcErr
     }
 }
 
-/// Notifiers allowed on a wake-up event (one per actor of a process, plus control).
-const MAX_NOTIFIERS: usize = 256;
+/// Notifiers allowed on a wake-up event (one is used; one spare for a tap).
+const MAX_NOTIFIERS: usize = 2;
 
 /// Creates (proxy side) or opens the event service `name`.
-pub(crate) fn event_service(
-    node: &Node<Svc>,
-    name: &str,
-    create: bool,
-) -> Result<EventFactory, IpcError> {
+fn event_service(node: &Node<Svc>, name: &str, create: bool) -> Result<EventFactory, IpcError> {
     let sn = service_name(name)?;
     let b = node.service_builder(&sn).event();
     if create {
@@ -100,7 +96,7 @@ pub(crate) struct Wake {
 }
 
 impl Wake {
-    pub(crate) fn new(node: &Node<Svc>, name: &str, create: bool) -> Result<Wake, IpcError> {
+    fn new(node: &Node<Svc>, name: &str, create: bool) -> Result<Wake, IpcError> {
         let service = event_service(node, name, create)?;
         let listener = service
             .listener_builder()
@@ -130,33 +126,30 @@ pub(crate) struct Duplex {
     /// Wakes the receiver of `out` after each send.
     _wake_service: EventFactory,
     notifier: Notifier,
-    /// Where this side waits for samples on `inp` (None: the owner waits on a shared [`Wake`]).
-    pub(crate) wake: Option<Wake>,
+    /// Where this side waits for samples on `inp`.
+    pub(crate) wake: Wake,
     /// The outgoing service's name, for error messages.
     pub(crate) out_name: String,
 }
 
 impl Duplex {
-    /// Opens (or creates) `out` for sending and `inp` for receiving. After each send the event
-    /// `wake_out` is notified (it is created by whoever listens on it); `wake_in`, when given,
-    /// is the event this side waits on (created here when `create`). `alive` is consulted while
-    /// a send is blocked on a full queue: when it returns false, the send fails.
-    #[allow(clippy::too_many_arguments)]
+    /// Opens (or, with `create`, creates) `out` for sending and `inp` for receiving, and the event
+    /// services of the same names: after each send, the event `out` is notified; this side
+    /// waits on the event `inp`. `alive` is consulted while a send is blocked on a full queue:
+    /// when it returns false, the send fails.
     pub(crate) fn new(
         node: &Node<Svc>,
         out: &str,
         inp: &str,
         create: bool,
-        wake_out: &str,
-        wake_in: Option<&str>,
         alive: impl Fn() -> bool + Send + 'static,
     ) -> Result<Duplex, IpcError> {
-        let wake = wake_in.map(|w| Wake::new(node, w, create)).transpose()?;
-        let wake_service = event_service(node, wake_out, false)?;
+        let wake_service = event_service(node, out, create)?;
+        let wake = Wake::new(node, inp, create)?;
         let notifier = wake_service
             .notifier_builder()
             .create()
-            .map_err(|e| IpcError::iceoryx(&format!("notifier on `{wake_out}`"), e))?;
+            .map_err(|e| IpcError::iceoryx(&format!("notifier on `{out}`"), e))?;
         let out_service = service(node, out, create)?;
         let in_service = service(node, inp, create)?;
         let publisher = out_service
@@ -284,15 +277,12 @@ impl Backoff {
         }
     }
     /// Waits a little; returns true when past the spinning phase (a good time for slow checks).
-    pub(crate) fn wait(&mut self, wake: Option<&Wake>) -> Result<bool, IpcError> {
+    pub(crate) fn wait(&mut self, wake: &Wake) -> Result<bool, IpcError> {
         if self.since.elapsed() < SPIN {
             std::thread::yield_now();
             Ok(false)
         } else {
-            match wake {
-                Some(w) => w.wait(TICK)?,
-                None => std::thread::sleep(TICK),
-            }
+            wake.wait(TICK)?;
             Ok(true)
         }
     }

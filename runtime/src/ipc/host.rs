@@ -2,12 +2,15 @@
 //! `process = "NAME"` and answers their proxies.
 
 use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::thread::JoinHandle;
 
 use hislam_msgs::{Message, Meta, Payload};
 use rand_chacha::ChaCha8Rng;
 
 use super::IpcError;
-use super::chan::{Backoff, Duplex, InSample, Svc, Wake, node};
+use super::chan::{Backoff, Duplex, InSample, Svc, node};
 use super::wire::{self, BuildSpec, Names, WireHeader};
 use crate::actor::{Actor, ActorError, ActorFactory, BuildCtx, Ctx, Emitted, Registry};
 use crate::rng::actor_rng;
@@ -85,6 +88,11 @@ fn parent_alive(parent: Option<u32>) -> bool {
 
 /// Runs the actor host until the proxy sends Shutdown or the parent process is gone.
 /// `registry` must know every actor type the graph places in this process.
+///
+/// The calling thread serves the control channel; each actor built gets a thread of its own that
+/// serves its calls in order, so actors sharing a process run in parallel (as in the threaded
+/// executor) and one busy actor never delays another. If an actor thread fails at the transport
+/// level, `host_main` returns that error (the process should then exit, which the proxies see).
 pub fn host_main(args: HostArgs, registry: &Registry) -> Result<(), IpcError> {
     let names = Names::new(&args.service, &args.process);
     let parent = args.parent;
@@ -92,14 +100,11 @@ pub fn host_main(args: HostArgs, registry: &Registry) -> Result<(), IpcError> {
         return Err(IpcError::ParentGone);
     }
     let node = node()?;
-    let wake = Wake::new(&node, &names.host_wake(), false)?;
     let control = Duplex::new(
         &node,
         &names.control_rep(),
         &names.control_req(),
         false,
-        &names.control_rep(),
-        None,
         move || parent_alive(parent),
     )?;
     let reached = control.send_raw(WireHeader::new(wire::CTL_READY, 0), &[])?;
@@ -108,20 +113,64 @@ pub fn host_main(args: HostArgs, registry: &Registry) -> Result<(), IpcError> {
             "no proxy listens on the control service".into(),
         ));
     }
-    let mut actors: Vec<Hosted> = Vec::new();
+    let stop = Arc::new(AtomicBool::new(false));
+    let mut threads: Vec<(String, JoinHandle<Result<(), IpcError>>)> = Vec::new();
+    let result = control_loop(
+        &node,
+        &names,
+        registry,
+        &control,
+        parent,
+        &stop,
+        &mut threads,
+    );
+    stop.store(true, Ordering::Relaxed);
+    let mut first_err = result.err();
+    for (_, t) in threads {
+        match t.join() {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => {
+                first_err.get_or_insert(e);
+            }
+            Err(_) => {
+                first_err.get_or_insert(IpcError::Protocol("an actor thread panicked".into()));
+            }
+        }
+    }
+    match first_err {
+        None => Ok(()),
+        Some(e) => Err(e),
+    }
+}
+
+/// Serves control requests until Shutdown (Ok), parent death or a failed actor thread (Err).
+fn control_loop(
+    node: &iceoryx2::node::Node<Svc>,
+    names: &Names,
+    registry: &Registry,
+    control: &Duplex,
+    parent: Option<u32>,
+    stop: &Arc<AtomicBool>,
+    threads: &mut Vec<(String, JoinHandle<Result<(), IpcError>>)>,
+) -> Result<(), IpcError> {
     let mut backoff = Backoff::new();
     loop {
-        let mut busy = false;
         if let Some(s) = control.try_recv()? {
-            busy = true;
+            backoff.reset();
             let h = *s.user_header();
             match h.kind {
                 wire::CTL_BUILD => {
-                    let built = build(&node, &names, registry, &s, parent);
+                    let built = build(node, names, registry, &s, parent);
                     drop(s);
                     match built {
                         Ok(a) => {
-                            actors.push(a);
+                            let id = a.id.clone();
+                            let stop = Arc::clone(stop);
+                            let t = std::thread::Builder::new()
+                                .name(format!("actor {id}"))
+                                .spawn(move || actor_loop(a, parent, &stop))
+                                .map_err(|e| IpcError::Protocol(format!("thread: {e}")))?;
+                            threads.push((id, t));
                             control.send_raw(WireHeader::new(wire::REP_DONE, h.call), &[])?;
                         }
                         Err(msg) => {
@@ -134,25 +183,44 @@ pub fn host_main(args: HostArgs, registry: &Registry) -> Result<(), IpcError> {
                 }
                 wire::CTL_SHUTDOWN => {
                     drop(s);
-                    drop(actors);
+                    stop.store(true, Ordering::Relaxed);
+                    for (_, t) in threads.drain(..) {
+                        let _ = t.join();
+                    }
                     control.send_raw(WireHeader::new(wire::REP_DONE, h.call), &[])?;
                     return Ok(());
                 }
                 k => return Err(IpcError::Protocol(format!("unknown control kind {k}"))),
             }
+            continue;
         }
-        for a in &mut actors {
-            if let Some(s) = a.chan.try_recv()? {
-                busy = true;
-                serve(a, s)?;
+        if backoff.wait(&control.wake)? {
+            if !parent_alive(parent) {
+                return Err(IpcError::ParentGone);
+            }
+            if let Some(i) = threads.iter().position(|(_, t)| t.is_finished()) {
+                let (id, t) = threads.swap_remove(i);
+                return Err(match t.join() {
+                    Ok(Err(e)) => e,
+                    _ => IpcError::Protocol(format!("the thread of actor `{id}` ended")),
+                });
             }
         }
-        if busy {
+    }
+}
+
+/// Serves one actor's calls, in order, until `stop` or the parent is gone.
+fn actor_loop(mut a: Hosted, parent: Option<u32>, stop: &AtomicBool) -> Result<(), IpcError> {
+    let mut backoff = Backoff::new();
+    while !stop.load(Ordering::Relaxed) {
+        if let Some(s) = a.chan.try_recv()? {
             backoff.reset();
-        } else if backoff.wait(Some(&wake))? && !parent_alive(parent) {
+            serve(&mut a, s)?;
+        } else if backoff.wait(&a.chan.wake)? && !parent_alive(parent) {
             return Err(IpcError::ParentGone);
         }
     }
+    Ok(())
 }
 
 /// Builds the actor of a Build request; errors are returned as text for the reply.
@@ -182,14 +250,11 @@ fn build(
     };
     let actor =
         (factory.build)(&params, &ctx).map_err(|e| format!("actor `{}`: {e}", spec.actor_id))?;
-    let rep = names.actor_rep(&spec.actor_id);
     let chan = Duplex::new(
         node,
-        &rep,
+        &names.actor_rep(&spec.actor_id),
         &names.actor_req(&spec.actor_id),
         false,
-        &rep,
-        None,
         move || parent_alive(parent),
     )
     .map_err(|e| format!("actor `{}`: {e}", spec.actor_id))?;

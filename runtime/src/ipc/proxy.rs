@@ -13,7 +13,7 @@ use hislam_msgs::{Message, Payload};
 use iceoryx2::node::Node;
 
 use super::IpcError;
-use super::chan::{Backoff, Duplex, EventFactory, InSample, Svc, event_service, node};
+use super::chan::{Backoff, Duplex, InSample, Svc, node};
 use super::host::HostArgs;
 use super::wire::{self, BuildSpec, Names, WireHeader};
 use crate::actor::{Actor, ActorError, Ctx, PortSpec, RemoteHost, RemoteSpawn};
@@ -124,14 +124,11 @@ impl RemoteHost for IceoryxHost {
         };
         let chan = {
             let node = process.node.lock().map_err(|_| IpcError::Poisoned)?;
-            let rep = process.names.actor_rep(request.actor_id);
             Duplex::new(
                 &node,
                 &process.names.actor_req(request.actor_id),
-                &rep,
+                &process.names.actor_rep(request.actor_id),
                 true,
-                &process.names.host_wake(),
-                Some(&rep),
                 || true,
             )?
         };
@@ -160,8 +157,6 @@ struct HostProcess {
     pid: u32,
     control: Mutex<Control>,
     child: Mutex<Child>,
-    /// The host's wake-up event service (created here, so that it lives as long as the host).
-    _host_wake: EventFactory,
     node: Mutex<Node<Svc>>,
 }
 
@@ -189,15 +184,11 @@ impl HostProcess {
         // Remove what crashed or killed runs left behind (their nodes are dead).
         let _ = node.try_cleanup_dead_nodes();
         let names = Names::new(&host.prefix, name);
-        // The host's wake-up event must exist before any Duplex notifies it.
-        let host_wake = event_service(&node, &names.host_wake(), true)?;
         let control = Duplex::new(
             &node,
             &names.control_req(),
             &names.control_rep(),
             true,
-            &names.host_wake(),
-            Some(&names.control_rep()),
             || true,
         )?;
         let args = HostArgs {
@@ -223,7 +214,6 @@ impl HostProcess {
                 call: 0,
             }),
             child: Mutex::new(child),
-            _host_wake: host_wake,
             node: Mutex::new(node),
         };
         {
@@ -330,7 +320,7 @@ impl HostProcess {
                 }
                 continue;
             }
-            if backoff.wait(chan.wake.as_ref())? {
+            if backoff.wait(&chan.wake)? {
                 self.check_alive(actor)?;
                 if let Some(after) = timeout
                     && began.elapsed() > after

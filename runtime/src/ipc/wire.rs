@@ -122,10 +122,6 @@ impl Names {
             base: format!("{prefix}/{process}"),
         }
     }
-    /// The event service a host waits on; notified after every request (control or actor).
-    pub fn host_wake(&self) -> String {
-        format!("{}/wake", self.base)
-    }
     /// Control requests (proxy -> host).
     pub fn control_req(&self) -> String {
         format!("{}/control/req", self.base)
