@@ -267,5 +267,39 @@ mod tests {
         }));
         // tag 4, width 200 as varint [0xc8, 0x01], height 1, len 1, f32 LE.
         assert_eq!(d.encode().unwrap(), [4, 0xc8, 0x01, 1, 1, 0, 0, 0x80, 0x3f]);
+        let camera = hislam_msgs::Camera {
+            width: 640,
+            height: 480,
+            fx: 1.0,
+            fy: 1.0,
+            cx: 1.0,
+            cy: 1.0,
+            distortion: vec![0.5],
+        };
+        let f = Payload::Frame(std::sync::Arc::new(hislam_msgs::Frame {
+            image: hislam_msgs::ImageRgb8 {
+                width: 640,
+                height: 480,
+                data: vec![9; 640 * 480 * 3],
+            },
+            camera: camera.clone(),
+        }))
+        .encode()
+        .unwrap();
+        assert_eq!(f[..8], [0, 0x80, 0x05, 0xe0, 0x03, 0x80, 0xa0, 0x38]);
+        // Camera after the pixels: 640, 480 as varints, 4 f64, then 1 distortion value.
+        let cam = &f[8 + 921_600..];
+        assert_eq!(cam[..4], [0x80, 0x05, 0xe0, 0x03]);
+        assert_eq!(cam.len(), 4 + 4 * 8 + 1 + 8);
+        let e = Payload::EncodedFrame(std::sync::Arc::new(hislam_msgs::EncodedFrame {
+            format: "png".into(),
+            data: vec![1, 2],
+            camera,
+            origin: "a".into(),
+        }))
+        .encode()
+        .unwrap();
+        assert_eq!(e[..8], [1, 3, b'p', b'n', b'g', 2, 1, 2]);
+        assert_eq!(e[e.len() - 2..], [1, b'a']);
     }
 }
