@@ -2,9 +2,13 @@
 //!
 //! The runtime is the only part of hislam that knows about threads, processes, channels
 //! (crossbeam, iceoryx2) and recordings (MCAP). Actors implement [`Actor`] and are registered in a
-//! [`Registry`]; the runtime builds them from `graph.toml`, wires them and runs them.
+//! [`Registry`]; the runtime builds them from `graph.toml` ([`graph`]), wires them and runs them
+//! ([`exec`]), records runs ([`record`]) and replays or verifies them ([`replay`]).
 
 pub mod actor;
+pub mod exec;
+pub mod graph;
+pub mod record;
 
 pub use actor::{
     Actor, ActorError, ActorFactory, BuildCtx, Ctx, Emitted, ParamError, PortSpec, Registry,

@@ -1,0 +1,826 @@
+//! Executors: a deterministic single-threaded one and a threaded one, over the same [`Graph`].
+//!
+//! Both build the actors the same way ([`instantiate`]), seed every actor's generator with
+//! [`actor_seed`], number messages per output port from 0, time every call (actors never read
+//! clocks) and report to an optional recorder ([`Observer`]).
+
+use std::collections::VecDeque;
+use std::panic::{AssertUnwindSafe, catch_unwind};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Mutex, PoisonError};
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::{Receiver, Select, Sender, TryRecvError, TrySendError};
+use hislam_msgs::{Message, Meta};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::actor::{Actor, ActorError, BuildCtx, Ctx, Emitted, PortSpec, RemoteHost, RemoteSpawn};
+use crate::graph::{Graph, Policy};
+
+/// FNV-1a 64-bit hash (stable across platforms and Rust versions).
+pub fn fnv1a(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in bytes {
+        h ^= u64::from(*b);
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
+/// The seed of an actor's generator: FNV-1a over the run seed (8 bytes little-endian) followed by
+/// the actor id's UTF-8 bytes. The generator is `ChaCha8Rng::seed_from_u64(actor_seed(..))`.
+pub fn actor_seed(run_seed: u64, actor_id: &str) -> u64 {
+    let mut b = run_seed.to_le_bytes().to_vec();
+    b.extend_from_slice(actor_id.as_bytes());
+    fnv1a(&b)
+}
+
+/// Which executor ran a graph.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ExecutorKind {
+    Deterministic,
+    Threaded,
+}
+
+impl ExecutorKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            ExecutorKind::Deterministic => "deterministic",
+            ExecutorKind::Threaded => "threaded",
+        }
+    }
+}
+
+/// A failure of one actor while running; the graph was stopped.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[error("actor `{actor}`{}: {reason}", .context)]
+pub struct ActorFailure {
+    pub actor: String,
+    /// `" (input `p`, seq S, frame F)"`, `" (poll)"`, `" (start)"` or `" (stop)"`.
+    pub context: String,
+    pub reason: String,
+}
+
+/// An error before or while running.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    #[error("{0}")]
+    Build(String),
+    #[error(transparent)]
+    Actor(#[from] ActorFailure),
+}
+
+/// Counters of one actor in a run. `step_ns` is timing; the rest is deterministic for the
+/// deterministic executor (and for the threaded one when no edge drops).
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct ActorStats {
+    pub id: String,
+    #[serde(rename = "type")]
+    pub type_name: String,
+    /// Calls of start/poll/step/stop.
+    pub calls: u64,
+    /// Total time inside the actor's calls, in nanoseconds (measured by the executor).
+    #[serde(skip)]
+    pub step_ns: u64,
+    pub messages_in: u64,
+    pub messages_out: u64,
+    pub warnings: Vec<String>,
+}
+
+/// What a run did.
+#[derive(Clone, Debug)]
+pub struct RunReport {
+    pub executor: ExecutorKind,
+    pub seed: u64,
+    /// Messages emitted by source actors on their first output port.
+    pub frames: u64,
+    pub wall: Duration,
+    /// Per actor, in declaration order.
+    pub actors: Vec<ActorStats>,
+    /// Per edge, in declaration order: messages dropped by a drop-oldest queue, or sent to an
+    /// actor that had already finished.
+    pub edge_drops: Vec<u64>,
+    /// The failure that stopped the run, if any.
+    pub failure: Option<ActorFailure>,
+}
+
+/// Events for the recorder. `counter` is a global emission counter: it orders every event of a
+/// run exactly (it becomes the MCAP publish time).
+#[derive(Clone, Debug)]
+pub enum Event {
+    /// Actor `actor` emitted `msg` on output `port`.
+    Emit {
+        counter: u64,
+        actor: usize,
+        port: usize,
+        msg: Message,
+    },
+    /// Actor `actor` consumed, on input `port`, message `seq` of output `(src_actor, src_port)`.
+    Consume {
+        counter: u64,
+        actor: usize,
+        port: usize,
+        src_actor: usize,
+        src_port: usize,
+        seq: u64,
+        /// Time of validity of the consumed message.
+        stamp_ns: i64,
+    },
+}
+
+/// Where executors report emissions and consumptions (cheap to clone; one per thread).
+#[derive(Clone, Default)]
+pub struct Observer {
+    tx: Option<Sender<Event>>,
+    counter: Arc<AtomicU64>,
+}
+
+impl Observer {
+    /// An observer sending to a recorder.
+    pub fn new(tx: Sender<Event>) -> Observer {
+        Observer {
+            tx: Some(tx),
+            counter: Arc::new(AtomicU64::new(0)),
+        }
+    }
+    fn next(&self) -> u64 {
+        self.counter.fetch_add(1, Ordering::SeqCst)
+    }
+    fn emit(&self, actor: usize, port: usize, msg: &Message) {
+        if let Some(tx) = &self.tx {
+            let counter = self.next();
+            let _ = tx.send(Event::Emit {
+                counter,
+                actor,
+                port,
+                msg: msg.clone(),
+            });
+        }
+    }
+    fn consume(&self, actor: usize, port: usize, src: (usize, usize), meta: &Meta) {
+        if let Some(tx) = &self.tx {
+            let counter = self.next();
+            let _ = tx.send(Event::Consume {
+                counter,
+                actor,
+                port,
+                src_actor: src.0,
+                src_port: src.1,
+                seq: meta.seq,
+                stamp_ns: meta.stamp_ns,
+            });
+        }
+    }
+}
+
+/// Builds every actor of the graph (in declaration order). Actors with a `process` are built by
+/// `remote`; without one that is an error naming the actor.
+pub fn instantiate(
+    graph: &Graph,
+    seed: u64,
+    build: &BuildCtx,
+    remote: Option<&dyn RemoteHost>,
+) -> Result<Vec<Box<dyn Actor>>, RunError> {
+    let mut out = Vec::with_capacity(graph.actors.len());
+    for (i, a) in graph.actors.iter().enumerate() {
+        let actor = match &a.process {
+            None => (a.factory.build)(&a.params, build)
+                .map_err(|e| RunError::Build(graph.param_diagnostic(i, &e).to_string()))?,
+            Some(p) => {
+                let Some(host) = remote else {
+                    return Err(RunError::Build(format!(
+                        "actor `{}` is placed in process `{p}`, but this run has no remote host \
+                         (cross-process actors need the iceoryx2 transport)",
+                        a.id
+                    )));
+                };
+                host.spawn(&RemoteSpawn {
+                    actor_id: &a.id,
+                    type_name: &a.type_name,
+                    process: p,
+                    params: &a.params,
+                    factory: &a.factory,
+                    seed,
+                    build,
+                })
+                .map_err(|e| {
+                    RunError::Build(format!(
+                        "actor `{}`: cannot start it in process `{p}`: {e}",
+                        a.id
+                    ))
+                })?
+            }
+        };
+        out.push(actor);
+    }
+    Ok(out)
+}
+
+/// One actor with what the executor keeps for it.
+pub struct Slot {
+    pub index: usize,
+    pub id: String,
+    pub actor: Box<dyn Actor>,
+    pub outputs: &'static [PortSpec],
+    pub inputs: &'static [PortSpec],
+    rng: ChaCha8Rng,
+    emitted: Vec<Emitted>,
+    /// Next sequence number per output port.
+    seqs: Vec<u64>,
+    pub stats: ActorStats,
+}
+
+/// Which hook is called.
+#[derive(Clone, Copy)]
+pub enum Call<'m> {
+    Start,
+    Poll,
+    Step(usize, &'m Message),
+    Stop,
+}
+
+impl Slot {
+    /// Wraps a built actor (graph actor `index`) with its seeded generator.
+    pub fn new(graph: &Graph, index: usize, actor: Box<dyn Actor>, seed: u64) -> Slot {
+        let spec = &graph.actors[index];
+        Slot {
+            index,
+            id: spec.id.clone(),
+            actor,
+            outputs: spec.factory.outputs,
+            inputs: spec.factory.inputs,
+            rng: ChaCha8Rng::seed_from_u64(actor_seed(seed, &spec.id)),
+            emitted: Vec::new(),
+            seqs: vec![0; spec.factory.outputs.len()],
+            stats: ActorStats {
+                id: spec.id.clone(),
+                type_name: spec.type_name.clone(),
+                ..ActorStats::default()
+            },
+        }
+    }
+
+    /// Calls a hook, catching errors and panics. Returns the emitted messages stamped with their
+    /// sequence numbers, as (output port, message), and for polls whether the source goes on.
+    pub fn call(&mut self, call: Call) -> Result<(Vec<(usize, Message)>, bool), ActorFailure> {
+        self.emitted.clear();
+        let mut warnings = Vec::new();
+        let t0 = Instant::now();
+        let result = {
+            let mut ctx = Ctx::new(
+                &self.id,
+                self.outputs,
+                &mut self.emitted,
+                &mut self.rng,
+                &mut warnings,
+            );
+            let actor = &mut self.actor;
+            catch_unwind(AssertUnwindSafe(|| match call {
+                Call::Start => actor.start(&mut ctx).map(|_| true),
+                Call::Poll => actor.poll(&mut ctx),
+                Call::Step(p, m) => {
+                    let name = self.inputs.get(p).map(|x| x.name).unwrap_or("?");
+                    actor.step(name, m, &mut ctx).map(|_| true)
+                }
+                Call::Stop => actor.stop(&mut ctx).map(|_| true),
+            }))
+        };
+        self.stats.step_ns += t0.elapsed().as_nanos() as u64;
+        self.stats.calls += 1;
+        if let Call::Step(..) = call {
+            self.stats.messages_in += 1;
+        }
+        self.stats.warnings.extend(warnings);
+        let context = match call {
+            Call::Start => " (start)".to_string(),
+            Call::Poll => " (poll)".to_string(),
+            Call::Stop => " (stop)".to_string(),
+            Call::Step(p, m) => format!(
+                " (input `{}`, seq {}, frame {})",
+                self.inputs.get(p).map(|x| x.name).unwrap_or("?"),
+                m.meta.seq,
+                m.meta.frame
+            ),
+        };
+        let more = match result {
+            Ok(Ok(more)) => more,
+            Ok(Err(e)) => return Err(self.failure(context, &e)),
+            Err(panic) => {
+                let what = panic
+                    .downcast_ref::<&str>()
+                    .map(|s| s.to_string())
+                    .or_else(|| panic.downcast_ref::<String>().cloned())
+                    .unwrap_or_else(|| "unknown panic payload".into());
+                return Err(ActorFailure {
+                    actor: self.id.clone(),
+                    context,
+                    reason: format!("panicked: {what}"),
+                });
+            }
+        };
+        let mut out = Vec::with_capacity(self.emitted.len());
+        for e in self.emitted.drain(..) {
+            let seq = self.seqs[e.port];
+            self.seqs[e.port] += 1;
+            out.push((
+                e.port,
+                Message {
+                    meta: Meta {
+                        seq,
+                        frame: e.frame,
+                        stamp_ns: e.stamp_ns,
+                    },
+                    payload: e.payload,
+                },
+            ));
+        }
+        self.stats.messages_out += out.len() as u64;
+        Ok((out, more))
+    }
+
+    fn failure(&self, context: String, e: &ActorError) -> ActorFailure {
+        ActorFailure {
+            actor: self.id.clone(),
+            context,
+            reason: e.to_string(),
+        }
+    }
+}
+
+/// Builds the slots of a graph.
+pub fn slots(graph: &Graph, actors: Vec<Box<dyn Actor>>, seed: u64) -> Vec<Slot> {
+    actors
+        .into_iter()
+        .enumerate()
+        .map(|(i, a)| Slot::new(graph, i, a, seed))
+        .collect()
+}
+
+/// Edges leaving each (actor, output port): `routes[actor][port]` = edge indices.
+fn routes(graph: &Graph) -> Vec<Vec<Vec<usize>>> {
+    let mut r: Vec<Vec<Vec<usize>>> = graph
+        .actors
+        .iter()
+        .map(|a| vec![Vec::new(); a.factory.outputs.len()])
+        .collect();
+    for (ei, e) in graph.edges.iter().enumerate() {
+        r[e.from.0][e.from.1].push(ei);
+    }
+    r
+}
+
+fn frames_of(graph: &Graph, counts: &[u64]) -> u64 {
+    graph
+        .actors
+        .iter()
+        .zip(counts)
+        .filter(|(a, _)| a.is_source())
+        .map(|(_, c)| *c)
+        .sum()
+}
+
+/// A message on its way to an actor: (input port, message, source (actor, output port)).
+type Item = (usize, Message, (usize, usize));
+
+/// State of the deterministic executor.
+struct Det<'g> {
+    graph: &'g Graph,
+    obs: &'g Observer,
+    routes: Vec<Vec<Vec<usize>>>,
+    slots: Vec<Slot>,
+    pending: Vec<VecDeque<Item>>,
+    /// Messages on feedback edges, delivered in the next round: (target actor, item).
+    next_round: Vec<(usize, Item)>,
+    edge_drops: Vec<u64>,
+    stopped: Vec<bool>,
+}
+
+impl Det<'_> {
+    fn deliver(&mut self, from: usize, out: Vec<(usize, Message)>) {
+        for (port, msg) in out {
+            self.obs.emit(from, port, &msg);
+            for &ei in &self.routes[from][port] {
+                let e = &self.graph.edges[ei];
+                let item = (e.to.1, msg.clone(), (from, port));
+                if self.stopped[e.to.0] {
+                    self.edge_drops[ei] += 1;
+                } else if e.feedback {
+                    self.next_round.push((e.to.0, item));
+                } else {
+                    self.pending[e.to.0].push_back(item);
+                }
+            }
+        }
+    }
+
+    fn call(&mut self, a: usize, call: Call) -> Result<bool, ActorFailure> {
+        let (out, more) = self.slots[a].call(call)?;
+        self.deliver(a, out);
+        Ok(more)
+    }
+
+    /// Consumes every pending input of actor `a`, oldest first.
+    fn drain(&mut self, a: usize) -> Result<(), ActorFailure> {
+        while let Some((port, msg, src)) = self.pending[a].pop_front() {
+            self.obs.consume(a, port, src, &msg.meta);
+            self.call(a, Call::Step(port, &msg))?;
+        }
+        Ok(())
+    }
+
+    /// One round: feedback messages of the previous round become pending, then every actor in
+    /// order consumes its pending inputs.
+    fn round(&mut self) -> Result<(), ActorFailure> {
+        for (to, item) in std::mem::take(&mut self.next_round) {
+            self.pending[to].push_back(item);
+        }
+        for k in 0..self.graph.order.len() {
+            self.drain(self.graph.order[k])?;
+        }
+        Ok(())
+    }
+
+    fn run(&mut self, source_frames: &mut [u64]) -> Result<(), ActorFailure> {
+        let order = self.graph.order.clone();
+        for &a in &order {
+            self.call(a, Call::Start)?;
+        }
+        self.round()?;
+        let sources: Vec<usize> = (0..self.slots.len())
+            .filter(|&i| self.graph.actors[i].is_source())
+            .collect();
+        let mut live: Vec<bool> = vec![true; sources.len()];
+        while live.iter().any(|l| *l) {
+            for (si, &s) in sources.iter().enumerate() {
+                if !live[si] {
+                    continue;
+                }
+                let (out, more) = self.slots[s].call(Call::Poll)?;
+                source_frames[s] += out.iter().filter(|(p, _)| *p == 0).count() as u64;
+                live[si] = more;
+                self.deliver(s, out);
+                self.round()?;
+            }
+        }
+        // Only feedback messages may be left: run rounds until they settle.
+        while !self.next_round.is_empty() {
+            self.round()?;
+        }
+        for &a in &order {
+            self.drain(a)?;
+            self.stopped[a] = true;
+            // Stopped actors receive nothing: what `stop` sends to them is counted as dropped.
+            self.call(a, Call::Stop)?;
+        }
+        for (to, (_, _, src)) in std::mem::take(&mut self.next_round) {
+            if let Some(ei) = self
+                .graph
+                .edges
+                .iter()
+                .position(|e| e.from == src && e.to.0 == to && e.feedback)
+            {
+                self.edge_drops[ei] += 1;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Runs the graph on one thread in the fixed order [`Graph::order`].
+///
+/// `start` is called in order (its outputs delivered in a first round). Sources are polled
+/// round-robin in declaration order; after each poll the emitted messages are delivered through
+/// the graph: each actor, in order, consumes all of its pending inputs, oldest first. Messages on
+/// feedback edges wait for the next round. When every source is exhausted, rounds run until no
+/// feedback message is pending; then, in order, each actor consumes what is pending and `stop`
+/// is called, its outputs delivered downstream before the next actor stops (messages to actors
+/// that already stopped are dropped and counted).
+pub fn run_deterministic(
+    graph: &Graph,
+    actors: Vec<Box<dyn Actor>>,
+    seed: u64,
+    obs: &Observer,
+) -> RunReport {
+    let t0 = Instant::now();
+    let n = graph.actors.len();
+    let mut det = Det {
+        graph,
+        obs,
+        routes: routes(graph),
+        slots: slots(graph, actors, seed),
+        pending: vec![VecDeque::new(); n],
+        next_round: Vec::new(),
+        edge_drops: vec![0; graph.edges.len()],
+        stopped: vec![false; n],
+    };
+    let mut source_frames = vec![0u64; n];
+    let failure = det.run(&mut source_frames).err();
+    RunReport {
+        executor: ExecutorKind::Deterministic,
+        seed,
+        frames: frames_of(graph, &source_frames),
+        wall: t0.elapsed(),
+        actors: det.slots.into_iter().map(|s| s.stats).collect(),
+        edge_drops: det.edge_drops,
+        failure,
+    }
+}
+
+struct EdgeTx {
+    tx: Sender<Item>,
+    /// The target's input port.
+    to_port: usize,
+    /// For drop-oldest: a receiver to pop the oldest message when the queue is full.
+    rx: Option<Receiver<Item>>,
+    drops: Arc<AtomicU64>,
+    /// Set when the target actor has finished (sends to it are counted as drops).
+    closed: Arc<AtomicBool>,
+}
+
+impl EdgeTx {
+    /// Sends; returns false when the receiving actor is gone.
+    fn send(&self, item: Item, abort: &AtomicBool) -> bool {
+        if self.closed.load(Ordering::SeqCst) {
+            self.drops.fetch_add(1, Ordering::Relaxed);
+            return true;
+        }
+        match &self.rx {
+            None => {
+                let mut item = item;
+                loop {
+                    match self
+                        .tx
+                        .send_timeout(item, Duration::from_millis(50))
+                    {
+                        Ok(()) => return true,
+                        Err(crossbeam_channel::SendTimeoutError::Timeout(back)) => {
+                            if abort.load(Ordering::SeqCst) || self.closed.load(Ordering::SeqCst) {
+                                self.drops.fetch_add(1, Ordering::Relaxed);
+                                return !abort.load(Ordering::SeqCst);
+                            }
+                            item = back;
+                        }
+                        Err(crossbeam_channel::SendTimeoutError::Disconnected(_)) => {
+                            self.drops.fetch_add(1, Ordering::Relaxed);
+                            return true;
+                        }
+                    }
+                }
+            }
+            Some(rx) => {
+                let mut item = item;
+                loop {
+                    match self.tx.try_send(item) {
+                        Ok(()) => return true,
+                        Err(TrySendError::Full(back)) => {
+                            if rx.try_recv().is_ok() {
+                                self.drops.fetch_add(1, Ordering::Relaxed);
+                            }
+                            item = back;
+                        }
+                        Err(TrySendError::Disconnected(_)) => {
+                            self.drops.fetch_add(1, Ordering::Relaxed);
+                            return true;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Runs the graph with one thread per actor and a bounded crossbeam channel per edge (the edge's
+/// queue length and policy). An actor with several inputs takes whichever is ready (crossbeam
+/// `Select`); the order it consumed them in is reported to the observer, so that replay can feed
+/// the same order. A source thread polls until exhausted; an actor finishes when all of its
+/// non-feedback inputs are closed and empty (it then drains its feedback inputs, calls `stop`
+/// and closes its outputs). A failing or panicking actor sets a shared abort flag: every thread
+/// stops without calling `stop`, all threads are joined, and the first failure is reported.
+pub fn run_threaded(
+    graph: &Graph,
+    actors: Vec<Box<dyn Actor>>,
+    seed: u64,
+    obs: &Observer,
+) -> RunReport {
+    let t0 = Instant::now();
+    let slots = slots(graph, actors, seed);
+    let n = slots.len();
+    let abort = Arc::new(AtomicBool::new(false));
+    let failure: Arc<Mutex<Option<ActorFailure>>> = Arc::new(Mutex::new(None));
+    let drops: Vec<Arc<AtomicU64>> = graph
+        .edges
+        .iter()
+        .map(|_| Arc::new(AtomicU64::new(0)))
+        .collect();
+    let closed: Vec<Arc<AtomicBool>> = (0..n).map(|_| Arc::new(AtomicBool::new(false))).collect();
+    // Channels.
+    let mut txs: Vec<Option<EdgeTx>> = Vec::new();
+    let mut rxs: Vec<Vec<(Receiver<Item>, bool)>> = (0..n).map(|_| Vec::new()).collect();
+    for (ei, e) in graph.edges.iter().enumerate() {
+        let (tx, rx) = crossbeam_channel::bounded::<Item>(e.queue);
+        txs.push(Some(EdgeTx {
+            tx,
+            to_port: e.to.1,
+            rx: (e.policy == Policy::DropOldest).then(|| rx.clone()),
+            drops: drops[ei].clone(),
+            closed: closed[e.to.0].clone(),
+        }));
+        rxs[e.to.0].push((rx, e.feedback));
+    }
+    // Per actor: its outgoing edge senders, per port.
+    let mut outs: Vec<Vec<Vec<EdgeTx>>> = graph
+        .actors
+        .iter()
+        .map(|a| (0..a.factory.outputs.len()).map(|_| Vec::new()).collect())
+        .collect();
+    for (ei, e) in graph.edges.iter().enumerate() {
+        if let Some(t) = txs[ei].take() {
+            outs[e.from.0][e.from.1].push(t);
+        }
+    }
+    let mut frames_total = 0u64;
+    let mut stats: Vec<Option<ActorStats>> = (0..n).map(|_| None).collect();
+    std::thread::scope(|scope| {
+        let mut handles = Vec::new();
+        for ((mut slot, my_outs), my_rxs) in slots.into_iter().zip(outs).zip(rxs) {
+            let t_abort = abort.clone();
+            let t_failure = failure.clone();
+            let obs = obs.clone();
+            let my_closed = closed[slot.index].clone();
+            let is_source = graph.actors[slot.index].is_source();
+            let h = std::thread::Builder::new()
+                .name(format!("actor-{}", slot.id))
+                .spawn_scoped(scope, move || {
+                    let abort = t_abort;
+                    let failure = t_failure;
+                    let me = slot.index;
+                    let mut frames = 0u64;
+                    let fail = |f: ActorFailure| {
+                        let mut g = failure.lock().unwrap_or_else(PoisonError::into_inner);
+                        if g.is_none() {
+                            *g = Some(f);
+                        }
+                        abort.store(true, Ordering::SeqCst);
+                    };
+                    let send_all = |out: Vec<(usize, Message)>| -> bool {
+                        for (port, msg) in out {
+                            obs.emit(me, port, &msg);
+                            for e in &my_outs[port] {
+                                if !e.send((e.to_port, msg.clone(), (me, port)), &abort) {
+                                    return false;
+                                }
+                            }
+                        }
+                        true
+                    };
+                    let mut body = || -> Result<(), ActorFailure> {
+                        let (out, _) = slot.call(Call::Start)?;
+                        if !send_all(out) {
+                            return Ok(());
+                        }
+                        if is_source {
+                            loop {
+                                if abort.load(Ordering::SeqCst) {
+                                    return Ok(());
+                                }
+                                let (out, more) = slot.call(Call::Poll)?;
+                                frames += out.iter().filter(|(p, _)| *p == 0).count() as u64;
+                                if !send_all(out) {
+                                    return Ok(());
+                                }
+                                if !more {
+                                    break;
+                                }
+                            }
+                        } else {
+                            let mut sel = Select::new();
+                            for (rx, _) in &my_rxs {
+                                sel.recv(rx);
+                            }
+                            let mut open: Vec<bool> = vec![true; my_rxs.len()];
+                            let mut live_main =
+                                my_rxs.iter().filter(|(_, fb)| !*fb).count();
+                            while live_main > 0 {
+                                if abort.load(Ordering::SeqCst) {
+                                    return Ok(());
+                                }
+                                let Ok(i) = sel.ready_timeout(Duration::from_millis(50)) else {
+                                    continue;
+                                };
+                                match my_rxs[i].0.try_recv() {
+                                    Ok(item) => {
+                                        if !step_one(&mut slot, &obs, &my_rxs, i, item, &send_all)? {
+                                            return Ok(());
+                                        }
+                                    }
+                                    Err(TryRecvError::Empty) => {}
+                                    Err(TryRecvError::Disconnected) => {
+                                        sel.remove(i);
+                                        open[i] = false;
+                                        if !my_rxs[i].1 {
+                                            live_main -= 1;
+                                        }
+                                    }
+                                }
+                            }
+                            // Drain feedback inputs that are still open, without waiting.
+                            for (i, (rx, fb)) in my_rxs.iter().enumerate() {
+                                if *fb && open[i] {
+                                    while let Ok(item) = rx.try_recv() {
+                                        if !step_one(&mut slot, &obs, &my_rxs, i, item, &send_all)? {
+                                            return Ok(());
+                                        }
+                                    }
+                                }
+                            }
+                        }
+                        my_closed.store(true, Ordering::SeqCst);
+                        let (out, _) = slot.call(Call::Stop)?;
+                        send_all(out);
+                        Ok(())
+                    };
+                    let r = body();
+                    my_closed.store(true, Ordering::SeqCst);
+                    if let Err(f) = r {
+                        fail(f);
+                    }
+                    (slot.index, slot.stats, frames)
+                });
+            match h {
+                Ok(h) => handles.push(h),
+                Err(e) => {
+                    let mut g = failure.lock().unwrap_or_else(PoisonError::into_inner);
+                    if g.is_none() {
+                        *g = Some(ActorFailure {
+                            actor: graph.actors[handles.len()].id.clone(),
+                            context: " (start)".into(),
+                            reason: format!("cannot spawn its thread: {e}"),
+                        });
+                    }
+                    abort.store(true, Ordering::SeqCst);
+                }
+            }
+        }
+        for h in handles {
+            // Panics inside actors are caught in `Slot::call`; a join error would be an
+            // executor bug, reported as a failure rather than a crash.
+            match h.join() {
+                Ok((i, s, f)) => {
+                    stats[i] = Some(s);
+                    frames_total += f;
+                }
+                Err(_) => {
+                    let mut g = failure.lock().unwrap_or_else(PoisonError::into_inner);
+                    if g.is_none() {
+                        *g = Some(ActorFailure {
+                            actor: "?".into(),
+                            context: String::new(),
+                            reason: "an executor thread panicked".into(),
+                        });
+                    }
+                }
+            }
+        }
+    });
+    let actors: Vec<ActorStats> = stats
+        .into_iter()
+        .enumerate()
+        .map(|(i, s)| {
+            s.unwrap_or_else(|| ActorStats {
+                id: graph.actors[i].id.clone(),
+                type_name: graph.actors[i].type_name.clone(),
+                ..ActorStats::default()
+            })
+        })
+        .collect();
+    let failure = failure
+        .lock()
+        .unwrap_or_else(PoisonError::into_inner)
+        .clone();
+    RunReport {
+        executor: ExecutorKind::Threaded,
+        seed,
+        frames: frames_total,
+        wall: t0.elapsed(),
+        actors,
+        edge_drops: drops.iter().map(|d| d.load(Ordering::SeqCst)).collect(),
+        failure,
+    }
+}
+
+fn step_one(
+    slot: &mut Slot,
+    obs: &Observer,
+    rxs: &[(Receiver<Item>, bool)],
+    _i: usize,
+    item: Item,
+    send_all: &dyn Fn(Vec<(usize, Message)>) -> bool,
+) -> Result<bool, ActorFailure> {
+    let _ = rxs;
+    let (port, msg, src) = item;
+    obs.consume(slot.index, port, src, &msg.meta);
+    let (out, _) = slot.call(Call::Step(port, &msg))?;
+    Ok(send_all(out))
+}

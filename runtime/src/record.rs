@@ -1,0 +1,486 @@
+//! MCAP recording of runs, and reading recordings back (also truncated ones).
+//!
+//! Layout of a recording (see `docs/runtime.md`):
+//! - a metadata record `hislam.run` first: `graph` (the graph.toml text), `graph_file`, `seed`,
+//!   `hislam_version`, `executor`, `input`;
+//! - one channel per output port, topic `actor.port`, message encoding `postcard` (the encoded
+//!   [`hislam_msgs::Message`], metadata included), schema named after the message type with
+//!   encoding [`SCHEMA_ENCODING`] and a short text naming the Rust type; log time = the
+//!   message's `stamp_ns`, publish time = the run's global emission counter (exact order),
+//!   MCAP sequence = the port's seq (mod 2^32);
+//! - one channel per actor with inputs, topic `/hislam/inputs/<actor>`, JSON messages
+//!   `{"port":..,"topic":..,"seq":..}`: the order in which the actor consumed its inputs;
+//! - a metadata record `hislam.end` when the run finished (`failure` set if it failed).
+//!
+//! Chunks (zstd or lz4) are finished and flushed to the file every [`RecordOptions::flush_every`]
+//! messages or [`RecordOptions::flush_bytes`] bytes, so a killed run leaves every complete chunk
+//! readable.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use std::thread::JoinHandle;
+
+use crossbeam_channel::{Receiver, Sender};
+use hislam_msgs::{Message, MsgType};
+
+use crate::exec::{Event, Observer};
+use crate::graph::Graph;
+
+/// Schema encoding of the message channels (a hislam-specific text schema).
+pub const SCHEMA_ENCODING: &str = "hislam-rust";
+/// Message encoding of the message channels.
+pub const MESSAGE_ENCODING: &str = "postcard";
+/// Topic prefix of the input-order channels.
+pub const INPUTS_PREFIX: &str = "/hislam/inputs/";
+
+/// Errors of recording and reading recordings.
+#[derive(Debug, thiserror::Error)]
+pub enum RecordError {
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{}: MCAP: {reason}", path.display())]
+    Mcap { path: PathBuf, reason: String },
+    #[error("{}: {reason}", path.display())]
+    Format { path: PathBuf, reason: String },
+}
+
+/// Chunk compression.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Compression {
+    None,
+    Zstd,
+    Lz4,
+}
+
+/// Recorder settings.
+#[derive(Clone, Debug)]
+pub struct RecordOptions {
+    pub compression: Compression,
+    /// Finish the chunk and flush the file after this many messages.
+    pub flush_every: usize,
+    /// ... or after this many bytes of message data.
+    pub flush_bytes: usize,
+}
+
+impl Default for RecordOptions {
+    fn default() -> Self {
+        RecordOptions {
+            compression: Compression::Lz4,
+            flush_every: 256,
+            flush_bytes: 1 << 20,
+        }
+    }
+}
+
+/// What the run metadata record holds.
+#[derive(Clone, Debug)]
+pub struct RunInfo {
+    pub seed: u64,
+    pub executor: String,
+    /// The run's INPUT argument, if any.
+    pub input: Option<PathBuf>,
+}
+
+/// Counts of a finished recording.
+#[derive(Clone, Debug, Default)]
+pub struct RecordStats {
+    pub messages: u64,
+    pub bytes: u64,
+}
+
+/// A recorder running on its own thread.
+pub struct Recorder {
+    tx: Option<Sender<Event>>,
+    end_tx: Sender<Option<String>>,
+    handle: Option<JoinHandle<Result<RecordStats, RecordError>>>,
+    path: PathBuf,
+}
+
+fn mcap_err(path: &Path, e: mcap::McapError) -> RecordError {
+    RecordError::Mcap {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    }
+}
+
+fn schema_text(t: MsgType) -> String {
+    format!(
+        "hislam_msgs::Message with Payload::{} (postcard 1, hislam {})",
+        t.name(),
+        env!("CARGO_PKG_VERSION")
+    )
+}
+
+impl Recorder {
+    /// Creates `path` and starts the recorder thread. Send it events through [`Recorder::observer`].
+    pub fn start(
+        path: &Path,
+        graph: &Graph,
+        info: &RunInfo,
+        opts: &RecordOptions,
+    ) -> Result<Recorder, RecordError> {
+        let file = File::create(path).map_err(|e| RecordError::Io {
+            path: path.to_path_buf(),
+            source: e,
+        })?;
+        let compression = match opts.compression {
+            Compression::None => None,
+            Compression::Zstd => Some(mcap::Compression::Zstd),
+            Compression::Lz4 => Some(mcap::Compression::Lz4),
+        };
+        let mut w = mcap::WriteOptions::new()
+            .compression(compression)
+            .profile("hislam")
+            .chunk_size(Some(opts.flush_bytes as u64))
+            .create(BufWriter::new(file))
+            .map_err(|e| mcap_err(path, e))?;
+        let mut meta = BTreeMap::new();
+        meta.insert("graph".to_string(), graph.text.clone());
+        meta.insert("graph_file".to_string(), graph.file.clone());
+        meta.insert("seed".to_string(), info.seed.to_string());
+        meta.insert(
+            "hislam_version".to_string(),
+            env!("CARGO_PKG_VERSION").to_string(),
+        );
+        meta.insert("executor".to_string(), info.executor.clone());
+        if let Some(i) = &info.input {
+            meta.insert("input".to_string(), i.display().to_string());
+        }
+        w.write_metadata(&mcap::records::Metadata {
+            name: "hislam.run".into(),
+            metadata: meta,
+        })
+        .map_err(|e| mcap_err(path, e))?;
+        // Schemas per message type, channels per output port and per actor's inputs.
+        let mut schemas: BTreeMap<MsgType, u16> = BTreeMap::new();
+        let mut out_ch: Vec<Vec<u16>> = Vec::new();
+        let mut in_ch: Vec<Option<u16>> = Vec::new();
+        let input_schema = w
+            .add_schema(
+                "hislam.InputOrder",
+                "jsonschema",
+                br#"{"type":"object","properties":{"port":{"type":"string"},"topic":{"type":"string"},"seq":{"type":"integer"}}}"#,
+            )
+            .map_err(|e| mcap_err(path, e))?;
+        for (ai, a) in graph.actors.iter().enumerate() {
+            let mut chans = Vec::new();
+            for (pi, p) in a.factory.outputs.iter().enumerate() {
+                let sid = match schemas.get(&p.msg) {
+                    Some(s) => *s,
+                    None => {
+                        let s = w
+                            .add_schema(p.msg.name(), SCHEMA_ENCODING, schema_text(p.msg).as_bytes())
+                            .map_err(|e| mcap_err(path, e))?;
+                        schemas.insert(p.msg, s);
+                        s
+                    }
+                };
+                let mut cm = BTreeMap::new();
+                cm.insert("actor".to_string(), a.id.clone());
+                cm.insert("port".to_string(), p.name.to_string());
+                cm.insert("type".to_string(), a.type_name.clone());
+                let c = w
+                    .add_channel(sid, &graph.topic(ai, pi), MESSAGE_ENCODING, &cm)
+                    .map_err(|e| mcap_err(path, e))?;
+                chans.push(c);
+            }
+            out_ch.push(chans);
+            if a.factory.inputs.is_empty() {
+                in_ch.push(None);
+            } else {
+                let mut cm = BTreeMap::new();
+                cm.insert("actor".to_string(), a.id.clone());
+                let c = w
+                    .add_channel(
+                        input_schema,
+                        &format!("{INPUTS_PREFIX}{}", a.id),
+                        "json",
+                        &cm,
+                    )
+                    .map_err(|e| mcap_err(path, e))?;
+                in_ch.push(Some(c));
+            }
+        }
+        w.flush().map_err(|e| mcap_err(path, e))?;
+        let topics: Vec<Vec<String>> = graph
+            .actors
+            .iter()
+            .enumerate()
+            .map(|(ai, a)| {
+                (0..a.factory.outputs.len())
+                    .map(|pi| graph.topic(ai, pi))
+                    .collect()
+            })
+            .collect();
+        let (tx, rx) = crossbeam_channel::bounded::<Event>(4096);
+        let (end_tx, end_rx) = crossbeam_channel::bounded::<Option<String>>(1);
+        let p = path.to_path_buf();
+        let opts = opts.clone();
+        let handle = std::thread::Builder::new()
+            .name("recorder".into())
+            .spawn(move || writer_loop(w, &p, rx, end_rx, out_ch, in_ch, topics, opts))
+            .map_err(|e| RecordError::Io {
+                path: path.to_path_buf(),
+                source: e,
+            })?;
+        Ok(Recorder {
+            tx: Some(tx),
+            end_tx,
+            handle: Some(handle),
+            path: path.to_path_buf(),
+        })
+    }
+
+    /// An observer for the executor (drop every clone before [`Recorder::finish`]).
+    pub fn observer(&self) -> Observer {
+        match &self.tx {
+            Some(tx) => Observer::new(tx.clone()),
+            None => Observer::default(),
+        }
+    }
+
+    /// Writes the end record (with the failure, if the run failed) and the MCAP summary.
+    pub fn finish(mut self, failure: Option<String>) -> Result<RecordStats, RecordError> {
+        self.tx = None;
+        let _ = self.end_tx.send(failure);
+        match self.handle.take().map(|h| h.join()) {
+            Some(Ok(r)) => r,
+            _ => Err(RecordError::Format {
+                path: self.path.clone(),
+                reason: "the recorder thread panicked".into(),
+            }),
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn writer_loop(
+    mut w: mcap::Writer<BufWriter<File>>,
+    path: &Path,
+    rx: Receiver<Event>,
+    end_rx: Receiver<Option<String>>,
+    out_ch: Vec<Vec<u16>>,
+    in_ch: Vec<Option<u16>>,
+    topics: Vec<Vec<String>>,
+    opts: RecordOptions,
+) -> Result<RecordStats, RecordError> {
+    let mut stats = RecordStats::default();
+    let mut since_flush = 0usize;
+    let mut bytes_since = 0usize;
+    // Runs until every sender is gone.
+    for ev in rx.iter() {
+        match ev {
+            Event::Emit {
+                counter,
+                actor,
+                port,
+                msg,
+            } => {
+                let data = postcard::to_stdvec(&msg).map_err(|e| RecordError::Format {
+                    path: path.to_path_buf(),
+                    reason: format!("cannot encode a message of `{}`: {e}", topics[actor][port]),
+                })?;
+                let header = mcap::records::MessageHeader {
+                    channel_id: out_ch[actor][port],
+                    sequence: msg.meta.seq as u32,
+                    log_time: msg.meta.stamp_ns.max(0) as u64,
+                    publish_time: counter,
+                };
+                w.write_to_known_channel(&header, &data)
+                    .map_err(|e| mcap_err(path, e))?;
+                bytes_since += data.len();
+                stats.bytes += data.len() as u64;
+            }
+            Event::Consume {
+                counter,
+                actor,
+                port,
+                src_actor,
+                src_port,
+                seq,
+                stamp_ns,
+            } => {
+                let Some(ch) = in_ch[actor] else { continue };
+                let rec = InputRecord {
+                    port,
+                    topic: topics[src_actor][src_port].clone(),
+                    seq,
+                };
+                let data = serde_json::to_vec(&rec).map_err(|e| RecordError::Format {
+                    path: path.to_path_buf(),
+                    reason: e.to_string(),
+                })?;
+                let header = mcap::records::MessageHeader {
+                    channel_id: ch,
+                    sequence: seq as u32,
+                    log_time: stamp_ns.max(0) as u64,
+                    publish_time: counter,
+                };
+                w.write_to_known_channel(&header, &data)
+                    .map_err(|e| mcap_err(path, e))?;
+                bytes_since += data.len();
+            }
+        }
+        stats.messages += 1;
+        since_flush += 1;
+        if since_flush >= opts.flush_every || bytes_since >= opts.flush_bytes {
+            w.flush().map_err(|e| mcap_err(path, e))?;
+            since_flush = 0;
+            bytes_since = 0;
+        }
+    }
+    let failure = end_rx.recv().ok().flatten();
+    let mut meta = BTreeMap::new();
+    meta.insert("complete".to_string(), "true".to_string());
+    meta.insert("messages".to_string(), stats.messages.to_string());
+    if let Some(f) = failure {
+        meta.insert("failure".to_string(), f);
+    }
+    w.write_metadata(&mcap::records::Metadata {
+        name: "hislam.end".into(),
+        metadata: meta,
+    })
+    .map_err(|e| mcap_err(path, e))?;
+    w.finish().map_err(|e| mcap_err(path, e))?;
+    Ok(stats)
+}
+
+/// One entry of an input-order channel: the actor consumed message `seq` of `topic` on its
+/// input port (`port` is the input port's index in the actor type's declaration).
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct InputRecord {
+    pub port: usize,
+    pub topic: String,
+    pub seq: u64,
+}
+
+/// One recorded output message.
+#[derive(Clone, Debug)]
+pub struct RecordedMsg {
+    /// Global emission counter (publish time).
+    pub counter: u64,
+    /// The postcard bytes as recorded.
+    pub data: Vec<u8>,
+    pub msg: Message,
+}
+
+/// A recording read into memory.
+#[derive(Clone, Debug, Default)]
+pub struct Recording {
+    /// The `hislam.run` metadata.
+    pub run: BTreeMap<String, String>,
+    /// The `hislam.end` metadata; `None` when the run did not finish (killed, truncated file).
+    pub end: Option<BTreeMap<String, String>>,
+    /// Output messages by topic, in recorded order.
+    pub topics: BTreeMap<String, Vec<RecordedMsg>>,
+    /// Input order by actor id.
+    pub inputs: BTreeMap<String, Vec<InputRecord>>,
+    /// Number of messages read.
+    pub messages: u64,
+    /// Set when reading stopped early: why, and at which byte offset the last good data ended.
+    pub truncated: Option<String>,
+}
+
+impl Recording {
+    /// The graph.toml text of the run.
+    pub fn graph_text(&self) -> Option<&str> {
+        self.run.get("graph").map(String::as_str)
+    }
+    /// The run seed.
+    pub fn seed(&self) -> Option<u64> {
+        self.run.get("seed").and_then(|s| s.parse().ok())
+    }
+}
+
+/// Reads a recording. A file cut short (a killed run) or damaged after some complete chunks is
+/// read up to the damage, and [`Recording::truncated`] says so; a file that is not a hislam
+/// recording at all is an error.
+pub fn read(path: &Path) -> Result<Recording, RecordError> {
+    let bytes = std::fs::read(path).map_err(|e| RecordError::Io {
+        path: path.to_path_buf(),
+        source: e,
+    })?;
+    if bytes.len() < 8 || &bytes[..8] != mcap::MAGIC {
+        return Err(RecordError::Format {
+            path: path.to_path_buf(),
+            reason: "not an MCAP file (bad magic)".into(),
+        });
+    }
+    let mut rec = Recording::default();
+    let flat = mcap::read::ChunkFlattener::new_with_options(
+        &bytes,
+        mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs,
+    )
+    .map_err(|e| mcap_err(path, e))?;
+    let mut channels: BTreeMap<u16, String> = BTreeMap::new();
+    for r in flat {
+        let r = match r {
+            Ok(r) => r,
+            Err(e) => {
+                rec.truncated = Some(format!("{e}"));
+                break;
+            }
+        };
+        use mcap::records::Record;
+        match r {
+            Record::Metadata(m) if m.name == "hislam.run" => rec.run = m.metadata,
+            Record::Metadata(m) if m.name == "hislam.end" => rec.end = Some(m.metadata),
+            Record::Channel(c) => {
+                channels.insert(c.id, c.topic.to_string());
+            }
+            Record::Message { header, data } => {
+                let Some(topic) = channels.get(&header.channel_id) else {
+                    rec.truncated = Some(format!(
+                        "message on unknown channel {}",
+                        header.channel_id
+                    ));
+                    break;
+                };
+                rec.messages += 1;
+                if let Some(actor) = topic.strip_prefix(INPUTS_PREFIX) {
+                    let ir: InputRecord =
+                        serde_json::from_slice(&data).map_err(|e| RecordError::Format {
+                            path: path.to_path_buf(),
+                            reason: format!("corrupt input-order record on `{topic}`: {e}"),
+                        })?;
+                    rec.inputs.entry(actor.to_string()).or_default().push(ir);
+                } else {
+                    let msg: Message =
+                        postcard::from_bytes(&data).map_err(|e| RecordError::Format {
+                            path: path.to_path_buf(),
+                            reason: format!(
+                                "corrupt message on `{topic}` (publish time {}): {e}",
+                                header.publish_time
+                            ),
+                        })?;
+                    rec.topics.entry(topic.clone()).or_default().push(RecordedMsg {
+                        counter: header.publish_time,
+                        data: data.into_owned(),
+                        msg,
+                    });
+                }
+            }
+            Record::DataEnd(_) => break,
+            _ => {}
+        }
+    }
+    if rec.run.is_empty() {
+        return Err(RecordError::Format {
+            path: path.to_path_buf(),
+            reason: match &rec.truncated {
+                Some(t) => format!("no hislam run metadata could be read ({t})"),
+                None => "not a hislam recording (no `hislam.run` metadata)".into(),
+            },
+        });
+    }
+    if rec.end.is_none() && rec.truncated.is_none() {
+        rec.truncated = Some("the recording ends before the run's end record".into());
+    }
+    Ok(rec)
+}
