@@ -135,6 +135,10 @@ pub enum Event {
 pub struct Observer {
     tx: Option<Sender<Event>>,
     counter: Arc<AtomicU64>,
+    /// Which actors are sources (for the progress count), and the count of their first-port
+    /// messages so far.
+    sources: Arc<Vec<bool>>,
+    frames: Arc<AtomicU64>,
 }
 
 impl Observer {
@@ -142,13 +146,28 @@ impl Observer {
     pub fn new(tx: Sender<Event>) -> Observer {
         Observer {
             tx: Some(tx),
-            counter: Arc::new(AtomicU64::new(0)),
+            ..Observer::default()
         }
+    }
+
+    /// Counts the messages that the sources of `graph` emit on their first port (see
+    /// [`Observer::frames`]), for progress display.
+    pub fn with_progress(mut self, graph: &Graph) -> Observer {
+        self.sources = Arc::new(graph.actors.iter().map(|a| a.is_source()).collect());
+        self
+    }
+
+    /// Frames emitted by sources so far (with [`Observer::with_progress`]).
+    pub fn frames(&self) -> u64 {
+        self.frames.load(Ordering::Relaxed)
     }
     fn next(&self) -> u64 {
         self.counter.fetch_add(1, Ordering::SeqCst)
     }
     fn emit(&self, actor: usize, port: usize, msg: &Message) {
+        if port == 0 && self.sources.get(actor).copied().unwrap_or(false) {
+            self.frames.fetch_add(1, Ordering::Relaxed);
+        }
         if let Some(tx) = &self.tx {
             let counter = self.next();
             let _ = tx.send(Event::Emit {
@@ -550,10 +569,7 @@ impl EdgeTx {
             None => {
                 let mut item = item;
                 loop {
-                    match self
-                        .tx
-                        .send_timeout(item, Duration::from_millis(50))
-                    {
+                    match self.tx.send_timeout(item, Duration::from_millis(50)) {
                         Ok(()) => return true,
                         Err(crossbeam_channel::SendTimeoutError::Timeout(back)) => {
                             if abort.load(Ordering::SeqCst) || self.closed.load(Ordering::SeqCst) {
@@ -700,8 +716,7 @@ pub fn run_threaded(
                                 sel.recv(rx);
                             }
                             let mut open: Vec<bool> = vec![true; my_rxs.len()];
-                            let mut live_main =
-                                my_rxs.iter().filter(|(_, fb)| !*fb).count();
+                            let mut live_main = my_rxs.iter().filter(|(_, fb)| !*fb).count();
                             while live_main > 0 {
                                 if abort.load(Ordering::SeqCst) {
                                     return Ok(());
@@ -711,7 +726,8 @@ pub fn run_threaded(
                                 };
                                 match my_rxs[i].0.try_recv() {
                                     Ok(item) => {
-                                        if !step_one(&mut slot, &obs, &my_rxs, i, item, &send_all)? {
+                                        if !step_one(&mut slot, &obs, &my_rxs, i, item, &send_all)?
+                                        {
                                             return Ok(());
                                         }
                                     }
@@ -729,7 +745,8 @@ pub fn run_threaded(
                             for (i, (rx, fb)) in my_rxs.iter().enumerate() {
                                 if *fb && open[i] {
                                     while let Ok(item) = rx.try_recv() {
-                                        if !step_one(&mut slot, &obs, &my_rxs, i, item, &send_all)? {
+                                        if !step_one(&mut slot, &obs, &my_rxs, i, item, &send_all)?
+                                        {
                                             return Ok(());
                                         }
                                     }

@@ -214,7 +214,7 @@ fn suggest<'a>(name: &str, candidates: impl Iterator<Item = &'a str>) -> String 
         .map(|c| (edit_distance(name, c), c))
         .min_by(|x, y| x.0.cmp(&y.0).then(x.1.cmp(y.1)));
     match best {
-        Some((d, c)) if d <= name.chars().count().max(3) / 2 + 1 => {
+        Some((d, c)) if d <= (name.chars().count() / 3).max(1) => {
             format!(" (did you mean `{c}`?)")
         }
         _ => String::new(),
@@ -309,7 +309,11 @@ pub fn load_str(
 
     for (key, kspan, v) in entries(root.get_ref()) {
         match key {
-            "version" => match v.get_ref().as_integer().and_then(|i| i.as_str().parse().ok()) {
+            "version" => match v
+                .get_ref()
+                .as_integer()
+                .and_then(|i| i.as_str().parse().ok())
+            {
                 Some(n) if n == GRAPH_VERSION => version = Some(n),
                 Some(n) => {
                     version = Some(n);
@@ -323,7 +327,11 @@ pub fn load_str(
                     ck.err(v.span().start, "`version` must be an integer".into())
                 }
             },
-            "seed" => match v.get_ref().as_integer().and_then(|i| i.as_str().parse().ok()) {
+            "seed" => match v
+                .get_ref()
+                .as_integer()
+                .and_then(|i| i.as_str().parse().ok())
+            {
                 Some(n) => seed = n,
                 None => ck.err(
                     v.span().start,
@@ -344,7 +352,10 @@ pub fn load_str(
                         raw_actors.push(parse_actor(&mut ck, item, params, registry));
                     }
                 }
-                None => ck.err(v.span().start, "`actor` must be an array of tables ([[actor]])".into()),
+                None => ck.err(
+                    v.span().start,
+                    "`actor` must be an array of tables ([[actor]])".into(),
+                ),
             },
             "edge" => match v.get_ref().as_array() {
                 Some(items) => {
@@ -354,7 +365,10 @@ pub fn load_str(
                         }
                     }
                 }
-                None => ck.err(v.span().start, "`edge` must be an array of tables ([[edge]])".into()),
+                None => ck.err(
+                    v.span().start,
+                    "`edge` must be an array of tables ([[edge]])".into(),
+                ),
             },
             other => ck.err(
                 kspan.start,
@@ -500,6 +514,8 @@ pub fn load_str(
     }
 
     if !ck.diags.is_empty() {
+        // By position; problems at the same position keep the order of the checks.
+        ck.diags.sort_by_key(|d| (d.line, d.col));
         return Err(GraphErrors(ck.diags));
     }
     let actors: Vec<ActorSpec> = raw_actors.into_iter().filter_map(|r| r.spec).collect();
@@ -694,12 +710,18 @@ fn check_params(
             if let Some(min) = prop.get("minimum").and_then(|m| m.as_f64())
                 && x < min
             {
-                ck.err(vs.start, format!("{prefix} `{k}`: {x} is below the minimum {min}"));
+                ck.err(
+                    vs.start,
+                    format!("{prefix} `{k}`: {x} is below the minimum {min}"),
+                );
             }
             if let Some(max) = prop.get("maximum").and_then(|m| m.as_f64())
                 && x > max
             {
-                ck.err(vs.start, format!("{prefix} `{k}`: {x} is above the maximum {max}"));
+                ck.err(
+                    vs.start,
+                    format!("{prefix} `{k}`: {x} is above the maximum {max}"),
+                );
             }
         }
     }

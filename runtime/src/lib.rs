@@ -9,6 +9,9 @@ pub mod actor;
 pub mod exec;
 pub mod graph;
 pub mod record;
+pub mod replay;
+pub mod schema;
+pub mod summary;
 
 pub use actor::{
     Actor, ActorError, ActorFactory, BuildCtx, Ctx, Emitted, ParamError, PortSpec, Registry,

@@ -175,7 +175,11 @@ impl Recorder {
                     Some(s) => *s,
                     None => {
                         let s = w
-                            .add_schema(p.msg.name(), SCHEMA_ENCODING, schema_text(p.msg).as_bytes())
+                            .add_schema(
+                                p.msg.name(),
+                                SCHEMA_ENCODING,
+                                schema_text(p.msg).as_bytes(),
+                            )
                             .map_err(|e| mcap_err(path, e))?;
                         schemas.insert(p.msg, s);
                         s
@@ -436,10 +440,8 @@ pub fn read(path: &Path) -> Result<Recording, RecordError> {
             }
             Record::Message { header, data } => {
                 let Some(topic) = channels.get(&header.channel_id) else {
-                    rec.truncated = Some(format!(
-                        "message on unknown channel {}",
-                        header.channel_id
-                    ));
+                    rec.truncated =
+                        Some(format!("message on unknown channel {}", header.channel_id));
                     break;
                 };
                 rec.messages += 1;
@@ -459,11 +461,14 @@ pub fn read(path: &Path) -> Result<Recording, RecordError> {
                                 header.publish_time
                             ),
                         })?;
-                    rec.topics.entry(topic.clone()).or_default().push(RecordedMsg {
-                        counter: header.publish_time,
-                        data: data.into_owned(),
-                        msg,
-                    });
+                    rec.topics
+                        .entry(topic.clone())
+                        .or_default()
+                        .push(RecordedMsg {
+                            counter: header.publish_time,
+                            data: data.into_owned(),
+                            msg,
+                        });
                 }
             }
             Record::DataEnd(_) => break,

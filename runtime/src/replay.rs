@@ -1,0 +1,315 @@
+//! Replay of recordings: re-running a graph from recorded source messages, and verification that
+//! every actor reproduces its recorded outputs byte for byte when fed its recorded inputs in the
+//! recorded order.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use hislam_msgs::Message;
+
+use crate::actor::{Actor, ActorError, BuildCtx, Ctx, Registry};
+use crate::exec::{Call, Slot};
+use crate::graph::{self, Graph};
+use crate::record::Recording;
+
+/// Errors of replay.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    #[error("{0}")]
+    Graph(String),
+    #[error("{0}")]
+    Source(String),
+}
+
+/// The graph of a recording, checked against `registry` (diagnostics name `<FILE>:graph.toml`).
+pub fn graph_of(rec: &Recording, file: &Path, registry: &Registry) -> Result<Graph, ReplayError> {
+    let text = rec.graph_text().ok_or_else(|| {
+        ReplayError::Graph(format!(
+            "{}: the recording holds no graph.toml",
+            file.display()
+        ))
+    })?;
+    let name = format!("{}:graph.toml", file.display());
+    graph::load_str(&name, Path::new("."), text, registry)
+        .map_err(|e| ReplayError::Graph(e.to_string()))
+}
+
+/// A source that re-emits recorded messages of some topics, in recorded order, one per poll.
+/// Output port `k` replays topic `topics[k]`.
+pub struct RecordedSource {
+    /// (output port, message), sorted by the global emission counter.
+    queue: std::collections::VecDeque<(usize, Message)>,
+    names: Vec<&'static str>,
+}
+
+impl RecordedSource {
+    /// Replays, for actor `id` of `graph`, the recorded topics `id.port` of its outputs.
+    pub fn new(
+        graph: &Graph,
+        actor: usize,
+        rec: &Recording,
+    ) -> Result<RecordedSource, ReplayError> {
+        let spec = &graph.actors[actor];
+        let mut all: Vec<(u64, usize, Message)> = Vec::new();
+        let mut found = false;
+        for (pi, _) in spec.factory.outputs.iter().enumerate() {
+            let topic = graph.topic(actor, pi);
+            if let Some(msgs) = rec.topics.get(&topic) {
+                found = true;
+                all.extend(msgs.iter().map(|m| (m.counter, pi, m.msg.clone())));
+            }
+        }
+        if !found && !spec.factory.outputs.is_empty() {
+            return Err(ReplayError::Source(format!(
+                "the recording has no messages of source actor `{}` (topics `{}.*`)",
+                spec.id, spec.id
+            )));
+        }
+        all.sort_by_key(|(c, _, _)| *c);
+        Ok(RecordedSource {
+            queue: all.into_iter().map(|(_, p, m)| (p, m)).collect(),
+            names: spec.factory.outputs.iter().map(|p| p.name).collect(),
+        })
+    }
+}
+
+impl Actor for RecordedSource {
+    fn poll(&mut self, ctx: &mut Ctx) -> Result<bool, ActorError> {
+        if let Some((p, m)) = self.queue.pop_front() {
+            ctx.emit_at(self.names[p], m.meta.frame, m.meta.stamp_ns, m.payload)?;
+        }
+        Ok(!self.queue.is_empty())
+    }
+    fn step(&mut self, port: &str, _msg: &Message, _ctx: &mut Ctx) -> Result<(), ActorError> {
+        Err(ActorError::input(port, "a recorded source has no inputs"))
+    }
+    fn snapshot(&self) -> Result<Vec<u8>, ActorError> {
+        Err(ActorError::Snapshot(
+            "recorded sources restart from the recording".into(),
+        ))
+    }
+    fn restore(&mut self, _state: &[u8]) -> Result<(), ActorError> {
+        Err(ActorError::Snapshot(
+            "recorded sources restart from the recording".into(),
+        ))
+    }
+}
+
+/// Replaces every source actor (no inputs) of `graph` by a replayer of its recorded outputs.
+/// This is the rule for `hislam run X.mcap` and `hislam replay X.mcap`: the graph's source
+/// actors must have the same ids as in the recording.
+pub fn swap_sources(
+    graph: &Graph,
+    actors: &mut [Box<dyn Actor>],
+    rec: &Recording,
+) -> Result<usize, ReplayError> {
+    let mut n = 0;
+    for (i, a) in graph.actors.iter().enumerate() {
+        if a.is_source() {
+            actors[i] = Box::new(RecordedSource::new(graph, i, rec)?);
+            n += 1;
+        }
+    }
+    Ok(n)
+}
+
+/// Outcome of [`verify`].
+#[derive(Clone, Debug, Default)]
+pub struct VerifyReport {
+    /// Output messages compared.
+    pub messages: u64,
+    /// Actors verified.
+    pub actors: usize,
+    /// The earliest divergence (by recorded emission order): `actor X, port P, seq S: ...`.
+    pub divergence: Option<String>,
+    /// Actors that could not be rebuilt (e.g. a source whose dataset is not on this machine).
+    pub skipped: Vec<String>,
+    /// Set when the recording is incomplete: the comparison covered its complete part only.
+    pub truncated: Option<String>,
+}
+
+fn describe(m: &Message) -> String {
+    let p = match &m.payload {
+        hislam_msgs::Payload::Scalar(x) => format!("Scalar({x})"),
+        other => format!("{}", other.msg_type()),
+    };
+    format!("frame {}, stamp {} ns, {p}", m.meta.frame, m.meta.stamp_ns)
+}
+
+/// Feeds each actor (or only `only`) its recorded inputs in recorded order and byte-compares its
+/// outputs with the recorded ones. For a complete recording missing or extra outputs are
+/// divergences; for a truncated one the common prefix is compared and inputs whose message was
+/// not recorded end the actor's feed.
+pub fn verify(
+    graph: &Graph,
+    rec: &Recording,
+    build: &BuildCtx,
+    only: Option<&str>,
+) -> Result<VerifyReport, ReplayError> {
+    let seed = rec.seed().unwrap_or(graph.seed);
+    let complete = rec.truncated.is_none() && rec.end.is_some();
+    let mut report = VerifyReport {
+        truncated: rec.truncated.clone(),
+        ..VerifyReport::default()
+    };
+    if let Some(o) = only
+        && graph.actor_index(o).is_none()
+    {
+        let ids: Vec<&str> = graph.actors.iter().map(|a| a.id.as_str()).collect();
+        return Err(ReplayError::Graph(format!(
+            "no actor `{o}` in the recorded graph (actors: {})",
+            ids.join(", ")
+        )));
+    }
+    let mut earliest: Option<(u64, String)> = None;
+    for &ai in &graph.order {
+        let spec = &graph.actors[ai];
+        if only.is_some_and(|o| o != spec.id) {
+            continue;
+        }
+        let actor = match (spec.factory.build)(&spec.params, build) {
+            Ok(a) => a,
+            Err(e) => {
+                report.skipped.push(format!(
+                    "{}: cannot rebuild it here: {}",
+                    spec.id,
+                    graph.param_diagnostic(ai, &e)
+                ));
+                continue;
+            }
+        };
+        let mut slot = Slot::new(graph, ai, actor, seed);
+        let nports = spec.factory.outputs.len();
+        let mut outs: Vec<Vec<Message>> = vec![Vec::new(); nports];
+        let recorded: Vec<&[crate::record::RecordedMsg]> = (0..nports)
+            .map(|p| {
+                rec.topics
+                    .get(&graph.topic(ai, p))
+                    .map(Vec::as_slice)
+                    .unwrap_or(&[])
+            })
+            .collect();
+        let rec_total: usize = recorded.iter().map(|r| r.len()).sum();
+        let collect = |r: Result<(Vec<(usize, Message)>, bool), crate::exec::ActorFailure>,
+                       outs: &mut Vec<Vec<Message>>|
+         -> Result<bool, String> {
+            match r {
+                Ok((o, more)) => {
+                    for (p, m) in o {
+                        outs[p].push(m);
+                    }
+                    Ok(more)
+                }
+                Err(f) => Err(f.to_string()),
+            }
+        };
+        let mut failed: Option<String> = None;
+        let mut fed_all = true;
+        if let Err(e) = collect(slot.call(Call::Start), &mut outs) {
+            failed = Some(e);
+        }
+        if failed.is_none() && spec.is_source() {
+            loop {
+                // A truncated recording: stop once the recorded part is covered.
+                let have: usize = outs.iter().map(Vec::len).sum();
+                if !complete && have >= rec_total {
+                    fed_all = false;
+                    break;
+                }
+                match collect(slot.call(Call::Poll), &mut outs) {
+                    Ok(true) => {}
+                    Ok(false) => break,
+                    Err(e) => {
+                        failed = Some(e);
+                        break;
+                    }
+                }
+            }
+        } else if failed.is_none() {
+            let by_topic: BTreeMap<&str, &[crate::record::RecordedMsg]> = rec
+                .topics
+                .iter()
+                .map(|(k, v)| (k.as_str(), v.as_slice()))
+                .collect();
+            for ir in rec.inputs.get(&spec.id).map(Vec::as_slice).unwrap_or(&[]) {
+                let msg = by_topic.get(ir.topic.as_str()).and_then(|v| {
+                    v.get(ir.seq as usize)
+                        .filter(|m| m.msg.meta.seq == ir.seq)
+                        .or_else(|| v.iter().find(|m| m.msg.meta.seq == ir.seq))
+                });
+                let Some(m) = msg else {
+                    fed_all = false;
+                    break;
+                };
+                if let Err(e) = collect(slot.call(Call::Step(ir.port, &m.msg)), &mut outs) {
+                    failed = Some(e);
+                    break;
+                }
+            }
+        }
+        if failed.is_none() && fed_all && complete {
+            if let Err(e) = collect(slot.call(Call::Stop), &mut outs) {
+                failed = Some(e);
+            }
+        }
+        report.actors += 1;
+        // Compare, port by port; keep the divergence that came first in the recording.
+        let mut first: Option<(u64, String)> = None;
+        for p in 0..nports {
+            let port = spec.factory.outputs[p].name;
+            let got = &outs[p];
+            let want = recorded[p];
+            let n = got.len().min(want.len());
+            for k in 0..n {
+                report.messages += 1;
+                let bytes = postcard::to_stdvec(&got[k]).unwrap_or_default();
+                if bytes != want[k].data {
+                    let d = format!(
+                        "actor {}, port {port}, seq {}: recorded {}, replayed {}",
+                        spec.id,
+                        want[k].msg.meta.seq,
+                        describe(&want[k].msg),
+                        describe(&got[k])
+                    );
+                    if first.as_ref().is_none_or(|f| want[k].counter < f.0) {
+                        first = Some((want[k].counter, d));
+                    }
+                    break;
+                }
+            }
+            if complete && got.len() != want.len() && first.is_none() {
+                let d = if got.len() > want.len() {
+                    format!(
+                        "actor {}, port {port}, seq {}: replay emitted a message the recording does not have ({})",
+                        spec.id,
+                        want.len(),
+                        describe(&got[want.len()])
+                    )
+                } else {
+                    format!(
+                        "actor {}, port {port}, seq {}: the recording has a message the replay did not emit ({})",
+                        spec.id,
+                        got.len(),
+                        describe(&want[got.len()].msg)
+                    )
+                };
+                let c = want.get(got.len()).map(|m| m.counter).unwrap_or(u64::MAX);
+                first = Some((c, d));
+            }
+        }
+        if let Some(f) = failed
+            && first.is_none()
+            && complete
+            && rec.end.as_ref().and_then(|e| e.get("failure")).is_none()
+        {
+            first = Some((u64::MAX, format!("actor {}: replay failed: {f}", spec.id)));
+        }
+        if let Some(f) = first
+            && earliest.as_ref().is_none_or(|e| f.0 < e.0)
+        {
+            earliest = Some(f);
+        }
+    }
+    report.divergence = earliest.map(|e| e.1);
+    Ok(report)
+}
