@@ -216,6 +216,7 @@ fn finish_run(r: &RunReport, quiet: bool) -> anyhow::Result<()> {
 }
 
 fn main() {
+    exec::install_panic_hook();
     if let Err(e) = real_main() {
         eprintln!("error: {e:#}");
         std::process::exit(1);

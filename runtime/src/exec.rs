@@ -251,6 +251,21 @@ pub struct Slot {
     pub stats: ActorStats,
 }
 
+thread_local! {
+    static IN_ACTOR: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Installs a panic hook that stays silent for panics inside actor calls (they are caught and
+/// reported as an [`ActorFailure`] naming the actor) and prints every other panic as before.
+pub fn install_panic_hook() {
+    let default = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        if !IN_ACTOR.with(|f| f.get()) {
+            default(info);
+        }
+    }));
+}
+
 /// Which hook is called.
 #[derive(Clone, Copy)]
 pub enum Call<'m> {
@@ -296,7 +311,8 @@ impl Slot {
                 &mut warnings,
             );
             let actor = &mut self.actor;
-            catch_unwind(AssertUnwindSafe(|| match call {
+            IN_ACTOR.with(|f| f.set(true));
+            let r = catch_unwind(AssertUnwindSafe(|| match call {
                 Call::Start => actor.start(&mut ctx).map(|_| true),
                 Call::Poll => actor.poll(&mut ctx),
                 Call::Step(p, m) => {
@@ -304,7 +320,9 @@ impl Slot {
                     actor.step(name, m, &mut ctx).map(|_| true)
                 }
                 Call::Stop => actor.stop(&mut ctx).map(|_| true),
-            }))
+            }));
+            IN_ACTOR.with(|f| f.set(false));
+            r
         };
         self.stats.step_ns += t0.elapsed().as_nanos() as u64;
         self.stats.calls += 1;

@@ -147,7 +147,10 @@ pub fn verify(
     only: Option<&str>,
 ) -> Result<VerifyReport, ReplayError> {
     let seed = rec.seed().unwrap_or(graph.seed);
-    let complete = rec.truncated.is_none() && rec.end.is_some();
+    // A run that was killed, cut short or stopped by a failure only covers a prefix of what each
+    // actor would have done: compare that prefix.
+    let failed_run = rec.end.as_ref().is_some_and(|e| e.contains_key("failure"));
+    let complete = rec.truncated.is_none() && rec.end.is_some() && !failed_run;
     let mut report = VerifyReport {
         truncated: rec.truncated.clone(),
         ..VerifyReport::default()
@@ -300,7 +303,6 @@ pub fn verify(
         if let Some(f) = failed
             && first.is_none()
             && complete
-            && rec.end.as_ref().and_then(|e| e.get("failure")).is_none()
         {
             first = Some((u64::MAX, format!("actor {}: replay failed: {f}", spec.id)));
         }

@@ -1,0 +1,524 @@
+//! End-to-end tests of the runtime through the `hislam` binary (and a few through the library).
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+use hislam_runtime::graph;
+use hislam_runtime::record;
+
+const BIN: &str = env!("CARGO_BIN_EXE_hislam");
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn graphs() -> PathBuf {
+    root().join("tests/graphs")
+}
+
+/// A fresh scratch directory for one test.
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("hislam-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn hislam(args: &[&str], cwd: &Path) -> Output {
+    Command::new(BIN)
+        .args(args)
+        .current_dir(cwd)
+        .env_remove("HISLAM_TEST_SCALE_BUG")
+        .output()
+        .unwrap()
+}
+
+fn text(o: &Output) -> (String, String) {
+    (
+        String::from_utf8_lossy(&o.stdout).into_owned(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
+}
+
+fn assert_no_panic(o: &Output) {
+    let (out, err) = text(o);
+    assert!(
+        !err.contains("panicked at") && !out.contains("panicked at"),
+        "the binary panicked:\n{out}\n{err}"
+    );
+}
+
+#[test]
+fn check_reports_every_problem_with_positions_golden() {
+    let o = hislam(&["check", "tests/graphs/broken.toml"], &root());
+    assert!(!o.status.success());
+    let (_, err) = text(&o);
+    let expected = std::fs::read_to_string(graphs().join("broken.expected")).unwrap();
+    let mut lines: Vec<&str> = err.lines().collect();
+    let last = lines.pop().unwrap();
+    assert_eq!(
+        last,
+        "error: tests/graphs/broken.toml: 17 errors in the graph"
+    );
+    assert_eq!(lines.join("\n"), expected.trim_end());
+}
+
+#[test]
+fn check_accepts_good_graphs_and_reports_toml_syntax_errors() {
+    for g in ["pipeline.toml", "feedback.toml"] {
+        let o = hislam(&["check", &format!("tests/graphs/{g}")], &root());
+        assert!(o.status.success(), "{g}: {:?}", text(&o));
+    }
+    let d = scratch("syntax");
+    std::fs::write(
+        d.join("g.toml"),
+        "version = 1\n[[actor]]\nid = \"a\"\ntype = = \"test.counter\"\n",
+    )
+    .unwrap();
+    let o = hislam(&["check", "g.toml"], &d);
+    let (_, err) = text(&o);
+    assert!(!o.status.success());
+    assert!(err.starts_with("g.toml:4:"), "{err}");
+    assert!(err.contains("error: invalid TOML"), "{err}");
+    let o = hislam(&["check", "missing.toml"], &d);
+    let (_, err) = text(&o);
+    assert!(!o.status.success());
+    assert!(
+        err.contains("missing.toml:1:1: error: cannot read the graph file"),
+        "{err}"
+    );
+}
+
+#[test]
+fn execution_order_is_topological_with_declaration_ties_golden() {
+    let reg = hislam_actors::registry();
+    let g = graph::load(&graphs().join("order.toml"), &reg).unwrap();
+    let ids: Vec<&str> = g.order.iter().map(|&i| g.actors[i].id.as_str()).collect();
+    assert_eq!(ids, ["a", "b", "c", "d", "e"]);
+}
+
+#[test]
+fn deterministic_input_order_golden() {
+    let d = scratch("order");
+    let g = graphs().join("order.toml");
+    let o = hislam(
+        &[
+            "run",
+            "--graph",
+            g.to_str().unwrap(),
+            "--executor",
+            "deterministic",
+            "--record",
+            "r.mcap",
+            "--quiet",
+        ],
+        &d,
+    );
+    assert!(o.status.success(), "{:?}", text(&o));
+    let rec = record::read(&d.join("r.mcap")).unwrap();
+    let e: Vec<(String, u64)> = rec.inputs["e"]
+        .iter()
+        .take(6)
+        .map(|i| (i.topic.clone(), i.seq))
+        .collect();
+    let want: Vec<(String, u64)> = [
+        ("c.out", 0),
+        ("d.out", 0),
+        ("c.out", 1),
+        ("d.out", 1),
+        ("c.out", 2),
+        ("d.out", 2),
+    ]
+    .iter()
+    .map(|(t, s)| (t.to_string(), *s))
+    .collect();
+    assert_eq!(e, want);
+}
+
+fn run_recorded(d: &Path, graph: &str, executor: &str, name: &str) -> Output {
+    let g = graphs().join(graph);
+    hislam(
+        &[
+            "run",
+            "--graph",
+            g.to_str().unwrap(),
+            "--executor",
+            executor,
+            "--record",
+            name,
+            "--out",
+            "out",
+            "--quiet",
+        ],
+        d,
+    )
+}
+
+#[test]
+fn threaded_run_recorded_then_verify_reports_zero_divergences() {
+    let d = scratch("verify");
+    for (g, ex) in [
+        ("pipeline.toml", "threaded"),
+        ("pipeline.toml", "deterministic"),
+        ("feedback.toml", "threaded"),
+        ("feedback.toml", "deterministic"),
+    ] {
+        let o = run_recorded(&d, g, ex, "r.mcap");
+        assert!(o.status.success(), "{g} {ex}: {:?}", text(&o));
+        let o = hislam(&["replay", "--verify", "r.mcap"], &d);
+        let (out, err) = text(&o);
+        assert!(o.status.success(), "{g} {ex}: {out}\n{err}");
+        assert!(out.contains("0 divergences ("), "{out}");
+        let actors = if g == "pipeline.toml" { 5 } else { 3 };
+        assert!(
+            out.contains(&format!("messages, {actors} actors)")),
+            "{out}"
+        );
+        // One actor alone.
+        let o = hislam(&["replay", "--verify", "--actor", "sum", "r.mcap"], &d);
+        let (out, _) = text(&o);
+        assert!(o.status.success() && out.contains("1 actors)"), "{out}");
+    }
+}
+
+#[test]
+fn a_changed_actor_makes_verify_report_actor_port_and_seq() {
+    let d = scratch("bug");
+    let o = run_recorded(&d, "pipeline.toml", "threaded", "r.mcap");
+    assert!(o.status.success(), "{:?}", text(&o));
+    let o = Command::new(BIN)
+        .args(["replay", "--verify", "r.mcap"])
+        .current_dir(&d)
+        .env("HISLAM_TEST_SCALE_BUG", "17")
+        .output()
+        .unwrap();
+    let (_, err) = text(&o);
+    assert!(!o.status.success());
+    assert!(
+        err.contains("divergence: actor scale, port out, seq 17: recorded frame 17"),
+        "{err}"
+    );
+    assert!(
+        err.contains("Scalar(34)") && err.contains("Scalar(1034)"),
+        "{err}"
+    );
+}
+
+#[test]
+fn summary_is_written_with_deterministic_and_timing_parts() {
+    let d = scratch("summary");
+    let o = run_recorded(&d, "pipeline.toml", "deterministic", "r.mcap");
+    assert!(o.status.success(), "{:?}", text(&o));
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("out/summary.json")).unwrap())
+            .unwrap();
+    let det = &s["deterministic"];
+    assert_eq!(det["frames"], 250);
+    assert_eq!(det["seed"], 7);
+    assert_eq!(det["executor"], "deterministic");
+    let sum = det["actors"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|a| a["id"] == "sum")
+        .unwrap();
+    assert_eq!(sum["messages_in"], 250);
+    // 200 totals on `out` for inputs on `a`, one final total at stop.
+    assert_eq!(sum["messages_out"], 201);
+    assert!(s["timing"]["wall_s"].as_f64().unwrap() > 0.0);
+    assert!(s["timing"]["frames_per_s"].as_f64().unwrap() > 0.0);
+    // The deterministic part is the same on a second run.
+    let o = run_recorded(&d, "pipeline.toml", "deterministic", "r2.mcap");
+    assert!(o.status.success());
+    let s2: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("out/summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(s["deterministic"], s2["deterministic"]);
+}
+
+#[test]
+fn deterministic_runs_record_identical_messages_and_seeds_matter() {
+    let d = scratch("det");
+    let topics = |name: &str| {
+        let rec = record::read(&d.join(name)).unwrap();
+        rec.topics
+            .iter()
+            .map(|(k, v)| {
+                (
+                    k.clone(),
+                    v.iter().map(|m| m.data.clone()).collect::<Vec<_>>(),
+                )
+            })
+            .collect::<Vec<_>>()
+    };
+    assert!(
+        run_recorded(&d, "pipeline.toml", "deterministic", "a.mcap")
+            .status
+            .success()
+    );
+    assert!(
+        run_recorded(&d, "pipeline.toml", "deterministic", "b.mcap")
+            .status
+            .success()
+    );
+    assert_eq!(topics("a.mcap"), topics("b.mcap"));
+    let g = graphs().join("pipeline.toml");
+    let o = hislam(
+        &[
+            "run",
+            "--graph",
+            g.to_str().unwrap(),
+            "--executor",
+            "deterministic",
+            "--seed",
+            "8",
+            "--record",
+            "c.mcap",
+            "--quiet",
+        ],
+        &d,
+    );
+    assert!(o.status.success());
+    assert_ne!(
+        topics("a.mcap"),
+        topics("c.mcap"),
+        "the seed reaches test.noise"
+    );
+}
+
+#[test]
+fn run_on_a_recording_replays_its_sources() {
+    let d = scratch("runmcap");
+    assert!(
+        run_recorded(&d, "pipeline.toml", "deterministic", "a.mcap")
+            .status
+            .success()
+    );
+    let g = graphs().join("pipeline.toml");
+    let o = hislam(
+        &[
+            "run",
+            "--graph",
+            g.to_str().unwrap(),
+            "--executor",
+            "deterministic",
+            "--record",
+            "b.mcap",
+            "--quiet",
+            "a.mcap",
+        ],
+        &d,
+    );
+    assert!(o.status.success(), "{:?}", text(&o));
+    let a = record::read(&d.join("a.mcap")).unwrap();
+    let b = record::read(&d.join("b.mcap")).unwrap();
+    for t in ["src.out", "src2.out", "sum.out", "sum.total"] {
+        let x: Vec<_> = a.topics[t].iter().map(|m| &m.data).collect();
+        let y: Vec<_> = b.topics[t].iter().map(|m| &m.data).collect();
+        assert_eq!(x, y, "{t}");
+    }
+    // Plain replay also runs.
+    let o = hislam(&["replay", "a.mcap", "--out", "rep"], &d);
+    assert!(o.status.success(), "{:?}", text(&o));
+    assert!(d.join("rep/summary.json").exists());
+}
+
+#[test]
+fn actor_error_and_panic_stop_the_graph_and_keep_the_recording() {
+    for mode in ["error", "panic"] {
+        let d = scratch(&format!("fail-{mode}"));
+        let g = format!(
+            "version = 1\n\
+             [[actor]]\nid = \"src\"\ntype = \"test.counter\"\nparams = {{ count = 100 }}\n\
+             [[actor]]\nid = \"fail\"\ntype = \"test.fail_at\"\nparams = {{ seq = 3, mode = \"{mode}\" }}\n\
+             [[actor]]\nid = \"sum\"\ntype = \"test.sum\"\n\
+             [[edge]]\nfrom = \"src.out\"\nto = \"fail.in\"\n\
+             [[edge]]\nfrom = \"fail.out\"\nto = \"sum.a\"\n"
+        );
+        std::fs::write(d.join("g.toml"), g).unwrap();
+        for ex in ["threaded", "deterministic"] {
+            let o = hislam(
+                &[
+                    "run",
+                    "--graph",
+                    "g.toml",
+                    "--executor",
+                    ex,
+                    "--record",
+                    "r.mcap",
+                    "--quiet",
+                ],
+                &d,
+            );
+            let (_, err) = text(&o);
+            assert!(!o.status.success(), "{mode} {ex}");
+            assert_eq!(err.lines().count(), 1, "one-line cause: {err}");
+            assert!(
+                err.contains("actor `fail` (input `in`, seq 3, frame 3)"),
+                "{mode} {ex}: {err}"
+            );
+            if mode == "panic" {
+                assert!(
+                    err.contains("panicked: test.fail_at: deliberate panic"),
+                    "{err}"
+                );
+            }
+            let rec = record::read(&d.join("r.mcap")).unwrap();
+            let end = rec.end.as_ref().expect("the recording was finalised");
+            assert!(end["failure"].contains("actor `fail`"));
+            assert_eq!(rec.topics["fail.out"].len(), 3);
+            assert!(d.join("out/summary.json").exists());
+            let o = hislam(&["replay", "--verify", "r.mcap"], &d);
+            assert!(o.status.success(), "{:?}", text(&o));
+        }
+    }
+}
+
+#[test]
+fn remote_placement_without_a_host_is_a_clear_error() {
+    let d = scratch("remote");
+    std::fs::write(
+        d.join("g.toml"),
+        "version = 1\n[[actor]]\nid = \"src\"\ntype = \"test.counter\"\nprocess = \"priors\"\nparams = { count = 1 }\n",
+    )
+    .unwrap();
+    let o = hislam(&["run", "--graph", "g.toml", "--quiet"], &d);
+    let (_, err) = text(&o);
+    assert!(!o.status.success());
+    assert!(
+        err.contains("actor `src` is placed in process `priors`, but this run has no remote host"),
+        "{err}"
+    );
+}
+
+#[test]
+fn sigkilled_recording_replays_its_complete_part() {
+    let d = scratch("kill");
+    std::fs::write(
+        d.join("g.toml"),
+        "version = 1\n\
+         [[actor]]\nid = \"src\"\ntype = \"test.counter\"\nparams = { count = 100000000 }\n\
+         [[actor]]\nid = \"pad\"\ntype = \"test.pad\"\nparams = { bytes = 2048 }\n\
+         [[actor]]\nid = \"scale\"\ntype = \"test.scale\"\nparams = { factor = 3.0 }\n\
+         [[edge]]\nfrom = \"src.out\"\nto = \"pad.in\"\n\
+         [[edge]]\nfrom = \"src.out\"\nto = \"scale.in\"\n",
+    )
+    .unwrap();
+    let mut child = Command::new(BIN)
+        .args(["run", "--graph", "g.toml", "--record", "r.mcap", "--quiet"])
+        .current_dir(&d)
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    let path = d.join("r.mcap");
+    while std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0) < 3_000_000 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "the run recorded too little"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().unwrap(); // SIGKILL on Unix
+    let _ = child.wait();
+    let o = hislam(&["replay", "--verify", "r.mcap"], &d);
+    assert_no_panic(&o);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}\n{err}");
+    assert!(out.contains("incomplete recording"), "{out}");
+    assert!(out.contains("0 divergences ("), "{out}");
+    let rec = record::read(&path).unwrap();
+    assert!(rec.end.is_none());
+    assert!(
+        rec.topics["pad.out"].len() > 100,
+        "{}",
+        rec.topics["pad.out"].len()
+    );
+    // Running a graph on it works as well.
+    let o = hislam(
+        &[
+            "run",
+            "--graph",
+            "g.toml",
+            "--executor",
+            "deterministic",
+            "--out",
+            "o2",
+            "--quiet",
+            "r.mcap",
+        ],
+        &d,
+    );
+    assert!(o.status.success(), "{:?}", text(&o));
+}
+
+#[test]
+fn corrupt_and_truncated_recordings_give_clear_errors() {
+    let d = scratch("corrupt");
+    assert!(
+        run_recorded(&d, "pipeline.toml", "threaded", "good.mcap")
+            .status
+            .success()
+    );
+    let good = std::fs::read(d.join("good.mcap")).unwrap();
+    std::fs::write(d.join("junk.mcap"), b"this is not an mcap file at all").unwrap();
+    let o = hislam(&["replay", "--verify", "junk.mcap"], &d);
+    let (_, err) = text(&o);
+    assert!(!o.status.success());
+    assert!(
+        err.contains("junk.mcap: not an MCAP file (bad magic)"),
+        "{err}"
+    );
+    let o = hislam(&["replay", "--verify", "nothere.mcap"], &d);
+    assert!(!o.status.success());
+    assert!(text(&o).1.contains("nothere.mcap"));
+    // Cut inside the header: no run metadata.
+    std::fs::write(d.join("short.mcap"), &good[..20]).unwrap();
+    let o = hislam(&["replay", "--verify", "short.mcap"], &d);
+    assert_no_panic(&o);
+    assert!(!o.status.success());
+    assert!(text(&o).1.contains("short.mcap"), "{:?}", text(&o));
+    // Cut and damaged at many places: never a panic; either a clean partial verify or an error.
+    for k in 1..40 {
+        let cut = good.len() * k / 40;
+        std::fs::write(d.join("cut.mcap"), &good[..cut]).unwrap();
+        let o = hislam(&["replay", "--verify", "cut.mcap"], &d);
+        assert_no_panic(&o);
+        if o.status.success() {
+            assert!(text(&o).0.contains("0 divergences"), "{:?}", text(&o));
+        }
+        let mut bad = good.clone();
+        for b in bad.iter_mut().skip(cut).take(64) {
+            *b ^= 0x5a;
+        }
+        std::fs::write(d.join("bad.mcap"), &bad).unwrap();
+        let o = hislam(&["replay", "--verify", "bad.mcap"], &d);
+        assert_no_panic(&o);
+    }
+}
+
+#[test]
+fn schema_lists_actor_types_with_params_and_ports() {
+    let o = hislam(&["schema"], &root());
+    assert!(o.status.success());
+    let s: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let cases = s["properties"]["actor"]["items"]["allOf"]
+        .as_array()
+        .unwrap();
+    let counter = cases
+        .iter()
+        .find(|c| c["if"]["properties"]["type"]["const"] == "test.counter")
+        .unwrap();
+    let params = &counter["then"]["properties"]["params"];
+    assert!(params["properties"]["count"].is_object(), "{params}");
+    assert!(
+        params["description"]
+            .as_str()
+            .unwrap()
+            .contains("Outputs: out (Scalar)")
+    );
+    let types = s["properties"]["actor"]["items"]["properties"]["type"]["enum"]
+        .as_array()
+        .unwrap();
+    assert!(types.iter().any(|t| t == "test.sum"));
+}
