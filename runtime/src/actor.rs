@@ -297,8 +297,11 @@ pub struct ActorFactory {
     /// JSON Schema of the params table.
     pub params_schema: fn() -> schemars::Schema,
     /// Builds the actor from its params table.
-    pub build: fn(&toml::Table, &BuildCtx) -> Result<Box<dyn Actor>, ParamError>,
+    pub build: BuildFn,
 }
+
+/// Builds an actor from its params table (the type of [`ActorFactory::build`]).
+pub type BuildFn = fn(&toml::Table, &BuildCtx) -> Result<Box<dyn Actor>, ParamError>;
 
 impl std::fmt::Debug for ActorFactory {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {

@@ -250,10 +250,12 @@ pub fn verify(
                 }
             }
         }
-        if failed.is_none() && fed_all && complete {
-            if let Err(e) = collect(slot.call(Call::Stop), &mut outs) {
-                failed = Some(e);
-            }
+        if failed.is_none()
+            && fed_all
+            && complete
+            && let Err(e) = collect(slot.call(Call::Stop), &mut outs)
+        {
+            failed = Some(e);
         }
         report.actors += 1;
         // Compare, port by port; keep the divergence that came first in the recording.
