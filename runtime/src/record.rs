@@ -70,8 +70,9 @@ pub struct RecordOptions {
 
 impl Default for RecordOptions {
     fn default() -> Self {
+        // zstd: smaller files and (measured with `hislam bench recorder`) lower overhead than lz4.
         RecordOptions {
-            compression: Compression::Lz4,
+            compression: Compression::Zstd,
             flush_every: 256,
             flush_bytes: 1 << 20,
         }
