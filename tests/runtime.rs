@@ -522,3 +522,37 @@ fn schema_lists_actor_types_with_params_and_ports() {
         .unwrap();
     assert!(types.iter().any(|t| t == "test.sum"));
 }
+
+#[test]
+fn drop_oldest_counts_drops_and_still_verifies() {
+    let d = scratch("drops");
+    std::fs::write(
+        d.join("g.toml"),
+        "version = 1\n\
+         [[actor]]\nid = \"src\"\ntype = \"test.counter\"\nparams = { count = 3000 }\n\
+         [[actor]]\nid = \"pad\"\ntype = \"test.pad\"\nparams = { bytes = 20000 }\n\
+         [[actor]]\nid = \"sum\"\ntype = \"test.sum\"\n\
+         [[edge]]\nfrom = \"src.out\"\nto = \"pad.in\"\nqueue = 1\npolicy = \"drop-oldest\"\n\
+         [[edge]]\nfrom = \"src.out\"\nto = \"sum.a\"\n",
+    )
+    .unwrap();
+    let o = hislam(
+        &["run", "--graph", "g.toml", "--record", "r.mcap", "--quiet"],
+        &d,
+    );
+    assert!(o.status.success(), "{:?}", text(&o));
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("out/summary.json")).unwrap())
+            .unwrap();
+    let drops = s["timing"]["edges"][0]["drops"].as_u64().unwrap();
+    let pad_in = s["deterministic"]["actors"][1]["messages_in"]
+        .as_u64()
+        .unwrap();
+    assert_eq!(
+        pad_in + drops,
+        3000,
+        "every message is consumed or counted as dropped"
+    );
+    let o = hislam(&["replay", "--verify", "r.mcap"], &d);
+    assert!(o.status.success(), "{:?}", text(&o));
+}

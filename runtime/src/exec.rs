@@ -859,3 +859,20 @@ fn step_one(
     let (out, _) = slot.call(Call::Step(port, &msg))?;
     Ok(send_all(out))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn actor_seed_is_fnv1a_of_seed_and_id() {
+        // FNV-1a 64 reference values.
+        assert_eq!(fnv1a(b""), 0xcbf2_9ce4_8422_2325);
+        assert_eq!(fnv1a(b"a"), 0xaf63_dc4c_8601_ec8c);
+        let mut b = 7u64.to_le_bytes().to_vec();
+        b.extend_from_slice(b"track");
+        assert_eq!(actor_seed(7, "track"), fnv1a(&b));
+        assert_ne!(actor_seed(7, "track"), actor_seed(8, "track"));
+        assert_ne!(actor_seed(7, "track"), actor_seed(7, "map"));
+    }
+}

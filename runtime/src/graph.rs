@@ -949,3 +949,26 @@ fn find_cycles(
     }
     cycles
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn line_col_is_one_based_in_characters() {
+        let t = "ab\nçd = 1\n";
+        assert_eq!(line_col(t, 0), (1, 1));
+        assert_eq!(line_col(t, 3), (2, 1));
+        assert_eq!(line_col(t, 5), (2, 2)); // after the 2-byte `ç`
+    }
+
+    #[test]
+    fn suggestions_need_a_near_name() {
+        assert_eq!(edit_distance("kitten", "sitting"), 3);
+        assert_eq!(
+            suggest("test.countr", ["test.counter", "test.sum"].into_iter()),
+            " (did you mean `test.counter`?)"
+        );
+        assert_eq!(suggest("colour", ["actor", "edge"].into_iter()), "");
+    }
+}
