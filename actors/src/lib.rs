@@ -8,6 +8,7 @@ pub mod decode;
 pub mod preprocess;
 pub mod sinks;
 pub mod source;
+pub mod testing;
 #[cfg(test)]
 pub(crate) mod testutil;
 
@@ -25,4 +26,5 @@ pub fn register(registry: &mut Registry) {
     registry.register(decode::FACTORY);
     registry.register(preprocess::FACTORY);
     registry.register(sinks::TRAJECTORY_TUM);
+    testing::register(registry);
 }

@@ -2,15 +2,22 @@
 //!
 //! The runtime is the only part of hislam that knows about threads, processes, channels
 //! (crossbeam, iceoryx2) and recordings (MCAP). Actors implement [`Actor`] and are registered in a
-//! [`Registry`]; the runtime builds them from `graph.toml`, wires them and runs them.
+//! [`Registry`]; the runtime builds them from `graph.toml` ([`graph`]), wires them and runs them
+//! ([`exec`]), records runs ([`record`]) and replays or verifies them ([`replay`]).
 
 pub mod actor;
+pub mod exec;
+pub mod graph;
 pub mod ipc;
+pub mod record;
+pub mod replay;
 pub mod rng;
+pub mod schema;
+pub mod summary;
 
 pub use actor::{
-    Actor, ActorError, ActorFactory, BuildCtx, BuildFn, Ctx, Emitted, ParamError, PortSpec, Registry,
-    RemoteHost, RemoteSpawn, parse_params,
+    Actor, ActorError, ActorFactory, BuildCtx, BuildFn, Ctx, Emitted, ParamError, PortSpec,
+    Registry, RemoteHost, RemoteSpawn, parse_params,
 };
 pub use hislam_msgs as msgs;
 pub use rng::actor_rng;
