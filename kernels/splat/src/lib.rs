@@ -12,6 +12,12 @@
 //!   tracking convention (pixel centres at integers); see `docs/` for the half-pixel note of the
 //!   reference (spec section 2.4 / 10.4).
 
+pub mod cpu;
+pub mod error;
 pub mod types;
 
-pub use types::{Gaussians, RenderCamera, RenderOutput};
+pub use error::{Result, SplatError};
+
+pub use types::{
+    GaussianGrads, Gaussians, OutputGrads, RenderCamera, RenderOptions, RenderOutput, TILE_SIZE,
+};

@@ -31,6 +31,12 @@ impl Gaussians {
 }
 
 /// A pinhole camera for rendering.
+///
+/// Pixel convention (both CPU and WGSL kernels): the pixel with integer index `(x, y)` is the
+/// ray through `((x - cx) / fx, (y - cy) / fy, 1)` in camera coordinates, i.e. pixel centres sit at
+/// integer coordinates, as in the tracking code (spec section 2.4). The reference 3DGS rasterizer's
+/// extra half-pixel shift (section 10.4) is not reproduced; the same convention is used by the
+/// normals-from-depth, the depth-to-distance factor and the RGB-D initialisation.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RenderCamera {
     /// Image size in pixels.
@@ -62,4 +68,88 @@ pub struct RenderOutput {
     /// Normals derived from the rendered depth, camera frame, unit length, xyz interleaved; zero
     /// where undefined.
     pub normal: Vec<f32>,
+}
+
+/// Side length of a rasterizer tile in pixels (tiles are `TILE_SIZE x TILE_SIZE`).
+pub const TILE_SIZE: u32 = 16;
+
+/// Rasterizer constants. `Default` gives the reference values (spec section 10.4).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RenderOptions {
+    /// Gaussians whose camera-frame z is `<= near` are culled (world units; reference 0.2).
+    pub near: f32,
+    /// Upper clamp of a Gaussian's alpha at a pixel (reference 0.99).
+    pub alpha_max: f32,
+    /// Contributions with alpha below this are skipped (reference 1/255).
+    pub alpha_min: f32,
+    /// A pixel stops when its transmittance would fall below this (reference 1e-4).
+    pub transmittance_min: f32,
+    /// The EWA Jacobian clamps `x/z` and `y/z` to `fov_clamp * tan(fov/2)` (reference 1.3).
+    pub fov_clamp: f32,
+    /// Background colour, linear RGB (reference black).
+    pub background: [f32; 3],
+}
+
+impl Default for RenderOptions {
+    fn default() -> Self {
+        Self {
+            near: 0.2,
+            alpha_max: 0.99,
+            alpha_min: 1.0 / 255.0,
+            transmittance_min: 1e-4,
+            fov_clamp: 1.3,
+            background: [0.0; 3],
+        }
+    }
+}
+
+/// Gradients of a scalar loss with respect to the rendered images (same layout as
+/// [`RenderOutput`]). An empty vector means "no gradient through this output".
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct OutputGrads {
+    /// dL/dcolor, RGB interleaved, `3 * width * height` (or empty).
+    pub color: Vec<f32>,
+    /// dL/ddepth, `width * height` (or empty).
+    pub depth: Vec<f32>,
+    /// dL/dalpha, `width * height` (or empty).
+    pub alpha: Vec<f32>,
+    /// dL/dnormal, xyz interleaved, `3 * width * height` (or empty); flows into the depth through
+    /// the finite-difference normals.
+    pub normal: Vec<f32>,
+}
+
+/// Gradients of a scalar loss with respect to every Gaussian parameter (same layout as
+/// [`Gaussians`], without anchors) and the camera pose.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct GaussianGrads {
+    /// dL/dmean, world frame.
+    pub means: Vec<[f32; 3]>,
+    /// dL/dquaternion (wxyz, w.r.t. the stored unnormalised quaternion).
+    pub rotations: Vec<[f32; 4]>,
+    /// dL/dlog-scale.
+    pub log_scales: Vec<[f32; 3]>,
+    /// dL/dopacity-logit.
+    pub opacity_logits: Vec<f32>,
+    /// dL/dcolour.
+    pub colors: Vec<[f32; 3]>,
+    /// `|dL/dmean2d|` in pixels (the densification statistic of 3DGS), per Gaussian.
+    pub mean2d_norm: Vec<f32>,
+    /// dL/dxi for the left-perturbation twist of the world-to-camera pose,
+    /// `T_cw <- Exp(xi) * T_cw`, `xi = (tau, phi)`: translation first, then rotation.
+    pub pose: [f32; 6],
+}
+
+impl GaussianGrads {
+    /// All-zero gradients for `n` Gaussians.
+    pub fn zeros(n: usize) -> Self {
+        Self {
+            means: vec![[0.0; 3]; n],
+            rotations: vec![[0.0; 4]; n],
+            log_scales: vec![[0.0; 3]; n],
+            opacity_logits: vec![0.0; n],
+            colors: vec![[0.0; 3]; n],
+            mean2d_norm: vec![0.0; n],
+            pose: [0.0; 6],
+        }
+    }
 }

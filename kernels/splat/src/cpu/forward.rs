@@ -1,0 +1,455 @@
+//! Forward pass: projection (EWA), 16x16 tile binning, per-tile depth sort, front-to-back alpha
+//! blending of colour, RaDe-GS unbiased depth and alpha; normals from the rendered depth.
+
+use super::math::{M3, V3, dot, mtv, mv, quat_normalize, quat_to_rot, sigmoid};
+use crate::error::{Result, SplatError, check_len};
+use crate::types::{Gaussians, RenderCamera, RenderOptions, RenderOutput, TILE_SIZE};
+
+/// Tolerance added to the 2D covariance determinant in the opacity factor (reference 1e-6).
+pub(crate) const DET_EPS: f32 = 1e-6;
+
+/// Pixels per tile.
+pub(crate) const NP: usize = (TILE_SIZE * TILE_SIZE) as usize;
+
+/// One Gaussian after projection into a camera (screen space, pixels).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Projected {
+    /// Projected mean in pixels, pixel-centre-at-integer convention (see [`RenderCamera`]).
+    pub mean2d: [f32; 2],
+    /// Inverse of the 2D covariance `(a, b, c)` of `[[a, b], [b, c]]`, in 1/pixel².
+    pub conic: [f32; 3],
+    /// Effective opacity `sigmoid(logit) * sqrt(det / (det + 1e-6) + 1e-6)`.
+    pub opacity: f32,
+    /// Colour clamped to `>= 0`.
+    pub color: [f32; 3],
+    /// Camera-frame z of the mean (sort key), world units.
+    pub depth: f32,
+    /// Distance from the camera centre to the mean, world units (RaDe-GS `t_c`).
+    pub dist: f32,
+    /// RaDe-GS ray-plane coefficients: distance along a pixel ray is
+    /// `dist + ray_plane · (mean2d - pixel)`, world units per pixel.
+    pub ray_plane: [f32; 2],
+    /// Screen-space radius in pixels beyond which alpha < `alpha_min` (0 when not rendered).
+    pub radius: f32,
+    /// Touched tiles: `[x0, y0]` inclusive to `[x1, y1]` exclusive; empty when not rendered.
+    pub tile_min: [u32; 2],
+    pub tile_max: [u32; 2],
+}
+
+impl Projected {
+    /// True when the Gaussian touches at least one tile.
+    pub fn visible(&self) -> bool {
+        self.tile_min[0] < self.tile_max[0] && self.tile_min[1] < self.tile_max[1]
+    }
+}
+
+/// Everything the backward pass needs from a forward pass.
+#[derive(Clone, Debug, Default)]
+pub struct ForwardState {
+    pub width: u32,
+    pub height: u32,
+    /// Per Gaussian projection (invisible ones have an empty tile rectangle).
+    pub projected: Vec<Projected>,
+    /// Gaussian indices, grouped by tile, each group sorted by depth (ties by index).
+    pub list: Vec<u32>,
+    /// Per tile `[start, end)` into `list`, tiles row-major.
+    pub tile_ranges: Vec<[u32; 2]>,
+    /// Per pixel transmittance after the last blended Gaussian.
+    pub final_t: Vec<f32>,
+    /// Per pixel: 1 + position (within its tile's list) of the last blended Gaussian, 0 if none.
+    pub n_contrib: Vec<u32>,
+    /// Copies of the rendered depth and alpha (needed by the depth normalisation gradient).
+    pub depth: Vec<f32>,
+    pub alpha: Vec<f32>,
+}
+
+/// Number of tiles `(x, y)` of an image.
+pub fn tile_grid(width: u32, height: u32) -> (u32, u32) {
+    (width.div_ceil(TILE_SIZE), height.div_ceil(TILE_SIZE))
+}
+
+pub(crate) fn check_inputs(g: &Gaussians, cam: &RenderCamera) -> Result<()> {
+    let n = g.means.len();
+    check_len("Gaussians.rotations", n, g.rotations.len())?;
+    check_len("Gaussians.log_scales", n, g.log_scales.len())?;
+    check_len("Gaussians.opacity_logits", n, g.opacity_logits.len())?;
+    check_len("Gaussians.colors", n, g.colors.len())?;
+    if n > u32::MAX as usize / 2 {
+        return Err(SplatError::Invalid(format!("too many Gaussians: {n}")));
+    }
+    if cam.width == 0 || cam.height == 0 || (cam.width as u64) * (cam.height as u64) > 1 << 28 {
+        return Err(SplatError::Camera(format!(
+            "image size {}x{} out of range",
+            cam.width, cam.height
+        )));
+    }
+    let finite = [cam.fx, cam.fy, cam.cx, cam.cy]
+        .iter()
+        .chain(cam.rot_cw.iter().flatten())
+        .chain(cam.t_cw.iter())
+        .all(|v| v.is_finite());
+    if !finite || cam.fx <= 0.0 || cam.fy <= 0.0 {
+        return Err(SplatError::Camera(format!(
+            "intrinsics/pose must be finite with fx, fy > 0 (fx {}, fy {})",
+            cam.fx, cam.fy
+        )));
+    }
+    Ok(())
+}
+
+/// Clamp limits of `x/z`, `y/z` in the EWA Jacobian: `fov_clamp * tan(fov/2)`.
+pub(crate) fn fov_limits(cam: &RenderCamera, opts: &RenderOptions) -> [f32; 2] {
+    [
+        opts.fov_clamp * cam.width as f32 / (2.0 * cam.fx),
+        opts.fov_clamp * cam.height as f32 / (2.0 * cam.fy),
+    ]
+}
+
+/// The EWA Jacobian `J` (2x3, rows) at camera point `t` with clamped `x/z`, `y/z`.
+pub(crate) fn ewa_jacobian(cam: &RenderCamera, lim: [f32; 2], t: V3) -> [[f32; 3]; 2] {
+    let iz = 1.0 / t[2];
+    let ux = (t[0] * iz).clamp(-lim[0], lim[0]);
+    let uy = (t[1] * iz).clamp(-lim[1], lim[1]);
+    [
+        [cam.fx * iz, 0.0, -cam.fx * ux * iz],
+        [0.0, cam.fy * iz, -cam.fy * uy * iz],
+    ]
+}
+
+/// RaDe-GS ray-plane coefficients (spec 10.5) with the plane normal `m = Σ_c⁻¹ r̂` computed from
+/// the scale factorisation `Σ⁻¹ ∝ R diag(s_min² / s²) Rᵀ` (no eigen-solver, no flat-Gaussian
+/// threshold: a flat Gaussian's normal is its flat axis by construction). Returns `[0, 0]` (centre
+/// distance everywhere) when the plane is degenerate.
+pub(crate) fn ray_plane(cam: &RenderCamera, rot: &M3, log_scale: V3, t: V3, dist: f32) -> [f32; 2] {
+    let a = t[0] / t[2];
+    let b = t[1] / t[2];
+    let r = [a, b, 1.0];
+    let v = mtv(&cam.rot_cw, r);
+    let u = mtv(rot, v);
+    let lmin = log_scale[0].min(log_scale[1]).min(log_scale[2]);
+    let w = [
+        (2.0 * (lmin - log_scale[0])).exp(),
+        (2.0 * (lmin - log_scale[1])).exp(),
+        (2.0 * (lmin - log_scale[2])).exp(),
+    ];
+    let ml = [w[0] * u[0], w[1] * u[1], w[2] * u[2]];
+    let m = mv(&cam.rot_cw, mv(rot, ml));
+    let den = dot(m, r);
+    let q = 1.0 + a * a + b * b;
+    if !(den > 1e-7 * dot(m, m).sqrt() * q.sqrt()) {
+        return [0.0, 0.0];
+    }
+    let nu = (1.0 + b * b) * m[0] - a * b * m[1] - a * m[2];
+    let nv = -a * b * m[0] + (1.0 + a * a) * m[1] - b * m[2];
+    let rho = [
+        dist * nu / (q * cam.fx * den),
+        dist * nv / (q * cam.fy * den),
+    ];
+    if rho[0].is_finite() && rho[1].is_finite() {
+        rho
+    } else {
+        [0.0, 0.0]
+    }
+}
+
+/// World covariance `Σ = R diag(s²) Rᵀ`.
+pub(crate) fn covariance(rot: &M3, s: V3) -> M3 {
+    let mut c = [[0.0; 3]; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            c[i][j] = (0..3).map(|k| rot[i][k] * s[k] * s[k] * rot[j][k]).sum();
+        }
+    }
+    c
+}
+
+/// Projects Gaussian `i`; `None` when it is culled, degenerate, non-finite or off-screen.
+pub fn project(
+    g: &Gaussians,
+    i: usize,
+    cam: &RenderCamera,
+    opts: &RenderOptions,
+) -> Option<Projected> {
+    let mu = g.means[i];
+    let q = g.rotations[i];
+    let ls = g.log_scales[i];
+    let logit = g.opacity_logits[i];
+    let col = g.colors[i];
+    let all_finite = mu
+        .iter()
+        .chain(q.iter())
+        .chain(ls.iter())
+        .chain(col.iter())
+        .chain(std::iter::once(&logit))
+        .all(|v| v.is_finite());
+    if !all_finite {
+        return None;
+    }
+    let w = &cam.rot_cw;
+    let t0 = mv(w, mu);
+    let t = [
+        t0[0] + cam.t_cw[0],
+        t0[1] + cam.t_cw[1],
+        t0[2] + cam.t_cw[2],
+    ];
+    if !(t[2] > opts.near) {
+        return None;
+    }
+    let (qn, qnorm) = quat_normalize(q);
+    if qnorm == 0.0 {
+        return None;
+    }
+    let rot = quat_to_rot(qn);
+    let s = [ls[0].exp(), ls[1].exp(), ls[2].exp()];
+    let sigma = covariance(&rot, s);
+    let lim = fov_limits(cam, opts);
+    let j = ewa_jacobian(cam, lim, t);
+    // T = J W (2x3); cov2 = T Σ Tᵀ.
+    let tm = [mtv(w, j[0]), mtv(w, j[1])];
+    let st0 = mv(&sigma, tm[0]);
+    let st1 = mv(&sigma, tm[1]);
+    let (ca, cb, cc) = (dot(tm[0], st0), dot(tm[0], st1), dot(tm[1], st1));
+    let det = ca * cc - cb * cb;
+    if !(det > DET_EPS) || !det.is_finite() {
+        return None;
+    }
+    let h = (det / (det + DET_EPS) + DET_EPS).sqrt();
+    let opacity = sigmoid(logit) * h;
+    if !(opacity >= opts.alpha_min) {
+        return None;
+    }
+    let conic = [cc / det, -cb / det, ca / det];
+    let mid = 0.5 * (ca + cc);
+    let lmax = mid + (mid * mid - det).max(0.1).sqrt();
+    let k = (opacity / opts.alpha_min).ln();
+    let radius = (2.0 * k * lmax).sqrt().ceil();
+    let mean2d = [cam.fx * t[0] / t[2] + cam.cx, cam.fy * t[1] / t[2] + cam.cy];
+    if !(radius.is_finite() && mean2d[0].is_finite() && mean2d[1].is_finite()) {
+        return None;
+    }
+    let (tx, ty) = tile_grid(cam.width, cam.height);
+    let ts = TILE_SIZE as f32;
+    let lo = |v: f32, n: u32| ((v / ts).floor().clamp(0.0, n as f32)) as u32;
+    let hi = |v: f32, n: u32| ((v / ts).floor() + 1.0).clamp(0.0, n as f32) as u32;
+    let tile_min = [lo(mean2d[0] - radius, tx), lo(mean2d[1] - radius, ty)];
+    let tile_max = [hi(mean2d[0] + radius, tx), hi(mean2d[1] + radius, ty)];
+    if tile_min[0] >= tile_max[0] || tile_min[1] >= tile_max[1] {
+        return None;
+    }
+    let dist = dot(t, t).sqrt();
+    Some(Projected {
+        mean2d,
+        conic,
+        opacity,
+        color: [col[0].max(0.0), col[1].max(0.0), col[2].max(0.0)],
+        depth: t[2],
+        dist,
+        ray_plane: ray_plane(cam, &rot, ls, t, dist),
+        radius,
+        tile_min,
+        tile_max,
+    })
+}
+
+/// Tile binning: per-tile Gaussian lists sorted by depth (ties by index, i.e. a stable sort).
+pub fn bin_tiles(projected: &[Projected], tiles_x: u32, tiles_y: u32) -> (Vec<u32>, Vec<[u32; 2]>) {
+    let mut keys: Vec<(u64, u32)> = Vec::new();
+    for (i, p) in projected.iter().enumerate() {
+        if !p.visible() {
+            continue;
+        }
+        for ty in p.tile_min[1]..p.tile_max[1] {
+            for tx in p.tile_min[0]..p.tile_max[0] {
+                let tile = (ty * tiles_x + tx) as u64;
+                // depth > near > 0, so the IEEE bits order like the values.
+                keys.push(((tile << 32) | p.depth.to_bits() as u64, i as u32));
+            }
+        }
+    }
+    keys.sort_unstable();
+    let n_tiles = (tiles_x * tiles_y) as usize;
+    let mut ranges = vec![[0u32; 2]; n_tiles];
+    let mut start = 0usize;
+    for tile in 0..n_tiles {
+        let mut end = start;
+        while end < keys.len() && (keys[end].0 >> 32) as usize == tile {
+            end += 1;
+        }
+        ranges[tile] = [start as u32, end as u32];
+        start = end;
+    }
+    (keys.into_iter().map(|k| k.1).collect(), ranges)
+}
+
+/// Per-pixel results of one tile, `TILE_SIZE²` pixels row-major within the tile.
+#[derive(Clone, Debug)]
+pub struct TileBuf {
+    pub color: Vec<[f32; 3]>,
+    pub alpha: Vec<f32>,
+    pub depth: Vec<f32>,
+    pub final_t: Vec<f32>,
+    pub n_contrib: Vec<u32>,
+}
+
+impl Default for TileBuf {
+    fn default() -> Self {
+        let n = (TILE_SIZE * TILE_SIZE) as usize;
+        Self {
+            color: vec![[0.0; 3]; n],
+            alpha: vec![0.0; n],
+            depth: vec![0.0; n],
+            final_t: vec![1.0; n],
+            n_contrib: vec![0; n],
+        }
+    }
+}
+
+/// `‖((x - cx)/fx, (y - cy)/fy, 1)‖`: ray distance per unit of z at pixel `(x, y)`.
+#[inline]
+pub(crate) fn ray_length(cam: &RenderCamera, x: f32, y: f32) -> f32 {
+    let u = (x - cam.cx) / cam.fx;
+    let v = (y - cam.cy) / cam.fy;
+    (u * u + v * v + 1.0).sqrt()
+}
+
+/// Rasterizes one tile (front-to-back over its depth-sorted list) into `buf`. Tiles are
+/// independent: a caller may render disjoint tile sets on different workers.
+pub fn rasterize_tile(
+    state: &ForwardState,
+    cam: &RenderCamera,
+    opts: &RenderOptions,
+    tile: u32,
+    buf: &mut TileBuf,
+) {
+    let (tiles_x, _) = tile_grid(cam.width, cam.height);
+    let ox = (tile % tiles_x) * TILE_SIZE;
+    let oy = (tile / tiles_x) * TILE_SIZE;
+    let np = NP;
+    let mut acc_c = [[0.0f32; 3]; NP];
+    let mut acc_a = [0.0f32; NP];
+    let mut acc_d = [0.0f32; NP];
+    let mut tr = [1.0f32; NP];
+    let mut last = [0u32; NP];
+    let mut done = [false; NP];
+    let mut n_done = 0usize;
+    for (p, d) in done.iter_mut().enumerate().take(np) {
+        let px = ox + (p as u32 % TILE_SIZE);
+        let py = oy + (p as u32 / TILE_SIZE);
+        if px >= cam.width || py >= cam.height {
+            *d = true;
+            n_done += 1;
+        }
+    }
+    let [start, end] = state.tile_ranges[tile as usize];
+    for (j, &gi) in state.list[start as usize..end as usize].iter().enumerate() {
+        if n_done == np {
+            break;
+        }
+        let g = &state.projected[gi as usize];
+        let [ca, cb, cc] = g.conic;
+        for p in 0..np {
+            if done[p] {
+                continue;
+            }
+            let px = (ox + (p as u32 % TILE_SIZE)) as f32;
+            let py = (oy + (p as u32 / TILE_SIZE)) as f32;
+            let dx = g.mean2d[0] - px;
+            let dy = g.mean2d[1] - py;
+            let power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy;
+            if power > 0.0 {
+                continue;
+            }
+            let alpha = (g.opacity * power.exp()).min(opts.alpha_max);
+            if alpha < opts.alpha_min {
+                continue;
+            }
+            let test_t = tr[p] * (1.0 - alpha);
+            if test_t < opts.transmittance_min {
+                done[p] = true;
+                n_done += 1;
+                continue;
+            }
+            let w = alpha * tr[p];
+            for ch in 0..3 {
+                acc_c[p][ch] += g.color[ch] * w;
+            }
+            acc_a[p] += w;
+            acc_d[p] += (g.dist + g.ray_plane[0] * dx + g.ray_plane[1] * dy) * w;
+            tr[p] = test_t;
+            last[p] = j as u32 + 1;
+        }
+    }
+    for p in 0..np {
+        let px = (ox + (p as u32 % TILE_SIZE)) as f32;
+        let py = (oy + (p as u32 / TILE_SIZE)) as f32;
+        for ch in 0..3 {
+            buf.color[p][ch] = acc_c[p][ch] + tr[p] * opts.background[ch];
+        }
+        buf.alpha[p] = acc_a[p];
+        buf.depth[p] = if acc_a[p] > 0.0 {
+            acc_d[p] / (ray_length(cam, px, py) * acc_a[p])
+        } else {
+            0.0
+        };
+        buf.final_t[p] = tr[p];
+        buf.n_contrib[p] = last[p];
+    }
+}
+
+/// Renders colour, unbiased depth, alpha and depth normals; returns the state for
+/// [`super::backward`]. Deterministic and single-threaded (tiles in row-major order).
+pub fn forward(
+    g: &Gaussians,
+    cam: &RenderCamera,
+    opts: &RenderOptions,
+) -> Result<(RenderOutput, ForwardState)> {
+    check_inputs(g, cam)?;
+    let (tiles_x, tiles_y) = tile_grid(cam.width, cam.height);
+    let projected: Vec<Projected> = (0..g.len())
+        .map(|i| project(g, i, cam, opts).unwrap_or_default())
+        .collect();
+    let (list, tile_ranges) = bin_tiles(&projected, tiles_x, tiles_y);
+    let (w, h) = (cam.width as usize, cam.height as usize);
+    let mut state = ForwardState {
+        width: cam.width,
+        height: cam.height,
+        projected,
+        list,
+        tile_ranges,
+        final_t: vec![1.0; w * h],
+        n_contrib: vec![0; w * h],
+        depth: vec![0.0; w * h],
+        alpha: vec![0.0; w * h],
+    };
+    let mut out = RenderOutput {
+        width: cam.width,
+        height: cam.height,
+        color: vec![0.0; 3 * w * h],
+        depth: vec![0.0; w * h],
+        alpha: vec![0.0; w * h],
+        normal: Vec::new(),
+    };
+    let mut buf = TileBuf::default();
+    for tile in 0..tiles_x * tiles_y {
+        rasterize_tile(&state, cam, opts, tile, &mut buf);
+        let ox = ((tile % tiles_x) * TILE_SIZE) as usize;
+        let oy = ((tile / tiles_x) * TILE_SIZE) as usize;
+        for p in 0..(TILE_SIZE * TILE_SIZE) as usize {
+            let x = ox + p % TILE_SIZE as usize;
+            let y = oy + p / TILE_SIZE as usize;
+            if x >= w || y >= h {
+                continue;
+            }
+            let k = y * w + x;
+            out.color[3 * k..3 * k + 3].copy_from_slice(&buf.color[p]);
+            out.alpha[k] = buf.alpha[p];
+            out.depth[k] = buf.depth[p];
+            state.final_t[k] = buf.final_t[p];
+            state.n_contrib[k] = buf.n_contrib[p];
+        }
+    }
+    out.normal = super::normals::normals_from_depth(&out.depth, cam);
+    state.depth.clone_from(&out.depth);
+    state.alpha.clone_from(&out.alpha);
+    Ok((out, state))
+}
