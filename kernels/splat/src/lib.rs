@@ -12,8 +12,10 @@
 //!   tracking convention (pixel centres at integers); see `docs/` for the half-pixel note of the
 //!   reference (spec section 2.4 / 10.4).
 
+pub mod adam;
 pub mod cpu;
 pub mod error;
+pub mod loss;
 pub mod types;
 
 pub use error::{Result, SplatError};
