@@ -16,6 +16,7 @@ pub mod adam;
 pub mod cpu;
 pub mod error;
 pub mod loss;
+pub mod ply;
 pub mod types;
 
 pub use error::{Result, SplatError};
