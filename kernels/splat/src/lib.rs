@@ -15,8 +15,10 @@
 pub mod adam;
 pub mod cpu;
 pub mod error;
+pub mod init;
 pub mod loss;
 pub mod ply;
+pub mod train;
 pub mod types;
 
 pub use error::{Result, SplatError};

@@ -5,7 +5,8 @@
 //! Gaussian in list order (tile-major), and the per-Gaussian pose contributions in index order.
 
 use super::forward::{
-    DET_EPS, ForwardState, NP, covariance, ewa_jacobian, fov_limits, ray_length, tile_grid,
+    DET_EPS, ForwardState, NP, covariance, ewa_jacobian, fov_limits, pixel_span, ray_length,
+    tile_grid,
 };
 use super::math::{
     M3, V3, add_m, dot, mm, mtv, mv, outer, quat_normalize, quat_to_rot, quat_to_rot_backward,
@@ -130,7 +131,8 @@ pub fn backward_tile(
         let g = &state.projected[list[j] as usize];
         let [ca, cb, cc] = g.conic;
         let mut acc = [0.0f32; 12];
-        for p in 0..NP {
+        let (x0, x1, y0, y1) = pixel_span(g, ox, oy);
+        for p in (y0..y1).flat_map(|y| (x0..x1).map(move |x| y * TILE_SIZE as usize + x)) {
             if (j as u32) >= ncon[p] {
                 continue;
             }

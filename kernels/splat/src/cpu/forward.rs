@@ -312,6 +312,21 @@ pub(crate) fn ray_length(cam: &RenderCamera, x: f32, y: f32) -> f32 {
     (u * u + v * v + 1.0).sqrt()
 }
 
+/// Tile-local pixel rectangle `[x0, x1) x [y0, y1)` covered by a Gaussian's radius, for the tile
+/// with origin `(ox, oy)`.
+#[inline]
+pub(crate) fn pixel_span(g: &Projected, ox: u32, oy: u32) -> (usize, usize, usize, usize) {
+    let ts = TILE_SIZE as f32;
+    let span = |m: f32, o: u32| {
+        let lo = (m - g.radius).ceil() - o as f32;
+        let hi = (m + g.radius).floor() + 1.0 - o as f32;
+        (lo.clamp(0.0, ts) as usize, hi.clamp(0.0, ts) as usize)
+    };
+    let (x0, x1) = span(g.mean2d[0], ox);
+    let (y0, y1) = span(g.mean2d[1], oy);
+    (x0, x1, y0, y1)
+}
+
 /// Rasterizes one tile (front-to-back over its depth-sorted list) into `buf`. Tiles are
 /// independent: a caller may render disjoint tile sets on different workers.
 pub fn rasterize_tile(
@@ -347,7 +362,9 @@ pub fn rasterize_tile(
         }
         let g = &state.projected[gi as usize];
         let [ca, cb, cc] = g.conic;
-        for p in 0..np {
+        // Outside the radius alpha < alpha_min (see `project`): visit only the covered pixels.
+        let (x0, x1, y0, y1) = pixel_span(g, ox, oy);
+        for p in (y0..y1).flat_map(|y| (x0..x1).map(move |x| y * TILE_SIZE as usize + x)) {
             if done[p] {
                 continue;
             }

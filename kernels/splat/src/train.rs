@@ -1,0 +1,360 @@
+//! Fitting Gaussians to posed views: one optimisation step per call ([`Trainer::step`]), plus
+//! [`fit_map`], the library entry of `hislam fit-map` (known poses + 3DGS).
+
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::adam::{Adam, AdamConfig};
+use crate::cpu::{backward, forward};
+use crate::error::{Result, SplatError, check_len};
+use crate::init::{InitOptions, init_from_rgbd};
+use crate::loss;
+use crate::types::{Gaussians, OutputGrads, RenderCamera, RenderOptions};
+
+/// One posed training view.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrainView {
+    /// Intrinsics, image size and world-to-camera pose.
+    pub camera: RenderCamera,
+    /// Target colour, interleaved linear RGB in [0, 1], `3 * width * height`.
+    pub rgb: Vec<f32>,
+    /// Depth supervision (z-depth, world units, 0 = invalid), `width * height`, if any.
+    pub depth: Option<Vec<f32>>,
+    /// Normal prior (camera frame, xyz interleaved), if any.
+    pub normal_prior: Option<Vec<f32>>,
+}
+
+impl TrainView {
+    fn check(&self, i: usize) -> Result<()> {
+        let n = (self.camera.width * self.camera.height) as usize;
+        check_len("TrainView.rgb", 3 * n, self.rgb.len())
+            .and_then(|_| {
+                self.depth
+                    .as_ref()
+                    .map_or(Ok(()), |d| check_len("TrainView.depth", n, d.len()))
+            })
+            .and_then(|_| {
+                self.normal_prior.as_ref().map_or(Ok(()), |d| {
+                    check_len("TrainView.normal_prior", 3 * n, d.len())
+                })
+            })
+            .map_err(|e| SplatError::Invalid(format!("view {i}: {e}")))
+    }
+}
+
+/// Loss weights and optimiser settings. `Default` is the reference online-mapping loss (spec
+/// 10.7) without the normal term (no prior) and with the scale regulariser.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TrainConfig {
+    pub adam: AdamConfig,
+    pub render: RenderOptions,
+    /// Weight of the masked L1 colour term (reference 0.95).
+    pub lambda_color: f32,
+    /// Weight of `1 - SSIM` (reference 0 online, 0.2 in refinement).
+    pub lambda_ssim: f32,
+    /// Weight of the inverse-depth L1 (reference 0.25).
+    pub lambda_depth: f32,
+    /// Weight of the normal cosine loss (reference 0.01 online on Replica).
+    pub lambda_normal: f32,
+    /// Weight of the scale regulariser (reference 10).
+    pub lambda_scale: f32,
+    /// GT pixels with channel sum <= this are masked out of the colour L1 (reference 0.01).
+    pub rgb_mask_threshold: f32,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            adam: AdamConfig::default(),
+            render: RenderOptions::default(),
+            lambda_color: 0.95,
+            lambda_ssim: 0.0,
+            lambda_depth: 0.25,
+            lambda_normal: 0.01,
+            lambda_scale: 10.0,
+            rgb_mask_threshold: 0.01,
+        }
+    }
+}
+
+/// Figures of one training step (measured on the render before the update).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StepStats {
+    /// Total loss.
+    pub loss: f64,
+    /// PSNR of the rendered colour against the view, dB.
+    pub psnr: f64,
+    /// Mean |rendered - target| depth over valid pixels, world units (if the view has depth).
+    pub depth_l1: Option<f64>,
+    /// Gaussians touching at least one tile.
+    pub visible: usize,
+}
+
+/// Optimises Gaussians against a fixed set of posed views.
+#[derive(Clone, Debug)]
+pub struct Trainer {
+    pub gaussians: Gaussians,
+    pub adam: Adam,
+    pub views: Vec<TrainView>,
+    pub config: TrainConfig,
+    /// Steps taken.
+    pub iteration: u64,
+    /// Densification statistics: accumulated `|dL/dmean2d|` and visibility counts.
+    pub grad2d_sum: Vec<f32>,
+    pub grad2d_count: Vec<u32>,
+}
+
+impl Trainer {
+    /// A trainer over `views`, starting from `gaussians` with zero Adam moments.
+    pub fn new(gaussians: Gaussians, views: Vec<TrainView>, config: TrainConfig) -> Result<Self> {
+        for (i, v) in views.iter().enumerate() {
+            v.check(i)?;
+        }
+        let n = gaussians.len();
+        Ok(Self {
+            adam: Adam::new(config.adam, n),
+            gaussians,
+            views,
+            config,
+            iteration: 0,
+            grad2d_sum: vec![0.0; n],
+            grad2d_count: vec![0; n],
+        })
+    }
+
+    /// One step on view `view_index`: render, losses, backward, Adam.
+    pub fn step(&mut self, view_index: usize) -> Result<StepStats> {
+        let view = self.views.get(view_index).ok_or_else(|| {
+            SplatError::Invalid(format!("view {view_index} of {}", self.views.len()))
+        })?;
+        let c = &self.config;
+        let cam = view.camera;
+        let (out, state) = forward(&self.gaussians, &cam, &c.render)?;
+        let l1 = loss::l1_color(&out.color, &view.rgb, c.rgb_mask_threshold, c.lambda_color)?;
+        let mut total = l1.value;
+        let mut d_color = l1.grad;
+        if c.lambda_ssim > 0.0 {
+            let (s, g) = loss::ssim(
+                &out.color,
+                &view.rgb,
+                cam.width as usize,
+                cam.height as usize,
+            )?;
+            total += c.lambda_ssim as f64 * (1.0 - s);
+            for (d, gv) in d_color.iter_mut().zip(g) {
+                *d -= c.lambda_ssim * gv;
+            }
+        }
+        let mut grads = OutputGrads {
+            color: d_color,
+            ..OutputGrads::default()
+        };
+        let mut depth_l1 = None;
+        if let Some(target) = &view.depth {
+            if c.lambda_depth > 0.0 {
+                let l = loss::inverse_depth_l1(&out.depth, target, 0.01, c.lambda_depth)?;
+                total += l.value;
+                grads.depth = l.grad;
+            }
+            depth_l1 = Some(loss::depth_l1(&out.depth, target, 0.01));
+        }
+        if let (Some(prior), true) = (&view.normal_prior, c.lambda_normal > 0.0) {
+            let l = loss::normal_cosine(&out.normal, prior, c.lambda_normal)?;
+            total += l.value;
+            grads.normal = l.grad;
+        }
+        let mut g = backward(&self.gaussians, &cam, &c.render, &state, &grads)?;
+        if c.lambda_scale > 0.0 {
+            let (v, gs) = loss::scale_regularizer(&self.gaussians.log_scales, c.lambda_scale);
+            total += v;
+            for (a, b) in g.log_scales.iter_mut().zip(gs) {
+                for k in 0..3 {
+                    a[k] += b[k];
+                }
+            }
+        }
+        let mut visible = 0;
+        for (i, p) in state.projected.iter().enumerate() {
+            if p.visible() {
+                visible += 1;
+                self.grad2d_sum[i] += g.mean2d_norm[i];
+                self.grad2d_count[i] += 1;
+            }
+        }
+        self.adam.step(&mut self.gaussians, &g)?;
+        self.iteration += 1;
+        Ok(StepStats {
+            loss: total,
+            psnr: loss::psnr(&out.color, &view.rgb),
+            depth_l1,
+            visible,
+        })
+    }
+
+    /// Removes Gaussians with opacity below `min_opacity` (and their optimiser state); returns
+    /// how many were removed.
+    pub fn prune(&mut self, min_opacity: f32) -> usize {
+        let keep: Vec<bool> = self
+            .gaussians
+            .opacity_logits
+            .iter()
+            .map(|l| 1.0 / (1.0 + (-l).exp()) >= min_opacity)
+            .collect();
+        let removed = keep.iter().filter(|k| !**k).count();
+        if removed == 0 {
+            return 0;
+        }
+        let g = &mut self.gaussians;
+        fn filt<T: Copy>(v: &mut Vec<T>, keep: &[bool]) {
+            let mut it = keep.iter();
+            v.retain(|_| it.next().copied().unwrap_or(true));
+        }
+        filt(&mut g.means, &keep);
+        filt(&mut g.rotations, &keep);
+        filt(&mut g.log_scales, &keep);
+        filt(&mut g.opacity_logits, &keep);
+        filt(&mut g.colors, &keep);
+        filt(&mut g.anchors, &keep);
+        filt(&mut self.grad2d_sum, &keep);
+        filt(&mut self.grad2d_count, &keep);
+        self.adam.retain(&keep);
+        removed
+    }
+
+    /// Renders every view and averages PSNR, SSIM and depth L1 (over views with depth).
+    pub fn evaluate(&self) -> Result<FitMetrics> {
+        let (mut p, mut s, mut d, mut nd) = (0.0, 0.0, 0.0, 0usize);
+        for v in &self.views {
+            let (out, _) = forward(&self.gaussians, &v.camera, &self.config.render)?;
+            p += loss::psnr(&out.color, &v.rgb);
+            s += loss::ssim(
+                &out.color,
+                &v.rgb,
+                v.camera.width as usize,
+                v.camera.height as usize,
+            )?
+            .0;
+            if let Some(t) = &v.depth {
+                d += loss::depth_l1(&out.depth, t, 0.01);
+                nd += 1;
+            }
+        }
+        let n = self.views.len().max(1) as f64;
+        Ok(FitMetrics {
+            psnr: p / n,
+            ssim: s / n,
+            depth_l1_m: (nd > 0).then(|| d / nd as f64),
+            iterations: self.iteration,
+            gaussians: self.gaussians.len(),
+        })
+    }
+}
+
+/// Quality figures of a fitted map over its training views (no timing: that is the caller's).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct FitMetrics {
+    /// Mean PSNR over views, dB.
+    pub psnr: f64,
+    /// Mean SSIM over views.
+    pub ssim: f64,
+    /// Mean rendered-depth L1 against the views' depth, world units (None without depth).
+    pub depth_l1_m: Option<f64>,
+    pub iterations: u64,
+    pub gaussians: usize,
+}
+
+/// Settings of [`fit_map`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FitConfig {
+    pub train: TrainConfig,
+    /// Initialisation of each seeding view (from its depth; random depths without).
+    pub init: InitOptions,
+    /// Every `seed_every`-th view (0, k, 2k, ...) spawns Gaussians.
+    pub seed_every: usize,
+    /// Optimisation steps in total (views visited in seeded random order, epoch by epoch).
+    pub iterations: u64,
+    /// Prune Gaussians below this opacity every `prune_every` steps (0 disables).
+    pub prune_every: u64,
+    pub prune_opacity: f32,
+    /// Depth range of random initial points for views without depth (world units).
+    pub random_depth: [f32; 2],
+    /// Seed of every random choice.
+    pub seed: u64,
+}
+
+impl Default for FitConfig {
+    fn default() -> Self {
+        Self {
+            train: TrainConfig::default(),
+            init: InitOptions::default(),
+            seed_every: 1,
+            iterations: 1000,
+            prune_every: 100,
+            prune_opacity: 0.005,
+            random_depth: [0.5, 5.0],
+            seed: 0,
+        }
+    }
+}
+
+/// Initial Gaussians for `views` per `cfg` (depth-based, or random depths without depth).
+pub fn initial_gaussians(
+    views: &[TrainView],
+    cfg: &FitConfig,
+    rng: &mut ChaCha8Rng,
+) -> Result<Gaussians> {
+    let mut g = Gaussians::default();
+    for (i, v) in views.iter().enumerate().step_by(cfg.seed_every.max(1)) {
+        let depth = match &v.depth {
+            Some(d) => d.clone(),
+            None => {
+                let [lo, hi] = cfg.random_depth;
+                if !(lo > 0.0 && hi > lo) {
+                    return Err(SplatError::Invalid(format!("bad random_depth {lo}..{hi}")));
+                }
+                (0..v.rgb.len() / 3)
+                    .map(|_| rng.random_range(lo..hi))
+                    .collect()
+            }
+        };
+        let gi = init_from_rgbd(&v.rgb, &depth, &v.camera, &cfg.init, i as u32, rng)?;
+        g.means.extend(gi.means);
+        g.rotations.extend(gi.rotations);
+        g.log_scales.extend(gi.log_scales);
+        g.opacity_logits.extend(gi.opacity_logits);
+        g.colors.extend(gi.colors);
+        g.anchors.extend(gi.anchors);
+    }
+    Ok(g)
+}
+
+/// Fits a map to posed views: initialise, optimise `cfg.iterations` steps, evaluate. `progress`
+/// is called after every step with the step number and its stats (e.g. for a progress bar).
+pub fn fit_map(
+    views: Vec<TrainView>,
+    cfg: &FitConfig,
+    mut progress: impl FnMut(u64, &StepStats),
+) -> Result<(Gaussians, FitMetrics)> {
+    if views.is_empty() {
+        return Err(SplatError::Invalid("fit_map: no views".into()));
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+    let g = initial_gaussians(&views, cfg, &mut rng)?;
+    let mut t = Trainer::new(g, views, cfg.train)?;
+    let mut order: Vec<usize> = Vec::new();
+    for it in 0..cfg.iterations {
+        if order.is_empty() {
+            order = (0..t.views.len()).collect();
+            order.shuffle(&mut rng);
+        }
+        let v = order.pop().unwrap_or(0);
+        let stats = t.step(v)?;
+        if cfg.prune_every > 0 && (it + 1) % cfg.prune_every == 0 {
+            t.prune(cfg.prune_opacity);
+        }
+        progress(it + 1, &stats);
+    }
+    let m = t.evaluate()?;
+    Ok((t.gaussians, m))
+}
