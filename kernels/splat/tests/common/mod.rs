@@ -1,6 +1,8 @@
 //! Shared helpers of the integration tests: seeded random scenes and cameras.
 #![allow(dead_code)]
 
+pub mod replica;
+
 use hislam_splat::{Gaussians, RenderCamera};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

@@ -1,0 +1,130 @@
+//! `cargo bench -p hislam-splat --bench raster`: CPU forward and forward+backward at 616x344
+//! with 50k, 200k and 1M random Gaussians (seeded), next to two baselines measured in the same
+//! run on the same core: a scalar f32 FMA loop (single-core compute peak of this code style) and
+//! a memory copy (bandwidth). `HISLAM_BENCH_REPS` sets the repetitions (default 3, median).
+
+use std::hint::black_box;
+use std::time::Instant;
+
+use hislam_splat::cpu::{ForwardState, backward, forward};
+use hislam_splat::{Gaussians, OutputGrads, RenderCamera, RenderOptions, TILE_SIZE};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// Nominal f32 operations per evaluated (pixel, Gaussian) pair: power (9), exp (~10), alpha
+/// clamp/tests (4), blending of colour/alpha/distance (14). The backward pass is about 3x.
+const FLOP_PER_PAIR_FWD: f64 = 37.0;
+const FLOP_PER_PAIR_BWD: f64 = 110.0;
+
+fn scene(n: usize, seed: u64) -> Gaussians {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut g = Gaussians::default();
+    for _ in 0..n {
+        let z: f32 = rng.random_range(1.0..10.0);
+        let u = rng.random_range(-0.55f32..0.55);
+        let v = rng.random_range(-0.31f32..0.31);
+        g.means.push([u * z, v * z, z]);
+        g.rotations.push(std::array::from_fn(|_| rng.random_range(-1.0..1.0)));
+        g.log_scales.push(std::array::from_fn(|_| (0.004 * z).ln() + rng.random_range(-0.5..0.5)));
+        g.opacity_logits.push(rng.random_range(-2.0..2.0));
+        g.colors.push(std::array::from_fn(|_| rng.random_range(0.0..1.0)));
+        g.anchors.push(0);
+    }
+    g
+}
+
+/// Upper bound of evaluated (pixel, Gaussian) pairs: each list entry's radius box within its tile.
+fn pairs(st: &ForwardState, cam: &RenderCamera) -> f64 {
+    let tx = cam.width.div_ceil(TILE_SIZE);
+    let mut total = 0.0;
+    for (tile, r) in st.tile_ranges.iter().enumerate() {
+        let (ox, oy) = ((tile as u32 % tx * TILE_SIZE) as f32, (tile as u32 / tx * TILE_SIZE) as f32);
+        for &gi in &st.list[r[0] as usize..r[1] as usize] {
+            let p = &st.projected[gi as usize];
+            let span = |m: f32, o: f32| ((m + p.radius).min(o + 15.0) - (m - p.radius).max(o) + 1.0).max(0.0);
+            total += (span(p.mean2d[0], ox) * span(p.mean2d[1], oy)) as f64;
+        }
+    }
+    total
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn main() {
+    let reps: usize = std::env::var("HISLAM_BENCH_REPS").ok().and_then(|s| s.parse().ok()).unwrap_or(3);
+    // Baseline 1: scalar FMA throughput (8 independent chains).
+    let iters = 50_000_000u64;
+    let t0 = Instant::now();
+    let mut acc = [1.0f32, 1.1, 1.2, 1.3, 1.4, 1.5, 1.6, 1.7];
+    for _ in 0..iters / 8 {
+        for a in acc.iter_mut() {
+            *a = black_box(*a).mul_add(0.999_999, 1e-7);
+        }
+    }
+    black_box(acc);
+    let fma_flops = 2.0 * iters as f64 / t0.elapsed().as_secs_f64();
+    // Baseline 2: memory copy bandwidth (256 MiB read + write).
+    let src = vec![1u8; 256 << 20];
+    let mut dst = vec![0u8; 256 << 20];
+    let t0 = Instant::now();
+    dst.copy_from_slice(black_box(&src));
+    black_box(&dst);
+    let bw = 2.0 * src.len() as f64 / t0.elapsed().as_secs_f64();
+    drop((src, dst));
+    println!("baseline: scalar f32 FMA loop {:.2} GFLOP/s, memcpy {:.2} GB/s (one core)", fma_flops / 1e9, bw / 1e9);
+
+    let cam = RenderCamera {
+        width: 616,
+        height: 344,
+        fx: 560.0,
+        fy: 560.0,
+        cx: 307.5,
+        cy: 171.5,
+        rot_cw: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+        t_cw: [0.0; 3],
+    };
+    let opts = RenderOptions::default();
+    let n_pix = (cam.width * cam.height) as usize;
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let grads = OutputGrads {
+        color: (0..3 * n_pix).map(|_| rng.random_range(-1e-3..1e-3)).collect(),
+        depth: (0..n_pix).map(|_| rng.random_range(-1e-3..1e-3)).collect(),
+        alpha: Vec::new(),
+        normal: Vec::new(),
+    };
+    println!("| Gaussians | forward ms | fwd+bwd ms | pairs/px | fwd GFLOP/s (% of FMA baseline) | bwd GFLOP/s |");
+    println!("|---|---|---|---|---|---|");
+    for n in [50_000usize, 200_000, 1_000_000] {
+        let g = scene(n, 7);
+        let (_, st) = forward(&g, &cam, &opts).expect("forward");
+        let pr = pairs(&st, &cam);
+        let mut tf = Vec::new();
+        let mut tb = Vec::new();
+        for _ in 0..reps {
+            let t0 = Instant::now();
+            let (out, st) = forward(&g, &cam, &opts).expect("forward");
+            let f = t0.elapsed().as_secs_f64();
+            let t1 = Instant::now();
+            let gr = backward(&g, &cam, &opts, &st, &grads).expect("backward");
+            let b = t1.elapsed().as_secs_f64();
+            black_box((out, gr));
+            tf.push(f);
+            tb.push(f + b);
+        }
+        let (f, fb) = (median(tf), median(tb));
+        let gf = pr * FLOP_PER_PAIR_FWD / f;
+        let gb = pr * FLOP_PER_PAIR_BWD / (fb - f);
+        println!(
+            "| {n} | {:.1} | {:.1} | {:.1} | {:.2} ({:.0}%) | {:.2} |",
+            f * 1e3,
+            fb * 1e3,
+            pr / n_pix as f64,
+            gf / 1e9,
+            100.0 * gf / fma_flops,
+            gb / 1e9
+        );
+    }
+}
