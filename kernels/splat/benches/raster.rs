@@ -2,16 +2,18 @@
 //! with 50k, 200k and 1M random Gaussians (seeded), next to two baselines measured in the same
 //! run on the same core: a scalar f32 FMA loop (single-core compute peak of this code style) and
 //! a memory copy (bandwidth). `HISLAM_BENCH_REPS` sets the repetitions (default 3, median).
+#![allow(clippy::needless_range_loop)]
 
 use std::hint::black_box;
 use std::time::Instant;
 
-use hislam_splat::cpu::{ForwardState, backward, forward};
-use hislam_splat::{Gaussians, OutputGrads, RenderCamera, RenderOptions, TILE_SIZE};
+use hislam_splat::cpu::{backward, forward};
+use hislam_splat::{Gaussians, OutputGrads, RenderCamera, RenderOptions};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-/// Nominal f32 operations per evaluated (pixel, Gaussian) pair: power (9), exp (~10), alpha
+/// Nominal f32 operations per evaluated (pixel, Gaussian) pair (counted by the forward pass;
+/// the backward pass evaluates at most as many): power (9), exp (~10), alpha
 /// clamp/tests (4), blending of colour/alpha/distance (14). The backward pass is about 3x.
 const FLOP_PER_PAIR_FWD: f64 = 37.0;
 const FLOP_PER_PAIR_BWD: f64 = 110.0;
@@ -24,28 +26,17 @@ fn scene(n: usize, seed: u64) -> Gaussians {
         let u = rng.random_range(-0.55f32..0.55);
         let v = rng.random_range(-0.31f32..0.31);
         g.means.push([u * z, v * z, z]);
-        g.rotations.push(std::array::from_fn(|_| rng.random_range(-1.0..1.0)));
-        g.log_scales.push(std::array::from_fn(|_| (0.004 * z).ln() + rng.random_range(-0.5..0.5)));
+        g.rotations
+            .push(std::array::from_fn(|_| rng.random_range(-1.0..1.0)));
+        g.log_scales.push(std::array::from_fn(|_| {
+            (0.004 * z).ln() + rng.random_range(-0.5..0.5)
+        }));
         g.opacity_logits.push(rng.random_range(-2.0..2.0));
-        g.colors.push(std::array::from_fn(|_| rng.random_range(0.0..1.0)));
+        g.colors
+            .push(std::array::from_fn(|_| rng.random_range(0.0..1.0)));
         g.anchors.push(0);
     }
     g
-}
-
-/// Upper bound of evaluated (pixel, Gaussian) pairs: each list entry's radius box within its tile.
-fn pairs(st: &ForwardState, cam: &RenderCamera) -> f64 {
-    let tx = cam.width.div_ceil(TILE_SIZE);
-    let mut total = 0.0;
-    for (tile, r) in st.tile_ranges.iter().enumerate() {
-        let (ox, oy) = ((tile as u32 % tx * TILE_SIZE) as f32, (tile as u32 / tx * TILE_SIZE) as f32);
-        for &gi in &st.list[r[0] as usize..r[1] as usize] {
-            let p = &st.projected[gi as usize];
-            let span = |m: f32, o: f32| ((m + p.radius).min(o + 15.0) - (m - p.radius).max(o) + 1.0).max(0.0);
-            total += (span(p.mean2d[0], ox) * span(p.mean2d[1], oy)) as f64;
-        }
-    }
-    total
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -54,14 +45,18 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() {
-    let reps: usize = std::env::var("HISLAM_BENCH_REPS").ok().and_then(|s| s.parse().ok()).unwrap_or(3);
+    let reps: usize = std::env::var("HISLAM_BENCH_REPS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(3);
     // Baseline 1: scalar FMA throughput (8 independent chains).
     let iters = 50_000_000u64;
     let t0 = Instant::now();
     let mut acc = [1.0f32, 1.1, 1.2, 1.3, 1.4, 1.5, 1.6, 1.7];
     for _ in 0..iters / 8 {
+        acc = black_box(acc);
         for a in acc.iter_mut() {
-            *a = black_box(*a).mul_add(0.999_999, 1e-7);
+            *a = *a * 0.999_999 + 1e-7;
         }
     }
     black_box(acc);
@@ -74,7 +69,11 @@ fn main() {
     black_box(&dst);
     let bw = 2.0 * src.len() as f64 / t0.elapsed().as_secs_f64();
     drop((src, dst));
-    println!("baseline: scalar f32 FMA loop {:.2} GFLOP/s, memcpy {:.2} GB/s (one core)", fma_flops / 1e9, bw / 1e9);
+    println!(
+        "baseline: scalar f32 multiply-add loop {:.2} GFLOP/s, memcpy {:.2} GB/s (one core)",
+        fma_flops / 1e9,
+        bw / 1e9
+    );
 
     let cam = RenderCamera {
         width: 616,
@@ -90,17 +89,21 @@ fn main() {
     let n_pix = (cam.width * cam.height) as usize;
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let grads = OutputGrads {
-        color: (0..3 * n_pix).map(|_| rng.random_range(-1e-3..1e-3)).collect(),
+        color: (0..3 * n_pix)
+            .map(|_| rng.random_range(-1e-3..1e-3))
+            .collect(),
         depth: (0..n_pix).map(|_| rng.random_range(-1e-3..1e-3)).collect(),
         alpha: Vec::new(),
         normal: Vec::new(),
     };
-    println!("| Gaussians | forward ms | fwd+bwd ms | pairs/px | fwd GFLOP/s (% of FMA baseline) | bwd GFLOP/s |");
+    println!(
+        "| Gaussians | forward ms | fwd+bwd ms | pairs/px | fwd GFLOP/s (% of multiply-add baseline) | bwd GFLOP/s |"
+    );
     println!("|---|---|---|---|---|---|");
     for n in [50_000usize, 200_000, 1_000_000] {
         let g = scene(n, 7);
         let (_, st) = forward(&g, &cam, &opts).expect("forward");
-        let pr = pairs(&st, &cam);
+        let pr = st.pairs_evaluated as f64;
         let mut tf = Vec::new();
         let mut tb = Vec::new();
         for _ in 0..reps {

@@ -3,6 +3,7 @@
 //!
 //! `cargo run --release -p hislam-splat --example fit_replica -- [factor] [iterations] [downsample]`
 //! (defaults: factor 2 = 600x340, 3000 iterations, init downsample 4).
+#![allow(clippy::needless_range_loop)]
 
 #[path = "../tests/common/replica.rs"]
 mod replica;

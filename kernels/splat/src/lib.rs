@@ -12,6 +12,10 @@
 //!   tracking convention (pixel centres at integers); see `docs/` for the half-pixel note of the
 //!   reference (spec section 2.4 / 10.4).
 
+// Numeric kernels: index loops over small fixed-size arrays read like the maths, and negated
+// comparisons (`!(x > y)`) are deliberate: they are also true for NaN, which must be rejected.
+#![allow(clippy::needless_range_loop, clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod adam;
 pub mod cpu;
 pub mod error;

@@ -1,5 +1,6 @@
 //! Forward pass against an independent brute-force renderer, unbiased depth on a plane and a
 //! sphere, determinism and garbage-input fuzzing.
+#![allow(clippy::needless_range_loop)]
 
 mod common;
 

@@ -4,6 +4,7 @@
 //! finite differences invalid at the pixels they switch, so these tests use the smoothed variant:
 //! `alpha_min` ~ 0 and no transmittance stop, opacities below the clamp, and scenes away from the
 //! near plane and the field-of-view clamp. The loss is accumulated in f64.
+#![allow(clippy::needless_range_loop)]
 
 mod common;
 

@@ -1,4 +1,5 @@
 //! Losses and Adam: gradients against central finite differences, reference values.
+#![allow(clippy::needless_range_loop)]
 
 use hislam_splat::adam::{Adam, AdamConfig};
 use hislam_splat::loss::{self, Exposure};

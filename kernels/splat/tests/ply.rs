@@ -1,4 +1,5 @@
 //! PLY round trip in the INRIA layout and errors on bad files.
+#![allow(clippy::needless_range_loop)]
 
 mod common;
 

@@ -2,6 +2,7 @@
 //!
 //! CI-sized version of the issue target (which is `examples/fit_replica.rs`): 4 frames at
 //! 150x85 (1/8 resolution), 120 steps.
+#![allow(clippy::needless_range_loop)]
 
 mod common;
 
@@ -33,11 +34,19 @@ fn fit_replica_small() {
     println!("first step: {first:?}\nfinal: {m:?}");
     assert_eq!(m.iterations, 120);
     assert!(m.psnr >= 30.0, "mean training PSNR {:.2} dB < 30", m.psnr);
-    assert!(m.psnr > first.psnr + 3.0, "training must improve PSNR: {:.2} -> {:.2}", first.psnr, m.psnr);
+    assert!(
+        m.psnr > first.psnr + 3.0,
+        "training must improve PSNR: {:.2} -> {:.2}",
+        first.psnr,
+        m.psnr
+    );
     let d = m.depth_l1_m.unwrap();
     assert!(d <= 0.02, "depth L1 {d} m > 2 cm");
     // Same seed, same result, bit for bit (short runs); the PLY round-trips the fitted map.
-    let short = FitConfig { iterations: 10, ..cfg };
+    let short = FitConfig {
+        iterations: 10,
+        ..cfg
+    };
     let (g1, m1) = fit_map(views.clone(), &short, |_, _| {}).unwrap();
     let (g2, m2) = fit_map(views, &short, |_, _| {}).unwrap();
     assert_eq!(m1, m2);

@@ -61,6 +61,8 @@ pub struct ForwardState {
     /// Copies of the rendered depth and alpha (needed by the depth normalisation gradient).
     pub depth: Vec<f32>,
     pub alpha: Vec<f32>,
+    /// (pixel, Gaussian) pairs evaluated by the forward pass (work counter).
+    pub pairs_evaluated: u64,
 }
 
 /// Number of tiles `(x, y)` of an image.
@@ -289,6 +291,8 @@ pub struct TileBuf {
     pub depth: Vec<f32>,
     pub final_t: Vec<f32>,
     pub n_contrib: Vec<u32>,
+    /// Number of (pixel, Gaussian) pairs evaluated (a work counter for benchmarks).
+    pub evaluated: u64,
 }
 
 impl Default for TileBuf {
@@ -300,6 +304,7 @@ impl Default for TileBuf {
             depth: vec![0.0; n],
             final_t: vec![1.0; n],
             n_contrib: vec![0; n],
+            evaluated: 0,
         }
     }
 }
@@ -347,6 +352,7 @@ pub fn rasterize_tile(
     let mut last = [0u32; NP];
     let mut done = [false; NP];
     let mut n_done = 0usize;
+    let mut evaluated = 0u64;
     for (p, d) in done.iter_mut().enumerate().take(np) {
         let px = ox + (p as u32 % TILE_SIZE);
         let py = oy + (p as u32 / TILE_SIZE);
@@ -368,6 +374,7 @@ pub fn rasterize_tile(
             if done[p] {
                 continue;
             }
+            evaluated += 1;
             let px = (ox + (p as u32 % TILE_SIZE)) as f32;
             let py = (oy + (p as u32 / TILE_SIZE)) as f32;
             let dx = g.mean2d[0] - px;
@@ -411,6 +418,7 @@ pub fn rasterize_tile(
         buf.final_t[p] = tr[p];
         buf.n_contrib[p] = last[p];
     }
+    buf.evaluated = evaluated;
 }
 
 /// Renders colour, unbiased depth, alpha and depth normals; returns the state for
@@ -437,6 +445,7 @@ pub fn forward(
         n_contrib: vec![0; w * h],
         depth: vec![0.0; w * h],
         alpha: vec![0.0; w * h],
+        pairs_evaluated: 0,
     };
     let mut out = RenderOutput {
         width: cam.width,
@@ -449,6 +458,7 @@ pub fn forward(
     let mut buf = TileBuf::default();
     for tile in 0..tiles_x * tiles_y {
         rasterize_tile(&state, cam, opts, tile, &mut buf);
+        state.pairs_evaluated += buf.evaluated;
         let ox = ((tile % tiles_x) * TILE_SIZE) as usize;
         let oy = ((tile / tiles_x) * TILE_SIZE) as usize;
         for p in 0..(TILE_SIZE * TILE_SIZE) as usize {
