@@ -9,8 +9,25 @@
 //! - Scales are stored as natural logarithms, opacity as a logit, colour as linear RGB in [0, 1]
 //!   (no spherical harmonics; the PLY export writes `f_dc = (rgb - 0.5) / 0.28209479`).
 //! - Pixel `(x, y)` of a rendered image is the ray through pixel coordinate `(x, y)` in the
-//!   tracking convention (pixel centres at integers); see `docs/` for the half-pixel note of the
-//!   reference (spec section 2.4 / 10.4).
+//!   tracking convention (pixel centres at integers): the projected mean is `fx x/z + cx` (no
+//!   `-0.5` of the reference, spec 2.4 / 10.4), the depth-to-distance factor uses `(cx, cy)` (not
+//!   `(W/2, H/2)`), the depth normals back-project with `(x, y)` and `(cx, cy)`, and the RGB-D
+//!   initialisation back-projects integer pixels: one convention on every side.
+//! - Camera pose gradients are for the left-perturbation twist `T_cw <- Exp(xi) T_cw`,
+//!   `xi = (tau, phi)`, translation first (lietorch order).
+//!
+//! Modules: [`cpu`] (forward, backward, normals; per-tile functions so a caller can distribute
+//! tiles), [`loss`] (L1 + exposure, SSIM, inverse-depth L1, normal cosine, scale regulariser,
+//! PSNR), [`adam`], [`ply`] (INRIA 3DGS layout), [`init`] (RGB-D keyframe initialisation) and
+//! [`train`] (`Trainer::step`, `fit_map`, the library entry of `hislam fit-map`).
+//!
+//! Differences from the reference rasterizer, each deliberate and tested:
+//! - The screen radius is where alpha falls below `alpha_min`
+//!   (`sqrt(2 ln(opacity / alpha_min) λ_max)`) instead of `3 sqrt(λ_max)`: tile binning then drops
+//!   nothing the per-pixel rule would blend, so the tiled result equals a brute-force renderer.
+//! - The RaDe-GS plane normal uses `Σ⁻¹ ∝ R diag(s_min²/s²) Rᵀ` from the scale factorisation: no
+//!   eigen-solver, no 1e-8 flat-Gaussian threshold, no overflow for flat Gaussians.
+//! - Normals are zero (no loss gradient) where a neighbour has no depth, not only on the border.
 
 // Numeric kernels: index loops over small fixed-size arrays read like the maths, and negated
 // comparisons (`!(x > y)`) are deliberate: they are also true for NaN, which must be rejected.
