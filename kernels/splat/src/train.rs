@@ -201,6 +201,65 @@ impl Trainer {
             .iter()
             .map(|l| 1.0 / (1.0 + (-l).exp()) >= min_opacity)
             .collect();
+        self.retain(&keep)
+    }
+
+    /// 3DGS densification (spec 10.8): Gaussians whose mean accumulated `|dL/dmean2d|` is at
+    /// least `cfg.grad_threshold` are cloned (max scale `<= cfg.clone_max_scale`) or split in two
+    /// (new means drawn from the Gaussian itself, scales / 1.6, the original removed); then
+    /// Gaussians with opacity `< cfg.min_opacity` or max scale `> cfg.max_scale` are pruned.
+    /// New Gaussians get zero Adam moments; the statistics are reset. Returns (added, removed).
+    pub fn densify<R: Rng + ?Sized>(&mut self, cfg: &DensifyConfig, rng: &mut R) -> (usize, usize) {
+        let n = self.gaussians.len();
+        let g = &mut self.gaussians;
+        let mut split = vec![false; n];
+        let mut added = 0;
+        for i in 0..n {
+            let cnt = self.grad2d_count[i];
+            if cnt == 0 || self.grad2d_sum[i] / (cnt as f32) < cfg.grad_threshold {
+                continue;
+            }
+            let ls = g.log_scales[i];
+            let smax = ls[0].max(ls[1]).max(ls[2]).exp();
+            if !smax.is_finite() {
+                continue;
+            }
+            if smax <= cfg.clone_max_scale {
+                push_copy(g, i, g.means[i], ls);
+                added += 1;
+            } else {
+                split[i] = true;
+                let (q, _) = crate::cpu::math::quat_normalize(g.rotations[i]);
+                let r = crate::cpu::math::quat_to_rot(q);
+                let s = ls.map(f32::exp);
+                let new_ls = ls.map(|v| v - 1.6f32.ln());
+                for _ in 0..2 {
+                    let z: [f32; 3] = std::array::from_fn(|k| s[k] * std_normal(rng));
+                    let d = crate::cpu::math::mv(&r, z);
+                    let m = g.means[i];
+                    push_copy(g, i, [m[0] + d[0], m[1] + d[1], m[2] + d[2]], new_ls);
+                    added += 1;
+                }
+            }
+        }
+        self.adam.push(added);
+        self.grad2d_sum = vec![0.0; g.len()];
+        self.grad2d_count = vec![0; g.len()];
+        let keep: Vec<bool> = (0..g.len())
+            .map(|i| {
+                let o = 1.0 / (1.0 + (-g.opacity_logits[i]).exp());
+                let ls = g.log_scales[i];
+                let smax = ls[0].max(ls[1]).max(ls[2]).exp();
+                !(i < n && split[i]) && o >= cfg.min_opacity && smax <= cfg.max_scale
+            })
+            .collect();
+        let removed = self.retain(&keep);
+        (added, removed)
+    }
+
+    /// Keeps the Gaussians with `keep[i]` (and their optimiser state and statistics); returns how
+    /// many were removed.
+    pub fn retain(&mut self, keep: &[bool]) -> usize {
         let removed = keep.iter().filter(|k| !**k).count();
         if removed == 0 {
             return 0;
@@ -210,15 +269,15 @@ impl Trainer {
             let mut it = keep.iter();
             v.retain(|_| it.next().copied().unwrap_or(true));
         }
-        filt(&mut g.means, &keep);
-        filt(&mut g.rotations, &keep);
-        filt(&mut g.log_scales, &keep);
-        filt(&mut g.opacity_logits, &keep);
-        filt(&mut g.colors, &keep);
-        filt(&mut g.anchors, &keep);
-        filt(&mut self.grad2d_sum, &keep);
-        filt(&mut self.grad2d_count, &keep);
-        self.adam.retain(&keep);
+        filt(&mut g.means, keep);
+        filt(&mut g.rotations, keep);
+        filt(&mut g.log_scales, keep);
+        filt(&mut g.opacity_logits, keep);
+        filt(&mut g.colors, keep);
+        filt(&mut g.anchors, keep);
+        filt(&mut self.grad2d_sum, keep);
+        filt(&mut self.grad2d_count, keep);
+        self.adam.retain(keep);
         removed
     }
 
@@ -251,6 +310,46 @@ impl Trainer {
     }
 }
 
+/// Thresholds of [`Trainer::densify`]. `Default` is the reference (spec 10.8, extent 6).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DensifyConfig {
+    /// Mean `|dL/dmean2d|` (pixels) above which a Gaussian is densified (reference 2e-4).
+    pub grad_threshold: f32,
+    /// Clone when the largest scale is at most this, split otherwise (reference 0.01 * 6).
+    pub clone_max_scale: f32,
+    /// Prune below this opacity (reference 0.005 at initialisation, 0.7 online).
+    pub min_opacity: f32,
+    /// Prune above this largest scale (reference 0.1 * 6).
+    pub max_scale: f32,
+}
+
+impl Default for DensifyConfig {
+    fn default() -> Self {
+        Self {
+            grad_threshold: 2e-4,
+            clone_max_scale: 0.06,
+            min_opacity: 0.005,
+            max_scale: 0.6,
+        }
+    }
+}
+
+fn push_copy(g: &mut Gaussians, i: usize, mean: [f32; 3], log_scale: [f32; 3]) {
+    g.means.push(mean);
+    g.rotations.push(g.rotations[i]);
+    g.log_scales.push(log_scale);
+    g.opacity_logits.push(g.opacity_logits[i]);
+    g.colors.push(g.colors[i]);
+    g.anchors.push(g.anchors.get(i).copied().unwrap_or(0));
+}
+
+/// A standard normal sample (Box-Muller) from `rng`.
+fn std_normal<R: Rng + ?Sized>(rng: &mut R) -> f32 {
+    let u1: f32 = rng.random_range(f32::EPSILON..1.0);
+    let u2: f32 = rng.random_range(0.0..1.0);
+    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
+}
+
 /// Quality figures of a fitted map over its training views (no timing: that is the caller's).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct FitMetrics {
@@ -277,6 +376,10 @@ pub struct FitConfig {
     /// Prune Gaussians below this opacity every `prune_every` steps (0 disables).
     pub prune_every: u64,
     pub prune_opacity: f32,
+    /// Densify (clone/split/prune) every this many steps, 0 disables (the default: not yet
+    /// tuned for fitting; the reference uses 150 online).
+    pub densify_every: u64,
+    pub densify: DensifyConfig,
     /// Depth range of random initial points for views without depth (world units).
     pub random_depth: [f32; 2],
     /// Seed of every random choice.
@@ -292,6 +395,8 @@ impl Default for FitConfig {
             iterations: 1000,
             prune_every: 100,
             prune_opacity: 0.005,
+            densify_every: 0,
+            densify: DensifyConfig::default(),
             random_depth: [0.5, 5.0],
             seed: 0,
         }
@@ -352,6 +457,9 @@ pub fn fit_map(
         let stats = t.step(v)?;
         if cfg.prune_every > 0 && (it + 1) % cfg.prune_every == 0 {
             t.prune(cfg.prune_opacity);
+        }
+        if cfg.densify_every > 0 && (it + 1) % cfg.densify_every == 0 {
+            t.densify(&cfg.densify, &mut rng);
         }
         progress(it + 1, &stats);
     }

@@ -54,3 +54,46 @@ fn fit_replica_small() {
     let back = decode_ply(&encode_ply(&g, true).unwrap()).unwrap();
     assert_eq!(back.means, g.means);
 }
+
+#[test]
+fn densify_clones_splits_and_prunes() {
+    use hislam_splat::Gaussians;
+    use hislam_splat::train::{DensifyConfig, TrainConfig, TrainView, Trainer};
+    use rand::SeedableRng;
+    let cam = common::camera(16, 16);
+    let mut g = Gaussians::default();
+    for (ls, logit) in [(-4.0f32, 0.0f32), (-1.0, 0.0), (-4.0, -8.0), (-4.0, 0.0)] {
+        g.means.push([0.1, 0.2, 2.0]);
+        g.rotations.push([0.9, 0.1, 0.2, 0.3]);
+        g.log_scales.push([ls, ls - 0.5, ls]);
+        g.opacity_logits.push(logit);
+        g.colors.push([0.5; 3]);
+        g.anchors.push(7);
+    }
+    let view = TrainView {
+        camera: cam,
+        rgb: vec![0.5; 3 * 256],
+        depth: None,
+        normal_prior: None,
+    };
+    let mut t = Trainer::new(g, vec![view], TrainConfig::default()).unwrap();
+    t.grad2d_sum = vec![1e-3, 1e-3, 0.0, 1e-5];
+    t.grad2d_count = vec![1, 1, 0, 1];
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let (added, removed) = t.densify(&DensifyConfig::default(), &mut rng);
+    // #0 cloned (small, high gradient), #1 split into 2 (large), #2 pruned (opacity), #3 kept.
+    assert_eq!((added, removed), (3, 2));
+    let g = &t.gaussians;
+    assert_eq!(g.len(), 5);
+    assert_eq!(t.adam.len(), 5);
+    assert_eq!(g.log_scales[0], [-4.0, -4.5, -4.0]);
+    assert_eq!(g.log_scales[2], [-4.0, -4.5, -4.0]);
+    let shrunk = -1.0 - 1.6f32.ln();
+    assert!(
+        (g.log_scales[3][0] - shrunk).abs() < 1e-6 && (g.log_scales[4][0] - shrunk).abs() < 1e-6
+    );
+    assert_ne!(g.means[3], g.means[4]);
+    assert!(g.anchors.iter().all(|a| *a == 7));
+    // One step still works on the densified set.
+    t.step(0).unwrap();
+}
