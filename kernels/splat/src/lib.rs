@@ -15,3 +15,6 @@
 pub mod types;
 
 pub use types::{Gaussians, RenderCamera, RenderOutput};
+
+#[cfg(feature = "gpu")]
+pub mod gpu;

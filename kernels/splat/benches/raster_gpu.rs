@@ -1,0 +1,115 @@
+//! Benchmark of the WGSL rasterizer: forward and forward+backward at 616x344 (W x H) with 50k,
+//! 200k and 1M random Gaussians, on whatever adapter wgpu picks (lavapipe on a CPU machine).
+//!
+//! `cargo bench -p hislam-splat --features gpu --bench raster_gpu [-- 50000 200000]`
+//!
+//! Baseline measured in the same run: a device-side buffer copy of the Gaussian parameters and
+//! the image-sized outputs (the memory-bandwidth floor of a pass over the same data), reported as
+//! bytes per second. The CPU reference kernel (branch `splat-cpu`) is not merged yet; once it is,
+//! its forward/backward should be timed here on the same scenes.
+
+use std::time::Instant;
+
+use hislam_splat::gpu::{Context, OutputGrads};
+use hislam_splat::{Gaussians, RenderCamera};
+
+/// Deterministic xorshift so the benchmark needs no extra dependencies.
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> f32 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        (self.0 >> 40) as f32 / (1u64 << 24) as f32
+    }
+    fn range(&mut self, a: f32, b: f32) -> f32 {
+        a + (b - a) * self.next()
+    }
+}
+
+fn scene(n: usize) -> Gaussians {
+    let mut r = Rng(0x9E37_79B9_7F4A_7C15);
+    let mut g = Gaussians::default();
+    // A room-like depth range; scales shrink with count so coverage stays comparable.
+    let base = 0.02 * (200_000.0 / n as f32).sqrt();
+    for _ in 0..n {
+        let z = r.range(1.0, 5.0);
+        g.means.push([r.range(-0.55, 0.55) * z, r.range(-0.31, 0.31) * z, z]);
+        g.rotations.push([r.range(-1.0, 1.0), r.range(-1.0, 1.0), r.range(-1.0, 1.0), r.range(-1.0, 1.0)]);
+        g.log_scales.push([
+            (base * r.range(0.3, 2.0)).ln(),
+            (base * r.range(0.3, 2.0)).ln(),
+            (base * r.range(0.3, 2.0)).ln(),
+        ]);
+        g.opacity_logits.push(r.range(-2.0, 2.0));
+        g.colors.push([r.next(), r.next(), r.next()]);
+        g.anchors.push(0);
+    }
+    g
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let counts: Vec<usize> = {
+        let args: Vec<usize> = std::env::args().skip(1).filter_map(|a| a.parse().ok()).collect();
+        if args.is_empty() { vec![50_000, 200_000, 1_000_000] } else { args }
+    };
+    let ctx = Context::new()?;
+    let (w, h) = (616u32, 344u32);
+    let cam = RenderCamera {
+        width: w,
+        height: h,
+        fx: 600.0 * w as f32 / 1200.0,
+        fy: 600.0 * w as f32 / 1200.0,
+        cx: w as f32 / 2.0,
+        cy: h as f32 / 2.0,
+        rot_cw: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+        t_cw: [0.0; 3],
+    };
+    let p = (w * h) as usize;
+    let grads = OutputGrads {
+        color: vec![1.0 / p as f32; 3 * p],
+        depth: vec![0.1 / p as f32; p],
+        alpha: vec![0.0; p],
+    };
+    println!("adapter: {}", ctx.adapter_name());
+    println!("image {w}x{h}, reps = 3 (median)");
+    println!(
+        "{:>9} {:>12} {:>12} {:>14} {:>16}",
+        "gaussians", "isects", "fwd ms", "fwd+bwd ms", "copy GB/s (base)"
+    );
+    for &n in &counts {
+        let g = scene(n);
+        // Warm-up (pipeline caches, allocations).
+        let f = ctx.render(&g, &cam)?;
+        let isects = f.n_intersections;
+        let _ = ctx.backward(&f, &grads)?;
+        let mut tf = Vec::new();
+        let mut tfb = Vec::new();
+        for _ in 0..3 {
+            let t0 = Instant::now();
+            let f = ctx.render(&g, &cam)?;
+            tf.push(t0.elapsed().as_secs_f64() * 1e3);
+            let t0 = Instant::now();
+            let f2 = ctx.render(&g, &cam)?;
+            let gr = ctx.backward(&f2, &grads)?;
+            tfb.push(t0.elapsed().as_secs_f64() * 1e3);
+            std::hint::black_box((f.output.color.len(), gr.means.len()));
+        }
+        let bytes = (n * 64 + p * 40) as u64;
+        let copy_s = ctx.copy_bandwidth_probe(bytes)?;
+        println!(
+            "{:>9} {:>12} {:>12.1} {:>14.1} {:>16.2}",
+            n,
+            isects,
+            median(tf),
+            median(tfb),
+            bytes as f64 / copy_s / 1e9
+        );
+    }
+    Ok(())
+}

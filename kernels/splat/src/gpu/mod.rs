@@ -1,0 +1,21 @@
+//! The WGSL twin of the Gaussian splatting rasterizer, on wgpu (Vulkan or GL; lavapipe in CI).
+//!
+//! Pipeline (one WGSL file each in `shaders/`, sharing `splat_common.wgsl`):
+//! project (EWA conic, RaDe-GS ray-plane, tile counts) -> exclusive prefix sum of the counts ->
+//! emit (tile, depth) keys -> bitonic sort by (tile, depth, emission slot) -> per-tile ranges ->
+//! rasterize 16x16 tiles front to back -> normals from the rendered depth.
+//! Backward: per (tile, Gaussian) partial gradients summed over the tile's pixels in shared memory
+//! in a fixed order, then per Gaussian summed over its tiles in a fixed order and pushed through
+//! the projection. There are no atomics, so every output is bit-identical across runs.
+//!
+//! Conventions are those of the crate root: camera frame x right, y down, z forward, pixel
+//! `(x, y)` is the ray through pixel coordinate `(x, y)` (centres at integers), quaternions wxyz.
+//! The z-depth normalisation uses `l_pix = |((x - cx) / fx, (y - cy) / fy, 1)|`, i.e. `(cx, cy)`
+//! consistently with that pixel convention (spec 10.4 allows this instead of `(W/2, H/2)`).
+
+mod host;
+
+pub use host::{Context, ContextOptions, Forward, GaussianGrads, GpuError, OutputGrads};
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,216 @@
+// Backward step 2: one thread per Gaussian sums its per-tile partials in slot order (a fixed
+// order: its tiles row-major), then applies the chain rule through the projection (EWA conic,
+// opacity, colour clamp, RaDe-GS ray-plane parameters) to the stored parameters: mean, wxyz
+// quaternion (unnormalised, through the normalisation), log-scale, opacity logit and colour.
+// Output per Gaussian, 16 floats: d mean xyz, d logit | d quat wxyz | d log-scale xyz,
+// d mean2d x | d colour rgb, d mean2d y.
+
+@group(0) @binding(0) var<uniform> cam: Camera;
+@group(0) @binding(1) var<storage, read> gauss: array<GaussIn>;
+@group(0) @binding(2) var<storage, read> counts: array<u32>;
+@group(0) @binding(3) var<storage, read> offsets: array<u32>;
+@group(0) @binding(4) var<storage, read> partials: array<f32>;
+@group(0) @binding(5) var<storage, read_write> grads: array<vec4<f32>>;
+
+fn diag3(v: vec3<f32>) -> mat3x3<f32> {
+    return mat3x3<f32>(vec3<f32>(v.x, 0.0, 0.0), vec3<f32>(0.0, v.y, 0.0), vec3<f32>(0.0, 0.0, v.z));
+}
+
+fn outer(a: vec3<f32>, b: vec3<f32>) -> mat3x3<f32> {
+    // a b^T: column j = a * b[j]
+    return mat3x3<f32>(a * b.x, a * b.y, a * b.z);
+}
+
+// dL/dq (unit quaternion wxyz) from dL/dR, G[col][row] = dL/dR[row][col].
+fn quat_grad(q: vec4<f32>, g: mat3x3<f32>) -> vec4<f32> {
+    let w = q.x;
+    let x = q.y;
+    let y = q.z;
+    let z = q.w;
+    let g00 = g[0][0]; let g01 = g[1][0]; let g02 = g[2][0];
+    let g10 = g[0][1]; let g11 = g[1][1]; let g12 = g[2][1];
+    let g20 = g[0][2]; let g21 = g[1][2]; let g22 = g[2][2];
+    let dw = 2.0 * (-z * g01 + y * g02 + z * g10 - x * g12 - y * g20 + x * g21);
+    let dx = 2.0 * (y * g01 + z * g02 + y * g10 - 2.0 * x * g11 - w * g12 + z * g20 + w * g21 - 2.0 * x * g22);
+    let dy = 2.0 * (-2.0 * y * g00 + x * g01 + w * g02 + x * g10 + z * g12 - w * g20 + z * g21 - 2.0 * y * g22);
+    let dz = 2.0 * (-2.0 * z * g00 - w * g01 + x * g02 + w * g10 - 2.0 * z * g11 + y * g12 + x * g20 + y * g21);
+    return vec4<f32>(dw, dx, dy, dz);
+}
+
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let gi = gid.x + gid.y * nwg.x * 256u;
+    if (gi >= cam.counts.x) {
+        return;
+    }
+    let zero = vec4<f32>(0.0);
+    let n = counts[gi];
+    if (n == 0u) {
+        grads[4u * gi] = zero;
+        grads[4u * gi + 1u] = zero;
+        grads[4u * gi + 2u] = zero;
+        grads[4u * gi + 3u] = zero;
+        return;
+    }
+    var s: array<f32, 12>;
+    for (var k = 0u; k < NPART; k = k + 1u) {
+        s[k] = 0.0;
+    }
+    let off = offsets[gi];
+    for (var j = 0u; j < n; j = j + 1u) {
+        let base = (off + j) * NPART;
+        for (var k = 0u; k < NPART; k = k + 1u) {
+            s[k] = s[k] + partials[base + k];
+        }
+    }
+    let g = gauss[gi];
+    let o = project_full(cam, g);
+    let d_mean2d = vec2<f32>(s[0], s[1]);
+    let d_conic = vec3<f32>(s[2], s[3], s[4]);
+    let d_opac = s[5];
+    var d_color = vec3<f32>(s[6], s[7], s[8]);
+    let d_dist = s[9];
+    let d_rho = vec2<f32>(s[10], s[11]);
+
+    let fx = cam.intr.x;
+    let fy = cam.intr.y;
+    let t = o.t;
+    let iz = 1.0 / t.z;
+    let w = cam_rot(cam);
+
+    // Colour clamp.
+    d_color = select(vec3<f32>(0.0), d_color, g.color.xyz >= vec3<f32>(0.0));
+
+    // Opacity: o = sigmoid(l) * h(det).
+    let d_logit = d_opac * o.hfac * o.sig * (1.0 - o.sig);
+    let d_h = d_opac * o.sig;
+    let den = o.det + DET_MIN;
+    var d_det = d_h * (DET_MIN / (den * den)) / (2.0 * o.hfac);
+
+    // Conic (c/det, -b/det, a/det) -> 2D covariance (a, b, c).
+    let a2 = o.cov.x;
+    let b2 = o.cov.y;
+    let c2 = o.cov.z;
+    let id2 = 1.0 / (o.det * o.det);
+    var d_a = d_conic.x * (-c2 * c2 * id2) + d_conic.y * (b2 * c2 * id2) + d_conic.z * (-b2 * b2 * id2);
+    var d_b = d_conic.x * (2.0 * b2 * c2 * id2) + d_conic.y * (-1.0 / o.det - 2.0 * b2 * b2 * id2)
+        + d_conic.z * (2.0 * a2 * b2 * id2);
+    var d_c = d_conic.x * (-b2 * b2 * id2) + d_conic.y * (a2 * b2 * id2) + d_conic.z * (-a2 * a2 * id2);
+    d_a = d_a + d_det * c2;
+    d_b = d_b - d_det * 2.0 * b2;
+    d_c = d_c + d_det * a2;
+
+    // cov2 = T Sigma T^T with T = J W (rows 0, 1 of jw^T).
+    let g2 = mat3x3<f32>(vec3<f32>(d_a, 0.5 * d_b, 0.0), vec3<f32>(0.5 * d_b, d_c, 0.0), vec3<f32>(0.0));
+    let tm = transpose(o.jw); // rows 0, 1 = J W, row 2 = 0
+    var d_sigma = transpose(tm) * g2 * tm;
+    let d_tm = 2.0 * g2 * tm * o.sigma; // rows 0, 1 meaningful
+    // T = J W -> dL/dJ = dL/dT W^T (2x3, stored as 3x3 with row 2 = 0)
+    let d_j = d_tm * transpose(w);
+    var d_t = vec3<f32>(0.0);
+    // J00 = fx / tz, J11 = fy / tz
+    d_t.z = d_t.z - d_j[0][0] * fx * iz * iz - d_j[1][1] * fy * iz * iz;
+    // J02 = -fx u / tz, u = clamp(tx / tz)
+    let ux = t.x * iz;
+    let uy = t.y * iz;
+    let cux = clamp(ux, -cam.lim.x, cam.lim.x);
+    let cuy = clamp(uy, -cam.lim.y, cam.lim.y);
+    let dj02 = d_j[2][0];
+    let dj12 = d_j[2][1];
+    d_t.z = d_t.z + dj02 * fx * cux * iz * iz + dj12 * fy * cuy * iz * iz;
+    if (!o.clamp_x) {
+        // du/dtx = 1/tz, du/dtz = -tx/tz^2
+        d_t.x = d_t.x - dj02 * fx * iz * iz;
+        d_t.z = d_t.z + dj02 * fx * t.x * iz * iz * iz;
+    }
+    if (!o.clamp_y) {
+        d_t.y = d_t.y - dj12 * fy * iz * iz;
+        d_t.z = d_t.z + dj12 * fy * t.y * iz * iz * iz;
+    }
+
+    // Mean 2D.
+    d_t.x = d_t.x + d_mean2d.x * fx * iz;
+    d_t.y = d_t.y + d_mean2d.y * fy * iz;
+    d_t.z = d_t.z - (d_mean2d.x * fx * t.x + d_mean2d.y * fy * t.y) * iz * iz;
+
+    // Centre distance |t|.
+    let dist = o.dist;
+    d_t = d_t + d_dist * t / dist;
+
+    // RaDe-GS rho = (P_u l / (q fx), P_v l / (q fy)).
+    var d_minv = mat3x3<f32>(vec3<f32>(0.0), vec3<f32>(0.0), vec3<f32>(0.0));
+    if (o.rho_ok) {
+        let a = ux;
+        let b = uy;
+        let q = 1.0 + a * a + b * b;
+        let kx = dist / (q * fx);
+        let ky = dist / (q * fy);
+        let d_pu = d_rho.x * kx;
+        let d_pv = d_rho.y * ky;
+        let d_l = d_rho.x * o.pu / (q * fx) + d_rho.y * o.pv / (q * fy);
+        let d_q = -(d_rho.x * o.rho.x + d_rho.y * o.rho.y) / q;
+        let au = vec3<f32>(1.0 + b * b, -a * b, -a);
+        let av = vec3<f32>(-a * b, 1.0 + a * a, -b);
+        let d_nu = d_pu / o.dn;
+        let d_nv = d_pv / o.dn;
+        let d_dn = -(d_pu * o.pu + d_pv * o.pv) / o.dn;
+        var d_m = d_nu * au + d_nv * av;
+        var d_r = vec3<f32>(0.0);
+        if (o.dn_clamped) {
+            d_m = d_m + d_dn * 1e-7 * o.m / length(o.m);
+        } else {
+            d_m = d_m + d_dn * o.rhat;
+            d_r = d_r + d_dn * o.m;
+        }
+        let d_au = d_nu * o.m;
+        let d_av = d_nv * o.m;
+        var d_ua = -b * d_au.y - d_au.z - b * d_av.x + 2.0 * a * d_av.y + 2.0 * a * d_q;
+        var d_bb = 2.0 * b * d_au.x - a * d_au.y - a * d_av.x - d_av.z + 2.0 * b * d_q;
+        // m = Mc rhat
+        d_r = d_r + o.mc * d_m;
+        d_ua = d_ua + d_r.x;
+        d_bb = d_bb + d_r.y;
+        let d_mc = outer(d_m, o.rhat);
+        // a = tx / tz, b = ty / tz
+        d_t.x = d_t.x + d_ua * iz;
+        d_t.y = d_t.y + d_bb * iz;
+        d_t.z = d_t.z - (d_ua * t.x + d_bb * t.y) * iz * iz;
+        d_t = d_t + d_l * t / dist;
+        // Mc = W Minv W^T
+        d_minv = transpose(w) * d_mc * w;
+    }
+
+    // Sigma = M M^T, M = R S.
+    let sm = o.rot * diag3(o.s);
+    let d_m3 = 2.0 * d_sigma * sm;
+    var d_rot = d_m3 * diag3(o.s);
+    var d_s = vec3<f32>(dot(d_m3[0], o.rot[0]), dot(d_m3[1], o.rot[1]), dot(d_m3[2], o.rot[2]));
+    // Minv = R D R^T
+    if (o.rho_ok) {
+        var dvec = 1.0 / (o.s * o.s);
+        if (o.flat_axis == 0) {
+            dvec = vec3<f32>(1.0, 0.0, 0.0);
+        } else if (o.flat_axis == 1) {
+            dvec = vec3<f32>(0.0, 1.0, 0.0);
+        } else if (o.flat_axis == 2) {
+            dvec = vec3<f32>(0.0, 0.0, 1.0);
+        }
+        let symm = d_minv + transpose(d_minv);
+        d_rot = d_rot + symm * o.rot * diag3(dvec);
+        if (o.flat_axis < 0) {
+            let rr = transpose(o.rot) * d_minv * o.rot;
+            let dd = vec3<f32>(rr[0][0], rr[1][1], rr[2][2]);
+            // d = s^-2 -> dd/ds = -2 s^-3
+            d_s = d_s + dd * (-2.0) * dvec / o.s;
+        }
+    }
+    let d_log_s = d_s * o.s;
+    let d_qn = quat_grad(o.qn, d_rot);
+    let d_q = (d_qn - o.qn * dot(o.qn, d_qn)) / o.qnorm;
+    let d_mean = transpose(w) * d_t;
+
+    grads[4u * gi] = vec4<f32>(d_mean, d_logit);
+    grads[4u * gi + 1u] = d_q;
+    grads[4u * gi + 2u] = vec4<f32>(d_log_s, d_mean2d.x);
+    grads[4u * gi + 3u] = vec4<f32>(d_color, d_mean2d.y);
+}
