@@ -182,14 +182,14 @@ fn project_full(cam: Camera, g: GaussIn) -> ProjFull {
     let cuy = clamp(uy, -cam.lim.y, cam.lim.y);
     o.clamp_x = cux != ux;
     o.clamp_y = cuy != uy;
-    // J as the transpose (columns = rows of J); third column zero.
-    let jt = mat3x3<f32>(
+    // J (rows 0, 1; row 2 zero), built from its columns.
+    let jm = mat3x3<f32>(
         vec3<f32>(fx * inv_z, 0.0, 0.0),
         vec3<f32>(0.0, fy * inv_z, 0.0),
         vec3<f32>(-fx * cux * inv_z, -fy * cuy * inv_z, 0.0),
     );
-    // J W as a 3x3 whose first two rows are J W: (J W)^T = W^T J^T.
-    let jwt = transpose(w) * jt;
+    // (J W)^T, whose first two columns are the rows of J W.
+    let jwt = transpose(jm * w);
     o.jw = jwt;
     let cov2 = transpose(jwt) * o.sigma * jwt;
     o.cov = vec3<f32>(cov2[0][0], cov2[1][0], cov2[1][1]);

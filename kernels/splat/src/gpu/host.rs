@@ -3,7 +3,6 @@
 use std::sync::{Arc, Mutex};
 
 use bytemuck::{Pod, Zeroable};
-use wgpu::util::DeviceExt as _;
 
 use crate::types::{Gaussians, RenderCamera, RenderOutput};
 
@@ -261,7 +260,7 @@ impl Context {
     }
 
     fn buffer(&self, label: &str, bytes: u64, usage: wgpu::BufferUsages) -> Result<wgpu::Buffer, GpuError> {
-        let size = bytes.max(16).next_multiple_of(16);
+        let size = bytes.max(64).next_multiple_of(16);
         if size > self.limits.max_buffer_size || size > u64::from(self.limits.max_storage_buffer_binding_size) {
             return Err(GpuError::TooLarge(format!(
                 "buffer `{label}` needs {size} bytes, the device allows {} (binding {})",

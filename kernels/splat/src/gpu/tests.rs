@@ -3,6 +3,8 @@
 //!
 //! If no adapter exists the tests fail with a clear message, unless `HISLAM_SKIP_GPU=1`.
 
+#![allow(clippy::needless_range_loop)]
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -372,9 +374,20 @@ fn all_params(g: &Gaussians) -> Vec<[f64; 14]> {
 fn forward_matches_brute_force() {
     let Some(ctx) = context() else { return };
     let cam = camera(64, 48);
-    let g = scene(7, 300, 30, 0.05);
-    let fwd = ctx.render(&g, &cam).expect("render");
-    let (r, _) = render64(&cam, &all_params(&g), None);
+    // Second scene: opaque layers, so the transmittance cut-off and the 0.99 clamp matter.
+    let mut dense = scene(8, 300, 0, 0.12);
+    for l in dense.opacity_logits.iter_mut() {
+        *l += 4.0;
+    }
+    forward_case(&ctx, &cam, &dense);
+    let g = scene(7, 300, 30, 0.1);
+    forward_case(&ctx, &cam, &g);
+}
+
+fn forward_case(ctx: &Context, cam: &RenderCamera, g: &Gaussians) {
+    let cam = *cam;
+    let fwd = ctx.render(g, &cam).expect("render");
+    let (r, _) = render64(&cam, &all_params(g), None);
     let out = &fwd.output;
     assert!(fwd.n_intersections > 300, "scene too sparse: {}", fwd.n_intersections);
     let (dc, ic) = max_abs_diff(&out.color, &r.color);
@@ -388,6 +401,8 @@ fn forward_matches_brute_force() {
     assert!(da < 2e-4, "alpha differs by {da} at {ia}");
     assert!(dd < 5e-4, "depth differs by {dd} at {id}");
     let covered = r.alpha.iter().filter(|&&a| a > 0.5).count();
+    let deep = fwd.output.alpha.iter().filter(|&&a| a > 0.999).count();
+    eprintln!("{covered} pixels with alpha > 0.5, {deep} with alpha > 0.999");
     assert!(covered > 64 * 48 / 2, "too little coverage to be a test: {covered}");
 }
 
@@ -620,3 +635,4 @@ fn empty_scene_renders_black() {
     let gr = ctx.backward(&fwd, &loss_weights(1, 40, 24)).expect("backward");
     assert!(gr.means.is_empty());
 }
+
