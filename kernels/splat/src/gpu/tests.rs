@@ -493,11 +493,21 @@ fn grad_of(g: &GaussianGrads, i: usize, k: usize) -> f64 {
 fn backward_matches_frozen_branch_central_differences() {
     let Some(ctx) = context() else { return };
     let cam = camera(48, 32);
-    let g = scene(11, 24, 4, 0.08);
+    backward_case(&ctx, &cam, &scene(11, 24, 4, 0.08));
+    // Opaque layers: the 0.99 clamp and the transmittance stop are on many pixels.
+    let mut dense = scene(12, 24, 2, 0.12);
+    for l in dense.opacity_logits.iter_mut() {
+        *l += 4.0;
+    }
+    backward_case(&ctx, &cam, &dense);
+}
+
+fn backward_case(ctx: &Context, cam: &RenderCamera, g: &Gaussians) {
+    let cam = *cam;
     let wt = loss_weights(3, cam.width, cam.height);
-    let fwd = ctx.render(&g, &cam).expect("render");
+    let fwd = ctx.render(g, &cam).expect("render");
     let grads = ctx.backward(&fwd, &wt).expect("backward");
-    let ps = all_params(&g);
+    let ps = all_params(g);
     let (_, masks) = render64(&cam, &ps, None);
     let names = [
         "mx", "my", "mz", "qw", "qx", "qy", "qz", "lsx", "lsy", "lsz", "logit", "r", "g", "b",
