@@ -9,8 +9,20 @@
 @group(0) @binding(1) var<storage, read> gauss: array<GaussIn>;
 @group(0) @binding(2) var<storage, read> counts: array<u32>;
 @group(0) @binding(3) var<storage, read> offsets: array<u32>;
-@group(0) @binding(4) var<storage, read> partials: array<f32>;
+@group(0) @binding(4) var<storage, read> part0: array<vec4<f32>>;
+@group(0) @binding(7) var<storage, read> part1: array<vec4<f32>>;
+@group(0) @binding(8) var<storage, read> part2: array<vec4<f32>>;
 @group(0) @binding(5) var<storage, read_write> grads: array<vec4<f32>>;
+// Per Gaussian dL/d(tau, phi) of the left pose perturbation T_cw <- Exp(tau, phi) T_cw:
+// [tau xyz, 0], [phi xyz, 0].
+@group(0) @binding(6) var<storage, read_write> pose_parts: array<vec4<f32>>;
+
+// vee of the rotation-perturbation gradient of X' = (I + [phi]x) X (I - [phi]x) for dL/dX = G.
+fn rot_pert_grad(x: mat3x3<f32>, g: mat3x3<f32>) -> vec3<f32> {
+    let a = x * transpose(g) - transpose(g) * x;
+    // a[col][row]: (A12 - A21, A20 - A02, A01 - A10)
+    return vec3<f32>(a[2][1] - a[1][2], a[0][2] - a[2][0], a[1][0] - a[0][1]);
+}
 
 fn diag3(v: vec3<f32>) -> mat3x3<f32> {
     return mat3x3<f32>(vec3<f32>(v.x, 0.0, 0.0), vec3<f32>(0.0, v.y, 0.0), vec3<f32>(0.0, 0.0, v.z));
@@ -50,19 +62,20 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         grads[4u * gi + 1u] = zero;
         grads[4u * gi + 2u] = zero;
         grads[4u * gi + 3u] = zero;
+        pose_parts[2u * gi] = zero;
+        pose_parts[2u * gi + 1u] = zero;
         return;
     }
-    var s: array<f32, 12>;
-    for (var k = 0u; k < NPART; k = k + 1u) {
-        s[k] = 0.0;
-    }
+    var s0 = vec4<f32>(0.0);
+    var s1 = vec4<f32>(0.0);
+    var s2 = vec4<f32>(0.0);
     let off = offsets[gi];
     for (var j = 0u; j < n; j = j + 1u) {
-        let base = (off + j) * NPART;
-        for (var k = 0u; k < NPART; k = k + 1u) {
-            s[k] = s[k] + partials[base + k];
-        }
+        s0 = s0 + part0[off + j];
+        s1 = s1 + part1[off + j];
+        s2 = s2 + part2[off + j];
     }
+    let s = array<f32, 12>(s0.x, s0.y, s0.z, s0.w, s1.x, s1.y, s1.z, s1.w, s2.x, s2.y, s2.z, s2.w);
     let g = gauss[gi];
     let o = project_full(cam, g);
     let d_mean2d = vec2<f32>(s[0], s[1]);
@@ -139,6 +152,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
 
     // RaDe-GS rho = (P_u l / (q fx), P_v l / (q fy)).
     var d_minv = mat3x3<f32>(vec3<f32>(0.0), vec3<f32>(0.0), vec3<f32>(0.0));
+    var d_mc_pose = vec3<f32>(0.0);
     if (o.rho_ok) {
         let a = ux;
         let b = uy;
@@ -178,6 +192,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         d_t = d_t + d_l * t / dist;
         // Mc = W Minv W^T
         d_minv = transpose(w) * d_mc * w;
+        d_mc_pose = rot_pert_grad(o.mc, d_mc);
     }
 
     // Sigma = M M^T, M = R S.
@@ -208,6 +223,14 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let d_qn = quat_grad(o.qn, d_rot);
     let d_q = (d_qn - o.qn * dot(o.qn, d_qn)) / o.qnorm;
     let d_mean = transpose(w) * d_t;
+
+    // Pose: d p_C / d tau = I, d p_C / d phi = -[p_C]x; W enters through Sigma_c = W Sigma W^T
+    // (dL/dSigma_c = W dL/dSigma W^T) and through Mc.
+    let d_sigma_c = w * d_sigma * transpose(w);
+    let sigma_c = w * o.sigma * transpose(w);
+    let d_phi = cross(t, d_t) + rot_pert_grad(sigma_c, d_sigma_c) + d_mc_pose;
+    pose_parts[2u * gi] = vec4<f32>(d_t, 0.0);
+    pose_parts[2u * gi + 1u] = vec4<f32>(d_phi, 0.0);
 
     grads[4u * gi] = vec4<f32>(d_mean, d_logit);
     grads[4u * gi + 1u] = d_q;

@@ -1,7 +1,7 @@
 // Backward step 1: one workgroup per tile walks the tile's Gaussians back to front. Every pixel
 // computes its contribution to the Gaussian's 2D parameters; the 256 contributions are summed in
 // shared memory in a fixed order (16 partial sums of 16 pixels, then 16 of those) and written to
-// `partials[slot]` (the intersection's emission slot). No atomics, so the result is bit-identical
+// `part0..2[slot]` (the intersection's emission slot). No atomics, so the result is bit-identical
 // on every run.
 
 @group(0) @binding(0) var<uniform> cam: Camera;
@@ -16,7 +16,11 @@
 // Upstream gradients: per pixel (dL/dr, dL/dg, dL/db, dL/ddepth), and dL/dalpha.
 @group(0) @binding(9) var<storage, read> grad_cd: array<vec4<f32>>;
 @group(0) @binding(10) var<storage, read> grad_alpha: array<f32>;
-@group(0) @binding(11) var<storage, read_write> partials: array<f32>;
+// Partials of intersection `slot`: components 0-3, 4-7 and 8-11 (split in three buffers to stay
+// under the storage-binding size limit).
+@group(0) @binding(11) var<storage, read_write> part0: array<vec4<f32>>;
+@group(0) @binding(12) var<storage, read_write> part1: array<vec4<f32>>;
+@group(0) @binding(13) var<storage, read_write> part2: array<vec4<f32>>;
 
 var<workgroup> red: array<f32, 3072>; // 256 pixels x NPART
 var<workgroup> red2: array<f32, 192>; // NPART x 16
@@ -121,7 +125,13 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
             for (var q = 0u; q < 16u; q = q + 1u) {
                 s = s + red2[lid * 16u + q];
             }
-            partials[slot * NPART + lid] = s;
+            if (lid < 4u) {
+                part0[slot][lid] = s;
+            } else if (lid < 8u) {
+                part1[slot][lid - 4u] = s;
+            } else {
+                part2[slot][lid - 8u] = s;
+            }
         }
     }
 }

@@ -85,9 +85,18 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for &n in &counts {
         let g = scene(n);
         // Warm-up (pipeline caches, allocations).
-        let f = ctx.render(&g, &cam)?;
+        let f = match ctx.render(&g, &cam) {
+            Ok(f) => f,
+            Err(e) => {
+                println!("{n:>9} forward failed: {e}");
+                continue;
+            }
+        };
         let isects = f.n_intersections;
-        let _ = ctx.backward(&f, &grads)?;
+        if let Err(e) = ctx.backward(&f, &grads) {
+            println!("{n:>9} {isects:>12} backward failed: {e}");
+            continue;
+        }
         let mut tf = Vec::new();
         let mut tfb = Vec::new();
         for _ in 0..3 {

@@ -16,6 +16,7 @@ const SRC_RASTER: &str = include_str!("../../../../shaders/splat_raster.wgsl");
 const SRC_NORMALS: &str = include_str!("../../../../shaders/splat_normals.wgsl");
 const SRC_RASTER_BWD: &str = include_str!("../../../../shaders/splat_raster_bwd.wgsl");
 const SRC_PROJECT_BWD: &str = include_str!("../../../../shaders/splat_project_bwd.wgsl");
+const SRC_POSE_REDUCE: &str = include_str!("../../../../shaders/splat_pose_reduce.wgsl");
 
 /// Tile edge in pixels; must equal `TILE` in `shaders/splat_common.wgsl`.
 pub const TILE: u32 = 16;
@@ -89,6 +90,7 @@ struct Pipelines {
     normals: wgpu::ComputePipeline,
     raster_bwd: wgpu::ComputePipeline,
     project_bwd: wgpu::ComputePipeline,
+    pose_reduce: wgpu::ComputePipeline,
 }
 
 /// A wgpu device with the compiled splatting kernels.
@@ -153,6 +155,9 @@ pub struct GaussianGrads {
     pub colors: Vec<[f32; 3]>,
     /// dL/d projected mean in pixels (densification statistic).
     pub means2d: Vec<[f32; 2]>,
+    /// dL/d(tau, phi) of the camera pose under the left perturbation
+    /// `T_cw <- Exp(tau, phi) T_cw` (translation first, rotation second, lietorch order).
+    pub pose: [f32; 6],
 }
 
 /// Workgroup counts (x, y) for `groups` workgroups, split over y beyond the 65535 limit.
@@ -226,6 +231,7 @@ impl Context {
             normals: make(SRC_NORMALS, "main"),
             raster_bwd: make(SRC_RASTER_BWD, "main"),
             project_bwd: make(SRC_PROJECT_BWD, "main"),
+            pose_reduce: make(SRC_POSE_REDUCE, "main"),
         };
         let ctx = Self {
             device,
@@ -667,8 +673,12 @@ impl Context {
         let gcd_buf = self.upload("grad colour depth", &gcd, wgpu::BufferUsages::STORAGE)?;
         let ga_buf = self.upload("grad alpha", &grads.alpha, wgpu::BufferUsages::STORAGE)?;
         let ni = u64::from(fwd.n_intersections);
-        let partials = self.storage("partials", ni * NPART * 4)?;
+        let part: Vec<wgpu::Buffer> = (0..NPART / 4)
+            .map(|k| self.storage(&format!("partials {k}"), ni * 16))
+            .collect::<Result<_, _>>()?;
         let out = self.storage("gaussian grads", u64::from(fwd.n_gauss) * 64)?;
+        let pose_parts = self.storage("pose parts", u64::from(fwd.n_gauss) * 32)?;
+        let pose_out = self.storage("pose grad", 32)?;
         let (gx, gy) = (w.div_ceil(TILE), h.div_ceil(TILE));
         let mut enc = self.device.create_command_encoder(&Default::default());
         if ni > 0 {
@@ -686,7 +696,9 @@ impl Context {
                     (8, &fwd.last),
                     (9, &gcd_buf),
                     (10, &ga_buf),
-                    (11, &partials),
+                    (11, &part[0]),
+                (12, &part[1]),
+                (13, &part[2]),
                 ],
             );
             self.dispatch(&mut enc, &self.pipes.raster_bwd, &bg, (gx, gy));
@@ -698,13 +710,22 @@ impl Context {
                 (1, &fwd.gauss_buf),
                 (2, &fwd.counts),
                 (3, &fwd.offsets),
-                (4, &partials),
+                (4, &part[0]),
+                (7, &part[1]),
+                (8, &part[2]),
                 (5, &out),
+                (6, &pose_parts),
             ],
         );
         self.dispatch(&mut enc, &self.pipes.project_bwd, &bg, grid(fwd.n_gauss.div_ceil(WG)));
+        let bg = self.bind(
+            &self.pipes.pose_reduce,
+            &[(0, &fwd.cam_buf), (1, &pose_parts), (2, &pose_out)],
+        );
+        self.dispatch(&mut enc, &self.pipes.pose_reduce, &bg, (1, 1));
         self.queue.submit([enc.finish()]);
         let raw: Vec<[f32; 16]> = self.read_back(&out, fwd.n_gauss as usize)?;
+        let pr: Vec<f32> = self.read_back(&pose_out, 8)?;
         self.check_errors("backward pass")?;
         Ok(GaussianGrads {
             means: raw.iter().map(|r| [r[0], r[1], r[2]]).collect(),
@@ -713,6 +734,7 @@ impl Context {
             log_scales: raw.iter().map(|r| [r[8], r[9], r[10]]).collect(),
             colors: raw.iter().map(|r| [r[12], r[13], r[14]]).collect(),
             means2d: raw.iter().map(|r| [r[11], r[15]]).collect(),
+            pose: [pr[0], pr[1], pr[2], pr[4], pr[5], pr[6]],
         })
     }
 }

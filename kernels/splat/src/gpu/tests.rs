@@ -148,9 +148,16 @@ fn params(g: &Gaussians, i: usize) -> [f64; 14] {
     p
 }
 
-fn project64(cam: &RenderCamera, p: &[f64; 14]) -> Option<P64> {
-    let w: M3 = cam.rot_cw.map(|r| r.map(f64::from));
-    let tc = cam.t_cw.map(f64::from);
+/// World-to-camera pose in f64 (rotation, translation).
+type Pose64 = (M3, [f64; 3]);
+
+fn pose64(cam: &RenderCamera) -> Pose64 {
+    (cam.rot_cw.map(|r| r.map(f64::from)), cam.t_cw.map(f64::from))
+}
+
+fn project64(cam: &RenderCamera, pose: &Pose64, p: &[f64; 14]) -> Option<P64> {
+    let w: M3 = pose.0;
+    let tc = pose.1;
     let (fx, fy, cx, cy) = (
         f64::from(cam.fx),
         f64::from(cam.fy),
@@ -276,7 +283,16 @@ struct Ref {
 /// listed clamp decisions (the branch of the piecewise-smooth function at the unperturbed
 /// parameters), which makes central differences valid across the hard cut-offs.
 fn render64(cam: &RenderCamera, ps: &[[f64; 14]], frozen: Option<&Masks>) -> (Ref, Masks) {
-    let proj: Vec<Option<P64>> = ps.iter().map(|p| project64(cam, p)).collect();
+    render64_pose(cam, &pose64(cam), ps, frozen)
+}
+
+fn render64_pose(
+    cam: &RenderCamera,
+    pose: &Pose64,
+    ps: &[[f64; 14]],
+    frozen: Option<&Masks>,
+) -> (Ref, Masks) {
+    let proj: Vec<Option<P64>> = ps.iter().map(|p| project64(cam, pose, p)).collect();
     let (w, h) = (cam.width as usize, cam.height as usize);
     let (fx, fy, cx, cy) = (
         f64::from(cam.fx),
@@ -455,6 +471,27 @@ fn rade_depth_follows_a_tilted_plane() {
     assert!(worst_biased > 4.0 * worst, "biased {worst_biased} vs RaDe-GS {worst}");
 }
 
+/// Exp(xi) * T for xi = (tau, phi) with only a translation or only a rotation part (enough for
+/// central differences along one axis): rotation by Rodrigues, translation added.
+fn exp_left(xi: &[f64; 6], pose: &Pose64) -> Pose64 {
+    let (tau, phi) = ([xi[0], xi[1], xi[2]], [xi[3], xi[4], xi[5]]);
+    let th = (phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]).sqrt();
+    let mut r: M3 = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    if th > 0.0 {
+        let k = phi.map(|v| v / th);
+        let kx: M3 = [[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]];
+        let kx2 = mm(&kx, &kx);
+        for i in 0..3 {
+            for j in 0..3 {
+                r[i][j] += th.sin() * kx[i][j] + (1.0 - th.cos()) * kx2[i][j];
+            }
+        }
+    }
+    let rot = mm(&r, &pose.0);
+    let t = mv(&r, pose.1);
+    (rot, [t[0] + tau[0], t[1] + tau[1], t[2] + tau[2]])
+}
+
 fn loss_weights(seed: u64, w: u32, h: u32) -> OutputGrads {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let p = (w * h) as usize;
@@ -537,6 +574,26 @@ fn backward_case(ctx: &Context, cam: &RenderCamera, g: &Gaussians) {
         }
     }
     eprintln!("backward: {checked} non-zero gradients checked, worst relative error {worst:.2e}");
+    // Pose: T_cw <- Exp(xi) T_cw, xi = (tau, phi).
+    let base = pose64(&cam);
+    let mut worst_pose = 0.0f64;
+    for k in 0..6 {
+        let eps = 1e-6;
+        let mut l = [0.0; 2];
+        for (s, sign) in [1.0f64, -1.0].iter().enumerate() {
+            let mut xi = [0.0f64; 6];
+            xi[k] = sign * eps;
+            let pose = exp_left(&xi, &base);
+            l[s] = loss64(&render64_pose(&cam, &pose, &ps, Some(&masks)).0, &wt);
+        }
+        let fd = (l[0] - l[1]) / (2.0 * eps);
+        let an = f64::from(grads.pose[k]);
+        let err = (an - fd).abs() / (1.0 + fd.abs());
+        eprintln!("pose d/dxi{k}: WGSL {an:.6e}, central differences {fd:.6e}");
+        assert!(err < 2e-3, "pose d/dxi{k}: WGSL {an:.6e}, central differences {fd:.6e}");
+        worst_pose = worst_pose.max(err);
+    }
+    eprintln!("pose: worst relative error {worst_pose:.2e}");
     assert!(checked > 200, "too few non-zero gradients: {checked}");
 }
 
@@ -565,6 +622,7 @@ fn two_runs_are_bit_identical() {
         v.extend(g.log_scales.iter().flatten().map(|x| x.to_bits()));
         v.extend(g.opacity_logits.iter().map(|x| x.to_bits()));
         v.extend(g.colors.iter().flatten().map(|x| x.to_bits()));
+        v.extend(g.pose.iter().map(|x| x.to_bits()));
         v
     };
     assert_eq!(flat(&g1), flat(&g2));
