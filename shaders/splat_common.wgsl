@@ -13,7 +13,6 @@ const ALPHA_MIN: f32 = 0.003921569; // 1 / 255
 const T_MIN: f32 = 0.0001;
 const NEAR_Z: f32 = 0.2;
 const DET_MIN: f32 = 1e-6;
-const FLAT_EIG: f32 = 1e-8;
 // Per (tile, Gaussian) partial gradient width: mean2d (2), conic (3), opacity (1), colour (3),
 // centre distance (1), ray-plane slope rho (2).
 const NPART: u32 = 12u;
@@ -136,12 +135,11 @@ struct ProjFull {
     dist: f32,
     rho: vec2<f32>,
     // RaDe-GS intermediates
-    flat_axis: i32,     // -1 when not flat
+    dvec: vec3<f32>,    // s_min^2 / s^2 per axis
     rho_ok: bool,
     mc: mat3x3<f32>,    // camera-frame inverse covariance (or flat replacement)
     m: vec3<f32>,       // mc * rhat
     rhat: vec3<f32>,
-    dn_clamped: bool,
     dn: f32,
     pu: f32,
     pv: f32,
@@ -202,9 +200,14 @@ fn project_full(cam: Camera, g: GaussIn) -> ProjFull {
     o.hfac = sqrt(o.det / (o.det + DET_MIN) + DET_MIN);
     o.sig = sigmoid(g.mean_op.w);
     o.opacity = o.sig * o.hfac;
+    if (!(o.opacity >= ALPHA_MIN)) {
+        return o;
+    }
+    // Radius beyond which alpha < ALPHA_MIN along the major axis (tighter and safer than the
+    // reference's 3 sigma: no pixel with alpha >= 1/255 is dropped; same as the CPU kernel).
     let mid = 0.5 * (o.cov.x + o.cov.z);
     let lam = mid + sqrt(max(0.1, mid * mid - o.det));
-    o.radius = ceil(3.0 * sqrt(lam));
+    o.radius = ceil(sqrt(2.0 * log(o.opacity / ALPHA_MIN) * lam));
     o.mean2d = vec2<f32>(fx * ux + cam.intr.z, fy * uy + cam.intr.w);
     if (!finite3(o.conic) || !is_finite_f(o.radius) || !is_finite_f(o.mean2d.x) || !is_finite_f(o.mean2d.y)) {
         return o;
@@ -212,39 +215,30 @@ fn project_full(cam: Camera, g: GaussIn) -> ProjFull {
     o.color = max(g.color.xyz, vec3<f32>(0.0));
 
     // RaDe-GS ray-plane parameters (spec 10.5), using the homogeneous form
-    // P = (A . m) / max(m . rhat, 1e-7 |m|), equal to the normalised-normal form.
+    // P = (A . m) / (m . rhat), equal to the normalised-normal form.
     o.dist = length(t);
     o.rhat = vec3<f32>(ux, uy, 1.0);
-    let smin = min(o.s.x, min(o.s.y, o.s.z));
-    var dvec = 1.0 / (o.s * o.s);
-    o.flat_axis = -1;
-    if (smin * smin <= FLAT_EIG) {
-        if (o.s.x == smin) {
-            o.flat_axis = 0;
-            dvec = vec3<f32>(1.0, 0.0, 0.0);
-        } else if (o.s.y == smin) {
-            o.flat_axis = 1;
-            dvec = vec3<f32>(0.0, 1.0, 0.0);
-        } else {
-            o.flat_axis = 2;
-            dvec = vec3<f32>(0.0, 0.0, 1.0);
-        }
-    }
+    // Sigma^-1 up to a positive factor: R diag(s_min^2 / s^2) R^T. No eigen-solver and no flat
+    // threshold: for a flat Gaussian the weight of its flat axis dominates by construction.
+    // (Same form as the CPU reference; rho is invariant to the common factor.)
+    let lmin = min(g.log_scale.x, min(g.log_scale.y, g.log_scale.z));
+    let dvec = exp(2.0 * (vec3<f32>(lmin) - g.log_scale.xyz));
+    o.dvec = dvec;
     let rc = w * o.rot;
     let rcd = rc * mat3x3<f32>(vec3<f32>(dvec.x, 0.0, 0.0), vec3<f32>(0.0, dvec.y, 0.0), vec3<f32>(0.0, 0.0, dvec.z));
     o.mc = rcd * transpose(rc);
     o.m = o.mc * o.rhat;
     let mlen = length(o.m);
     let mr = dot(o.m, o.rhat);
-    o.dn = max(mr, 1e-7 * mlen);
-    o.dn_clamped = mr < 1e-7 * mlen;
+    o.dn = mr;
     let a = ux;
     let b = uy;
     let q = 1.0 + a * a + b * b;
     o.pu = ((1.0 + b * b) * o.m.x - a * b * o.m.y - a * o.m.z) / o.dn;
     o.pv = (-a * b * o.m.x + (1.0 + a * a) * o.m.y - b * o.m.z) / o.dn;
     o.rho = vec2<f32>(o.pu * o.dist / (q * fx), o.pv * o.dist / (q * fy));
-    o.rho_ok = is_finite_f(o.rho.x) && is_finite_f(o.rho.y) && o.dn > 0.0 && is_finite_f(o.dn);
+    // Degenerate (edge-on) plane or non-finite: centre distance everywhere.
+    o.rho_ok = mr > 1e-7 * mlen * sqrt(q) && is_finite_f(o.rho.x) && is_finite_f(o.rho.y);
     if (!o.rho_ok) {
         o.rho = vec2<f32>(0.0);
     }
@@ -259,7 +253,7 @@ fn tile_rect(cam: Camera, mean2d: vec2<f32>, radius: f32) -> vec4<u32> {
     let tf = f32(TILE);
     let x0 = clamp(floor((mean2d.x - radius) / tf), 0.0, gx);
     let y0 = clamp(floor((mean2d.y - radius) / tf), 0.0, gy);
-    let x1 = clamp(floor((mean2d.x + radius + tf - 1.0) / tf), 0.0, gx);
-    let y1 = clamp(floor((mean2d.y + radius + tf - 1.0) / tf), 0.0, gy);
+    let x1 = clamp(floor((mean2d.x + radius) / tf) + 1.0, 0.0, gx);
+    let y1 = clamp(floor((mean2d.y + radius) / tf) + 1.0, 0.0, gy);
     return vec4<u32>(u32(x0), u32(y0), u32(x1), u32(y1));
 }

@@ -168,14 +168,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         let d_nu = d_pu / o.dn;
         let d_nv = d_pv / o.dn;
         let d_dn = -(d_pu * o.pu + d_pv * o.pv) / o.dn;
-        var d_m = d_nu * au + d_nv * av;
-        var d_r = vec3<f32>(0.0);
-        if (o.dn_clamped) {
-            d_m = d_m + d_dn * 1e-7 * o.m / length(o.m);
-        } else {
-            d_m = d_m + d_dn * o.rhat;
-            d_r = d_r + d_dn * o.m;
-        }
+        var d_m = d_nu * au + d_nv * av + d_dn * o.rhat;
+        var d_r = d_dn * o.m;
         let d_au = d_nu * o.m;
         let d_av = d_nv * o.m;
         var d_ua = -b * d_au.y - d_au.z - b * d_av.x + 2.0 * a * d_av.y + 2.0 * a * d_q;
@@ -201,25 +195,17 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     var d_rot = d_m3 * diag3(o.s);
     var d_s = vec3<f32>(dot(d_m3[0], o.rot[0]), dot(d_m3[1], o.rot[1]), dot(d_m3[2], o.rot[2]));
     // Minv = R D R^T
+    var d_log_s = d_s * o.s;
+    // Minv = R D R^T, D = exp(2 (lmin - log_s)); the common factor exp(2 lmin) has zero gradient
+    // (rho is homogeneous of degree 0 in D), so only the per-axis -2 D_k d/dD_k remains.
     if (o.rho_ok) {
-        var dvec = 1.0 / (o.s * o.s);
-        if (o.flat_axis == 0) {
-            dvec = vec3<f32>(1.0, 0.0, 0.0);
-        } else if (o.flat_axis == 1) {
-            dvec = vec3<f32>(0.0, 1.0, 0.0);
-        } else if (o.flat_axis == 2) {
-            dvec = vec3<f32>(0.0, 0.0, 1.0);
-        }
+        let dvec = o.dvec;
         let symm = d_minv + transpose(d_minv);
         d_rot = d_rot + symm * o.rot * diag3(dvec);
-        if (o.flat_axis < 0) {
-            let rr = transpose(o.rot) * d_minv * o.rot;
-            let dd = vec3<f32>(rr[0][0], rr[1][1], rr[2][2]);
-            // d = s^-2 -> dd/ds = -2 s^-3
-            d_s = d_s + dd * (-2.0) * dvec / o.s;
-        }
+        let rr = transpose(o.rot) * d_minv * o.rot;
+        let dd = vec3<f32>(rr[0][0], rr[1][1], rr[2][2]);
+        d_log_s = d_log_s - 2.0 * dd * dvec;
     }
-    let d_log_s = d_s * o.s;
     let d_qn = quat_grad(o.qn, d_rot);
     let d_q = (d_qn - o.qn * dot(o.qn, d_qn)) / o.qnorm;
     let d_mean = transpose(w) * d_t;

@@ -217,26 +217,26 @@ fn project64(cam: &RenderCamera, pose: &Pose64, p: &[f64; 14]) -> Option<P64> {
     let conic = [c / det, -b / det, a / det];
     let h = (det / (det + 1e-6) + 1e-6).sqrt();
     let opacity = h / (1.0 + (-p[10]).exp());
+    if opacity < 1.0 / 255.0 {
+        return None;
+    }
     let mid = 0.5 * (a + c);
     let lam = mid + (mid * mid - det).max(0.1).sqrt();
-    let radius = (3.0 * lam.sqrt()).ceil();
+    // Radius where alpha falls below 1/255 along the major axis.
+    let radius = (2.0 * (opacity * 255.0).ln() * lam).sqrt().ceil();
     let mean2d = [fx * ux + cx, fy * uy + cy];
     let gx = f64::from(cam.width.div_ceil(16));
     let gy = f64::from(cam.height.div_ceil(16));
     let rect = [
         ((mean2d[0] - radius) / 16.0).floor().clamp(0.0, gx) as i64,
         ((mean2d[1] - radius) / 16.0).floor().clamp(0.0, gy) as i64,
-        ((mean2d[0] + radius + 15.0) / 16.0).floor().clamp(0.0, gx) as i64,
-        ((mean2d[1] + radius + 15.0) / 16.0).floor().clamp(0.0, gy) as i64,
+        (((mean2d[0] + radius) / 16.0).floor() + 1.0).clamp(0.0, gx) as i64,
+        (((mean2d[1] + radius) / 16.0).floor() + 1.0).clamp(0.0, gy) as i64,
     ];
-    // RaDe-GS: n = normalize(Sigma_c^-1 rhat), flat axis replacement.
+    // RaDe-GS: n = normalize(Sigma_c^-1 rhat), with Sigma^-1 scaled by s_min^2 (a flat
+    // Gaussian's normal is its flat axis).
     let smin = s[0].min(s[1]).min(s[2]);
-    let mut dv = [1.0 / (s[0] * s[0]), 1.0 / (s[1] * s[1]), 1.0 / (s[2] * s[2])];
-    if smin * smin <= 1e-8 {
-        let k = (0..3).find(|&k| s[k] == smin).unwrap_or(0);
-        dv = [0.0; 3];
-        dv[k] = 1.0;
-    }
+    let dv = [0, 1, 2].map(|k| (smin / s[k]).powi(2));
     let rc = mm(&w, &r);
     let mut rcd = rc;
     for row in rcd.iter_mut() {
@@ -249,13 +249,13 @@ fn project64(cam: &RenderCamera, pose: &Pose64, p: &[f64; 14]) -> Option<P64> {
     let nm = mv(&mc, rhat);
     let nl = (nm[0] * nm[0] + nm[1] * nm[1] + nm[2] * nm[2]).sqrt();
     let n = nm.map(|v| v / nl);
-    let nr = (n[0] * ux + n[1] * uy + n[2]).max(1e-7);
+    let nr = n[0] * ux + n[1] * uy + n[2];
     let pu = ((1.0 + uy * uy) * n[0] - ux * uy * n[1] - ux * n[2]) / nr;
     let pv = (-ux * uy * n[0] + (1.0 + ux * ux) * n[1] - uy * n[2]) / nr;
     let dist = (t[0] * t[0] + t[1] * t[1] + t[2] * t[2]).sqrt();
     let q = 1.0 + ux * ux + uy * uy;
     let mut rho = [pu * dist / (q * fx), pv * dist / (q * fy)];
-    if !rho[0].is_finite() || !rho[1].is_finite() {
+    if !rho[0].is_finite() || !rho[1].is_finite() || nr <= 1e-7 * q.sqrt() {
         rho = [0.0, 0.0];
     }
     Some(P64 {
