@@ -34,8 +34,14 @@ fn scene(n: usize) -> Gaussians {
     let base = 0.02 * (200_000.0 / n as f32).sqrt();
     for _ in 0..n {
         let z = r.range(1.0, 5.0);
-        g.means.push([r.range(-0.55, 0.55) * z, r.range(-0.31, 0.31) * z, z]);
-        g.rotations.push([r.range(-1.0, 1.0), r.range(-1.0, 1.0), r.range(-1.0, 1.0), r.range(-1.0, 1.0)]);
+        g.means
+            .push([r.range(-0.55, 0.55) * z, r.range(-0.31, 0.31) * z, z]);
+        g.rotations.push([
+            r.range(-1.0, 1.0),
+            r.range(-1.0, 1.0),
+            r.range(-1.0, 1.0),
+            r.range(-1.0, 1.0),
+        ]);
         g.log_scales.push([
             (base * r.range(0.3, 2.0)).ln(),
             (base * r.range(0.3, 2.0)).ln(),
@@ -55,8 +61,15 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let counts: Vec<usize> = {
-        let args: Vec<usize> = std::env::args().skip(1).filter_map(|a| a.parse().ok()).collect();
-        if args.is_empty() { vec![50_000, 200_000, 1_000_000] } else { args }
+        let args: Vec<usize> = std::env::args()
+            .skip(1)
+            .filter_map(|a| a.parse().ok())
+            .collect();
+        if args.is_empty() {
+            vec![50_000, 200_000, 1_000_000]
+        } else {
+            args
+        }
     };
     let ctx = Context::new()?;
     let (w, h) = (616u32, 344u32);
@@ -77,7 +90,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         alpha: vec![0.0; p],
     };
     println!("adapter: {}", ctx.adapter_name());
-    println!("image {w}x{h}, reps = 3 (median)");
+    let reps: usize = std::env::var("HISLAM_BENCH_REPS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(3);
+    println!("image {w}x{h}, after one warm-up run, median of {reps} (HISLAM_BENCH_REPS)");
     println!(
         "{:>9} {:>12} {:>12} {:>14} {:>16}",
         "gaussians", "isects", "fwd ms", "fwd+bwd ms", "copy GB/s (base)"
@@ -99,7 +116,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
         let mut tf = Vec::new();
         let mut tfb = Vec::new();
-        for _ in 0..3 {
+        for _ in 0..reps.max(1) {
             let t0 = Instant::now();
             let f = ctx.render(&g, &cam)?;
             tf.push(t0.elapsed().as_secs_f64() * 1e3);

@@ -31,7 +31,9 @@ const BLOCK: u32 = 512;
 #[derive(Debug, thiserror::Error)]
 pub enum GpuError {
     /// No usable adapter (no Vulkan/GL driver; install `mesa-vulkan-drivers` for lavapipe).
-    #[error("no GPU adapter found ({0}); install mesa-vulkan-drivers (lavapipe) or set WGPU_BACKEND")]
+    #[error(
+        "no GPU adapter found ({0}); install mesa-vulkan-drivers (lavapipe) or set WGPU_BACKEND"
+    )]
     NoAdapter(String),
     /// The adapter refused to create a device.
     #[error("could not create a wgpu device: {0}")]
@@ -265,9 +267,16 @@ impl Context {
         }
     }
 
-    fn buffer(&self, label: &str, bytes: u64, usage: wgpu::BufferUsages) -> Result<wgpu::Buffer, GpuError> {
+    fn buffer(
+        &self,
+        label: &str,
+        bytes: u64,
+        usage: wgpu::BufferUsages,
+    ) -> Result<wgpu::Buffer, GpuError> {
         let size = bytes.max(64).next_multiple_of(16);
-        if size > self.limits.max_buffer_size || size > u64::from(self.limits.max_storage_buffer_binding_size) {
+        if size > self.limits.max_buffer_size
+            || size > self.limits.max_storage_buffer_binding_size
+        {
             return Err(GpuError::TooLarge(format!(
                 "buffer `{label}` needs {size} bytes, the device allows {} (binding {})",
                 self.limits.max_buffer_size, self.limits.max_storage_buffer_binding_size
@@ -281,7 +290,8 @@ impl Context {
             mapped_at_creation: false,
         });
         if self.garbage_fill {
-            self.queue.write_buffer(&buf, 0, &vec![0xFFu8; size as usize]);
+            self.queue
+                .write_buffer(&buf, 0, &vec![0xFFu8; size as usize]);
         }
         Ok(buf)
     }
@@ -290,7 +300,12 @@ impl Context {
         self.buffer(label, bytes, wgpu::BufferUsages::STORAGE)
     }
 
-    fn upload<T: Pod>(&self, label: &str, data: &[T], usage: wgpu::BufferUsages) -> Result<wgpu::Buffer, GpuError> {
+    fn upload<T: Pod>(
+        &self,
+        label: &str,
+        data: &[T],
+        usage: wgpu::BufferUsages,
+    ) -> Result<wgpu::Buffer, GpuError> {
         let bytes: &[u8] = bytemuck::cast_slice(data);
         let buf = self.buffer(label, bytes.len() as u64, usage)?;
         if !bytes.is_empty() {
@@ -390,21 +405,37 @@ impl Context {
 
     /// Exclusive prefix sum of `n` u32 in `data`, in place. Returns the buffer holding the total
     /// at index 0 (the last level's block sum).
-    fn scan(&self, enc: &mut wgpu::CommandEncoder, data: &wgpu::Buffer, n: u32) -> Result<wgpu::Buffer, GpuError> {
+    fn scan(
+        &self,
+        enc: &mut wgpu::CommandEncoder,
+        data: &wgpu::Buffer,
+        n: u32,
+    ) -> Result<wgpu::Buffer, GpuError> {
         let blocks = n.div_ceil(BLOCK).max(1);
         let params = self.upload(
             "scan params",
-            &[Params4 { a: n, b: 0, c: 0, d: 0 }],
+            &[Params4 {
+                a: n,
+                b: 0,
+                c: 0,
+                d: 0,
+            }],
             wgpu::BufferUsages::UNIFORM,
         )?;
         let sums = self.storage("scan sums", u64::from(blocks) * 4)?;
-        let bg = self.bind(&self.pipes.scan_blocks, &[(0, &params), (1, data), (2, &sums)]);
+        let bg = self.bind(
+            &self.pipes.scan_blocks,
+            &[(0, &params), (1, data), (2, &sums)],
+        );
         self.dispatch(enc, &self.pipes.scan_blocks, &bg, grid(blocks));
         if blocks == 1 {
             return Ok(sums);
         }
         let total = self.scan(enc, &sums, blocks)?;
-        let bg = self.bind(&self.pipes.add_offsets, &[(0, &params), (1, data), (2, &sums)]);
+        let bg = self.bind(
+            &self.pipes.add_offsets,
+            &[(0, &params), (1, data), (2, &sums)],
+        );
         self.dispatch(enc, &self.pipes.add_offsets, &bg, grid(n.div_ceil(WG)));
         Ok(total)
     }
@@ -425,10 +456,17 @@ impl Context {
                 gaussians.colors.len()
             )));
         }
-        let intr_ok = [cam.fx, cam.fy, cam.cx, cam.cy].iter().all(|v| v.is_finite())
+        let intr_ok = [cam.fx, cam.fy, cam.cx, cam.cy]
+            .iter()
+            .all(|v| v.is_finite())
             && cam.fx > 0.0
             && cam.fy > 0.0
-            && cam.rot_cw.iter().flatten().chain(cam.t_cw.iter()).all(|v| v.is_finite());
+            && cam
+                .rot_cw
+                .iter()
+                .flatten()
+                .chain(cam.t_cw.iter())
+                .all(|v| v.is_finite());
         if cam.width == 0 || cam.height == 0 || !intr_ok {
             return Err(GpuError::Input(format!(
                 "camera must have a non-empty image, positive finite focal lengths and a finite pose: {cam:?}"
@@ -481,9 +519,20 @@ impl Context {
         let mut enc = self.device.create_command_encoder(&Default::default());
         let bg = self.bind(
             &self.pipes.project,
-            &[(0, &cam_buf), (1, &gauss_buf), (2, &proj), (3, &rects), (4, &counts)],
+            &[
+                (0, &cam_buf),
+                (1, &gauss_buf),
+                (2, &proj),
+                (3, &rects),
+                (4, &counts),
+            ],
         );
-        self.dispatch(&mut enc, &self.pipes.project, &bg, grid(n_gauss.div_ceil(WG)));
+        self.dispatch(
+            &mut enc,
+            &self.pipes.project,
+            &bg,
+            grid(n_gauss.div_ceil(WG)),
+        );
         let mut n_isect = 0u32;
         if n_gauss > 0 {
             enc.copy_buffer_to_buffer(&counts, 0, &offsets, 0, ng * 4);
@@ -497,9 +546,10 @@ impl Context {
         let n_pad = if n_isect == 0 {
             0
         } else {
-            n_isect.max(BLOCK).checked_next_power_of_two().ok_or_else(|| {
-                GpuError::TooLarge(format!("{n_isect} tile intersections"))
-            })?
+            n_isect
+                .max(BLOCK)
+                .checked_next_power_of_two()
+                .ok_or_else(|| GpuError::TooLarge(format!("{n_isect} tile intersections")))?
         };
         self.queue.write_buffer(
             &cam_buf,
@@ -536,11 +586,27 @@ impl Context {
                 ],
             );
             self.dispatch(&mut enc, &self.pipes.emit, &bg, grid(n_gauss.div_ceil(WG)));
-            let bg = self.bind(&self.pipes.pad_keys, &[(0, &cam_buf), (4, &keys), (5, &vals)]);
-            self.dispatch(&mut enc, &self.pipes.pad_keys, &bg, grid((n_pad - n_isect).div_ceil(WG).max(1)));
+            let bg = self.bind(
+                &self.pipes.pad_keys,
+                &[(0, &cam_buf), (4, &keys), (5, &vals)],
+            );
+            self.dispatch(
+                &mut enc,
+                &self.pipes.pad_keys,
+                &bg,
+                grid((n_pad - n_isect).div_ceil(WG).max(1)),
+            );
             keep.push(self.sort(&mut enc, &keys, &vals, n_pad)?);
-            let bg = self.bind(&self.pipes.ranges, &[(0, &cam_buf), (1, &keys), (2, &ranges)]);
-            self.dispatch(&mut enc, &self.pipes.ranges, &bg, grid(n_isect.div_ceil(WG)));
+            let bg = self.bind(
+                &self.pipes.ranges,
+                &[(0, &cam_buf), (1, &keys), (2, &ranges)],
+            );
+            self.dispatch(
+                &mut enc,
+                &self.pipes.ranges,
+                &bg,
+                grid(n_isect.div_ceil(WG)),
+            );
         }
         let bg = self.bind(
             &self.pipes.raster,
@@ -558,7 +624,10 @@ impl Context {
             ],
         );
         self.dispatch(&mut enc, &self.pipes.raster, &bg, (gx, gy));
-        let bg = self.bind(&self.pipes.normals, &[(0, &cam_buf), (1, &depth), (2, &normal)]);
+        let bg = self.bind(
+            &self.pipes.normals,
+            &[(0, &cam_buf), (1, &depth), (2, &normal)],
+        );
         self.dispatch(&mut enc, &self.pipes.normals, &bg, (gx, gy));
         self.queue.submit([enc.finish()]);
         drop(keep);
@@ -609,13 +678,31 @@ impl Context {
         while k <= n {
             let mut j = k / 2;
             while j >= BLOCK {
-                let pb = self.upload("sort params", &[Params4 { a: k, b: j, c: n, d: 0 }], wgpu::BufferUsages::UNIFORM)?;
+                let pb = self.upload(
+                    "sort params",
+                    &[Params4 {
+                        a: k,
+                        b: j,
+                        c: n,
+                        d: 0,
+                    }],
+                    wgpu::BufferUsages::UNIFORM,
+                )?;
                 let bg = self.bind(&self.pipes.sort_global, &[(0, &pb), (1, keys), (2, vals)]);
                 self.dispatch(enc, &self.pipes.sort_global, &bg, pairs);
                 params.push(pb);
                 j /= 2;
             }
-            let pb = self.upload("sort params", &[Params4 { a: k, b: j, c: n, d: 0 }], wgpu::BufferUsages::UNIFORM)?;
+            let pb = self.upload(
+                "sort params",
+                &[Params4 {
+                    a: k,
+                    b: j,
+                    c: n,
+                    d: 0,
+                }],
+                wgpu::BufferUsages::UNIFORM,
+            )?;
             let bg = self.bind(&self.pipes.sort_local, &[(0, &pb), (1, keys), (2, vals)]);
             self.dispatch(enc, &self.pipes.sort_local, &bg, blocks);
             params.push(pb);
@@ -697,8 +784,8 @@ impl Context {
                     (9, &gcd_buf),
                     (10, &ga_buf),
                     (11, &part[0]),
-                (12, &part[1]),
-                (13, &part[2]),
+                    (12, &part[1]),
+                    (13, &part[2]),
                 ],
             );
             self.dispatch(&mut enc, &self.pipes.raster_bwd, &bg, (gx, gy));
@@ -717,7 +804,12 @@ impl Context {
                 (6, &pose_parts),
             ],
         );
-        self.dispatch(&mut enc, &self.pipes.project_bwd, &bg, grid(fwd.n_gauss.div_ceil(WG)));
+        self.dispatch(
+            &mut enc,
+            &self.pipes.project_bwd,
+            &bg,
+            grid(fwd.n_gauss.div_ceil(WG)),
+        );
         let bg = self.bind(
             &self.pipes.pose_reduce,
             &[(0, &fwd.cam_buf), (1, &pose_parts), (2, &pose_out)],

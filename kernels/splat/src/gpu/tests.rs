@@ -152,7 +152,10 @@ fn params(g: &Gaussians, i: usize) -> [f64; 14] {
 type Pose64 = (M3, [f64; 3]);
 
 fn pose64(cam: &RenderCamera) -> Pose64 {
-    (cam.rot_cw.map(|r| r.map(f64::from)), cam.t_cw.map(f64::from))
+    (
+        cam.rot_cw.map(|r| r.map(f64::from)),
+        cam.t_cw.map(f64::from),
+    )
 }
 
 fn project64(cam: &RenderCamera, pose: &Pose64, p: &[f64; 14]) -> Option<P64> {
@@ -316,7 +319,10 @@ fn render64_pose(
                     let mut v: Vec<usize> = (0..ps.len())
                         .filter(|&g| {
                             proj[g].is_some_and(|p| {
-                                tx >= p.rect[0] && tx < p.rect[2] && ty >= p.rect[1] && ty < p.rect[3]
+                                tx >= p.rect[0]
+                                    && tx < p.rect[2]
+                                    && ty >= p.rect[1]
+                                    && ty < p.rect[3]
                             })
                         })
                         .collect();
@@ -366,7 +372,8 @@ fn render64_pose(
             }
             out.alpha[pix] = a;
             if a > 0.0 {
-                let l = (((x as f64 - cx) / fx).powi(2) + ((y as f64 - cy) / fy).powi(2) + 1.0).sqrt();
+                let l =
+                    (((x as f64 - cx) / fx).powi(2) + ((y as f64 - cy) / fy).powi(2) + 1.0).sqrt();
                 out.depth[pix] = dacc / (l * a);
             }
         }
@@ -405,7 +412,11 @@ fn forward_case(ctx: &Context, cam: &RenderCamera, g: &Gaussians) {
     let fwd = ctx.render(g, &cam).expect("render");
     let (r, _) = render64(&cam, &all_params(g), None);
     let out = &fwd.output;
-    assert!(fwd.n_intersections > 300, "scene too sparse: {}", fwd.n_intersections);
+    assert!(
+        fwd.n_intersections > 300,
+        "scene too sparse: {}",
+        fwd.n_intersections
+    );
     let (dc, ic) = max_abs_diff(&out.color, &r.color);
     let (da, ia) = max_abs_diff(&out.alpha, &r.alpha);
     let (dd, id) = max_abs_diff(&out.depth, &r.depth);
@@ -419,7 +430,10 @@ fn forward_case(ctx: &Context, cam: &RenderCamera, g: &Gaussians) {
     let covered = r.alpha.iter().filter(|&&a| a > 0.5).count();
     let deep = fwd.output.alpha.iter().filter(|&&a| a > 0.999).count();
     eprintln!("{covered} pixels with alpha > 0.5, {deep} with alpha > 0.999");
-    assert!(covered > 64 * 48 / 2, "too little coverage to be a test: {covered}");
+    assert!(
+        covered > 64 * 48 / 2,
+        "too little coverage to be a test: {covered}"
+    );
 }
 
 #[test]
@@ -464,11 +478,19 @@ fn rade_depth_follows_a_tilted_plane() {
             n += 1;
         }
     }
-    eprintln!("plane: {n} px, worst relative depth error {worst:.2e} (biased z-depth: {worst_biased:.2e})");
+    eprintln!(
+        "plane: {n} px, worst relative depth error {worst:.2e} (biased z-depth: {worst_biased:.2e})"
+    );
     assert!(n > 600, "disc covers too few pixels: {n}");
     // Second-order bound: (slope^2 + 1/2) u^2 + v^2 / 2 <= 3.2e-3 for |u|, |v| <= 0.05.
-    assert!(worst < 3.5e-3, "RaDe-GS depth off the plane by {worst} (relative)");
-    assert!(worst_biased > 4.0 * worst, "biased {worst_biased} vs RaDe-GS {worst}");
+    assert!(
+        worst < 3.5e-3,
+        "RaDe-GS depth off the plane by {worst} (relative)"
+    );
+    assert!(
+        worst_biased > 4.0 * worst,
+        "biased {worst_biased} vs RaDe-GS {worst}"
+    );
 }
 
 /// Exp(xi) * T for xi = (tau, phi) with only a translation or only a rotation part (enough for
@@ -590,7 +612,10 @@ fn backward_case(ctx: &Context, cam: &RenderCamera, g: &Gaussians) {
         let an = f64::from(grads.pose[k]);
         let err = (an - fd).abs() / (1.0 + fd.abs());
         eprintln!("pose d/dxi{k}: WGSL {an:.6e}, central differences {fd:.6e}");
-        assert!(err < 2e-3, "pose d/dxi{k}: WGSL {an:.6e}, central differences {fd:.6e}");
+        assert!(
+            err < 2e-3,
+            "pose d/dxi{k}: WGSL {an:.6e}, central differences {fd:.6e}"
+        );
         worst_pose = worst_pose.max(err);
     }
     eprintln!("pose: worst relative error {worst_pose:.2e}");
@@ -626,7 +651,10 @@ fn two_runs_are_bit_identical() {
         v
     };
     assert_eq!(flat(&g1), flat(&g2));
-    assert!(g1.means.iter().flatten().any(|&x| x != 0.0), "gradients are all zero");
+    assert!(
+        g1.means.iter().flatten().any(|&x| x != 0.0),
+        "gradients are all zero"
+    );
 }
 
 #[test]
@@ -659,11 +687,26 @@ fn garbage_inputs_give_finite_outputs() {
     let gr = ctx
         .backward(&fwd, &loss_weights(2, cam.width, cam.height))
         .expect("backward");
-    assert!(gr.means.iter().flatten().all(|x| x.is_finite()), "non-finite mean gradient");
-    assert!(gr.rotations.iter().flatten().all(|x| x.is_finite()), "non-finite rotation gradient");
-    assert!(gr.log_scales.iter().flatten().all(|x| x.is_finite()), "non-finite scale gradient");
-    assert!(gr.opacity_logits.iter().all(|x| x.is_finite()), "non-finite opacity gradient");
-    assert!(gr.colors.iter().flatten().all(|x| x.is_finite()), "non-finite colour gradient");
+    assert!(
+        gr.means.iter().flatten().all(|x| x.is_finite()),
+        "non-finite mean gradient"
+    );
+    assert!(
+        gr.rotations.iter().flatten().all(|x| x.is_finite()),
+        "non-finite rotation gradient"
+    );
+    assert!(
+        gr.log_scales.iter().flatten().all(|x| x.is_finite()),
+        "non-finite scale gradient"
+    );
+    assert!(
+        gr.opacity_logits.iter().all(|x| x.is_finite()),
+        "non-finite opacity gradient"
+    );
+    assert!(
+        gr.colors.iter().flatten().all(|x| x.is_finite()),
+        "non-finite colour gradient"
+    );
     // Inconsistent inputs are an error, not a panic.
     let mut short = g.clone();
     short.colors.pop();
@@ -688,8 +731,15 @@ fn normals_of_a_fronto_parallel_wall_face_the_camera() {
     let out = ctx.render(&g, &cam).expect("render").output;
     let i = 24 * 64 + 32;
     let n = &out.normal[3 * i..3 * i + 3];
-    assert!((n[2] + 1.0).abs() < 1e-4 && n[0].abs() < 1e-2 && n[1].abs() < 1e-2, "normal {n:?}");
-    assert_eq!(&out.normal[0..3], &[0.0, 0.0, 0.0], "border normal must be zero");
+    assert!(
+        (n[2] + 1.0).abs() < 1e-4 && n[0].abs() < 1e-2 && n[1].abs() < 1e-2,
+        "normal {n:?}"
+    );
+    assert_eq!(
+        &out.normal[0..3],
+        &[0.0, 0.0, 0.0],
+        "border normal must be zero"
+    );
 }
 
 #[test]
@@ -700,7 +750,8 @@ fn empty_scene_renders_black() {
     assert_eq!(fwd.n_intersections, 0);
     assert!(fwd.output.color.iter().all(|&c| c == 0.0));
     assert!(fwd.output.alpha.iter().all(|&a| a == 0.0));
-    let gr = ctx.backward(&fwd, &loss_weights(1, 40, 24)).expect("backward");
+    let gr = ctx
+        .backward(&fwd, &loss_weights(1, 40, 24))
+        .expect("backward");
     assert!(gr.means.is_empty());
 }
-
