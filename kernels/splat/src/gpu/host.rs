@@ -274,8 +274,7 @@ impl Context {
         usage: wgpu::BufferUsages,
     ) -> Result<wgpu::Buffer, GpuError> {
         let size = bytes.max(64).next_multiple_of(16);
-        if size > self.limits.max_buffer_size
-            || size > self.limits.max_storage_buffer_binding_size
+        if size > self.limits.max_buffer_size || size > self.limits.max_storage_buffer_binding_size
         {
             return Err(GpuError::TooLarge(format!(
                 "buffer `{label}` needs {size} bytes, the device allows {} (binding {})",
