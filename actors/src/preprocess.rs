@@ -1,0 +1,488 @@
+//! `preprocess`: HI-SLAM2's per-frame preprocessing (spec §2.2): undistortion (new camera matrix
+//! = K), border crop, bilinear resize to the target pixel count with sides rounded down to
+//! multiples of 8, intrinsics scaled anisotropically.
+//!
+//! Input `frames: Frame`, output `frames: Frame` whose camera has no distortion.
+//!
+//! Params: `undistort` (default: true when the camera has non-zero distortion coefficients;
+//! `false` ignores them, as the reference does without `--undistort`, with a warning),
+//! `crop` (pixels removed on each side, default 0), `target_pixels` (default 218240 = 341*640),
+//! or explicit `width` and `height` (both, in pixels).
+//!
+//! The undistortion map and output geometry are computed once per input camera.
+
+use std::sync::Arc;
+
+use hislam_image::{
+    Distortion, Intrinsics, RES_PIXELS, UndistortMap, crop_border, crop_intrinsics,
+    resize_bilinear_u8, scale_intrinsics, target_size,
+};
+use hislam_msgs::{Camera, Frame, ImageRgb8, Message, MsgType, Payload};
+use hislam_runtime::{
+    Actor, ActorError, ActorFactory, BuildCtx, Ctx, ParamError, PortSpec, parse_params,
+};
+use serde::Deserialize;
+
+/// Parameters of `preprocess`.
+#[derive(Clone, Debug, PartialEq, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PreprocessParams {
+    /// Undistort (default: when the camera has distortion coefficients).
+    #[serde(default)]
+    pub undistort: Option<bool>,
+    /// Pixels cropped from every border after undistortion.
+    #[serde(default)]
+    pub crop: usize,
+    /// Target pixel count of the HI-SLAM2 resize rule.
+    #[serde(default = "res")]
+    pub target_pixels: usize,
+    /// Explicit output width in pixels (with `height`), instead of `target_pixels`.
+    #[serde(default)]
+    pub width: Option<usize>,
+    /// Explicit output height in pixels (with `width`).
+    #[serde(default)]
+    pub height: Option<usize>,
+}
+
+fn res() -> usize {
+    RES_PIXELS
+}
+
+const INPUTS: &[PortSpec] = &[PortSpec::required("frames", MsgType::Frame)];
+const OUTPUTS: &[PortSpec] = &[PortSpec::required("frames", MsgType::Frame)];
+
+/// The `preprocess` actor type.
+pub const FACTORY: ActorFactory = ActorFactory {
+    type_name: "preprocess",
+    doc: "Undistorts, crops and resizes frames by the HI-SLAM2 rule (341*640 pixels, sides \
+          multiples of 8), scaling the intrinsics",
+    inputs: INPUTS,
+    outputs: OUTPUTS,
+    params_schema: || schemars::schema_for!(PreprocessParams),
+    build: |table, ctx| Ok(Box::new(Preprocess::from_params(table, ctx)?)),
+};
+
+/// What is computed once per input camera.
+#[derive(Debug)]
+struct Plan {
+    input: Camera,
+    map: Option<UndistortMap>,
+    cropped: (usize, usize),
+    out: Camera,
+}
+
+/// The `preprocess` actor.
+#[derive(Debug)]
+pub struct Preprocess {
+    params: PreprocessParams,
+    plan: Option<Plan>,
+}
+
+impl Preprocess {
+    pub fn from_params(table: &toml::Table, _ctx: &BuildCtx) -> Result<Preprocess, ParamError> {
+        let params: PreprocessParams = parse_params(table)?;
+        match (params.width, params.height) {
+            (Some(0), _) => return Err(ParamError::new(Some("width"), "must be positive")),
+            (_, Some(0)) => return Err(ParamError::new(Some("height"), "must be positive")),
+            (Some(_), None) => {
+                return Err(ParamError::new(Some("height"), "set together with `width`"));
+            }
+            (None, Some(_)) => {
+                return Err(ParamError::new(Some("width"), "set together with `height`"));
+            }
+            _ => {}
+        }
+        if params.target_pixels == 0 {
+            return Err(ParamError::new(Some("target_pixels"), "must be positive"));
+        }
+        Ok(Preprocess { params, plan: None })
+    }
+
+    fn plan(&self, cam: &Camera, ctx: &mut Ctx) -> Result<Plan, ActorError> {
+        let bad = |reason: String| ActorError::input("frames", format!("camera: {reason}"));
+        let k = Intrinsics {
+            fx: cam.fx,
+            fy: cam.fy,
+            cx: cam.cx,
+            cy: cam.cy,
+        };
+        k.validate().map_err(|e| bad(e.to_string()))?;
+        let dist = Distortion::from_coeffs(&cam.distortion).map_err(|e| bad(e.to_string()))?;
+        let (w0, h0) = (cam.width as usize, cam.height as usize);
+        let undistort = self.params.undistort.unwrap_or(!dist.is_zero());
+        let map = if undistort && !dist.is_zero() {
+            Some(UndistortMap::new(k, &dist, w0, h0).map_err(|e| bad(e.to_string()))?)
+        } else {
+            if !dist.is_zero() {
+                ctx.warn(
+                    "preprocess: undistort = false, the camera's distortion coefficients are \
+                     ignored",
+                );
+            }
+            None
+        };
+        let c = self.params.crop;
+        if 2 * c >= w0 || 2 * c >= h0 {
+            return Err(bad(format!(
+                "crop of {c} pixels per side leaves nothing of a {w0}x{h0} image"
+            )));
+        }
+        let cropped = (w0 - 2 * c, h0 - 2 * c);
+        let kc = crop_intrinsics(k, c);
+        let out_size = match (self.params.width, self.params.height) {
+            (Some(w), Some(h)) => (w, h),
+            _ => target_size(cropped.0, cropped.1, self.params.target_pixels)
+                .map_err(|e| bad(e.to_string()))?,
+        };
+        let ks = scale_intrinsics(kc, cropped, out_size);
+        let to_u32 = |v: usize| u32::try_from(v).map_err(|_| bad(format!("size {v} too large")));
+        Ok(Plan {
+            input: cam.clone(),
+            map,
+            cropped,
+            out: Camera {
+                width: to_u32(out_size.0)?,
+                height: to_u32(out_size.1)?,
+                fx: ks.fx,
+                fy: ks.fy,
+                cx: ks.cx,
+                cy: ks.cy,
+                distortion: vec![],
+            },
+        })
+    }
+}
+
+impl Actor for Preprocess {
+    fn step(&mut self, port: &str, msg: &Message, ctx: &mut Ctx) -> Result<(), ActorError> {
+        let Payload::Frame(f) = &msg.payload else {
+            return Err(ActorError::input(
+                port,
+                format!("expected Frame, got {}", msg.payload.msg_type()),
+            ));
+        };
+        if (f.image.width, f.image.height) != (f.camera.width, f.camera.height)
+            || f.image.data.len() != f.image.width as usize * f.image.height as usize * 3
+        {
+            return Err(ActorError::input(
+                port,
+                format!(
+                    "frame {}: image {}x{} ({} bytes) does not match its camera {}x{}",
+                    msg.meta.frame,
+                    f.image.width,
+                    f.image.height,
+                    f.image.data.len(),
+                    f.camera.width,
+                    f.camera.height
+                ),
+            ));
+        }
+        if self.plan.as_ref().is_none_or(|p| p.input != f.camera) {
+            self.plan = Some(self.plan(&f.camera, ctx)?);
+        }
+        let Some(plan) = self.plan.as_ref() else {
+            return Err(ActorError::failed("preprocess: no plan"));
+        };
+        let err = |e: hislam_image::ImageError| ActorError::input(port, e.to_string());
+        let (w0, h0) = (f.image.width as usize, f.image.height as usize);
+        let undist;
+        let src: &[u8] = match &plan.map {
+            Some(m) => {
+                undist = m.apply_u8(&f.image.data, 3).map_err(err)?;
+                &undist
+            }
+            None => &f.image.data,
+        };
+        let (cropped, cw, ch) = if self.params.crop > 0 {
+            crop_border(src, w0, h0, 3, self.params.crop).map_err(err)?
+        } else {
+            (src.to_vec(), w0, h0)
+        };
+        debug_assert_eq!((cw, ch), plan.cropped);
+        let (ow, oh) = (plan.out.width as usize, plan.out.height as usize);
+        let data = if (ow, oh) == (cw, ch) {
+            cropped
+        } else {
+            resize_bilinear_u8(&cropped, cw, ch, 3, ow, oh).map_err(err)?
+        };
+        let out = Frame {
+            image: ImageRgb8 {
+                width: plan.out.width,
+                height: plan.out.height,
+                data,
+            },
+            camera: plan.out.clone(),
+        };
+        ctx.emit("frames", &msg.meta, Payload::Frame(Arc::new(out)))
+    }
+
+    /// Stateless apart from a cache derived from the input camera.
+    fn snapshot(&self) -> Result<Vec<u8>, ActorError> {
+        Ok(Vec::new())
+    }
+
+    fn restore(&mut self, _state: &[u8]) -> Result<(), ActorError> {
+        self.plan = None;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use hislam_msgs::{Camera, Frame, ImageRgb8, Payload};
+    use hislam_runtime::{BuildCtx, Emitted};
+
+    use super::FACTORY;
+    use crate::testutil::{Harness, build, build_err, data_dir};
+
+    fn pre(params: &str) -> Harness {
+        Harness::new(
+            FACTORY,
+            build(&FACTORY, params, &BuildCtx::default()).unwrap(),
+        )
+    }
+
+    fn frame(image: ImageRgb8, camera: Camera) -> Emitted {
+        Emitted {
+            port: 0,
+            frame: 3,
+            stamp_ns: 99,
+            payload: Payload::Frame(Arc::new(Frame { image, camera })),
+        }
+    }
+
+    fn out_frame(e: &[Emitted]) -> Arc<Frame> {
+        match &e[0].payload {
+            Payload::Frame(f) => f.clone(),
+            _ => panic!(),
+        }
+    }
+
+    fn pattern(w: u32, h: u32) -> ImageRgb8 {
+        let mut data = Vec::new();
+        for y in 0..h {
+            for x in 0..w {
+                for k in 0..3 {
+                    data.push((x * 2 + y * 2 + 40 * k + (x * y) / 32) as u8);
+                }
+            }
+        }
+        ImageRgb8 {
+            width: w,
+            height: h,
+            data,
+        }
+    }
+
+    fn cam(w: u32, h: u32, distortion: Vec<f64>) -> Camera {
+        Camera {
+            width: w,
+            height: h,
+            fx: 60.0,
+            fy: 58.0,
+            cx: 31.2,
+            cy: 23.9,
+            distortion,
+        }
+    }
+
+    const TUM_DIST: [f64; 5] = [0.262383, -0.953104, -0.005358, 0.002628, 1.163314];
+
+    /// Against OpenCV running the reference's steps (undistort, crop, resize): see
+    /// `actors/tests/fixtures/make_preprocess_fixture.py`.
+    #[test]
+    fn matches_opencv_reference_pipeline() {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/fixtures/preprocess_64x48_crop2_res1000.txt"
+        );
+        let text = std::fs::read_to_string(path).unwrap();
+        let want: Vec<f64> = text.lines().skip(1).map(|l| l.parse().unwrap()).collect();
+        assert_eq!(text.lines().next().unwrap(), "32 24 3");
+        let mut p = pre("crop = 2\ntarget_pixels = 1000");
+        let out = p
+            .step(
+                "frames",
+                &frame(pattern(64, 48), cam(64, 48, TUM_DIST.to_vec())),
+            )
+            .unwrap();
+        assert_eq!((out[0].frame, out[0].stamp_ns), (3, 99));
+        let f = out_frame(&out);
+        assert_eq!((f.image.width, f.image.height), (32, 24));
+        let mut worst = 0.0f64;
+        let mut sum = 0.0;
+        for (g, r) in f.image.data.iter().zip(&want) {
+            let e = (f64::from(*g) - r).abs();
+            worst = worst.max(e);
+            sum += e;
+        }
+        let mean = sum / want.len() as f64;
+        // Differences come from OpenCV's 1/32-pixel map and fixed-point weights, and are largest
+        // where the black border is blended in.
+        assert!(mean < 0.3, "mean abs difference {mean}");
+        assert!(worst <= 6.0, "max abs difference {worst}");
+        // Intrinsics: crop then anisotropic scale, no distortion left.
+        let c = &f.camera;
+        assert!(c.distortion.is_empty());
+        assert!((c.fx - 60.0 * 32.0 / 60.0).abs() < 1e-12);
+        assert!((c.fy - 58.0 * 24.0 / 44.0).abs() < 1e-12);
+        assert!((c.cx - 29.2 * 32.0 / 60.0).abs() < 1e-12);
+        assert!((c.cy - 21.9 * 24.0 / 44.0).abs() < 1e-12);
+        assert!(p.warnings.is_empty());
+    }
+
+    #[test]
+    fn replica_real_frame_to_spec_size() {
+        let root = data_dir("replica_room0_20");
+        let bytes = std::fs::read(root.join("results/frame000000.jpg")).unwrap();
+        let image = crate::decode::decode_rgb8("jpeg", &bytes, "frame000000.jpg").unwrap();
+        let camera = Camera {
+            width: 1200,
+            height: 680,
+            fx: 600.0,
+            fy: 600.0,
+            cx: 599.5,
+            cy: 339.5,
+            distortion: vec![],
+        };
+        let src = image.clone();
+        let f = out_frame(&pre("").step("frames", &frame(image, camera)).unwrap());
+        assert_eq!((f.camera.width, f.camera.height), (616, 344));
+        assert_eq!(f.image.data.len(), 616 * 344 * 3);
+        assert!((f.camera.fx - 308.0).abs() < 1e-9);
+        assert!((f.camera.fy - 303.53).abs() < 5e-3);
+        assert!((f.camera.cx - 307.74).abs() < 5e-3);
+        assert!((f.camera.cy - 171.75).abs() < 5e-3);
+        let want = hislam_image::resize_bilinear_u8(&src.data, 1200, 680, 3, 616, 344).unwrap();
+        assert_eq!(f.image.data, want);
+    }
+
+    #[test]
+    fn explicit_size_and_undistort_off() {
+        let mut p = pre("width = 16\nheight = 8\nundistort = false");
+        let f = out_frame(
+            &p.step(
+                "frames",
+                &frame(pattern(64, 48), cam(64, 48, TUM_DIST.to_vec())),
+            )
+            .unwrap(),
+        );
+        assert_eq!((f.image.width, f.image.height), (16, 8));
+        assert!(f.camera.distortion.is_empty());
+        assert_eq!(p.warnings.len(), 1, "{:?}", p.warnings);
+        let want =
+            hislam_image::resize_bilinear_u8(&pattern(64, 48).data, 64, 48, 3, 16, 8).unwrap();
+        assert_eq!(f.image.data, want);
+    }
+
+    #[test]
+    fn bad_params_and_cameras() {
+        let b = BuildCtx::default();
+        assert_eq!(
+            build_err(&FACTORY, "width = 10", &b),
+            "param `height`: set together with `width`"
+        );
+        assert_eq!(
+            build_err(&FACTORY, "target_pixels = 0", &b),
+            "param `target_pixels`: must be positive"
+        );
+        for (camera, want) in [
+            (
+                Camera {
+                    fx: 0.0,
+                    ..cam(64, 48, vec![])
+                },
+                "focal lengths must be positive, got fx 0 fy 58",
+            ),
+            (
+                Camera {
+                    fy: -1.0,
+                    ..cam(64, 48, vec![])
+                },
+                "focal lengths must be positive, got fx 60 fy -1",
+            ),
+            (
+                Camera {
+                    cx: f64::NAN,
+                    ..cam(64, 48, vec![])
+                },
+                "intrinsics must be finite",
+            ),
+            (
+                cam(64, 48, vec![0.1, 0.2, 0.3]),
+                "expected 0, 4 or 5 distortion coefficients",
+            ),
+            (
+                cam(64, 48, vec![0.1, f64::NAN, 0.0, 0.0]),
+                "distortion coefficients must be finite",
+            ),
+        ] {
+            let e = pre("")
+                .step("frames", &frame(pattern(64, 48), camera))
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.starts_with("input port `frames`: camera: invalid camera parameters: "),
+                "{e}"
+            );
+            assert!(e.contains(want), "{e}");
+        }
+        let e = pre("")
+            .step("frames", &frame(pattern(64, 48), cam(32, 48, vec![])))
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            "input port `frames`: frame 3: image 64x48 (9216 bytes) does not match its camera 32x48"
+        );
+        let e = pre("crop = 24")
+            .step("frames", &frame(pattern(64, 48), cam(64, 48, vec![])))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("crop of 24 pixels per side leaves nothing"),
+            "{e}"
+        );
+    }
+
+    /// source.dataset -> decode -> preprocess on real TUM frames (distorted, 640x480).
+    #[test]
+    fn tum_chain() {
+        let root = data_dir("tum_fr1_rpy");
+        let src = build(
+            &crate::source::FACTORY,
+            &format!("path = '{}'\nmax_frames = 2", root.display()),
+            &BuildCtx::default(),
+        )
+        .unwrap();
+        let mut s = Harness::new(crate::source::FACTORY, src);
+        s.start().unwrap();
+        let frames: Vec<Emitted> = s
+            .drain(10)
+            .unwrap()
+            .into_iter()
+            .filter(|e| e.port == 0)
+            .collect();
+        let mut d = Harness::new(
+            crate::decode::FACTORY,
+            build(&crate::decode::FACTORY, "", &BuildCtx::default()).unwrap(),
+        );
+        let mut p = pre("");
+        for e in &frames {
+            let dec = d.step("frames", e).unwrap();
+            let out = p.step("frames", &dec[0]).unwrap();
+            assert_eq!((out[0].frame, out[0].stamp_ns), (e.frame, e.stamp_ns));
+            let f = out_frame(&out);
+            assert_eq!((f.camera.width, f.camera.height), (536, 400));
+            assert!((f.camera.fx - 517.306408 * 536.0 / 640.0).abs() < 1e-9);
+            assert!((f.camera.cy - 255.313989 * 400.0 / 480.0).abs() < 1e-9);
+            assert!(f.camera.distortion.is_empty());
+            // Undistortion with strong k1 leaves black corners only.
+            assert_eq!(&f.image.data[..3], &[0, 0, 0]);
+            let centre = (200 * 536 + 268) * 3;
+            assert!(f.image.data[centre..centre + 3].iter().any(|&v| v > 0));
+        }
+    }
+}
