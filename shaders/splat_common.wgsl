@@ -137,7 +137,7 @@ struct ProjFull {
     // RaDe-GS intermediates
     dvec: vec3<f32>,    // s_min^2 / s^2 per axis
     rho_ok: bool,
-    mc: mat3x3<f32>,    // camera-frame inverse covariance (or flat replacement)
+    mc: mat3x3<f32>,    // camera-frame inverse covariance, scaled by s_min^2
     m: vec3<f32>,       // mc * rhat
     rhat: vec3<f32>,
     dn: f32,

@@ -1,4 +1,4 @@
-// Exclusive prefix sum of u32 in blocks of 512 (256 threads, 2 elements each), as three entry
+// Exclusive prefix sum of u32 in blocks of 512 (256 threads, 2 elements each), as two entry
 // points: `scan_blocks` scans each block in place and writes its total to `sums`;
 // `add_offsets` adds the scanned block totals back. The host recurses on `sums`.
 
