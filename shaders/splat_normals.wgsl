@@ -31,7 +31,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         if (up.w > 0.0 && dn.w > 0.0 && lf.w > 0.0 && rt.w > 0.0) {
             let c = cross(dn.xyz - up.xyz, rt.xyz - lf.xyz);
             let l = length(c);
-            if (l > 0.0 && is_finite_f(l)) {
+            if (l > 1e-20 && is_finite_f(l)) {
                 n = c / l;
             }
         }
