@@ -47,3 +47,6 @@ pub use error::{Result, SplatError};
 pub use types::{
     GaussianGrads, Gaussians, OutputGrads, RenderCamera, RenderOptions, RenderOutput, TILE_SIZE,
 };
+
+#[cfg(feature = "gpu")]
+pub mod gpu;
