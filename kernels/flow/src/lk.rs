@@ -10,6 +10,23 @@ pub const MAX_R: usize = 4;
 pub const MAX_N: usize = (2 * MAX_R + 1) * (2 * MAX_R + 1);
 /// Largest supported search radius.
 pub const MAX_SEARCH: usize = 8;
+/// SIMD lane count of the reductions (8 x f32: one AVX register, two SSE registers).
+const LANES: usize = 8;
+/// [`MAX_N`] rounded up to a multiple of the lane count: the length of the template buffers, whose
+/// entries past the patch size are kept at zero so that reductions can run over whole lanes.
+pub const MAX_NP: usize = MAX_N.div_ceil(LANES) * LANES;
+
+/// `n` rounded up to whole lanes.
+#[inline]
+fn padded(n: usize) -> usize {
+    n.div_ceil(LANES) * LANES
+}
+
+/// Sums the lanes in a fixed order (deterministic).
+#[inline]
+fn hsum(v: [f32; LANES]) -> f32 {
+    ((v[0] + v[4]) + (v[1] + v[5])) + ((v[2] + v[6]) + (v[3] + v[7]))
+}
 
 /// Samples the `(2r+1)^2` patch of `img` centred at `(x, y)` bilinearly (border clamped) into `out`
 /// (row-major). All samples share the same fractional weights (translation only), which gives a
@@ -56,58 +73,30 @@ pub fn sample_patch(img: &GrayImage, x: f32, y: f32, r: usize, out: &mut [f32]) 
 }
 
 /// Moments of the bilinearly sampled patch `p` of `img` at `(x, y)` (same geometry as
-/// [`sample_patch`]) against two weight patches: `(Σp, Σp², Σ a·p, Σ b·p)`. Fused so that LK and
-/// ZNCC need no intermediate buffer.
+/// [`sample_patch`]) against two weight patches: `(Σp, Σp², Σ a·p, Σ b·p)`. `a` and `b` must hold at
+/// least the patch size rounded up to a multiple of 8 values, zero past the patch (as the buffers of
+/// [`Template`]). The patch is sampled into a buffer first and the sums are accumulated in 8
+/// independent lanes (vectorisable, fixed summation order).
 #[inline]
 pub fn patch_moments(img: &GrayImage, x: f32, y: f32, r: usize, a: &[f32], b: &[f32]) -> [f32; 4] {
-    let n = 2 * r + 1;
-    let fx0 = x.floor();
-    let fy0 = y.floor();
-    let ax = x - fx0;
-    let ay = y - fy0;
-    let ix = fx0 as isize - r as isize;
-    let iy = fy0 as isize - r as isize;
-    let w = img.width as isize;
-    let h = img.height as isize;
-    let (w00, w10, w01, w11) = (
-        (1.0 - ax) * (1.0 - ay),
-        ax * (1.0 - ay),
-        (1.0 - ax) * ay,
-        ax * ay,
-    );
-    let (mut s, mut s2, mut sa, mut sb) = (0.0f32, 0.0f32, 0.0f32, 0.0f32);
-    if ix >= 0 && iy >= 0 && ix + (n as isize) < w && iy + (n as isize) < h {
-        let (ix, iy, wu) = (ix as usize, iy as usize, img.width);
-        for j in 0..n {
-            let r0 = &img.data[(iy + j) * wu + ix..(iy + j) * wu + ix + n + 1];
-            let r1 = &img.data[(iy + j + 1) * wu + ix..(iy + j + 1) * wu + ix + n + 1];
-            let aj = &a[j * n..(j + 1) * n];
-            let bj = &b[j * n..(j + 1) * n];
-            for i in 0..n {
-                let p = w00 * r0[i] + w10 * r0[i + 1] + w01 * r1[i] + w11 * r1[i + 1];
-                s += p;
-                s2 += p * p;
-                sa += aj[i] * p;
-                sb += bj[i] * p;
-            }
-        }
-    } else {
-        for j in 0..n {
-            for i in 0..n {
-                let xx = ix + i as isize;
-                let yy = iy + j as isize;
-                let p = w00 * img.at_clamped(xx, yy)
-                    + w10 * img.at_clamped(xx + 1, yy)
-                    + w01 * img.at_clamped(xx, yy + 1)
-                    + w11 * img.at_clamped(xx + 1, yy + 1);
-                s += p;
-                s2 += p * p;
-                sa += a[j * n + i] * p;
-                sb += b[j * n + i] * p;
-            }
+    let nn = (2 * r + 1) * (2 * r + 1);
+    let np = padded(nn);
+    let mut buf = [0.0f32; MAX_NP];
+    sample_patch(img, x, y, r, &mut buf[..nn]);
+    let (mut s, mut s2, mut sa, mut sb) = ([0.0f32; LANES], [0.0f32; LANES], [0.0f32; LANES], [0.0f32; LANES]);
+    for ((p, a), b) in buf[..np]
+        .chunks_exact(LANES)
+        .zip(a[..np].chunks_exact(LANES))
+        .zip(b[..np].chunks_exact(LANES))
+    {
+        for i in 0..LANES {
+            s[i] += p[i];
+            s2[i] += p[i] * p[i];
+            sa[i] += a[i] * p[i];
+            sb[i] += b[i] * p[i];
         }
     }
-    [s, s2, sa, sb]
+    [hsum(s), hsum(s2), hsum(sa), hsum(sb)]
 }
 
 /// Standard deviation from `(Σp, Σp²)` over `n` samples.
@@ -127,11 +116,11 @@ pub struct Template {
     /// Patch radius.
     pub r: usize,
     /// Zero-mean, unit-variance intensities.
-    pub t: [f32; MAX_N],
+    pub t: [f32; MAX_NP],
     /// Normalised `dI/dx` (per level pixel).
-    pub gx: [f32; MAX_N],
+    pub gx: [f32; MAX_NP],
     /// Normalised `dI/dy`.
-    pub gy: [f32; MAX_N],
+    pub gy: [f32; MAX_NP],
     /// Inverse of the 2x2 Gauss-Newton matrix `[a b; b c]`, stored `(a, b, c)`.
     pub hinv: [f32; 3],
     /// `(Σ gx·t, Σ gy·t)` of the normalised template (constant part of the LK right-hand side).
@@ -205,9 +194,9 @@ impl Template {
     pub fn empty(r: usize) -> Self {
         Self {
             r,
-            t: [0.0; MAX_N],
-            gx: [0.0; MAX_N],
-            gy: [0.0; MAX_N],
+            t: [0.0; MAX_NP],
+            gx: [0.0; MAX_NP],
+            gy: [0.0; MAX_NP],
             hinv: [0.0; 3],
             gt: [0.0; 2],
             energy: [0.0; 2],
@@ -215,40 +204,61 @@ impl Template {
         }
     }
 
-    /// Normalises the raw patch in place and computes the Hessian (two passes).
+    /// Normalises the raw patch in place and computes the Hessian (two passes, 8-lane sums). The
+    /// buffer entries past the patch are zeroed.
     fn finish(&mut self) {
         let n = self.n();
+        let np = padded(n);
         let nf = n as f32;
-        let (t, gx, gy) = (&mut self.t[..n], &mut self.gx[..n], &mut self.gy[..n]);
-        let (mut st, mut st2, mut sx, mut sy, mut ex, mut ey) =
-            (0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32);
-        for k in 0..n {
-            st += t[k];
-            st2 += t[k] * t[k];
-            sx += gx[k];
-            sy += gy[k];
-            ex += gx[k] * gx[k];
-            ey += gy[k] * gy[k];
+        for buf in [&mut self.t, &mut self.gx, &mut self.gy] {
+            buf[n..np].fill(0.0);
         }
-        let (m, s) = std_from(st, st2, nf);
-        self.energy = [ex / nf, ey / nf];
+        let (t, gx, gy) = (&mut self.t[..np], &mut self.gx[..np], &mut self.gy[..np]);
+        let z = [0.0f32; LANES];
+        let (mut st, mut st2, mut sx, mut sy, mut ex, mut ey) = (z, z, z, z, z, z);
+        for ((tc, xc), yc) in t
+            .chunks_exact(LANES)
+            .zip(gx.chunks_exact(LANES))
+            .zip(gy.chunks_exact(LANES))
+        {
+            for i in 0..LANES {
+                st[i] += tc[i];
+                st2[i] += tc[i] * tc[i];
+                sx[i] += xc[i];
+                sy[i] += yc[i];
+                ex[i] += xc[i] * xc[i];
+                ey[i] += yc[i] * yc[i];
+            }
+        }
+        let (m, s) = std_from(hsum(st), hsum(st2), nf);
+        self.energy = [hsum(ex) / nf, hsum(ey) / nf];
         let ok = s > MIN_STD;
         let inv = if ok { 1.0 / s } else { 0.0 };
-        let (mgx, mgy) = (sx / nf, sy / nf);
-        let (mut a, mut b, mut c, mut gtx, mut gty) = (0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32);
-        for k in 0..n {
-            let tk = (t[k] - m) * inv;
-            let xk = (gx[k] - mgx) * inv;
-            let yk = (gy[k] - mgy) * inv;
-            t[k] = tk;
-            gx[k] = xk;
-            gy[k] = yk;
-            a += xk * xk;
-            b += xk * yk;
-            c += yk * yk;
-            gtx += xk * tk;
-            gty += yk * tk;
+        let (mgx, mgy) = (hsum(sx) / nf, hsum(sy) / nf);
+        let (mut a, mut b, mut c, mut gtx, mut gty) = (z, z, z, z, z);
+        for (ci, ((tc, xc), yc)) in t
+            .chunks_exact_mut(LANES)
+            .zip(gx.chunks_exact_mut(LANES))
+            .zip(gy.chunks_exact_mut(LANES))
+            .enumerate()
+        {
+            for i in 0..LANES {
+                // Zero past the patch: keeps the padding at 0 and out of the sums.
+                let mk = if ci * LANES + i < n { inv } else { 0.0 };
+                let tk = (tc[i] - m) * mk;
+                let xk = (xc[i] - mgx) * mk;
+                let yk = (yc[i] - mgy) * mk;
+                tc[i] = tk;
+                xc[i] = xk;
+                yc[i] = yk;
+                a[i] += xk * xk;
+                b[i] += xk * yk;
+                c[i] += yk * yk;
+                gtx[i] += xk * tk;
+                gty[i] += yk * tk;
+            }
         }
+        let (a, b, c) = (hsum(a), hsum(b), hsum(c));
         // Small Tikhonov term keeps edge-only patches (rank one) from producing huge steps along the
         // edge: the update along the edge direction is then ~0.
         let reg = 1e-3 * (a + c) + 1e-6;
@@ -260,7 +270,7 @@ impl Template {
         } else {
             [0.0; 3]
         };
-        self.gt = [gtx, gty];
+        self.gt = [hsum(gtx), hsum(gty)];
     }
 
     /// Number of samples.
@@ -273,7 +283,7 @@ impl Template {
     /// is flat.
     pub fn zncc(&self, img: &GrayImage, x: f32, y: f32) -> f32 {
         let n = self.n();
-        let [s, s2, st, _] = patch_moments(img, x, y, self.r, &self.t[..n], &self.t[..n]);
+        let [s, s2, st, _] = patch_moments(img, x, y, self.r, &self.t, &self.t);
         let (_, sd) = std_from(s, s2, n as f32);
         if sd <= MIN_STD {
             return 0.0;
@@ -293,7 +303,7 @@ impl Template {
         let maxstep = self.r as f32;
         for _ in 0..iters {
             let [s, s2, sx, sy] =
-                patch_moments(&lev.img, x, y, self.r, &self.gx[..n], &self.gy[..n]);
+                patch_moments(&lev.img, x, y, self.r, &self.gx, &self.gy);
             let (_, sd) = std_from(s, s2, n as f32);
             if sd <= MIN_STD {
                 break;
