@@ -46,6 +46,17 @@ pub struct FlowParams {
     pub tex_tau: f32,
     /// Targets closer than this (full-res px) to the image border get weight 0.
     pub border: f32,
+    /// Full forward-backward check: match the destination patch at the found target back into the
+    /// source with the whole search + LK chain, starting from `target - (coords1 - coords0)` (the
+    /// prior displacement, never the forward result), instead of a few LK steps from the source
+    /// position. Detects consistent wrong matches (repetitive texture, blur) at about twice the
+    /// cost; used by the motion filter, whose prior is only a global model.
+    pub fb_match: bool,
+    /// Motion filter only ([`flow_between`]): after matching, an affine image model is fitted
+    /// robustly (IRLS, Cauchy) to the weighted matches, and each weight is multiplied by
+    /// `exp(-d^2 / (2 model_sigma^2))` with `d` the distance (coarse px) of the match from the
+    /// model. `f32::INFINITY` disables it. Ignored by [`flow_update`].
+    pub model_sigma: f32,
 }
 
 impl Default for FlowParams {
@@ -68,6 +79,8 @@ impl Default for FlowParams {
             fb_iters: 2,
             tex_tau: 2.5e-4,
             border: 0.0,
+            fb_match: false,
+            model_sigma: f32::INFINITY,
         }
     }
 }
@@ -80,6 +93,8 @@ impl FlowParams {
         Self {
             max_delta: f32::INFINITY,
             retry_radius: 5,
+            fb_match: true,
+            model_sigma: 1.0,
             ..Self::default()
         }
     }
@@ -113,6 +128,9 @@ impl FlowParams {
         }
         if !(self.zncc_span > 0.0 && self.fb_sigma > 0.0 && self.tex_tau > 0.0) {
             return bad("zncc_span, fb_sigma and tex_tau must be > 0");
+        }
+        if self.model_sigma.is_nan() || self.model_sigma <= 0.0 {
+            return bad("model_sigma must be > 0 (infinity disables the model check)");
         }
         if self.max_delta.is_nan() || self.max_delta <= 0.0 || self.zncc_lo.is_nan() {
             return bad("max_delta must be > 0 and zncc_lo finite");
@@ -276,8 +294,20 @@ fn track_pixel(
     }
     let zncc = tpl0.zncc(&dst.levels[0].img, qx, qy);
     let s_corr = ((zncc - p.zncc_lo) / p.zncc_span).clamp(0.0, 1.0);
-    let s_fb = if p.fb_iters == 0 || s_corr == 0.0 {
-        if s_corr == 0.0 { 0.0 } else { 1.0 }
+    let s_fb = if s_corr == 0.0 {
+        0.0
+    } else if p.fb_match {
+        // Back from the found target, starting at the prior displacement undone.
+        let (sx, sy) = (qx - 8.0 * (c1[0] - own[0]), qy - 8.0 * (c1[1] - own[1]));
+        match match_back(src, dst, qx, qy, sx, sy, p, &mut sc.back) {
+            Some((bx, by)) => {
+                let e2 = (bx - fu as f32).powi(2) + (by - fv as f32).powi(2);
+                (-e2 / (2.0 * p.fb_sigma * p.fb_sigma)).exp()
+            }
+            None => 0.0,
+        }
+    } else if p.fb_iters == 0 {
+        1.0
     } else {
         let back = &mut sc.back;
         back.fill_at(&dst.levels[0], qx, qy, p.patch_radius[0]);
@@ -354,6 +384,60 @@ fn match_from(
     (qx, qy)
 }
 
+/// The full backward match of [`FlowParams::fb_match`]: the `dst` patch at full-res `(qx, qy)` is
+/// searched (radius `search_radius`, plus `retry_radius` for a poor match) and refined by LK in `src`
+/// from the full-res start `(sx, sy)`. Returns the full-res source position, `None` if the
+/// destination patch is flat.
+#[allow(clippy::too_many_arguments)]
+fn match_back(
+    src: &Pyramid,
+    dst: &Pyramid,
+    qx: f32,
+    qy: f32,
+    sx: f32,
+    sy: f32,
+    p: &FlowParams,
+    tpl: &mut Template,
+) -> Option<(f32, f32)> {
+    let chain = |radius: i32, tpl: &mut Template| -> (f32, f32) {
+        let (mut x, mut y) = (sx, sy);
+        if radius > 0 {
+            let l = p.search_level;
+            let s = (1u32 << l) as f32;
+            tpl.fill_at(&dst.levels[l], qx / s, qy / s, p.search_patch_radius);
+            if tpl.ok {
+                let (bx, by, zb, zc) = search(tpl, &src.levels[l], x / s, y / s, radius);
+                if zb > zc + p.search_margin {
+                    x = bx * s;
+                    y = by * s;
+                }
+            }
+        }
+        for l in (0..=p.lk_top_level).rev() {
+            let s = (1u32 << l) as f32;
+            tpl.fill_at(&dst.levels[l], qx / s, qy / s, p.patch_radius[l]);
+            let (bx, by) = tpl.track(&src.levels[l], x / s, y / s, p.lk_iters[l], p.lk_eps);
+            x = bx * s;
+            y = by * s;
+        }
+        (x, y)
+    };
+    let (mut bx, mut by) = chain(p.search_radius, tpl);
+    if !tpl.ok {
+        return None;
+    }
+    if p.retry_radius > p.search_radius {
+        let z1 = tpl.zncc(&src.levels[0].img, bx, by);
+        if z1 < p.retry_below {
+            let (rx, ry) = chain(p.retry_radius, tpl);
+            if tpl.zncc(&src.levels[0].img, rx, ry) > z1 {
+                (bx, by) = (rx, ry);
+            }
+        }
+    }
+    Some((bx, by))
+}
+
 /// Dense flow of the motion filter (spec §3.2 with §5.6): from frame `a` to frame `b`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct MotionFlow {
@@ -361,8 +445,12 @@ pub struct MotionFlow {
     pub flow: Vec<[f32; 2]>,
     /// Confidence per coordinate in `[0, 1]`.
     pub weight: Vec<[f32; 2]>,
-    /// The global translation found first at 1/8 resolution, coarse px.
+    /// The translation of the global model found first at 1/8 resolution, coarse px (the motion of
+    /// the image centre).
     pub global_shift: [f32; 2],
+    /// The rotation of the global model about the image centre, radians (positive turns `+x`
+    /// towards `+y`): the start of coarse pixel `c` is `R (c - centre) + centre + global_shift`.
+    pub global_angle: f32,
     /// Confidence-weighted mean of `|flow|` over coarse pixels (coarse px): `m_t` of §3.2. Falls
     /// back to `|global_shift|` when no pixel has weight (then `valid_fraction == 0`).
     pub mean_magnitude: f32,
@@ -405,14 +493,34 @@ pub fn flow_between_strided(
             b.height(),
         ));
     }
-    let shift = global_shift(a, b, global_radius.clamp(0, 32));
+    let (angle, shift) = global_model(a, b, global_radius.clamp(0, 32));
     let (h, w) = coarse_size(a);
     let c0 = identity_coords(h, w);
+    let (ctr, cs, sn) = model_centre(a, angle);
     let c1: Vec<[f32; 2]> = c0
         .iter()
-        .map(|c| [c[0] + shift[0], c[1] + shift[1]])
+        .map(|c| {
+            let (x, y) = (c[0] - ctr[0], c[1] - ctr[1]);
+            [
+                cs * x - sn * y + ctr[0] + shift[0],
+                sn * x + cs * y + ctr[1] + shift[1],
+            ]
+        })
         .collect();
-    let r = flow_update_strided(a, b, &c1, params, stride)?;
+    let mut r = flow_update_strided(a, b, &c1, params, stride)?;
+    if params.model_sigma.is_finite() {
+        let m0 = [
+            [cs, -sn, ctr[0] + shift[0] - cs * ctr[0] + sn * ctr[1]],
+            [sn, cs, ctr[1] + shift[1] - sn * ctr[0] - cs * ctr[1]],
+        ];
+        let model = fit_affine(&c0, &r.target, &r.weight, m0);
+        let k = -0.5 / (params.model_sigma * params.model_sigma);
+        for ((c, t), wt) in c0.iter().zip(&r.target).zip(r.weight.iter_mut()) {
+            let d2 = affine_residual2(&model, c, t);
+            let f = (k * d2).exp();
+            *wt = [wt[0] * f, wt[1] * f];
+        }
+    }
     let flow: Vec<[f32; 2]> = r
         .target
         .iter()
@@ -442,67 +550,222 @@ pub fn flow_between_strided(
         flow,
         weight: r.weight,
         global_shift: shift,
+        global_angle: angle,
         mean_magnitude,
         valid_fraction: valid as f32 / evaluated.max(1) as f32,
     })
 }
 
-/// Integer translation (level-3 px = coarse px) that best maps `a` onto `b` at 1/8 resolution:
-/// the largest ZNCC of the two images over their overlap (every second row and column, overlap at
-/// least half of each side). ZNCC with per-overlap statistics is insensitive to exposure changes
-/// and to the intensity bias a shrinking overlap would otherwise introduce.
-fn global_shift(a: &Pyramid, b: &Pyramid, rad: i32) -> [f32; 2] {
-    let la = &a.levels[3].img;
-    let lb = &b.levels[3].img;
-    let (w, h) = (la.width as i32, la.height as i32);
-    let mut best = ([0.0f32, 0.0f32], f32::NEG_INFINITY);
-    // Centre first so that ties prefer no motion.
-    let mut cands = vec![(0, 0)];
-    for dy in -rad..=rad {
-        for dx in -rad..=rad {
-            if (dx, dy) != (0, 0) {
-                cands.push((dx, dy));
+/// Squared distance (coarse px^2) of target `t` from the affine model applied to `c`.
+fn affine_residual2(m: &[[f32; 3]; 2], c: &[f32; 2], t: &[f32; 2]) -> f32 {
+    let px = m[0][0] * c[0] + m[0][1] * c[1] + m[0][2];
+    let py = m[1][0] * c[0] + m[1][1] * c[1] + m[1][2];
+    (t[0] - px).powi(2) + (t[1] - py).powi(2)
+}
+
+/// Robust affine fit `t ≈ M [c; 1]` (coarse px) by iteratively reweighted least squares from `m0`:
+/// match weight (mean of the two coordinates) times a Cauchy weight of the residual (scale 1 coarse
+/// px), 4 iterations, sums in f64 in pixel order. Keeps the last model if a system is singular.
+fn fit_affine(
+    c0: &[[f32; 2]],
+    target: &[[f32; 2]],
+    weight: &[[f32; 2]],
+    m0: [[f32; 3]; 2],
+) -> [[f32; 3]; 2] {
+    let mut m = m0;
+    for _ in 0..4 {
+        let mut a = [[0.0f64; 3]; 3];
+        let mut bx = [0.0f64; 3];
+        let mut by = [0.0f64; 3];
+        let mut wsum = 0.0f64;
+        for ((c, t), wt) in c0.iter().zip(target).zip(weight) {
+            let w = 0.5 * (wt[0] + wt[1]);
+            if w <= 0.0 {
+                continue;
+            }
+            let d2 = affine_residual2(&m, c, t);
+            let w = f64::from(w / (1.0 + d2));
+            let v = [f64::from(c[0]), f64::from(c[1]), 1.0];
+            for i in 0..3 {
+                for j in 0..3 {
+                    a[i][j] += w * v[i] * v[j];
+                }
+                bx[i] += w * v[i] * f64::from(t[0]);
+                by[i] += w * v[i] * f64::from(t[1]);
+            }
+            wsum += w;
+        }
+        if wsum < 1e-3 {
+            break;
+        }
+        match (solve3(&a, &bx), solve3(&a, &by)) {
+            (Some(x), Some(y)) => {
+                m = [
+                    [x[0] as f32, x[1] as f32, x[2] as f32],
+                    [y[0] as f32, y[1] as f32, y[2] as f32],
+                ];
+            }
+            _ => break,
+        }
+    }
+    m
+}
+
+/// Solves the 3x3 system `a x = b` by Cramer's rule; `None` if (nearly) singular.
+fn solve3(a: &[[f64; 3]; 3], b: &[f64; 3]) -> Option<[f64; 3]> {
+    let det = |m: &[[f64; 3]; 3]| {
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+    };
+    let d = det(a);
+    let scale = a[0][0].abs() * a[1][1].abs() * a[2][2].abs();
+    if !(d.abs() > 1e-12 * scale && d.is_finite()) {
+        return None;
+    }
+    let mut x = [0.0; 3];
+    for (k, xk) in x.iter_mut().enumerate() {
+        let mut m = *a;
+        for i in 0..3 {
+            m[i][k] = b[i];
+        }
+        *xk = det(&m) / d;
+    }
+    Some(x)
+}
+
+/// Centre of the global model in level-3 (= coarse) px and `(cos, sin)` of `angle`.
+fn model_centre(a: &Pyramid, angle: f32) -> ([f32; 2], f32, f32) {
+    let l3 = &a.levels[3].img;
+    (
+        [
+            0.5 * (l3.width as f32 - 1.0),
+            0.5 * (l3.height as f32 - 1.0),
+        ],
+        angle.cos(),
+        angle.sin(),
+    )
+}
+
+/// Roll angles tried by the global model search, degrees (0 first so that ties keep no rotation).
+const GLOBAL_ANGLES_DEG: [f32; 11] = [
+    0.0, -3.0, 3.0, -6.0, 6.0, -9.0, 9.0, -12.0, 12.0, -15.0, 15.0,
+];
+
+/// ZNCC between the samples `pa` of image `a` at points `pts` (level px of `lb`) mapped by the
+/// rotation `(cs, sn)` about `ctr` plus `(tx, ty)` into `lb` (bilinear). Points that leave `lb` are
+/// skipped; `None` if fewer than half of them remain or either side is flat.
+#[allow(clippy::too_many_arguments)]
+fn model_zncc(
+    pts: &[[f32; 2]],
+    pa: &[f32],
+    lb: &crate::image::GrayImage,
+    ctr: [f32; 2],
+    cs: f32,
+    sn: f32,
+    tx: f32,
+    ty: f32,
+) -> Option<f32> {
+    let (wm, hm) = (lb.width as f32 - 1.0, lb.height as f32 - 1.0);
+    let (mut sa, mut sb, mut saa, mut sbb, mut sab, mut n) =
+        (0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32, 0usize);
+    for (p, &va) in pts.iter().zip(pa) {
+        let (x, y) = (p[0] - ctr[0], p[1] - ctr[1]);
+        let bx = cs * x - sn * y + ctr[0] + tx;
+        let by = sn * x + cs * y + ctr[1] + ty;
+        if !(bx >= 0.0 && by >= 0.0 && bx <= wm && by <= hm) {
+            continue;
+        }
+        let vb = lb.sample(bx, by);
+        sa += va;
+        sb += vb;
+        saa += va * va;
+        sbb += vb * vb;
+        sab += va * vb;
+        n += 1;
+    }
+    if n * 2 < pts.len() || n == 0 {
+        return None;
+    }
+    let nf = n as f32;
+    let va = saa - sa * sa / nf;
+    let vb = sbb - sb * sb / nf;
+    if va <= 0.0 || vb <= 0.0 {
+        return None;
+    }
+    Some((sab - sa * sb / nf) / (va * vb).sqrt())
+}
+
+/// Global rigid image model (roll angle about the image centre + translation) that best
+/// maps `a` onto `b`, by ZNCC over the overlap: first an exhaustive search over
+/// [`GLOBAL_ANGLES_DEG`] x integer shifts `±rad` on a 1/16 image (level 3 decimated once more,
+/// every second point per axis), then a local refinement at 1/8 (angles ±1.5°, shifts ±1 coarse px around the
+/// best). Returns `(angle in radians, shift in coarse px)`. A pure translation is what the
+/// reference's identity start cannot handle at strong roll (TUM fr1/rpy at gap 4); the search makes
+/// the start of the per-pixel matcher follow the rotation. Deterministic (fixed candidate order,
+/// ties keep the earlier candidate).
+fn global_model(a: &Pyramid, b: &Pyramid, rad: i32) -> (f32, [f32; 2]) {
+    let k5 = [1.0 / 16.0, 4.0 / 16.0, 6.0 / 16.0, 4.0 / 16.0, 1.0 / 16.0];
+    let a4 = crate::image::separable(&a.levels[3].img, &k5, 2);
+    let b4 = crate::image::separable(&b.levels[3].img, &k5, 2);
+    let mut pts4 = Vec::new();
+    let mut pa4 = Vec::new();
+    for y in (0..a4.height).step_by(2) {
+        for x in (0..a4.width).step_by(2) {
+            pts4.push([x as f32, y as f32]);
+            pa4.push(a4.data[y * a4.width + x]);
+        }
+    }
+    let ctr4 = [
+        0.5 * (a4.width as f32 - 1.0),
+        0.5 * (a4.height as f32 - 1.0),
+    ];
+    let r4 = (rad + 1) / 2;
+    let mut best = (0.0f32, [0.0f32, 0.0f32], f32::NEG_INFINITY);
+    for &deg in &GLOBAL_ANGLES_DEG {
+        let th = deg.to_radians();
+        let (cs, sn) = (th.cos(), th.sin());
+        for dy in std::iter::once(0).chain((-r4..=r4).filter(|&d| d != 0)) {
+            for dx in std::iter::once(0).chain((-r4..=r4).filter(|&d| d != 0)) {
+                let z = model_zncc(&pts4, &pa4, &b4, ctr4, cs, sn, dx as f32, dy as f32);
+                if let Some(z) = z
+                    && z > best.2
+                {
+                    best = (th, [2.0 * dx as f32, 2.0 * dy as f32], z);
+                }
             }
         }
     }
-    for (dx, dy) in cands {
-        let x0 = 0.max(-dx);
-        let x1 = w.min(w - dx);
-        let y0 = 0.max(-dy);
-        let y1 = h.min(h - dy);
-        if (x1 - x0) * 2 < w || (y1 - y0) * 2 < h {
-            continue;
-        }
-        let (mut sa, mut sb, mut saa, mut sbb, mut sab, mut n) =
-            (0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32);
-        for y in (y0..y1).step_by(2) {
-            let ra = &la.data[(y * w) as usize..((y + 1) * w) as usize];
-            let rb = &lb.data[((y + dy) * w) as usize..((y + dy + 1) * w) as usize];
-            let xb0 = (x0 + dx) as usize;
-            for (p, q) in ra[x0 as usize..x1 as usize]
-                .iter()
-                .zip(&rb[xb0..])
-                .step_by(2)
-            {
-                sa += p;
-                sb += q;
-                saa += p * p;
-                sbb += q * q;
-                sab += p * q;
-                n += 1.0;
-            }
-        }
-        let va = saa - sa * sa / n;
-        let vb = sbb - sb * sb / n;
-        if va <= 0.0 || vb <= 0.0 {
-            continue;
-        }
-        let z = (sab - sa * sb / n) / (va * vb).sqrt();
-        if z > best.1 {
-            best = ([dx as f32, dy as f32], z);
+    // Refinement at 1/8 resolution (every second point).
+    let l3a = &a.levels[3].img;
+    let l3b = &b.levels[3].img;
+    let mut pts3 = Vec::new();
+    let mut pa3 = Vec::new();
+    for y in (0..l3a.height).step_by(2) {
+        for x in (0..l3a.width).step_by(2) {
+            pts3.push([x as f32, y as f32]);
+            pa3.push(l3a.data[y * l3a.width + x]);
         }
     }
-    best.0
+    let (ctr3, _, _) = model_centre(a, 0.0);
+    let (th0, t0) = (best.0, best.1);
+    let mut best3 = (th0, t0, f32::NEG_INFINITY);
+    let step = 1.5f32.to_radians();
+    for dth in [0.0, -step, step] {
+        let th = th0 + dth;
+        let (cs, sn) = (th.cos(), th.sin());
+        for dy in [0.0, -1.0, 1.0] {
+            for dx in [0.0, -1.0, 1.0] {
+                let (tx, ty) = (t0[0] + dx, t0[1] + dy);
+                if let Some(z) = model_zncc(&pts3, &pa3, l3b, ctr3, cs, sn, tx, ty)
+                    && z > best3.2
+                {
+                    best3 = (th, [tx, ty], z);
+                }
+            }
+        }
+    }
+    (best3.0, best3.1)
 }
 
 /// Parameters of the depth damping of spec §5.6 step 6.

@@ -257,7 +257,7 @@ impl Pyramid {
 
 /// Separable convolution with a symmetric odd kernel (border replicated), then decimation by `step`
 /// keeping pixels `0, step, 2 step, ...`.
-fn separable(img: &GrayImage, k: &[f32], step: usize) -> GrayImage {
+pub(crate) fn separable(img: &GrayImage, k: &[f32], step: usize) -> GrayImage {
     let (w, h) = (img.width, img.height);
     let r = (k.len() / 2) as isize;
     let ow = w.div_ceil(step);

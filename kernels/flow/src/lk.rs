@@ -83,7 +83,12 @@ pub fn patch_moments(img: &GrayImage, x: f32, y: f32, r: usize, a: &[f32], b: &[
     let np = padded(nn);
     let mut buf = [0.0f32; MAX_NP];
     sample_patch(img, x, y, r, &mut buf[..nn]);
-    let (mut s, mut s2, mut sa, mut sb) = ([0.0f32; LANES], [0.0f32; LANES], [0.0f32; LANES], [0.0f32; LANES]);
+    let (mut s, mut s2, mut sa, mut sb) = (
+        [0.0f32; LANES],
+        [0.0f32; LANES],
+        [0.0f32; LANES],
+        [0.0f32; LANES],
+    );
     for ((p, a), b) in buf[..np]
         .chunks_exact(LANES)
         .zip(a[..np].chunks_exact(LANES))
@@ -302,8 +307,7 @@ impl Template {
         let n = self.n();
         let maxstep = self.r as f32;
         for _ in 0..iters {
-            let [s, s2, sx, sy] =
-                patch_moments(&lev.img, x, y, self.r, &self.gx, &self.gy);
+            let [s, s2, sx, sy] = patch_moments(&lev.img, x, y, self.r, &self.gx, &self.gy);
             let (_, sd) = std_from(s, s2, n as f32);
             if sd <= MIN_STD {
                 break;

@@ -46,3 +46,69 @@ fn tum_pair_matches_gt_flow() {
         m.mean_magnitude
     );
 }
+
+/// Strong roll + motion blur at gap 4 (TUM fr1/rpy 600 -> 604, the worst pair of the first version:
+/// median EPE 4.2 coarse px, 9 % of pixels with w > 0.5 of which most were wrong). The global rigid
+/// model (roll + shift) must give the per-pixel matcher a usable start, and the full
+/// forward-backward check must keep wrong matches below w = 0.5.
+#[test]
+fn strong_roll_pair_wrong_matches_get_low_weight() {
+    let tum = Tum::new();
+    let mut failures = Vec::new();
+    for (start, max_bad, max_median) in [(600, 0.05, 1.0), (700, 0.05, 1.0), (500, 0.05, 1.0)] {
+        let p = tum.pair(start, 4);
+        let (a, b) = (Pyramid::new(&p.a).unwrap(), Pyramid::new(&p.b).unwrap());
+        let m = flow_between(&a, &b, 10, &FlowParams::motion_filter()).unwrap();
+        let (mut n_conf, mut n_bad) = (0usize, 0usize);
+        for (k, (f, g)) in m.flow.iter().zip(&p.gt.flow).enumerate() {
+            if !p.gt.valid[k] || m.weight[k][0] + m.weight[k][1] <= 1.0 {
+                continue;
+            }
+            n_conf += 1;
+            if ((f[0] - g[0]).powi(2) + (f[1] - g[1]).powi(2)).sqrt() > 1.0 {
+                n_bad += 1;
+            }
+        }
+        let all = epe(&m.flow, &p.gt, None);
+        let conf: Vec<bool> = m.weight.iter().map(|w| w[0] + w[1] > 1.0).collect();
+        let ce = epe(&m.flow, &p.gt, Some(&conf));
+        eprintln!("confident EPE mean {:.3} median {:.3}", ce.all, ce.median);
+        let w = p.a.width / 8;
+        let (cx, cy) = (
+            0.5 * (w as f32 - 1.0),
+            0.5 * ((p.a.height / 8) as f32 - 1.0),
+        );
+        let (mut num, mut den) = (0.0f64, 0.0f64);
+        for (k, g) in p.gt.flow.iter().enumerate() {
+            if !p.gt.valid[k] {
+                continue;
+            }
+            let (x, y) = ((k % w) as f32 - cx, (k / w) as f32 - cy);
+            let (x2, y2) = (x + g[0], y + g[1]);
+            num += f64::from(x * y2 - y * x2);
+            den += f64::from(x * x2 + y * y2);
+        }
+        eprintln!(
+            "GT rotation about the centre {:.2} deg",
+            num.atan2(den).to_degrees()
+        );
+        let bad = n_bad as f64 / n_conf.max(1) as f64;
+        eprintln!(
+            "{}: model {:.2} deg {:?}, median EPE {:.3}, w>0.5 px {n_conf}, of which EPE > 1: {:.1} %",
+            p.name,
+            m.global_angle.to_degrees(),
+            m.global_shift,
+            all.median,
+            100.0 * bad
+        );
+        if n_conf <= 100 || bad >= max_bad || all.median >= max_median {
+            failures.push(format!(
+                "{}: {n_conf} confident px, {:.1} % of them wrong, median EPE {:.3}",
+                p.name,
+                100.0 * bad,
+                all.median
+            ));
+        }
+    }
+    assert!(failures.is_empty(), "{failures:?}");
+}
