@@ -31,7 +31,7 @@ fn hsum(v: [f32; LANES]) -> f32 {
 /// Samples the `(2r+1)^2` patch of `img` centred at `(x, y)` bilinearly (border clamped) into `out`
 /// (row-major). All samples share the same fractional weights (translation only), which gives a
 /// fast path when the patch lies inside the image.
-#[inline]
+#[inline(always)]
 pub fn sample_patch(img: &GrayImage, x: f32, y: f32, r: usize, out: &mut [f32]) {
     let n = 2 * r + 1;
     let fx0 = x.floor();
@@ -157,9 +157,18 @@ impl Template {
             let (x0, y0, wu) = (x0 as usize, y0 as usize, lev.width());
             for j in 0..n {
                 let k0 = (y0 + j) * wu + x0;
-                tpl.t[j * n..(j + 1) * n].copy_from_slice(&lev.img.data[k0..k0 + n]);
-                tpl.gx[j * n..(j + 1) * n].copy_from_slice(&lev.gx.data[k0..k0 + n]);
-                tpl.gy[j * n..(j + 1) * n].copy_from_slice(&lev.gy.data[k0..k0 + n]);
+                // Plain loops: `copy_from_slice` of 5-9 values is a libc call each.
+                let (ri, rx, ry) = (
+                    &lev.img.data[k0..k0 + n],
+                    &lev.gx.data[k0..k0 + n],
+                    &lev.gy.data[k0..k0 + n],
+                );
+                let o = j * n;
+                for i in 0..n {
+                    tpl.t[o + i] = ri[i];
+                    tpl.gx[o + i] = rx[i];
+                    tpl.gy[o + i] = ry[i];
+                }
             }
         } else {
             for j in 0..n {
@@ -350,29 +359,54 @@ pub fn search(tpl: &Template, lev: &Level, x0: f32, y0: f32, rad: i32) -> (f32, 
     sample_patch(&lev.img, x0, y0, big, &mut buf[..side * side]);
     let n = 2 * r + 1;
     let nf = (n * n) as f32;
-    let score = |ox: usize, oy: usize| -> f32 {
-        let (mut s, mut s2, mut st) = (0.0f32, 0.0f32, 0.0f32);
-        for j in 0..n {
-            let row = &buf[(oy + j) * side + ox..(oy + j) * side + ox + n];
-            let tj = &tpl.t[j * n..(j + 1) * n];
-            for i in 0..n {
-                let p = row[i];
-                s += p;
-                s2 += p * p;
-                st += tj[i] * p;
+    let nc = 2 * rad + 1;
+    const NC: usize = 2 * MAX_SEARCH + 1;
+    const SIDE: usize = 2 * (MAX_R + MAX_SEARCH) + 1;
+    // Cross-correlation with the template for all candidates at once: for each template sample, a
+    // contiguous row segment of candidates is accumulated (vectorisable axpy), fixed order.
+    let mut st = [0.0f32; NC * NC];
+    // Box sums of p and p^2 over each candidate window: horizontal then vertical running sums.
+    let mut hs = [0.0f32; SIDE * NC];
+    let mut hs2 = [0.0f32; SIDE * NC];
+    for y in 0..side {
+        let row = &buf[y * side..(y + 1) * side];
+        let (h1, h2) = (&mut hs[y * nc..(y + 1) * nc], &mut hs2[y * nc..(y + 1) * nc]);
+        for i in 0..n {
+            for ((a, b), &p) in h1.iter_mut().zip(h2.iter_mut()).zip(&row[i..i + nc]) {
+                *a += p;
+                *b += p * p;
             }
+        }
+    }
+    for oy in 0..nc {
+        let acc = &mut st[oy * nc..(oy + 1) * nc];
+        for j in 0..n {
+            let row = &buf[(oy + j) * side..(oy + j + 1) * side];
+            let tj = &tpl.t[j * n..(j + 1) * n];
+            for (i, &tv) in tj.iter().enumerate() {
+                for (a, &p) in acc.iter_mut().zip(&row[i..i + nc]) {
+                    *a += tv * p;
+                }
+            }
+        }
+    }
+    let score = |ox: usize, oy: usize| -> f32 {
+        let (mut s, mut s2) = (0.0f32, 0.0f32);
+        for j in 0..n {
+            s += hs[(oy + j) * nc + ox];
+            s2 += hs2[(oy + j) * nc + ox];
         }
         let (_, sd) = std_from(s, s2, nf);
         if sd <= MIN_STD {
             0.0
         } else {
-            (st / (sd * nf)).clamp(-1.0, 1.0)
+            (st[oy * nc + ox] / (sd * nf)).clamp(-1.0, 1.0)
         }
     };
     let zc = score(rad, rad);
     let mut best = (x0, y0, zc);
-    for oy in 0..=2 * rad {
-        for ox in 0..=2 * rad {
+    for oy in 0..nc {
+        for ox in 0..nc {
             if ox == rad && oy == rad {
                 continue;
             }
