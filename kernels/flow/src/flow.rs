@@ -708,30 +708,70 @@ fn global_model(a: &Pyramid, b: &Pyramid, rad: i32) -> (f32, [f32; 2]) {
     let k5 = [1.0 / 16.0, 4.0 / 16.0, 6.0 / 16.0, 4.0 / 16.0, 1.0 / 16.0];
     let a4 = crate::image::separable(&a.levels[3].img, &k5, 2);
     let b4 = crate::image::separable(&b.levels[3].img, &k5, 2);
-    let mut pts4 = Vec::new();
-    let mut pa4 = Vec::new();
-    for y in (0..a4.height).step_by(2) {
-        for x in (0..a4.width).step_by(2) {
-            pts4.push([x as f32, y as f32]);
-            pa4.push(a4.data[y * a4.width + x]);
-        }
-    }
-    let ctr4 = [
-        0.5 * (a4.width as f32 - 1.0),
-        0.5 * (a4.height as f32 - 1.0),
-    ];
+    let (w4, h4) = (a4.width, a4.height);
+    let ctr4 = [0.5 * (w4 as f32 - 1.0), 0.5 * (h4 as f32 - 1.0)];
     let r4 = (rad + 1) / 2;
+    // For each angle, `b` resampled on the rotated grid: `bt(x) = b(R (x - c) + c)`, NaN outside.
+    // Then `a(p)` against `b(R p + t)` with `t = R s` is `a(p)` against `bt(p + s)`: the shift
+    // search over integer `s` needs no interpolation.
+    let mut bt = vec![0.0f32; w4 * h4];
     let mut best = (0.0f32, [0.0f32, 0.0f32], f32::NEG_INFINITY);
+    let shifts: Vec<i32> = std::iter::once(0)
+        .chain((-r4..=r4).filter(|&d| d != 0))
+        .collect();
+    let (wm, hm) = (w4 as f32 - 1.0, h4 as f32 - 1.0);
     for &deg in &GLOBAL_ANGLES_DEG {
         let th = deg.to_radians();
         let (cs, sn) = (th.cos(), th.sin());
-        for dy in std::iter::once(0).chain((-r4..=r4).filter(|&d| d != 0)) {
-            for dx in std::iter::once(0).chain((-r4..=r4).filter(|&d| d != 0)) {
-                let z = model_zncc(&pts4, &pa4, &b4, ctr4, cs, sn, dx as f32, dy as f32);
-                if let Some(z) = z
-                    && z > best.2
-                {
-                    best = (th, [2.0 * dx as f32, 2.0 * dy as f32], z);
+        for (k, v) in bt.iter_mut().enumerate() {
+            let (x, y) = ((k % w4) as f32 - ctr4[0], (k / w4) as f32 - ctr4[1]);
+            let (bx, by) = (cs * x - sn * y + ctr4[0], sn * x + cs * y + ctr4[1]);
+            *v = if bx >= 0.0 && by >= 0.0 && bx <= wm && by <= hm {
+                b4.sample(bx, by)
+            } else {
+                f32::NAN
+            };
+        }
+        for &dy in &shifts {
+            for &dx in &shifts {
+                let (mut sa, mut sb, mut saa, mut sbb, mut sab, mut n) =
+                    (0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32, 0usize);
+                let mut total = 0usize;
+                for y in (0..h4).step_by(2) {
+                    let yb = y as i32 + dy;
+                    let row_a = &a4.data[y * w4..(y + 1) * w4];
+                    for x in (0..w4).step_by(2) {
+                        total += 1;
+                        let xb = x as i32 + dx;
+                        if yb < 0 || xb < 0 || yb >= h4 as i32 || xb >= w4 as i32 {
+                            continue;
+                        }
+                        let vb = bt[yb as usize * w4 + xb as usize];
+                        if vb.is_nan() {
+                            continue;
+                        }
+                        let va = row_a[x];
+                        sa += va;
+                        sb += vb;
+                        saa += va * va;
+                        sbb += vb * vb;
+                        sab += va * vb;
+                        n += 1;
+                    }
+                }
+                if n * 2 < total || n == 0 {
+                    continue;
+                }
+                let nf = n as f32;
+                let (va, vb) = (saa - sa * sa / nf, sbb - sb * sb / nf);
+                if va <= 0.0 || vb <= 0.0 {
+                    continue;
+                }
+                let z = (sab - sa * sb / nf) / (va * vb).sqrt();
+                if z > best.2 {
+                    // t = R s, in level-3 px.
+                    let (sx, sy) = (dx as f32, dy as f32);
+                    best = (th, [2.0 * (cs * sx - sn * sy), 2.0 * (sn * sx + cs * sy)], z);
                 }
             }
         }
@@ -748,7 +788,7 @@ fn global_model(a: &Pyramid, b: &Pyramid, rad: i32) -> (f32, [f32; 2]) {
         }
     }
     let (ctr3, _, _) = model_centre(a, 0.0);
-    let (th0, t0) = (best.0, best.1);
+    let (th0, t0) = (best.0, [best.1[0].round(), best.1[1].round()]);
     let mut best3 = (th0, t0, f32::NEG_INFINITY);
     let step = 1.5f32.to_radians();
     for dth in [0.0, -step, step] {
