@@ -92,7 +92,7 @@ impl FlowParams {
     pub fn motion_filter() -> Self {
         Self {
             max_delta: f32::INFINITY,
-            retry_radius: 5,
+            retry_radius: 0,
             fb_match: true,
             model_sigma: 1.0,
             ..Self::default()
