@@ -771,7 +771,11 @@ fn global_model(a: &Pyramid, b: &Pyramid, rad: i32) -> (f32, [f32; 2]) {
                 if z > best.2 {
                     // t = R s, in level-3 px.
                     let (sx, sy) = (dx as f32, dy as f32);
-                    best = (th, [2.0 * (cs * sx - sn * sy), 2.0 * (sn * sx + cs * sy)], z);
+                    best = (
+                        th,
+                        [2.0 * (cs * sx - sn * sy), 2.0 * (sn * sx + cs * sy)],
+                        z,
+                    );
                 }
             }
         }

@@ -49,7 +49,15 @@ pub fn sample_patch(img: &GrayImage, x: f32, y: f32, r: usize, out: &mut [f32]) 
         ax * ay,
     );
     if ix >= 0 && iy >= 0 && ix + (n as isize) < w && iy + (n as isize) < h {
-        let (ix, iy, wu) = (ix as usize, iy as usize, img.width);
+        let (ix, iy) = (ix as usize, iy as usize);
+        match n {
+            3 => return sample_n::<3>(img, ix, iy, ax, ay, out),
+            5 => return sample_n::<5>(img, ix, iy, ax, ay, out),
+            7 => return sample_n::<7>(img, ix, iy, ax, ay, out),
+            9 => return sample_n::<9>(img, ix, iy, ax, ay, out),
+            _ => {}
+        }
+        let wu = img.width;
         for j in 0..n {
             let r0 = &img.data[(iy + j) * wu + ix..(iy + j) * wu + ix + n + 1];
             let r1 = &img.data[(iy + j + 1) * wu + ix..(iy + j + 1) * wu + ix + n + 1];
@@ -72,36 +80,132 @@ pub fn sample_patch(img: &GrayImage, x: f32, y: f32, r: usize, out: &mut [f32]) 
     }
 }
 
+/// Horizontal linear interpolation of `N` samples of `row` (at least `N + 1` values) at
+/// fraction `ax`.
+#[inline(always)]
+fn hlerp<const N: usize>(row: &[f32], ax: f32, out: &mut [f32; N]) {
+    let (r0, r1) = (&row[..N], &row[1..N + 1]);
+    for i in 0..N {
+        out[i] = r0[i] + ax * (r1[i] - r0[i]);
+    }
+}
+
+/// [`sample_patch`] for a side-`N` patch inside the image (separable bilinear, rows reused).
+#[inline(always)]
+fn sample_n<const N: usize>(
+    img: &GrayImage,
+    ix: usize,
+    iy: usize,
+    ax: f32,
+    ay: f32,
+    out: &mut [f32],
+) {
+    let wu = img.width;
+    let d = &img.data;
+    let mut top = [0.0f32; N];
+    hlerp(&d[iy * wu + ix..iy * wu + ix + N + 1], ax, &mut top);
+    for j in 0..N {
+        let k = (iy + j + 1) * wu + ix;
+        let mut bot = [0.0f32; N];
+        hlerp(&d[k..k + N + 1], ax, &mut bot);
+        let o = &mut out[j * N..j * N + N];
+        for i in 0..N {
+            o[i] = top[i] + ay * (bot[i] - top[i]);
+        }
+        top = bot;
+    }
+}
+
+/// Sums an array in index order (deterministic).
+#[inline(always)]
+fn sum_n<const N: usize>(v: &[f32; N]) -> f32 {
+    v.iter().fold(0.0, |a, &x| a + x)
+}
+
+/// [`patch_moments`] for a patch of side `N` fully inside `img` with top-left integer sample
+/// `(ix, iy)`: separable bilinear interpolation (each interpolated row is reused by the next
+/// output row), per-column accumulators (vectorisable, fixed summation order).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn moments_n<const N: usize>(
+    img: &GrayImage,
+    ix: usize,
+    iy: usize,
+    ax: f32,
+    ay: f32,
+    a: &[f32],
+    b: &[f32],
+) -> [f32; 4] {
+    let wu = img.width;
+    let d = &img.data;
+    let z = [0.0f32; N];
+    let (mut s, mut s2, mut sa, mut sb) = (z, z, z, z);
+    let mut top = z;
+    hlerp(&d[iy * wu + ix..iy * wu + ix + N + 1], ax, &mut top);
+    for j in 0..N {
+        let k = (iy + j + 1) * wu + ix;
+        let mut bot = z;
+        hlerp(&d[k..k + N + 1], ax, &mut bot);
+        let (aj, bj) = (&a[j * N..j * N + N], &b[j * N..j * N + N]);
+        for i in 0..N {
+            let p = top[i] + ay * (bot[i] - top[i]);
+            s[i] += p;
+            s2[i] += p * p;
+            sa[i] += aj[i] * p;
+            sb[i] += bj[i] * p;
+        }
+        top = bot;
+    }
+    [sum_n(&s), sum_n(&s2), sum_n(&sa), sum_n(&sb)]
+}
+
 /// Moments of the bilinearly sampled patch `p` of `img` at `(x, y)` (same geometry as
-/// [`sample_patch`]) against two weight patches: `(Σp, Σp², Σ a·p, Σ b·p)`. `a` and `b` must hold at
-/// least the patch size rounded up to a multiple of 8 values, zero past the patch (as the buffers of
-/// [`Template`]). The patch is sampled into a buffer first and the sums are accumulated in 8
-/// independent lanes (vectorisable, fixed summation order).
+/// [`sample_patch`], border clamped) against two weight patches (row-major, at least `(2r+1)^2`
+/// values): `(Σp, Σp², Σ a·p, Σ b·p)`. Fused so that LK and ZNCC need no intermediate buffer; the
+/// inside case is specialised per patch side.
 #[inline]
 pub fn patch_moments(img: &GrayImage, x: f32, y: f32, r: usize, a: &[f32], b: &[f32]) -> [f32; 4] {
-    let nn = (2 * r + 1) * (2 * r + 1);
-    let np = padded(nn);
-    let mut buf = [0.0f32; MAX_NP];
-    sample_patch(img, x, y, r, &mut buf[..nn]);
-    let (mut s, mut s2, mut sa, mut sb) = (
-        [0.0f32; LANES],
-        [0.0f32; LANES],
-        [0.0f32; LANES],
-        [0.0f32; LANES],
-    );
-    for ((p, a), b) in buf[..np]
-        .chunks_exact(LANES)
-        .zip(a[..np].chunks_exact(LANES))
-        .zip(b[..np].chunks_exact(LANES))
-    {
-        for i in 0..LANES {
-            s[i] += p[i];
-            s2[i] += p[i] * p[i];
-            sa[i] += a[i] * p[i];
-            sb[i] += b[i] * p[i];
+    let n = 2 * r + 1;
+    let fx0 = x.floor();
+    let fy0 = y.floor();
+    let ax = x - fx0;
+    let ay = y - fy0;
+    let ix = fx0 as isize - r as isize;
+    let iy = fy0 as isize - r as isize;
+    let w = img.width as isize;
+    let h = img.height as isize;
+    if ix >= 0 && iy >= 0 && ix + (n as isize) < w && iy + (n as isize) < h {
+        let (ix, iy) = (ix as usize, iy as usize);
+        match r {
+            1 => return moments_n::<3>(img, ix, iy, ax, ay, a, b),
+            2 => return moments_n::<5>(img, ix, iy, ax, ay, a, b),
+            3 => return moments_n::<7>(img, ix, iy, ax, ay, a, b),
+            4 => return moments_n::<9>(img, ix, iy, ax, ay, a, b),
+            _ => {}
         }
     }
-    [hsum(s), hsum(s2), hsum(sa), hsum(sb)]
+    let (w00, w10, w01, w11) = (
+        (1.0 - ax) * (1.0 - ay),
+        ax * (1.0 - ay),
+        (1.0 - ax) * ay,
+        ax * ay,
+    );
+    let (mut s, mut s2, mut sa, mut sb) = (0.0f32, 0.0f32, 0.0f32, 0.0f32);
+    for j in 0..n {
+        for i in 0..n {
+            let xx = ix + i as isize;
+            let yy = iy + j as isize;
+            let p = w00 * img.at_clamped(xx, yy)
+                + w10 * img.at_clamped(xx + 1, yy)
+                + w01 * img.at_clamped(xx, yy + 1)
+                + w11 * img.at_clamped(xx + 1, yy + 1);
+            s += p;
+            s2 += p * p;
+            sa += a[j * n + i] * p;
+            sb += b[j * n + i] * p;
+        }
+    }
+    [s, s2, sa, sb]
 }
 
 /// Standard deviation from `(Σp, Σp²)` over `n` samples.
@@ -370,7 +474,10 @@ pub fn search(tpl: &Template, lev: &Level, x0: f32, y0: f32, rad: i32) -> (f32, 
     let mut hs2 = [0.0f32; SIDE * NC];
     for y in 0..side {
         let row = &buf[y * side..(y + 1) * side];
-        let (h1, h2) = (&mut hs[y * nc..(y + 1) * nc], &mut hs2[y * nc..(y + 1) * nc]);
+        let (h1, h2) = (
+            &mut hs[y * nc..(y + 1) * nc],
+            &mut hs2[y * nc..(y + 1) * nc],
+        );
         for i in 0..n {
             for ((a, b), &p) in h1.iter_mut().zip(h2.iter_mut()).zip(&row[i..i + nc]) {
                 *a += p;
