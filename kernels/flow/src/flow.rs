@@ -70,7 +70,7 @@ impl Default for FlowParams {
             retry_below: 0.7,
             lk_top_level: 2,
             patch_radius: [4, 3, 3, 2],
-            lk_iters: [3, 3, 4, 4],
+            lk_iters: [2, 2, 3, 4],
             lk_eps: 0.02,
             max_delta: 4.0,
             zncc_lo: 0.5,
