@@ -47,10 +47,10 @@ pub struct FlowParams {
     /// Targets closer than this (full-res px) to the image border get weight 0.
     pub border: f32,
     /// Full forward-backward check: match the destination patch at the found target back into the
-    /// source with the whole search + LK chain, starting from `target - (coords1 - coords0)` (the
-    /// prior displacement, never the forward result), instead of a few LK steps from the source
-    /// position. Detects consistent wrong matches (repetitive texture, blur) at about twice the
-    /// cost; used by the motion filter, whose prior is only a global model.
+    /// source with the whole coarse-to-fine LK chain, starting from `target - (coords1 -
+    /// coords0)` (the prior displacement undone, never the forward result), instead of a few
+    /// level-0 LK steps from the source position (which converge back to the source for a
+    /// consistent wrong match). Used by the motion filter, whose prior is a global model.
     pub fb_match: bool,
     /// Motion filter only ([`flow_between`]): after matching, an affine image model is fitted
     /// robustly (IRLS, Cauchy) to the weighted matches, and each weight is multiplied by
@@ -384,10 +384,12 @@ fn match_from(
     (qx, qy)
 }
 
-/// The full backward match of [`FlowParams::fb_match`]: the `dst` patch at full-res `(qx, qy)` is
-/// searched (radius `search_radius`, plus `retry_radius` for a poor match) and refined by LK in `src`
-/// from the full-res start `(sx, sy)`. Returns the full-res source position, `None` if the
-/// destination patch is flat.
+/// The backward match of [`FlowParams::fb_match`]: the `dst` patch at full-res `(qx, qy)` is
+/// tracked by coarse-to-fine LK (levels `lk_top_level..=0`, templates resampled at the target) in
+/// `src` from the full-res start `(sx, sy)`, which comes from the prior, not from the forward
+/// result. No integer search: with the global-model prior the start is within the LK basin for a
+/// correct match, and a wrong forward match ends elsewhere. Returns the full-res source position,
+/// `None` if the destination patch is flat.
 #[allow(clippy::too_many_arguments)]
 fn match_back(
     src: &Pyramid,
@@ -399,43 +401,15 @@ fn match_back(
     p: &FlowParams,
     tpl: &mut Template,
 ) -> Option<(f32, f32)> {
-    let chain = |radius: i32, tpl: &mut Template| -> (f32, f32) {
-        let (mut x, mut y) = (sx, sy);
-        if radius > 0 {
-            let l = p.search_level;
-            let s = (1u32 << l) as f32;
-            tpl.fill_at(&dst.levels[l], qx / s, qy / s, p.search_patch_radius);
-            if tpl.ok {
-                let (bx, by, zb, zc) = search(tpl, &src.levels[l], x / s, y / s, radius);
-                if zb > zc + p.search_margin {
-                    x = bx * s;
-                    y = by * s;
-                }
-            }
-        }
-        for l in (0..=p.lk_top_level).rev() {
-            let s = (1u32 << l) as f32;
-            tpl.fill_at(&dst.levels[l], qx / s, qy / s, p.patch_radius[l]);
-            let (bx, by) = tpl.track(&src.levels[l], x / s, y / s, p.lk_iters[l], p.lk_eps);
-            x = bx * s;
-            y = by * s;
-        }
-        (x, y)
-    };
-    let (mut bx, mut by) = chain(p.search_radius, tpl);
-    if !tpl.ok {
-        return None;
+    let (mut x, mut y) = (sx, sy);
+    for l in (0..=p.lk_top_level).rev() {
+        let s = (1u32 << l) as f32;
+        tpl.fill_at(&dst.levels[l], qx / s, qy / s, p.patch_radius[l]);
+        let (bx, by) = tpl.track(&src.levels[l], x / s, y / s, p.lk_iters[l], p.lk_eps);
+        x = bx * s;
+        y = by * s;
     }
-    if p.retry_radius > p.search_radius {
-        let z1 = tpl.zncc(&src.levels[0].img, bx, by);
-        if z1 < p.retry_below {
-            let (rx, ry) = chain(p.retry_radius, tpl);
-            if tpl.zncc(&src.levels[0].img, rx, ry) > z1 {
-                (bx, by) = (rx, ry);
-            }
-        }
-    }
-    Some((bx, by))
+    tpl.ok.then_some((x, y))
 }
 
 /// Dense flow of the motion filter (spec §3.2 with §5.6): from frame `a` to frame `b`.
