@@ -268,10 +268,14 @@ impl Template {
                     &lev.gy.data[k0..k0 + n],
                 );
                 let o = j * n;
-                for i in 0..n {
-                    tpl.t[o + i] = ri[i];
-                    tpl.gx[o + i] = rx[i];
-                    tpl.gy[o + i] = ry[i];
+                let dst = tpl.t[o..o + n]
+                    .iter_mut()
+                    .zip(&mut tpl.gx[o..o + n])
+                    .zip(&mut tpl.gy[o..o + n]);
+                for (((dt, dx), dy), ((&a, &b), &c)) in dst.zip(ri.iter().zip(rx).zip(ry)) {
+                    *dt = a;
+                    *dx = b;
+                    *dy = c;
                 }
             }
         } else {
