@@ -16,9 +16,12 @@
 //! * per frame: `GrayImage::from_rgb8` at the tracking resolution, then [`Pyramid::new`] (keep the
 //!   pyramid of every keyframe);
 //! * motion filter (spec §3.2): [`flow_between_strided`]`(last_kf, frame, 10,
-//!   &FlowParams::motion_filter(), 2)`; `mean_magnitude` is the true mean flow in coarse px (within
-//!   ~5 % of GT on the shared data), larger than DROID's one-step revision, so the threshold 2.4 may
-//!   need raising; `valid_fraction` near 0 flags a textureless/dark/blurred frame;
+//!   &FlowParams::motion_filter(), 2)`; it first fits a global rigid image model (roll about the
+//!   image centre, ±15°, plus shift; `MotionFlow::{global_angle, global_shift}`), matches every
+//!   evaluated pixel from that start, checks each match by a full backward LK chain and by its
+//!   distance from a robust affine fit. `mean_magnitude` is the true mean flow in coarse px, larger
+//!   than DROID's one-step revision, so the threshold 2.4 may need raising; `valid_fraction` near 0
+//!   flags a textureless/dark/blurred frame;
 //! * per edge `(i -> j)` and call: [`flow_update`]`(pyr_i, pyr_j, coords1, &FlowParams::default())`
 //!   (first call of an edge) or `&FlowParams::refine()` (later calls, cheaper); zero the weights
 //!   where the projected depth in `j` is below 0.25 (§5.6 step 5, needs geometry);

@@ -47,10 +47,12 @@ fn tum_pair_matches_gt_flow() {
     );
 }
 
-/// Strong roll + motion blur at gap 4 (TUM fr1/rpy 600 -> 604, the worst pair of the first version:
-/// median EPE 4.2 coarse px, 9 % of pixels with w > 0.5 of which most were wrong). The global rigid
-/// model (roll + shift) must give the per-pixel matcher a usable start, and the full
-/// forward-backward check must keep wrong matches below w = 0.5.
+/// Strong roll (12-14 deg) + motion blur at gap 4 (TUM fr1/rpy 500/600/700 -> +4; the first version
+/// had median EPE 1.3-4.2 coarse px there and its w > 0.5 pixels had mean EPE 1.2-4.0). The global
+/// rigid model (roll + shift) must find the roll and give the per-pixel matcher a usable start, and
+/// the confidence (backward LK chain + robust affine consistency) must keep wrong matches below
+/// w = 0.5. Bound: < 5 % of the w > 0.5 pixels with EPE > 1 coarse px; measured 2.3 %, 3.5 %,
+/// 0.2 % (600, 700, 500), with 128-489 such pixels per pair.
 #[test]
 fn strong_roll_pair_wrong_matches_get_low_weight() {
     let tum = Tum::new();
