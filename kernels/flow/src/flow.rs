@@ -3,7 +3,7 @@
 
 use crate::FlowError;
 use crate::image::{PYRAMID_LEVELS, Pyramid};
-use crate::lk::{MAX_R, Template, search};
+use crate::lk::{MAX_R, SearchScratch, Template, search_with};
 
 /// Tunable parameters of the matcher. Distances are in pixels of the level named, intensities on
 /// the `[0, 1]` scale.
@@ -213,6 +213,7 @@ fn flow_update_strided(
         search: Template::empty(1),
         level: Template::empty(1),
         back: Template::empty(1),
+        ss: SearchScratch::default(),
     };
     for (k, c1) in coords1.iter().enumerate() {
         let (u, v) = (k % w, k / w);
@@ -234,6 +235,7 @@ struct Scratch {
     search: Template,
     level: Template,
     back: Template,
+    ss: SearchScratch,
 }
 
 /// Tracks one source coarse pixel; returns `(target, weight)` in coarse px.
@@ -357,7 +359,8 @@ fn match_from(
             p.search_patch_radius,
         );
         if tpl.ok {
-            let (bx, by, zb, zc) = search(tpl, &dst.levels[l], qx / s, qy / s, radius);
+            let (bx, by, zb, zc) =
+                search_with(tpl, &dst.levels[l], qx / s, qy / s, radius, &mut sc.ss);
             // Leave the prediction only for a clearly better match (repetitive texture and flat
             // regions otherwise attract the search).
             if zb > zc + p.search_margin {

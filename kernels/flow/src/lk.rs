@@ -459,23 +459,48 @@ impl Template {
 /// fractional weights). Returns `(x, y, zncc_best, zncc_centre)`. The centre is tested first and ties
 /// keep the earlier candidate in raster order (deterministic, prefers the prediction).
 pub fn search(tpl: &Template, lev: &Level, x0: f32, y0: f32, rad: i32) -> (f32, f32, f32, f32) {
+    search_with(tpl, lev, x0, y0, rad, &mut SearchScratch::default())
+}
+
+/// Reusable buffers of [`search_with`] (avoids zeroing kilobytes of stack per search).
+#[derive(Clone, Debug, Default)]
+pub struct SearchScratch {
+    buf: Vec<f32>,
+    st: Vec<f32>,
+    hs: Vec<f32>,
+    hs2: Vec<f32>,
+}
+
+/// [`search`] with caller-owned buffers; identical results.
+pub fn search_with(
+    tpl: &Template,
+    lev: &Level,
+    x0: f32,
+    y0: f32,
+    rad: i32,
+    sc: &mut SearchScratch,
+) -> (f32, f32, f32, f32) {
     let r = tpl.r;
     let rad = rad.max(0) as usize;
     let big = r + rad;
     let side = 2 * big + 1;
-    let mut buf = [0.0f32; (2 * (MAX_R + MAX_SEARCH) + 1) * (2 * (MAX_R + MAX_SEARCH) + 1)];
-    sample_patch(&lev.img, x0, y0, big, &mut buf[..side * side]);
     let n = 2 * r + 1;
     let nf = (n * n) as f32;
     let nc = 2 * rad + 1;
-    const NC: usize = 2 * MAX_SEARCH + 1;
-    const SIDE: usize = 2 * (MAX_R + MAX_SEARCH) + 1;
-    // Cross-correlation with the template for all candidates at once: for each template sample, a
-    // contiguous row segment of candidates is accumulated (vectorisable axpy), fixed order.
-    let mut st = [0.0f32; NC * NC];
-    // Box sums of p and p^2 over each candidate window: horizontal then vertical running sums.
-    let mut hs = [0.0f32; SIDE * NC];
-    let mut hs2 = [0.0f32; SIDE * NC];
+    let reset = |v: &mut Vec<f32>, len: usize| {
+        v.clear();
+        v.resize(len, 0.0);
+    };
+    reset(&mut sc.buf, side * side);
+    reset(&mut sc.st, nc * nc);
+    reset(&mut sc.hs, side * nc);
+    reset(&mut sc.hs2, side * nc);
+    let (buf, st, hs, hs2) = (&mut sc.buf, &mut sc.st, &mut sc.hs, &mut sc.hs2);
+    sample_patch(&lev.img, x0, y0, big, buf);
+    // Cross-correlation with the template for all candidates at once (`st`): for each template
+    // sample, a contiguous row segment of candidates is accumulated (vectorisable axpy), fixed
+    // order. Box sums of p and p^2 over each candidate window (`hs`, `hs2`): horizontal sums per
+    // row, then vertical sums per candidate.
     for y in 0..side {
         let row = &buf[y * side..(y + 1) * side];
         let (h1, h2) = (
