@@ -207,58 +207,8 @@ fn flow_update_strided(
             h,
         });
     }
-    let (target, weight) = pixel_loop(src, dst, coords1, params, stride, w);
-    Ok(FlowResult { target, weight })
-}
-
-/// The per-pixel loop of [`flow_update_strided`]. On x86-64 CPUs with AVX2 (detected at run time)
-/// the same code runs compiled for AVX2 (wider vectors; no FMA, so every operation and its order
-/// are those of the portable build and the output is bit-identical, see the test below).
-fn pixel_loop(
-    src: &Pyramid,
-    dst: &Pyramid,
-    coords1: &[[f32; 2]],
-    params: &FlowParams,
-    stride: usize,
-    w: usize,
-) -> (Vec<[f32; 2]>, Vec<[f32; 2]>) {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU supports AVX2 (checked just above).
-        return unsafe { pixel_loop_avx2(src, dst, coords1, params, stride, w) };
-    }
-    pixel_loop_portable(src, dst, coords1, params, stride, w)
-}
-
-/// [`pixel_loop_portable`] compiled with AVX2 enabled.
-///
-/// # Safety
-/// The CPU must support AVX2.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn pixel_loop_avx2(
-    src: &Pyramid,
-    dst: &Pyramid,
-    coords1: &[[f32; 2]],
-    params: &FlowParams,
-    stride: usize,
-    w: usize,
-) -> (Vec<[f32; 2]>, Vec<[f32; 2]>) {
-    pixel_loop_portable(src, dst, coords1, params, stride, w)
-}
-
-#[inline(always)]
-fn pixel_loop_portable(
-    src: &Pyramid,
-    dst: &Pyramid,
-    coords1: &[[f32; 2]],
-    params: &FlowParams,
-    stride: usize,
-    w: usize,
-) -> (Vec<[f32; 2]>, Vec<[f32; 2]>) {
-    let n = coords1.len();
-    let mut target = Vec::with_capacity(n);
-    let mut weight = Vec::with_capacity(n);
+    let mut target = Vec::with_capacity(h * w);
+    let mut weight = Vec::with_capacity(h * w);
     let mut scratch = Scratch {
         search: Template::empty(1),
         level: Template::empty(1),
@@ -277,7 +227,7 @@ fn pixel_loop_portable(
         target.push(t);
         weight.push(wt);
     }
-    (target, weight)
+    Ok(FlowResult { target, weight })
 }
 
 /// Template buffers reused across pixels.
@@ -289,7 +239,6 @@ struct Scratch {
 }
 
 /// Tracks one source coarse pixel; returns `(target, weight)` in coarse px.
-#[inline(always)]
 fn track_pixel(
     src: &Pyramid,
     dst: &Pyramid,
@@ -388,7 +337,6 @@ fn track_pixel(
 /// ZNCC search at `search_level` with `radius`, then LK from `lk_top_level` down to level 0, from
 /// the full-res estimate `(qx, qy)`. Leaves the level-0 template in `sc.level`.
 #[allow(clippy::too_many_arguments)]
-#[inline(always)]
 fn match_from(
     src: &Pyramid,
     dst: &Pyramid,
@@ -446,7 +394,6 @@ fn match_from(
 /// correct match, and a wrong forward match ends elsewhere. Returns the full-res source position,
 /// `None` if the destination patch is flat.
 #[allow(clippy::too_many_arguments)]
-#[inline(always)]
 fn match_back(
     src: &Pyramid,
     dst: &Pyramid,
@@ -896,52 +843,4 @@ pub fn eta_from_weights(
         .into_iter()
         .map(|a| p.eta0 * (1.0 + p.kappa * (1.0 - a / ne)))
         .collect())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::image::GrayImage;
-
-    /// The AVX2 build of the pixel loop must give exactly the portable output (determinism across
-    /// CPUs).
-    #[test]
-    fn avx2_path_is_bit_identical() {
-        let (w, h) = (160usize, 96usize);
-        let img = |sx: f32, sy: f32| {
-            let d = (0..w * h)
-                .map(|k| {
-                    let (x, y) = ((k % w) as f32 + sx, (k / w) as f32 + sy);
-                    0.5 + 0.2 * (0.31 * x).sin() * (0.17 * y).cos() + 0.1 * (0.05 * x * y).sin()
-                })
-                .collect();
-            GrayImage::new(w, h, d).unwrap()
-        };
-        let a = Pyramid::new(&img(0.0, 0.0)).unwrap();
-        let b = Pyramid::new(&img(2.3, -1.4)).unwrap();
-        let (hc, wc) = coarse_size(&a);
-        let c1: Vec<[f32; 2]> = identity_coords(hc, wc)
-            .iter()
-            .map(|c| [c[0] + 0.2, c[1] - 0.1])
-            .collect();
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            for p in [
-                FlowParams::default(),
-                FlowParams::refine(),
-                FlowParams::motion_filter(),
-            ] {
-                let r0 = pixel_loop_portable(&a, &b, &c1, &p, 1, wc);
-                // SAFETY: AVX2 support checked above.
-                let r1 = unsafe { pixel_loop_avx2(&a, &b, &c1, &p, 1, wc) };
-                assert_eq!(r0, r1);
-                assert!(
-                    r0.1.iter().any(|w| w[0] > 0.5),
-                    "test scene has no confident pixel"
-                );
-            }
-            return;
-        }
-        eprintln!("no AVX2 on this CPU: only the portable path exists");
-    }
 }

@@ -17,13 +17,13 @@ const LANES: usize = 8;
 pub const MAX_NP: usize = MAX_N.div_ceil(LANES) * LANES;
 
 /// `n` rounded up to whole lanes.
-#[inline(always)]
+#[inline]
 fn padded(n: usize) -> usize {
     n.div_ceil(LANES) * LANES
 }
 
 /// Sums the lanes in a fixed order (deterministic).
-#[inline(always)]
+#[inline]
 fn hsum(v: [f32; LANES]) -> f32 {
     ((v[0] + v[4]) + (v[1] + v[5])) + ((v[2] + v[6]) + (v[3] + v[7]))
 }
@@ -163,7 +163,7 @@ fn moments_n<const N: usize>(
 /// [`sample_patch`], border clamped) against two weight patches (row-major, at least `(2r+1)^2`
 /// values): `(Σp, Σp², Σ a·p, Σ b·p)`. Fused so that LK and ZNCC need no intermediate buffer; the
 /// inside case is specialised per patch side.
-#[inline(always)]
+#[inline]
 pub fn patch_moments(img: &GrayImage, x: f32, y: f32, r: usize, a: &[f32], b: &[f32]) -> [f32; 4] {
     let n = 2 * r + 1;
     let fx0 = x.floor();
@@ -209,7 +209,7 @@ pub fn patch_moments(img: &GrayImage, x: f32, y: f32, r: usize, a: &[f32], b: &[
 }
 
 /// Standard deviation from `(Σp, Σp²)` over `n` samples.
-#[inline(always)]
+#[inline]
 fn std_from(s: f32, s2: f32, n: f32) -> (f32, f32) {
     let m = s / n;
     (m, (s2 / n - m * m).max(0.0).sqrt())
@@ -250,7 +250,6 @@ impl Template {
     }
 
     /// In-place version of [`Template::at_integer`] (reuses the buffers; no copy of the struct).
-    #[inline(always)]
     pub fn fill_integer(&mut self, lev: &Level, cx: isize, cy: isize, r: usize) {
         self.r = r;
         let tpl = self;
@@ -302,7 +301,6 @@ impl Template {
     }
 
     /// In-place version of [`Template::at`].
-    #[inline(always)]
     pub fn fill_at(&mut self, lev: &Level, x: f32, y: f32, r: usize) {
         self.r = r;
         let tpl = self;
@@ -330,7 +328,6 @@ impl Template {
 
     /// Normalises the raw patch in place and computes the Hessian (two passes, 8-lane sums). The
     /// buffer entries past the patch are zeroed.
-    #[inline(always)]
     fn finish(&mut self) {
         let n = self.n();
         let np = padded(n);
@@ -399,14 +396,13 @@ impl Template {
     }
 
     /// Number of samples.
-    #[inline(always)]
+    #[inline]
     pub fn n(&self) -> usize {
         (2 * self.r + 1) * (2 * self.r + 1)
     }
 
     /// ZNCC of this template against the patch of `img` at `(x, y)`, in `[-1, 1]`; 0 if either patch
     /// is flat.
-    #[inline(always)]
     pub fn zncc(&self, img: &GrayImage, x: f32, y: f32) -> f32 {
         let n = self.n();
         let [s, s2, st, _] = patch_moments(img, x, y, self.r, &self.t, &self.t);
@@ -421,7 +417,6 @@ impl Template {
     /// Inverse-compositional LK from `(x, y)` in `lev`: at most `iters` Gauss-Newton steps, stopping
     /// when the step is below `eps` px. Returns the refined position. Steps are limited to `r` px
     /// each (a step larger than the patch radius is outside the linearisation's validity).
-    #[inline(always)]
     pub fn track(&self, lev: &Level, mut x: f32, mut y: f32, iters: usize, eps: f32) -> (f32, f32) {
         if !self.ok {
             return (x, y);
@@ -477,7 +472,6 @@ pub struct SearchScratch {
 }
 
 /// [`search`] with caller-owned buffers; identical results.
-#[inline(always)]
 pub fn search_with(
     tpl: &Template,
     lev: &Level,
