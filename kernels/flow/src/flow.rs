@@ -86,9 +86,10 @@ impl Default for FlowParams {
 }
 
 impl FlowParams {
-    /// Parameters of the motion filter's dense flow: no clamp on the correction, and a wider
-    /// second search (radius 5 at 1/8 resolution) for pixels whose first match is poor, since the
-    /// start is only the identity plus a global shift.
+    /// Parameters of the motion filter's dense flow: no clamp on the correction, the full
+    /// backward LK check (`fb_match`) and the robust affine consistency (`model_sigma = 1` coarse
+    /// px), since the start is only a global image model. (A wider retry search is not needed with
+    /// the rotation-aware start: measured equal or better without it.)
     pub fn motion_filter() -> Self {
         Self {
             max_delta: f32::INFINITY,
@@ -437,9 +438,11 @@ pub struct MotionFlow {
 
 /// Dense 1/8-resolution flow from `a` to `b` starting at the identity, for keyframe selection.
 ///
-/// First a global integer translation of the 1/8 images (±`global_radius` coarse px, mean absolute
-/// difference of the globally normalised images over their overlap), then [`flow_update`] from
-/// `coords0 + shift` with `params` (use [`FlowParams::motion_filter`]). Equivalent to
+/// First a global rigid image model (roll about the image centre within ±15° and a shift within
+/// ±`global_radius` coarse px, best ZNCC over the overlap at 1/16 then 1/8 resolution), then the
+/// per-pixel matcher of [`flow_update`] from `coords1 = model(coords0)` with `params` (use
+/// [`FlowParams::motion_filter`]), then (if `params.model_sigma` is finite) the weights are
+/// reduced by the distance of each match from a robust affine fit. Equivalent to
 /// [`flow_between_strided`] with stride 1.
 pub fn flow_between(
     a: &Pyramid,
@@ -452,7 +455,7 @@ pub fn flow_between(
 
 /// [`flow_between`] evaluated on every `stride`-th coarse pixel in x and y (the one at offset
 /// `stride / 2` in each block), which is enough for the mean magnitude of the motion filter and
-/// `stride^2` times cheaper. Unevaluated pixels have `flow = global_shift` and weight 0; the mean
+/// `stride^2` times cheaper. Unevaluated pixels have the flow of the global model and weight 0; the mean
 /// magnitude and valid fraction are over the evaluated pixels.
 pub fn flow_between_strided(
     a: &Pyramid,
