@@ -455,8 +455,8 @@ pub fn flow_between(
 
 /// [`flow_between`] evaluated on every `stride`-th coarse pixel in x and y (the one at offset
 /// `stride / 2` in each block), which is enough for the mean magnitude of the motion filter and
-/// `stride^2` times cheaper. Unevaluated pixels have the flow of the global model and weight 0; the mean
-/// magnitude and valid fraction are over the evaluated pixels.
+/// `stride^2` times cheaper. Unevaluated pixels have the flow of the global model and weight 0;
+/// the mean magnitude and valid fraction are over the evaluated pixels.
 pub fn flow_between_strided(
     a: &Pyramid,
     b: &Pyramid,
