@@ -10,11 +10,28 @@ pub const MAX_R: usize = 4;
 pub const MAX_N: usize = (2 * MAX_R + 1) * (2 * MAX_R + 1);
 /// Largest supported search radius.
 pub const MAX_SEARCH: usize = 8;
+/// SIMD lane count of the reductions (8 x f32: one AVX register, two SSE registers).
+const LANES: usize = 8;
+/// [`MAX_N`] rounded up to a multiple of the lane count: the length of the template buffers, whose
+/// entries past the patch size are kept at zero so that reductions can run over whole lanes.
+pub const MAX_NP: usize = MAX_N.div_ceil(LANES) * LANES;
+
+/// `n` rounded up to whole lanes.
+#[inline]
+fn padded(n: usize) -> usize {
+    n.div_ceil(LANES) * LANES
+}
+
+/// Sums the lanes in a fixed order (deterministic).
+#[inline]
+fn hsum(v: [f32; LANES]) -> f32 {
+    ((v[0] + v[4]) + (v[1] + v[5])) + ((v[2] + v[6]) + (v[3] + v[7]))
+}
 
 /// Samples the `(2r+1)^2` patch of `img` centred at `(x, y)` bilinearly (border clamped) into `out`
 /// (row-major). All samples share the same fractional weights (translation only), which gives a
 /// fast path when the patch lies inside the image.
-#[inline]
+#[inline(always)]
 pub fn sample_patch(img: &GrayImage, x: f32, y: f32, r: usize, out: &mut [f32]) {
     let n = 2 * r + 1;
     let fx0 = x.floor();
@@ -32,7 +49,15 @@ pub fn sample_patch(img: &GrayImage, x: f32, y: f32, r: usize, out: &mut [f32]) 
         ax * ay,
     );
     if ix >= 0 && iy >= 0 && ix + (n as isize) < w && iy + (n as isize) < h {
-        let (ix, iy, wu) = (ix as usize, iy as usize, img.width);
+        let (ix, iy) = (ix as usize, iy as usize);
+        match n {
+            3 => return sample_n::<3>(img, ix, iy, ax, ay, out),
+            5 => return sample_n::<5>(img, ix, iy, ax, ay, out),
+            7 => return sample_n::<7>(img, ix, iy, ax, ay, out),
+            9 => return sample_n::<9>(img, ix, iy, ax, ay, out),
+            _ => {}
+        }
+        let wu = img.width;
         for j in 0..n {
             let r0 = &img.data[(iy + j) * wu + ix..(iy + j) * wu + ix + n + 1];
             let r1 = &img.data[(iy + j + 1) * wu + ix..(iy + j + 1) * wu + ix + n + 1];
@@ -55,9 +80,89 @@ pub fn sample_patch(img: &GrayImage, x: f32, y: f32, r: usize, out: &mut [f32]) 
     }
 }
 
+/// Horizontal linear interpolation of `N` samples of `row` (at least `N + 1` values) at
+/// fraction `ax`.
+#[inline(always)]
+fn hlerp<const N: usize>(row: &[f32], ax: f32, out: &mut [f32; N]) {
+    let (r0, r1) = (&row[..N], &row[1..N + 1]);
+    for i in 0..N {
+        out[i] = r0[i] + ax * (r1[i] - r0[i]);
+    }
+}
+
+/// [`sample_patch`] for a side-`N` patch inside the image (separable bilinear, rows reused).
+#[inline(always)]
+fn sample_n<const N: usize>(
+    img: &GrayImage,
+    ix: usize,
+    iy: usize,
+    ax: f32,
+    ay: f32,
+    out: &mut [f32],
+) {
+    let wu = img.width;
+    let d = &img.data;
+    let mut top = [0.0f32; N];
+    hlerp(&d[iy * wu + ix..iy * wu + ix + N + 1], ax, &mut top);
+    for j in 0..N {
+        let k = (iy + j + 1) * wu + ix;
+        let mut bot = [0.0f32; N];
+        hlerp(&d[k..k + N + 1], ax, &mut bot);
+        let o = &mut out[j * N..j * N + N];
+        for i in 0..N {
+            o[i] = top[i] + ay * (bot[i] - top[i]);
+        }
+        top = bot;
+    }
+}
+
+/// Sums an array in index order (deterministic).
+#[inline(always)]
+fn sum_n<const N: usize>(v: &[f32; N]) -> f32 {
+    v.iter().fold(0.0, |a, &x| a + x)
+}
+
+/// [`patch_moments`] for a patch of side `N` fully inside `img` with top-left integer sample
+/// `(ix, iy)`: separable bilinear interpolation (each interpolated row is reused by the next
+/// output row), per-column accumulators (vectorisable, fixed summation order).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn moments_n<const N: usize>(
+    img: &GrayImage,
+    ix: usize,
+    iy: usize,
+    ax: f32,
+    ay: f32,
+    a: &[f32],
+    b: &[f32],
+) -> [f32; 4] {
+    let wu = img.width;
+    let d = &img.data;
+    let z = [0.0f32; N];
+    let (mut s, mut s2, mut sa, mut sb) = (z, z, z, z);
+    let mut top = z;
+    hlerp(&d[iy * wu + ix..iy * wu + ix + N + 1], ax, &mut top);
+    for j in 0..N {
+        let k = (iy + j + 1) * wu + ix;
+        let mut bot = z;
+        hlerp(&d[k..k + N + 1], ax, &mut bot);
+        let (aj, bj) = (&a[j * N..j * N + N], &b[j * N..j * N + N]);
+        for i in 0..N {
+            let p = top[i] + ay * (bot[i] - top[i]);
+            s[i] += p;
+            s2[i] += p * p;
+            sa[i] += aj[i] * p;
+            sb[i] += bj[i] * p;
+        }
+        top = bot;
+    }
+    [sum_n(&s), sum_n(&s2), sum_n(&sa), sum_n(&sb)]
+}
+
 /// Moments of the bilinearly sampled patch `p` of `img` at `(x, y)` (same geometry as
-/// [`sample_patch`]) against two weight patches: `(Σp, Σp², Σ a·p, Σ b·p)`. Fused so that LK and
-/// ZNCC need no intermediate buffer.
+/// [`sample_patch`], border clamped) against two weight patches (row-major, at least `(2r+1)^2`
+/// values): `(Σp, Σp², Σ a·p, Σ b·p)`. Fused so that LK and ZNCC need no intermediate buffer; the
+/// inside case is specialised per patch side.
 #[inline]
 pub fn patch_moments(img: &GrayImage, x: f32, y: f32, r: usize, a: &[f32], b: &[f32]) -> [f32; 4] {
     let n = 2 * r + 1;
@@ -69,6 +174,16 @@ pub fn patch_moments(img: &GrayImage, x: f32, y: f32, r: usize, a: &[f32], b: &[
     let iy = fy0 as isize - r as isize;
     let w = img.width as isize;
     let h = img.height as isize;
+    if ix >= 0 && iy >= 0 && ix + (n as isize) < w && iy + (n as isize) < h {
+        let (ix, iy) = (ix as usize, iy as usize);
+        match r {
+            1 => return moments_n::<3>(img, ix, iy, ax, ay, a, b),
+            2 => return moments_n::<5>(img, ix, iy, ax, ay, a, b),
+            3 => return moments_n::<7>(img, ix, iy, ax, ay, a, b),
+            4 => return moments_n::<9>(img, ix, iy, ax, ay, a, b),
+            _ => {}
+        }
+    }
     let (w00, w10, w01, w11) = (
         (1.0 - ax) * (1.0 - ay),
         ax * (1.0 - ay),
@@ -76,35 +191,18 @@ pub fn patch_moments(img: &GrayImage, x: f32, y: f32, r: usize, a: &[f32], b: &[
         ax * ay,
     );
     let (mut s, mut s2, mut sa, mut sb) = (0.0f32, 0.0f32, 0.0f32, 0.0f32);
-    if ix >= 0 && iy >= 0 && ix + (n as isize) < w && iy + (n as isize) < h {
-        let (ix, iy, wu) = (ix as usize, iy as usize, img.width);
-        for j in 0..n {
-            let r0 = &img.data[(iy + j) * wu + ix..(iy + j) * wu + ix + n + 1];
-            let r1 = &img.data[(iy + j + 1) * wu + ix..(iy + j + 1) * wu + ix + n + 1];
-            let aj = &a[j * n..(j + 1) * n];
-            let bj = &b[j * n..(j + 1) * n];
-            for i in 0..n {
-                let p = w00 * r0[i] + w10 * r0[i + 1] + w01 * r1[i] + w11 * r1[i + 1];
-                s += p;
-                s2 += p * p;
-                sa += aj[i] * p;
-                sb += bj[i] * p;
-            }
-        }
-    } else {
-        for j in 0..n {
-            for i in 0..n {
-                let xx = ix + i as isize;
-                let yy = iy + j as isize;
-                let p = w00 * img.at_clamped(xx, yy)
-                    + w10 * img.at_clamped(xx + 1, yy)
-                    + w01 * img.at_clamped(xx, yy + 1)
-                    + w11 * img.at_clamped(xx + 1, yy + 1);
-                s += p;
-                s2 += p * p;
-                sa += a[j * n + i] * p;
-                sb += b[j * n + i] * p;
-            }
+    for j in 0..n {
+        for i in 0..n {
+            let xx = ix + i as isize;
+            let yy = iy + j as isize;
+            let p = w00 * img.at_clamped(xx, yy)
+                + w10 * img.at_clamped(xx + 1, yy)
+                + w01 * img.at_clamped(xx, yy + 1)
+                + w11 * img.at_clamped(xx + 1, yy + 1);
+            s += p;
+            s2 += p * p;
+            sa += a[j * n + i] * p;
+            sb += b[j * n + i] * p;
         }
     }
     [s, s2, sa, sb]
@@ -127,11 +225,11 @@ pub struct Template {
     /// Patch radius.
     pub r: usize,
     /// Zero-mean, unit-variance intensities.
-    pub t: [f32; MAX_N],
+    pub t: [f32; MAX_NP],
     /// Normalised `dI/dx` (per level pixel).
-    pub gx: [f32; MAX_N],
+    pub gx: [f32; MAX_NP],
     /// Normalised `dI/dy`.
-    pub gy: [f32; MAX_N],
+    pub gy: [f32; MAX_NP],
     /// Inverse of the 2x2 Gauss-Newton matrix `[a b; b c]`, stored `(a, b, c)`.
     pub hinv: [f32; 3],
     /// `(Σ gx·t, Σ gy·t)` of the normalised template (constant part of the LK right-hand side).
@@ -163,9 +261,22 @@ impl Template {
             let (x0, y0, wu) = (x0 as usize, y0 as usize, lev.width());
             for j in 0..n {
                 let k0 = (y0 + j) * wu + x0;
-                tpl.t[j * n..(j + 1) * n].copy_from_slice(&lev.img.data[k0..k0 + n]);
-                tpl.gx[j * n..(j + 1) * n].copy_from_slice(&lev.gx.data[k0..k0 + n]);
-                tpl.gy[j * n..(j + 1) * n].copy_from_slice(&lev.gy.data[k0..k0 + n]);
+                // Plain loops: `copy_from_slice` of 5-9 values is a libc call each.
+                let (ri, rx, ry) = (
+                    &lev.img.data[k0..k0 + n],
+                    &lev.gx.data[k0..k0 + n],
+                    &lev.gy.data[k0..k0 + n],
+                );
+                let o = j * n;
+                let dst = tpl.t[o..o + n]
+                    .iter_mut()
+                    .zip(&mut tpl.gx[o..o + n])
+                    .zip(&mut tpl.gy[o..o + n]);
+                for (((dt, dx), dy), ((&a, &b), &c)) in dst.zip(ri.iter().zip(rx).zip(ry)) {
+                    *dt = a;
+                    *dx = b;
+                    *dy = c;
+                }
             }
         } else {
             for j in 0..n {
@@ -205,9 +316,9 @@ impl Template {
     pub fn empty(r: usize) -> Self {
         Self {
             r,
-            t: [0.0; MAX_N],
-            gx: [0.0; MAX_N],
-            gy: [0.0; MAX_N],
+            t: [0.0; MAX_NP],
+            gx: [0.0; MAX_NP],
+            gy: [0.0; MAX_NP],
             hinv: [0.0; 3],
             gt: [0.0; 2],
             energy: [0.0; 2],
@@ -215,40 +326,61 @@ impl Template {
         }
     }
 
-    /// Normalises the raw patch in place and computes the Hessian (two passes).
+    /// Normalises the raw patch in place and computes the Hessian (two passes, 8-lane sums). The
+    /// buffer entries past the patch are zeroed.
     fn finish(&mut self) {
         let n = self.n();
+        let np = padded(n);
         let nf = n as f32;
-        let (t, gx, gy) = (&mut self.t[..n], &mut self.gx[..n], &mut self.gy[..n]);
-        let (mut st, mut st2, mut sx, mut sy, mut ex, mut ey) =
-            (0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32);
-        for k in 0..n {
-            st += t[k];
-            st2 += t[k] * t[k];
-            sx += gx[k];
-            sy += gy[k];
-            ex += gx[k] * gx[k];
-            ey += gy[k] * gy[k];
+        for buf in [&mut self.t, &mut self.gx, &mut self.gy] {
+            buf[n..np].fill(0.0);
         }
-        let (m, s) = std_from(st, st2, nf);
-        self.energy = [ex / nf, ey / nf];
+        let (t, gx, gy) = (&mut self.t[..np], &mut self.gx[..np], &mut self.gy[..np]);
+        let z = [0.0f32; LANES];
+        let (mut st, mut st2, mut sx, mut sy, mut ex, mut ey) = (z, z, z, z, z, z);
+        for ((tc, xc), yc) in t
+            .chunks_exact(LANES)
+            .zip(gx.chunks_exact(LANES))
+            .zip(gy.chunks_exact(LANES))
+        {
+            for i in 0..LANES {
+                st[i] += tc[i];
+                st2[i] += tc[i] * tc[i];
+                sx[i] += xc[i];
+                sy[i] += yc[i];
+                ex[i] += xc[i] * xc[i];
+                ey[i] += yc[i] * yc[i];
+            }
+        }
+        let (m, s) = std_from(hsum(st), hsum(st2), nf);
+        self.energy = [hsum(ex) / nf, hsum(ey) / nf];
         let ok = s > MIN_STD;
         let inv = if ok { 1.0 / s } else { 0.0 };
-        let (mgx, mgy) = (sx / nf, sy / nf);
-        let (mut a, mut b, mut c, mut gtx, mut gty) = (0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32);
-        for k in 0..n {
-            let tk = (t[k] - m) * inv;
-            let xk = (gx[k] - mgx) * inv;
-            let yk = (gy[k] - mgy) * inv;
-            t[k] = tk;
-            gx[k] = xk;
-            gy[k] = yk;
-            a += xk * xk;
-            b += xk * yk;
-            c += yk * yk;
-            gtx += xk * tk;
-            gty += yk * tk;
+        let (mgx, mgy) = (hsum(sx) / nf, hsum(sy) / nf);
+        let (mut a, mut b, mut c, mut gtx, mut gty) = (z, z, z, z, z);
+        for (ci, ((tc, xc), yc)) in t
+            .chunks_exact_mut(LANES)
+            .zip(gx.chunks_exact_mut(LANES))
+            .zip(gy.chunks_exact_mut(LANES))
+            .enumerate()
+        {
+            for i in 0..LANES {
+                // Zero past the patch: keeps the padding at 0 and out of the sums.
+                let mk = if ci * LANES + i < n { inv } else { 0.0 };
+                let tk = (tc[i] - m) * mk;
+                let xk = (xc[i] - mgx) * mk;
+                let yk = (yc[i] - mgy) * mk;
+                tc[i] = tk;
+                xc[i] = xk;
+                yc[i] = yk;
+                a[i] += xk * xk;
+                b[i] += xk * yk;
+                c[i] += yk * yk;
+                gtx[i] += xk * tk;
+                gty[i] += yk * tk;
+            }
         }
+        let (a, b, c) = (hsum(a), hsum(b), hsum(c));
         // Small Tikhonov term keeps edge-only patches (rank one) from producing huge steps along the
         // edge: the update along the edge direction is then ~0.
         let reg = 1e-3 * (a + c) + 1e-6;
@@ -260,7 +392,7 @@ impl Template {
         } else {
             [0.0; 3]
         };
-        self.gt = [gtx, gty];
+        self.gt = [hsum(gtx), hsum(gty)];
     }
 
     /// Number of samples.
@@ -273,7 +405,7 @@ impl Template {
     /// is flat.
     pub fn zncc(&self, img: &GrayImage, x: f32, y: f32) -> f32 {
         let n = self.n();
-        let [s, s2, st, _] = patch_moments(img, x, y, self.r, &self.t[..n], &self.t[..n]);
+        let [s, s2, st, _] = patch_moments(img, x, y, self.r, &self.t, &self.t);
         let (_, sd) = std_from(s, s2, n as f32);
         if sd <= MIN_STD {
             return 0.0;
@@ -292,8 +424,7 @@ impl Template {
         let n = self.n();
         let maxstep = self.r as f32;
         for _ in 0..iters {
-            let [s, s2, sx, sy] =
-                patch_moments(&lev.img, x, y, self.r, &self.gx[..n], &self.gy[..n]);
+            let [s, s2, sx, sy] = patch_moments(&lev.img, x, y, self.r, &self.gx, &self.gy);
             let (_, sd) = std_from(s, s2, n as f32);
             if sd <= MIN_STD {
                 break;
@@ -328,37 +459,90 @@ impl Template {
 /// fractional weights). Returns `(x, y, zncc_best, zncc_centre)`. The centre is tested first and ties
 /// keep the earlier candidate in raster order (deterministic, prefers the prediction).
 pub fn search(tpl: &Template, lev: &Level, x0: f32, y0: f32, rad: i32) -> (f32, f32, f32, f32) {
+    search_with(tpl, lev, x0, y0, rad, &mut SearchScratch::default())
+}
+
+/// Reusable buffers of [`search_with`] (avoids zeroing kilobytes of stack per search).
+#[derive(Clone, Debug, Default)]
+pub struct SearchScratch {
+    buf: Vec<f32>,
+    st: Vec<f32>,
+    hs: Vec<f32>,
+    hs2: Vec<f32>,
+}
+
+/// [`search`] with caller-owned buffers; identical results.
+pub fn search_with(
+    tpl: &Template,
+    lev: &Level,
+    x0: f32,
+    y0: f32,
+    rad: i32,
+    sc: &mut SearchScratch,
+) -> (f32, f32, f32, f32) {
     let r = tpl.r;
     let rad = rad.max(0) as usize;
     let big = r + rad;
     let side = 2 * big + 1;
-    let mut buf = [0.0f32; (2 * (MAX_R + MAX_SEARCH) + 1) * (2 * (MAX_R + MAX_SEARCH) + 1)];
-    sample_patch(&lev.img, x0, y0, big, &mut buf[..side * side]);
     let n = 2 * r + 1;
     let nf = (n * n) as f32;
-    let score = |ox: usize, oy: usize| -> f32 {
-        let (mut s, mut s2, mut st) = (0.0f32, 0.0f32, 0.0f32);
-        for j in 0..n {
-            let row = &buf[(oy + j) * side + ox..(oy + j) * side + ox + n];
-            let tj = &tpl.t[j * n..(j + 1) * n];
-            for i in 0..n {
-                let p = row[i];
-                s += p;
-                s2 += p * p;
-                st += tj[i] * p;
+    let nc = 2 * rad + 1;
+    let reset = |v: &mut Vec<f32>, len: usize| {
+        v.clear();
+        v.resize(len, 0.0);
+    };
+    reset(&mut sc.buf, side * side);
+    reset(&mut sc.st, nc * nc);
+    reset(&mut sc.hs, side * nc);
+    reset(&mut sc.hs2, side * nc);
+    let (buf, st, hs, hs2) = (&mut sc.buf, &mut sc.st, &mut sc.hs, &mut sc.hs2);
+    sample_patch(&lev.img, x0, y0, big, buf);
+    // Cross-correlation with the template for all candidates at once (`st`): for each template
+    // sample, a contiguous row segment of candidates is accumulated (vectorisable axpy), fixed
+    // order. Box sums of p and p^2 over each candidate window (`hs`, `hs2`): horizontal sums per
+    // row, then vertical sums per candidate.
+    for y in 0..side {
+        let row = &buf[y * side..(y + 1) * side];
+        let (h1, h2) = (
+            &mut hs[y * nc..(y + 1) * nc],
+            &mut hs2[y * nc..(y + 1) * nc],
+        );
+        for i in 0..n {
+            for ((a, b), &p) in h1.iter_mut().zip(h2.iter_mut()).zip(&row[i..i + nc]) {
+                *a += p;
+                *b += p * p;
             }
+        }
+    }
+    for oy in 0..nc {
+        let acc = &mut st[oy * nc..(oy + 1) * nc];
+        for j in 0..n {
+            let row = &buf[(oy + j) * side..(oy + j + 1) * side];
+            let tj = &tpl.t[j * n..(j + 1) * n];
+            for (i, &tv) in tj.iter().enumerate() {
+                for (a, &p) in acc.iter_mut().zip(&row[i..i + nc]) {
+                    *a += tv * p;
+                }
+            }
+        }
+    }
+    let score = |ox: usize, oy: usize| -> f32 {
+        let (mut s, mut s2) = (0.0f32, 0.0f32);
+        for j in 0..n {
+            s += hs[(oy + j) * nc + ox];
+            s2 += hs2[(oy + j) * nc + ox];
         }
         let (_, sd) = std_from(s, s2, nf);
         if sd <= MIN_STD {
             0.0
         } else {
-            (st / (sd * nf)).clamp(-1.0, 1.0)
+            (st[oy * nc + ox] / (sd * nf)).clamp(-1.0, 1.0)
         }
     };
     let zc = score(rad, rad);
     let mut best = (x0, y0, zc);
-    for oy in 0..=2 * rad {
-        for ox in 0..=2 * rad {
+    for oy in 0..nc {
+        for ox in 0..nc {
             if ox == rad && oy == rad {
                 continue;
             }
