@@ -376,20 +376,36 @@ fn actor_error_and_panic_stop_the_graph_and_keep_the_recording() {
 }
 
 #[test]
-fn remote_placement_without_a_host_is_a_clear_error() {
+fn actor_in_another_process_gives_the_same_bytes_and_replays() {
     let d = scratch("remote");
-    std::fs::write(
-        d.join("g.toml"),
-        "version = 1\n[[actor]]\nid = \"src\"\ntype = \"test.counter\"\nprocess = \"priors\"\nparams = { count = 1 }\n",
-    )
-    .unwrap();
-    let o = hislam(&["run", "--graph", "g.toml", "--quiet"], &d);
-    let (_, err) = text(&o);
-    assert!(!o.status.success());
-    assert!(
-        err.contains("actor `src` is placed in process `priors`, but this run has no remote host"),
-        "{err}"
-    );
+    let graph = |placement: &str| {
+        format!(
+            "version = 1\n[[actor]]\nid = \"src\"\ntype = \"test.counter\"\nparams = {{ count = 25 }}\n\
+             [[actor]]\nid = \"noise\"\ntype = \"test.noise\"\n{placement}\
+             [[actor]]\nid = \"scale\"\ntype = \"test.scale\"\n{placement}params = {{ factor = 3.0 }}\n\
+             [[edge]]\nfrom = \"src.out\"\nto = \"noise.in\"\n\
+             [[edge]]\nfrom = \"noise.out\"\nto = \"scale.in\"\n"
+        )
+    };
+    std::fs::write(d.join("local.toml"), graph("")).unwrap();
+    std::fs::write(d.join("remote.toml"), graph("process = \"worker\"\n")).unwrap();
+    for (g, r) in [("local.toml", "local.mcap"), ("remote.toml", "remote.mcap")] {
+        let o = hislam(&["run", "--graph", g, "--record", r, "--quiet"], &d);
+        assert_no_panic(&o);
+        assert!(o.status.success(), "{g}: {:?}", text(&o));
+    }
+    let a = record::read(&d.join("local.mcap")).unwrap();
+    let b = record::read(&d.join("remote.mcap")).unwrap();
+    for t in ["noise.out", "scale.out"] {
+        let x: Vec<_> = a.topics[t].iter().map(|m| &m.data).collect();
+        let y: Vec<_> = b.topics[t].iter().map(|m| &m.data).collect();
+        assert_eq!(x.len(), 25, "{t}");
+        assert_eq!(x, y, "{t}: outputs of the actor in another process differ");
+    }
+    // The shared-memory edges were recorded, so the run verifies like any other.
+    let o = hislam(&["replay", "--verify", "remote.mcap"], &d);
+    assert!(o.status.success(), "{:?}", text(&o));
+    assert!(text(&o).0.contains("0 divergences"), "{:?}", text(&o));
 }
 
 #[test]

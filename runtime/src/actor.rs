@@ -303,7 +303,6 @@ pub struct ActorFactory {
     pub build: BuildFn,
 }
 
-
 impl std::fmt::Debug for ActorFactory {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("ActorFactory")
