@@ -3,6 +3,8 @@
 
 use hislam_runtime::Registry;
 
+pub mod tracking;
+
 /// A registry holding every actor type of this crate.
 pub fn registry() -> Registry {
     let mut r = Registry::new();
@@ -11,4 +13,6 @@ pub fn registry() -> Registry {
 }
 
 /// Registers every actor type of this crate.
-pub fn register(_registry: &mut Registry) {}
+pub fn register(registry: &mut Registry) {
+    tracking::register(registry);
+}

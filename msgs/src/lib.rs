@@ -121,6 +121,35 @@ pub struct PoseStamped {
     pub pose: Pose,
 }
 
+/// Whether a [`Keyframe`] message adds or updates a keyframe, or withdraws it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum KeyframeStatus {
+    /// The keyframe is in the map; this message carries its latest estimate (later messages for
+    /// the same frame index supersede earlier ones).
+    Active,
+    /// The frontend removed this keyframe (redundant, or tracking was lost on it): consumers drop
+    /// what they hold for this frame index. Pose and inverse depth are the last estimate.
+    Removed,
+}
+
+/// The tracking frontend's current estimate of one keyframe.
+///
+/// The message's [`Meta`] frame index and stamp are those of the input frame that became the
+/// keyframe (stable across slot shifts), not of the frame that triggered the update.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Keyframe {
+    /// Camera-to-world pose `T_wc` in the run's monocular scale (after initialisation the mean
+    /// inverse depth of the map is `1 / scale_multiplier`, i.e. 0.5 by default).
+    pub pose: Pose,
+    /// Inverse depth (1 / z, in inverse world units) on the coarse grid (1/8 of the frame's
+    /// resolution, `inv_depth.width == camera.width`); row-major, > 0.
+    pub inv_depth: ImageF32,
+    /// Intrinsics of the COARSE grid: `K/8` of the frame's full-resolution camera (coarse pixel `u`
+    /// is full-resolution pixel `8u`, spec §2.4), width/height of the grid, no distortion.
+    pub camera: Camera,
+    pub status: KeyframeStatus,
+}
+
 /// Message payloads. The variant name is the message type name used in port declarations.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum Payload {
@@ -138,6 +167,8 @@ pub enum Payload {
     Scalar(f64),
     /// Opaque bytes, for transport tests and benchmarks.
     Bytes(#[serde(with = "serde_bytes")] Vec<u8>),
+    /// A keyframe estimate from the tracking frontend.
+    Keyframe(Arc<Keyframe>),
 }
 
 /// The type of a payload, as named in port declarations and in `graph.toml` diagnostics.
@@ -150,6 +181,7 @@ pub enum MsgType {
     Depth,
     Scalar,
     Bytes,
+    Keyframe,
 }
 
 impl MsgType {
@@ -162,6 +194,7 @@ impl MsgType {
         MsgType::Depth,
         MsgType::Scalar,
         MsgType::Bytes,
+        MsgType::Keyframe,
     ];
 
     /// The type's name (same as the [`Payload`] variant).
@@ -174,6 +207,7 @@ impl MsgType {
             MsgType::Depth => "Depth",
             MsgType::Scalar => "Scalar",
             MsgType::Bytes => "Bytes",
+            MsgType::Keyframe => "Keyframe",
         }
     }
 }
@@ -204,6 +238,7 @@ impl Payload {
             Payload::Depth(_) => MsgType::Depth,
             Payload::Scalar(_) => MsgType::Scalar,
             Payload::Bytes(_) => MsgType::Bytes,
+            Payload::Keyframe(_) => MsgType::Keyframe,
         }
     }
 

@@ -1,0 +1,61 @@
+//! The tracking front end (spec §3.2, §6, §11.4): `tracking.motion_filter` (keyframe selection),
+//! `tracking.frontend` (keyframe buffer, factor graph, dense BA through traits) and
+//! `tracking.filler` (a pose for every input frame).
+//!
+//! Numerics that belong to kernels (SE3, the BA solver, the flow operator) sit behind small traits
+//! here ([`operator::Correspondence`], [`ba::BundleAdjuster`]) so the `kernels/flow` and
+//! `kernels/ba` implementations plug in with thin adapters.
+
+pub mod ba;
+pub mod filler;
+pub mod frontend;
+pub mod graph;
+pub mod motion_filter;
+pub mod operator;
+pub mod se3;
+#[cfg(test)]
+pub(crate) mod synthetic;
+
+use hislam_runtime::{ActorFactory, ParamError, Registry};
+
+/// Builds the flow operator named by the `flow` param of `tracking.frontend`.
+pub fn make_operator(name: &str) -> Result<Box<dyn operator::Correspondence>, ParamError> {
+    match name {
+        "classical" => Err(ParamError::new(
+            Some("flow"),
+            "the classical flow operator (kernels/flow) is not merged into this build yet",
+        )),
+        other => Err(ParamError::new(
+            Some("flow"),
+            format!("unknown flow operator `{other}` (known: classical)"),
+        )),
+    }
+}
+
+/// Registers the tracking actor types.
+pub fn register(r: &mut Registry) {
+    r.register(ActorFactory {
+        type_name: "tracking.motion_filter",
+        doc: "keyframe selection by mean coarse flow against the last keyframe (spec 3.2)",
+        inputs: motion_filter::INPUTS,
+        outputs: motion_filter::OUTPUTS,
+        params_schema: || schemars::schema_for!(motion_filter::MotionFilterParams),
+        build: motion_filter::MotionFilter::build,
+    });
+    r.register(ActorFactory {
+        type_name: "tracking.frontend",
+        doc: "keyframe buffer, factor graph and dense BA: keyframe poses and coarse inverse depths (spec 6)",
+        inputs: frontend::INPUTS,
+        outputs: frontend::OUTPUTS,
+        params_schema: || schemars::schema_for!(frontend::FrontendParams),
+        build: frontend::Frontend::build,
+    });
+    r.register(ActorFactory {
+        type_name: "tracking.filler",
+        doc: "a pose for every input frame from the keyframe estimates (spec 11.4)",
+        inputs: filler::INPUTS,
+        outputs: filler::OUTPUTS,
+        params_schema: || schemars::schema_for!(filler::FillerParams),
+        build: filler::Filler::build,
+    });
+}

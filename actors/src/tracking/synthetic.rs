@@ -1,0 +1,192 @@
+//! Test scene: a camera moving inside a box room, with an oracle flow operator whose targets are
+//! the true reprojections (weights 1 where the point is in front of and inside the target view).
+
+use std::sync::Arc;
+
+use hislam_msgs::{Camera, Frame, ImageRgb8, Message, Meta, Payload};
+use hislam_runtime::{Actor, ActorError, Ctx, Emitted, PortSpec};
+use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::operator::{Correspondence, FlowCall, FlowError, KeyframeView};
+use super::se3::Se3;
+
+/// Full-resolution camera of the synthetic frames.
+pub const W: u32 = 320;
+pub const H: u32 = 240;
+pub const F: f64 = 260.0;
+
+/// Room bounds (metres).
+const LO: [f64; 3] = [-2.5, -2.0, -3.0];
+const HI: [f64; 3] = [2.5, 2.0, 4.0];
+
+/// True camera-to-world pose of synthetic frame `k` (`speed` scales the motion per frame).
+pub fn true_wc(k: u64, speed: f64) -> Se3 {
+    let t = k as f64 * speed;
+    let c = Vector3::new(1.2 * (0.2 * t).sin(), 0.5 * (0.13 * t).sin(), 0.8 * (0.09 * t).sin());
+    let r = UnitQuaternion::from_euler_angles(
+        0.1 * (0.07 * t).sin(),
+        0.15 * (0.17 * t).sin(),
+        0.25 * (0.11 * t).sin(),
+    );
+    Se3::from_parts(&r, &c)
+}
+
+pub fn camera() -> Camera {
+    Camera {
+        width: W,
+        height: H,
+        fx: F,
+        fy: F,
+        cx: (W as f64 - 1.0) / 2.0,
+        cy: (H as f64 - 1.0) / 2.0,
+        distortion: vec![],
+    }
+}
+
+/// A frame message (blank image; the oracle does not look at pixels).
+pub fn frame_msg(k: u64) -> Message {
+    Message {
+        meta: Meta {
+            seq: k,
+            frame: k,
+            stamp_ns: k as i64 * 33_000_000,
+        },
+        payload: Payload::Frame(Arc::new(Frame {
+            image: ImageRgb8 {
+                width: W,
+                height: H,
+                data: vec![128; (W * H * 3) as usize],
+            },
+            camera: camera(),
+        })),
+    }
+}
+
+/// Depth (camera z) of the room along the ray `dir_c` (z = 1) from camera pose `wc`.
+fn depth(wc: &Se3, dir_c: &Vector3<f64>) -> f64 {
+    let o = wc.trans();
+    let d: Vector3<f64> = wc.rot_mat() * dir_c;
+    let mut t = f64::INFINITY;
+    for a in 0..3 {
+        if d[a] > 1e-12 {
+            t = t.min((HI[a] - o[a]) / d[a]);
+        } else if d[a] < -1e-12 {
+            t = t.min((LO[a] - o[a]) / d[a]);
+        }
+    }
+    t
+}
+
+/// Oracle operator: exact reprojections of the true geometry.
+pub struct Oracle {
+    pub speed: f64,
+    /// Most correction per call (coarse px), like a real operator moving gradually.
+    pub clamp: f32,
+    /// Frames whose edges get zero weight (simulated textureless frames).
+    pub blind: Vec<u64>,
+}
+
+impl Correspondence for Oracle {
+    fn update(&mut self, kfs: &[KeyframeView], c: FlowCall) -> Result<(), FlowError> {
+        let [fx, fy, cx, cy] = c.intr;
+        let hw = c.h * c.w;
+        for (e, &(i, j)) in c.edges.iter().enumerate() {
+            let (fi, fj) = (kfs[i].frame, kfs[j].frame);
+            let wci = true_wc(fi, self.speed);
+            let cwj = true_wc(fj, self.speed).inverse();
+            let blind = self.blind.contains(&fi) || self.blind.contains(&fj);
+            let rot: Matrix3<f64> = Matrix3::identity();
+            for k in 0..hw {
+                let o = (e * hw + k) * 2;
+                let (u, v) = ((k % c.w) as f64, (k / c.w) as f64);
+                let dir = rot * Vector3::new((u - cx) / fx, (v - cy) / fy, 1.0);
+                let z = depth(&wci, &dir);
+                let xj = cwj.act(&wci.act(&(dir * z)));
+                let (pu, pv) = (fx * xj.x / xj.z + cx, fy * xj.y / xj.z + cy);
+                let inside = xj.z > 0.05
+                    && pu >= 0.0
+                    && pv >= 0.0
+                    && pu <= (c.w - 1) as f64
+                    && pv <= (c.h - 1) as f64;
+                if inside && !blind {
+                    let (c0, c1) = (c.coords1[o], c.coords1[o + 1]);
+                    c.targets[o] = c0 + (pu as f32 - c0).clamp(-self.clamp, self.clamp);
+                    c.targets[o + 1] = c1 + (pv as f32 - c1).clamp(-self.clamp, self.clamp);
+                    c.weights[o] = 1.0;
+                    c.weights[o + 1] = 1.0;
+                } else {
+                    c.targets[o] = c.coords1[o];
+                    c.targets[o + 1] = c.coords1[o + 1];
+                    c.weights[o] = 0.0;
+                    c.weights[o + 1] = 0.0;
+                }
+            }
+        }
+        c.eta.iter_mut().for_each(|v| *v = 1e-3);
+        Ok(())
+    }
+}
+
+/// Output of driving an actor by hand.
+pub struct Run {
+    pub emitted: Vec<Emitted>,
+    pub warnings: Vec<String>,
+}
+
+/// Feeds `inputs` then calls `stop` (when `stop`), as an executor would.
+pub fn drive(
+    actor: &mut dyn Actor,
+    outputs: &[PortSpec],
+    inputs: &[(&str, Message)],
+    stop: bool,
+) -> Result<Run, ActorError> {
+    let mut emitted = Vec::new();
+    let mut warnings = Vec::new();
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    {
+        let mut ctx = Ctx::new("test", outputs, &mut emitted, &mut rng, &mut warnings);
+        actor.start(&mut ctx)?;
+        for (port, m) in inputs {
+            actor.step(port, m, &mut ctx)?;
+        }
+        if stop {
+            actor.stop(&mut ctx)?;
+        }
+    }
+    Ok(Run { emitted, warnings })
+}
+
+/// Sim(3) Umeyama alignment of `est` onto `gt` (camera centres); returns the RMSE after alignment
+/// and the scale.
+pub fn ate_sim3(est: &[Vector3<f64>], gt: &[Vector3<f64>]) -> (f64, f64) {
+    let n = est.len() as f64;
+    let me = est.iter().sum::<Vector3<f64>>() / n;
+    let mg = gt.iter().sum::<Vector3<f64>>() / n;
+    let mut cov = Matrix3::zeros();
+    let mut var = 0.0;
+    for (e, g) in est.iter().zip(gt) {
+        cov += (g - mg) * (e - me).transpose();
+        var += (e - me).norm_squared();
+    }
+    cov /= n;
+    var /= n;
+    let svd = cov.svd(true, true);
+    let (u, vt) = (svd.u.unwrap(), svd.v_t.unwrap());
+    let mut s = Matrix3::identity();
+    if (u * vt).determinant() < 0.0 {
+        s[(2, 2)] = -1.0;
+    }
+    let r = u * s * vt;
+    let scale = (svd.singular_values.component_mul(&s.diagonal())).sum() / var;
+    let t = mg - r * me * scale;
+    let rmse = (est
+        .iter()
+        .zip(gt)
+        .map(|(e, g)| (r * e * scale + t - g).norm_squared())
+        .sum::<f64>()
+        / n)
+        .sqrt();
+    (rmse, scale)
+}
