@@ -194,11 +194,11 @@ impl SchurBa {
     /// The weighted squared residual of the current state.
     pub fn cost(p: &BaProblem, params: &BaParams) -> f64 {
         let hw = p.h * p.w;
+        let [fx, fy, cx, cy] = p.intr;
         let mut cost = 0.0;
         for (e, &(i, j)) in p.edges.iter().enumerate() {
             let g = p.poses[j].compose(&p.poses[i].inverse());
             let (r, t) = (g.rot_mat(), g.trans());
-            let adj = adjoint(&r, &t);
             for k in 0..hw {
                 let o = (e * hw + k) * 2;
                 let (wu, wv) = (p.weights[o] as f64, p.weights[o + 1] as f64);
@@ -206,20 +206,14 @@ impl SchurBa {
                     continue;
                 }
                 let (u, v) = ((k % p.w) as f64, (k / p.w) as f64);
-                let tgt = [p.targets[o] as f64, p.targets[o + 1] as f64];
-                if let Some(l) = linearise(
-                    &p.intr,
-                    &r,
-                    &t,
-                    &adj,
-                    u,
-                    v,
-                    p.disps[i * hw + k] as f64,
-                    tgt,
-                    params.min_depth,
-                ) {
-                    cost += params.weight_scale * (wu * l.r[0] * l.r[0] + wv * l.r[1] * l.r[1]);
+                let d = p.disps[i * hw + k] as f64;
+                let x = r * Vector3::new((u - cx) / fx, (v - cy) / fy, 1.0) + t * d;
+                if x.z < params.min_depth {
+                    continue;
                 }
+                let ru = p.targets[o] as f64 - (fx * x.x / x.z + cx);
+                let rv = p.targets[o + 1] as f64 - (fy * x.y / x.z + cy);
+                cost += params.weight_scale * (wu * ru * ru + wv * rv * rv);
             }
         }
         cost
@@ -317,40 +311,74 @@ impl SchurBa {
             *c += 0.2 * (*eta as f64) + 1e-7;
         }
 
-        // Schur complement: per source depth, the coupling column is a sum over the edges leaving
-        // that source of (E_i, E_j) blocks. Group edges by source, in edge order.
+        // Schur complement: per source keyframe, the poses coupled to its depths are the source
+        // itself and the targets of its edges (the same for every pixel). Accumulate the 6x6
+        // blocks over pixels locally, then add them once.
         let mut by_src: Vec<Vec<usize>> = vec![Vec::new(); n];
         for (e, &(i, _)) in p.edges.iter().enumerate() {
             by_src[i].push(e);
         }
-        let mut blocks: Vec<(usize, Vector6<f64>)> = Vec::new();
         for (src, es) in by_src.iter().enumerate() {
             if es.is_empty() {
                 continue;
             }
+            // Involved free poses (column blocks) and, per edge, its target's slot in that list.
+            let mut cols: Vec<usize> = Vec::new();
+            let mut slot_of_edge: Vec<Option<usize>> = Vec::with_capacity(es.len());
+            for &e in es {
+                let cj = col[p.edges[e].1];
+                if cj == usize::MAX {
+                    slot_of_edge.push(None);
+                    continue;
+                }
+                let s = match cols.iter().position(|&c| c == cj) {
+                    Some(s) => s,
+                    None => {
+                        cols.push(cj);
+                        cols.len() - 1
+                    }
+                };
+                slot_of_edge.push(Some(s));
+            }
+            let src_slot = (col[src] != usize::MAX).then(|| {
+                cols.push(col[src]);
+                cols.len() - 1
+            });
+            let m = cols.len();
+            if m == 0 {
+                continue;
+            }
+            let mut acc = vec![Matrix6::<f64>::zeros(); m * m];
+            let mut gacc = vec![Vector6::<f64>::zeros(); m];
+            let mut ev = vec![Vector6::<f64>::zeros(); m];
             for k in 0..hw {
-                blocks.clear();
-                let ci = col[src];
-                let mut e_src = Vector6::zeros();
-                for &e in es {
-                    e_src += self.ei[e * hw + k];
-                    let cj = col[p.edges[e].1];
-                    if cj != usize::MAX {
-                        match blocks.iter_mut().find(|(c, _)| *c == cj) {
-                            Some((_, v)) => *v += self.ej[e * hw + k],
-                            None => blocks.push((cj, self.ej[e * hw + k])),
-                        }
+                let ck = self.c[src * hw + k];
+                let bk = self.b[src * hw + k];
+                ev.iter_mut().for_each(|v| *v = Vector6::zeros());
+                for (q, &e) in es.iter().enumerate() {
+                    if let Some(s) = slot_of_edge[q] {
+                        ev[s] += self.ej[e * hw + k];
+                    }
+                    if let Some(s) = src_slot {
+                        ev[s] += self.ei[e * hw + k];
                     }
                 }
-                if ci != usize::MAX {
-                    blocks.push((ci, e_src));
+                let inv_c = 1.0 / ck;
+                for a in 0..m {
+                    let va = ev[a] * inv_c;
+                    gacc[a] += va * bk;
+                    for bcol in a..m {
+                        acc[a * m + bcol] += va * ev[bcol].transpose();
+                    }
                 }
-                let inv_c = 1.0 / self.c[src * hw + k];
-                let bk = self.b[src * hw + k];
-                for (a, va) in &blocks {
-                    add_vec(&mut self.g, *a, &(-va * (inv_c * bk)));
-                    for (bcol, vb) in &blocks {
-                        add_block(&mut self.h, dim, *a, *bcol, &(-(va * vb.transpose()) * inv_c));
+            }
+            for a in 0..m {
+                add_vec(&mut self.g, cols[a], &(-gacc[a]));
+                for bcol in a..m {
+                    let blk = -acc[a * m + bcol];
+                    add_block(&mut self.h, dim, cols[a], cols[bcol], &blk);
+                    if bcol != a {
+                        add_block(&mut self.h, dim, cols[bcol], cols[a], &blk.transpose());
                     }
                 }
             }

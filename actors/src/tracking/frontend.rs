@@ -723,3 +723,174 @@ impl Actor for Frontend {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::collections::BTreeMap;
+
+    use hislam_msgs::Pose;
+    use nalgebra::Vector3;
+
+    use super::*;
+    use crate::tracking::synthetic::{Oracle, Run, ate_sim3, drive, frame_msg, true_wc};
+
+    fn frontend(speed: f64, blind: Vec<u64>) -> Frontend {
+        Frontend::with_parts(
+            FrontendParams::default(),
+            Box::new(Oracle {
+                speed,
+                clamp: 4.0,
+                blind,
+            }),
+            Box::new(SchurBa::default()),
+        )
+    }
+
+    /// Latest Active keyframe pose per frame, removed ones dropped.
+    fn final_keyframes(run: &Run) -> BTreeMap<u64, Pose> {
+        let mut m = BTreeMap::new();
+        for e in &run.emitted {
+            if let Payload::Keyframe(k) = &e.payload {
+                match k.status {
+                    KeyframeStatus::Active => m.insert(e.frame, k.pose),
+                    KeyframeStatus::Removed => m.remove(&e.frame),
+                };
+            }
+        }
+        m
+    }
+
+    fn ate(kfs: &BTreeMap<u64, Pose>, speed: f64) -> (f64, f64) {
+        let est: Vec<Vector3<f64>> = kfs.values().map(|p| Vector3::from(p.t)).collect();
+        let gt: Vec<Vector3<f64>> = kfs.keys().map(|&f| true_wc(f, speed).trans()).collect();
+        ate_sim3(&est, &gt)
+    }
+
+    fn inputs(n: u64) -> Vec<(&'static str, Message)> {
+        (0..n).map(|k| ("keyframes", frame_msg(k))).collect()
+    }
+
+    #[test]
+    fn recovers_synthetic_trajectory_with_oracle_flow() {
+        let mut f = frontend(1.0, vec![]);
+        let run = drive(&mut f, OUTPUTS, &inputs(40), true).unwrap();
+        let kfs = final_keyframes(&run);
+        let st = f.state();
+        assert!(st.initialized);
+        assert_eq!(kfs.len(), st.slots.len());
+        assert!(kfs.len() >= 12, "{} keyframes kept", kfs.len());
+        assert!(st.active.len() <= FrontendParams::default().max_factors);
+        let (rmse, _) = ate(&kfs, 1.0);
+        // Trajectory extent is ~2.4 m; exact targets must give a near-exact trajectory.
+        assert!(rmse < 0.01, "ATE {rmse} m over {} keyframes", kfs.len());
+        // Scale normalisation held at init time: inverse depths stay in a sane normalised range.
+        for s in &st.slots {
+            let m = mean(&s.disp);
+            assert!(m > 0.05 && m < 5.0, "frame {} mean inverse depth {m}", s.frame);
+        }
+        assert!(run.warnings.is_empty(), "{:?}", run.warnings);
+    }
+
+    #[test]
+    fn snapshot_restore_continues_identically() {
+        let all = inputs(22);
+        let mut a = frontend(1.0, vec![]);
+        let full = drive(&mut a, OUTPUTS, &all, true).unwrap();
+
+        let mut b = frontend(1.0, vec![]);
+        let first = drive(&mut b, OUTPUTS, &all[..16], false).unwrap();
+        let snap = b.snapshot().unwrap();
+        let mut c = frontend(1.0, vec![]);
+        c.restore(&snap).unwrap();
+        let rest = drive(&mut c, OUTPUTS, &all[16..], true).unwrap();
+        let mut joined = first.emitted;
+        joined.extend(rest.emitted);
+        assert_eq!(joined, full.emitted);
+        assert_eq!(c.snapshot().unwrap(), a.snapshot().unwrap());
+        assert!(c.restore(&snap[..snap.len() / 2]).is_err());
+    }
+
+    #[test]
+    fn lost_keyframe_is_dropped_with_warning_and_propagated() {
+        let mut f = frontend(1.0, vec![17]);
+        let run = drive(&mut f, OUTPUTS, &inputs(24), true).unwrap();
+        assert!(
+            run.warnings.iter().any(|w| w.contains("frame 17: tracking lost")),
+            "{:?}",
+            run.warnings
+        );
+        assert_eq!(f.state().lost, 1);
+        let kfs = final_keyframes(&run);
+        assert!(!kfs.contains_key(&17));
+        let (rmse, _) = ate(&kfs, 1.0);
+        assert!(rmse < 0.01, "ATE {rmse}");
+    }
+
+    #[test]
+    fn slow_motion_removes_redundant_keyframes_and_keeps_slots_whole() {
+        let mut f = frontend(0.35, vec![]);
+        let run = drive(&mut f, OUTPUTS, &inputs(40), true).unwrap();
+        let st = f.state();
+        assert!(st.removed > 0, "no keyframe removed at low speed");
+        // Slots stay whole structs, in frame order, every field sized (spec 6.10 fix).
+        let hw = st.grid.unwrap().hw();
+        for w in st.slots.windows(2) {
+            assert!(w[0].frame < w[1].frame);
+        }
+        for s in &st.slots {
+            assert_eq!((s.disp.len(), s.eta.len()), (hw, hw));
+        }
+        for e in st.active.iter().chain(&st.inactive) {
+            assert!(e.i < st.slots.len() && e.j < st.slots.len() && e.i != e.j);
+        }
+        let kfs = final_keyframes(&run);
+        let (rmse, _) = ate(&kfs, 0.35);
+        assert!(rmse < 0.01, "ATE {rmse}");
+    }
+
+    #[test]
+    fn removing_a_slot_moves_every_field_and_reindexes_edges() {
+        let mut f = frontend(1.0, vec![]);
+        drive(&mut f, OUTPUTS, &inputs(14), false).unwrap();
+        let n = f.st.slots.len();
+        let after = f.st.slots[n - 1].clone();
+        let edges_before = f.st.active.iter().filter(|e| e.i == n - 1 || e.j == n - 1).count();
+        f.remove_slot(n - 2);
+        assert_eq!(f.st.slots[n - 2], after);
+        let edges_after = f.st.active.iter().filter(|e| e.i == n - 2 || e.j == n - 2).count();
+        assert!(edges_after <= edges_before && edges_after > 0);
+        assert!(f.st.active.iter().all(|e| e.i < n - 1 && e.j < n - 1));
+    }
+
+    #[test]
+    fn short_stream_initialises_at_stop_and_bad_input_is_an_error() {
+        let mut f = frontend(1.0, vec![]);
+        let run = drive(&mut f, OUTPUTS, &inputs(6), true).unwrap();
+        assert!(f.state().initialized);
+        assert!(run.warnings.iter().any(|w| w.contains("initialised on those")));
+        let kfs = final_keyframes(&run);
+        assert!(kfs.len() >= 3);
+
+        let mut g = frontend(1.0, vec![]);
+        let bad = Message {
+            meta: Default::default(),
+            payload: Payload::Scalar(1.0),
+        };
+        assert!(drive(&mut g, OUTPUTS, &[("keyframes", bad)], false).is_err());
+        let mut m = frame_msg(0);
+        if let Payload::Frame(fr) = &mut m.payload {
+            Arc::make_mut(fr).image.data.pop();
+        }
+        let e = drive(&mut g, OUTPUTS, &[("keyframes", m)], false).err().unwrap();
+        assert!(e.to_string().contains("bytes"), "{e}");
+    }
+
+    #[test]
+    fn params_defaults_and_unknown_flow() {
+        let t: toml::Table = "flow = \"nope\"".parse().unwrap();
+        let e = Frontend::build(&t, &BuildCtx::default()).err().unwrap();
+        assert_eq!(e.key.as_deref(), Some("flow"));
+        let t: toml::Table = "bogus = 1".parse().unwrap();
+        assert!(Frontend::build(&t, &BuildCtx::default()).is_err());
+    }
+}
