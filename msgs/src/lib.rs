@@ -281,4 +281,30 @@ mod tests {
         assert_eq!(bytes, p.encode().unwrap());
         assert!(Payload::decode(&bytes[..bytes.len() - 1]).is_err());
     }
+
+    #[test]
+    fn keyframe_roundtrip_and_type() {
+        let k = Payload::Keyframe(Arc::new(Keyframe {
+            pose: Pose::IDENTITY,
+            inv_depth: ImageF32 {
+                width: 2,
+                height: 1,
+                data: vec![0.5, 0.25],
+            },
+            camera: Camera {
+                width: 2,
+                height: 1,
+                fx: 60.0,
+                fy: 60.0,
+                cx: 1.0,
+                cy: 0.5,
+                distortion: vec![],
+            },
+            status: KeyframeStatus::Removed,
+        }));
+        assert_eq!(k.msg_type(), MsgType::Keyframe);
+        assert_eq!(MsgType::Keyframe.name(), "Keyframe");
+        assert!(MsgType::ALL.contains(&MsgType::Keyframe));
+        assert_eq!(Payload::decode(&k.encode().unwrap()).unwrap(), k);
+    }
 }

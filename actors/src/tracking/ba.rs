@@ -99,7 +99,9 @@ pub struct SchurBa {
     ej: Vec<Vector6<f64>>,
 }
 
-/// Residual and Jacobians of one observation (spec §6.4).
+/// Residual and Jacobians of one observation (spec §6.4): the straightforward form, used by the
+/// tests as the reference that the optimised accumulation in `iterate` must match.
+#[cfg(test)]
 pub(crate) struct Linearised {
     pub r: [f64; 2],
     pub ji: SMatrix<f64, 2, 6>,
@@ -108,7 +110,8 @@ pub(crate) struct Linearised {
 }
 
 /// `x' = R X + d t` for a coarse pixel and its projection; `None` when `z < min_depth`.
-#[inline]
+#[cfg(test)]
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn linearise(
     intr: &[f64; 4],
     r_ij: &Matrix3<f64>,
@@ -247,16 +250,18 @@ impl SchurBa {
         self.ej.clear();
         self.ej.resize(ne * hw, Vector6::zeros());
 
+        // Per edge, only the target-pose Jacobian is formed per pixel: with J_i = -J_j Ad(G_ij),
+        // H_ii = Adᵀ H_jj Ad, H_ij = -Adᵀ H_jj, g_i = -Adᵀ g_j and E_i = -Adᵀ E_j.
+        let [fx, fy, cx, cy] = p.intr;
         for (e, &(i, j)) in p.edges.iter().enumerate() {
             let g = p.poses[j].compose(&p.poses[i].inverse());
             let (r, t) = (g.rot_mat(), g.trans());
             let adj = adjoint(&r, &t);
             let (ci, cj) = (col[i], col[j]);
-            let mut hii = Matrix6::<f64>::zeros();
-            let mut hij = Matrix6::<f64>::zeros();
-            let mut hjj = Matrix6::<f64>::zeros();
-            let mut gi = Vector6::<f64>::zeros();
-            let mut gj = Vector6::<f64>::zeros();
+            // Upper triangle of H_jj, row-major over (a <= b).
+            let mut hjj = [0.0f64; 36];
+            let mut gj = [0.0f64; 6];
+            let disp_i = &p.disps[i * hw..(i + 1) * hw];
             for k in 0..hw {
                 let o = (e * hw + k) * 2;
                 let wu = params.weight_scale * p.weights[o] as f64;
@@ -265,46 +270,70 @@ impl SchurBa {
                     continue;
                 }
                 let (u, v) = ((k % p.w) as f64, (k / p.w) as f64);
-                let tgt = [p.targets[o] as f64, p.targets[o + 1] as f64];
-                let Some(l) = linearise(
-                    &p.intr,
-                    &r,
-                    &t,
-                    &adj,
-                    u,
-                    v,
-                    p.disps[i * hw + k] as f64,
-                    tgt,
-                    params.min_depth,
-                ) else {
+                let d = disp_i[k] as f64;
+                let x0 = Vector3::new((u - cx) / fx, (v - cy) / fy, 1.0);
+                let x = r * x0 + t * d;
+                if x.z < params.min_depth {
                     continue;
-                };
-                let w = [wu, wv];
-                let mut eik = Vector6::zeros();
-                let mut ejk = Vector6::zeros();
-                for c in 0..2 {
-                    let a = l.ji.row(c).transpose();
-                    let bb = l.jj.row(c).transpose();
-                    let wc = w[c];
-                    hii += a * a.transpose() * wc;
-                    hij += a * bb.transpose() * wc;
-                    hjj += bb * bb.transpose() * wc;
-                    gi += a * (wc * l.r[c]);
-                    gj += bb * (wc * l.r[c]);
-                    eik += a * (wc * l.jd[c]);
-                    ejk += bb * (wc * l.jd[c]);
-                    self.c[i * hw + k] += wc * l.jd[c] * l.jd[c];
-                    self.b[i * hw + k] += wc * l.jd[c] * l.r[c];
                 }
-                self.ei[e * hw + k] = eik;
+                let iz = 1.0 / x.z;
+                let (px, py) = (x.x * iz, x.y * iz);
+                let ru = p.targets[o] as f64 - (fx * px + cx);
+                let rv = p.targets[o + 1] as f64 - (fy * py + cy);
+                // J_j rows (left perturbation, (τ, φ)): Jp · [d I | -[x]×].
+                let ju = [
+                    fx * iz * d,
+                    0.0,
+                    -fx * px * iz * d,
+                    -fx * px * py,
+                    fx * (1.0 + px * px),
+                    -fx * py,
+                ];
+                let jv = [
+                    0.0,
+                    fy * iz * d,
+                    -fy * py * iz * d,
+                    -fy * (1.0 + py * py),
+                    fy * px * py,
+                    fy * px,
+                ];
+                let jdu = fx * iz * (t.x - px * t.z);
+                let jdv = fy * iz * (t.y - py * t.z);
+                let mut ejk = Vector6::zeros();
+                for a in 0..6 {
+                    let (au, av) = (wu * ju[a], wv * jv[a]);
+                    for bb in a..6 {
+                        hjj[a * 6 + bb] += au * ju[bb] + av * jv[bb];
+                    }
+                    gj[a] += au * ru + av * rv;
+                    ejk[a] = au * jdu + av * jdv;
+                }
+                self.c[i * hw + k] += wu * jdu * jdu + wv * jdv * jdv;
+                self.b[i * hw + k] += wu * jdu * ru + wv * jdv * rv;
                 self.ej[e * hw + k] = ejk;
             }
+            let mut hj = Matrix6::<f64>::zeros();
+            for a in 0..6 {
+                for bb in a..6 {
+                    hj[(a, bb)] = hjj[a * 6 + bb];
+                    hj[(bb, a)] = hjj[a * 6 + bb];
+                }
+            }
+            let gjv = Vector6::from_column_slice(&gj);
+            let adt = adj.transpose();
+            let hij = -(adt * hj);
+            let hii = adt * hj * adj;
+            let gi = -(adt * gjv);
+            let neg_adt = -adt;
+            for k in 0..hw {
+                self.ei[e * hw + k] = neg_adt * self.ej[e * hw + k];
+            }
             add_block(&mut self.h, dim, ci, ci, &hii);
-            add_block(&mut self.h, dim, cj, cj, &hjj);
+            add_block(&mut self.h, dim, cj, cj, &hj);
             add_block(&mut self.h, dim, ci, cj, &hij);
             add_block(&mut self.h, dim, cj, ci, &hij.transpose());
             add_vec(&mut self.g, ci, &gi);
-            add_vec(&mut self.g, cj, &gj);
+            add_vec(&mut self.g, cj, &gjv);
         }
         // Damped depth block.
         for (c, eta) in self.c.iter_mut().zip(&p.eta) {
@@ -514,13 +543,21 @@ mod tests {
             let p0 = project(&intr, &ti, &tj.retract(&xm), u, v, d);
             for c in 0..2 {
                 let fd = (p1[c] - p0[c]) / (2.0 * h);
-                assert!((fd - l.jj[(c, k)]).abs() < 1e-5, "J_j[{c},{k}] {fd} vs {}", l.jj[(c, k)]);
+                assert!(
+                    (fd - l.jj[(c, k)]).abs() < 1e-5,
+                    "J_j[{c},{k}] {fd} vs {}",
+                    l.jj[(c, k)]
+                );
             }
             let p1 = project(&intr, &ti.retract(&xi), &tj, u, v, d);
             let p0 = project(&intr, &ti.retract(&xm), &tj, u, v, d);
             for c in 0..2 {
                 let fd = (p1[c] - p0[c]) / (2.0 * h);
-                assert!((fd - l.ji[(c, k)]).abs() < 1e-5, "J_i[{c},{k}] {fd} vs {}", l.ji[(c, k)]);
+                assert!(
+                    (fd - l.ji[(c, k)]).abs() < 1e-5,
+                    "J_i[{c},{k}] {fd} vs {}",
+                    l.ji[(c, k)]
+                );
             }
         }
         let p1 = project(&intr, &ti, &tj, u, v, d + h);
@@ -597,7 +634,10 @@ mod tests {
             ..BaParams::FRONTEND
         };
         let stats = SchurBa::default().solve(&mut p, &params).unwrap();
-        assert!(stats.cost_after < 1e-8 * stats.cost_before.max(1.0), "{stats:?}");
+        assert!(
+            stats.cost_after < 1e-8 * stats.cost_before.max(1.0),
+            "{stats:?}"
+        );
         for k in 2..4 {
             let e = p.poses[k].compose(&truth[k].inverse()).log();
             assert!(e.iter().all(|v| v.abs() < 1e-4), "pose {k}: {e:?}");
@@ -687,6 +727,10 @@ mod tests {
     fn shape_errors_are_reported() {
         let (mut p, _, _) = small_problem();
         p.targets.pop();
-        assert!(SchurBa::default().solve(&mut p, &BaParams::FRONTEND).is_err());
+        assert!(
+            SchurBa::default()
+                .solve(&mut p, &BaParams::FRONTEND)
+                .is_err()
+        );
     }
 }

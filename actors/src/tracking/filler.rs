@@ -119,7 +119,12 @@ impl Actor for Filler {
         for (frame, stamp_ns) in frames {
             if let Some(pose) = self.pose_at(frame, stamp_ns) {
                 let stamp_s = stamp_ns as f64 * 1e-9;
-                ctx.emit_at("poses", frame, stamp_ns, Payload::Pose(PoseStamped { stamp_s, pose }))?;
+                ctx.emit_at(
+                    "poses",
+                    frame,
+                    stamp_ns,
+                    Payload::Pose(PoseStamped { stamp_s, pose }),
+                )?;
             }
         }
         Ok(())
@@ -132,5 +137,117 @@ impl Actor for Filler {
     fn restore(&mut self, state: &[u8]) -> Result<(), ActorError> {
         self.st = postcard::from_bytes(state).map_err(|e| ActorError::Snapshot(e.to_string()))?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use hislam_msgs::{Camera, ImageF32, Keyframe, Meta};
+
+    use super::*;
+    use crate::tracking::synthetic::{drive, frame_msg};
+
+    fn kf(frame: u64, t: [f64; 3], yaw: f64, status: KeyframeStatus) -> Message {
+        let pose = Pose {
+            t,
+            q: [0.0, 0.0, (yaw / 2.0).sin(), (yaw / 2.0).cos()],
+        };
+        Message {
+            meta: Meta {
+                seq: 0,
+                frame,
+                stamp_ns: frame as i64 * 33_000_000,
+            },
+            payload: Payload::Keyframe(Arc::new(Keyframe {
+                pose,
+                inv_depth: ImageF32 {
+                    width: 1,
+                    height: 1,
+                    data: vec![0.5],
+                },
+                camera: Camera {
+                    width: 1,
+                    height: 1,
+                    fx: 1.0,
+                    fy: 1.0,
+                    cx: 0.0,
+                    cy: 0.0,
+                    distortion: vec![],
+                },
+                status,
+            })),
+        }
+    }
+
+    #[test]
+    fn every_frame_gets_an_interpolated_pose() {
+        let mut inputs: Vec<(&str, Message)> = (0..13).map(|k| ("frames", frame_msg(k))).collect();
+        inputs.push(("keyframes", kf(0, [0.0; 3], 0.0, KeyframeStatus::Active)));
+        inputs.push(("keyframes", kf(5, [9.0; 3], 0.0, KeyframeStatus::Active)));
+        inputs.push((
+            "keyframes",
+            kf(10, [1.0, 0.0, 0.0], 0.4, KeyframeStatus::Active),
+        ));
+        inputs.push(("keyframes", kf(5, [9.0; 3], 0.0, KeyframeStatus::Removed)));
+        // A later estimate supersedes the first one.
+        inputs.push((
+            "keyframes",
+            kf(10, [2.0, 0.0, 0.0], 0.4, KeyframeStatus::Active),
+        ));
+        let mut f = Filler::default();
+        let run = drive(&mut f, OUTPUTS, &inputs, true).unwrap();
+        assert_eq!(run.emitted.len(), 13);
+        let poses: Vec<(u64, Pose)> = run
+            .emitted
+            .iter()
+            .map(|e| match &e.payload {
+                Payload::Pose(p) => (e.frame, p.pose),
+                _ => unreachable!(),
+            })
+            .collect();
+        assert_eq!(
+            poses.iter().map(|p| p.0).collect::<Vec<_>>(),
+            (0..13).collect::<Vec<_>>()
+        );
+        // Halfway between keyframes 0 and 10: rotation half of 0.4 rad about z.
+        let q = poses[5].1.q;
+        assert!((2.0 * q[2].atan2(q[3]) - 0.2).abs() < 1e-9, "{q:?}");
+        // Removed keyframe 5 is not an anchor: the camera centre is not near (9, 9, 9).
+        assert!(poses[5].1.t[1].abs() < 1.0, "{:?}", poses[5].1.t);
+        // After the last keyframe the pose is held.
+        assert_eq!(poses[12].1, poses[10].1);
+        assert!((poses[10].1.t[0] - 2.0).abs() < 1e-12);
+        assert!(run.warnings.is_empty());
+    }
+
+    #[test]
+    fn snapshot_restore_and_errors() {
+        let mut f = Filler::default();
+        drive(
+            &mut f,
+            OUTPUTS,
+            &[("frames", frame_msg(0)), ("frames", frame_msg(1))],
+            false,
+        )
+        .unwrap();
+        let mut g = Filler::default();
+        g.restore(&f.snapshot().unwrap()).unwrap();
+        assert_eq!(g.st, f.st);
+        let run = drive(&mut g, OUTPUTS, &[], true).unwrap();
+        assert!(run.emitted.is_empty() && run.warnings.len() == 1);
+        let mut bad = kf(0, [f64::NAN, 0.0, 0.0], 0.0, KeyframeStatus::Active);
+        bad.meta.frame = 3;
+        assert!(drive(&mut g, OUTPUTS, &[("keyframes", bad)], false).is_err());
+        assert!(
+            drive(
+                &mut g,
+                OUTPUTS,
+                &[("frames", kf(0, [0.0; 3], 0.0, KeyframeStatus::Active))],
+                false
+            )
+            .is_err()
+        );
     }
 }

@@ -203,7 +203,10 @@ impl Frontend {
         if grid.h < 4 || grid.w < 4 {
             return Err(ActorError::input(
                 "keyframes",
-                format!("frame {}: image {}x{} is too small", msg.meta.frame, img.width, img.height),
+                format!(
+                    "frame {}: image {}x{} is too small",
+                    msg.meta.frame, img.width, img.height
+                ),
             ));
         }
         match self.st.grid {
@@ -255,7 +258,12 @@ impl Frontend {
             let excess = self.st.active.len() + new.len() - self.p.max_factors;
             // Retire the oldest (largest age; ties: lowest index first).
             let mut order: Vec<usize> = (0..self.st.active.len()).collect();
-            order.sort_by(|&a, &b| self.st.active[b].age.cmp(&self.st.active[a].age).then(a.cmp(&b)));
+            order.sort_by(|&a, &b| {
+                self.st.active[b]
+                    .age
+                    .cmp(&self.st.active[a].age)
+                    .then(a.cmp(&b))
+            });
             let mut gone: Vec<usize> = order.into_iter().take(excess).collect();
             gone.sort_unstable();
             for k in gone.into_iter().rev() {
@@ -320,7 +328,13 @@ impl Frontend {
         let mut weights = vec![0.0f32; ne * hw2];
         for (k, e) in self.st.active.iter().enumerate() {
             let (si, sj) = (&self.st.slots[e.i], &self.st.slots[e.j]);
-            reproject(&grid, &si.pose, &sj.pose, &si.disp, &mut self.coords[k * hw2..(k + 1) * hw2]);
+            reproject(
+                &grid,
+                &si.pose,
+                &sj.pose,
+                &si.disp,
+                &mut self.coords[k * hw2..(k + 1) * hw2],
+            );
             targets[k * hw2..(k + 1) * hw2].copy_from_slice(&e.target);
         }
         let mut sources: Vec<usize> = self.st.active.iter().map(|e| e.i).collect();
@@ -358,7 +372,10 @@ impl Frontend {
                 .map_err(|e| ActorError::failed(e.to_string()))?;
         }
         for (k, e) in self.st.active.iter_mut().enumerate() {
-            let (t, w) = (&targets[k * hw2..(k + 1) * hw2], &weights[k * hw2..(k + 1) * hw2]);
+            let (t, w) = (
+                &targets[k * hw2..(k + 1) * hw2],
+                &weights[k * hw2..(k + 1) * hw2],
+            );
             for q in 0..hw2 {
                 // Non-finite operator output is treated as "no information".
                 if t[q].is_finite() && w[q].is_finite() {
@@ -501,10 +518,16 @@ impl Frontend {
         // Remove redundant keyframes.
         let grid = self.grid()?;
         let mut removals = 0;
-        while self.st.slots.len() > self.p.init_min_keyframes && removals < self.p.init_max_removals {
+        while self.st.slots.len() > self.p.init_min_keyframes && removals < self.p.init_max_removals
+        {
             let m = self.st.slots.len();
             let best = (0..m - 2)
-                .map(|k| (frame_distance(&grid, &self.st.slots, k, k + 2, self.p.beta), k))
+                .map(|k| {
+                    (
+                        frame_distance(&grid, &self.st.slots, k, k + 2, self.p.beta),
+                        k,
+                    )
+                })
                 .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
             match best {
                 Some((d, k)) if d < self.p.keyframe_thresh => {
@@ -520,7 +543,12 @@ impl Frontend {
         self.proximity(0, 0, 2, self.p.init_nms, false)?;
         self.iterate(it, 1, false)?;
         // Scale normalisation: mean inverse depth becomes 1 / scale_multiplier.
-        let all: Vec<f32> = self.st.slots.iter().flat_map(|s| s.disp.iter().copied()).collect();
+        let all: Vec<f32> = self
+            .st
+            .slots
+            .iter()
+            .flat_map(|s| s.disp.iter().copied())
+            .collect();
         let s = mean(&all) * self.p.scale_multiplier;
         if !(s.is_finite() && s > 0.0) {
             return Err(ActorError::failed(format!(
@@ -580,7 +608,12 @@ impl Frontend {
         // Lost tracking: the new keyframe's edges carry (almost) no weight.
         let newest = t1 - 1;
         let (mut wsum, mut wcnt) = (0.0f64, 0usize);
-        for e in self.st.active.iter().filter(|e| e.i == newest || e.j == newest) {
+        for e in self
+            .st
+            .active
+            .iter()
+            .filter(|e| e.i == newest || e.j == newest)
+        {
             wsum += e.weight.iter().map(|&w| w as f64).sum::<f64>();
             wcnt += e.weight.len();
         }
@@ -602,7 +635,8 @@ impl Frontend {
         let grid = self.grid()?;
         let r = t1 - 2;
         let removable = t1 >= 4
-            && frame_distance(&grid, &self.st.slots, t1 - 3, r, self.p.beta) < self.p.keyframe_thresh
+            && frame_distance(&grid, &self.st.slots, t1 - 3, r, self.p.beta)
+                < self.p.keyframe_thresh
             && covisibility(&grid, &self.st.slots, r, &mut self.coords) < self.p.covis_thresh;
         if removable {
             let slot = self.remove_slot(r);
@@ -612,7 +646,9 @@ impl Frontend {
             self.iterate(self.p.iters2, t0, true)?;
         }
         self.forget_old();
-        Ok(t0.saturating_sub(3).min(self.st.slots.len().saturating_sub(1)))
+        Ok(t0
+            .saturating_sub(3)
+            .min(self.st.slots.len().saturating_sub(1)))
     }
 
     /// Drops images and inactive edges that can no longer take part (bounded memory).
@@ -652,7 +688,12 @@ impl Frontend {
             status,
         };
         if status == KeyframeStatus::Active || self.st.initialized {
-            ctx.emit_at("keyframes", s.frame, s.stamp_ns, Payload::Keyframe(Arc::new(kf)))?;
+            ctx.emit_at(
+                "keyframes",
+                s.frame,
+                s.stamp_ns,
+                Payload::Keyframe(Arc::new(kf)),
+            )?;
         }
         if status == KeyframeStatus::Active {
             let stamp_s = s.stamp_ns as f64 * 1e-9;
@@ -677,7 +718,10 @@ impl Frontend {
 impl Actor for Frontend {
     fn step(&mut self, port: &str, msg: &Message, ctx: &mut Ctx) -> Result<(), ActorError> {
         let Payload::Frame(frame) = &msg.payload else {
-            return Err(ActorError::input(port, format!("expected Frame, got {}", msg.payload.msg_type())));
+            return Err(ActorError::input(
+                port,
+                format!("expected Frame, got {}", msg.payload.msg_type()),
+            ));
         };
         if !frame.camera.distortion.iter().all(|&k| k == 0.0) && self.st.received == 0 {
             ctx.warn("tracking.frontend: frames carry lens distortion; the pinhole model ignores it (undistort in preprocessing)");
@@ -786,7 +830,11 @@ mod tests {
         // Scale normalisation held at init time: inverse depths stay in a sane normalised range.
         for s in &st.slots {
             let m = mean(&s.disp);
-            assert!(m > 0.05 && m < 5.0, "frame {} mean inverse depth {m}", s.frame);
+            assert!(
+                m > 0.05 && m < 5.0,
+                "frame {} mean inverse depth {m}",
+                s.frame
+            );
         }
         assert!(run.warnings.is_empty(), "{:?}", run.warnings);
     }
@@ -815,7 +863,9 @@ mod tests {
         let mut f = frontend(1.0, vec![17]);
         let run = drive(&mut f, OUTPUTS, &inputs(24), true).unwrap();
         assert!(
-            run.warnings.iter().any(|w| w.contains("frame 17: tracking lost")),
+            run.warnings
+                .iter()
+                .any(|w| w.contains("frame 17: tracking lost")),
             "{:?}",
             run.warnings
         );
@@ -854,10 +904,18 @@ mod tests {
         drive(&mut f, OUTPUTS, &inputs(14), false).unwrap();
         let n = f.st.slots.len();
         let after = f.st.slots[n - 1].clone();
-        let edges_before = f.st.active.iter().filter(|e| e.i == n - 1 || e.j == n - 1).count();
+        let edges_before =
+            f.st.active
+                .iter()
+                .filter(|e| e.i == n - 1 || e.j == n - 1)
+                .count();
         f.remove_slot(n - 2);
         assert_eq!(f.st.slots[n - 2], after);
-        let edges_after = f.st.active.iter().filter(|e| e.i == n - 2 || e.j == n - 2).count();
+        let edges_after =
+            f.st.active
+                .iter()
+                .filter(|e| e.i == n - 2 || e.j == n - 2)
+                .count();
         assert!(edges_after <= edges_before && edges_after > 0);
         assert!(f.st.active.iter().all(|e| e.i < n - 1 && e.j < n - 1));
     }
@@ -867,7 +925,11 @@ mod tests {
         let mut f = frontend(1.0, vec![]);
         let run = drive(&mut f, OUTPUTS, &inputs(6), true).unwrap();
         assert!(f.state().initialized);
-        assert!(run.warnings.iter().any(|w| w.contains("initialised on those")));
+        assert!(
+            run.warnings
+                .iter()
+                .any(|w| w.contains("initialised on those"))
+        );
         let kfs = final_keyframes(&run);
         assert!(kfs.len() >= 3);
 
@@ -881,7 +943,9 @@ mod tests {
         if let Payload::Frame(fr) = &mut m.payload {
             Arc::make_mut(fr).image.data.pop();
         }
-        let e = drive(&mut g, OUTPUTS, &[("keyframes", m)], false).err().unwrap();
+        let e = drive(&mut g, OUTPUTS, &[("keyframes", m)], false)
+            .err()
+            .unwrap();
         assert!(e.to_string().contains("bytes"), "{e}");
     }
 

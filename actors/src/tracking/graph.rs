@@ -87,12 +87,14 @@ pub fn frame_distance_dir(grid: &Grid, ti: &Se3, tj: &Se3, disp_i: &[f32], beta:
         let xf = r * x0 + t * d;
         let xt = x0 + t * d;
         if xf.z > 0.25 {
-            let f = ((fx * xf.x / xf.z + cx - u).powi(2) + (fy * xf.y / xf.z + cy - v).powi(2)).sqrt();
+            let f =
+                ((fx * xf.x / xf.z + cx - u).powi(2) + (fy * xf.y / xf.z + cy - v).powi(2)).sqrt();
             num += beta * f;
             den += beta;
         }
         if xt.z > 0.25 {
-            let f = ((fx * xt.x / xt.z + cx - u).powi(2) + (fy * xt.y / xt.z + cy - v).powi(2)).sqrt();
+            let f =
+                ((fx * xt.x / xt.z + cx - u).powi(2) + (fy * xt.y / xt.z + cy - v).powi(2)).sqrt();
             num += (1.0 - beta) * f;
             den += 1.0 - beta;
         }
@@ -121,7 +123,13 @@ pub fn covisibility(grid: &Grid, slots: &[Slot], i: usize, scratch: &mut Vec<f32
     let mut outside = vec![true; hw];
     scratch.resize(2 * hw, 0.0);
     for n in [i - 1, i + 1] {
-        reproject(grid, &slots[i].pose, &slots[n].pose, &slots[i].disp, scratch);
+        reproject(
+            grid,
+            &slots[i].pose,
+            &slots[n].pose,
+            &slots[i].disp,
+            scratch,
+        );
         for (k, o) in outside.iter_mut().enumerate() {
             let (u, v) = (scratch[2 * k], scratch[2 * k + 1]);
             let out = u < 0.0 || v < 0.0 || u > (grid.w - 1) as f32 || v > (grid.h - 1) as f32;
@@ -282,7 +290,10 @@ mod tests {
         // Moving far behind: too few valid pixels.
         let far = slot(3, Se3::exp(&[0.0, 0.0, -5.0, 0.0, 0.0, 0.0]));
         let s2 = vec![s[0].clone(), far];
-        assert_eq!(frame_distance_dir(&g, &s2[0].pose, &s2[1].pose, &s2[0].disp, 0.3), 1000.0);
+        assert_eq!(
+            frame_distance_dir(&g, &s2[0].pose, &s2[1].pose, &s2[0].disp, 0.3),
+            1000.0
+        );
     }
 
     #[test]

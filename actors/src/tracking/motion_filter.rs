@@ -118,6 +118,9 @@ pub fn coarse_gray(frame: &Frame) -> Gray {
     Gray { w, h, data }
 }
 
+/// Largest mean absolute intensity residual (intensities in [0, 1]) of a pixel counted in the mean.
+const MAX_RESIDUAL: f32 = 0.03;
+
 /// Dense pyramidal LK flow from `a` to `b` (same size); returns the mean flow magnitude (coarse
 /// pixels of `a`) over well-conditioned pixels, and their count.
 pub fn mean_flow(a: &Gray, b: &Gray, levels: usize, iters: usize, radius: usize) -> (f64, usize) {
@@ -172,7 +175,8 @@ pub fn mean_flow(a: &Gray, b: &Gray, levels: usize, iters: usize, radius: usize)
                                 let (xx, yy) = (x as isize + dx, y as isize + dy);
                                 let gx = 0.5 * (ia.at(xx + 1, yy) - ia.at(xx - 1, yy));
                                 let gy = 0.5 * (ia.at(xx, yy + 1) - ia.at(xx, yy - 1));
-                                let e = ib.sample(xx as f32 + f[0], yy as f32 + f[1]) - ia.at(xx, yy);
+                                let e =
+                                    ib.sample(xx as f32 + f[0], yy as f32 + f[1]) - ia.at(xx, yy);
                                 bx += gx * e;
                                 by += gy * e;
                             }
@@ -186,8 +190,26 @@ pub fn mean_flow(a: &Gray, b: &Gray, levels: usize, iters: usize, radius: usize)
                         }
                     }
                     if l == 0 {
-                        sum += ((f[0] * f[0] + f[1] * f[1]) as f64).sqrt();
-                        cnt += 1;
+                        // Keep pixels that stay inside the image and match well (robust mean).
+                        let (tx, ty) = (x as f32 + f[0], y as f32 + f[1]);
+                        let inside = tx >= 0.0
+                            && ty >= 0.0
+                            && tx <= (ia.w - 1) as f32
+                            && ty <= (ia.h - 1) as f32;
+                        let mut sad = 0.0f32;
+                        for dy in -r..=r {
+                            for dx in -r..=r {
+                                let (xx, yy) = (x as isize + dx, y as isize + dy);
+                                sad += (ib.sample(xx as f32 + f[0], yy as f32 + f[1])
+                                    - ia.at(xx, yy))
+                                .abs();
+                            }
+                        }
+                        let n = ((2 * r + 1) * (2 * r + 1)) as f32;
+                        if inside && sad / n < MAX_RESIDUAL {
+                            sum += ((f[0] * f[0] + f[1] * f[1]) as f64).sqrt();
+                            cnt += 1;
+                        }
                     }
                 }
                 next[y * ia.w + x] = f;
@@ -196,7 +218,11 @@ pub fn mean_flow(a: &Gray, b: &Gray, levels: usize, iters: usize, radius: usize)
         flow = next;
         fw = ia.w;
     }
-    if cnt == 0 { (0.0, 0) } else { (sum / cnt as f64, cnt) }
+    if cnt == 0 {
+        (0.0, 0)
+    } else {
+        (sum / cnt as f64, cnt)
+    }
 }
 
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -225,10 +251,16 @@ impl MotionFilter {
     pub fn build(table: &toml::Table, _b: &BuildCtx) -> Result<Box<dyn Actor>, ParamError> {
         let p: MotionFilterParams = parse_params(table)?;
         if !(p.thresh.is_finite() && p.thresh >= 0.0) {
-            return Err(ParamError::new(Some("thresh"), "must be a finite value >= 0"));
+            return Err(ParamError::new(
+                Some("thresh"),
+                "must be a finite value >= 0",
+            ));
         }
         if p.radius == 0 || p.levels == 0 {
-            return Err(ParamError::new(Some("radius"), "radius and levels must be >= 1"));
+            return Err(ParamError::new(
+                Some("radius"),
+                "radius and levels must be >= 1",
+            ));
         }
         Ok(Box::new(MotionFilter::new(p)))
     }
@@ -237,20 +269,35 @@ impl MotionFilter {
 impl Actor for MotionFilter {
     fn step(&mut self, port: &str, msg: &Message, ctx: &mut Ctx) -> Result<(), ActorError> {
         let Payload::Frame(frame) = &msg.payload else {
-            return Err(ActorError::input(port, format!("expected Frame, got {}", msg.payload.msg_type())));
-        };
-        let img = &frame.image;
-        if img.width < 32 || img.height < 32 || img.data.len() != (img.width * img.height * 3) as usize {
             return Err(ActorError::input(
                 port,
-                format!("frame {}: image {}x{} with {} bytes", msg.meta.frame, img.width, img.height, img.data.len()),
+                format!("expected Frame, got {}", msg.payload.msg_type()),
+            ));
+        };
+        let img = &frame.image;
+        if img.width < 32
+            || img.height < 32
+            || img.data.len() != (img.width * img.height * 3) as usize
+        {
+            return Err(ActorError::input(
+                port,
+                format!(
+                    "frame {}: image {}x{} with {} bytes",
+                    msg.meta.frame,
+                    img.width,
+                    img.height,
+                    img.data.len()
+                ),
             ));
         }
         let g = coarse_gray(frame);
         let m = match &self.st.reference {
             None => f64::INFINITY,
             Some(r) if r.w != g.w || r.h != g.h => {
-                return Err(ActorError::input(port, format!("frame {}: image size changed", msg.meta.frame)));
+                return Err(ActorError::input(
+                    port,
+                    format!("frame {}: image size changed", msg.meta.frame),
+                ));
             }
             Some(r) => mean_flow(r, &g, self.p.levels, self.p.iters, self.p.radius).0,
         };
@@ -259,7 +306,11 @@ impl Actor for MotionFilter {
         } else {
             self.p.thresh
         };
-        ctx.emit("motion", &msg.meta, Payload::Scalar(if m.is_finite() { m } else { 0.0 }))?;
+        ctx.emit(
+            "motion",
+            &msg.meta,
+            Payload::Scalar(if m.is_finite() { m } else { 0.0 }),
+        )?;
         if m > th {
             ctx.emit("keyframes", &msg.meta, Payload::Frame(Arc::clone(frame)))?;
             self.st.reference = Some(g);
@@ -288,5 +339,137 @@ impl Actor for MotionFilter {
     fn restore(&mut self, state: &[u8]) -> Result<(), ActorError> {
         self.st = postcard::from_bytes(state).map_err(|e| ActorError::Snapshot(e.to_string()))?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use hislam_msgs::{ImageRgb8, Meta};
+
+    use super::*;
+    use crate::tracking::synthetic::{camera, drive};
+
+    /// A smooth texture shifted right by `sx` and down by `sy` full-resolution pixels.
+    fn textured(k: u64, sx: f64, sy: f64, flat: bool) -> Message {
+        let (w, h) = (320usize, 240usize);
+        let mut data = Vec::with_capacity(w * h * 3);
+        for y in 0..h {
+            for x in 0..w {
+                let (xf, yf) = (x as f64 - sx, y as f64 - sy);
+                let v = if flat {
+                    100.0
+                } else {
+                    128.0
+                        + 50.0 * (xf * 0.05 + yf * 0.02).sin()
+                        + 40.0 * (yf * 0.07 - xf * 0.03).sin()
+                        + 25.0 * (0.09 * xf + 0.11 * yf).cos()
+                };
+                let b = v.clamp(0.0, 255.0) as u8;
+                data.extend_from_slice(&[b, b, b]);
+            }
+        }
+        Message {
+            meta: Meta {
+                seq: k,
+                frame: k,
+                stamp_ns: k as i64,
+            },
+            payload: Payload::Frame(Arc::new(Frame {
+                image: ImageRgb8 {
+                    width: w as u32,
+                    height: h as u32,
+                    data,
+                },
+                camera: camera(),
+            })),
+        }
+    }
+
+    fn gray(m: &Message) -> Gray {
+        match &m.payload {
+            Payload::Frame(f) => coarse_gray(f),
+            _ => unreachable!(),
+        }
+    }
+
+    #[test]
+    fn coarse_lk_recovers_a_known_shift() {
+        let a = gray(&textured(0, 0.0, 0.0, false));
+        for (sx, sy) in [(8.0, 0.0), (16.0, -8.0), (28.0, 12.0)] {
+            let b = gray(&textured(1, sx, sy, false));
+            let (m, n) = mean_flow(&a, &b, 3, 8, 2);
+            let want = (sx * sx + sy * sy as f64).sqrt() / 8.0;
+            assert!(n > 500, "{n} well-conditioned pixels");
+            assert!(
+                (m - want).abs() < 0.25 * want.max(1.0),
+                "shift ({sx},{sy}): {m} vs {want}"
+            );
+        }
+        let flat = gray(&textured(2, 0.0, 0.0, true));
+        assert_eq!(mean_flow(&flat, &flat, 3, 8, 2), (0.0, 0));
+    }
+
+    #[test]
+    fn keyframes_every_few_frames_last_at_stop_and_snapshot() {
+        const OUT: &[PortSpec] = OUTPUTS;
+        // 1 coarse px (8 full px) per frame; threshold 2.4 -> a keyframe every 3 frames.
+        let frames: Vec<(&str, Message)> = (0..11u64)
+            .map(|k| ("frames", textured(k, 8.0 * k as f64, 0.0, false)))
+            .collect();
+        let mut mf = MotionFilter::new(MotionFilterParams::default());
+        let run = drive(&mut mf, OUT, &frames, true).unwrap();
+        let kf: Vec<u64> = run
+            .emitted
+            .iter()
+            .filter(|e| e.port == 0)
+            .map(|e| e.frame)
+            .collect();
+        assert_eq!(kf, vec![0, 3, 6, 9, 10], "keyframes {kf:?}");
+        let motion: Vec<f64> = run
+            .emitted
+            .iter()
+            .filter_map(|e| match e.payload {
+                Payload::Scalar(s) if e.port == 1 => Some(s),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(motion.len(), 11);
+        assert!((motion[1] - 1.0).abs() < 0.25, "{motion:?}");
+
+        // Snapshot mid-stream and continue: same outputs.
+        let mut a = MotionFilter::new(MotionFilterParams::default());
+        let r1 = drive(&mut a, OUT, &frames[..5], false).unwrap();
+        let mut b = MotionFilter::new(MotionFilterParams::default());
+        b.restore(&a.snapshot().unwrap()).unwrap();
+        let r2 = drive(&mut b, OUT, &frames[5..], true).unwrap();
+        let mut joined = r1.emitted;
+        joined.extend(r2.emitted);
+        assert_eq!(joined, run.emitted);
+    }
+
+    #[test]
+    fn textureless_frames_give_no_keyframe_and_bad_input_errors() {
+        let frames: Vec<(&str, Message)> = (0..4u64)
+            .map(|k| ("frames", textured(k, 0.0, 0.0, true)))
+            .collect();
+        let mut mf = MotionFilter::new(MotionFilterParams {
+            last_is_keyframe: false,
+            ..MotionFilterParams::default()
+        });
+        let run = drive(&mut mf, OUTPUTS, &frames, true).unwrap();
+        let kf: Vec<u64> = run
+            .emitted
+            .iter()
+            .filter(|e| e.port == 0)
+            .map(|e| e.frame)
+            .collect();
+        assert_eq!(kf, vec![0]);
+        let mut bad = textured(0, 0.0, 0.0, false);
+        if let Payload::Frame(f) = &mut bad.payload {
+            Arc::make_mut(f).image.width = 10;
+        }
+        assert!(drive(&mut mf, OUTPUTS, &[("frames", bad)], false).is_err());
+        let t: toml::Table = "thresh = -1.0".parse().unwrap();
+        assert!(MotionFilter::build(&t, &BuildCtx::default()).is_err());
     }
 }

@@ -24,7 +24,11 @@ const HI: [f64; 3] = [2.5, 2.0, 4.0];
 /// True camera-to-world pose of synthetic frame `k` (`speed` scales the motion per frame).
 pub fn true_wc(k: u64, speed: f64) -> Se3 {
     let t = k as f64 * speed;
-    let c = Vector3::new(1.2 * (0.2 * t).sin(), 0.5 * (0.13 * t).sin(), 0.8 * (0.09 * t).sin());
+    let c = Vector3::new(
+        1.2 * (0.2 * t).sin(),
+        0.5 * (0.13 * t).sin(),
+        0.8 * (0.09 * t).sin(),
+    );
     let r = UnitQuaternion::from_euler_angles(
         0.1 * (0.07 * t).sin(),
         0.15 * (0.17 * t).sin(),
