@@ -4,7 +4,9 @@
 //! Units: poses are world-to-camera `T_cw`; inverse depth `d` in inverse world units on the
 //! coarse grid; targets and residuals in coarse pixels with the coarse intrinsics `K/8`.
 
-use nalgebra::{DMatrix, DVector, Matrix2x3, Matrix3, Matrix6, SMatrix, Vector3, Vector6};
+use nalgebra::{DMatrix, DVector, Matrix3, Matrix6, Vector3, Vector6};
+#[cfg(test)]
+use nalgebra::{Matrix2x3, SMatrix};
 
 use super::se3::{Se3, hat};
 

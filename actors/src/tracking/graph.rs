@@ -289,7 +289,7 @@ mod tests {
         assert!((d2 - 2.0).abs() < 1e-9, "{d2}");
         // Moving far behind: too few valid pixels.
         let far = slot(3, Se3::exp(&[0.0, 0.0, -5.0, 0.0, 0.0, 0.0]));
-        let s2 = vec![s[0].clone(), far];
+        let s2 = [s[0].clone(), far];
         assert_eq!(
             frame_distance_dir(&g, &s2[0].pose, &s2[1].pose, &s2[0].disp, 0.3),
             1000.0

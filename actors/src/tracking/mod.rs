@@ -6,6 +6,9 @@
 //! here ([`operator::Correspondence`], [`ba::BundleAdjuster`]) so the `kernels/flow` and
 //! `kernels/ba` implementations plug in with thin adapters.
 
+// Numeric loops index several arrays in lockstep; iterator chains would obscure them.
+#![allow(clippy::needless_range_loop)]
+
 pub mod ba;
 pub mod filler;
 pub mod frontend;

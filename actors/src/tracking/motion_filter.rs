@@ -398,7 +398,7 @@ mod tests {
         for (sx, sy) in [(8.0, 0.0), (16.0, -8.0), (28.0, 12.0)] {
             let b = gray(&textured(1, sx, sy, false));
             let (m, n) = mean_flow(&a, &b, 3, 8, 2);
-            let want = (sx * sx + sy * sy as f64).sqrt() / 8.0;
+            let want = (sx * sx + sy * sy).sqrt() / 8.0;
             assert!(n > 500, "{n} well-conditioned pixels");
             assert!(
                 (m - want).abs() < 0.25 * want.max(1.0),
