@@ -15,7 +15,7 @@ use hislam_runtime::{Actor, ActorError, BuildCtx, Ctx, ParamError, PortSpec, par
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use super::ba::{BaParams, BaProblem, BundleAdjuster, SchurBa};
+use super::ba::{BaParams, BaProblem, BundleAdjuster};
 use super::graph::{
     Edge, Grid, ProximitySettings, Slot, covisibility, frame_distance, mean, proximity_edges,
     reproject,
@@ -29,6 +29,8 @@ use super::se3::Se3;
 pub struct FrontendParams {
     /// Flow operator: `"classical"` (kernels/flow; see module docs for its state).
     pub flow: String,
+    /// BA solver: `"kernel"` (kernels/ba) or `"reference"` (the CPU reference in `tracking::ba`).
+    pub ba: String,
     /// Keyframes collected before initialisation.
     pub warmup: usize,
     /// If the stream ends before `warmup` keyframes, initialise anyway with at least this many.
@@ -75,6 +77,7 @@ impl Default for FrontendParams {
     fn default() -> Self {
         FrontendParams {
             flow: "classical".into(),
+            ba: "kernel".into(),
             warmup: 12,
             min_init_keyframes: 3,
             init_iters: 8,
@@ -153,12 +156,9 @@ impl Frontend {
     /// The factory's build function.
     pub fn build(table: &toml::Table, _b: &BuildCtx) -> Result<Box<dyn Actor>, ParamError> {
         let p: FrontendParams = parse_params(table)?;
+        let ba = super::make_ba(&p.ba)?;
         let flow = super::make_operator(&p.flow)?;
-        Ok(Box::new(Frontend::with_parts(
-            p,
-            flow,
-            Box::new(SchurBa::default()),
-        )))
+        Ok(Box::new(Frontend::with_parts(p, flow, ba)))
     }
 
     /// The current state (tests and diagnostics).
@@ -776,6 +776,8 @@ mod tests {
     use nalgebra::Vector3;
 
     use super::*;
+    use crate::tracking::ba::SchurBa;
+    use crate::tracking::kernel_ba::KernelBa;
     use crate::tracking::synthetic::{Oracle, Run, ate_sim3, drive, frame_msg, true_wc};
 
     fn frontend(speed: f64, blind: Vec<u64>) -> Frontend {
@@ -837,6 +839,24 @@ mod tests {
             );
         }
         assert!(run.warnings.is_empty(), "{:?}", run.warnings);
+    }
+
+    #[test]
+    fn kernel_ba_recovers_the_trajectory_too() {
+        let mut f = Frontend::with_parts(
+            FrontendParams::default(),
+            Box::new(Oracle {
+                speed: 1.0,
+                clamp: 4.0,
+                blind: vec![],
+            }),
+            Box::new(KernelBa),
+        );
+        let run = drive(&mut f, OUTPUTS, &inputs(24), true).unwrap();
+        let kfs = final_keyframes(&run);
+        assert!(kfs.len() >= 8);
+        let (rmse, _) = ate(&kfs, 1.0);
+        assert!(rmse < 0.01, "ATE {rmse} m");
     }
 
     #[test]

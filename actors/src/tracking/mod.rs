@@ -13,6 +13,7 @@ pub mod ba;
 pub mod filler;
 pub mod frontend;
 pub mod graph;
+pub mod kernel_ba;
 pub mod motion_filter;
 pub mod operator;
 pub mod se3;
@@ -31,6 +32,18 @@ pub fn make_operator(name: &str) -> Result<Box<dyn operator::Correspondence>, Pa
         other => Err(ParamError::new(
             Some("flow"),
             format!("unknown flow operator `{other}` (known: classical)"),
+        )),
+    }
+}
+
+/// Builds the BA solver named by the `ba` param of `tracking.frontend`.
+pub fn make_ba(name: &str) -> Result<Box<dyn ba::BundleAdjuster>, ParamError> {
+    match name {
+        "kernel" => Ok(Box::new(kernel_ba::KernelBa)),
+        "reference" => Ok(Box::new(ba::SchurBa::default())),
+        other => Err(ParamError::new(
+            Some("ba"),
+            format!("unknown BA solver `{other}` (known: kernel, reference)"),
         )),
     }
 }
