@@ -1,0 +1,195 @@
+//! Adapter from the frontend's [`Correspondence`] trait to the classical flow operator of
+//! `kernels/flow` ([`hislam_flow::flow_update`], spec §5.6), with the geometric validity test of
+//! §5.6 step 5 (`Z_j < 0.25` gives weight 0) and the damping of step 6.
+//!
+//! Image pyramids are cached per keyframe (by input-frame index). The cache is not part of the
+//! frontend's snapshot: it is a pure function of the keyframe images and is rebuilt on demand.
+
+use std::collections::BTreeMap;
+
+use hislam_flow::{EtaParams, FlowParams, GrayImage, Pyramid, eta_from_weights, flow_update};
+use nalgebra::Vector3;
+
+use super::operator::{Correspondence, FlowCall, FlowError, KeyframeView};
+
+/// The classical operator.
+#[derive(Debug, Default)]
+pub struct ClassicalFlow {
+    pub params: FlowParams,
+    pub eta: EtaParams,
+    cache: BTreeMap<u64, Pyramid>,
+}
+
+impl ClassicalFlow {
+    fn ensure(&mut self, kf: &KeyframeView) -> Result<(), FlowError> {
+        if self.cache.contains_key(&kf.frame) {
+            return Ok(());
+        }
+        let f = kf.image.ok_or_else(|| {
+            FlowError::Failed(format!(
+                "keyframe of frame {} has no image any more",
+                kf.frame
+            ))
+        })?;
+        let img = &f.image;
+        let g = GrayImage::from_rgb8(img.width as usize, img.height as usize, &img.data)
+            .map_err(|e| FlowError::Failed(format!("frame {}: {e}", kf.frame)))?;
+        let p =
+            Pyramid::new(&g).map_err(|e| FlowError::Failed(format!("frame {}: {e}", kf.frame)))?;
+        self.cache.insert(kf.frame, p);
+        Ok(())
+    }
+}
+
+impl Correspondence for ClassicalFlow {
+    fn update(&mut self, kfs: &[KeyframeView], c: FlowCall) -> Result<(), FlowError> {
+        let hw = c.h * c.w;
+        let [fx, fy, cx, cy] = c.intr;
+        let mut coords = vec![[0.0f32; 2]; hw];
+        for (e, &(i, j)) in c.edges.iter().enumerate() {
+            self.ensure(&kfs[i])?;
+            self.ensure(&kfs[j])?;
+            let o = e * hw * 2;
+            for (k, p) in coords.iter_mut().enumerate() {
+                *p = [c.coords1[o + 2 * k], c.coords1[o + 2 * k + 1]];
+            }
+            let (src, dst) = (&self.cache[&kfs[i].frame], &self.cache[&kfs[j].frame]);
+            let r = flow_update(src, dst, &coords, &self.params)
+                .map_err(|e| FlowError::Failed(format!("edge ({i}, {j}): {e}")))?;
+            let g = kfs[j].pose.compose(&kfs[i].pose.inverse());
+            let (rot, t) = (g.rot_mat(), g.trans());
+            for k in 0..hw {
+                let (u, v) = ((k % c.w) as f64, (k / c.w) as f64);
+                let x = rot * Vector3::new((u - cx) / fx, (v - cy) / fy, 1.0)
+                    + t * kfs[i].disp[k] as f64;
+                let ok = x.z >= 0.25;
+                c.targets[o + 2 * k] = r.target[k][0];
+                c.targets[o + 2 * k + 1] = r.target[k][1];
+                c.weights[o + 2 * k] = if ok { r.weight[k][0] } else { 0.0 };
+                c.weights[o + 2 * k + 1] = if ok { r.weight[k][1] } else { 0.0 };
+            }
+        }
+        // Damping per source from the mean weight of its outgoing edges (spec §5.6 step 6).
+        let mut per_edge: Vec<Vec<[f32; 2]>> = Vec::with_capacity(c.edges.len());
+        for e in 0..c.edges.len() {
+            let o = e * hw * 2;
+            per_edge.push(
+                c.weights[o..o + hw * 2]
+                    .chunks_exact(2)
+                    .map(|w| [w[0], w[1]])
+                    .collect(),
+            );
+        }
+        for (s, &src) in c.sources.iter().enumerate() {
+            let refs: Vec<&[[f32; 2]]> = c
+                .edges
+                .iter()
+                .zip(&per_edge)
+                .filter(|((i, _), _)| *i == src)
+                .map(|(_, w)| w.as_slice())
+                .collect();
+            let eta = eta_from_weights(&refs, hw, &self.eta)
+                .map_err(|e| FlowError::Failed(e.to_string()))?;
+            c.eta[s * hw..(s + 1) * hw].copy_from_slice(&eta);
+        }
+        Ok(())
+    }
+
+    fn forget(&mut self, frame: u64) {
+        self.cache.remove(&frame);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use hislam_msgs::{Frame, ImageRgb8};
+
+    use super::*;
+    use crate::tracking::se3::Se3;
+    use crate::tracking::synthetic::camera;
+
+    fn textured(sx: f64) -> Arc<Frame> {
+        let (w, h) = (320usize, 240usize);
+        let mut data = Vec::with_capacity(w * h * 3);
+        for y in 0..h {
+            for x in 0..w {
+                let (xf, yf) = (x as f64 - sx, y as f64);
+                let v = 128.0
+                    + 50.0 * (xf * 0.05 + yf * 0.02).sin()
+                    + 40.0 * (yf * 0.07 - xf * 0.03).sin()
+                    + 25.0 * (0.09 * xf + 0.11 * yf).cos();
+                let b = v.clamp(0.0, 255.0) as u8;
+                data.extend_from_slice(&[b, b, b]);
+            }
+        }
+        Arc::new(Frame {
+            image: ImageRgb8 {
+                width: w as u32,
+                height: h as u32,
+                data,
+            },
+            camera: camera(),
+        })
+    }
+
+    /// A pure 8-pixel shift moves the targets by one coarse pixel with confident weights.
+    #[test]
+    fn classical_operator_follows_a_shift() {
+        let (a, b) = (textured(0.0), textured(8.0));
+        let (h, w) = (30usize, 40usize);
+        let disp = vec![0.5f32; h * w];
+        let pose = Se3::IDENTITY;
+        let kfs = [
+            KeyframeView {
+                frame: 0,
+                image: Some(&a),
+                pose: &pose,
+                disp: &disp,
+            },
+            KeyframeView {
+                frame: 1,
+                image: Some(&b),
+                pose: &pose,
+                disp: &disp,
+            },
+        ];
+        let coords1: Vec<f32> = (0..h * w)
+            .flat_map(|k| [(k % w) as f32, (k / w) as f32])
+            .collect();
+        let mut targets = coords1.clone();
+        let mut weights = vec![0.0; h * w * 2];
+        let mut eta = vec![0.0; h * w];
+        let mut op = ClassicalFlow::default();
+        op.update(
+            &kfs,
+            FlowCall {
+                h,
+                w,
+                intr: [32.5, 32.5, 19.9, 14.9],
+                edges: &[(0, 1)],
+                coords1: &coords1,
+                targets: &mut targets,
+                weights: &mut weights,
+                sources: &[0],
+                eta: &mut eta,
+            },
+        )
+        .unwrap();
+        let (mut err, mut n, mut wsum) = (0.0f64, 0usize, 0.0f64);
+        for k in 0..h * w {
+            let (u, v) = ((k % w) as f32, (k / w) as f32);
+            if weights[2 * k] > 0.1 && weights[2 * k + 1] > 0.1 {
+                err += ((targets[2 * k] - u - 1.0).abs() + (targets[2 * k + 1] - v).abs()) as f64;
+                n += 1;
+            }
+            wsum += weights[2 * k] as f64;
+        }
+        assert!(n > h * w / 3, "{n} confident pixels");
+        assert!(err / (n as f64) < 0.1, "mean error {}", err / n as f64);
+        assert!(wsum > 0.0 && eta.iter().all(|&e| e > 0.0));
+        op.forget(0);
+        assert!(!op.cache.contains_key(&0));
+    }
+}
