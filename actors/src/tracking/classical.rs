@@ -192,4 +192,165 @@ mod tests {
         op.forget(0);
         assert!(!op.cache.contains_key(&0));
     }
+
+    /// Real data: the first `HISLAM_TUM_FRAMES` (default 150) frames of TUM fr1/rpy at 320x240
+    /// (2x2 box downsampling, distortion ignored), motion filter -> frontend -> filler, Sim3 ATE
+    /// against the ground truth. Prints the figures; asserts only that every frame got a pose.
+    #[test]
+    #[ignore = "needs ../shared/data/tum_fr1_rpy and ~1 min; run with --ignored --nocapture"]
+    fn tum_prefix_end_to_end() {
+        use crate::tracking::filler::{self, Filler};
+        use crate::tracking::frontend::{self, Frontend, FrontendParams};
+        use crate::tracking::kernel_ba::KernelBa;
+        use crate::tracking::motion_filter::{self, MotionFilter, MotionFilterParams};
+        use crate::tracking::synthetic::drive;
+        use hislam_msgs::{Camera, Message, Meta, Payload};
+
+        let root = std::env::var("HISLAM_DATA")
+            .map(std::path::PathBuf::from)
+            .unwrap_or_else(|_| {
+                std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data")
+            });
+        let dir = root.join("tum_fr1_rpy");
+        let list = std::fs::read_to_string(dir.join("rgb.txt"))
+            .unwrap_or_else(|e| panic!("{}: {e} (set HISLAM_DATA)", dir.display()));
+        let n: usize = std::env::var("HISLAM_TUM_FRAMES")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(150);
+        let mut frames = Vec::new();
+        for (k, line) in list
+            .lines()
+            .filter(|l| !l.starts_with('#'))
+            .take(n)
+            .enumerate()
+        {
+            let mut it = line.split_whitespace();
+            let (t, f) = (it.next().unwrap(), it.next().unwrap());
+            let img = image::open(dir.join(f)).unwrap().to_rgb8();
+            let (w, h) = (img.width() as usize / 2, img.height() as usize / 2);
+            let src = img.as_raw();
+            let mut data = vec![0u8; w * h * 3];
+            for y in 0..h {
+                for x in 0..w {
+                    for c in 0..3 {
+                        let s: u32 = [(0, 0), (1, 0), (0, 1), (1, 1)]
+                            .iter()
+                            .map(|(dx, dy)| src[((2 * y + dy) * 2 * w + 2 * x + dx) * 3 + c] as u32)
+                            .sum();
+                        data[(y * w + x) * 3 + c] = (s / 4) as u8;
+                    }
+                }
+            }
+            let stamp_ns = (t.parse::<f64>().unwrap() * 1e9).round() as i64;
+            frames.push(Message {
+                meta: Meta {
+                    seq: k as u64,
+                    frame: k as u64,
+                    stamp_ns,
+                },
+                payload: Payload::Frame(Arc::new(Frame {
+                    image: ImageRgb8 {
+                        width: w as u32,
+                        height: h as u32,
+                        data,
+                    },
+                    camera: Camera {
+                        width: w as u32,
+                        height: h as u32,
+                        fx: 517.306408 / 2.0,
+                        fy: 516.469215 / 2.0,
+                        cx: (318.643040 - 0.5) / 2.0,
+                        cy: (255.313989 - 0.5) / 2.0,
+                        distortion: vec![],
+                    },
+                })),
+            });
+        }
+        let t = std::time::Instant::now();
+        let mut mf = MotionFilter::new(MotionFilterParams::default());
+        let inputs: Vec<(&str, Message)> = frames.iter().map(|m| ("frames", m.clone())).collect();
+        let r = drive(&mut mf, motion_filter::OUTPUTS, &inputs, true).unwrap();
+        let kf_in: Vec<(&str, Message)> = r
+            .emitted
+            .iter()
+            .filter(|e| e.port == 0)
+            .map(|e| {
+                let meta = Meta {
+                    seq: 0,
+                    frame: e.frame,
+                    stamp_ns: e.stamp_ns,
+                };
+                (
+                    "keyframes",
+                    Message {
+                        meta,
+                        payload: e.payload.clone(),
+                    },
+                )
+            })
+            .collect();
+        let t_mf = t.elapsed().as_secs_f64();
+        let mut fe = Frontend::with_parts(
+            FrontendParams::default(),
+            Box::new(ClassicalFlow::default()),
+            Box::new(KernelBa),
+        );
+        let r2 = drive(&mut fe, frontend::OUTPUTS, &kf_in, true).unwrap();
+        let t_fe = t.elapsed().as_secs_f64() - t_mf;
+        let mut fin: Vec<(&str, Message)> = inputs.clone();
+        for e in r2.emitted.iter().filter(|e| e.port == 1) {
+            let meta = Meta {
+                seq: 0,
+                frame: e.frame,
+                stamp_ns: e.stamp_ns,
+            };
+            fin.push((
+                "keyframes",
+                Message {
+                    meta,
+                    payload: e.payload.clone(),
+                },
+            ));
+        }
+        let mut fl = Filler::default();
+        let r3 = drive(&mut fl, filler::OUTPUTS, &fin, true).unwrap();
+        let wall = t.elapsed().as_secs_f64();
+        let mut est = Vec::new();
+        for e in &r3.emitted {
+            if let Payload::Pose(p) = &e.payload {
+                let d = [
+                    p.pose.t[0],
+                    p.pose.t[1],
+                    p.pose.t[2],
+                    p.pose.q[0],
+                    p.pose.q[1],
+                    p.pose.q[2],
+                    p.pose.q[3],
+                ];
+                est.push(hislam_geom::StampedPose {
+                    stamp: p.stamp_s,
+                    pose: hislam_geom::Se3::from_data(&d).unwrap(),
+                });
+            }
+        }
+        let gt =
+            hislam_geom::tum::parse(&std::fs::read_to_string(dir.join("groundtruth.txt")).unwrap())
+                .unwrap();
+        let rep = hislam_geom::evaluate(&gt, &est, hislam_geom::Align::Sim3, 0.02).unwrap();
+        println!(
+            "TUM fr1/rpy first {n} frames at 320x240: {} keyframes in, {} kept, {} lost; Sim3 ATE RMSE {:.4} m (pairs {}); wall {:.1} s ({:.1} frames/s; motion filter {:.1} s, frontend {:.1} s); warnings {:?}",
+            kf_in.len(),
+            fe.state().slots.len(),
+            fe.state().lost,
+            rep.rmse,
+            rep.pairs,
+            wall,
+            n as f64 / wall,
+            t_mf,
+            t_fe,
+            r2.warnings
+        );
+        assert_eq!(est.len(), n);
+    }
 }
