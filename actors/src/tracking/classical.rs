@@ -268,7 +268,14 @@ mod tests {
             });
         }
         let t = std::time::Instant::now();
-        let mut mf = MotionFilter::new(MotionFilterParams::default());
+        let thresh = std::env::var("HISLAM_MF_THRESH")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(2.4);
+        let mut mf = MotionFilter::new(MotionFilterParams {
+            thresh,
+            ..MotionFilterParams::default()
+        });
         let inputs: Vec<(&str, Message)> = frames.iter().map(|m| ("frames", m.clone())).collect();
         let r = drive(&mut mf, motion_filter::OUTPUTS, &inputs, true).unwrap();
         let kf_in: Vec<(&str, Message)> = r
@@ -339,7 +346,7 @@ mod tests {
                 .unwrap();
         let rep = hislam_geom::evaluate(&gt, &est, hislam_geom::Align::Sim3, 0.02).unwrap();
         println!(
-            "TUM fr1/rpy first {n} frames at 320x240: {} keyframes in, {} kept, {} lost; Sim3 ATE RMSE {:.4} m (pairs {}); wall {:.1} s ({:.1} frames/s; motion filter {:.1} s, frontend {:.1} s); warnings {:?}",
+            "TUM fr1/rpy first {n} frames at 320x240, motion thresh {thresh}: {} keyframes in, {} kept, {} lost; Sim3 ATE RMSE {:.4} m (pairs {}); wall {:.1} s ({:.1} frames/s; motion filter {:.1} s, frontend {:.1} s); warnings {:?}",
             kf_in.len(),
             fe.state().slots.len(),
             fe.state().lost,
