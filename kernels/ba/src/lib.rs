@@ -6,13 +6,19 @@
 //! State units: coarse pixels for coordinates and intrinsics, inverse depth in 1/world units.
 //! Pixel `p = y·w + x` of a keyframe has coordinates `(u, v) = (x, y)`.
 
+// Small fixed-size index loops (6×6 blocks, 2 coordinates) read more clearly as index loops.
+#![allow(clippy::needless_range_loop)]
+
 pub mod distance;
 pub mod reproject;
 mod solve;
 
 pub use distance::{frame_distance, frame_distance_directed};
-pub use reproject::{EdgeGeometry, MIN_DEPTH, PixelJacobian, induced_coords, pixel_jacobian};
-pub use solve::{Linearization, SourceBlock, linearize};
+pub use reproject::{
+    EdgeGeometry, MIN_DEPTH, PixelJacobian, Sim3PixelJacobian, induced_coords, pixel_jacobian,
+    sim3_pixel_jacobian,
+};
+pub use solve::{Linearization, SourceBlock, cholesky_solve, linearize};
 
 use hislam_geom::{Se3, Vec6};
 
@@ -80,7 +86,9 @@ pub fn damping_from_operator(eta_net: f32) -> f32 {
     0.2 * eta_net + 1e-7
 }
 
-/// Solver settings. Defaults are the frontend's (spec §6.6).
+/// Solver settings. Defaults: the initialisation/frontend damping of spec §6.6 (ε = 0.1, λ = 1e-4,
+/// 2 iterations) with only pose 0 fixed (`t0 = 1`, the initialisation gauge); set `t0` per call
+/// site (frontend: `max(2, oldest active source + 1)`; global BA: 10).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct BaOptions {
     /// First optimised pose; poses `< t0` are fixed (gauge).
@@ -282,7 +290,7 @@ impl BaProblem {
             for p in 0..(self.h * self.w).min(e.target.len()).min(e.weight.len()) {
                 let (u, v) = ((p % self.w) as f64, (p / self.w) as f64);
                 let x = g.transform(k, u, v, disp[p] as f64);
-                if !(x[2] >= MIN_DEPTH) {
+                if x[2].is_nan() || x[2] < MIN_DEPTH {
                     continue;
                 }
                 let uv = reproject::project(k, &x);
@@ -310,7 +318,8 @@ pub fn ba_step(problem: &mut BaProblem, opts: &BaOptions) -> Result<BaStats, BaE
     let t1 = opts.t1.unwrap_or(problem.poses.len());
     let mut stats = BaStats::default();
     for it in 0..opts.iterations {
-        let lin = linearize(problem, opts.t0, t1, opts.weight_scale, opts.motion_only);
+        let lin =
+            solve::linearize_unchecked(problem, opts.t0, t1, opts.weight_scale, opts.motion_only);
         if it == 0 {
             stats.initial_cost = lin.cost;
         }
