@@ -9,8 +9,8 @@ pub mod ipc;
 pub mod rng;
 
 pub use actor::{
-    Actor, ActorError, ActorFactory, BuildCtx, BuildFn, Ctx, Emitted, ParamError, PortSpec, Registry,
-    RemoteHost, RemoteSpawn, parse_params,
+    Actor, ActorError, ActorFactory, BuildCtx, BuildFn, Ctx, Emitted, ParamError, PortSpec,
+    Registry, RemoteHost, RemoteSpawn, parse_params,
 };
 pub use hislam_msgs as msgs;
 pub use rng::actor_rng;

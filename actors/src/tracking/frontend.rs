@@ -976,5 +976,9 @@ mod tests {
         assert_eq!(e.key.as_deref(), Some("flow"));
         let t: toml::Table = "bogus = 1".parse().unwrap();
         assert!(Frontend::build(&t, &BuildCtx::default()).is_err());
+        // Defaults: classical flow (kernels/flow) and kernels/ba.
+        assert!(Frontend::build(&toml::Table::new(), &BuildCtx::default()).is_ok());
+        let t: toml::Table = "ba = \"reference\"".parse().unwrap();
+        assert!(Frontend::build(&t, &BuildCtx::default()).is_ok());
     }
 }

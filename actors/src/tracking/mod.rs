@@ -10,7 +10,6 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod ba;
-#[cfg(feature = "classical-flow")]
 pub mod classical;
 pub mod filler;
 pub mod frontend;
@@ -27,13 +26,7 @@ use hislam_runtime::{ActorFactory, ParamError, Registry};
 /// Builds the flow operator named by the `flow` param of `tracking.frontend`.
 pub fn make_operator(name: &str) -> Result<Box<dyn operator::Correspondence>, ParamError> {
     match name {
-        #[cfg(feature = "classical-flow")]
         "classical" => Ok(Box::new(classical::ClassicalFlow::default())),
-        #[cfg(not(feature = "classical-flow"))]
-        "classical" => Err(ParamError::new(
-            Some("flow"),
-            "the classical flow operator is not in this build (enable feature `classical-flow` of hislam-actors once kernels/flow is merged)",
-        )),
         other => Err(ParamError::new(
             Some("flow"),
             format!("unknown flow operator `{other}` (known: classical)"),
