@@ -11,6 +11,8 @@ pub mod source;
 pub mod testing;
 #[cfg(test)]
 pub(crate) mod testutil;
+// Tracking front end: motion filter, frontend (factor graph + BA), trajectory filler.
+pub mod tracking;
 
 /// A registry holding every actor type of this crate.
 pub fn registry() -> Registry {
@@ -27,4 +29,6 @@ pub fn register(registry: &mut Registry) {
     registry.register(preprocess::FACTORY);
     registry.register(sinks::TRAJECTORY_TUM);
     testing::register(registry);
+    // Tracking front end.
+    tracking::register(registry);
 }

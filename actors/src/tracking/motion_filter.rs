@@ -1,0 +1,475 @@
+//! `tracking.motion_filter`: keyframe selection (spec §3.2 with the classical replacement of §5.6).
+//!
+//! Each frame is reduced to a coarse grey image (1/8 resolution, box average of luma), and a dense
+//! pyramidal Lucas-Kanade flow from the last keyframe's coarse image is estimated. `m_t` is the
+//! mean flow magnitude in coarse pixels over the pixels whose LK system is well conditioned. A frame
+//! becomes a keyframe when `m_t > thresh` (or `init_thresh` before `warmup` keyframes), the first
+//! frame always, and the last frame at `stop()`. Frames without texture yield `m_t = 0` (no
+//! keyframe). This built-in flow is used until the dense flow of `kernels/flow` lands.
+
+use std::sync::Arc;
+
+use hislam_msgs::{Frame, Message, MsgType, Payload};
+use hislam_runtime::{Actor, ActorError, BuildCtx, Ctx, ParamError, PortSpec, parse_params};
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+
+/// Params of `tracking.motion_filter`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct MotionFilterParams {
+    /// Keyframe threshold on the mean coarse flow (coarse pixels).
+    pub thresh: f64,
+    /// Threshold before `warmup` keyframes were emitted (defaults to `thresh` when absent).
+    pub init_thresh: Option<f64>,
+    /// Keyframes counted as warm-up for `init_thresh`.
+    pub warmup: usize,
+    /// Pyramid levels of the coarse LK (level 0 = 1/8 resolution).
+    pub levels: usize,
+    /// Gauss-Newton iterations per level.
+    pub iters: usize,
+    /// LK window radius (coarse pixels).
+    pub radius: usize,
+    /// Emit the last frame as a keyframe at stop (spec: the last frame is always a keyframe).
+    pub last_is_keyframe: bool,
+}
+
+impl Default for MotionFilterParams {
+    fn default() -> Self {
+        MotionFilterParams {
+            thresh: 2.4,
+            init_thresh: None,
+            warmup: 12,
+            levels: 3,
+            iters: 6,
+            radius: 2,
+            last_is_keyframe: true,
+        }
+    }
+}
+
+pub const INPUTS: &[PortSpec] = &[PortSpec::required("frames", MsgType::Frame)];
+pub const OUTPUTS: &[PortSpec] = &[
+    PortSpec::required("keyframes", MsgType::Frame),
+    PortSpec::optional("motion", MsgType::Scalar),
+];
+
+/// A single-channel f32 image.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Gray {
+    pub w: usize,
+    pub h: usize,
+    pub data: Vec<f32>,
+}
+
+impl Gray {
+    #[inline]
+    fn at(&self, x: isize, y: isize) -> f32 {
+        let x = x.clamp(0, self.w as isize - 1) as usize;
+        let y = y.clamp(0, self.h as isize - 1) as usize;
+        self.data[y * self.w + x]
+    }
+
+    /// Bilinear sample with clamped borders.
+    #[inline]
+    fn sample(&self, x: f32, y: f32) -> f32 {
+        let (x0, y0) = (x.floor(), y.floor());
+        let (ax, ay) = (x - x0, y - y0);
+        let (xi, yi) = (x0 as isize, y0 as isize);
+        let a = self.at(xi, yi) * (1.0 - ax) + self.at(xi + 1, yi) * ax;
+        let b = self.at(xi, yi + 1) * (1.0 - ax) + self.at(xi + 1, yi + 1) * ax;
+        a * (1.0 - ay) + b * ay
+    }
+
+    /// 2x2 box downsampling.
+    fn half(&self) -> Gray {
+        let (w, h) = ((self.w / 2).max(1), (self.h / 2).max(1));
+        let mut data = Vec::with_capacity(w * h);
+        for y in 0..h {
+            for x in 0..w {
+                let (sx, sy) = (2 * x as isize, 2 * y as isize);
+                data.push(
+                    0.25 * (self.at(sx, sy)
+                        + self.at(sx + 1, sy)
+                        + self.at(sx, sy + 1)
+                        + self.at(sx + 1, sy + 1)),
+                );
+            }
+        }
+        Gray { w, h, data }
+    }
+}
+
+/// The coarse (1/8) grey image of an RGB frame, intensities in [0, 1].
+pub fn coarse_gray(frame: &Frame) -> Gray {
+    let (fw, fh) = (frame.image.width as usize, frame.image.height as usize);
+    let (w, h) = (fw / 8, fh / 8);
+    let mut data = vec![0.0f32; w * h];
+    let px = &frame.image.data;
+    for y in 0..h * 8 {
+        let row = &px[y * fw * 3..(y * fw + w * 8) * 3];
+        let dst = &mut data[(y / 8) * w..(y / 8 + 1) * w];
+        for (x, c) in row.chunks_exact(3).enumerate() {
+            dst[x / 8] += 0.299 * c[0] as f32 + 0.587 * c[1] as f32 + 0.114 * c[2] as f32;
+        }
+    }
+    let s = 1.0 / (64.0 * 255.0);
+    data.iter_mut().for_each(|v| *v *= s);
+    Gray { w, h, data }
+}
+
+/// Largest mean absolute intensity residual (intensities in [0, 1]) of a pixel counted in the mean.
+const MAX_RESIDUAL: f32 = 0.03;
+
+/// Dense pyramidal LK flow from `a` to `b` (same size); returns the mean flow magnitude (coarse
+/// pixels of `a`) over well-conditioned pixels, and their count.
+pub fn mean_flow(a: &Gray, b: &Gray, levels: usize, iters: usize, radius: usize) -> (f64, usize) {
+    let mut pa = vec![a.clone()];
+    let mut pb = vec![b.clone()];
+    for _ in 1..levels.max(1) {
+        let (na, nb) = (pa[pa.len() - 1].half(), pb[pb.len() - 1].half());
+        if na.w < 2 * radius + 2 || na.h < 2 * radius + 2 {
+            break;
+        }
+        pa.push(na);
+        pb.push(nb);
+    }
+    let r = radius as isize;
+    let (mut sum, mut cnt) = (0.0f64, 0usize);
+    // Per level, a flow field at that level's resolution, upsampled to the next.
+    let mut flow: Vec<[f32; 2]> = Vec::new();
+    let mut fw = 0usize;
+    for l in (0..pa.len()).rev() {
+        let (ia, ib) = (&pa[l], &pb[l]);
+        let mut next = vec![[0.0f32; 2]; ia.w * ia.h];
+        for y in 0..ia.h {
+            for x in 0..ia.w {
+                let init = if flow.is_empty() {
+                    [0.0, 0.0]
+                } else {
+                    let (px, py) = ((x / 2).min(fw - 1), (y / 2).min(flow.len() / fw - 1));
+                    let f = flow[py * fw + px];
+                    [2.0 * f[0], 2.0 * f[1]]
+                };
+                // Structure tensor of the template window.
+                let (mut sxx, mut sxy, mut syy) = (0.0f32, 0.0f32, 0.0f32);
+                for dy in -r..=r {
+                    for dx in -r..=r {
+                        let (xx, yy) = (x as isize + dx, y as isize + dy);
+                        let gx = 0.5 * (ia.at(xx + 1, yy) - ia.at(xx - 1, yy));
+                        let gy = 0.5 * (ia.at(xx, yy + 1) - ia.at(xx, yy - 1));
+                        sxx += gx * gx;
+                        sxy += gx * gy;
+                        syy += gy * gy;
+                    }
+                }
+                let det = sxx * syy - sxy * sxy;
+                let tr = sxx + syy;
+                let min_eig = 0.5 * (tr - ((sxx - syy).powi(2) + 4.0 * sxy * sxy).sqrt());
+                let mut f = init;
+                if min_eig > 1e-5 && det > 0.0 {
+                    for _ in 0..iters {
+                        let (mut bx, mut by) = (0.0f32, 0.0f32);
+                        for dy in -r..=r {
+                            for dx in -r..=r {
+                                let (xx, yy) = (x as isize + dx, y as isize + dy);
+                                let gx = 0.5 * (ia.at(xx + 1, yy) - ia.at(xx - 1, yy));
+                                let gy = 0.5 * (ia.at(xx, yy + 1) - ia.at(xx, yy - 1));
+                                let e =
+                                    ib.sample(xx as f32 + f[0], yy as f32 + f[1]) - ia.at(xx, yy);
+                                bx += gx * e;
+                                by += gy * e;
+                            }
+                        }
+                        let du = -(syy * bx - sxy * by) / det;
+                        let dv = -(sxx * by - sxy * bx) / det;
+                        f[0] += du.clamp(-2.0, 2.0);
+                        f[1] += dv.clamp(-2.0, 2.0);
+                        if du * du + dv * dv < 1e-4 {
+                            break;
+                        }
+                    }
+                    if l == 0 {
+                        // Keep pixels that stay inside the image and match well (robust mean).
+                        let (tx, ty) = (x as f32 + f[0], y as f32 + f[1]);
+                        let inside = tx >= 0.0
+                            && ty >= 0.0
+                            && tx <= (ia.w - 1) as f32
+                            && ty <= (ia.h - 1) as f32;
+                        let mut sad = 0.0f32;
+                        for dy in -r..=r {
+                            for dx in -r..=r {
+                                let (xx, yy) = (x as isize + dx, y as isize + dy);
+                                sad += (ib.sample(xx as f32 + f[0], yy as f32 + f[1])
+                                    - ia.at(xx, yy))
+                                .abs();
+                            }
+                        }
+                        let n = ((2 * r + 1) * (2 * r + 1)) as f32;
+                        if inside && sad / n < MAX_RESIDUAL {
+                            sum += ((f[0] * f[0] + f[1] * f[1]) as f64).sqrt();
+                            cnt += 1;
+                        }
+                    }
+                }
+                next[y * ia.w + x] = f;
+            }
+        }
+        flow = next;
+        fw = ia.w;
+    }
+    if cnt == 0 {
+        (0.0, 0)
+    } else {
+        (sum / cnt as f64, cnt)
+    }
+}
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+struct MfState {
+    reference: Option<Gray>,
+    keyframes: u64,
+    /// The latest frame that was not a keyframe (emitted at stop as the last frame).
+    pending: Option<Message>,
+}
+
+/// The motion-filter actor.
+#[derive(Debug)]
+pub struct MotionFilter {
+    p: MotionFilterParams,
+    st: MfState,
+}
+
+impl MotionFilter {
+    pub fn new(p: MotionFilterParams) -> MotionFilter {
+        MotionFilter {
+            p,
+            st: MfState::default(),
+        }
+    }
+
+    pub fn build(table: &toml::Table, _b: &BuildCtx) -> Result<Box<dyn Actor>, ParamError> {
+        let p: MotionFilterParams = parse_params(table)?;
+        if !(p.thresh.is_finite() && p.thresh >= 0.0) {
+            return Err(ParamError::new(
+                Some("thresh"),
+                "must be a finite value >= 0",
+            ));
+        }
+        if p.radius == 0 || p.levels == 0 {
+            return Err(ParamError::new(
+                Some("radius"),
+                "radius and levels must be >= 1",
+            ));
+        }
+        Ok(Box::new(MotionFilter::new(p)))
+    }
+}
+
+impl Actor for MotionFilter {
+    fn step(&mut self, port: &str, msg: &Message, ctx: &mut Ctx) -> Result<(), ActorError> {
+        let Payload::Frame(frame) = &msg.payload else {
+            return Err(ActorError::input(
+                port,
+                format!("expected Frame, got {}", msg.payload.msg_type()),
+            ));
+        };
+        let img = &frame.image;
+        if img.width < 32
+            || img.height < 32
+            || img.data.len() != (img.width * img.height * 3) as usize
+        {
+            return Err(ActorError::input(
+                port,
+                format!(
+                    "frame {}: image {}x{} with {} bytes",
+                    msg.meta.frame,
+                    img.width,
+                    img.height,
+                    img.data.len()
+                ),
+            ));
+        }
+        let g = coarse_gray(frame);
+        let m = match &self.st.reference {
+            None => f64::INFINITY,
+            Some(r) if r.w != g.w || r.h != g.h => {
+                return Err(ActorError::input(
+                    port,
+                    format!("frame {}: image size changed", msg.meta.frame),
+                ));
+            }
+            Some(r) => mean_flow(r, &g, self.p.levels, self.p.iters, self.p.radius).0,
+        };
+        let th = if self.st.keyframes < self.p.warmup as u64 {
+            self.p.init_thresh.unwrap_or(self.p.thresh)
+        } else {
+            self.p.thresh
+        };
+        ctx.emit(
+            "motion",
+            &msg.meta,
+            Payload::Scalar(if m.is_finite() { m } else { 0.0 }),
+        )?;
+        if m > th {
+            ctx.emit("keyframes", &msg.meta, Payload::Frame(Arc::clone(frame)))?;
+            self.st.reference = Some(g);
+            self.st.keyframes += 1;
+            self.st.pending = None;
+        } else {
+            self.st.pending = Some(msg.clone());
+        }
+        Ok(())
+    }
+
+    fn stop(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
+        if self.p.last_is_keyframe
+            && let Some(m) = self.st.pending.take()
+        {
+            ctx.emit("keyframes", &m.meta, m.payload.clone())?;
+            self.st.keyframes += 1;
+        }
+        Ok(())
+    }
+
+    fn snapshot(&self) -> Result<Vec<u8>, ActorError> {
+        postcard::to_stdvec(&self.st).map_err(|e| ActorError::Snapshot(e.to_string()))
+    }
+
+    fn restore(&mut self, state: &[u8]) -> Result<(), ActorError> {
+        self.st = postcard::from_bytes(state).map_err(|e| ActorError::Snapshot(e.to_string()))?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use hislam_msgs::{ImageRgb8, Meta};
+
+    use super::*;
+    use crate::tracking::synthetic::{camera, drive};
+
+    /// A smooth texture shifted right by `sx` and down by `sy` full-resolution pixels.
+    fn textured(k: u64, sx: f64, sy: f64, flat: bool) -> Message {
+        let (w, h) = (320usize, 240usize);
+        let mut data = Vec::with_capacity(w * h * 3);
+        for y in 0..h {
+            for x in 0..w {
+                let (xf, yf) = (x as f64 - sx, y as f64 - sy);
+                let v = if flat {
+                    100.0
+                } else {
+                    128.0
+                        + 50.0 * (xf * 0.05 + yf * 0.02).sin()
+                        + 40.0 * (yf * 0.07 - xf * 0.03).sin()
+                        + 25.0 * (0.09 * xf + 0.11 * yf).cos()
+                };
+                let b = v.clamp(0.0, 255.0) as u8;
+                data.extend_from_slice(&[b, b, b]);
+            }
+        }
+        Message {
+            meta: Meta {
+                seq: k,
+                frame: k,
+                stamp_ns: k as i64,
+            },
+            payload: Payload::Frame(Arc::new(Frame {
+                image: ImageRgb8 {
+                    width: w as u32,
+                    height: h as u32,
+                    data,
+                },
+                camera: camera(),
+            })),
+        }
+    }
+
+    fn gray(m: &Message) -> Gray {
+        match &m.payload {
+            Payload::Frame(f) => coarse_gray(f),
+            _ => unreachable!(),
+        }
+    }
+
+    #[test]
+    fn coarse_lk_recovers_a_known_shift() {
+        let a = gray(&textured(0, 0.0, 0.0, false));
+        for (sx, sy) in [(8.0, 0.0), (16.0, -8.0), (28.0, 12.0)] {
+            let b = gray(&textured(1, sx, sy, false));
+            let (m, n) = mean_flow(&a, &b, 3, 8, 2);
+            let want = (sx * sx + sy * sy).sqrt() / 8.0;
+            assert!(n > 500, "{n} well-conditioned pixels");
+            assert!(
+                (m - want).abs() < 0.25 * want.max(1.0),
+                "shift ({sx},{sy}): {m} vs {want}"
+            );
+        }
+        let flat = gray(&textured(2, 0.0, 0.0, true));
+        assert_eq!(mean_flow(&flat, &flat, 3, 8, 2), (0.0, 0));
+    }
+
+    #[test]
+    fn keyframes_every_few_frames_last_at_stop_and_snapshot() {
+        const OUT: &[PortSpec] = OUTPUTS;
+        // 1 coarse px (8 full px) per frame; threshold 2.4 -> a keyframe every 3 frames.
+        let frames: Vec<(&str, Message)> = (0..11u64)
+            .map(|k| ("frames", textured(k, 8.0 * k as f64, 0.0, false)))
+            .collect();
+        let mut mf = MotionFilter::new(MotionFilterParams::default());
+        let run = drive(&mut mf, OUT, &frames, true).unwrap();
+        let kf: Vec<u64> = run
+            .emitted
+            .iter()
+            .filter(|e| e.port == 0)
+            .map(|e| e.frame)
+            .collect();
+        assert_eq!(kf, vec![0, 3, 6, 9, 10], "keyframes {kf:?}");
+        let motion: Vec<f64> = run
+            .emitted
+            .iter()
+            .filter_map(|e| match e.payload {
+                Payload::Scalar(s) if e.port == 1 => Some(s),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(motion.len(), 11);
+        assert!((motion[1] - 1.0).abs() < 0.25, "{motion:?}");
+
+        // Snapshot mid-stream and continue: same outputs.
+        let mut a = MotionFilter::new(MotionFilterParams::default());
+        let r1 = drive(&mut a, OUT, &frames[..5], false).unwrap();
+        let mut b = MotionFilter::new(MotionFilterParams::default());
+        b.restore(&a.snapshot().unwrap()).unwrap();
+        let r2 = drive(&mut b, OUT, &frames[5..], true).unwrap();
+        let mut joined = r1.emitted;
+        joined.extend(r2.emitted);
+        assert_eq!(joined, run.emitted);
+    }
+
+    #[test]
+    fn textureless_frames_give_no_keyframe_and_bad_input_errors() {
+        let frames: Vec<(&str, Message)> = (0..4u64)
+            .map(|k| ("frames", textured(k, 0.0, 0.0, true)))
+            .collect();
+        let mut mf = MotionFilter::new(MotionFilterParams {
+            last_is_keyframe: false,
+            ..MotionFilterParams::default()
+        });
+        let run = drive(&mut mf, OUTPUTS, &frames, true).unwrap();
+        let kf: Vec<u64> = run
+            .emitted
+            .iter()
+            .filter(|e| e.port == 0)
+            .map(|e| e.frame)
+            .collect();
+        assert_eq!(kf, vec![0]);
+        let mut bad = textured(0, 0.0, 0.0, false);
+        if let Payload::Frame(f) = &mut bad.payload {
+            Arc::make_mut(f).image.width = 10;
+        }
+        assert!(drive(&mut mf, OUTPUTS, &[("frames", bad)], false).is_err());
+        let t: toml::Table = "thresh = -1.0".parse().unwrap();
+        assert!(MotionFilter::build(&t, &BuildCtx::default()).is_err());
+    }
+}
