@@ -170,6 +170,26 @@ pub fn verify(
         if only.is_some_and(|o| o != spec.id) {
             continue;
         }
+        // A run whose INPUT was itself a recording had its sources replaced by replayers of
+        // that recording: their outputs are copies of it, there is no actor to re-run.
+        if spec.factory.inputs.is_empty()
+            && build
+                .input
+                .as_deref()
+                .and_then(|p| p.extension())
+                .is_some_and(|e| e.eq_ignore_ascii_case("mcap"))
+        {
+            report.skipped.push(format!(
+                "{}: a source replayed from the recording the run read ({})",
+                spec.id,
+                build
+                    .input
+                    .as_deref()
+                    .unwrap_or(std::path::Path::new(""))
+                    .display()
+            ));
+            continue;
+        }
         let actor = match (spec.factory.build)(&spec.params, build) {
             Ok(a) => a,
             Err(e) => {
