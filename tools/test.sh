@@ -3,6 +3,12 @@
 # Vulkan device (lavapipe on a machine without a GPU: `apt-get install mesa-vulkan-drivers`).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# lavapipe (software Vulkan) for the WGSL tests, when no Vulkan driver is installed yet.
+if ! ls /usr/share/vulkan/icd.d/*.json >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1 \
+    && [ "$(id -u)" = 0 ]; then
+    DEBIAN_FRONTEND=noninteractive apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mesa-vulkan-drivers libvulkan1 >/dev/null
+fi
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-/tmp/xdg-runtime}"
 mkdir -p "$XDG_RUNTIME_DIR" && chmod 0700 "$XDG_RUNTIME_DIR"
 cargo test --workspace
