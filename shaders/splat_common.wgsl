@@ -8,10 +8,8 @@
 
 const TILE: u32 = 16u;
 const TILE_PIXELS: u32 = 256u;
-const ALPHA_MAX: f32 = 0.99;
-const ALPHA_MIN: f32 = 0.003921569; // 1 / 255
-const T_MIN: f32 = 0.0001;
-const NEAR_Z: f32 = 0.2;
+// The blending thresholds (alpha clamp/minimum, transmittance cut-off, near plane) and the
+// background come from `RenderOptions` through `Camera.opts` / `Camera.bg`.
 const DET_MIN: f32 = 1e-6;
 // Per (tile, Gaussian) partial gradient width: mean2d (2), conic (3), opacity (1), colour (3),
 // centre distance (1), ray-plane slope rho (2).
@@ -28,8 +26,12 @@ struct Camera {
     r2: vec4<f32>,
     // translation (xyz), w unused
     t: vec4<f32>,
-    // lim_x, lim_y (tangent clamps 1.3 tan(fov/2)), unused, unused
+    // lim_x, lim_y (tangent clamps fov_clamp tan(fov/2)), unused, unused
     lim: vec4<f32>,
+    // RenderOptions: near (world units), alpha_max, alpha_min, transmittance_min
+    opts: vec4<f32>,
+    // RenderOptions: background colour rgb (linear), unused
+    bg: vec4<f32>,
     // number of Gaussians, number of intersections, padded sort length, unused
     counts: vec4<u32>,
 };
@@ -91,14 +93,14 @@ fn sigmoid(x: f32) -> f32 {
 
 // Per-pixel blending weight of a projected Gaussian at offset d = mean2d - pixel.
 // Returns (alpha, G, power); alpha = 0 when the Gaussian is skipped at this pixel.
-fn splat_alpha(conic: vec3<f32>, opacity: f32, d: vec2<f32>) -> vec3<f32> {
+fn splat_alpha(conic: vec3<f32>, opacity: f32, d: vec2<f32>, alpha_max: f32, alpha_min: f32) -> vec3<f32> {
     let power = -0.5 * (conic.x * d.x * d.x + conic.z * d.y * d.y) - conic.y * d.x * d.y;
     if (power > 0.0) {
         return vec3<f32>(0.0, 0.0, power);
     }
     let g = exp(power);
-    let a = min(ALPHA_MAX, opacity * g);
-    if (a < ALPHA_MIN) {
+    let a = min(alpha_max, opacity * g);
+    if (a < alpha_min) {
         return vec3<f32>(0.0, g, power);
     }
     return vec3<f32>(a, g, power);
@@ -154,7 +156,7 @@ fn project_full(cam: Camera, g: GaussIn) -> ProjFull {
     let w = cam_rot(cam);
     let t = w * g.mean_op.xyz + cam.t.xyz;
     o.t = t;
-    if (!(t.z > NEAR_Z) || !finite3(t)) {
+    if (!(t.z > cam.opts.x) || !finite3(t)) {
         return o;
     }
     let qn2 = dot(g.quat, g.quat);
@@ -200,14 +202,14 @@ fn project_full(cam: Camera, g: GaussIn) -> ProjFull {
     o.hfac = sqrt(o.det / (o.det + DET_MIN) + DET_MIN);
     o.sig = sigmoid(g.mean_op.w);
     o.opacity = o.sig * o.hfac;
-    if (!(o.opacity >= ALPHA_MIN)) {
+    if (!(o.opacity >= cam.opts.z)) {
         return o;
     }
-    // Radius beyond which alpha < ALPHA_MIN along the major axis (tighter and safer than the
+    // Radius beyond which alpha < alpha_min along the major axis (tighter and safer than the
     // reference's 3 sigma: no pixel with alpha >= 1/255 is dropped; same as the CPU kernel).
     let mid = 0.5 * (o.cov.x + o.cov.z);
     let lam = mid + sqrt(max(0.1, mid * mid - o.det));
-    o.radius = ceil(sqrt(2.0 * log(o.opacity / ALPHA_MIN) * lam));
+    o.radius = ceil(sqrt(2.0 * log(o.opacity / cam.opts.z) * lam));
     o.mean2d = vec2<f32>(fx * ux + cam.intr.z, fy * uy + cam.intr.w);
     if (!finite3(o.conic) || !is_finite_f(o.radius) || !is_finite_f(o.mean2d.x) || !is_finite_f(o.mean2d.y)) {
         return o;

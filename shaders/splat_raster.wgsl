@@ -1,7 +1,8 @@
 // Forward step 5: one workgroup per 16x16 tile, one thread per pixel, front-to-back alpha
-// blending of the tile's depth-sorted Gaussians (spec 10.4): alpha = min(0.99, o exp(power)),
-// skipped below 1/255, the pixel stops before a Gaussian that would take the transmittance
-// below 1e-4. Outputs colour (black background), RaDe-GS z-depth normalised by the accumulated
+// blending of the tile's depth-sorted Gaussians (spec 10.4): alpha = min(alpha_max, o exp(power)),
+// skipped below alpha_min, the pixel stops before a Gaussian that would take the transmittance
+// below transmittance_min (RenderOptions, defaults 0.99, 1/255, 1e-4). Outputs colour (plus
+// T_final times the background), RaDe-GS z-depth normalised by the accumulated
 // alpha, accumulated alpha, and for the backward pass the final transmittance and the end of
 // the blended range in the sorted list.
 
@@ -35,13 +36,13 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
         let g = slot_gauss[vals[i]];
         let p = proj[g];
         let d = p.p0.xy - pix;
-        let al = splat_alpha(p.p1.xyz, p.p0.w, d);
+        let al = splat_alpha(p.p1.xyz, p.p0.w, d, cam.opts.y, cam.opts.z);
         let alpha = al.x;
         if (alpha == 0.0) {
             continue;
         }
         let t_next = t_acc * (1.0 - alpha);
-        if (t_next < T_MIN) {
+        if (t_next < cam.opts.w) {
             break;
         }
         let w = alpha * t_acc;
@@ -52,6 +53,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
         last = i + 1u;
     }
     let idx = py * cam.size.x + px;
+    c = c + t_acc * cam.bg.xyz;
     out_color[3u * idx] = c.x;
     out_color[3u * idx + 1u] = c.y;
     out_color[3u * idx + 2u] = c.z;

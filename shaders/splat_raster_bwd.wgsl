@@ -68,6 +68,8 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
             gcd[q] = vec4<f32>(gin.xyz, g_dacc);
             gal[q] = g_a;
             tcur[q] = out_tfinal[idx];
+            // The background is the farthest layer: dC/d(alpha_i) gets -T_final bg / (1 - alpha_i).
+            behind[q] = out_tfinal[idx] * dot(cam.bg.xyz, gin.xyz);
             lastp[q] = out_last[idx];
         }
     }
@@ -97,7 +99,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
                     }
                     let pix = vec2<f32>(f32(wid.x * TILE + q), f32(py));
                     let d = p.p0.xy - pix;
-                    let al = splat_alpha(conic, p.p0.w, d);
+                    let al = splat_alpha(conic, p.p0.w, d, cam.opts.y, cam.opts.z);
                     let alpha = al.x;
                     if (alpha == 0.0) {
                         continue;
@@ -113,7 +115,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
                     let d_dist = w * gq.w;
                     var d_op = 0.0;
                     var d_pow = 0.0;
-                    if (p.p0.w * al.y < ALPHA_MAX) {
+                    if (p.p0.w * al.y < cam.opts.y) {
                         d_op = d_alpha * al.y;
                         d_pow = d_alpha * p.p0.w * al.y;
                     }

@@ -11,7 +11,7 @@
 use std::time::Instant;
 
 use hislam_splat::gpu::{Context, OutputGrads};
-use hislam_splat::{Gaussians, RenderCamera};
+use hislam_splat::{Gaussians, RenderCamera, RenderOptions};
 
 /// Deterministic xorshift so the benchmark needs no extra dependencies.
 struct Rng(u64);
@@ -88,6 +88,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         color: vec![1.0 / p as f32; 3 * p],
         depth: vec![0.1 / p as f32; p],
         alpha: vec![0.0; p],
+        normal: Vec::new(),
     };
     println!("adapter: {}", ctx.adapter_name());
     let reps: usize = std::env::var("HISLAM_BENCH_REPS")
@@ -102,7 +103,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for &n in &counts {
         let g = scene(n);
         // Warm-up (pipeline caches, allocations).
-        let f = match ctx.render(&g, &cam) {
+        let f = match ctx.render(&g, &cam, &RenderOptions::default()) {
             Ok(f) => f,
             Err(e) => {
                 println!("{n:>9} forward failed: {e}");
@@ -118,10 +119,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let mut tfb = Vec::new();
         for _ in 0..reps.max(1) {
             let t0 = Instant::now();
-            let f = ctx.render(&g, &cam)?;
+            let f = ctx.render(&g, &cam, &RenderOptions::default())?;
             tf.push(t0.elapsed().as_secs_f64() * 1e3);
             let t0 = Instant::now();
-            let f2 = ctx.render(&g, &cam)?;
+            let f2 = ctx.render(&g, &cam, &RenderOptions::default())?;
             let gr = ctx.backward(&f2, &grads)?;
             tfb.push(t0.elapsed().as_secs_f64() * 1e3);
             std::hint::black_box((f.output.color.len(), gr.means.len()));

@@ -4,7 +4,9 @@ use std::sync::{Arc, Mutex};
 
 use bytemuck::{Pod, Zeroable};
 
-use crate::types::{Gaussians, RenderCamera, RenderOutput};
+use crate::types::{
+    GaussianGrads, Gaussians, OutputGrads, RenderCamera, RenderOptions, RenderOutput,
+};
 
 const COMMON: &str = include_str!("../../../../shaders/splat_common.wgsl");
 const SRC_PROJECT: &str = include_str!("../../../../shaders/splat_project.wgsl");
@@ -68,6 +70,8 @@ struct CameraU {
     t: [f32; 4],
     lim: [f32; 4],
     counts: [u32; 4],
+    opts: [f32; 4],
+    bg: [f32; 4],
 }
 
 #[repr(C)]
@@ -129,37 +133,26 @@ pub struct Forward {
     last: wgpu::Buffer,
 }
 
-/// Gradients of a scalar loss with respect to the rendered images (same layouts as
-/// [`RenderOutput`]: colour RGB interleaved, depth and alpha one value per pixel).
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct OutputGrads {
-    /// dL/d colour, `3 * width * height`.
-    pub color: Vec<f32>,
-    /// dL/d depth (z-depth, world units), `width * height`.
-    pub depth: Vec<f32>,
-    /// dL/d accumulated alpha, `width * height`.
-    pub alpha: Vec<f32>,
-}
-
-/// Gradients of the loss with respect to the stored Gaussian parameters (layout of
-/// [`Gaussians`]), plus the 2D-mean gradient used by densification.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct GaussianGrads {
-    /// dL/d mean (world).
-    pub means: Vec<[f32; 3]>,
-    /// dL/d quaternion wxyz as stored (unnormalised; includes the normalisation).
-    pub rotations: Vec<[f32; 4]>,
-    /// dL/d log-scale.
-    pub log_scales: Vec<[f32; 3]>,
-    /// dL/d opacity logit.
-    pub opacity_logits: Vec<f32>,
-    /// dL/d colour.
-    pub colors: Vec<[f32; 3]>,
-    /// dL/d projected mean in pixels (densification statistic).
-    pub means2d: Vec<[f32; 2]>,
-    /// dL/d(tau, phi) of the camera pose under the left perturbation
-    /// `T_cw <- Exp(tau, phi) T_cw` (translation first, rotation second, lietorch order).
-    pub pose: [f32; 6],
+/// Rejects options the kernels cannot honour (non-finite or out-of-range values) with a clear
+/// error; every finite in-range value is passed to the kernels.
+fn check_options(o: &RenderOptions) -> Result<(), GpuError> {
+    let ok = o.near.is_finite()
+        && o.alpha_max > 0.0
+        && o.alpha_max < 1.0
+        && o.alpha_min > 0.0
+        && o.alpha_min <= o.alpha_max
+        && o.transmittance_min >= 0.0
+        && o.transmittance_min < 1.0
+        && o.fov_clamp > 0.0
+        && o.fov_clamp.is_finite()
+        && o.background.iter().all(|v| v.is_finite());
+    if ok {
+        Ok(())
+    } else {
+        Err(GpuError::Input(format!(
+            "RenderOptions out of range (need finite near, 0 < alpha_min <= alpha_max < 1, 0 <= transmittance_min < 1, fov_clamp > 0, finite background): {o:?}"
+        )))
+    }
 }
 
 /// Workgroup counts (x, y) for `groups` workgroups, split over y beyond the 65535 limit.
@@ -378,7 +371,13 @@ impl Context {
         Ok(out)
     }
 
-    fn camera_uniform(cam: &RenderCamera, n_gauss: u32, n_isect: u32, n_pad: u32) -> CameraU {
+    fn camera_uniform(
+        cam: &RenderCamera,
+        opts: &RenderOptions,
+        n_gauss: u32,
+        n_isect: u32,
+        n_pad: u32,
+    ) -> CameraU {
         let r = cam.rot_cw;
         CameraU {
             size: [
@@ -393,12 +392,24 @@ impl Context {
             r2: [r[2][0], r[2][1], r[2][2], 0.0],
             t: [cam.t_cw[0], cam.t_cw[1], cam.t_cw[2], 0.0],
             lim: [
-                1.3 * 0.5 * cam.width as f32 / cam.fx,
-                1.3 * 0.5 * cam.height as f32 / cam.fy,
+                opts.fov_clamp * cam.width as f32 / (2.0 * cam.fx),
+                opts.fov_clamp * cam.height as f32 / (2.0 * cam.fy),
                 0.0,
                 0.0,
             ],
             counts: [n_gauss, n_isect, n_pad, 0],
+            opts: [
+                opts.near,
+                opts.alpha_max,
+                opts.alpha_min,
+                opts.transmittance_min,
+            ],
+            bg: [
+                opts.background[0],
+                opts.background[1],
+                opts.background[2],
+                0.0,
+            ],
         }
     }
 
@@ -439,8 +450,17 @@ impl Context {
         Ok(total)
     }
 
-    /// Renders `gaussians` from `cam`: colour, RaDe-GS depth, alpha and normals.
-    pub fn render(&self, gaussians: &Gaussians, cam: &RenderCamera) -> Result<Forward, GpuError> {
+    /// Renders `gaussians` from `cam` with the rasterizer constants `opts` (near plane, alpha
+    /// clamp and minimum, transmittance cut-off, EWA field-of-view clamp, background; passed to
+    /// the kernels as uniforms): colour, RaDe-GS depth, alpha and normals, as
+    /// [`crate::cpu::forward`] does.
+    pub fn render(
+        &self,
+        gaussians: &Gaussians,
+        cam: &RenderCamera,
+        opts: &RenderOptions,
+    ) -> Result<Forward, GpuError> {
+        check_options(opts)?;
         let n = gaussians.len();
         if gaussians.rotations.len() != n
             || gaussians.log_scales.len() != n
@@ -505,7 +525,7 @@ impl Context {
 
         let cam_buf = self.upload(
             "camera",
-            &[Self::camera_uniform(cam, n_gauss, 0, 0)],
+            &[Self::camera_uniform(cam, opts, n_gauss, 0, 0)],
             wgpu::BufferUsages::UNIFORM,
         )?;
         let gauss_buf = self.upload("gaussians", &packed, wgpu::BufferUsages::STORAGE)?;
@@ -553,7 +573,7 @@ impl Context {
         self.queue.write_buffer(
             &cam_buf,
             0,
-            bytemuck::bytes_of(&Self::camera_uniform(cam, n_gauss, n_isect, n_pad)),
+            bytemuck::bytes_of(&Self::camera_uniform(cam, opts, n_gauss, n_isect, n_pad)),
         );
 
         let np = u64::from(n_pad);
@@ -732,32 +752,72 @@ impl Context {
         Ok(times[2])
     }
 
-    /// Gradients of a loss with respect to the Gaussians of `fwd`, given the loss gradients with
-    /// respect to its colour, depth and alpha images. Bit-identical across runs.
+    /// Gradients of a loss with respect to the Gaussians of `fwd` and the camera pose, given the
+    /// loss gradients with respect to its colour, depth, alpha and normal images (crate-level
+    /// [`OutputGrads`]; an empty vector means no gradient through that output). The normal
+    /// gradient is chained into a depth gradient on the CPU with
+    /// [`crate::cpu::normals_from_depth_backward`] (an O(pixels) pass). Returns the crate-level
+    /// [`GaussianGrads`] (incl. `mean2d_norm` and `pose`), as [`crate::cpu::backward`] does.
+    /// Bit-identical across runs.
     pub fn backward(&self, fwd: &Forward, grads: &OutputGrads) -> Result<GaussianGrads, GpuError> {
         let (w, h) = (fwd.camera.width, fwd.camera.height);
         let p = (w as usize) * (h as usize);
-        if grads.color.len() != 3 * p || grads.depth.len() != p || grads.alpha.len() != p {
-            return Err(GpuError::Input(format!(
-                "output gradients for a {w}x{h} image need {} colour, {p} depth and {p} alpha values, got {}, {}, {}",
-                3 * p,
-                grads.color.len(),
-                grads.depth.len(),
-                grads.alpha.len()
-            )));
+        let check = |name: &str, v: &[f32], want: usize| -> Result<(), GpuError> {
+            if !v.is_empty() && v.len() != want {
+                return Err(GpuError::Input(format!(
+                    "OutputGrads.{name} for a {w}x{h} image needs {want} values (or none), got {}",
+                    v.len()
+                )));
+            }
+            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+                return Err(GpuError::Input(format!(
+                    "OutputGrads.{name}[{i}] is not finite ({})",
+                    v[i]
+                )));
+            }
+            Ok(())
+        };
+        check("color", &grads.color, 3 * p)?;
+        check("depth", &grads.depth, p)?;
+        check("alpha", &grads.alpha, p)?;
+        check("normal", &grads.normal, 3 * p)?;
+        let mut g_depth = if grads.depth.is_empty() {
+            vec![0.0f32; p]
+        } else {
+            grads.depth.clone()
+        };
+        if !grads.normal.is_empty() {
+            crate::cpu::normals_from_depth_backward(
+                &fwd.output.depth,
+                &fwd.camera,
+                &grads.normal,
+                &mut g_depth,
+            );
         }
+        let zeros3 = vec![0.0f32; 3 * p];
+        let g_color: &[f32] = if grads.color.is_empty() {
+            &zeros3
+        } else {
+            &grads.color
+        };
+        let zeros1 = vec![0.0f32; p];
+        let g_alpha: &[f32] = if grads.alpha.is_empty() {
+            &zeros1
+        } else {
+            &grads.alpha
+        };
         let gcd: Vec<[f32; 4]> = (0..p)
             .map(|i| {
                 [
-                    grads.color[3 * i],
-                    grads.color[3 * i + 1],
-                    grads.color[3 * i + 2],
-                    grads.depth[i],
+                    g_color[3 * i],
+                    g_color[3 * i + 1],
+                    g_color[3 * i + 2],
+                    g_depth[i],
                 ]
             })
             .collect();
         let gcd_buf = self.upload("grad colour depth", &gcd, wgpu::BufferUsages::STORAGE)?;
-        let ga_buf = self.upload("grad alpha", &grads.alpha, wgpu::BufferUsages::STORAGE)?;
+        let ga_buf = self.upload("grad alpha", g_alpha, wgpu::BufferUsages::STORAGE)?;
         let ni = u64::from(fwd.n_intersections);
         let part: Vec<wgpu::Buffer> = (0..NPART / 4)
             .map(|k| self.storage(&format!("partials {k}"), ni * 16))
@@ -824,7 +884,7 @@ impl Context {
             rotations: raw.iter().map(|r| [r[4], r[5], r[6], r[7]]).collect(),
             log_scales: raw.iter().map(|r| [r[8], r[9], r[10]]).collect(),
             colors: raw.iter().map(|r| [r[12], r[13], r[14]]).collect(),
-            means2d: raw.iter().map(|r| [r[11], r[15]]).collect(),
+            mean2d_norm: raw.iter().map(|r| r[11].hypot(r[15])).collect(),
             pose: [pr[0], pr[1], pr[2], pr[4], pr[5], pr[6]],
         })
     }

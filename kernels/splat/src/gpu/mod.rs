@@ -15,7 +15,10 @@
 
 mod host;
 
-pub use host::{Context, ContextOptions, Forward, GaussianGrads, GpuError, OutputGrads};
+pub use host::{Context, ContextOptions, Forward, GpuError};
+
+// The gradient types are the crate-level ones, shared with the CPU kernels.
+pub use crate::types::{GaussianGrads, OutputGrads};
 
 #[cfg(test)]
 mod tests;
