@@ -28,12 +28,12 @@ struct Camera {
     t: vec4<f32>,
     // lim_x, lim_y (tangent clamps fov_clamp tan(fov/2)), unused, unused
     lim: vec4<f32>,
+    // number of Gaussians, number of intersections, padded sort length, unused
+    counts: vec4<u32>,
     // RenderOptions: near (world units), alpha_max, alpha_min, transmittance_min
     opts: vec4<f32>,
     // RenderOptions: background colour rgb (linear), unused
     bg: vec4<f32>,
-    // number of Gaussians, number of intersections, padded sort length, unused
-    counts: vec4<u32>,
 };
 
 // One input Gaussian: mean xyz + opacity logit, quaternion wxyz, log-scale xyz, linear RGB.
