@@ -409,7 +409,9 @@ fn forward_matches_brute_force() {
 
 fn forward_case(ctx: &Context, cam: &RenderCamera, g: &Gaussians) {
     let cam = *cam;
-    let fwd = ctx.render(g, &cam, &RenderOptions::default()).expect("render");
+    let fwd = ctx
+        .render(g, &cam, &RenderOptions::default())
+        .expect("render");
     let (r, _) = render64(&cam, &all_params(g), None);
     let out = &fwd.output;
     assert!(
@@ -461,7 +463,10 @@ fn rade_depth_follows_a_tilted_plane() {
         colors: vec![[1.0, 1.0, 1.0]],
         anchors: vec![0],
     };
-    let out = ctx.render(&g, &cam, &RenderOptions::default()).expect("render").output;
+    let out = ctx
+        .render(&g, &cam, &RenderOptions::default())
+        .expect("render")
+        .output;
     let (mut worst, mut worst_biased, mut n) = (0.0f64, 0.0f64, 0);
     for y in 0..48 {
         for x in 0..64 {
@@ -565,7 +570,9 @@ fn backward_matches_frozen_branch_central_differences() {
 fn backward_case(ctx: &Context, cam: &RenderCamera, g: &Gaussians) {
     let cam = *cam;
     let wt = loss_weights(3, cam.width, cam.height);
-    let fwd = ctx.render(g, &cam, &RenderOptions::default()).expect("render");
+    let fwd = ctx
+        .render(g, &cam, &RenderOptions::default())
+        .expect("render");
     let grads = ctx.backward(&fwd, &wt).expect("backward");
     let ps = all_params(g);
     let (_, masks) = render64(&cam, &ps, None);
@@ -630,7 +637,9 @@ fn two_runs_are_bit_identical() {
     let g = scene(5, 400, 20, 0.06);
     let wt = loss_weights(9, cam.width, cam.height);
     let run = || -> (RenderOutput, GaussianGrads) {
-        let f = ctx.render(&g, &cam, &RenderOptions::default()).expect("render");
+        let f = ctx
+            .render(&g, &cam, &RenderOptions::default())
+            .expect("render");
         let gr = ctx.backward(&f, &wt).expect("backward");
         (f.output, gr)
     };
@@ -675,7 +684,9 @@ fn garbage_inputs_give_finite_outputs() {
             _ => g.colors[i][rng.random_range(0..3)] = v,
         }
     }
-    let fwd = ctx.render(&g, &cam, &RenderOptions::default()).expect("render");
+    let fwd = ctx
+        .render(&g, &cam, &RenderOptions::default())
+        .expect("render");
     let o = &fwd.output;
     for (name, v) in [
         ("colour", &o.color),
@@ -733,7 +744,10 @@ fn normals_of_a_fronto_parallel_wall_face_the_camera() {
         colors: vec![[1.0, 1.0, 1.0]],
         anchors: vec![0],
     };
-    let out = ctx.render(&g, &cam, &RenderOptions::default()).expect("render").output;
+    let out = ctx
+        .render(&g, &cam, &RenderOptions::default())
+        .expect("render")
+        .output;
     let i = 24 * 64 + 32;
     let n = &out.normal[3 * i..3 * i + 3];
     assert!(
@@ -751,7 +765,9 @@ fn normals_of_a_fronto_parallel_wall_face_the_camera() {
 fn empty_scene_renders_black() {
     let Some(ctx) = context() else { return };
     let cam = camera(40, 24);
-    let fwd = ctx.render(&Gaussians::default(), &cam, &RenderOptions::default()).expect("render");
+    let fwd = ctx
+        .render(&Gaussians::default(), &cam, &RenderOptions::default())
+        .expect("render");
     assert_eq!(fwd.n_intersections, 0);
     assert!(fwd.output.color.iter().all(|&c| c == 0.0));
     assert!(fwd.output.alpha.iter().all(|&a| a == 0.0));
