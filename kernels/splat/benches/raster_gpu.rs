@@ -3,15 +3,16 @@
 //!
 //! `cargo bench -p hislam-splat --features gpu --bench raster_gpu [-- 50000 200000]`
 //!
-//! Baseline measured in the same run: a device-side buffer copy of the Gaussian parameters and
-//! the image-sized outputs (the memory-bandwidth floor of a pass over the same data), reported as
-//! bytes per second. The CPU reference kernel (branch `splat-cpu`) is not merged yet; once it is,
-//! its forward/backward should be timed here on the same scenes.
+//! Baselines measured in the same run on the same scenes: the CPU reference kernel
+//! (`cpu::forward`, `cpu::backward`, single-threaded), and a device-side buffer copy of the
+//! Gaussian parameters and the image-sized outputs (the memory-bandwidth floor of a pass over
+//! the same data), reported as bytes per second. Columns `fwd x` / `f+b x` are CPU time over
+//! WGSL time (> 1: the WGSL kernel is faster).
 
 use std::time::Instant;
 
-use hislam_splat::gpu::{Context, OutputGrads};
-use hislam_splat::{Gaussians, RenderCamera, RenderOptions};
+use hislam_splat::gpu::Context;
+use hislam_splat::{Gaussians, OutputGrads, RenderCamera, RenderOptions, cpu};
 
 /// Deterministic xorshift so the benchmark needs no extra dependencies.
 struct Rng(u64);
@@ -90,20 +91,32 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         alpha: vec![0.0; p],
         normal: Vec::new(),
     };
+    let opts = RenderOptions::default();
     println!("adapter: {}", ctx.adapter_name());
     let reps: usize = std::env::var("HISLAM_BENCH_REPS")
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(3);
-    println!("image {w}x{h}, after one warm-up run, median of {reps} (HISLAM_BENCH_REPS)");
     println!(
-        "{:>9} {:>12} {:>12} {:>14} {:>16}",
-        "gaussians", "isects", "fwd ms", "fwd+bwd ms", "copy GB/s (base)"
+        "image {w}x{h}, after one warm-up run, median of {reps} (HISLAM_BENCH_REPS); \
+         CPU = hislam_splat::cpu (single thread), WGSL = gpu::Context on the adapter above"
+    );
+    println!(
+        "{:>9} {:>9} {:>11} {:>11} {:>11} {:>11} {:>8} {:>8} {:>10}",
+        "gaussians",
+        "isects",
+        "cpu fwd ms",
+        "wgsl fwd",
+        "cpu f+b ms",
+        "wgsl f+b",
+        "fwd x",
+        "f+b x",
+        "copy GB/s"
     );
     for &n in &counts {
         let g = scene(n);
         // Warm-up (pipeline caches, allocations).
-        let f = match ctx.render(&g, &cam, &RenderOptions::default()) {
+        let f = match ctx.render(&g, &cam, &opts) {
             Ok(f) => f,
             Err(e) => {
                 println!("{n:>9} forward failed: {e}");
@@ -112,29 +125,42 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         };
         let isects = f.n_intersections;
         if let Err(e) = ctx.backward(&f, &grads) {
-            println!("{n:>9} {isects:>12} backward failed: {e}");
+            println!("{n:>9} {isects:>9} backward failed: {e}");
             continue;
         }
-        let mut tf = Vec::new();
-        let mut tfb = Vec::new();
+        let (mut tf, mut tfb, mut cf, mut cfb) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for _ in 0..reps.max(1) {
             let t0 = Instant::now();
-            let f = ctx.render(&g, &cam, &RenderOptions::default())?;
+            let f = ctx.render(&g, &cam, &opts)?;
             tf.push(t0.elapsed().as_secs_f64() * 1e3);
             let t0 = Instant::now();
-            let f2 = ctx.render(&g, &cam, &RenderOptions::default())?;
+            let f2 = ctx.render(&g, &cam, &opts)?;
             let gr = ctx.backward(&f2, &grads)?;
             tfb.push(t0.elapsed().as_secs_f64() * 1e3);
             std::hint::black_box((f.output.color.len(), gr.means.len()));
+
+            let t0 = Instant::now();
+            let (out, _) = cpu::forward(&g, &cam, &opts)?;
+            cf.push(t0.elapsed().as_secs_f64() * 1e3);
+            let t0 = Instant::now();
+            let (_, state) = cpu::forward(&g, &cam, &opts)?;
+            let cg = cpu::backward(&g, &cam, &opts, &state, &grads)?;
+            cfb.push(t0.elapsed().as_secs_f64() * 1e3);
+            std::hint::black_box((out.color.len(), cg.means.len()));
         }
         let bytes = (n * 64 + p * 40) as u64;
         let copy_s = ctx.copy_bandwidth_probe(bytes)?;
+        let (tf, tfb, cf, cfb) = (median(tf), median(tfb), median(cf), median(cfb));
         println!(
-            "{:>9} {:>12} {:>12.1} {:>14.1} {:>16.2}",
+            "{:>9} {:>9} {:>11.1} {:>11.1} {:>11.1} {:>11.1} {:>8.2} {:>8.2} {:>10.2}",
             n,
             isects,
-            median(tf),
-            median(tfb),
+            cf,
+            tf,
+            cfb,
+            tfb,
+            cf / tf,
+            cfb / tfb,
             bytes as f64 / copy_s / 1e9
         );
     }
