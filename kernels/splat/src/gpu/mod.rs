@@ -8,6 +8,13 @@
 //! in a fixed order, then per Gaussian summed over its tiles in a fixed order and pushed through
 //! the projection. There are no atomics, so every output is bit-identical across runs.
 //!
+//! API: the same types as [`crate::cpu`]: `Context::render(&Gaussians, &RenderCamera,
+//! &RenderOptions)` (options are kernel uniforms, incl. the background) and
+//! `Context::backward(&Forward, &OutputGrads) -> GaussianGrads` (incl. `mean2d_norm` and the
+//! se(3) pose gradient). A normal-image gradient is chained into a depth gradient on the CPU
+//! (`cpu::normals_from_depth_backward`, O(pixels)) before the WGSL backward.
+//! `tests/gpu_vs_cpu.rs` checks both against the CPU reference.
+//!
 //! Conventions are those of the crate root: camera frame x right, y down, z forward, pixel
 //! `(x, y)` is the ray through pixel coordinate `(x, y)` (centres at integers), quaternions wxyz.
 //! The z-depth normalisation uses `l_pix = |((x - cx) / fx, (y - cy) / fy, 1)|`, i.e. `(cx, cy)`
