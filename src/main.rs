@@ -1,5 +1,7 @@
 //! The `hislam` command line.
 
+mod fit_map;
+
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -127,6 +129,9 @@ enum Cmd {
         #[arg(long)]
         parent: Option<u32>,
     },
+    /// Fits a 3D Gaussian map to posed images (known poses + 3DGS): writes DIR/map.ply and
+    /// DIR/metrics.json.
+    FitMap(fit_map::FitMapArgs),
     /// Benchmarks.
     Bench {
         #[arg(value_enum)]
@@ -266,6 +271,9 @@ fn real_main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     let reg = registry();
     match cli.cmd {
+        Cmd::FitMap(args) => {
+            fit_map::run(&args)?;
+        }
         Cmd::Check { file } => {
             load_graph(&file, &reg)?;
             println!("{}: ok", file.display());
