@@ -396,7 +396,8 @@ fn load_view(
     let depth = match (&entry.depth, ds.depth_scale) {
         (Some(dp), Some(scale)) => {
             let dpath = ds.root.join(dp);
-            let b = std::fs::read(&dpath).with_context(|| format!("reading {}", dpath.display()))?;
+            let b =
+                std::fs::read(&dpath).with_context(|| format!("reading {}", dpath.display()))?;
             let d = decode_depth(&dpath, &b, scale)?;
             if (d.width as usize, d.height as usize) != (w0, h0) {
                 bail!(

@@ -1,0 +1,243 @@
+//! End-to-end tests of `hislam fit-map` on the shared Replica room0 excerpt.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn data_dir() -> PathBuf {
+    std::env::var_os("HISLAM_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data"))
+}
+
+fn replica() -> PathBuf {
+    let d = data_dir().join("replica_room0_20");
+    assert!(
+        d.join("traj.txt").is_file(),
+        "Replica data missing at {} (set HISLAM_DATA to the shared data folder)",
+        d.display()
+    );
+    d
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("fit_map_{name}"));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn hislam(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_hislam"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// 4 frames at 1/8 resolution (150x85), 120 steps.
+const SMALL: [&str; 8] = [
+    "--scale",
+    "0.125",
+    "--frames",
+    "4",
+    "--iters",
+    "120",
+    "--quiet",
+    "--init-downsample=1",
+];
+
+#[test]
+fn fits_replica_and_writes_map_and_metrics() {
+    let out = tmp("ok");
+    let o = out.to_str().unwrap();
+    let data = replica();
+    let mut args = vec!["fit-map", "--poses", "gt", "--out", o];
+    args.extend(SMALL);
+    args.push(data.to_str().unwrap());
+    let r = hislam(&args);
+    assert!(r.status.success(), "fit-map failed: {}", stderr(&r));
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+    println!("{m:#}");
+    let psnr = m["psnr"].as_f64().unwrap();
+    // Measured 28.37 dB (4 seeding frames, bilinear downscale); the kernel test reaches 30 dB
+    // with 2 seeding frames and box downscale. 27 dB is far above the untrained render.
+    assert!(psnr >= 27.0, "PSNR {psnr} dB < 27");
+    let ssim = m["ssim"].as_f64().unwrap();
+    assert!(ssim > 0.8 && ssim <= 1.0, "SSIM {ssim}");
+    let d = m["depth_l1_m"].as_f64().unwrap();
+    assert!(d <= 0.02, "depth L1 {d} m > 2 cm");
+    assert_eq!(m["iterations"].as_u64(), Some(120));
+    assert!(m["seconds"].as_f64().unwrap() > 0.0);
+    assert_eq!(m["settings"]["width"].as_u64(), Some(150));
+    assert_eq!(m["settings"]["height"].as_u64(), Some(85));
+    assert_eq!(
+        m["settings"]["frames"],
+        serde_json::json!([0, 5, 10, 15]),
+        "--frames 4 spreads over the 20 frames"
+    );
+    let g = hislam_splat::ply::decode_ply(&std::fs::read(out.join("map.ply")).unwrap()).unwrap();
+    assert_eq!(g.len() as u64, m["gaussians"].as_u64().unwrap());
+    assert!(g.len() > 1000);
+    assert!(g.means.iter().flatten().all(|v| v.is_finite()));
+}
+
+#[test]
+fn tum_trajectory_poses_match_gt_poses() {
+    // A TUM trajectory written from traj.txt (Replica frames are stamped index / 30 s) must
+    // give the same map as --poses gt, bit for bit.
+    let data = replica();
+    let traj = std::fs::read_to_string(data.join("traj.txt")).unwrap();
+    let mut tum = String::new();
+    for (i, l) in traj.lines().filter(|l| !l.trim().is_empty()).enumerate() {
+        let v: Vec<f64> = l.split_whitespace().map(|x| x.parse().unwrap()).collect();
+        let r = [[v[0], v[1], v[2]], [v[4], v[5], v[6]], [v[8], v[9], v[10]]];
+        // Rotation matrix to quaternion (xyzw), trace method with the largest-diagonal branch.
+        let tr = r[0][0] + r[1][1] + r[2][2];
+        let q = if tr > 0.0 {
+            let s = (tr + 1.0).sqrt() * 2.0;
+            [
+                (r[2][1] - r[1][2]) / s,
+                (r[0][2] - r[2][0]) / s,
+                (r[1][0] - r[0][1]) / s,
+                0.25 * s,
+            ]
+        } else if r[0][0] > r[1][1] && r[0][0] > r[2][2] {
+            let s = (1.0 + r[0][0] - r[1][1] - r[2][2]).sqrt() * 2.0;
+            [
+                0.25 * s,
+                (r[0][1] + r[1][0]) / s,
+                (r[0][2] + r[2][0]) / s,
+                (r[2][1] - r[1][2]) / s,
+            ]
+        } else if r[1][1] > r[2][2] {
+            let s = (1.0 + r[1][1] - r[0][0] - r[2][2]).sqrt() * 2.0;
+            [
+                (r[0][1] + r[1][0]) / s,
+                0.25 * s,
+                (r[1][2] + r[2][1]) / s,
+                (r[0][2] - r[2][0]) / s,
+            ]
+        } else {
+            let s = (1.0 + r[2][2] - r[0][0] - r[1][1]).sqrt() * 2.0;
+            [
+                (r[0][2] + r[2][0]) / s,
+                (r[1][2] + r[2][1]) / s,
+                0.25 * s,
+                (r[1][0] - r[0][1]) / s,
+            ]
+        };
+        tum.push_str(&format!(
+            "{:.9} {} {} {} {} {} {} {}\n",
+            i as f64 / 30.0,
+            v[3],
+            v[7],
+            v[11],
+            q[0],
+            q[1],
+            q[2],
+            q[3]
+        ));
+    }
+    let out = tmp("tum");
+    let tf = out.join("traj.tum");
+    std::fs::write(&tf, tum).unwrap();
+    let run = |poses: &str, dir: &Path| {
+        let mut args = vec![
+            "fit-map",
+            "--poses",
+            poses,
+            "--out",
+            dir.to_str().unwrap(),
+            "--iters",
+            "5",
+        ];
+        args.extend(&SMALL[..4]);
+        args.extend(&SMALL[6..]);
+        args.push(data.to_str().unwrap());
+        let r = hislam(&args);
+        assert!(
+            r.status.success(),
+            "fit-map --poses {poses}: {}",
+            stderr(&r)
+        );
+        let m: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.join("metrics.json")).unwrap()).unwrap();
+        m["psnr"].as_f64().unwrap()
+    };
+    let a = run(tf.to_str().unwrap(), &out.join("a"));
+    let b = run("gt", &out.join("b"));
+    // Quaternion round trip changes poses by ~1e-16: the PSNR agrees to far below 0.01 dB.
+    assert!((a - b).abs() < 1e-3, "TUM poses {a} dB vs GT poses {b} dB");
+}
+
+#[test]
+fn bad_input_gives_clear_errors() {
+    let data = replica();
+    let d = data.to_str().unwrap();
+    let out = tmp("err");
+    let o = out.to_str().unwrap();
+    let check = |args: &[&str], want: &str| {
+        let r = hislam(args);
+        let e = stderr(&r);
+        assert!(!r.status.success(), "{args:?} must fail");
+        assert!(e.contains(want), "{args:?}: expected `{want}` in: {e}");
+    };
+    check(
+        &["fit-map", "--poses", "gt", "--out", o, "/nonexistent/ds"],
+        "/nonexistent/ds",
+    );
+    check(
+        &["fit-map", "--poses", "gt", "--iters", "0", "--out", o, d],
+        "--iters must be at least 1",
+    );
+    check(
+        &["fit-map", "--poses", "gt", "--iters", "x", "--out", o, d],
+        "--iters",
+    );
+    check(
+        &[
+            "fit-map",
+            "--poses",
+            "gt",
+            "--backend",
+            "gpu",
+            "--out",
+            o,
+            d,
+        ],
+        "not available in this build",
+    );
+    // A trajectory whose stamps are far from the frames'.
+    let tf = out.join("far.tum");
+    std::fs::write(&tf, "1000.0 0 0 0 0 0 0 1\n1001.0 0 0 0 0 0 0 1\n").unwrap();
+    check(
+        &["fit-map", "--poses", tf.to_str().unwrap(), "--out", o, d],
+        "only 0 of 20 frames have a trajectory pose",
+    );
+    // A dataset without ground truth: an image folder with calib.txt.
+    let folder = out.join("folder");
+    std::fs::create_dir_all(&folder).unwrap();
+    std::fs::copy(
+        data.join("results/frame000000.jpg"),
+        folder.join("000000.jpg"),
+    )
+    .unwrap();
+    std::fs::write(folder.join("calib.txt"), "600 600 599.5 339.5\n").unwrap();
+    check(
+        &[
+            "fit-map",
+            "--poses",
+            "gt",
+            "--depth",
+            "none",
+            "--out",
+            o,
+            folder.to_str().unwrap(),
+        ],
+        "has no ground-truth poses",
+    );
+}
