@@ -100,6 +100,45 @@ pub struct UndistortMap {
     pub height: usize,
     /// Source coordinates `(u, v)` in pixels of the distorted image, per output pixel.
     pub map: Vec<[f32; 2]>,
+    /// Per output pixel: the bilinear taps, precomputed from `map`.
+    taps: Vec<Tap>,
+}
+
+/// Bilinear taps of one output pixel: top-left source pixel and fractional offsets.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Tap {
+    x0: i32,
+    y0: i32,
+    a: f32,
+    b: f32,
+    /// All four taps lie inside the source.
+    inside: bool,
+    /// No tap lies inside the source (or the coordinate is not finite): output 0.
+    outside: bool,
+}
+
+fn tap(su: f32, sv: f32, w: usize, h: usize) -> Tap {
+    if !(su.is_finite() && sv.is_finite()) || su.abs() > 1e6 || sv.abs() > 1e6 {
+        return Tap {
+            x0: 0,
+            y0: 0,
+            a: 0.0,
+            b: 0.0,
+            inside: false,
+            outside: true,
+        };
+    }
+    let (x0f, y0f) = (su.floor(), sv.floor());
+    let (x0, y0) = (x0f as i32, y0f as i32);
+    let (w, h) = (w as i32, h as i32);
+    Tap {
+        x0,
+        y0,
+        a: su - x0f,
+        b: sv - y0f,
+        inside: x0 >= 0 && y0 >= 0 && x0 + 1 < w && y0 + 1 < h,
+        outside: x0 < -1 || y0 < -1 || x0 >= w || y0 >= h,
+    }
 }
 
 impl UndistortMap {
@@ -126,7 +165,13 @@ impl UndistortMap {
                 map.push([(k.fx * xd + k.cx) as f32, (k.fy * yd + k.cy) as f32]);
             }
         }
-        Ok(UndistortMap { width, height, map })
+        let taps = map.iter().map(|&[u, v]| tap(u, v, width, height)).collect();
+        Ok(UndistortMap {
+            width,
+            height,
+            map,
+            taps,
+        })
     }
 
     /// Undistorts an interleaved 8-bit image of the map's size with `c` channels (bilinear,
@@ -136,37 +181,40 @@ impl UndistortMap {
         let (w, h) = (self.width as i64, self.height as i64);
         let mut out = vec![0u8; src.len()];
         let mut acc = vec![0f32; c];
-        for (i, &[su, sv]) in self.map.iter().enumerate() {
-            if !(su.is_finite() && sv.is_finite()) {
+        for (t, px) in self.taps.iter().zip(out.chunks_exact_mut(c)) {
+            if t.outside {
                 continue;
             }
-            let x0f = su.floor();
-            let y0f = sv.floor();
-            let (a, b) = (su - x0f, sv - y0f);
-            let (x0, y0) = (x0f as i64, y0f as i64);
-            if x0 < -1 || y0 < -1 || x0 >= w || y0 >= h {
+            let (a, b) = (t.a, t.b);
+            let weights = [(1.0 - a) * (1.0 - b), a * (1.0 - b), (1.0 - a) * b, a * b];
+            if t.inside {
+                let i00 = (t.y0 as usize * self.width + t.x0 as usize) * c;
+                let i10 = i00 + c;
+                let i01 = i00 + self.width * c;
+                let i11 = i01 + c;
+                for k in 0..c {
+                    let v = weights[0] * f32::from(src[i00 + k])
+                        + weights[1] * f32::from(src[i10 + k])
+                        + weights[2] * f32::from(src[i01 + k])
+                        + weights[3] * f32::from(src[i11 + k]);
+                    px[k] = v.round().clamp(0.0, 255.0) as u8;
+                }
                 continue;
             }
+            // Border: taps outside the source read as 0.
             acc.iter_mut().for_each(|v| *v = 0.0);
-            for (dy, wy) in [(0, 1.0 - b), (1, b)] {
-                let y = y0 + dy;
-                if y < 0 || y >= h {
+            for (n, (dx, dy)) in [(0, 0), (1, 0), (0, 1), (1, 1)].into_iter().enumerate() {
+                let (x, y) = (i64::from(t.x0) + dx, i64::from(t.y0) + dy);
+                if x < 0 || y < 0 || x >= w || y >= h {
                     continue;
                 }
-                for (dx, wx) in [(0, 1.0 - a), (1, a)] {
-                    let x = x0 + dx;
-                    if x < 0 || x >= w {
-                        continue;
-                    }
-                    let base = ((y * w + x) as usize) * c;
-                    let wgt = wx * wy;
-                    for k in 0..c {
-                        acc[k] += wgt * f32::from(src[base + k]);
-                    }
+                let base = (y * w + x) as usize * c;
+                for k in 0..c {
+                    acc[k] += weights[n] * f32::from(src[base + k]);
                 }
             }
             for k in 0..c {
-                out[i * c + k] = acc[k].round().clamp(0.0, 255.0) as u8;
+                px[k] = acc[k].round().clamp(0.0, 255.0) as u8;
             }
         }
         Ok(out)
