@@ -541,3 +541,114 @@ fn bad_header_of_truncated_first_image() {
         "{e}"
     );
 }
+
+#[test]
+fn input_fallback_and_relative_paths() {
+    let dir = TempDir::new("input");
+    fake_tum(dir.path());
+    // No `path`: the run's INPUT is used.
+    let ctx = BuildCtx {
+        input: Some(dir.path().to_path_buf()),
+        ..Default::default()
+    };
+    let mut h = Harness::new(FACTORY, build(&FACTORY, "max_frames = 1", &ctx).unwrap());
+    h.start().unwrap();
+    assert_eq!(on(&h.drain(10).unwrap(), 0).len(), 1);
+    // A relative `path` and `calib` resolve against the graph's directory.
+    write(&dir.path().join("c2.txt"), "7 7 1 1\n");
+    let ctx = BuildCtx {
+        graph_dir: dir.path().parent().unwrap().to_path_buf(),
+        ..Default::default()
+    };
+    let name = dir.path().file_name().unwrap().to_str().unwrap();
+    let params = format!("path = '{name}'\ncalib = '{name}/c2.txt'");
+    let mut h = Harness::new(FACTORY, build(&FACTORY, &params, &ctx).unwrap());
+    h.start().unwrap();
+    let out = h.drain(10).unwrap();
+    let Payload::EncodedFrame(f) = &on(&out, 0)[0].payload else {
+        panic!()
+    };
+    assert_eq!(f.camera.fx, 7.0);
+}
+
+#[test]
+fn euroc_mav0_as_root_and_kitti_bad_times() {
+    let dir = TempDir::new("euroc-mav0");
+    let cam = dir.path().join("cam0");
+    write_png(&cam.join("data/100.png"), 4, 4, 1);
+    write(
+        &cam.join("data.csv"),
+        "#timestamp [ns],filename\n100,100.png\n",
+    );
+    write(
+        &cam.join("sensor.yaml"),
+        "intrinsics: [1, 2, 3, 4]\ndistortion_coefficients: [0, 0, 0]\n",
+    );
+    let e = run(&p(dir.path())).unwrap_err();
+    assert_eq!(
+        e,
+        format!(
+            "{}:2: expected 4 or 5 distortion coefficients, got 3",
+            cam.join("sensor.yaml").display()
+        )
+    );
+    write(
+        &cam.join("sensor.yaml"),
+        "intrinsics: [1, 2, 3, 4]\ndistortion_coefficients: [0, 0, 0, 0]\n",
+    );
+    let out = run(&p(dir.path())).unwrap();
+    assert_eq!(on(&out, 0)[0].stamp_ns, 100);
+    assert!(on(&out, 1).is_empty());
+
+    let dir = TempDir::new("kitti-bad");
+    write_png(&dir.path().join("image_2/000000.png"), 4, 4, 1);
+    write(&dir.path().join("times.txt"), "0.0\n0.1\n");
+    write(
+        &dir.path().join("calib.txt"),
+        "P2: 1 0 2 0 0 1 2 0 0 0 1 0\n",
+    );
+    let e = run(&p(dir.path())).unwrap_err();
+    assert_eq!(
+        e,
+        format!(
+            "{}: lists 2 time stamps for 1 images in image_2/",
+            dir.path().join("times.txt").display()
+        )
+    );
+    write(&dir.path().join("times.txt"), "0.0\n");
+    write(
+        &dir.path().join("calib.txt"),
+        "P0: 1 0 2 0 0 1 2 0 0 0 1 0\n",
+    );
+    let e = run(&p(dir.path())).unwrap_err();
+    assert_eq!(
+        e,
+        format!(
+            "{}: no `P2:` line (camera of image_2)",
+            dir.path().join("calib.txt").display()
+        )
+    );
+}
+
+#[test]
+fn tum_depth_association() {
+    let dir = TempDir::new("tum-depth");
+    fake_tum(dir.path());
+    // Depth near frame 0 only (frame 1 is 33 ms from the nearest depth image).
+    let raw =
+        image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_pixel(4, 3, image::Luma([10_000]));
+    std::fs::create_dir_all(dir.path().join("depth")).unwrap();
+    raw.save(dir.path().join("depth/1.005.png")).unwrap();
+    write(
+        &dir.path().join("depth.txt"),
+        "# depth\n1.005 depth/1.005.png\n",
+    );
+    let out = run(&format!("{}\ndepth = true", p(dir.path()))).unwrap();
+    let depth = on(&out, 2);
+    assert_eq!(depth.len(), 1);
+    assert_eq!(depth[0].frame, 0);
+    let Payload::Depth(d) = &depth[0].payload else {
+        panic!()
+    };
+    assert!(d.data.iter().all(|&v| v == 2.0));
+}
