@@ -122,7 +122,7 @@ impl Preprocess {
             None
         };
         let c = self.params.crop;
-        if 2 * c >= w0 || 2 * c >= h0 {
+        if c.saturating_mul(2) >= w0 || c.saturating_mul(2) >= h0 {
             return Err(bad(format!(
                 "crop of {c} pixels per side leaves nothing of a {w0}x{h0} image"
             )));
@@ -130,6 +130,12 @@ impl Preprocess {
         let cropped = (w0 - 2 * c, h0 - 2 * c);
         let kc = crop_intrinsics(k, c);
         let out_size = match (self.params.width, self.params.height) {
+            (Some(w), Some(h)) if w.saturating_mul(h) > hislam_image::MAX_PIXELS => {
+                return Err(bad(format!(
+                    "output size {w}x{h} is more than {} pixels",
+                    hislam_image::MAX_PIXELS
+                )));
+            }
             (Some(w), Some(h)) => (w, h),
             _ => target_size(cropped.0, cropped.1, self.params.target_pixels)
                 .map_err(|e| bad(e.to_string()))?,
@@ -437,6 +443,16 @@ mod tests {
             e,
             "input port `frames`: frame 3: image 64x48 (9216 bytes) does not match its camera 32x48"
         );
+        let e = pre("width = 100000\nheight = 100000")
+            .step("frames", &frame(pattern(64, 48), cam(64, 48, vec![])))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("output size 100000x100000 is more than"), "{e}");
+        let e = pre("crop = 9223372036854775807")
+            .step("frames", &frame(pattern(64, 48), cam(64, 48, vec![])))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("leaves nothing"), "{e}");
         let e = pre("crop = 24")
             .step("frames", &frame(pattern(64, 48), cam(64, 48, vec![])))
             .unwrap_err()

@@ -20,7 +20,7 @@ pub use gradient::{Gradients, sobel};
 pub use pyramid::{gaussian_pyramid, pyr_down};
 pub use resize::{resize_bilinear_f32, resize_bilinear_u8};
 pub use size::{
-    Intrinsics, RES_PIXELS, crop_border, crop_intrinsics, scale_intrinsics, target_size,
+    Intrinsics, MAX_PIXELS, RES_PIXELS, crop_border, crop_intrinsics, scale_intrinsics, target_size,
 };
 pub use undistort::{Distortion, UndistortMap, distort_normalized, undistort_normalized};
 

@@ -6,6 +6,10 @@ use crate::{ImageError, check_buffer};
 /// HI-SLAM2's target pixel count `341 * 640` (not DROID-SLAM's demo `384 * 512`).
 pub const RES_PIXELS: usize = 341 * 640;
 
+/// Largest output image the size rule produces (2^28 pixels); larger targets are errors, not
+/// allocation failures.
+pub const MAX_PIXELS: usize = 1 << 28;
+
 /// Pinhole intrinsics in pixels of the image they describe (pixel centres at integers).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Intrinsics {
@@ -50,6 +54,11 @@ pub fn target_size(
     let h1 = (h0 as f64 * s).floor() as usize;
     let w1 = (w0 as f64 * s).floor() as usize;
     let (h1, w1) = (h1 - h1 % 8, w1 - w1 % 8);
+    if w1.saturating_mul(h1) > MAX_PIXELS {
+        return Err(ImageError::Size(format!(
+            "target of {target_pixels} pixels gives {w1}x{h1}, more than {MAX_PIXELS} pixels"
+        )));
+    }
     if h1 == 0 || w1 == 0 {
         return Err(ImageError::Size(format!(
             "target of {target_pixels} pixels gives an empty image for input {w0}x{h0}"
@@ -84,7 +93,7 @@ pub fn crop_border<T: Copy>(
     c: usize,
 ) -> Result<(Vec<T>, usize, usize), ImageError> {
     check_buffer(src.len(), w, h, ch)?;
-    if 2 * c >= w || 2 * c >= h {
+    if c.saturating_mul(2) >= w || c.saturating_mul(2) >= h {
         return Err(ImageError::Size(format!(
             "crop of {c} pixels per side leaves nothing of a {w}x{h} image"
         )));
@@ -118,6 +127,7 @@ mod tests {
         assert_eq!(target_size(1272, 944, RES_PIXELS).unwrap(), (536, 400));
         assert!(target_size(0, 10, RES_PIXELS).is_err());
         assert!(target_size(100, 100, 10).is_err());
+        assert!(target_size(100, 100, usize::MAX).is_err());
     }
 
     #[test]
