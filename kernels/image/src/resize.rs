@@ -5,10 +5,13 @@
 //! left of the first pixel centre uses column 0 with weight 1, one right of the last centre uses
 //! the last column with weight 1. Rows likewise.
 //!
-//! The `f32` variant reproduces OpenCV's float path to rounding error. The `u8` variant computes in
-//! float and rounds to nearest; OpenCV's 8-bit path uses 11-bit fixed-point weights (and IPP where
-//! available), so results can differ from `cv2.resize` by one grey level on some pixels (the
-//! fixture test bounds this).
+//! The `f32` variant reproduces OpenCV's float path to rounding error. The `u8` variant reproduces
+//! OpenCV's 8-bit fixed-point path bit for bit (checked against `cv2.resize` of OpenCV 5.1 in
+//! `tests/opencv.rs`): weights are rounded to multiples of 1/2048, the horizontal pass sums in
+//! integers, and the vertical pass combines two rows as
+//! `((r0 >> 4) * b0 >> 16) + ((r1 >> 4) * b1 >> 16) + 2 >> 2`. In y, OpenCV does not clamp the
+//! weight at the borders, it clamps the row index (both taps read the same row), which is also
+//! what happens here.
 
 use crate::{ImageError, check_buffer};
 
@@ -88,7 +91,7 @@ fn resize_generic<T: Copy>(
 }
 
 /// Resizes an interleaved 8-bit image of `w x h` pixels and `c` channels to `dw x dh`
-/// (bilinear, half-pixel centres, clamped borders; values rounded to nearest).
+/// (bilinear, half-pixel centres, clamped borders), bit-exact with OpenCV's `INTER_LINEAR`.
 pub fn resize_bilinear_u8(
     src: &[u8],
     w: usize,
@@ -97,9 +100,52 @@ pub fn resize_bilinear_u8(
     dw: usize,
     dh: usize,
 ) -> Result<Vec<u8>, ImageError> {
-    resize_generic(src, (w, h, c), (dw, dh), f32::from, |v| {
-        v.round().clamp(0.0, 255.0) as u8
-    })
+    check_buffer(src.len(), w, h, c)?;
+    if dw == 0 || dh == 0 {
+        return Err(ImageError::Size(format!("target size {dw}x{dh} is empty")));
+    }
+    const ONE: f32 = 2048.0;
+    let fixed = |a: f32| -> (i32, i32) {
+        (
+            ((1.0 - a) * ONE).round_ties_even() as i32,
+            (a * ONE).round_ties_even() as i32,
+        )
+    };
+    let tx = taps(w, dw);
+    let xw: Vec<(i32, i32)> = tx.w1.iter().map(|&a| fixed(a)).collect();
+    // Horizontal pass in integers (source value times 2048).
+    let mut rows = vec![0i32; h * dw * c];
+    for y in 0..h {
+        let srow = &src[y * w * c..(y + 1) * w * c];
+        let drow = &mut rows[y * dw * c..(y + 1) * dw * c];
+        for dx in 0..dw {
+            let x0 = tx.i0[dx];
+            let x1 = (x0 + 1).min(w - 1);
+            let (a0, a1) = xw[dx];
+            for k in 0..c {
+                drow[dx * c + k] =
+                    i32::from(srow[x0 * c + k]) * a0 + i32::from(srow[x1 * c + k]) * a1;
+            }
+        }
+    }
+    let scale = h as f64 / dh as f64;
+    let mut out = Vec::with_capacity(dw * dh * c);
+    for dy in 0..dh {
+        // Unclamped weight, clamped rows (OpenCV's vertical setup).
+        let f = ((dy as f64 + 0.5) * scale - 0.5) as f32;
+        let sy = f.floor();
+        let (b0, b1) = fixed(f - sy);
+        let sy = sy as i64;
+        let clip = |v: i64| v.clamp(0, h as i64 - 1) as usize;
+        let (y0, y1) = (clip(sy), clip(sy + 1));
+        let r0 = &rows[y0 * dw * c..(y0 + 1) * dw * c];
+        let r1 = &rows[y1 * dw * c..(y1 + 1) * dw * c];
+        for (&v0, &v1) in r0.iter().zip(r1) {
+            let v = (((v0 >> 4) * b0) >> 16) + (((v1 >> 4) * b1) >> 16);
+            out.push(((v + 2) >> 2).clamp(0, 255) as u8);
+        }
+    }
+    Ok(out)
 }
 
 /// Resizes an interleaved `f32` image of `w x h` pixels and `c` channels to `dw x dh`

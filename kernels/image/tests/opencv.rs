@@ -57,21 +57,11 @@ fn resize_matches_opencv() {
                 "f32 {dw}x{dh} [{i}]: {g} vs {r}"
             );
         }
-        // OpenCV's 8-bit path uses fixed-point weights: allow one grey level, and require that
-        // nearly all pixels agree exactly.
+        // OpenCV's 8-bit fixed-point path is reproduced exactly.
         let (_, _, _, want) = fixture(&format!("resize_u8_13x7_to_{dw}x{dh}.txt"));
         let got = resize_bilinear_u8(&src, 13, 7, 3, dw, dh).unwrap();
-        let mut exact = 0;
-        for (i, (g, r)) in got.iter().zip(&want).enumerate() {
-            let d = (f64::from(*g) - r).abs();
-            assert!(d <= 1.0, "u8 {dw}x{dh} [{i}]: {g} vs {r}");
-            exact += usize::from(d == 0.0);
-        }
-        assert!(
-            exact * 100 >= got.len() * 85,
-            "only {exact} of {} exact",
-            got.len()
-        );
+        let got: Vec<f64> = got.iter().map(|&v| f64::from(v)).collect();
+        assert_eq!(got, want, "u8 {dw}x{dh}");
     }
 }
 
@@ -113,4 +103,35 @@ fn undistort_matches_opencv() {
     for (g, r) in got.iter().zip(&want) {
         assert_eq!(*g == 0, *r == 0.0);
     }
+}
+
+fn fnv1a64(data: &[u8]) -> u64 {
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    for &b in data {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
+/// Full-size cases (TUM 640x480 -> 536x400, Replica 1200x680 -> 616x344, an upsampling) against
+/// hashes of `cv2.resize` outputs: bit-exact.
+#[test]
+fn resize_full_size_bit_exact() {
+    let path = format!(
+        "{}/tests/fixtures/resize_u8_hashes.txt",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{path}: {e}"));
+    let mut n = 0;
+    for line in text.lines() {
+        let t: Vec<&str> = line.split_whitespace().collect();
+        let v: Vec<usize> = t[..5].iter().map(|s| s.parse().unwrap()).collect();
+        let want = u64::from_str_radix(t[5], 16).unwrap();
+        let src = hash_pattern(v[0], v[1], v[2]);
+        let got = resize_bilinear_u8(&src, v[0], v[1], v[2], v[3], v[4]).unwrap();
+        assert_eq!(fnv1a64(&got), want, "{line}");
+        n += 1;
+    }
+    assert_eq!(n, 3);
 }
