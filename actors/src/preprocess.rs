@@ -296,7 +296,7 @@ mod tests {
 
     const TUM_DIST: [f64; 5] = [0.262383, -0.953104, -0.005358, 0.002628, 1.163314];
 
-    /// Against OpenCV running the reference's steps (undistort, crop, resize): see
+    /// Bit-exact against OpenCV running the reference's steps (undistort, crop, resize): see
     /// `actors/tests/fixtures/make_preprocess_fixture.py`.
     #[test]
     fn matches_opencv_reference_pipeline() {
@@ -317,18 +317,9 @@ mod tests {
         assert_eq!((out[0].frame, out[0].stamp_ns), (3, 99));
         let f = out_frame(&out);
         assert_eq!((f.image.width, f.image.height), (32, 24));
-        let mut worst = 0.0f64;
-        let mut sum = 0.0;
-        for (g, r) in f.image.data.iter().zip(&want) {
-            let e = (f64::from(*g) - r).abs();
-            worst = worst.max(e);
-            sum += e;
-        }
-        let mean = sum / want.len() as f64;
-        // Differences come from OpenCV's 1/32-pixel map and fixed-point weights, and are largest
-        // where the black border is blended in.
-        assert!(mean < 0.3, "mean abs difference {mean}");
-        assert!(worst <= 6.0, "max abs difference {worst}");
+        // Bit-exact: undistortion and resize reproduce OpenCV's fixed-point paths.
+        let got: Vec<f64> = f.image.data.iter().map(|&v| f64::from(v)).collect();
+        assert_eq!(got, want);
         // Intrinsics: crop then anisotropic scale, no distortion left.
         let c = &f.camera;
         assert!(c.distortion.is_empty());

@@ -9,9 +9,11 @@
 //! Undistorting an image needs, for every output pixel, the place to sample in the distorted
 //! source: that is the forward model above applied to the output pixel's ray (what
 //! `cv2.initUndistortRectifyMap` computes), so the map needs no iteration. Sampling is bilinear;
-//! taps outside the source read as 0 (black, like `cv2.remap` with `BORDER_CONSTANT`). OpenCV
-//! quantises the map to 1/32 pixel; this module samples at full float precision, so results differ
-//! from OpenCV by at most `gradient / 32` grey levels.
+//! taps outside the source read as 0 (black, like `cv2.remap` with `BORDER_CONSTANT`).
+//!
+//! To match `cv2.undistort` bit for bit (checked in `tests/opencv.rs`), the 8-bit path follows
+//! OpenCV's fixed-point remap: source coordinates are rounded to 1/32 pixel, and the four bilinear
+//! weights come from a 32x32 table of 15-bit integers that sum exactly to 32768.
 //!
 //! Moving single points from distorted to ideal coordinates (`cv2.undistortPoints`) needs the
 //! inverse model, computed by fixed-point iteration in [`undistort_normalized`].
@@ -65,8 +67,10 @@ impl Distortion {
 pub fn distort_normalized(x: f64, y: f64, d: &Distortion) -> (f64, f64) {
     let r2 = x * x + y * y;
     let radial = 1.0 + r2 * (d.k1 + r2 * (d.k2 + r2 * d.k3));
-    let xd = x * radial + 2.0 * d.p1 * x * y + d.p2 * (r2 + 2.0 * x * x);
-    let yd = y * radial + d.p1 * (r2 + 2.0 * y * y) + 2.0 * d.p2 * x * y;
+    // Same operation order as OpenCV's initUndistortRectifyMap (matters for bit-exact maps).
+    let xy2 = 2.0 * x * y;
+    let xd = x * radial + d.p1 * xy2 + d.p2 * (r2 + 2.0 * x * x);
+    let yd = y * radial + d.p1 * (r2 + 2.0 * y * y) + d.p2 * xy2;
     (xd, yd)
 }
 
@@ -100,45 +104,93 @@ pub struct UndistortMap {
     pub height: usize,
     /// Source coordinates `(u, v)` in pixels of the distorted image, per output pixel.
     pub map: Vec<[f32; 2]>,
-    /// Per output pixel: the bilinear taps, precomputed from `map`.
+    /// Per output pixel: the bilinear taps.
     taps: Vec<Tap>,
+    /// Fixed-point weights by sub-pixel offset.
+    weights: Vec<[i32; 4]>,
 }
 
-/// Bilinear taps of one output pixel: top-left source pixel and fractional offsets.
+/// Sub-pixel resolution of the map (OpenCV's `INTER_BITS = 5`).
+const TAB: i32 = 32;
+/// Fixed-point scale of the remap weights (OpenCV's `INTER_REMAP_COEF_SCALE`).
+const COEF_SCALE: i32 = 1 << 15;
+
+/// Bilinear taps of one output pixel: top-left source pixel and the index of its weights in the
+/// fixed-point table.
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct Tap {
     x0: i32,
     y0: i32,
-    a: f32,
-    b: f32,
+    /// `(fy * 32 + fx)` with `fx, fy` in 1/32 pixel.
+    frac: u16,
     /// All four taps lie inside the source.
     inside: bool,
     /// No tap lies inside the source (or the coordinate is not finite): output 0.
     outside: bool,
 }
 
-fn tap(su: f32, sv: f32, w: usize, h: usize) -> Tap {
+const OUTSIDE: Tap = Tap {
+    x0: 0,
+    y0: 0,
+    frac: 0,
+    inside: false,
+    outside: true,
+};
+
+fn tap(su: f64, sv: f64, w: usize, h: usize) -> Tap {
     if !(su.is_finite() && sv.is_finite()) || su.abs() > 1e6 || sv.abs() > 1e6 {
-        return Tap {
-            x0: 0,
-            y0: 0,
-            a: 0.0,
-            b: 0.0,
-            inside: false,
-            outside: true,
-        };
+        return OUTSIDE;
     }
-    let (x0f, y0f) = (su.floor(), sv.floor());
-    let (x0, y0) = (x0f as i32, y0f as i32);
+    let iu = (su * f64::from(TAB)).round_ties_even() as i32;
+    let iv = (sv * f64::from(TAB)).round_ties_even() as i32;
+    let (x0, y0) = (iu >> 5, iv >> 5);
     let (w, h) = (w as i32, h as i32);
     Tap {
         x0,
         y0,
-        a: su - x0f,
-        b: sv - y0f,
+        frac: ((iv & (TAB - 1)) * TAB + (iu & (TAB - 1))) as u16,
         inside: x0 >= 0 && y0 >= 0 && x0 + 1 < w && y0 + 1 < h,
         outside: x0 < -1 || y0 < -1 || x0 >= w || y0 >= h,
     }
+}
+
+/// OpenCV's bilinear weight table: for each 1/32-pixel offset `(fy, fx)`, the weights of the
+/// taps `[top-left, top-right, bottom-left, bottom-right]` in units of 2^-15, products rounded
+/// and corrected so that they sum to exactly 2^15.
+fn weight_table() -> Vec<[i32; 4]> {
+    let mut tab = Vec::with_capacity((TAB * TAB) as usize);
+    for iy in 0..TAB {
+        for ix in 0..TAB {
+            let fx = ix as f32 / TAB as f32;
+            let fy = iy as f32 / TAB as f32;
+            let vx = [1.0 - fx, fx];
+            let vy = [1.0 - fy, fy];
+            let mut t = [0i32; 4];
+            for a in 0..2 {
+                for b in 0..2 {
+                    t[a * 2 + b] = (vy[a] * vx[b] * COEF_SCALE as f32).round_ties_even() as i32;
+                }
+            }
+            let diff: i32 = t.iter().sum::<i32>() - COEF_SCALE;
+            if diff != 0 {
+                let (mut mk, mut big) = (0, 0);
+                for k in 0..4 {
+                    if t[k] < t[mk] {
+                        mk = k;
+                    } else if t[k] > t[big] {
+                        big = k;
+                    }
+                }
+                if diff < 0 {
+                    t[big] -= diff;
+                } else {
+                    t[mk] -= diff;
+                }
+            }
+            tab.push(t);
+        }
+    }
+    tab
 }
 
 impl UndistortMap {
@@ -157,20 +209,23 @@ impl UndistortMap {
             )));
         }
         let mut map = Vec::with_capacity(width * height);
+        let mut taps = Vec::with_capacity(width * height);
         for v in 0..height {
             let y = (v as f64 - k.cy) / k.fy;
             for u in 0..width {
                 let x = (u as f64 - k.cx) / k.fx;
                 let (xd, yd) = distort_normalized(x, y, d);
-                map.push([(k.fx * xd + k.cx) as f32, (k.fy * yd + k.cy) as f32]);
+                let (su, sv) = (k.fx * xd + k.cx, k.fy * yd + k.cy);
+                map.push([su as f32, sv as f32]);
+                taps.push(tap(su, sv, width, height));
             }
         }
-        let taps = map.iter().map(|&[u, v]| tap(u, v, width, height)).collect();
         Ok(UndistortMap {
             width,
             height,
             map,
             taps,
+            weights: weight_table(),
         })
     }
 
@@ -179,30 +234,30 @@ impl UndistortMap {
     pub fn apply_u8(&self, src: &[u8], c: usize) -> Result<Vec<u8>, ImageError> {
         check_buffer(src.len(), self.width, self.height, c)?;
         let (w, h) = (self.width as i64, self.height as i64);
+        let round = 1i32 << 14;
         let mut out = vec![0u8; src.len()];
-        let mut acc = vec![0f32; c];
+        let mut acc = vec![0i32; c];
         for (t, px) in self.taps.iter().zip(out.chunks_exact_mut(c)) {
             if t.outside {
                 continue;
             }
-            let (a, b) = (t.a, t.b);
-            let weights = [(1.0 - a) * (1.0 - b), a * (1.0 - b), (1.0 - a) * b, a * b];
+            let wt = self.weights[usize::from(t.frac)];
             if t.inside {
                 let i00 = (t.y0 as usize * self.width + t.x0 as usize) * c;
                 let i10 = i00 + c;
                 let i01 = i00 + self.width * c;
                 let i11 = i01 + c;
                 for k in 0..c {
-                    let v = weights[0] * f32::from(src[i00 + k])
-                        + weights[1] * f32::from(src[i10 + k])
-                        + weights[2] * f32::from(src[i01 + k])
-                        + weights[3] * f32::from(src[i11 + k]);
-                    px[k] = v.round().clamp(0.0, 255.0) as u8;
+                    let v = wt[0] * i32::from(src[i00 + k])
+                        + wt[1] * i32::from(src[i10 + k])
+                        + wt[2] * i32::from(src[i01 + k])
+                        + wt[3] * i32::from(src[i11 + k]);
+                    px[k] = ((v + round) >> 15).clamp(0, 255) as u8;
                 }
                 continue;
             }
             // Border: taps outside the source read as 0.
-            acc.iter_mut().for_each(|v| *v = 0.0);
+            acc.iter_mut().for_each(|v| *v = 0);
             for (n, (dx, dy)) in [(0, 0), (1, 0), (0, 1), (1, 1)].into_iter().enumerate() {
                 let (x, y) = (i64::from(t.x0) + dx, i64::from(t.y0) + dy);
                 if x < 0 || y < 0 || x >= w || y >= h {
@@ -210,11 +265,11 @@ impl UndistortMap {
                 }
                 let base = (y * w + x) as usize * c;
                 for k in 0..c {
-                    acc[k] += weights[n] * f32::from(src[base + k]);
+                    acc[k] += wt[n] * i32::from(src[base + k]);
                 }
             }
             for k in 0..c {
-                px[k] = acc[k].round().clamp(0.0, 255.0) as u8;
+                px[k] = ((acc[k] + round) >> 15).clamp(0, 255) as u8;
             }
         }
         Ok(out)
@@ -270,6 +325,15 @@ mod tests {
         );
         assert!(Distortion::from_coeffs(&[1.0, 2.0, 3.0]).is_err());
         assert!(Distortion::from_coeffs(&[1.0, f64::NAN, 3.0, 4.0]).is_err());
+    }
+
+    #[test]
+    fn weight_table_sums_to_one() {
+        let t = weight_table();
+        assert_eq!(t.len(), 1024);
+        assert!(t.iter().all(|w| w.iter().sum::<i32>() == COEF_SCALE));
+        assert_eq!(t[0], [COEF_SCALE, 0, 0, 0]);
+        assert_eq!(t[16 * 32 + 16], [8192; 4]);
     }
 
     #[test]

@@ -79,30 +79,9 @@ fn undistort_matches_opencv() {
     let d = Distortion::from_coeffs(&[0.262383, -0.953104, -0.005358, 0.002628, 1.163314]).unwrap();
     let map = UndistortMap::new(k, &d, 32, 24).unwrap();
     let got = map.apply_u8(&src, 3).unwrap();
-    // OpenCV quantises the map to 1/32 pixel. Inside the image the pattern's gradient is at most
-    // ~5 levels/pixel (error well under 1); at the black border the step is ~100 levels/pixel.
-    let (mut worst_inside, mut worst, mut sum) = (0.0f64, 0.0f64, 0.0);
-    for (i, (g, r)) in got.iter().zip(&want).enumerate() {
-        let e = (f64::from(*g) - r).abs();
-        let p = i / 3;
-        let [su, sv] = map.map[p];
-        if su >= 0.0 && sv >= 0.0 && su <= 31.0 && sv <= 23.0 {
-            worst_inside = worst_inside.max(e);
-        }
-        worst = worst.max(e);
-        sum += e;
-    }
-    let mean = sum / got.len() as f64;
-    assert!(
-        worst_inside <= 1.0,
-        "max abs difference inside {worst_inside}"
-    );
-    assert!(worst <= 4.0, "max abs difference at the border {worst}");
-    assert!(mean < 0.2, "mean abs difference {mean}");
-    // Black outside: OpenCV and we agree on which pixels are fully outside.
-    for (g, r) in got.iter().zip(&want) {
-        assert_eq!(*g == 0, *r == 0.0);
-    }
+    // Bit-exact: OpenCV's 1/32-pixel map and 15-bit weights are reproduced.
+    let got: Vec<f64> = got.iter().map(|&v| f64::from(v)).collect();
+    assert_eq!(got, want);
 }
 
 fn fnv1a64(data: &[u8]) -> u64 {
@@ -134,4 +113,37 @@ fn resize_full_size_bit_exact() {
         n += 1;
     }
     assert_eq!(n, 3);
+}
+
+/// `cv2.undistort` at full TUM size with the TUM calibration, and on a noise pattern: bit-exact.
+#[test]
+fn undistort_full_size_bit_exact() {
+    let path = format!(
+        "{}/tests/fixtures/undistort_u8_hashes.txt",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{path}: {e}"));
+    let d = Distortion::from_coeffs(&[0.262383, -0.953104, -0.005358, 0.002628, 1.163314]).unwrap();
+    let mut n = 0;
+    for line in text.lines() {
+        let t: Vec<&str> = line.split_whitespace().collect();
+        let (w, h, c): (usize, usize, usize) = (
+            t[0].parse().unwrap(),
+            t[1].parse().unwrap(),
+            t[2].parse().unwrap(),
+        );
+        let f: Vec<f64> = t[3..7].iter().map(|s| s.parse().unwrap()).collect();
+        let want = u64::from_str_radix(t[7], 16).unwrap();
+        let k = Intrinsics {
+            fx: f[0],
+            fy: f[1],
+            cx: f[2],
+            cy: f[3],
+        };
+        let map = UndistortMap::new(k, &d, w, h).unwrap();
+        let got = map.apply_u8(&hash_pattern(w, h, c), c).unwrap();
+        assert_eq!(fnv1a64(&got), want, "{line}");
+        n += 1;
+    }
+    assert_eq!(n, 2);
 }
