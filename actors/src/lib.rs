@@ -26,3 +26,49 @@ pub fn register(registry: &mut Registry) {
     registry.register(preprocess::FACTORY);
     registry.register(sinks::TRAJECTORY_TUM);
 }
+
+#[cfg(test)]
+mod registry_tests {
+    /// Golden: the types, ports and params of the dataset actors (what graphs are checked against).
+    #[test]
+    fn dataset_actor_types_and_ports() {
+        let r = super::registry();
+        let ports = |name: &str| {
+            let f = r
+                .get(name)
+                .unwrap_or_else(|| panic!("{name} not registered"));
+            let fmt = |ps: &[hislam_runtime::PortSpec]| {
+                ps.iter()
+                    .map(|p| format!("{}:{}{}", p.name, p.msg, if p.required { "" } else { "?" }))
+                    .collect::<Vec<_>>()
+                    .join(",")
+            };
+            let schema = serde_json::to_value((f.params_schema)()).unwrap();
+            let mut params: Vec<String> = schema["properties"]
+                .as_object()
+                .map(|o| o.keys().cloned().collect())
+                .unwrap_or_default();
+            params.sort();
+            format!(
+                "{} -> {} [{}]",
+                fmt(f.inputs),
+                fmt(f.outputs),
+                params.join(" ")
+            )
+        };
+        assert_eq!(
+            ports("source.dataset"),
+            " -> frames:EncodedFrame,gt:GtPose?,depth:Depth? \
+             [calib depth fps max_frames path poses start stride]"
+        );
+        assert_eq!(ports("decode"), "frames:EncodedFrame -> frames:Frame []");
+        assert_eq!(
+            ports("preprocess"),
+            "frames:Frame -> frames:Frame [crop height target_pixels undistort width]"
+        );
+        assert_eq!(
+            ports("sink.trajectory_tum"),
+            "poses:Pose,gt:GtPose? ->  [gt_path path]"
+        );
+    }
+}
