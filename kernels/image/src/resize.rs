@@ -161,6 +161,33 @@ pub fn resize_bilinear_f32(
     resize_generic(src, (w, h, c), (dw, dh), |v| v, |v| v)
 }
 
+/// Nearest-neighbour resize of an interleaved `f32` image with half-pixel centres
+/// (`cv2.INTER_NEAREST_EXACT`: destination `dx` reads source `floor((dx + 0.5) * w / dw)`).
+/// For maps whose invalid value must not be blended (depth in metres, 0 = invalid).
+pub fn resize_nearest_f32(
+    src: &[f32],
+    w: usize,
+    h: usize,
+    c: usize,
+    dw: usize,
+    dh: usize,
+) -> Result<Vec<f32>, ImageError> {
+    check_buffer(src.len(), w, h, c)?;
+    if dw == 0 || dh == 0 {
+        return Err(ImageError::Size(format!("target size {dw}x{dh} is empty")));
+    }
+    let pick = |d: usize, n: usize, nd: usize| (((2 * d + 1) * n) / (2 * nd)).min(n - 1);
+    let xs: Vec<usize> = (0..dw).map(|x| pick(x, w, dw)).collect();
+    let mut out = Vec::with_capacity(dw * dh * c);
+    for dy in 0..dh {
+        let row = &src[pick(dy, h, dh) * w * c..][..w * c];
+        for &sx in &xs {
+            out.extend_from_slice(&row[sx * c..(sx + 1) * c]);
+        }
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -189,6 +216,28 @@ mod tests {
         let out = resize_bilinear_u8(&src, 9, 7, 3, 4, 13).unwrap();
         assert!(out.iter().all(|&v| v == 77));
         assert_eq!(out.len(), 4 * 13 * 3);
+    }
+
+    #[test]
+    fn nearest_half_pixel() {
+        // 4 -> 2: dst 0 covers src [0, 2), its centre 1.0 lies in src pixel 1; dst 1 in pixel 3.
+        let src = [0f32, 1.0, 2.0, 3.0];
+        assert_eq!(
+            resize_nearest_f32(&src, 4, 1, 1, 2, 1).unwrap(),
+            vec![1.0, 3.0]
+        );
+        // 2 -> 4 upsampling repeats each pixel twice.
+        let src = [5f32, 0.0];
+        assert_eq!(
+            resize_nearest_f32(&src, 2, 1, 1, 4, 1).unwrap(),
+            vec![5.0, 5.0, 0.0, 0.0]
+        );
+        // 3 -> 2: centres at 0.75 and 2.25 -> pixels 0 and 2; never blends values.
+        let src = [1f32, 0.0, 7.0];
+        assert_eq!(
+            resize_nearest_f32(&src, 3, 1, 1, 2, 1).unwrap(),
+            vec![1.0, 7.0]
+        );
     }
 
     #[test]

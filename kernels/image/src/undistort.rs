@@ -231,6 +231,23 @@ impl UndistortMap {
 
     /// Undistorts an interleaved 8-bit image of the map's size with `c` channels (bilinear,
     /// black outside the source, rounded to nearest).
+    /// Undistorts an interleaved `f32` map (e.g. depth in metres, 0 = invalid) of the map's size
+    /// with nearest-neighbour sampling (no blending of invalid values); 0 outside the source.
+    pub fn apply_nearest_f32(&self, src: &[f32], c: usize) -> Result<Vec<f32>, ImageError> {
+        check_buffer(src.len(), self.width, self.height, c)?;
+        let (w, h) = (self.width as f64, self.height as f64);
+        let mut out = vec![0f32; src.len()];
+        for (&[su, sv], px) in self.map.iter().zip(out.chunks_exact_mut(c)) {
+            let (x, y) = (f64::from(su).round(), f64::from(sv).round());
+            if !(x >= 0.0 && y >= 0.0 && x < w && y < h) {
+                continue;
+            }
+            let base = (y as usize * self.width + x as usize) * c;
+            px.copy_from_slice(&src[base..base + c]);
+        }
+        Ok(out)
+    }
+
     pub fn apply_u8(&self, src: &[u8], c: usize) -> Result<Vec<u8>, ImageError> {
         check_buffer(src.len(), self.width, self.height, c)?;
         let (w, h) = (self.width as i64, self.height as i64);
@@ -325,6 +342,26 @@ mod tests {
         );
         assert!(Distortion::from_coeffs(&[1.0, 2.0, 3.0]).is_err());
         assert!(Distortion::from_coeffs(&[1.0, f64::NAN, 3.0, 4.0]).is_err());
+    }
+
+    #[test]
+    fn nearest_f32_never_blends() {
+        let k = Intrinsics {
+            fx: 20.0,
+            fy: 20.0,
+            cx: 10.0,
+            cy: 7.0,
+        };
+        let m = UndistortMap::new(k, &TUM, 21, 15).unwrap();
+        let src: Vec<f32> = (0..21 * 15)
+            .map(|i| if i % 3 == 0 { 0.0 } else { 2.5 })
+            .collect();
+        let out = m.apply_nearest_f32(&src, 1).unwrap();
+        assert!(out.iter().all(|&v| v == 0.0 || v == 2.5));
+        // The centre maps (almost) to itself.
+        assert_eq!(out[7 * 21 + 10], src[7 * 21 + 10]);
+        let ident = UndistortMap::new(k, &Distortion::default(), 21, 15).unwrap();
+        assert_eq!(ident.apply_nearest_f32(&src, 1).unwrap(), src);
     }
 
     #[test]
