@@ -64,7 +64,8 @@ mod registry_tests {
         assert_eq!(ports("decode"), "frames:EncodedFrame -> frames:Frame []");
         assert_eq!(
             ports("preprocess"),
-            "frames:Frame -> frames:Frame [crop height target_pixels undistort width]"
+            "frames:Frame,depth:Depth? -> frames:Frame,depth:Depth? \
+             [crop height target_pixels undistort width]"
         );
         assert_eq!(
             ports("sink.trajectory_tum"),

@@ -2,7 +2,11 @@
 //! = K), border crop, bilinear resize to the target pixel count with sides rounded down to
 //! multiples of 8, intrinsics scaled anisotropically.
 //!
-//! Input `frames: Frame`, output `frames: Frame` whose camera has no distortion.
+//! Input `frames: Frame`, output `frames: Frame` whose camera has no distortion. Optional input
+//! `depth: Depth` (sensor depth in metres aligned with the frames, e.g. from `source.dataset`):
+//! transformed the same way with nearest-neighbour sampling (invalid zeros are never blended) and
+//! emitted on `depth`. A depth map that arrives before the first frame waits for it (the geometry
+//! comes from the frames' camera).
 //!
 //! Params: `undistort` (default: true when the camera has non-zero distortion coefficients;
 //! `false` ignores them, as the reference does without `--undistort`, with a warning),
@@ -15,9 +19,9 @@ use std::sync::Arc;
 
 use hislam_image::{
     Distortion, Intrinsics, RES_PIXELS, UndistortMap, crop_border, crop_intrinsics,
-    resize_bilinear_u8, scale_intrinsics, target_size,
+    resize_bilinear_u8, resize_nearest_f32, scale_intrinsics, target_size,
 };
-use hislam_msgs::{Camera, Frame, ImageRgb8, Message, MsgType, Payload};
+use hislam_msgs::{Camera, Frame, ImageF32, ImageRgb8, Message, MsgType, Payload};
 use hislam_runtime::{
     Actor, ActorError, ActorFactory, BuildCtx, Ctx, ParamError, PortSpec, parse_params,
 };
@@ -48,8 +52,14 @@ fn res() -> usize {
     RES_PIXELS
 }
 
-const INPUTS: &[PortSpec] = &[PortSpec::required("frames", MsgType::Frame)];
-const OUTPUTS: &[PortSpec] = &[PortSpec::required("frames", MsgType::Frame)];
+const INPUTS: &[PortSpec] = &[
+    PortSpec::required("frames", MsgType::Frame),
+    PortSpec::optional("depth", MsgType::Depth),
+];
+const OUTPUTS: &[PortSpec] = &[
+    PortSpec::required("frames", MsgType::Frame),
+    PortSpec::optional("depth", MsgType::Depth),
+];
 
 /// The `preprocess` actor type.
 pub const FACTORY: ActorFactory = ActorFactory {
@@ -76,6 +86,8 @@ struct Plan {
 pub struct Preprocess {
     params: PreprocessParams,
     plan: Option<Plan>,
+    /// Depth maps received before the first frame, in arrival order.
+    pending: Vec<Message>,
 }
 
 impl Preprocess {
@@ -95,7 +107,11 @@ impl Preprocess {
         if params.target_pixels == 0 {
             return Err(ParamError::new(Some("target_pixels"), "must be positive"));
         }
-        Ok(Preprocess { params, plan: None })
+        Ok(Preprocess {
+            params,
+            plan: None,
+            pending: Vec::new(),
+        })
     }
 
     fn plan(&self, cam: &Camera, ctx: &mut Ctx) -> Result<Plan, ActorError> {
@@ -159,8 +175,67 @@ impl Preprocess {
     }
 }
 
+impl Preprocess {
+    /// Transforms one depth map with the current plan and emits it.
+    fn depth(&self, msg: &Message, ctx: &mut Ctx) -> Result<(), ActorError> {
+        let (Some(plan), Payload::Depth(d)) = (self.plan.as_ref(), &msg.payload) else {
+            return Err(ActorError::input(
+                "depth",
+                format!("expected Depth, got {}", msg.payload.msg_type()),
+            ));
+        };
+        let (w0, h0) = (plan.input.width, plan.input.height);
+        if (d.width, d.height) != (w0, h0) || d.data.len() != w0 as usize * h0 as usize {
+            return Err(ActorError::input(
+                "depth",
+                format!(
+                    "frame {}: depth map {}x{} ({} values) does not match the camera {w0}x{h0}",
+                    msg.meta.frame,
+                    d.width,
+                    d.height,
+                    d.data.len()
+                ),
+            ));
+        }
+        let err = |e: hislam_image::ImageError| ActorError::input("depth", e.to_string());
+        let (w0, h0) = (w0 as usize, h0 as usize);
+        let undist;
+        let src: &[f32] = match &plan.map {
+            Some(m) => {
+                undist = m.apply_nearest_f32(&d.data, 1).map_err(err)?;
+                &undist
+            }
+            None => &d.data,
+        };
+        let (cropped, cw, ch) = if self.params.crop > 0 {
+            crop_border(src, w0, h0, 1, self.params.crop).map_err(err)?
+        } else {
+            (src.to_vec(), w0, h0)
+        };
+        let (ow, oh) = (plan.out.width as usize, plan.out.height as usize);
+        let data = if (ow, oh) == (cw, ch) {
+            cropped
+        } else {
+            resize_nearest_f32(&cropped, cw, ch, 1, ow, oh).map_err(err)?
+        };
+        let out = ImageF32 {
+            width: plan.out.width,
+            height: plan.out.height,
+            data,
+        };
+        ctx.emit("depth", &msg.meta, Payload::Depth(Arc::new(out)))
+    }
+}
+
 impl Actor for Preprocess {
     fn step(&mut self, port: &str, msg: &Message, ctx: &mut Ctx) -> Result<(), ActorError> {
+        if port == "depth" {
+            if self.plan.is_none() {
+                self.pending.push(msg.clone());
+                return Ok(());
+            }
+            return self.depth(msg, ctx);
+        }
         let Payload::Frame(f) = &msg.payload else {
             return Err(ActorError::input(
                 port,
@@ -219,16 +294,58 @@ impl Actor for Preprocess {
             },
             camera: plan.out.clone(),
         };
-        ctx.emit("frames", &msg.meta, Payload::Frame(Arc::new(out)))
+        ctx.emit("frames", &msg.meta, Payload::Frame(Arc::new(out)))?;
+        for m in std::mem::take(&mut self.pending) {
+            self.depth(&m, ctx)?;
+        }
+        Ok(())
     }
 
-    /// Stateless apart from a cache derived from the input camera.
+    /// At end of input, depth maps still waiting for a frame are an error (they had no camera).
+    fn stop(&mut self, _ctx: &mut Ctx) -> Result<(), ActorError> {
+        if let Some(m) = self.pending.first() {
+            return Err(ActorError::input(
+                "depth",
+                format!(
+                    "{} depth map(s) (first: frame {}) arrived but no frame ever did",
+                    self.pending.len(),
+                    m.meta.frame
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The plan is a cache derived from the input camera; only waiting depth maps are state.
     fn snapshot(&self) -> Result<Vec<u8>, ActorError> {
-        Ok(Vec::new())
+        let payloads: Vec<(hislam_msgs::Meta, Vec<u8>)> = self
+            .pending
+            .iter()
+            .map(|m| {
+                Ok((
+                    m.meta,
+                    m.payload
+                        .encode()
+                        .map_err(|e| ActorError::Snapshot(e.to_string()))?,
+                ))
+            })
+            .collect::<Result<_, ActorError>>()?;
+        serde_json::to_vec(&payloads).map_err(|e| ActorError::Snapshot(e.to_string()))
     }
 
-    fn restore(&mut self, _state: &[u8]) -> Result<(), ActorError> {
+    fn restore(&mut self, state: &[u8]) -> Result<(), ActorError> {
         self.plan = None;
+        self.pending.clear();
+        if state.is_empty() {
+            return Ok(());
+        }
+        let payloads: Vec<(hislam_msgs::Meta, Vec<u8>)> =
+            serde_json::from_slice(state).map_err(|e| ActorError::Snapshot(e.to_string()))?;
+        for (meta, bytes) in payloads {
+            let payload =
+                Payload::decode(&bytes).map_err(|e| ActorError::Snapshot(e.to_string()))?;
+            self.pending.push(Message { meta, payload });
+        }
         Ok(())
     }
 }
@@ -451,6 +568,86 @@ mod tests {
         assert!(
             e.contains("crop of 24 pixels per side leaves nothing"),
             "{e}"
+        );
+    }
+
+    fn depth_msg(frame: u64, w: u32, h: u32, data: Vec<f32>) -> Emitted {
+        Emitted {
+            port: 1,
+            frame,
+            stamp_ns: 99,
+            payload: Payload::Depth(Arc::new(hislam_msgs::ImageF32 {
+                width: w,
+                height: h,
+                data,
+            })),
+        }
+    }
+
+    #[test]
+    fn depth_follows_the_frames_geometry() {
+        let mut p = pre("crop = 2\ntarget_pixels = 1000");
+        let depth: Vec<f32> = (0..64 * 48)
+            .map(|i| {
+                if i % 5 == 0 {
+                    0.0
+                } else {
+                    1.0 + (i % 7) as f32
+                }
+            })
+            .collect();
+        // Depth before the first frame waits for it.
+        assert!(
+            p.step("depth", &depth_msg(3, 64, 48, depth.clone()))
+                .unwrap()
+                .is_empty()
+        );
+        let snap = p.actor.snapshot().unwrap();
+        let out = p
+            .step(
+                "frames",
+                &frame(pattern(64, 48), cam(64, 48, TUM_DIST.to_vec())),
+            )
+            .unwrap();
+        assert_eq!(out.len(), 2);
+        assert_eq!((out[1].port, out[1].frame), (1, 3));
+        let Payload::Depth(d) = &out[1].payload else {
+            panic!()
+        };
+        assert_eq!((d.width, d.height), (32, 24));
+        // Nearest sampling: every output value is an input value, never a blend.
+        assert!(d.data.iter().all(|v| depth.contains(v)));
+        // Later depth maps are transformed at once, identically.
+        let again = p
+            .step("depth", &depth_msg(3, 64, 48, depth.clone()))
+            .unwrap();
+        assert_eq!(again[0].payload, out[1].payload);
+        // A restored actor still holds the waiting depth map.
+        let mut p2 = pre("crop = 2\ntarget_pixels = 1000");
+        p2.actor.restore(&snap).unwrap();
+        let out2 = p2
+            .step(
+                "frames",
+                &frame(pattern(64, 48), cam(64, 48, TUM_DIST.to_vec())),
+            )
+            .unwrap();
+        assert_eq!(out2, out);
+        // Wrong size, and depth that never meets a frame.
+        let e = p
+            .step("depth", &depth_msg(4, 32, 48, vec![0.0; 32 * 48]))
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            "input port `depth`: frame 4: depth map 32x48 (1536 values) does not match the camera 64x48"
+        );
+        let mut p3 = pre("");
+        p3.step("depth", &depth_msg(0, 4, 4, vec![0.0; 16]))
+            .unwrap();
+        let e = p3.stop().unwrap_err().to_string();
+        assert_eq!(
+            e,
+            "input port `depth`: 1 depth map(s) (first: frame 0) arrived but no frame ever did"
         );
     }
 
