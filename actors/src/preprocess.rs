@@ -462,7 +462,27 @@ mod tests {
             distortion: vec![],
         };
         let src = image.clone();
-        let f = out_frame(&pre("").step("frames", &frame(image, camera)).unwrap());
+        let mut p = pre("");
+        let f = out_frame(&p.step("frames", &frame(image, camera)).unwrap());
+        // The sensor depth of the same frame lands on the same 616x344 grid.
+        let dpath = root.join("results/depth000000.png");
+        let raw =
+            crate::source::decode_depth(&dpath, &std::fs::read(&dpath).unwrap(), 6553.5).unwrap();
+        let d = p
+            .step(
+                "depth",
+                &depth_msg(3, raw.width, raw.height, raw.data.clone()),
+            )
+            .unwrap();
+        let Payload::Depth(d) = &d[0].payload else {
+            panic!()
+        };
+        assert_eq!((d.width, d.height), (616, 344));
+        // Output pixel (x, y) reads source pixel floor((2x + 1) * 1200 / 1232), likewise in y.
+        let (x, y) = (300usize, 170usize);
+        let (sx, sy) = ((2 * x + 1) * 1200 / 1232, (2 * y + 1) * 680 / 688);
+        assert_eq!(d.data[y * 616 + x], raw.data[sy * 1200 + sx]);
+        assert!(d.data[y * 616 + x] > 0.1);
         assert_eq!((f.camera.width, f.camera.height), (616, 344));
         assert_eq!(f.image.data.len(), 616 * 344 * 3);
         assert!((f.camera.fx - 308.0).abs() < 1e-9);
