@@ -199,6 +199,16 @@ fn read_bytes(path: &Path) -> Result<Vec<u8>, ActorError> {
 pub fn decode_depth(path: &Path, bytes: &[u8], scale: f64) -> Result<ImageF32, ActorError> {
     let img = image::load_from_memory_with_format(bytes, image::ImageFormat::Png)
         .map_err(|e| ActorError::data(path, None, format!("cannot decode depth image: {e}")))?;
+    if img.color() != image::ColorType::L16 {
+        return Err(ActorError::data(
+            path,
+            None,
+            format!(
+                "depth image must be a 16-bit grey PNG, got {:?}",
+                img.color()
+            ),
+        ));
+    }
     let img = img.into_luma16();
     let (width, height) = img.dimensions();
     let inv = 1.0 / scale;

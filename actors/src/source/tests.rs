@@ -651,4 +651,14 @@ fn tum_depth_association() {
         panic!()
     };
     assert!(d.data.iter().all(|&v| v == 2.0));
+    // An 8-bit depth image is refused (its values would be rescaled by 257).
+    write_png(&dir.path().join("depth/1.005.png"), 4, 3, 7);
+    let e = run(&format!("{}\ndepth = true", p(dir.path()))).unwrap_err();
+    assert_eq!(
+        e,
+        format!(
+            "{}: depth image must be a 16-bit grey PNG, got L8",
+            dir.path().join("depth/1.005.png").display()
+        )
+    );
 }
