@@ -289,3 +289,45 @@ mod tests {
         );
     }
 }
+
+#[cfg(test)]
+mod simd_tests {
+    use zune_core::bytestream::ZCursor;
+    use zune_core::colorspace::ColorSpace;
+    use zune_core::options::DecoderOptions;
+    use zune_jpeg::JpegDecoder;
+
+    use crate::testutil::data_dir;
+
+    /// Replay must give the same bytes on every machine: the JPEG decoder's SIMD paths (chosen at
+    /// run time from the CPU's features) must agree with its scalar path, and `decode` must give
+    /// exactly what the decoder gives.
+    #[test]
+    fn jpeg_decode_is_independent_of_cpu_features() {
+        // TUM (4:4:4) and Replica (chroma-subsampled renders: exercises the SIMD upsampler too).
+        for (dir, name, w, h) in [
+            ("tum_fr1_rpy", "rgb/1305031229.528748.jpg", 640, 480),
+            ("replica_room0_20", "results/frame000000.jpg", 1200, 680),
+        ] {
+            let bytes = std::fs::read(data_dir(dir).join(name)).unwrap();
+            let decode = |simd: bool| {
+                let opts = DecoderOptions::default()
+                    .set_use_unsafe(simd)
+                    .jpeg_set_out_colorspace(ColorSpace::RGB);
+                JpegDecoder::new_with_options(ZCursor::new(&bytes[..]), opts)
+                    .decode()
+                    .unwrap()
+            };
+            let simd = decode(true);
+            let scalar = decode(false);
+            assert_eq!(simd.len(), w * h * 3);
+            let differ = simd.iter().zip(&scalar).filter(|(a, b)| a != b).count();
+            assert_eq!(
+                differ, 0,
+                "{name}: {differ} bytes differ between SIMD and scalar decoding"
+            );
+            let ours = super::decode_rgb8("jpeg", &bytes, name).unwrap();
+            assert_eq!(ours.data, simd, "{name}");
+        }
+    }
+}
