@@ -22,30 +22,29 @@ fn median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
     t[reps / 2]
 }
 
-fn main() {
+fn main() -> Result<(), Box<dyn std::error::Error>> {
     let (w, h) = (640usize, 480usize);
     let src: Vec<u8> = (0..w * h * 3).map(|i| ((i * 7919) % 251) as u8).collect();
-    let (dw, dh) = target_size(w, h, RES_PIXELS).expect("size");
+    let (dw, dh) = target_size(w, h, RES_PIXELS)?;
     let k = Intrinsics {
         fx: 517.306408,
         fy: 516.469215,
         cx: 318.643040,
         cy: 255.313989,
     };
-    let d = Distortion::from_coeffs(&[0.262383, -0.953104, -0.005358, 0.002628, 1.163314])
-        .expect("dist");
+    let d = Distortion::from_coeffs(&[0.262383, -0.953104, -0.005358, 0.002628, 1.163314])?;
     let reps = 30;
     let map_ms = median_ms(5, || {
-        black_box(UndistortMap::new(k, &d, w, h).expect("map"));
+        black_box(UndistortMap::new(k, &d, w, h).ok());
     });
-    let map = UndistortMap::new(k, &d, w, h).expect("map");
+    let map = UndistortMap::new(k, &d, w, h)?;
     let und_ms = median_ms(reps, || {
-        black_box(map.apply_u8(&src, 3).expect("apply"));
+        black_box(map.apply_u8(&src, 3).ok());
     });
     let ours_ms = median_ms(reps, || {
-        black_box(resize_bilinear_u8(&src, w, h, 3, dw, dh).expect("resize"));
+        black_box(resize_bilinear_u8(&src, w, h, 3, dw, dh).ok());
     });
-    let img = image::RgbImage::from_raw(w as u32, h as u32, src.clone()).expect("image");
+    let img = image::RgbImage::from_raw(w as u32, h as u32, src.clone()).ok_or("buffer size")?;
     let base_ms = median_ms(reps, || {
         black_box(image::imageops::resize(
             &img,
@@ -59,4 +58,5 @@ fn main() {
     println!("  undistort apply (hislam-image):        {und_ms:8.3} ms");
     println!("  bilinear resize (hislam-image):        {ours_ms:8.3} ms");
     println!("  bilinear resize (image 0.25 Triangle): {base_ms:8.3} ms   <- baseline");
+    Ok(())
 }
