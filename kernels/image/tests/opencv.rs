@@ -57,21 +57,11 @@ fn resize_matches_opencv() {
                 "f32 {dw}x{dh} [{i}]: {g} vs {r}"
             );
         }
-        // OpenCV's 8-bit path uses fixed-point weights: allow one grey level, and require that
-        // nearly all pixels agree exactly.
+        // OpenCV's 8-bit fixed-point path is reproduced exactly.
         let (_, _, _, want) = fixture(&format!("resize_u8_13x7_to_{dw}x{dh}.txt"));
         let got = resize_bilinear_u8(&src, 13, 7, 3, dw, dh).unwrap();
-        let mut exact = 0;
-        for (i, (g, r)) in got.iter().zip(&want).enumerate() {
-            let d = (f64::from(*g) - r).abs();
-            assert!(d <= 1.0, "u8 {dw}x{dh} [{i}]: {g} vs {r}");
-            exact += usize::from(d == 0.0);
-        }
-        assert!(
-            exact * 100 >= got.len() * 85,
-            "only {exact} of {} exact",
-            got.len()
-        );
+        let got: Vec<f64> = got.iter().map(|&v| f64::from(v)).collect();
+        assert_eq!(got, want, "u8 {dw}x{dh}");
     }
 }
 
@@ -89,28 +79,71 @@ fn undistort_matches_opencv() {
     let d = Distortion::from_coeffs(&[0.262383, -0.953104, -0.005358, 0.002628, 1.163314]).unwrap();
     let map = UndistortMap::new(k, &d, 32, 24).unwrap();
     let got = map.apply_u8(&src, 3).unwrap();
-    // OpenCV quantises the map to 1/32 pixel. Inside the image the pattern's gradient is at most
-    // ~5 levels/pixel (error well under 1); at the black border the step is ~100 levels/pixel.
-    let (mut worst_inside, mut worst, mut sum) = (0.0f64, 0.0f64, 0.0);
-    for (i, (g, r)) in got.iter().zip(&want).enumerate() {
-        let e = (f64::from(*g) - r).abs();
-        let p = i / 3;
-        let [su, sv] = map.map[p];
-        if su >= 0.0 && sv >= 0.0 && su <= 31.0 && sv <= 23.0 {
-            worst_inside = worst_inside.max(e);
-        }
-        worst = worst.max(e);
-        sum += e;
+    // Bit-exact: OpenCV's 1/32-pixel map and 15-bit weights are reproduced.
+    let got: Vec<f64> = got.iter().map(|&v| f64::from(v)).collect();
+    assert_eq!(got, want);
+}
+
+fn fnv1a64(data: &[u8]) -> u64 {
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    for &b in data {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
     }
-    let mean = sum / got.len() as f64;
-    assert!(
-        worst_inside <= 1.0,
-        "max abs difference inside {worst_inside}"
+    h
+}
+
+/// Full-size cases (TUM 640x480 -> 536x400, Replica 1200x680 -> 616x344, an upsampling) against
+/// hashes of `cv2.resize` outputs: bit-exact.
+#[test]
+fn resize_full_size_bit_exact() {
+    let path = format!(
+        "{}/tests/fixtures/resize_u8_hashes.txt",
+        env!("CARGO_MANIFEST_DIR")
     );
-    assert!(worst <= 4.0, "max abs difference at the border {worst}");
-    assert!(mean < 0.2, "mean abs difference {mean}");
-    // Black outside: OpenCV and we agree on which pixels are fully outside.
-    for (g, r) in got.iter().zip(&want) {
-        assert_eq!(*g == 0, *r == 0.0);
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{path}: {e}"));
+    let mut n = 0;
+    for line in text.lines() {
+        let t: Vec<&str> = line.split_whitespace().collect();
+        let v: Vec<usize> = t[..5].iter().map(|s| s.parse().unwrap()).collect();
+        let want = u64::from_str_radix(t[5], 16).unwrap();
+        let src = hash_pattern(v[0], v[1], v[2]);
+        let got = resize_bilinear_u8(&src, v[0], v[1], v[2], v[3], v[4]).unwrap();
+        assert_eq!(fnv1a64(&got), want, "{line}");
+        n += 1;
     }
+    assert_eq!(n, 3);
+}
+
+/// `cv2.undistort` at full TUM size with the TUM calibration, and on a noise pattern: bit-exact.
+#[test]
+fn undistort_full_size_bit_exact() {
+    let path = format!(
+        "{}/tests/fixtures/undistort_u8_hashes.txt",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{path}: {e}"));
+    let d = Distortion::from_coeffs(&[0.262383, -0.953104, -0.005358, 0.002628, 1.163314]).unwrap();
+    let mut n = 0;
+    for line in text.lines() {
+        let t: Vec<&str> = line.split_whitespace().collect();
+        let (w, h, c): (usize, usize, usize) = (
+            t[0].parse().unwrap(),
+            t[1].parse().unwrap(),
+            t[2].parse().unwrap(),
+        );
+        let f: Vec<f64> = t[3..7].iter().map(|s| s.parse().unwrap()).collect();
+        let want = u64::from_str_radix(t[7], 16).unwrap();
+        let k = Intrinsics {
+            fx: f[0],
+            fy: f[1],
+            cx: f[2],
+            cy: f[3],
+        };
+        let map = UndistortMap::new(k, &d, w, h).unwrap();
+        let got = map.apply_u8(&hash_pattern(w, h, c), c).unwrap();
+        assert_eq!(fnv1a64(&got), want, "{line}");
+        n += 1;
+    }
+    assert_eq!(n, 2);
 }
