@@ -17,6 +17,9 @@ use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
+mod blob;
+pub use blob::{Blob, MIN_SHARED, SharedBytes};
+
 /// Metadata carried by every message.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
 pub struct Meta {
@@ -63,8 +66,8 @@ pub struct Camera {
 pub struct ImageRgb8 {
     pub width: u32,
     pub height: u32,
-    #[serde(with = "serde_bytes")]
-    pub data: Vec<u8>,
+    /// The pixels (encoded like `serde_bytes`; may borrow a shared-memory sample, see [`Blob`]).
+    pub data: Blob,
 }
 
 /// A single-channel f32 image, row-major (`data.len() == width * height`).
@@ -89,8 +92,8 @@ pub struct Frame {
 pub struct EncodedFrame {
     /// `"jpeg"` or `"png"`.
     pub format: String,
-    #[serde(with = "serde_bytes")]
-    pub data: Vec<u8>,
+    /// The file's bytes (encoded like `serde_bytes`; may borrow a shared-memory sample).
+    pub data: Blob,
     /// Calibration of the image as stored (before any resize or undistortion).
     pub camera: Camera,
     /// Where the image came from (a path relative to the dataset root), for error messages.
@@ -247,9 +250,20 @@ impl Payload {
         postcard::to_stdvec(self).map_err(CodecError::Encode)
     }
 
-    /// Decodes a payload written by [`Payload::encode`].
+    /// Decodes a payload written by [`Payload::encode`] (every buffer is copied out of `bytes`).
     pub fn decode(bytes: &[u8]) -> Result<Payload, CodecError> {
         postcard::from_bytes(bytes).map_err(CodecError::Decode)
+    }
+
+    /// Decodes a payload written by [`Payload::encode`] from `source.bytes()` without copying its
+    /// large byte buffers: every [`Blob`] of at least [`MIN_SHARED`] bytes (frame pixels,
+    /// compressed images) becomes a view into `source`, which the payload keeps alive. Other
+    /// fields (numbers, `Vec<f32>` depth maps, strings) are copied as by [`Payload::decode`].
+    /// The decoded value equals the one [`Payload::decode`] gives.
+    pub fn decode_shared(source: &Arc<dyn SharedBytes>) -> Result<Payload, CodecError> {
+        blob::decode_with_source(source, || {
+            postcard::from_bytes(source.bytes()).map_err(CodecError::Decode)
+        })
     }
 }
 
@@ -263,7 +277,7 @@ mod tests {
             image: ImageRgb8 {
                 width: 2,
                 height: 1,
-                data: vec![1, 2, 3, 4, 5, 6],
+                data: vec![1, 2, 3, 4, 5, 6].into(),
             },
             camera: Camera {
                 width: 2,

@@ -1,0 +1,333 @@
+//! [`Blob`]: the byte buffer of large payloads (image pixels, compressed frames), either owned or
+//! borrowed from a shared-memory sample that stays alive as long as the blob.
+//!
+//! A blob serialises exactly like a `#[serde(with = "serde_bytes")] Vec<u8>` (postcard: varint
+//! length, then the bytes), so recordings and the wire format do not depend on where its bytes
+//! live. Decoding with [`crate::Payload::decode_shared`] makes every blob of at least
+//! [`MIN_SHARED`] bytes a view into the source buffer instead of a fresh `Vec<u8>`: no copy.
+
+use std::cell::RefCell;
+use std::fmt;
+use std::ops::Deref;
+use std::sync::Arc;
+
+use serde::de::{self, SeqAccess, Visitor};
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+/// Bytes that live somewhere else (typically a received shared-memory sample) and stay valid and
+/// unchanged while this value is alive. The transport implements it; message types only see the
+/// bytes, so `hislam-msgs` does not depend on any transport.
+pub trait SharedBytes: Send + Sync + fmt::Debug {
+    /// The bytes; the same slice (address and length) on every call.
+    fn bytes(&self) -> &[u8];
+}
+
+/// Blobs shorter than this are copied even when decoded with a shared source (a copy of a few
+/// KiB is cheaper than keeping a shared-memory sample alive).
+pub const MIN_SHARED: usize = 4096;
+
+/// A byte buffer: owned (`Vec<u8>`) or a range of a [`SharedBytes`] kept alive by the blob.
+///
+/// Dereferences to `&[u8]`; compares by content. Use [`Blob::make_mut`] to modify it (a shared
+/// blob is copied first).
+#[derive(Clone, Default)]
+pub struct Blob {
+    /// The bytes when `shared` is `None`.
+    owned: Vec<u8>,
+    /// Where the bytes live when they were not copied: owner, start, length.
+    shared: Option<(Arc<dyn SharedBytes>, usize, usize)>,
+}
+
+impl Blob {
+    /// An empty owned blob.
+    pub const fn new() -> Blob {
+        Blob {
+            owned: Vec::new(),
+            shared: None,
+        }
+    }
+
+    /// The bytes `start..start + len` of `owner`, without copying. `None` when the range is
+    /// outside `owner`'s bytes.
+    pub fn shared(owner: Arc<dyn SharedBytes>, start: usize, len: usize) -> Option<Blob> {
+        let end = start.checked_add(len)?;
+        if end > owner.bytes().len() {
+            return None;
+        }
+        Some(Blob {
+            owned: Vec::new(),
+            shared: Some((owner, start, len)),
+        })
+    }
+
+    /// True when the bytes live in a [`SharedBytes`] (were not copied on decode).
+    pub fn is_shared(&self) -> bool {
+        self.shared.is_some()
+    }
+
+    /// The bytes.
+    pub fn as_slice(&self) -> &[u8] {
+        match &self.shared {
+            None => &self.owned,
+            Some((owner, start, len)) => &owner.bytes()[*start..*start + *len],
+        }
+    }
+
+    /// The bytes as an owned, mutable `Vec` (copies a shared blob once, then owns it).
+    pub fn make_mut(&mut self) -> &mut Vec<u8> {
+        if self.shared.is_some() {
+            self.owned = self.as_slice().to_vec();
+            self.shared = None;
+        }
+        &mut self.owned
+    }
+
+    /// The bytes as a `Vec` (no copy when owned).
+    pub fn into_vec(self) -> Vec<u8> {
+        match self.shared {
+            None => self.owned,
+            Some((owner, start, len)) => owner.bytes()[start..start + len].to_vec(),
+        }
+    }
+}
+
+impl Deref for Blob {
+    type Target = [u8];
+    fn deref(&self) -> &[u8] {
+        self.as_slice()
+    }
+}
+
+impl AsRef<[u8]> for Blob {
+    fn as_ref(&self) -> &[u8] {
+        self.as_slice()
+    }
+}
+
+impl From<Vec<u8>> for Blob {
+    fn from(v: Vec<u8>) -> Blob {
+        Blob { owned: v, shared: None }
+    }
+}
+
+impl From<&[u8]> for Blob {
+    fn from(v: &[u8]) -> Blob {
+        Blob::from(v.to_vec())
+    }
+}
+
+impl fmt::Debug for Blob {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        // Same output as the `Vec<u8>` this type replaced, whatever the storage.
+        fmt::Debug::fmt(self.as_slice(), f)
+    }
+}
+
+impl PartialEq for Blob {
+    fn eq(&self, other: &Blob) -> bool {
+        self.as_slice() == other.as_slice()
+    }
+}
+
+impl Eq for Blob {}
+
+impl PartialEq<Vec<u8>> for Blob {
+    fn eq(&self, other: &Vec<u8>) -> bool {
+        self.as_slice() == other.as_slice()
+    }
+}
+
+impl PartialEq<[u8]> for Blob {
+    fn eq(&self, other: &[u8]) -> bool {
+        self.as_slice() == other
+    }
+}
+
+impl Serialize for Blob {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_bytes(self.as_slice())
+    }
+}
+
+thread_local! {
+    /// The source buffer of the [`decode_with_source`] running on this thread, if any.
+    static SOURCE: RefCell<Option<Arc<dyn SharedBytes>>> = const { RefCell::new(None) };
+}
+
+/// Runs `f` (a deserialisation from `source.bytes()`) with `source` registered, so that every
+/// blob of at least [`MIN_SHARED`] bytes borrowed from inside it becomes a shared view.
+pub(crate) fn decode_with_source<T>(source: &Arc<dyn SharedBytes>, f: impl FnOnce() -> T) -> T {
+    struct Reset(Option<Arc<dyn SharedBytes>>);
+    impl Drop for Reset {
+        fn drop(&mut self) {
+            let prev = self.0.take();
+            SOURCE.with(|s| *s.borrow_mut() = prev);
+        }
+    }
+    let prev = SOURCE.with(|s| s.borrow_mut().replace(Arc::clone(source)));
+    let _reset = Reset(prev);
+    f()
+}
+
+/// A shared view of `b` when it lies inside the registered source buffer and is large enough.
+fn view_of(b: &[u8]) -> Option<Blob> {
+    if b.len() < MIN_SHARED {
+        return None;
+    }
+    SOURCE.with(|s| {
+        let s = s.borrow();
+        let owner = s.as_ref()?;
+        let base = owner.bytes().as_ptr() as usize;
+        let start = (b.as_ptr() as usize).checked_sub(base)?;
+        Blob::shared(Arc::clone(owner), start, b.len())
+    })
+}
+
+struct BlobVisitor;
+
+impl<'de> Visitor<'de> for BlobVisitor {
+    type Value = Blob;
+    fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str("a byte buffer")
+    }
+    fn visit_borrowed_bytes<E: de::Error>(self, b: &'de [u8]) -> Result<Blob, E> {
+        Ok(view_of(b).unwrap_or_else(|| Blob::from(b)))
+    }
+    fn visit_bytes<E: de::Error>(self, b: &[u8]) -> Result<Blob, E> {
+        Ok(Blob::from(b))
+    }
+    fn visit_byte_buf<E: de::Error>(self, b: Vec<u8>) -> Result<Blob, E> {
+        Ok(Blob::from(b))
+    }
+    fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Blob, A::Error> {
+        let mut v = Vec::with_capacity(seq.size_hint().unwrap_or(0).min(1 << 20));
+        while let Some(b) = seq.next_element::<u8>()? {
+            v.push(b);
+        }
+        Ok(Blob::from(v))
+    }
+}
+
+impl<'de> Deserialize<'de> for Blob {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Blob, D::Error> {
+        d.deserialize_bytes(BlobVisitor)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{Camera, EncodedFrame, Frame, ImageRgb8, Payload};
+
+    #[derive(Debug)]
+    struct Buf(Vec<u8>);
+    impl SharedBytes for Buf {
+        fn bytes(&self) -> &[u8] {
+            &self.0
+        }
+    }
+
+    #[derive(Serialize)]
+    struct Old<'a> {
+        #[serde(with = "serde_bytes")]
+        data: &'a Vec<u8>,
+    }
+
+    #[derive(Serialize, Deserialize)]
+    struct New {
+        data: Blob,
+    }
+
+    fn camera() -> Camera {
+        Camera {
+            width: 64,
+            height: 32,
+            fx: 50.0,
+            fy: 50.0,
+            cx: 31.5,
+            cy: 15.5,
+            distortion: vec![0.1, 0.0, 0.0, 0.0],
+        }
+    }
+
+    #[test]
+    fn encodes_like_serde_bytes_vec() {
+        for n in [0usize, 1, 127, 128, 5000, 70_000] {
+            let v: Vec<u8> = (0..n).map(|i| (i * 7) as u8).collect();
+            let old = postcard::to_stdvec(&Old { data: &v }).unwrap();
+            let new = postcard::to_stdvec(&New {
+                data: Blob::from(v.clone()),
+            })
+            .unwrap();
+            assert_eq!(old, new, "length {n}");
+            let back: New = postcard::from_bytes(&new).unwrap();
+            assert_eq!(back.data, v);
+            assert!(!back.data.is_shared());
+        }
+    }
+
+    #[test]
+    fn decode_shared_borrows_large_blobs_only() {
+        let pixels: Vec<u8> = (0..64 * 32 * 3).map(|i| (i % 251) as u8).collect();
+        let p = Payload::Frame(Arc::new(Frame {
+            image: ImageRgb8 {
+                width: 64,
+                height: 32,
+                data: pixels.clone().into(),
+            },
+            camera: camera(),
+        }));
+        let bytes = p.encode().unwrap();
+        let src: Arc<dyn SharedBytes> = Arc::new(Buf(bytes.clone()));
+        let q = Payload::decode_shared(&src).unwrap();
+        assert_eq!(q, p);
+        assert_eq!(q.encode().unwrap(), bytes);
+        let Payload::Frame(f) = &q else {
+            panic!("not a frame")
+        };
+        assert!(f.image.data.is_shared());
+        let base = src.bytes().as_ptr() as usize;
+        let at = f.image.data.as_ptr() as usize;
+        assert!(at > base && at + pixels.len() <= base + bytes.len());
+        assert_eq!(Arc::strong_count(&src), 2);
+        drop(q);
+        assert_eq!(Arc::strong_count(&src), 1);
+        // The registration ends with the call: plain decoding afterwards copies.
+        let Payload::Frame(f) = Payload::decode(src.bytes()).unwrap() else {
+            panic!("not a frame")
+        };
+        assert!(!f.image.data.is_shared());
+
+        // A small blob is copied even from a shared source.
+        let e = Payload::EncodedFrame(Arc::new(EncodedFrame {
+            format: "png".into(),
+            data: vec![1, 2, 3].into(),
+            camera: camera(),
+            origin: "x.png".into(),
+        }));
+        let src: Arc<dyn SharedBytes> = Arc::new(Buf(e.encode().unwrap()));
+        let Payload::EncodedFrame(d) = Payload::decode_shared(&src).unwrap() else {
+            panic!("not an encoded frame")
+        };
+        assert!(!d.data.is_shared());
+        assert_eq!(d.data, vec![1, 2, 3]);
+        assert_eq!(Arc::strong_count(&src), 1);
+        // Truncated input is an error, not a panic.
+        let short: Arc<dyn SharedBytes> = Arc::new(Buf(bytes[..bytes.len() - 1].to_vec()));
+        assert!(Payload::decode_shared(&short).is_err());
+    }
+
+    #[test]
+    fn make_mut_copies_a_shared_blob_once() {
+        let src: Arc<dyn SharedBytes> = Arc::new(Buf(vec![5; 10_000]));
+        let mut b = Blob::shared(Arc::clone(&src), 100, 5000).unwrap();
+        assert!(Blob::shared(Arc::clone(&src), 9_000, 1_001).is_none());
+        assert_eq!(b.len(), 5000);
+        b.make_mut()[0] = 6;
+        assert!(!b.is_shared());
+        assert_eq!(Arc::strong_count(&src), 1);
+        assert_eq!(src.bytes()[100], 5);
+        assert_eq!(b[0], 6);
+        assert_eq!(format!("{:?}", Blob::from(vec![1, 2])), "[1, 2]");
+    }
+}
