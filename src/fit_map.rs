@@ -384,7 +384,7 @@ fn load_view(
         Some(m) => m
             .apply_u8(&img.data, 3)
             .map_err(|e| anyhow!("{}: undistortion: {e}", path.display()))?,
-        None => img.data,
+        None => img.data.into_vec(),
     };
     let rgbf: Vec<f32> = rgb8.iter().map(|&v| f32::from(v) / 255.0).collect();
     let rgb = if (w1, h1) == (w0, h0) {

@@ -67,7 +67,7 @@ pub fn decode_rgb8(format: &str, data: &[u8], origin: &str) -> Result<ImageRgb8,
     Ok(ImageRgb8 {
         width,
         height,
-        data: rgb.into_raw(),
+        data: rgb.into_raw().into(),
     })
 }
 
@@ -156,7 +156,7 @@ mod tests {
             stamp_ns: frame as i64 * 10,
             payload: Payload::EncodedFrame(Arc::new(EncodedFrame {
                 format: format.into(),
-                data,
+                data: data.into(),
                 camera: cam(w, h),
                 origin: origin.into(),
             })),

@@ -290,7 +290,7 @@ impl Actor for Preprocess {
             image: ImageRgb8 {
                 width: plan.out.width,
                 height: plan.out.height,
-                data,
+                data: data.into(),
             },
             camera: plan.out.clone(),
         };
@@ -395,7 +395,7 @@ mod tests {
         ImageRgb8 {
             width: w,
             height: h,
-            data,
+            data: data.into(),
         }
     }
 

@@ -1,8 +1,11 @@
 //! Transport benchmark: per-hop latency and throughput of 640x480 RGB frames (`Payload::Frame`)
 //! (a) in-process over crossbeam channels (Arc payload, the threaded executor's path) and
 //! (b) across processes over iceoryx2 through the real proxy (`IceoryxHost`, a child OS process
-//! hosting an echo actor). Both are ping-pong: a hop is half a round trip. A memcpy of one frame
-//! is printed as the baseline for "one copy".
+//! hosting an echo actor), with several wait strategies (spin-then-block, pure event wait).
+//! Both are ping-pong: a hop is half a round trip. Same-run baselines: a memcpy of one frame
+//! ("one copy"), postcard encode + copying decode (the two copies a hop made before receive-side
+//! zero copy), postcard encode + `decode_shared` (the one copy a hop makes now). A small message
+//! (`Payload::Pose`, 65 bytes) shows the fixed per-hop overhead.
 //!
 //! Run: `cargo bench -p hislam-runtime --bench transport [-- FRAMES]` (default 2000 after 200
 //! warm-up frames). This binary is also the actor host of (b) (`transport actor-host ...`).
@@ -10,8 +13,10 @@
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use hislam_runtime::ipc::{HostArgs, IceoryxHost, host_main};
-use hislam_runtime::msgs::{Camera, Frame, ImageRgb8, Message, Meta, MsgType, Payload};
+use hislam_runtime::ipc::{HostArgs, IceoryxHost, host_main, set_spin};
+use hislam_runtime::msgs::{
+    Camera, Frame, ImageRgb8, Message, Meta, MsgType, Payload, Pose, PoseStamped, SharedBytes,
+};
 use hislam_runtime::{
     Actor, ActorError, ActorFactory, BuildCtx, Ctx, Emitted, PortSpec, Registry, RemoteHost,
     RemoteSpawn, actor_rng,
@@ -23,8 +28,10 @@ const WARMUP: usize = 200;
 
 const IN: &[PortSpec] = &[PortSpec::required("in", MsgType::Frame)];
 const OUT: &[PortSpec] = &[PortSpec::required("out", MsgType::Frame)];
+const IN_POSE: &[PortSpec] = &[PortSpec::required("in", MsgType::Pose)];
+const OUT_POSE: &[PortSpec] = &[PortSpec::required("out", MsgType::Pose)];
 
-/// Emits every input frame unchanged.
+/// Emits every input message unchanged.
 struct Echo;
 
 impl Actor for Echo {
@@ -50,8 +57,36 @@ fn echo_factory() -> ActorFactory {
     }
 }
 
+fn echo_pose_factory() -> ActorFactory {
+    ActorFactory {
+        type_name: "bench.echo_pose",
+        doc: "echoes poses",
+        inputs: IN_POSE,
+        outputs: OUT_POSE,
+        params_schema: || schemars::json_schema!({ "type": "object" }),
+        build: |_, _| Ok(Box::new(Echo)),
+    }
+}
+
+fn pose(i: u64) -> Message {
+    Message {
+        meta: Meta {
+            seq: i,
+            frame: i,
+            stamp_ns: i as i64 * 33_000_000,
+        },
+        payload: Payload::Pose(PoseStamped {
+            stamp_s: i as f64 * 0.033,
+            pose: Pose {
+                t: [i as f64, 0.5, -0.25],
+                ..Pose::IDENTITY
+            },
+        }),
+    }
+}
+
 fn frame(i: u64) -> Message {
-    let data = (0..(W * H * 3) as usize)
+    let data: Vec<u8> = (0..(W * H * 3) as usize)
         .map(|k| (k as u64 ^ i) as u8)
         .collect();
     Message {
@@ -64,7 +99,7 @@ fn frame(i: u64) -> Message {
             image: ImageRgb8 {
                 width: W,
                 height: H,
-                data,
+                data: data.into(),
             },
             camera: Camera {
                 width: W,
@@ -80,13 +115,15 @@ fn frame(i: u64) -> Message {
 }
 
 struct Row {
-    name: &'static str,
+    name: String,
     /// Per-hop times.
     hops: Vec<Duration>,
     /// Wall time of the measured loop.
     total: Duration,
     /// Hops made in `total`.
     n_hops: usize,
+    /// Bytes that count for GB/s (pixels of a frame, wire bytes of a pose).
+    bytes: usize,
 }
 
 fn pct(sorted: &[Duration], p: f64) -> f64 {
@@ -94,22 +131,22 @@ fn pct(sorted: &[Duration], p: f64) -> f64 {
     sorted[i].as_secs_f64() * 1e6
 }
 
-fn print(rows: &mut [Row], frame_bytes: usize) {
+fn print(rows: &mut [Row]) {
     println!(
-        "{:<44} {:>9} {:>9} {:>9} {:>11} {:>8}",
-        "path (640x480 RGB frame, 1 hop)", "p50 us", "p90 us", "p99 us", "frames/s", "GB/s"
+        "{:<58} {:>9} {:>9} {:>9} {:>11} {:>8}",
+        "path (1 hop)", "p50 us", "p90 us", "p99 us", "msgs/s", "GB/s"
     );
     for r in rows.iter_mut() {
         r.hops.sort();
         let per_s = r.n_hops as f64 / r.total.as_secs_f64();
         println!(
-            "{:<44} {:>9.2} {:>9.2} {:>9.2} {:>11.0} {:>8.2}",
+            "{:<58} {:>9.2} {:>9.2} {:>9.2} {:>11.0} {:>8.3}",
             r.name,
             pct(&r.hops, 0.5),
             pct(&r.hops, 0.9),
             pct(&r.hops, 0.99),
             per_s,
-            per_s * frame_bytes as f64 / 1e9
+            per_s * r.bytes as f64 / 1e9
         );
     }
 }
@@ -131,16 +168,29 @@ fn bench_memcpy(n: usize, src: &[u8]) -> Row {
     }
     let total = t0.elapsed();
     Row {
-        name: "baseline: memcpy of the pixels (one copy)",
+        name: "baseline: memcpy of the pixels (one copy)".into(),
         hops,
         total,
         n_hops: n,
+        bytes: src.len(),
     }
 }
 
-/// The two copies a cross-process hop makes, without any transport: postcard-encode the frame
-/// into a reused buffer, then decode it into a fresh `Payload`.
-fn bench_codec(n: usize, msgs: &[Message]) -> Result<Row, String> {
+/// Bytes of a reused buffer, as a decode source.
+#[derive(Debug)]
+struct Buf(Vec<u8>);
+
+impl SharedBytes for Buf {
+    fn bytes(&self) -> &[u8] {
+        &self.0
+    }
+}
+
+/// The codec work of a cross-process hop, without any transport: postcard-encode the frame into
+/// a reused buffer (copy 1), then decode it into a fresh `Payload`: copying (`shared = false`,
+/// copy 2: what a hop did before receive-side zero copy) or borrowing the pixels from the buffer
+/// (`shared = true`: what a hop does now).
+fn bench_codec(n: usize, msgs: &[Message], shared: bool, bytes: usize) -> Result<Row, String> {
     let mut buf: Vec<u8> = Vec::new();
     let mut hops = Vec::with_capacity(n);
     let mut t0 = Instant::now();
@@ -152,22 +202,40 @@ fn bench_codec(n: usize, msgs: &[Message]) -> Result<Row, String> {
         let t = Instant::now();
         buf.clear();
         postcard::to_io(&m.payload, &mut buf).map_err(|e| e.to_string())?;
-        let back = Payload::decode(&buf).map_err(|e| e.to_string())?;
-        let dt = t.elapsed();
-        std::hint::black_box(&back);
+        let dt = if shared {
+            let src = Arc::new(Buf(std::mem::take(&mut buf)));
+            let dyn_src: Arc<dyn SharedBytes> = src.clone();
+            let back = Payload::decode_shared(&dyn_src).map_err(|e| e.to_string())?;
+            let dt = t.elapsed();
+            std::hint::black_box(&back);
+            drop((back, dyn_src));
+            // Take the buffer back for reuse (not timed).
+            buf = Arc::try_unwrap(src).map(|b| b.0).unwrap_or_default();
+            dt
+        } else {
+            let back = Payload::decode(&buf).map_err(|e| e.to_string())?;
+            let dt = t.elapsed();
+            std::hint::black_box(&back);
+            dt
+        };
         if i >= WARMUP {
             hops.push(dt);
         }
     }
     Ok(Row {
-        name: "baseline: postcard encode + decode (2 copies)",
+        name: if shared {
+            "baseline: postcard encode + decode_shared (1 copy)".into()
+        } else {
+            "baseline: postcard encode + decode (2 copies)".into()
+        },
         hops,
         total: t0.elapsed(),
         n_hops: n,
+        bytes,
     })
 }
 
-fn bench_crossbeam(n: usize, msgs: &[Message]) -> Row {
+fn bench_crossbeam(n: usize, msgs: &[Message], what: &str, bytes: usize) -> Row {
     let (to_tx, to_rx) = crossbeam_channel::bounded::<Message>(1);
     let (back_tx, back_rx) = crossbeam_channel::bounded::<Message>(1);
     let echo = std::thread::spawn(move || {
@@ -199,17 +267,26 @@ fn bench_crossbeam(n: usize, msgs: &[Message]) -> Row {
     drop(to_tx);
     let _ = echo.join();
     Row {
-        name: "(a) crossbeam, in-process (Arc payload)",
+        name: format!("(a) {what}: crossbeam, in-process"),
         hops,
         total,
         n_hops: 2 * n,
+        bytes,
     }
 }
 
-fn bench_iceoryx(n: usize, msgs: &[Message]) -> Result<Row, String> {
+/// Ping-pong through the proxy with the wait loops spinning `spin` before they block.
+fn bench_iceoryx(
+    n: usize,
+    msgs: &[Message],
+    f: ActorFactory,
+    spin: Duration,
+    what: &str,
+    bytes: usize,
+) -> Result<Row, String> {
+    set_spin(spin);
     let exe = std::env::current_exe().map_err(|e| e.to_string())?;
     let host = IceoryxHost::new(exe);
-    let f = echo_factory();
     let params = toml::Table::new();
     let mut proxy = host
         .spawn(&RemoteSpawn {
@@ -235,12 +312,18 @@ fn bench_iceoryx(n: usize, msgs: &[Message]) -> Result<Row, String> {
         emitted.clear();
         let t = Instant::now();
         {
-            let mut ctx = Ctx::new("echo", OUT, &mut emitted, &mut rng, &mut warnings);
+            let mut ctx = Ctx::new("echo", f.outputs, &mut emitted, &mut rng, &mut warnings);
             proxy.step("in", m, &mut ctx).map_err(|e| e.to_string())?;
         }
         let rtt = t.elapsed();
         if emitted.len() != 1 || emitted[0].payload != m.payload {
-            return Err(format!("frame {i}: echo differs"));
+            return Err(format!("message {i}: echo differs"));
+        }
+        if let Payload::Frame(fr) = &emitted[0].payload
+            && i >= WARMUP
+            && !fr.image.data.is_shared()
+        {
+            return Err(format!("frame {i}: pixels were copied on receive"));
         }
         if i >= WARMUP {
             hops.push(rtt / 2);
@@ -248,10 +331,14 @@ fn bench_iceoryx(n: usize, msgs: &[Message]) -> Result<Row, String> {
     }
     let total = t0.elapsed();
     Ok(Row {
-        name: "(b) iceoryx2, cross-process (proxy + echo)",
+        name: format!(
+            "(b) {what}: iceoryx2 cross-process, spin {} us",
+            spin.as_micros()
+        ),
         hops,
         total,
         n_hops: 2 * n,
+        bytes,
     })
 }
 
@@ -260,6 +347,7 @@ fn main() {
     if args.get(1).map(String::as_str) == Some("actor-host") {
         let mut registry = Registry::new();
         registry.register(echo_factory());
+        registry.register(echo_pose_factory());
         let code = match HostArgs::parse(&args[2..]).and_then(|a| host_main(a, &registry)) {
             Ok(()) => 0,
             Err(e) => {
@@ -275,22 +363,35 @@ fn main() {
         .find_map(|a| a.parse().ok())
         .unwrap_or(2000);
     let msgs: Vec<Message> = (0..4).map(frame).collect();
+    let poses: Vec<Message> = (0..4).map(pose).collect();
     let bytes = match &msgs[0].payload {
-        Payload::Frame(f) => f.image.data.clone(),
+        Payload::Frame(f) => f.image.data.to_vec(),
         _ => Vec::new(),
     };
+    let px = bytes.len();
     let wire_len = msgs[0].payload.encode().map(|v| v.len()).unwrap_or(0);
+    let pose_len = poses[0].payload.encode().map(|v| v.len()).unwrap_or(0);
     println!(
-        "transport: {n} frames after {WARMUP} warm-up, {} cores available, frame {} B on the wire",
+        "transport: {n} messages after {WARMUP} warm-up, {} cores available, frame {wire_len} B \
+         on the wire ({px} B pixels), pose {pose_len} B",
         std::thread::available_parallelism().map_or(0, |p| p.get()),
-        wire_len
     );
+    let us = Duration::from_micros;
     let mut rows = vec![bench_memcpy(n, &bytes)];
-    for r in [
-        bench_codec(n, &msgs),
-        Ok(bench_crossbeam(n, &msgs)),
-        bench_iceoryx(n, &msgs),
-    ] {
+    let frame = "frame";
+    let results = [
+        bench_codec(n, &msgs, false, px),
+        bench_codec(n, &msgs, true, px),
+        Ok(bench_crossbeam(n, &msgs, frame, px)),
+        bench_iceoryx(n, &msgs, echo_factory(), us(0), frame, px),
+        bench_iceoryx(n, &msgs, echo_factory(), us(20), frame, px),
+        bench_iceoryx(n, &msgs, echo_factory(), us(200), frame, px),
+        Ok(bench_crossbeam(n, &poses, "pose", pose_len)),
+        bench_iceoryx(n, &poses, echo_pose_factory(), us(0), "pose", pose_len),
+        bench_iceoryx(n, &poses, echo_pose_factory(), us(20), "pose", pose_len),
+        bench_iceoryx(n, &poses, echo_pose_factory(), us(200), "pose", pose_len),
+    ];
+    for r in results {
         match r {
             Ok(r) => rows.push(r),
             Err(e) => {
@@ -299,10 +400,10 @@ fn main() {
             }
         }
     }
-    print(&mut rows, bytes.len());
+    print(&mut rows);
     println!(
-        "hop = half a ping-pong round trip; frames/s = hops per second of the measured loop; \
-         GB/s = frames/s x {} B of pixels",
-        bytes.len()
+        "hop = half a ping-pong round trip; msgs/s = hops per second of the measured loop; \
+         GB/s = msgs/s x {px} B of pixels (frames) or {pose_len} B (poses). A frame hop copies \
+         the pixels once (postcard into the loaned sample); the receiver borrows them."
     );
 }

@@ -55,7 +55,7 @@ impl Actor for Noise {
             }
             (Payload::Frame(f), "frame") => {
                 let mut out = (**f).clone();
-                for p in &mut out.image.data {
+                for p in out.image.data.make_mut().iter_mut() {
                     *p = p.wrapping_add(ctx.rng().random_range(0..=self.gain));
                 }
                 self.total += out.image.data.iter().map(|&v| f64::from(v)).sum::<f64>();
@@ -88,6 +88,44 @@ impl Actor for Noise {
         self.count = u64::from_le_bytes(a.try_into().map_err(ActorError::failed)?);
         self.total = f64::from_le_bytes(b.try_into().map_err(ActorError::failed)?);
         Ok(())
+    }
+}
+
+/// Echoes each frame and emits 1.0 on `shared` when the input's pixels were borrowed from the
+/// shared-memory sample (not copied), else 0.0.
+struct EchoFrame;
+
+const FRAME_IN: &[PortSpec] = &[PortSpec::required("in", MsgType::Frame)];
+const ECHO_OUT: &[PortSpec] = &[
+    PortSpec::required("out", MsgType::Frame),
+    PortSpec::required("shared", MsgType::Scalar),
+];
+
+impl Actor for EchoFrame {
+    fn step(&mut self, _port: &str, msg: &Message, ctx: &mut Ctx) -> Result<(), ActorError> {
+        let Payload::Frame(f) = &msg.payload else {
+            return Err(ActorError::input("in", "not a frame"));
+        };
+        let shared = if f.image.data.is_shared() { 1.0 } else { 0.0 };
+        ctx.emit("out", &msg.meta, msg.payload.clone())?;
+        ctx.emit("shared", &msg.meta, Payload::Scalar(shared))
+    }
+    fn snapshot(&self) -> Result<Vec<u8>, ActorError> {
+        Ok(vec![])
+    }
+    fn restore(&mut self, _: &[u8]) -> Result<(), ActorError> {
+        Ok(())
+    }
+}
+
+fn echo_frame_factory() -> ActorFactory {
+    ActorFactory {
+        type_name: "test.echo_frame",
+        doc: "echoes frames, tells whether they were borrowed",
+        inputs: FRAME_IN,
+        outputs: ECHO_OUT,
+        params_schema: schema,
+        build: |_, _| Ok(Box::new(EchoFrame)),
     }
 }
 
@@ -180,6 +218,7 @@ fn noise_factory() -> ActorFactory {
 fn registry() -> Registry {
     let mut r = Registry::new();
     r.register(noise_factory());
+    r.register(echo_frame_factory());
     r.register(ActorFactory {
         type_name: "test.slow",
         doc: "sleeps",
@@ -291,7 +330,7 @@ fn run(
 }
 
 fn frame_msg(i: u64, w: u32, h: u32) -> Message {
-    let data = (0..w * h * 3).map(|k| (k as u64 * 7 + i) as u8).collect();
+    let data: Vec<u8> = (0..w * h * 3).map(|k| (k as u64 * 7 + i) as u8).collect();
     Message {
         meta: Meta {
             seq: i,
@@ -302,7 +341,7 @@ fn frame_msg(i: u64, w: u32, h: u32) -> Message {
             image: ImageRgb8 {
                 width: w,
                 height: h,
-                data,
+                data: data.into(),
             },
             camera: Camera {
                 width: w,
@@ -404,6 +443,51 @@ fn remote_outputs_equal_local() {
     drop(host);
     assert!(is_reaped(pid), "child {pid} not reaped");
     assert_eq!(services_with_prefix(&prefix), Vec::<String>::new());
+}
+
+/// Received frames borrow their pixels from the shared-memory sample on both sides (no copy on
+/// receive); when the receiver holds too many samples, further frames are copied instead, with
+/// the same content; releasing them makes borrowing resume.
+fn frames_are_borrowed_not_copied() {
+    let f = echo_frame_factory();
+    let host = host();
+    let mut remote = spawn(&host, &f, "echo", "zc", &toml::Table::new()).expect("spawn");
+    let mut rng = actor_rng(0, "echo");
+    let mut step = |i: u64| -> (Payload, Payload) {
+        let msg = frame_msg(i, 640, 480);
+        let mut emitted: Vec<Emitted> = Vec::new();
+        let mut warnings = Vec::new();
+        let mut ctx = Ctx::new("echo", f.outputs, &mut emitted, &mut rng, &mut warnings);
+        remote.step("in", &msg, &mut ctx).expect("step");
+        assert_eq!(emitted.len(), 2);
+        assert_eq!(emitted[0].payload, msg.payload, "frame {i}");
+        let flag = emitted.pop().expect("flag").payload;
+        (emitted.pop().expect("frame").payload, flag)
+    };
+    let is_shared = |p: &Payload| matches!(p, Payload::Frame(f) if f.image.data.is_shared());
+    // Keep every echoed frame alive: the proxy's subscriber runs out of borrowable samples.
+    let mut kept = Vec::new();
+    for i in 0..12 {
+        let (frame, flag) = step(i);
+        // The host borrowed the request every time (it never keeps them).
+        assert_eq!(flag, Payload::Scalar(1.0), "frame {i}");
+        kept.push(frame);
+    }
+    let shared: Vec<bool> = kept.iter().map(is_shared).collect();
+    let n_shared = shared.iter().filter(|&&s| s).count();
+    assert!(shared[0], "{shared:?}");
+    assert!((1..12).contains(&n_shared), "{shared:?}");
+    assert!(shared.windows(2).all(|w| w[0] || !w[1]), "{shared:?}");
+    for (i, p) in kept.iter().enumerate() {
+        assert_eq!(*p, frame_msg(i as u64, 640, 480).payload, "frame {i}");
+    }
+    drop(kept);
+    let (frame, _) = step(99);
+    assert!(is_shared(&frame));
+    // A borrowed frame outlives its proxy and host process.
+    drop(remote);
+    drop(host);
+    assert_eq!(frame, frame_msg(99, 640, 480).payload);
 }
 
 /// Actors with the same process name share one child; other names get their own.
@@ -773,6 +857,10 @@ fn main() {
         ("host_args_parse", host_args_parse),
         ("remote_outputs_equal_local", remote_outputs_equal_local),
         ("processes_are_shared_by_name", processes_are_shared_by_name),
+        (
+            "frames_are_borrowed_not_copied",
+            frames_are_borrowed_not_copied,
+        ),
         ("build_errors_are_reported", build_errors_are_reported),
         (
             "actors_in_one_process_run_in_parallel",

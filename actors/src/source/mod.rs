@@ -257,7 +257,7 @@ impl Actor for DatasetSource {
         let stamp = entry.stamp_ns;
         let encoded = EncodedFrame {
             format: format.to_string(),
-            data,
+            data: data.into(),
             camera,
             origin: entry.image.to_string_lossy().into_owned(),
         };

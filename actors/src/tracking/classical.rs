@@ -128,7 +128,7 @@ mod tests {
             image: ImageRgb8 {
                 width: w as u32,
                 height: h as u32,
-                data,
+                data: data.into(),
             },
             camera: camera(),
         })
@@ -253,7 +253,7 @@ mod tests {
                     image: ImageRgb8 {
                         width: w as u32,
                         height: h as u32,
-                        data,
+                        data: data.into(),
                     },
                     camera: Camera {
                         width: w as u32,

@@ -961,7 +961,7 @@ mod tests {
         assert!(drive(&mut g, OUTPUTS, &[("keyframes", bad)], false).is_err());
         let mut m = frame_msg(0);
         if let Payload::Frame(fr) = &mut m.payload {
-            Arc::make_mut(fr).image.data.pop();
+            Arc::make_mut(fr).image.data.make_mut().pop();
         }
         let e = drive(&mut g, OUTPUTS, &[("keyframes", m)], false)
             .err()

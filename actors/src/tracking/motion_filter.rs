@@ -378,7 +378,7 @@ mod tests {
                 image: ImageRgb8 {
                     width: w as u32,
                     height: h as u32,
-                    data,
+                    data: data.into(),
                 },
                 camera: camera(),
             })),

@@ -61,7 +61,7 @@ pub fn frame_msg(k: u64) -> Message {
             image: ImageRgb8 {
                 width: W,
                 height: H,
-                data: vec![128; (W * H * 3) as usize],
+                data: vec![128; (W * H * 3) as usize].into(),
             },
             camera: camera(),
         })),

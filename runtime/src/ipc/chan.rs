@@ -1,7 +1,11 @@
 //! One side of a request/reply pair of iceoryx2 publish-subscribe services on `[u8]` slices.
 
 use std::fmt::Debug;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
+
+use hislam_msgs::{MIN_SHARED, Payload, SharedBytes};
 
 use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use iceoryx2::prelude::*;
@@ -27,6 +31,11 @@ pub(crate) type InSample = Sample<Svc, [u8], WireHeader>;
 /// request queues never fill; a reply queue fills when an actor emits more than this many
 /// messages in one call faster than the proxy reads them, and then the sender blocks (never drops).
 pub(crate) const QUEUE: usize = 8;
+/// Samples a subscriber may hold at once (`subscriber_max_borrowed_samples` of every service).
+/// Received payloads borrow their large buffers from the sample ([`Duplex::decode`]), so a
+/// sample stays borrowed while any message decoded from it is alive; one slot is kept for the
+/// sample being received, and once `MAX_BORROWED - 1` are held, further payloads are copied.
+pub(crate) const MAX_BORROWED: usize = 8;
 /// Longest a send waits on a full queue before failing.
 const SEND_GIVE_UP: Duration = Duration::from_secs(10);
 /// First slice size of a publisher's data segment; it grows by powers of two on demand.
@@ -61,6 +70,7 @@ fn service(node: &Node<Svc>, name: &str, create: bool) -> Result<Factory, IpcErr
         b.enable_safe_overflow(false)
             .history_size(0)
             .subscriber_max_buffer_size(QUEUE)
+            .subscriber_max_borrowed_samples(MAX_BORROWED)
             .max_publishers(1)
             .max_subscribers(1)
             .create()
@@ -130,6 +140,43 @@ pub(crate) struct Duplex {
     pub(crate) wake: Wake,
     /// The outgoing service's name, for error messages.
     pub(crate) out_name: String,
+    /// Received samples currently kept alive by decoded payloads ([`HeldSample`]).
+    held: Arc<AtomicUsize>,
+}
+
+/// A received sample kept alive because a decoded payload borrows its bytes. Dropping the last
+/// payload that borrows from it releases the sample to its publisher.
+struct HeldSample {
+    /// Only kept alive (never touched again); the mutex makes the holder `Sync`.
+    _sample: Mutex<InSample>,
+    /// Address and length of the sample's payload, read once at receipt (the payload's memory
+    /// does not move while the sample lives).
+    addr: usize,
+    len: usize,
+    /// The owning [`Duplex`]'s count of held samples.
+    held: Arc<AtomicUsize>,
+}
+
+impl Debug for HeldSample {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "HeldSample({} bytes)", self.len)
+    }
+}
+
+impl SharedBytes for HeldSample {
+    fn bytes(&self) -> &[u8] {
+        // SAFETY: `addr..addr + len` is the payload of `_sample`, read-only shared memory that
+        // stays mapped and unchanged while the sample is alive (a publisher never writes a
+        // sample after sending it; iceoryx2 reuses the chunk only after the sample is dropped),
+        // and the sample lives as long as `self`.
+        unsafe { std::slice::from_raw_parts(self.addr as *const u8, self.len) }
+    }
+}
+
+impl Drop for HeldSample {
+    fn drop(&mut self) {
+        self.held.fetch_sub(1, Ordering::AcqRel);
+    }
 }
 
 impl Duplex {
@@ -182,7 +229,30 @@ impl Duplex {
             notifier,
             wake,
             out_name: out.to_string(),
+            held: Arc::new(AtomicUsize::new(0)),
         })
+    }
+
+    /// Decodes the postcard `Payload` of a received sample. Large byte buffers (frame pixels,
+    /// compressed images; see [`Payload::decode_shared`]) borrow the sample instead of being
+    /// copied, and keep it alive; when [`MAX_BORROWED`]` - 1` samples are already held, or the
+    /// payload is small, it is decoded by copying and the sample is released at once. Either
+    /// way the value is the same.
+    pub(crate) fn decode(&self, sample: InSample) -> Result<Payload, hislam_msgs::CodecError> {
+        let len = sample.payload().len();
+        let held = self.held.load(Ordering::Acquire);
+        if len < MIN_SHARED || held + 1 >= MAX_BORROWED {
+            return Payload::decode(sample.payload());
+        }
+        let addr = sample.payload().as_ptr() as usize;
+        self.held.fetch_add(1, Ordering::AcqRel);
+        let source: Arc<dyn SharedBytes> = Arc::new(HeldSample {
+            _sample: Mutex::new(sample),
+            addr,
+            len,
+            held: Arc::clone(&self.held),
+        });
+        Payload::decode_shared(&source)
     }
 
     /// Sends a sample whose payload is the postcard encoding of `value`, written straight into
@@ -263,10 +333,39 @@ impl Duplex {
 /// up to one tick of extra latency.
 pub(crate) struct Backoff {
     since: Instant,
+    spin: Duration,
 }
 
-/// How long [`Backoff`] spins before it blocks.
-const SPIN: Duration = Duration::from_micros(20);
+/// How long [`Backoff`] spins before it blocks, by default (see [`super::set_spin`]).
+pub(crate) const DEFAULT_SPIN: Duration = Duration::from_micros(20);
+/// Environment variable that sets the spin time of a process, in microseconds (the runner passes
+/// its own setting to the hosts it starts).
+pub(crate) const SPIN_ENV: &str = "HISLAM_IPC_SPIN_US";
+/// The spin time in microseconds, or `u64::MAX` until set or read from [`SPIN_ENV`].
+static SPIN_US: AtomicU64 = AtomicU64::new(u64::MAX);
+
+/// Sets this process's spin time (whole microseconds).
+pub(crate) fn set_spin(spin: Duration) {
+    SPIN_US.store(
+        u64::try_from(spin.as_micros()).unwrap_or(u64::MAX - 1),
+        Ordering::Relaxed,
+    );
+}
+
+/// This process's spin time: as set, else from [`SPIN_ENV`], else [`DEFAULT_SPIN`].
+pub(crate) fn spin() -> Duration {
+    let us = SPIN_US.load(Ordering::Relaxed);
+    if us != u64::MAX {
+        return Duration::from_micros(us);
+    }
+    let d = std::env::var(SPIN_ENV)
+        .ok()
+        .and_then(|v| v.trim().parse::<u64>().ok())
+        .map_or(DEFAULT_SPIN, Duration::from_micros);
+    set_spin(d);
+    d
+}
+
 /// Longest single block on a wake-up event.
 pub(crate) const TICK: Duration = Duration::from_millis(1);
 
@@ -274,11 +373,12 @@ impl Backoff {
     pub(crate) fn new() -> Backoff {
         Backoff {
             since: Instant::now(),
+            spin: spin(),
         }
     }
     /// Waits a little; returns true when past the spinning phase (a good time for slow checks).
     pub(crate) fn wait(&mut self, wake: &Wake) -> Result<bool, IpcError> {
-        if self.since.elapsed() < SPIN {
+        if self.since.elapsed() < self.spin {
             std::thread::yield_now();
             Ok(false)
         } else {

@@ -6,7 +6,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::thread::JoinHandle;
 
-use hislam_msgs::{Message, Meta, Payload};
+use hislam_msgs::{Message, Meta};
 use rand_chacha::ChaCha8Rng;
 
 use super::IpcError;
@@ -270,6 +270,9 @@ fn build(
 /// Runs one request on a hosted actor and sends its replies: Emit* Warn* then Done or Error.
 fn serve(a: &mut Hosted, s: InSample) -> Result<(), IpcError> {
     let h = *s.user_header();
+    // A Step's sample moves into its decoded payload (the pixels are not copied, see
+    // `Duplex::decode`); other kinds read it in place.
+    let mut sample = Some(s);
     let mut emitted: Vec<Emitted> = Vec::new();
     let mut warnings: Vec<String> = Vec::new();
     let mut done = WireHeader::new(wire::REP_DONE, h.call);
@@ -294,9 +297,10 @@ fn serve(a: &mut Hosted, s: InSample) -> Result<(), IpcError> {
                     h.port,
                     a.factory.inputs.len()
                 ))),
-                Some(port) => match Payload::decode(s.payload()) {
-                    Err(e) => Err(ActorError::input(port.name, e)),
-                    Ok(payload) => {
+                Some(port) => match sample.take().map(|s| a.chan.decode(s)) {
+                    None => Err(ActorError::failed("step without its sample")),
+                    Some(Err(e)) => Err(ActorError::input(port.name, e)),
+                    Some(Ok(payload)) => {
                         let msg = Message {
                             meta: Meta {
                                 seq: h.seq,
@@ -311,11 +315,14 @@ fn serve(a: &mut Hosted, s: InSample) -> Result<(), IpcError> {
             },
             wire::REQ_STOP => a.actor.stop(&mut ctx),
             wire::REQ_SNAPSHOT => a.actor.snapshot().map(|state| done_body = state),
-            wire::REQ_RESTORE => a.actor.restore(s.payload()),
+            wire::REQ_RESTORE => match &sample {
+                Some(s) => a.actor.restore(s.payload()),
+                None => Err(ActorError::failed("restore without its sample")),
+            },
             k => Err(ActorError::failed(format!("unknown request kind {k}"))),
         }
     };
-    drop(s);
+    drop(sample);
     for e in &emitted {
         let mut eh = WireHeader::new(wire::REP_EMIT, h.call);
         eh.port = u32::try_from(e.port).map_err(|_| IpcError::Protocol("port index".into()))?;

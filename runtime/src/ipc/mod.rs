@@ -15,6 +15,19 @@ pub mod wire;
 pub use host::{HostArgs, host_main};
 pub use proxy::IceoryxHost;
 
+/// Sets how long this process's transport spins (yielding the core) waiting for a sample before
+/// it blocks on the wake-up event; default 20 us, or `HISLAM_IPC_SPIN_US` (microseconds) from the
+/// environment. Hosts started by an [`IceoryxHost`] afterwards get the same setting. Zero: block
+/// at once (pure event wait).
+pub fn set_spin(spin: std::time::Duration) {
+    chan::set_spin(spin);
+}
+
+/// This process's current spin time (see [`set_spin`]).
+pub fn spin() -> std::time::Duration {
+    chan::spin()
+}
+
 /// Errors of the cross-process transport.
 #[derive(Debug, thiserror::Error)]
 pub enum IpcError {

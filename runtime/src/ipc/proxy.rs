@@ -13,7 +13,7 @@ use hislam_msgs::{Message, Payload};
 use iceoryx2::node::Node;
 
 use super::IpcError;
-use super::chan::{Backoff, Duplex, InSample, Svc, node};
+use super::chan::{Backoff, Duplex, InSample, SPIN_ENV, Svc, node, spin};
 use super::host::HostArgs;
 use super::wire::{self, BuildSpec, Names, WireHeader};
 use crate::actor::{Actor, ActorError, Ctx, PortSpec, RemoteHost, RemoteSpawn};
@@ -199,6 +199,7 @@ impl HostProcess {
         let child = Command::new(&host.host_exe)
             .arg("actor-host")
             .args(args.to_args())
+            .env(SPIN_ENV, spin().as_micros().to_string())
             .stdin(Stdio::null())
             .spawn()
             .map_err(|source| IpcError::Spawn {
@@ -282,7 +283,7 @@ impl HostProcess {
     }
 
     /// Waits for the Done (or Error) reply of call `call` on `chan`, handing every Emit/Warn
-    /// sample of that call to `on_item` in arrival order. Returns the Done header and payload.
+    /// sample of that call to `on_item` in arrival order (which may keep the sample alive). Returns the Done header and payload.
     /// Notices a dead child within about a millisecond.
     fn await_done(
         &self,
@@ -290,7 +291,7 @@ impl HostProcess {
         call: u64,
         actor: &str,
         timeout: Option<Duration>,
-        mut on_item: impl FnMut(&InSample) -> Result<(), IpcError>,
+        mut on_item: impl FnMut(InSample) -> Result<(), IpcError>,
     ) -> Result<(WireHeader, Vec<u8>), IpcError> {
         let began = Instant::now();
         let mut backoff = Backoff::new();
@@ -316,7 +317,7 @@ impl HostProcess {
                             message: String::from_utf8_lossy(s.payload()).into_owned(),
                         });
                     }
-                    _ => on_item(&s)?,
+                    _ => on_item(s)?,
                 }
                 continue;
             }
@@ -411,9 +412,10 @@ impl Proxy {
             .into());
         }
         let outputs = self.outputs;
+        let chan = &self.chan;
         let mut item_err: Option<ActorError> = None;
         let done = p.await_done(&self.chan, call, &self.actor_id, self.timeout, |s| {
-            let h = s.user_header();
+            let h = *s.user_header();
             let Some(ctx) = ctx.as_deref_mut() else {
                 return Err(IpcError::Protocol(format!(
                     "kind {} in reply to a call that emits nothing",
@@ -422,7 +424,9 @@ impl Proxy {
             };
             match h.kind {
                 wire::REP_EMIT => {
-                    let payload = Payload::decode(s.payload())
+                    // Pixels stay in the sample (no copy), see `Duplex::decode`.
+                    let payload = chan
+                        .decode(s)
                         .map_err(|e| IpcError::Protocol(e.to_string()))?;
                     let Some(port) = outputs.get(h.port as usize) else {
                         return Err(IpcError::Protocol(format!(

@@ -280,7 +280,7 @@ mod tests {
             image: hislam_msgs::ImageRgb8 {
                 width: 640,
                 height: 480,
-                data: vec![9; 640 * 480 * 3],
+                data: vec![9; 640 * 480 * 3].into(),
             },
             camera: camera.clone(),
         }))
@@ -293,7 +293,7 @@ mod tests {
         assert_eq!(cam.len(), 4 + 4 * 8 + 1 + 8);
         let e = Payload::EncodedFrame(std::sync::Arc::new(hislam_msgs::EncodedFrame {
             format: "png".into(),
-            data: vec![1, 2],
+            data: vec![1, 2].into(),
             camera,
             origin: "a".into(),
         }))
