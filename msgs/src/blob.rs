@@ -106,7 +106,10 @@ impl AsRef<[u8]> for Blob {
 
 impl From<Vec<u8>> for Blob {
     fn from(v: Vec<u8>) -> Blob {
-        Blob { owned: v, shared: None }
+        Blob {
+            owned: v,
+            shared: None,
+        }
     }
 }
 
