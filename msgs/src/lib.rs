@@ -4,7 +4,8 @@
 //! [`MsgType`] they carry and the graph checker refuses edges whose types differ.
 //!
 //! Large payloads (images, depth maps) sit behind an [`Arc`], so fan-out and in-process hops never
-//! copy pixels. The wire encoding (recording, shared memory) is [postcard] over serde, see
+//! copy pixels. Pixel and compressed-image bytes are a [`Blob`], which a cross-process receiver
+//! can borrow from the shared-memory sample instead of copying ([`Payload::decode_shared`]). The wire encoding (recording, shared memory) is [postcard] over serde, see
 //! [`Payload::encode`]; it is specified in `docs/wire-protocol.md`.
 //!
 //! Conventions used throughout:
