@@ -42,7 +42,8 @@ impl From<Executor> for ExecutorKind {
 
 #[derive(Clone, Copy, ValueEnum)]
 enum BenchWhat {
-    /// The recorder's overhead on a run of test actors.
+    /// The recorder's overhead: the real graph (with and without `--record`, interleaved), then
+    /// a graph of do-nothing test actors.
     Recorder,
 }
 
@@ -136,16 +137,46 @@ enum Cmd {
     Bench {
         #[arg(value_enum)]
         what: BenchWhat,
-        /// Messages per run.
-        #[arg(long, default_value_t = 20000)]
-        count: u64,
-        /// Repetitions (the median is reported).
-        #[arg(long, default_value_t = 5)]
-        reps: usize,
-        /// Payload bytes per message.
-        #[arg(long, default_value_t = 4096)]
-        bytes: usize,
+        #[command(flatten)]
+        args: BenchArgs,
     },
+}
+
+/// Options of `hislam bench recorder`.
+#[derive(clap::Args)]
+struct BenchArgs {
+    /// The graph run with and without recording.
+    #[arg(long, default_value = "graph.toml")]
+    graph: PathBuf,
+    /// Its INPUT: a recording (sources replayed) or a dataset directory
+    /// (e.g. ../shared/data/tum_fr1_rpy).
+    #[arg(long, default_value = "recordings/tum_fr1_rpy_150.mcap")]
+    input: PathBuf,
+    /// Runs of each kind on the real graph (baseline and each recorder setting, interleaved).
+    #[arg(long, default_value_t = 3)]
+    reps: usize,
+    /// Recorder settings to compare, comma-separated `COMPRESSION[-LEVEL]`: none, lz4, zstd,
+    /// zstd-1, zstd-3, ...
+    #[arg(long, default_value = "zstd-1")]
+    compression: String,
+    /// Chunk size in MiB (a chunk is also finished every 256 messages).
+    #[arg(long, default_value_t = 4.0)]
+    chunk_mib: f64,
+    /// Foxglove image mirror channels: off, compressed, all.
+    #[arg(long, default_value = "compressed")]
+    foxglove: String,
+    /// Only the synthetic graph.
+    #[arg(long)]
+    synthetic_only: bool,
+    /// Synthetic graph: messages per run.
+    #[arg(long, default_value_t = 20000)]
+    count: u64,
+    /// Synthetic graph: repetitions (the median is reported).
+    #[arg(long, default_value_t = 5)]
+    synthetic_reps: usize,
+    /// Synthetic graph: payload bytes per message.
+    #[arg(long, default_value_t = 4096)]
+    bytes: usize,
 }
 
 fn registry() -> Registry {
@@ -404,10 +435,13 @@ fn real_main() -> anyhow::Result<()> {
         )?,
         Cmd::Bench {
             what: BenchWhat::Recorder,
-            count,
-            reps,
-            bytes,
-        } => bench_recorder(&reg, count, reps, bytes)?,
+            args,
+        } => {
+            if !args.synthetic_only {
+                bench_recorder_real(&reg, &args)?;
+            }
+            bench_recorder(&reg, args.count, args.synthetic_reps, args.bytes)?;
+        }
     }
     Ok(())
 }
@@ -454,6 +488,155 @@ fn median(v: &mut [f64]) -> f64 {
     v[v.len() / 2]
 }
 
+fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_else(|_| "?".into())
+}
+
+/// Parses `zstd-3`, `lz4`, `none` into recorder options.
+fn record_setting(s: &str, base: &RecordOptions) -> anyhow::Result<RecordOptions> {
+    let (c, level) = match s.split_once('-') {
+        Some((c, l)) => (
+            c,
+            l.parse::<u32>()
+                .map_err(|_| anyhow!("--compression: bad level in `{s}`"))?,
+        ),
+        None => (s, base.level),
+    };
+    Ok(RecordOptions {
+        compression: c.parse().map_err(|e| anyhow!("--compression: {e}"))?,
+        level,
+        ..base.clone()
+    })
+}
+
+/// Recorder overhead on a real graph: the same binary runs `graph` on `input` without a
+/// recorder and with each recorder setting, interleaved (baseline, setting 1, setting 2, ...,
+/// baseline, ...), `reps` times; prints median walls, overhead, bytes written and the recorder
+/// thread's busy time. The recorded wall includes creating and finishing the file.
+fn bench_recorder_real(reg: &Registry, args: &BenchArgs) -> anyhow::Result<()> {
+    let g = load_graph(&args.graph, reg)?;
+    let base_opts = RecordOptions {
+        flush_bytes: (args.chunk_mib * (1 << 20) as f64) as usize,
+        foxglove: args.foxglove.parse().map_err(|e| anyhow!("--foxglove: {e}"))?,
+        ..RecordOptions::default()
+    };
+    let settings: Vec<(String, RecordOptions)> = args
+        .compression
+        .split(',')
+        .map(|s| Ok((s.to_string(), record_setting(s.trim(), &base_opts)?)))
+        .collect::<anyhow::Result<_>>()?;
+    let recording = if is_mcap(&args.input) {
+        Some(record::read(&args.input)?)
+    } else {
+        None
+    };
+    let dir = std::env::temp_dir().join(format!("hislam-bench-real-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let build = BuildCtx {
+        graph_dir: g.dir.clone(),
+        input: Some(args.input.clone()),
+        out_dir: Some(dir.join("out")),
+    };
+    let host = remote_host()?;
+    println!(
+        "recorder overhead, real graph {} on {}, threaded executor, {} interleaved runs per          setting, chunks {} MiB, foxglove {}; load average at start {}",
+        args.graph.display(),
+        args.input.display(),
+        args.reps,
+        args.chunk_mib,
+        args.foxglove,
+        load_average()
+    );
+    let run_once = |rec: Option<&RecordOptions>| -> anyhow::Result<(f64, u64, Option<record::RecordStats>, u64)> {
+        let seed = g.seed;
+        let mut actors = exec::instantiate(&g, seed, &build, Some(&host))?;
+        if let Some(r) = &recording {
+            replay::swap_sources(&g, &mut actors, r)?;
+        }
+        let path = dir.join("bench.mcap");
+        let t0 = Instant::now();
+        let (report, stats) = match rec {
+            None => (exec::run_threaded(&g, actors, seed, &Observer::default()), None),
+            Some(o) => {
+                let recorder = Recorder::start(
+                    &path,
+                    &g,
+                    &RunInfo {
+                        seed,
+                        executor: "threaded".into(),
+                        input: Some(args.input.clone()),
+                    },
+                    o,
+                )?;
+                let obs = recorder.observer();
+                let r = exec::run_threaded(&g, actors, seed, &obs);
+                drop(obs);
+                let st = recorder.finish(r.failure.as_ref().map(|f| f.to_string()))?;
+                (r, Some(st))
+            }
+        };
+        let wall = t0.elapsed().as_secs_f64();
+        if let Some(f) = &report.failure {
+            bail!("bench run failed: {f}");
+        }
+        let size = if rec.is_some() {
+            std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0)
+        } else {
+            0
+        };
+        Ok((wall, report.frames, stats, size))
+    };
+    let mut base = Vec::new();
+    let mut walls: Vec<Vec<f64>> = vec![Vec::new(); settings.len()];
+    let mut last: Vec<(record::RecordStats, u64)> = vec![Default::default(); settings.len()];
+    let mut busy: Vec<Vec<f64>> = vec![Vec::new(); settings.len()];
+    let mut frames = 0;
+    for _ in 0..args.reps {
+        let (w, f, _, _) = run_once(None)?;
+        base.push(w);
+        frames = f;
+        for (k, (_, o)) in settings.iter().enumerate() {
+            let (w, _, st, size) = run_once(Some(o))?;
+            walls[k].push(w);
+            let st = st.unwrap_or_default();
+            busy[k].push(st.busy.as_secs_f64());
+            last[k] = (st, size);
+        }
+    }
+    let fmt_runs = |v: &[f64]| {
+        v.iter()
+            .map(|x| format!("{x:.2}"))
+            .collect::<Vec<_>>()
+            .join(" ")
+    };
+    let b = median(&mut base.clone());
+    println!(
+        "  baseline (no recorder): median {b:.2} s over {frames} frames (runs {} s)",
+        fmt_runs(&base)
+    );
+    for (k, (name, _)) in settings.iter().enumerate() {
+        let r = median(&mut walls[k].clone());
+        let bz = median(&mut busy[k]);
+        let (st, size) = &last[k];
+        println!(
+            "  {name:7}: median {r:.2} s (runs {} s), overhead {:+.1} %, {:.1} MB written              ({:.1} MB of messages, {} records, {} Foxglove mirrors), {:.1} MB/s over the run,              recorder thread busy {bz:.2} s ({:.1} % of the baseline wall)",
+            fmt_runs(&walls[k]),
+            (r / b - 1.0) * 100.0,
+            *size as f64 / 1e6,
+            st.bytes as f64 / 1e6,
+            st.messages,
+            st.mirrors,
+            *size as f64 / 1e6 / r,
+            bz / b * 100.0
+        );
+    }
+    println!("  load average at end {}", load_average());
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(())
+}
+
 /// Recorder overhead: the same graph (a counter source, two scaling stages, a fan-in) run with
 /// and without recording, alternating, `reps` times each, in this process; prints medians.
 fn bench_recorder(reg: &Registry, count: u64, reps: usize, bytes: usize) -> anyhow::Result<()> {
@@ -473,7 +656,8 @@ fn bench_recorder(reg: &Registry, count: u64, reps: usize, bytes: usize) -> anyh
     std::fs::create_dir_all(&dir)?;
     let build = BuildCtx::default();
     println!(
-        "recorder overhead: {count} frames, {bytes}-byte payloads, {reps} reps, threaded executor"
+        "recorder overhead, synthetic graph (do-nothing actors): {count} frames, {bytes}-byte \
+         payloads, {reps} reps, threaded executor"
     );
     for (name, comp) in [("lz4", Compression::Lz4), ("zstd", Compression::Zstd)] {
         let mut base = Vec::new();

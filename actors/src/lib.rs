@@ -25,6 +25,7 @@ pub fn registry() -> Registry {
 pub fn register(registry: &mut Registry) {
     // Sources, decoding, preprocessing and sinks.
     registry.register(source::FACTORY);
+    registry.register(hislam_runtime::replay::MCAP_SOURCE);
     registry.register(decode::FACTORY);
     registry.register(preprocess::FACTORY);
     registry.register(sinks::TRAJECTORY_TUM);

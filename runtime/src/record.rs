@@ -21,6 +21,7 @@ use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use std::thread::JoinHandle;
+use std::time::Instant;
 
 use crossbeam_channel::{Receiver, Sender};
 use hislam_msgs::{Message, MsgType};
@@ -34,6 +35,8 @@ pub const SCHEMA_ENCODING: &str = "hislam-rust";
 pub const MESSAGE_ENCODING: &str = "postcard";
 /// Topic prefix of the input-order channels.
 pub const INPUTS_PREFIX: &str = "/hislam/inputs/";
+/// Topic prefix of the Foxglove image mirror channels (`/foxglove/source.frames`).
+pub const FOXGLOVE_PREFIX: &str = "/foxglove/";
 
 /// Errors of recording and reading recordings.
 #[derive(Debug, thiserror::Error)]
@@ -58,23 +61,82 @@ pub enum Compression {
     Lz4,
 }
 
+impl std::str::FromStr for Compression {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Compression, String> {
+        match s {
+            "none" => Ok(Compression::None),
+            "zstd" => Ok(Compression::Zstd),
+            "lz4" => Ok(Compression::Lz4),
+            _ => Err(format!("unknown compression `{s}` (none, zstd, lz4)")),
+        }
+    }
+}
+
+impl Compression {
+    pub fn name(self) -> &'static str {
+        match self {
+            Compression::None => "none",
+            Compression::Zstd => "zstd",
+            Compression::Lz4 => "lz4",
+        }
+    }
+}
+
 /// Recorder settings.
 #[derive(Clone, Debug)]
 pub struct RecordOptions {
     pub compression: Compression,
+    /// zstd level (0: the library default, 3); ignored for other compressions.
+    pub level: u32,
     /// Finish the chunk and flush the file after this many messages.
     pub flush_every: usize,
     /// ... or after this many bytes of message data.
     pub flush_bytes: usize,
+    /// Events the recorder queue holds before emitting actors wait (back-pressure; nothing is
+    /// ever dropped).
+    pub queue: usize,
+    /// Foxglove mirror channels of the camera frames, see [`FoxgloveImages`].
+    pub foxglove: FoxgloveImages,
+}
+
+/// Which camera messages also go to Foxglove-readable mirror channels (topic
+/// [`FOXGLOVE_PREFIX`]`actor.port`, JSON messages with the `foxglove.*` JSON schemas). Replay and
+/// [`read`] ignore these channels: they are copies, for viewing only.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub enum FoxgloveImages {
+    /// No mirror channels.
+    Off,
+    /// `foxglove.CompressedImage` for every `EncodedFrame` (the stored JPEG/PNG bytes).
+    Compressed,
+    /// Also `foxglove.RawImage` (`rgb8`) for every decoded `Frame` (large: base64 of the pixels).
+    All,
+}
+
+impl std::str::FromStr for FoxgloveImages {
+    type Err = String;
+    fn from_str(s: &str) -> Result<FoxgloveImages, String> {
+        match s {
+            "off" => Ok(FoxgloveImages::Off),
+            "compressed" => Ok(FoxgloveImages::Compressed),
+            "all" => Ok(FoxgloveImages::All),
+            _ => Err(format!(
+                "unknown Foxglove image setting `{s}` (off, compressed, all)"
+            )),
+        }
+    }
 }
 
 impl Default for RecordOptions {
     fn default() -> Self {
-        // zstd: smaller files and (measured with `hislam bench recorder`) lower overhead than lz4.
+        // Measured with `hislam bench recorder` on the default graph (docs/benchmarks.md).
         RecordOptions {
             compression: Compression::Zstd,
+            level: 1,
             flush_every: 256,
-            flush_bytes: 1 << 20,
+            flush_bytes: 4 << 20,
+            queue: 4096,
+            foxglove: FoxgloveImages::Compressed,
         }
     }
 }
@@ -91,8 +153,15 @@ pub struct RunInfo {
 /// Counts of a finished recording.
 #[derive(Clone, Debug, Default)]
 pub struct RecordStats {
+    /// Records written (messages and input-order entries, mirrors not counted).
     pub messages: u64,
+    /// Bytes of encoded hislam messages (before compression).
     pub bytes: u64,
+    /// Foxglove mirror messages written.
+    pub mirrors: u64,
+    /// Wall time the recorder thread spent encoding, compressing and writing (not waiting for
+    /// events), finishing the file included.
+    pub busy: std::time::Duration,
 }
 
 /// A recorder running on its own thread.
@@ -137,6 +206,10 @@ impl Recorder {
         };
         let mut w = mcap::WriteOptions::new()
             .compression(compression)
+            .compression_level(opts.level)
+            // Compression runs on the recorder thread itself: no extra workers competing with
+            // the actors for cores.
+            .compression_threads(0)
             .profile("hislam")
             .chunk_size(Some(opts.flush_bytes as u64))
             .create(BufWriter::new(file))
@@ -212,6 +285,50 @@ impl Recorder {
                 in_ch.push(Some(c));
             }
         }
+        // Foxglove mirrors of the camera frames.
+        let mut mirror: Vec<Vec<Option<(u16, MirrorKind)>>> = Vec::new();
+        let mut fox_schemas: BTreeMap<&'static str, u16> = BTreeMap::new();
+        for (ai, a) in graph.actors.iter().enumerate() {
+            let mut m = Vec::new();
+            for (pi, p) in a.factory.outputs.iter().enumerate() {
+                let kind = match (p.msg, opts.foxglove) {
+                    (MsgType::EncodedFrame, FoxgloveImages::Compressed | FoxgloveImages::All) => {
+                        Some(MirrorKind::Compressed)
+                    }
+                    (MsgType::Frame, FoxgloveImages::All) => Some(MirrorKind::Raw),
+                    _ => None,
+                };
+                let Some(kind) = kind else {
+                    m.push(None);
+                    continue;
+                };
+                let (name, schema) = kind.schema();
+                let sid = match fox_schemas.get(name) {
+                    Some(s) => *s,
+                    None => {
+                        let s = w
+                            .add_schema(name, "jsonschema", schema.as_bytes())
+                            .map_err(|e| mcap_err(path, e))?;
+                        fox_schemas.insert(name, s);
+                        s
+                    }
+                };
+                let mut cm = BTreeMap::new();
+                cm.insert("actor".to_string(), a.id.clone());
+                cm.insert("port".to_string(), p.name.to_string());
+                cm.insert("mirror_of".to_string(), graph.topic(ai, pi));
+                let c = w
+                    .add_channel(
+                        sid,
+                        &format!("{FOXGLOVE_PREFIX}{}", graph.topic(ai, pi)),
+                        "json",
+                        &cm,
+                    )
+                    .map_err(|e| mcap_err(path, e))?;
+                m.push(Some((c, kind)));
+            }
+            mirror.push(m);
+        }
         w.flush().map_err(|e| mcap_err(path, e))?;
         let topics: Vec<Vec<String>> = graph
             .actors
@@ -223,13 +340,21 @@ impl Recorder {
                     .collect()
             })
             .collect();
-        let (tx, rx) = crossbeam_channel::bounded::<Event>(4096);
+        let (tx, rx) = crossbeam_channel::bounded::<Event>(opts.queue.max(1));
         let (end_tx, end_rx) = crossbeam_channel::bounded::<Option<String>>(1);
         let p = path.to_path_buf();
         let opts = opts.clone();
         let handle = std::thread::Builder::new()
             .name("recorder".into())
-            .spawn(move || writer_loop(w, &p, rx, end_rx, out_ch, in_ch, topics, opts))
+            .spawn(move || {
+                let chans = Chans {
+                    out: out_ch,
+                    inputs: in_ch,
+                    mirror,
+                    topics,
+                };
+                writer_loop(w, &p, rx, end_rx, chans, opts)
+            })
             .map_err(|e| RecordError::Io {
                 path: path.to_path_buf(),
                 source: e,
@@ -264,22 +389,135 @@ impl Recorder {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
+/// The channel ids of a recording.
+struct Chans {
+    /// Per actor, per output port.
+    out: Vec<Vec<u16>>,
+    /// Per actor: its input-order channel.
+    inputs: Vec<Option<u16>>,
+    /// Per actor, per output port: its Foxglove mirror channel.
+    mirror: Vec<Vec<Option<(u16, MirrorKind)>>>,
+    topics: Vec<Vec<String>>,
+}
+
+/// What a Foxglove mirror channel carries.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum MirrorKind {
+    /// `foxglove.CompressedImage` of an `EncodedFrame`.
+    Compressed,
+    /// `foxglove.RawImage` (`rgb8`) of a `Frame`.
+    Raw,
+}
+
+/// JSON Schema of the `timestamp` field of Foxglove messages.
+const FOX_TIME: &str = r#""timestamp":{"type":"object","title":"time","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}}"#;
+
+impl MirrorKind {
+    /// Schema name and JSON Schema text (the fields of Foxglove's published schemas that the
+    /// mirrors fill; `bytes` fields are base64 strings, as Foxglove's JSON encoding wants).
+    fn schema(self) -> (&'static str, String) {
+        match self {
+            MirrorKind::Compressed => (
+                "foxglove.CompressedImage",
+                format!(
+                    r#"{{"title":"foxglove.CompressedImage","type":"object","properties":{{{FOX_TIME},"frame_id":{{"type":"string"}},"data":{{"type":"string","contentEncoding":"base64"}},"format":{{"type":"string"}}}}}}"#
+                ),
+            ),
+            MirrorKind::Raw => (
+                "foxglove.RawImage",
+                format!(
+                    r#"{{"title":"foxglove.RawImage","type":"object","properties":{{{FOX_TIME},"frame_id":{{"type":"string"}},"width":{{"type":"integer","minimum":0}},"height":{{"type":"integer","minimum":0}},"encoding":{{"type":"string"}},"step":{{"type":"integer","minimum":0}},"data":{{"type":"string","contentEncoding":"base64"}}}}}}"#
+                ),
+            ),
+        }
+    }
+}
+
+/// Appends the JSON text of a Foxglove mirror message of `msg` to `out` (cleared first); false
+/// when the payload is not the kind's image type.
+fn mirror_json(kind: MirrorKind, frame_id: &str, msg: &Message, out: &mut String) -> bool {
+    use std::fmt::Write;
+    out.clear();
+    let ns = msg.meta.stamp_ns.max(0);
+    let (sec, nsec) = (ns / 1_000_000_000, ns % 1_000_000_000);
+    match (kind, &msg.payload) {
+        (MirrorKind::Compressed, hislam_msgs::Payload::EncodedFrame(f)) => {
+            let _ = write!(
+                out,
+                r#"{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"frame_id":{},"format":{},"data":""#,
+                json_str(frame_id),
+                json_str(&f.format)
+            );
+            base64_into(&f.data, out);
+            out.push_str("\"}");
+            true
+        }
+        (MirrorKind::Raw, hislam_msgs::Payload::Frame(f)) => {
+            let im = &f.image;
+            let _ = write!(
+                out,
+                r#"{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"frame_id":{},"width":{},"height":{},"encoding":"rgb8","step":{},"data":""#,
+                json_str(frame_id),
+                im.width,
+                im.height,
+                im.width as u64 * 3
+            );
+            base64_into(&im.data, out);
+            out.push_str("\"}");
+            true
+        }
+        _ => false,
+    }
+}
+
+fn json_str(s: &str) -> String {
+    serde_json::Value::from(s).to_string()
+}
+
+const B64: &[u8; 64] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+
+/// Standard base64 (RFC 4648, with padding) of `data`, appended to `out`.
+pub fn base64_into(data: &[u8], out: &mut String) {
+    out.reserve(data.len().div_ceil(3) * 4);
+    let mut chunks = data.chunks_exact(3);
+    for c in &mut chunks {
+        let n = (u32::from(c[0]) << 16) | (u32::from(c[1]) << 8) | u32::from(c[2]);
+        for k in [18, 12, 6, 0] {
+            out.push(B64[((n >> k) & 63) as usize] as char);
+        }
+    }
+    let rest = chunks.remainder();
+    if !rest.is_empty() {
+        let b1 = rest.get(1).copied().unwrap_or(0);
+        let n = (u32::from(rest[0]) << 16) | (u32::from(b1) << 8);
+        out.push(B64[((n >> 18) & 63) as usize] as char);
+        out.push(B64[((n >> 12) & 63) as usize] as char);
+        if rest.len() == 2 {
+            out.push(B64[((n >> 6) & 63) as usize] as char);
+        } else {
+            out.push('=');
+        }
+        out.push('=');
+    }
+}
+
 fn writer_loop(
     mut w: mcap::Writer<BufWriter<File>>,
     path: &Path,
     rx: Receiver<Event>,
     end_rx: Receiver<Option<String>>,
-    out_ch: Vec<Vec<u16>>,
-    in_ch: Vec<Option<u16>>,
-    topics: Vec<Vec<String>>,
+    chans: Chans,
     opts: RecordOptions,
 ) -> Result<RecordStats, RecordError> {
     let mut stats = RecordStats::default();
     let mut since_flush = 0usize;
     let mut bytes_since = 0usize;
+    // Reused buffers: one allocation for the whole run, not one per message.
+    let mut buf: Vec<u8> = Vec::new();
+    let mut text = String::new();
     // Runs until every sender is gone.
     for ev in rx.iter() {
+        let t0 = Instant::now();
         match ev {
             Event::Emit {
                 counter,
@@ -287,20 +525,38 @@ fn writer_loop(
                 port,
                 msg,
             } => {
-                let data = postcard::to_stdvec(&msg).map_err(|e| RecordError::Format {
-                    path: path.to_path_buf(),
-                    reason: format!("cannot encode a message of `{}`: {e}", topics[actor][port]),
+                buf.clear();
+                buf = postcard::to_extend(&msg, std::mem::take(&mut buf)).map_err(|e| {
+                    RecordError::Format {
+                        path: path.to_path_buf(),
+                        reason: format!(
+                            "cannot encode a message of `{}`: {e}",
+                            chans.topics[actor][port]
+                        ),
+                    }
                 })?;
                 let header = mcap::records::MessageHeader {
-                    channel_id: out_ch[actor][port],
+                    channel_id: chans.out[actor][port],
                     sequence: msg.meta.seq as u32,
                     log_time: msg.meta.stamp_ns.max(0) as u64,
                     publish_time: counter,
                 };
-                w.write_to_known_channel(&header, &data)
+                w.write_to_known_channel(&header, &buf)
                     .map_err(|e| mcap_err(path, e))?;
-                bytes_since += data.len();
-                stats.bytes += data.len() as u64;
+                bytes_since += buf.len();
+                stats.bytes += buf.len() as u64;
+                if let Some((ch, kind)) = chans.mirror[actor][port]
+                    && mirror_json(kind, &chans.topics[actor][port], &msg, &mut text)
+                {
+                    let header = mcap::records::MessageHeader {
+                        channel_id: ch,
+                        ..header
+                    };
+                    w.write_to_known_channel(&header, text.as_bytes())
+                        .map_err(|e| mcap_err(path, e))?;
+                    bytes_since += text.len();
+                    stats.mirrors += 1;
+                }
             }
             Event::Consume {
                 counter,
@@ -311,25 +567,29 @@ fn writer_loop(
                 seq,
                 stamp_ns,
             } => {
-                let Some(ch) = in_ch[actor] else { continue };
-                let rec = InputRecord {
-                    port,
-                    topic: topics[src_actor][src_port].clone(),
-                    seq,
+                let Some(ch) = chans.inputs[actor] else {
+                    continue;
                 };
-                let data = serde_json::to_vec(&rec).map_err(|e| RecordError::Format {
-                    path: path.to_path_buf(),
-                    reason: e.to_string(),
-                })?;
+                // The JSON of an `InputRecord`, written directly (topics are graph ids:
+                // `json_str` quotes them).
+                text.clear();
+                {
+                    use std::fmt::Write;
+                    let _ = write!(
+                        text,
+                        r#"{{"port":{port},"topic":{},"seq":{seq}}}"#,
+                        json_str(&chans.topics[src_actor][src_port])
+                    );
+                }
                 let header = mcap::records::MessageHeader {
                     channel_id: ch,
                     sequence: seq as u32,
                     log_time: stamp_ns.max(0) as u64,
                     publish_time: counter,
                 };
-                w.write_to_known_channel(&header, &data)
+                w.write_to_known_channel(&header, text.as_bytes())
                     .map_err(|e| mcap_err(path, e))?;
-                bytes_since += data.len();
+                bytes_since += text.len();
             }
         }
         stats.messages += 1;
@@ -339,7 +599,9 @@ fn writer_loop(
             since_flush = 0;
             bytes_since = 0;
         }
+        stats.busy += t0.elapsed();
     }
+    let t0 = Instant::now();
     let failure = end_rx.recv().ok().flatten();
     let mut meta = BTreeMap::new();
     meta.insert("complete".to_string(), "true".to_string());
@@ -353,6 +615,7 @@ fn writer_loop(
     })
     .map_err(|e| mcap_err(path, e))?;
     w.finish().map_err(|e| mcap_err(path, e))?;
+    stats.busy += t0.elapsed();
     Ok(stats)
 }
 
@@ -407,6 +670,12 @@ impl Recording {
 /// read up to the damage, and [`Recording::truncated`] says so; a file that is not a hislam
 /// recording at all is an error.
 pub fn read(path: &Path) -> Result<Recording, RecordError> {
+    read_filtered(path, &|_| true)
+}
+
+/// [`read`], keeping only the output topics for which `keep(topic)` holds (input-order records
+/// are kept, other messages are skipped undecoded).
+pub fn read_filtered(path: &Path, keep: &dyn Fn(&str) -> bool) -> Result<Recording, RecordError> {
     let bytes = std::fs::read(path).map_err(|e| RecordError::Io {
         path: path.to_path_buf(),
         source: e,
@@ -445,6 +714,10 @@ pub fn read(path: &Path) -> Result<Recording, RecordError> {
                         Some(format!("message on unknown channel {}", header.channel_id));
                     break;
                 };
+                if topic.starts_with(FOXGLOVE_PREFIX) {
+                    // Viewer copies of recorded messages: not part of the run.
+                    continue;
+                }
                 rec.messages += 1;
                 if let Some(actor) = topic.strip_prefix(INPUTS_PREFIX) {
                     let ir: InputRecord =
@@ -453,7 +726,7 @@ pub fn read(path: &Path) -> Result<Recording, RecordError> {
                             reason: format!("corrupt input-order record on `{topic}`: {e}"),
                         })?;
                     rec.inputs.entry(actor.to_string()).or_default().push(ir);
-                } else {
+                } else if keep(topic) {
                     let msg: Message =
                         postcard::from_bytes(&data).map_err(|e| RecordError::Format {
                             path: path.to_path_buf(),

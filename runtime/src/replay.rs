@@ -337,3 +337,148 @@ pub fn verify(
     report.divergence = earliest.map(|e| e.1);
     Ok(report)
 }
+
+/// Params of `source.mcap`.
+#[derive(Clone, Debug, serde::Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct McapSourceParams {
+    /// The recording (.mcap), relative to the graph file's directory; defaults to the run's
+    /// INPUT.
+    #[serde(default)]
+    pub path: Option<std::path::PathBuf>,
+    /// The source actor of the recorded run whose topics (`ACTOR.frames`, `ACTOR.gt`,
+    /// `ACTOR.depth`) are replayed.
+    #[serde(default = "default_source_actor")]
+    pub actor: String,
+}
+
+fn default_source_actor() -> String {
+    "source".into()
+}
+
+const MCAP_OUTPUTS: &[crate::PortSpec] = &[
+    crate::PortSpec::required("frames", hislam_msgs::MsgType::EncodedFrame),
+    crate::PortSpec::optional("gt", hislam_msgs::MsgType::GtPose),
+    crate::PortSpec::optional("depth", hislam_msgs::MsgType::Depth),
+];
+
+/// The `source.mcap` actor type: the source topics of a recording, re-emitted in recorded
+/// order with their recorded frame numbers and stamps (the ports of `source.dataset`).
+pub const MCAP_SOURCE: crate::ActorFactory = crate::ActorFactory {
+    type_name: "source.mcap",
+    doc: "Streams the recorded source topics (frames, gt, depth) of an MCAP recording, in \
+          recorded order",
+    inputs: &[],
+    outputs: MCAP_OUTPUTS,
+    params_schema: || schemars::schema_for!(McapSourceParams),
+    build: |table, ctx| Ok(Box::new(build_mcap_source(table, ctx)?)),
+};
+
+fn build_mcap_source(
+    table: &toml::Table,
+    ctx: &BuildCtx,
+) -> Result<McapSource, crate::ParamError> {
+    let p: McapSourceParams = crate::parse_params(table)?;
+    let path = match (&p.path, &ctx.input) {
+        (Some(f), _) if f.is_absolute() => f.clone(),
+        (Some(f), _) => ctx.graph_dir.join(f),
+        (None, Some(i)) => i.clone(),
+        (None, None) => {
+            return Err(crate::ParamError::new(
+                Some("path"),
+                "no recording: set `path` or give the run an INPUT .mcap",
+            ));
+        }
+    };
+    let key = if p.path.is_some() { Some("path") } else { None };
+    McapSource::open(&path, &p.actor).map_err(|e| crate::ParamError::new(key, e))
+}
+
+/// A source replaying the recorded topics `ACTOR.frames|gt|depth` of a recording.
+pub struct McapSource {
+    queue: std::collections::VecDeque<(usize, Message)>,
+    /// Set when the recording was cut short (reported as a warning at start).
+    truncated: Option<String>,
+    path: std::path::PathBuf,
+}
+
+impl McapSource {
+    /// Reads `path` and keeps the messages of `actor`'s source topics. Errors name the file.
+    pub fn open(path: &Path, actor: &str) -> Result<McapSource, String> {
+        let topics: Vec<String> = MCAP_OUTPUTS
+            .iter()
+            .map(|p| format!("{actor}.{}", p.name))
+            .collect();
+        let rec = crate::record::read_filtered(path, &|t| topics.iter().any(|x| x == t))
+            .map_err(|e| e.to_string())?;
+        let mut all: Vec<(u64, usize, Message)> = Vec::new();
+        for (pi, (port, topic)) in MCAP_OUTPUTS.iter().zip(&topics).enumerate() {
+            for m in rec.topics.get(topic).map(Vec::as_slice).unwrap_or(&[]) {
+                let t = m.msg.payload.msg_type();
+                if t != port.msg {
+                    return Err(format!(
+                        "{}: topic `{topic}` holds {t} messages, port `{}` of source.mcap emits {}",
+                        path.display(),
+                        port.name,
+                        port.msg
+                    ));
+                }
+                all.push((m.counter, pi, m.msg.clone()));
+            }
+        }
+        if all.is_empty() {
+            return Err(format!(
+                "{}: no messages on the source topics {} (set `actor` to the recorded source \
+                 actor's id; the recorded graph's actors are listed by `hislam replay --verify`)",
+                path.display(),
+                topics
+                    .iter()
+                    .map(|t| format!("`{t}`"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ));
+        }
+        all.sort_by_key(|(c, _, _)| *c);
+        Ok(McapSource {
+            queue: all.into_iter().map(|(_, p, m)| (p, m)).collect(),
+            truncated: rec.truncated,
+            path: path.to_path_buf(),
+        })
+    }
+
+    /// Messages still to emit.
+    pub fn remaining(&self) -> usize {
+        self.queue.len()
+    }
+}
+
+impl Actor for McapSource {
+    fn start(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
+        if let Some(t) = &self.truncated {
+            ctx.warn(format!(
+                "{}: incomplete recording ({t}); replaying its complete part",
+                self.path.display()
+            ));
+        }
+        Ok(())
+    }
+    fn poll(&mut self, ctx: &mut Ctx) -> Result<bool, ActorError> {
+        if let Some((p, m)) = self.queue.pop_front() {
+            ctx.emit_at(MCAP_OUTPUTS[p].name, m.meta.frame, m.meta.stamp_ns, m.payload)?;
+        }
+        Ok(!self.queue.is_empty())
+    }
+    fn step(&mut self, port: &str, _msg: &Message, _ctx: &mut Ctx) -> Result<(), ActorError> {
+        Err(ActorError::input(port, "source.mcap has no inputs"))
+    }
+    fn snapshot(&self) -> Result<Vec<u8>, ActorError> {
+        Err(ActorError::Snapshot(
+            "source.mcap restarts from the recording".into(),
+        ))
+    }
+    fn restore(&mut self, _state: &[u8]) -> Result<(), ActorError> {
+        Err(ActorError::Snapshot(
+            "source.mcap restarts from the recording".into(),
+        ))
+    }
+}
