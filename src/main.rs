@@ -81,6 +81,10 @@ enum Cmd {
         /// Record every message to this MCAP file.
         #[arg(long)]
         record: Option<PathBuf>,
+        /// Foxglove image mirror channels in the recording: off, compressed (CompressedImage of
+        /// every encoded frame) or all (also RawImage of every decoded frame: large).
+        #[arg(long, default_value = "compressed")]
+        foxglove: String,
         /// Output directory (summary.json, sink outputs).
         #[arg(long, default_value = "out")]
         out: PathBuf,
@@ -207,12 +211,12 @@ fn execute(
     actors: Vec<Box<dyn hislam_runtime::Actor>>,
     seed: u64,
     kind: ExecutorKind,
-    record_to: Option<&Path>,
+    record_to: Option<(&Path, &RecordOptions)>,
     input: Option<&Path>,
     quiet: bool,
 ) -> anyhow::Result<RunReport> {
     let recorder = match record_to {
-        Some(p) => Some(Recorder::start(
+        Some((p, opts)) => Some(Recorder::start(
             p,
             graph,
             &RunInfo {
@@ -220,7 +224,7 @@ fn execute(
                 executor: kind.name().into(),
                 input: input.map(Path::to_path_buf),
             },
-            &RecordOptions::default(),
+            opts,
         )?),
         None => None,
     };
@@ -318,6 +322,7 @@ fn real_main() -> anyhow::Result<()> {
         Cmd::Run {
             graph,
             record,
+            foxglove,
             out,
             seed,
             executor,
@@ -326,6 +331,10 @@ fn real_main() -> anyhow::Result<()> {
         } => {
             let g = load_graph(&graph, &reg)?;
             let seed = seed.unwrap_or(g.seed);
+            let rec_opts = RecordOptions {
+                foxglove: foxglove.parse().map_err(|e| anyhow!("--foxglove: {e}"))?,
+                ..RecordOptions::default()
+            };
             let build = BuildCtx {
                 graph_dir: g.dir.clone(),
                 input: input.clone(),
@@ -353,7 +362,7 @@ fn real_main() -> anyhow::Result<()> {
                 actors,
                 seed,
                 executor.into(),
-                record.as_deref(),
+                record.as_deref().map(|p| (p, &rec_opts)),
                 input.as_deref(),
                 quiet,
             )?;
@@ -370,8 +379,15 @@ fn real_main() -> anyhow::Result<()> {
             let rec = record::read(&file)?;
             let g = replay::graph_of(&rec, &file, &reg)?;
             let seed = rec.seed().unwrap_or(g.seed);
+            // Relative paths in params resolve against the recorded graph file's directory.
+            let graph_dir = rec
+                .run
+                .get("graph_file")
+                .and_then(|f| Path::new(f).parent())
+                .map(Path::to_path_buf)
+                .unwrap_or_else(|| g.dir.clone());
             let build = BuildCtx {
-                graph_dir: g.dir.clone(),
+                graph_dir,
                 input: rec.run.get("input").map(PathBuf::from),
                 out_dir: Some(out.clone()),
             };
@@ -541,7 +557,7 @@ fn bench_recorder_real(reg: &Registry, args: &BenchArgs) -> anyhow::Result<()> {
     };
     let host = remote_host()?;
     println!(
-        "recorder overhead, real graph {} on {}, threaded executor, {} interleaved runs per          setting, chunks {} MiB, foxglove {}; load average at start {}",
+        "recorder overhead, real graph {} on {}, threaded executor, {} interleaved runs per setting, chunks {} MiB, foxglove {}; load average at start {}",
         args.graph.display(),
         args.input.display(),
         args.reps,
@@ -621,7 +637,7 @@ fn bench_recorder_real(reg: &Registry, args: &BenchArgs) -> anyhow::Result<()> {
         let bz = median(&mut busy[k]);
         let (st, size) = &last[k];
         println!(
-            "  {name:7}: median {r:.2} s (runs {} s), overhead {:+.1} %, {:.1} MB written              ({:.1} MB of messages, {} records, {} Foxglove mirrors), {:.1} MB/s over the run,              recorder thread busy {bz:.2} s ({:.1} % of the baseline wall)",
+            "  {name:7}: median {r:.2} s (runs {} s), overhead {:+.1} %, {:.1} MB written ({:.1} MB of messages, {} records, {} Foxglove mirrors), {:.1} MB/s over the run, recorder thread busy {bz:.2} s ({:.1} % of the baseline wall)",
             fmt_runs(&walls[k]),
             (r / b - 1.0) * 100.0,
             *size as f64 / 1e6,

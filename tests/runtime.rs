@@ -572,3 +572,259 @@ fn drop_oldest_counts_drops_and_still_verifies() {
     let o = hislam(&["replay", "--verify", "r.mcap"], &d);
     assert!(o.status.success(), "{:?}", text(&o));
 }
+
+/// The bundled sample recording (150 TUM frames as JPEG, ground truth).
+fn sample() -> PathBuf {
+    root().join("recordings/tum_fr1_rpy_150.mcap")
+}
+
+fn source_mcap_graph(dir: &Path, params: &str) {
+    std::fs::write(
+        dir.join("g.toml"),
+        format!("version = 1\n[[actor]]\nid = \"src\"\ntype = \"source.mcap\"\nparams = {params}\n"),
+    )
+    .unwrap();
+}
+
+#[test]
+fn source_mcap_actor_replays_a_recordings_source_topics() {
+    let d = scratch("srcmcap");
+    std::fs::create_dir_all(d.join("recs")).unwrap();
+    std::fs::copy(sample(), d.join("recs/in.mcap")).unwrap();
+    // The path is relative to the graph file, not to the working directory.
+    std::fs::create_dir_all(d.join("graphs")).unwrap();
+    source_mcap_graph(&d.join("graphs"), "{ path = \"../recs/in.mcap\" }");
+    let o = hislam(
+        &[
+            "run",
+            "--graph",
+            "graphs/g.toml",
+            "--record",
+            "out.mcap",
+            "--quiet",
+        ],
+        &d,
+    );
+    assert!(o.status.success(), "{:?}", text(&o));
+    let src = record::read(&sample()).unwrap();
+    let out = record::read(&d.join("out.mcap")).unwrap();
+    for port in ["frames", "gt"] {
+        let want = &src.topics[&format!("source.{port}")];
+        let got = &out.topics[&format!("src.{port}")];
+        assert_eq!(want.len(), got.len(), "{port}");
+        assert!(!want.is_empty());
+        for (w, g) in want.iter().zip(got) {
+            assert_eq!(w.data, g.data, "{port} seq {}", w.msg.meta.seq);
+        }
+    }
+    // The emission order across ports is the recorded one.
+    let order = |r: &record::Recording, a: &str| -> Vec<(String, u64)> {
+        let mut v: Vec<(u64, String, u64)> = ["frames", "gt"]
+            .iter()
+            .flat_map(|p| {
+                r.topics[&format!("{a}.{p}")]
+                    .iter()
+                    .map(move |m| (m.counter, p.to_string(), m.msg.meta.seq))
+            })
+            .collect();
+        v.sort();
+        v.into_iter().map(|(_, p, s)| (p, s)).collect()
+    };
+    assert_eq!(order(&src, "source"), order(&out, "src"));
+    // Its recording verifies (the actor is rebuilt from the recorded graph's params).
+    let o = hislam(&["replay", "--verify", "out.mcap"], &d);
+    let (stdout, err) = text(&o);
+    assert!(o.status.success(), "{stdout}\n{err}");
+    assert!(stdout.contains("0 divergences ("), "{stdout}");
+    assert!(!stdout.contains("skipped src"), "{stdout}");
+    // `run X.mcap` (source swap) still works on a recording made with source.mcap.
+    let o = hislam(
+        &["run", "--graph", "graphs/g.toml", "--out", "o2", "--quiet", "out.mcap"],
+        &d,
+    );
+    assert!(o.status.success(), "{:?}", text(&o));
+}
+
+#[test]
+fn source_mcap_bad_inputs_name_the_file() {
+    let d = scratch("srcmcapbad");
+    std::fs::write(d.join("junk.mcap"), b"not an mcap file").unwrap();
+    let good = std::fs::read(sample()).unwrap();
+    // Magic and header only: no run metadata readable.
+    std::fs::write(d.join("short.mcap"), &good[..40]).unwrap();
+    std::fs::copy(sample(), d.join("s.mcap")).unwrap();
+    let cases = [
+        ("{ path = \"nothere.mcap\" }", "nothere.mcap"),
+        ("{ path = \"junk.mcap\" }", "junk.mcap: not an MCAP file"),
+        ("{ path = \"short.mcap\" }", "short.mcap"),
+        (
+            "{ path = \"s.mcap\", actor = \"camera\" }",
+            "s.mcap: no messages on the source topics `camera.frames`",
+        ),
+    ];
+    for (params, want) in cases {
+        source_mcap_graph(&d, params);
+        let o = hislam(&["run", "--graph", "g.toml", "--quiet"], &d);
+        assert_no_panic(&o);
+        assert!(!o.status.success(), "{params}");
+        let (_, err) = text(&o);
+        assert!(err.contains(want), "{params}: {err}");
+        // The diagnostic points into the graph file as well.
+        assert!(err.contains("g.toml"), "{params}: {err}");
+    }
+}
+
+fn b64_decode(s: &str) -> Vec<u8> {
+    let val = |c: u8| -> u32 {
+        match c {
+            b'A'..=b'Z' => (c - b'A') as u32,
+            b'a'..=b'z' => (c - b'a' + 26) as u32,
+            b'0'..=b'9' => (c - b'0' + 52) as u32,
+            b'+' => 62,
+            b'/' => 63,
+            _ => panic!("bad base64 byte {c}"),
+        }
+    };
+    let b = s.trim_end_matches('=').as_bytes();
+    let mut out = Vec::new();
+    for c in b.chunks(4) {
+        let mut n = 0u32;
+        for (i, x) in c.iter().enumerate() {
+            n |= val(*x) << (18 - 6 * i);
+        }
+        let bytes = [(n >> 16) as u8, (n >> 8) as u8, n as u8];
+        out.extend_from_slice(&bytes[..c.len() - 1]);
+    }
+    out
+}
+
+#[test]
+fn base64_of_the_recorder_round_trips() {
+    for n in 0..20usize {
+        let data: Vec<u8> = (0..n).map(|i| (i * 37 + n) as u8).collect();
+        let mut s = String::new();
+        record::base64_into(&data, &mut s);
+        assert_eq!(s.len(), n.div_ceil(3) * 4);
+        assert_eq!(b64_decode(&s), data, "{n}");
+    }
+    let mut s = String::new();
+    record::base64_into(b"Man", &mut s);
+    assert_eq!(s, "TWFu");
+    s.clear();
+    record::base64_into(b"Ma", &mut s);
+    assert_eq!(s, "TWE=");
+}
+
+/// Foxglove mirrors: CompressedImage of the JPEG frames (default) and RawImage of decoded frames
+/// (`--foxglove all`), readable by a plain MCAP reader; hislam's reader and replay ignore them.
+#[test]
+fn foxglove_image_channels_are_readable_and_ignored_by_replay() {
+    let d = scratch("foxglove");
+    std::fs::copy(sample(), d.join("in.mcap")).unwrap();
+    std::fs::write(
+        d.join("g.toml"),
+        "version = 1\n\
+         [[actor]]\nid = \"src\"\ntype = \"source.mcap\"\nparams = { path = \"in.mcap\" }\n\
+         [[actor]]\nid = \"decode\"\ntype = \"decode\"\n\
+         [[edge]]\nfrom = \"src.frames\"\nto = \"decode.frames\"\n",
+    )
+    .unwrap();
+    let o = hislam(
+        &[
+            "run", "--graph", "g.toml", "--record", "r.mcap", "--foxglove", "all", "--quiet",
+        ],
+        &d,
+    );
+    assert!(o.status.success(), "{:?}", text(&o));
+    let rec = record::read(&d.join("r.mcap")).unwrap();
+    assert!(rec.topics.keys().all(|t| !t.starts_with("/foxglove/")));
+    let frames = &rec.topics["src.frames"];
+    let decoded = &rec.topics["decode.frames"];
+    // Structural check with the mcap crate: channels, schemas, and the first messages.
+    let bytes = std::fs::read(d.join("r.mcap")).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+    let chan = |topic: &str| {
+        summary
+            .channels
+            .values()
+            .find(|c| c.topic == topic)
+            .unwrap_or_else(|| panic!("no channel {topic}"))
+            .clone()
+    };
+    let ci = chan("/foxglove/src.frames");
+    let ri = chan("/foxglove/decode.frames");
+    for (c, name) in [(&ci, "foxglove.CompressedImage"), (&ri, "foxglove.RawImage")] {
+        let s = c.schema.as_ref().unwrap();
+        assert_eq!(s.name, name);
+        assert_eq!(s.encoding, "jsonschema");
+        assert_eq!(c.message_encoding, "json");
+        let schema: serde_json::Value = serde_json::from_slice(&s.data).unwrap();
+        assert!(schema["properties"]["data"].is_object(), "{schema}");
+    }
+    let mut n_ci = 0;
+    let mut n_ri = 0;
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        if m.channel.id == ci.id {
+            let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+            let want = match &frames[n_ci].msg.payload {
+                hislam_runtime::msgs::Payload::EncodedFrame(f) => f.clone(),
+                other => panic!("{other:?}"),
+            };
+            assert_eq!(v["format"], want.format.as_str());
+            assert_eq!(b64_decode(v["data"].as_str().unwrap()), want.data);
+            let ns = frames[n_ci].msg.meta.stamp_ns as u64;
+            assert_eq!(v["timestamp"]["sec"], ns / 1_000_000_000);
+            assert_eq!(v["timestamp"]["nsec"], ns % 1_000_000_000);
+            assert_eq!(m.log_time, ns);
+            n_ci += 1;
+        } else if m.channel.id == ri.id && n_ri < 3 {
+            let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+            let want = match &decoded[n_ri].msg.payload {
+                hislam_runtime::msgs::Payload::Frame(f) => f.clone(),
+                other => panic!("{other:?}"),
+            };
+            assert_eq!(v["encoding"], "rgb8");
+            assert_eq!(v["width"], want.image.width);
+            assert_eq!(v["height"], want.image.height);
+            assert_eq!(v["step"], want.image.width * 3);
+            assert_eq!(b64_decode(v["data"].as_str().unwrap()), want.image.data);
+            n_ri += 1;
+        }
+    }
+    assert_eq!(n_ci, frames.len());
+    assert_eq!(n_ri, 3);
+    // Replay ignores the mirrors.
+    let o = hislam(&["replay", "--verify", "r.mcap"], &d);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}\n{err}");
+    assert!(out.contains("0 divergences ("), "{out}");
+    // Another reader: the reference Python `mcap` package, when installed.
+    let py = Command::new("python3")
+        .arg(root().join("tools/check_foxglove.py"))
+        .arg(d.join("r.mcap"))
+        .output();
+    match py {
+        Ok(p) if p.status.code() == Some(77) => {
+            eprintln!("skipped the Python check: {}", String::from_utf8_lossy(&p.stdout));
+        }
+        Ok(p) => {
+            let out = String::from_utf8_lossy(&p.stdout);
+            assert!(p.status.success(), "tools/check_foxglove.py: {out}");
+            assert!(
+                out.contains(&format!("ok: {} CompressedImage, {} RawImage", frames.len(), decoded.len())),
+                "{out}"
+            );
+        }
+        Err(e) => eprintln!("skipped the Python check: no python3 ({e})"),
+    }
+    // Off: no mirror channels.
+    let o = hislam(
+        &["run", "--graph", "g.toml", "--record", "off.mcap", "--foxglove", "off", "--quiet"],
+        &d,
+    );
+    assert!(o.status.success(), "{:?}", text(&o));
+    let bytes = std::fs::read(d.join("off.mcap")).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+    assert!(summary.channels.values().all(|c| !c.topic.starts_with("/foxglove/")));
+}
