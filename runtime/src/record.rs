@@ -10,9 +10,13 @@
 //!   MCAP sequence = the port's seq (mod 2^32);
 //! - one channel per actor with inputs, topic `/hislam/inputs/<actor>`, JSON messages
 //!   `{"port":..,"topic":..,"seq":..}`: the order in which the actor consumed its inputs;
+//! - optional Foxglove mirror channels `/foxglove/actor.port` (`foxglove.CompressedImage` of
+//!   encoded frames, `foxglove.RawImage` of decoded ones, JSON), for viewers only: [`read`]
+//!   skips them;
 //! - a metadata record `hislam.end` when the run finished (`failure` set if it failed).
 //!
-//! Chunks (zstd or lz4) are finished and flushed to the file every [`RecordOptions::flush_every`]
+//! Events come from the actor threads through a bounded queue (back-pressure, never a drop);
+//! encoding, compression and writing run on the recorder thread. Chunks (zstd or lz4) are finished and flushed to the file every [`RecordOptions::flush_every`]
 //! messages or [`RecordOptions::flush_bytes`] bytes, so a killed run leaves every complete chunk
 //! readable.
 
