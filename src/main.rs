@@ -535,7 +535,10 @@ fn bench_recorder_real(reg: &Registry, args: &BenchArgs) -> anyhow::Result<()> {
     let g = load_graph(&args.graph, reg)?;
     let base_opts = RecordOptions {
         flush_bytes: (args.chunk_mib * (1 << 20) as f64) as usize,
-        foxglove: args.foxglove.parse().map_err(|e| anyhow!("--foxglove: {e}"))?,
+        foxglove: args
+            .foxglove
+            .parse()
+            .map_err(|e| anyhow!("--foxglove: {e}"))?,
         ..RecordOptions::default()
     };
     let settings: Vec<(String, RecordOptions)> = args

@@ -581,7 +581,9 @@ fn sample() -> PathBuf {
 fn source_mcap_graph(dir: &Path, params: &str) {
     std::fs::write(
         dir.join("g.toml"),
-        format!("version = 1\n[[actor]]\nid = \"src\"\ntype = \"source.mcap\"\nparams = {params}\n"),
+        format!(
+            "version = 1\n[[actor]]\nid = \"src\"\ntype = \"source.mcap\"\nparams = {params}\n"
+        ),
     )
     .unwrap();
 }
@@ -639,7 +641,15 @@ fn source_mcap_actor_replays_a_recordings_source_topics() {
     assert!(!stdout.contains("skipped src"), "{stdout}");
     // `run X.mcap` (source swap) still works on a recording made with source.mcap.
     let o = hislam(
-        &["run", "--graph", "graphs/g.toml", "--out", "o2", "--quiet", "out.mcap"],
+        &[
+            "run",
+            "--graph",
+            "graphs/g.toml",
+            "--out",
+            "o2",
+            "--quiet",
+            "out.mcap",
+        ],
         &d,
     );
     assert!(o.status.success(), "{:?}", text(&o));
@@ -731,7 +741,14 @@ fn foxglove_image_channels_are_readable_and_ignored_by_replay() {
     .unwrap();
     let o = hislam(
         &[
-            "run", "--graph", "g.toml", "--record", "r.mcap", "--foxglove", "all", "--quiet",
+            "run",
+            "--graph",
+            "g.toml",
+            "--record",
+            "r.mcap",
+            "--foxglove",
+            "all",
+            "--quiet",
         ],
         &d,
     );
@@ -753,7 +770,10 @@ fn foxglove_image_channels_are_readable_and_ignored_by_replay() {
     };
     let ci = chan("/foxglove/src.frames");
     let ri = chan("/foxglove/decode.frames");
-    for (c, name) in [(&ci, "foxglove.CompressedImage"), (&ri, "foxglove.RawImage")] {
+    for (c, name) in [
+        (&ci, "foxglove.CompressedImage"),
+        (&ri, "foxglove.RawImage"),
+    ] {
         let s = c.schema.as_ref().unwrap();
         assert_eq!(s.name, name);
         assert_eq!(s.encoding, "jsonschema");
@@ -806,13 +826,20 @@ fn foxglove_image_channels_are_readable_and_ignored_by_replay() {
         .output();
     match py {
         Ok(p) if p.status.code() == Some(77) => {
-            eprintln!("skipped the Python check: {}", String::from_utf8_lossy(&p.stdout));
+            eprintln!(
+                "skipped the Python check: {}",
+                String::from_utf8_lossy(&p.stdout)
+            );
         }
         Ok(p) => {
             let out = String::from_utf8_lossy(&p.stdout);
             assert!(p.status.success(), "tools/check_foxglove.py: {out}");
             assert!(
-                out.contains(&format!("ok: {} CompressedImage, {} RawImage", frames.len(), decoded.len())),
+                out.contains(&format!(
+                    "ok: {} CompressedImage, {} RawImage",
+                    frames.len(),
+                    decoded.len()
+                )),
                 "{out}"
             );
         }
@@ -820,11 +847,25 @@ fn foxglove_image_channels_are_readable_and_ignored_by_replay() {
     }
     // Off: no mirror channels.
     let o = hislam(
-        &["run", "--graph", "g.toml", "--record", "off.mcap", "--foxglove", "off", "--quiet"],
+        &[
+            "run",
+            "--graph",
+            "g.toml",
+            "--record",
+            "off.mcap",
+            "--foxglove",
+            "off",
+            "--quiet",
+        ],
         &d,
     );
     assert!(o.status.success(), "{:?}", text(&o));
     let bytes = std::fs::read(d.join("off.mcap")).unwrap();
     let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
-    assert!(summary.channels.values().all(|c| !c.topic.starts_with("/foxglove/")));
+    assert!(
+        summary
+            .channels
+            .values()
+            .all(|c| !c.topic.starts_with("/foxglove/"))
+    );
 }

@@ -374,10 +374,7 @@ pub const MCAP_SOURCE: crate::ActorFactory = crate::ActorFactory {
     build: |table, ctx| Ok(Box::new(build_mcap_source(table, ctx)?)),
 };
 
-fn build_mcap_source(
-    table: &toml::Table,
-    ctx: &BuildCtx,
-) -> Result<McapSource, crate::ParamError> {
+fn build_mcap_source(table: &toml::Table, ctx: &BuildCtx) -> Result<McapSource, crate::ParamError> {
     let p: McapSourceParams = crate::parse_params(table)?;
     let path = match (&p.path, &ctx.input) {
         (Some(f), _) if f.is_absolute() => f.clone(),
@@ -464,7 +461,12 @@ impl Actor for McapSource {
     }
     fn poll(&mut self, ctx: &mut Ctx) -> Result<bool, ActorError> {
         if let Some((p, m)) = self.queue.pop_front() {
-            ctx.emit_at(MCAP_OUTPUTS[p].name, m.meta.frame, m.meta.stamp_ns, m.payload)?;
+            ctx.emit_at(
+                MCAP_OUTPUTS[p].name,
+                m.meta.frame,
+                m.meta.stamp_ns,
+                m.payload,
+            )?;
         }
         Ok(!self.queue.is_empty())
     }
