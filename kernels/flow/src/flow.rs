@@ -175,7 +175,89 @@ pub fn flow_update(
     coords1: &[[f32; 2]],
     params: &FlowParams,
 ) -> Result<FlowResult, FlowError> {
-    flow_update_strided(src, dst, coords1, params, 1)
+    flow_update_strided(src, None, dst, coords1, params, 1)
+}
+
+/// Source templates of one keyframe, built once and reused by every edge call with that keyframe
+/// as source ([`flow_update_with`]). The template of source coarse pixel `(u, v)` at level `l`
+/// (patch radius `r`) is the patch at the integer level-`l` position `(8u >> l, 8v >> l)`: it
+/// depends on the source image only, not on the edge or the prediction, so caching it changes no
+/// bit of the result. Memory: about `4 * 1.1 kB` per coarse pixel for the default parameters
+/// (5 MB for a 320x240 image).
+#[derive(Clone, Debug)]
+pub struct SourceTemplates {
+    /// Coarse grid `(h, w)` of the source.
+    hw: (usize, usize),
+    /// Full-resolution size `(width, height)` of the source.
+    size: (usize, usize),
+    /// `(level, radius, templates)`, templates row-major over the coarse grid.
+    sets: Vec<(usize, usize, Vec<Template>)>,
+}
+
+impl SourceTemplates {
+    /// Builds the templates that `params` uses: the search template (if `search_radius > 0` or
+    /// `retry_radius > 0`) and the LK templates of levels `lk_top_level..=0`.
+    pub fn new(src: &Pyramid, params: &FlowParams) -> Result<Self, FlowError> {
+        params.validate()?;
+        let (h, w) = coarse_size(src);
+        let mut need: Vec<(usize, usize)> = Vec::new();
+        if params.search_radius > 0 || params.retry_radius > 0 {
+            need.push((params.search_level, params.search_patch_radius));
+        }
+        for l in (0..=params.lk_top_level).rev() {
+            need.push((l, params.patch_radius[l]));
+        }
+        let mut sets: Vec<(usize, usize, Vec<Template>)> = Vec::with_capacity(need.len());
+        for (l, r) in need {
+            if sets.iter().any(|s| s.0 == l && s.1 == r) {
+                continue;
+            }
+            let lev = &src.levels[l];
+            let tpls = (0..h * w)
+                .map(|k| {
+                    let (fu, fv) = (8 * (k % w), 8 * (k / w));
+                    Template::at_integer(lev, (fu >> l) as isize, (fv >> l) as isize, r)
+                })
+                .collect();
+            sets.push((l, r, tpls));
+        }
+        Ok(Self {
+            hw: (h, w),
+            size: (src.width(), src.height()),
+            sets,
+        })
+    }
+
+    /// The cached template of coarse pixel `k` at level `l`, radius `r`, if built.
+    #[inline]
+    fn get(&self, l: usize, r: usize, k: usize) -> Option<&Template> {
+        self.sets
+            .iter()
+            .find(|s| s.0 == l && s.1 == r)
+            .and_then(|s| s.2.get(k))
+    }
+}
+
+/// [`flow_update`] with the source templates precomputed by [`SourceTemplates::new`] from the same
+/// `src` pyramid (bit-identical result, cheaper: the templates are the same for every edge and call
+/// leaving that keyframe). Templates that `tpls` lacks (other parameters) are computed on the fly.
+/// Fails if `tpls` was built for an image of another size.
+pub fn flow_update_with(
+    src: &Pyramid,
+    tpls: &SourceTemplates,
+    dst: &Pyramid,
+    coords1: &[[f32; 2]],
+    params: &FlowParams,
+) -> Result<FlowResult, FlowError> {
+    if tpls.size != (src.width(), src.height()) || tpls.hw != coarse_size(src) {
+        return Err(FlowError::SizeMismatch(
+            tpls.size.0,
+            tpls.size.1,
+            src.width(),
+            src.height(),
+        ));
+    }
+    flow_update_strided(src, Some(tpls), dst, coords1, params, 1)
 }
 
 /// [`flow_update`] on the coarse pixels with `u % stride == stride / 2` and
@@ -183,6 +265,7 @@ pub fn flow_update(
 /// with weight 0.
 fn flow_update_strided(
     src: &Pyramid,
+    tpls: Option<&SourceTemplates>,
     dst: &Pyramid,
     coords1: &[[f32; 2]],
     params: &FlowParams,
@@ -219,7 +302,7 @@ fn flow_update_strided(
     for (k, c1) in coords1.iter().enumerate() {
         let (u, v) = (k % w, k / w);
         let (t, wt) = if u % stride == stride / 2 && v % stride == stride / 2 {
-            track_pixel(src, dst, u, v, *c1, params, &mut scratch)
+            track_pixel(src, tpls.map(|t| (t, k)), dst, u, v, *c1, params, &mut scratch)
         } else if c1[0].is_finite() && c1[1].is_finite() {
             (*c1, [0.0, 0.0])
         } else {
@@ -240,8 +323,10 @@ struct Scratch {
 }
 
 /// Tracks one source coarse pixel; returns `(target, weight)` in coarse px.
+#[allow(clippy::too_many_arguments)]
 fn track_pixel(
     src: &Pyramid,
+    cache: Option<(&SourceTemplates, usize)>,
     dst: &Pyramid,
     u: usize,
     v: usize,
@@ -260,19 +345,27 @@ fn track_pixel(
     if qx < -wf || qx > 2.0 * wf || qy < -hf || qy > 2.0 * hf {
         return (c1, [0.0, 0.0]);
     }
-    (qx, qy) = match_from(src, dst, fu, fv, qx, qy, p.search_radius, p, sc);
+    (qx, qy) = match_from(src, cache, dst, fu, fv, qx, qy, p.search_radius, p, sc);
+    // The level-0 template: cached, or left in `sc.level` by `match_from`.
+    let cached0 = cache.and_then(|(c, k)| c.get(0, p.patch_radius[0], k));
     if p.retry_radius > p.search_radius {
         // A poor match gets a second, wider search from the same prediction; keep the better one.
-        let z1 = sc.level.zncc(&dst.levels[0].img, qx, qy);
+        let z1 = cached0
+            .unwrap_or(&sc.level)
+            .zncc(&dst.levels[0].img, qx, qy);
         if z1 < p.retry_below {
             let (q0x, q0y) = (8.0 * c1[0], 8.0 * c1[1]);
-            let (rx, ry) = match_from(src, dst, fu, fv, q0x, q0y, p.retry_radius, p, sc);
-            if sc.level.zncc(&dst.levels[0].img, rx, ry) > z1 {
+            let (rx, ry) = match_from(src, cache, dst, fu, fv, q0x, q0y, p.retry_radius, p, sc);
+            if cached0
+                .unwrap_or(&sc.level)
+                .zncc(&dst.levels[0].img, rx, ry)
+                > z1
+            {
                 (qx, qy) = (rx, ry);
             }
         }
     }
-    let tpl0 = &sc.level;
+    let tpl0 = cached0.unwrap_or(&sc.level);
     // Clamp the correction.
     let mut t = [qx / 8.0, qy / 8.0];
     let (dx, dy) = (t[0] - c1[0], t[1] - c1[1]);
@@ -340,6 +433,7 @@ fn track_pixel(
 #[allow(clippy::too_many_arguments)]
 fn match_from(
     src: &Pyramid,
+    cache: Option<(&SourceTemplates, usize)>,
     dst: &Pyramid,
     fu: usize,
     fv: usize,
@@ -352,13 +446,15 @@ fn match_from(
     if radius > 0 {
         let l = p.search_level;
         let s = (1u32 << l) as f32;
-        let tpl = &mut sc.search;
-        tpl.fill_integer(
-            &src.levels[l],
-            (fu >> l) as isize,
-            (fv >> l) as isize,
-            p.search_patch_radius,
-        );
+        let r = p.search_patch_radius;
+        let tpl: &Template = match cache.and_then(|(c, k)| c.get(l, r, k)) {
+            Some(t) => t,
+            None => {
+                sc.search
+                    .fill_integer(&src.levels[l], (fu >> l) as isize, (fv >> l) as isize, r);
+                &sc.search
+            }
+        };
         if tpl.ok {
             let (bx, by, zb, zc) =
                 search_with(tpl, &dst.levels[l], qx / s, qy / s, radius, &mut sc.ss);
@@ -374,13 +470,15 @@ fn match_from(
     // `sc.level` for the confidence.
     for l in (0..=p.lk_top_level).rev() {
         let s = (1u32 << l) as f32;
-        let tpl = &mut sc.level;
-        tpl.fill_integer(
-            &src.levels[l],
-            (fu >> l) as isize,
-            (fv >> l) as isize,
-            p.patch_radius[l],
-        );
+        let r = p.patch_radius[l];
+        let tpl: &Template = match cache.and_then(|(c, k)| c.get(l, r, k)) {
+            Some(t) => t,
+            None => {
+                sc.level
+                    .fill_integer(&src.levels[l], (fu >> l) as isize, (fv >> l) as isize, r);
+                &sc.level
+            }
+        };
         let (x, y) = tpl.track(&dst.levels[l], qx / s, qy / s, p.lk_iters[l], p.lk_eps);
         qx = x * s;
         qy = y * s;
@@ -487,7 +585,7 @@ pub fn flow_between_strided(
             ]
         })
         .collect();
-    let mut r = flow_update_strided(a, b, &c1, params, stride)?;
+    let mut r = flow_update_strided(a, None, b, &c1, params, stride)?;
     if params.model_sigma.is_finite() {
         let m0 = [
             [cs, -sn, ctr[0] + shift[0] - cs * ctr[0] + sn * ctr[1]],

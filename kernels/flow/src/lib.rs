@@ -33,8 +33,8 @@ pub mod image;
 pub mod lk;
 
 pub use flow::{
-    EtaParams, FlowParams, FlowResult, MotionFlow, coarse_size, eta_from_weights, flow_between,
-    flow_between_strided, flow_update, identity_coords,
+    EtaParams, FlowParams, FlowResult, MotionFlow, SourceTemplates, coarse_size, eta_from_weights,
+    flow_between, flow_between_strided, flow_update, flow_update_with, identity_coords,
 };
 pub use image::{GrayImage, Pyramid, tracking_size};
 

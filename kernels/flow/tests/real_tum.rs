@@ -114,3 +114,49 @@ fn strong_roll_pair_wrong_matches_get_low_weight() {
     }
     assert!(failures.is_empty(), "{failures:?}");
 }
+
+/// The per-keyframe template cache (`SourceTemplates` + `flow_update_with`) changes no bit of the
+/// edge update, for the default, refine and retry parameters, from a perturbed prediction; and a
+/// cache built for another parameter set (missing templates are computed on the fly) is exact too.
+#[test]
+fn cached_source_templates_give_identical_edges() {
+    use hislam_flow::{SourceTemplates, flow_update, flow_update_with, identity_coords};
+    let tum = Tum::new();
+    let p = tum.pair(300, 2);
+    let (a, b) = (Pyramid::new(&p.a).unwrap(), Pyramid::new(&p.b).unwrap());
+    let (h, w) = hislam_flow::coarse_size(&a);
+    let c1: Vec<[f32; 2]> = identity_coords(h, w)
+        .iter()
+        .enumerate()
+        .map(|(k, c)| {
+            let d = (k % 7) as f32 * 0.13 - 0.4;
+            [c[0] + 1.2 + d, c[1] - 0.7 + 0.5 * d]
+        })
+        .collect();
+    let retry = FlowParams {
+        retry_radius: 4,
+        retry_below: 0.9,
+        ..FlowParams::default()
+    };
+    let sets = [FlowParams::default(), FlowParams::refine(), retry];
+    for (i, params) in sets.iter().enumerate() {
+        let plain = flow_update(&a, &b, &c1, params).unwrap();
+        let mut nonzero = 0;
+        for built_for in &sets {
+            let tpls = SourceTemplates::new(&a, built_for).unwrap();
+            let cached = flow_update_with(&a, &tpls, &b, &c1, params).unwrap();
+            for (k, (x, y)) in plain.target.iter().zip(&cached.target).enumerate() {
+                assert_eq!(x.map(f32::to_bits), y.map(f32::to_bits), "set {i} target {k}");
+            }
+            for (k, (x, y)) in plain.weight.iter().zip(&cached.weight).enumerate() {
+                assert_eq!(x.map(f32::to_bits), y.map(f32::to_bits), "set {i} weight {k}");
+                nonzero += usize::from(x[0] > 0.0);
+            }
+        }
+        assert!(nonzero > 100, "set {i}: only {nonzero} weighted pixels");
+    }
+    // A cache of another image size is refused.
+    let small = Pyramid::new(&p.a.resize_bilinear(64, 48).unwrap()).unwrap();
+    let tpls = SourceTemplates::new(&small, &FlowParams::default()).unwrap();
+    assert!(flow_update_with(&a, &tpls, &b, &c1, &FlowParams::default()).is_err());
+}
