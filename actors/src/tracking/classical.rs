@@ -2,12 +2,16 @@
 //! `kernels/flow` ([`hislam_flow::flow_update`], spec §5.6), with the geometric validity test of
 //! §5.6 step 5 (`Z_j < 0.25` gives weight 0) and the damping of step 6.
 //!
-//! Image pyramids are cached per keyframe (by input-frame index). The cache is not part of the
+//! Image pyramids are cached per keyframe (by input-frame index), and so are the source templates
+//! of a keyframe that starts an edge ([`SourceTemplates`]: the same for every edge and call leaving
+//! it; the result is bit-identical to building them per call). The cache is not part of the
 //! frontend's snapshot: it is a pure function of the keyframe images and is rebuilt on demand.
 
 use std::collections::BTreeMap;
 
-use hislam_flow::{EtaParams, FlowParams, GrayImage, Pyramid, eta_from_weights, flow_update};
+use hislam_flow::{
+    EtaParams, FlowParams, GrayImage, Pyramid, SourceTemplates, eta_from_weights, flow_update_with,
+};
 use nalgebra::Vector3;
 
 use super::operator::{Correspondence, FlowCall, FlowError, KeyframeView};
@@ -18,6 +22,8 @@ pub struct ClassicalFlow {
     pub params: FlowParams,
     pub eta: EtaParams,
     cache: BTreeMap<u64, Pyramid>,
+    /// Source templates per keyframe (built the first time the keyframe is an edge's source).
+    templates: BTreeMap<u64, SourceTemplates>,
 }
 
 impl ClassicalFlow {
@@ -39,6 +45,21 @@ impl ClassicalFlow {
         self.cache.insert(kf.frame, p);
         Ok(())
     }
+
+    /// Builds the source templates of `kf` (its pyramid must be cached).
+    fn ensure_templates(&mut self, kf: &KeyframeView) -> Result<(), FlowError> {
+        if self.templates.contains_key(&kf.frame) {
+            return Ok(());
+        }
+        let p = self
+            .cache
+            .get(&kf.frame)
+            .ok_or_else(|| FlowError::Failed(format!("frame {}: pyramid missing", kf.frame)))?;
+        let t = SourceTemplates::new(p, &self.params)
+            .map_err(|e| FlowError::Failed(format!("frame {}: {e}", kf.frame)))?;
+        self.templates.insert(kf.frame, t);
+        Ok(())
+    }
 }
 
 impl Correspondence for ClassicalFlow {
@@ -49,12 +70,14 @@ impl Correspondence for ClassicalFlow {
         for (e, &(i, j)) in c.edges.iter().enumerate() {
             self.ensure(&kfs[i])?;
             self.ensure(&kfs[j])?;
+            self.ensure_templates(&kfs[i])?;
             let o = e * hw * 2;
             for (k, p) in coords.iter_mut().enumerate() {
                 *p = [c.coords1[o + 2 * k], c.coords1[o + 2 * k + 1]];
             }
             let (src, dst) = (&self.cache[&kfs[i].frame], &self.cache[&kfs[j].frame]);
-            let r = flow_update(src, dst, &coords, &self.params)
+            let tpls = &self.templates[&kfs[i].frame];
+            let r = flow_update_with(src, tpls, dst, &coords, &self.params)
                 .map_err(|e| FlowError::Failed(format!("edge ({i}, {j}): {e}")))?;
             let g = kfs[j].pose.compose(&kfs[i].pose.inverse());
             let (rot, t) = (g.rot_mat(), g.trans());
@@ -97,6 +120,7 @@ impl Correspondence for ClassicalFlow {
 
     fn forget(&mut self, frame: u64) {
         self.cache.remove(&frame);
+        self.templates.remove(&frame);
     }
 }
 
@@ -190,7 +214,7 @@ mod tests {
         assert!(err / (n as f64) < 0.1, "mean error {}", err / n as f64);
         assert!(wsum > 0.0 && eta.iter().all(|&e| e > 0.0));
         op.forget(0);
-        assert!(!op.cache.contains_key(&0));
+        assert!(!op.cache.contains_key(&0) && !op.templates.contains_key(&0));
     }
 
     /// Real data: the first `HISLAM_TUM_FRAMES` (default 150) frames of TUM fr1/rpy at 320x240

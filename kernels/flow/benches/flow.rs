@@ -9,7 +9,8 @@ mod data;
 
 use data::{Pair, Replica, Tum, epe};
 use hislam_flow::{
-    FlowParams, Pyramid, flow_between, flow_between_strided, flow_update, identity_coords,
+    FlowParams, Pyramid, SourceTemplates, flow_between, flow_between_strided, flow_update,
+    flow_update_with, identity_coords,
 };
 use std::process::Command;
 use std::time::Instant;
@@ -42,6 +43,8 @@ struct Row {
     ref_after: f64,
     ref_conf: f64,
     ref_ms: f64,
+    edge_cached_ms: f64,
+    tpl_ms: f64,
 }
 
 /// CPU time of this thread in ms (`/proc/thread-self/schedstat`, Linux): robust to other jobs on a
@@ -298,6 +301,16 @@ fn main() {
             })
             .collect();
         let (r, edge_ms) = best_of(|| flow_update(&pa, &pb, &c1, &ep).expect("flow_update"));
+        // The same edge with the source templates built once per keyframe (the frontend's path):
+        // must be bit-identical to `flow_update`.
+        let (tpls, tpl_ms) = best_of(|| SourceTemplates::new(&pa, &ep).expect("templates"));
+        let (rc, edge_cached_ms) =
+            best_of(|| flow_update_with(&pa, &tpls, &pb, &c1, &ep).expect("flow_update_with"));
+        assert!(
+            rc == r,
+            "{}: cached templates changed the edge result",
+            p.name
+        );
         let f_init: Vec<[f32; 2]> = c1
             .iter()
             .zip(&c0)
@@ -377,6 +390,8 @@ fn main() {
             ref_after: epe(&fr_after, &p.gt, None).all,
             ref_conf: epe(&fr_after, &p.gt, Some(&rconf)).all,
             ref_ms: refine_ms,
+            edge_cached_ms,
+            tpl_ms,
         });
         let last = &rows[rows.len() - 1];
         println!(
@@ -399,6 +414,14 @@ fn main() {
             last.edge_ms
         );
     }
+    let nr = rows.len().max(1) as f64;
+    println!(
+        "\nedge update, mean over {} pairs: flow_update {:.2} ms (baseline, same run) vs flow_update_with {:.2} ms + {:.2} ms for SourceTemplates::new once per source keyframe (results bit-identical)",
+        rows.len(),
+        rows.iter().map(|r| r.edge_ms).sum::<f64>() / nr,
+        rows.iter().map(|r| r.edge_cached_ms).sum::<f64>() / nr,
+        rows.iter().map(|r| r.tpl_ms).sum::<f64>() / nr,
+    );
     println!(
         "\nrefine mode (FlowParams::refine(), prediction GT + U(-0.3, 0.3) coarse px): EPE before -> after (w>0.5), ms per edge"
     );

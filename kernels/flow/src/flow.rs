@@ -302,7 +302,16 @@ fn flow_update_strided(
     for (k, c1) in coords1.iter().enumerate() {
         let (u, v) = (k % w, k / w);
         let (t, wt) = if u % stride == stride / 2 && v % stride == stride / 2 {
-            track_pixel(src, tpls.map(|t| (t, k)), dst, u, v, *c1, params, &mut scratch)
+            track_pixel(
+                src,
+                tpls.map(|t| (t, k)),
+                dst,
+                u,
+                v,
+                *c1,
+                params,
+                &mut scratch,
+            )
         } else if c1[0].is_finite() && c1[1].is_finite() {
             (*c1, [0.0, 0.0])
         } else {

@@ -81,8 +81,8 @@ impl GrayImage {
 
     /// Bilinear sample at `(x, y)` (pixel-centre convention), border clamped.
     pub fn sample(&self, x: f32, y: f32) -> f32 {
-        let x0 = x.floor();
-        let y0 = y.floor();
+        let x0 = crate::lk::floor(x);
+        let y0 = crate::lk::floor(y);
         let ax = x - x0;
         let ay = y - y0;
         let xi = x0 as isize;

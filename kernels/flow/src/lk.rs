@@ -22,6 +22,20 @@ fn padded(n: usize) -> usize {
     n.div_ceil(LANES) * LANES
 }
 
+/// `x.floor()` without the libm call (the x86-64 baseline has no rounding instruction): exact for
+/// every input (through the integer conversion where `|x| < 2^23`, `f32::floor` otherwise and for
+/// NaN).
+#[inline(always)]
+pub(crate) fn floor(x: f32) -> f32 {
+    if x.abs() < 8_388_608.0 {
+        let t = x as i32 as f32;
+        // `copysign` keeps `-0.0` (the only negative input whose floor is a zero).
+        (if t > x { t - 1.0 } else { t }).copysign(x)
+    } else {
+        x.floor()
+    }
+}
+
 /// Sums the lanes in a fixed order (deterministic).
 #[inline]
 fn hsum(v: [f32; LANES]) -> f32 {
@@ -34,8 +48,8 @@ fn hsum(v: [f32; LANES]) -> f32 {
 #[inline(always)]
 pub fn sample_patch(img: &GrayImage, x: f32, y: f32, r: usize, out: &mut [f32]) {
     let n = 2 * r + 1;
-    let fx0 = x.floor();
-    let fy0 = y.floor();
+    let fx0 = floor(x);
+    let fy0 = floor(y);
     let ax = x - fx0;
     let ay = y - fy0;
     let ix = fx0 as isize - r as isize;
@@ -166,8 +180,8 @@ fn moments_n<const N: usize>(
 #[inline]
 pub fn patch_moments(img: &GrayImage, x: f32, y: f32, r: usize, a: &[f32], b: &[f32]) -> [f32; 4] {
     let n = 2 * r + 1;
-    let fx0 = x.floor();
-    let fy0 = y.floor();
+    let fx0 = floor(x);
+    let fy0 = floor(y);
     let ax = x - fx0;
     let ay = y - fy0;
     let ix = fx0 as isize - r as isize;
@@ -482,6 +496,97 @@ pub fn search_with(
 ) -> (f32, f32, f32, f32) {
     let r = tpl.r;
     let rad = rad.max(0) as usize;
+    // Fixed-size versions of the common shapes (same operations in the same order: identical
+    // results, no loop overhead on 3-9 element loops).
+    match (r, rad) {
+        (2, 2) => return search_n::<5, 5, 9>(tpl, lev, x0, y0),
+        (2, 1) => return search_n::<5, 3, 7>(tpl, lev, x0, y0),
+        (2, 3) => return search_n::<5, 7, 11>(tpl, lev, x0, y0),
+        (2, 4) => return search_n::<5, 9, 13>(tpl, lev, x0, y0),
+        (3, 2) => return search_n::<7, 5, 11>(tpl, lev, x0, y0),
+        _ => {}
+    }
+    search_any(tpl, lev, x0, y0, rad, sc)
+}
+
+/// [`search_with`] for patch side `N = 2r+1`, `NC = 2 rad + 1` candidates per axis and sampled
+/// region side `SIDE = N + NC - 1`, on stack arrays. Same sums in the same order as
+/// [`search_any`].
+#[inline(never)]
+fn search_n<const N: usize, const NC: usize, const SIDE: usize>(
+    tpl: &Template,
+    lev: &Level,
+    x0: f32,
+    y0: f32,
+) -> (f32, f32, f32, f32) {
+    debug_assert!(SIDE == N + NC - 1 && tpl.r * 2 + 1 == N);
+    let rad = NC / 2;
+    let nf = (N * N) as f32;
+    let mut buf = [[0.0f32; SIDE]; SIDE];
+    sample_patch(&lev.img, x0, y0, SIDE / 2, buf.as_flattened_mut());
+    // Box sums of p and p^2 over each candidate window, horizontal part per row.
+    let mut hs = [[0.0f32; NC]; SIDE];
+    let mut hs2 = [[0.0f32; NC]; SIDE];
+    for ((row, h1), h2) in buf.iter().zip(hs.iter_mut()).zip(hs2.iter_mut()) {
+        for i in 0..N {
+            for ox in 0..NC {
+                let p = row[i + ox];
+                h1[ox] += p;
+                h2[ox] += p * p;
+            }
+        }
+    }
+    let mut st = [[0.0f32; NC]; NC];
+    for (oy, acc) in st.iter_mut().enumerate() {
+        for j in 0..N {
+            let row = &buf[oy + j];
+            let tj = &tpl.t[j * N..(j + 1) * N];
+            for (i, &tv) in tj.iter().enumerate() {
+                for ox in 0..NC {
+                    acc[ox] += tv * row[i + ox];
+                }
+            }
+        }
+    }
+    let score = |ox: usize, oy: usize| -> f32 {
+        let (mut s, mut s2) = (0.0f32, 0.0f32);
+        for j in 0..N {
+            s += hs[oy + j][ox];
+            s2 += hs2[oy + j][ox];
+        }
+        let (_, sd) = std_from(s, s2, nf);
+        if sd <= MIN_STD {
+            0.0
+        } else {
+            (st[oy][ox] / (sd * nf)).clamp(-1.0, 1.0)
+        }
+    };
+    let zc = score(rad, rad);
+    let mut best = (x0, y0, zc);
+    for oy in 0..NC {
+        for ox in 0..NC {
+            if ox == rad && oy == rad {
+                continue;
+            }
+            let z = score(ox, oy);
+            if z > best.2 {
+                best = (x0 + ox as f32 - rad as f32, y0 + oy as f32 - rad as f32, z);
+            }
+        }
+    }
+    (best.0, best.1, best.2, zc)
+}
+
+/// [`search_with`] for any shape, on the scratch buffers.
+fn search_any(
+    tpl: &Template,
+    lev: &Level,
+    x0: f32,
+    y0: f32,
+    rad: usize,
+    sc: &mut SearchScratch,
+) -> (f32, f32, f32, f32) {
+    let r = tpl.r;
     let big = r + rad;
     let side = 2 * big + 1;
     let n = 2 * r + 1;
@@ -553,4 +658,80 @@ pub fn search_with(
         }
     }
     (best.0, best.1, best.2, zc)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::image::Pyramid;
+
+    fn texture(w: usize, h: usize) -> GrayImage {
+        let mut s = 12345u64;
+        let data = (0..w * h)
+            .map(|k| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                let (x, y) = ((k % w) as f32, (k / w) as f32);
+                0.5 + 0.3 * (0.21 * x + 0.13 * y).sin() + 0.1 * ((s >> 40) as f32 / 16777216.0)
+            })
+            .collect();
+        GrayImage::new(w, h, data).unwrap()
+    }
+
+    /// The fast floor equals `f32::floor` bit for bit (signed zeros, halves, large values, NaN).
+    #[test]
+    fn fast_floor_is_exact() {
+        let mut v = vec![
+            0.0f32,
+            -0.0,
+            0.5,
+            -0.5,
+            1.0,
+            -1.0,
+            1.5,
+            -1.5,
+            8_388_607.5,
+            -8_388_607.5,
+            8_388_608.0,
+            -8_388_609.0,
+            3e9,
+            -3e9,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::MIN_POSITIVE,
+            -f32::MIN_POSITIVE,
+            0.999_999_94,
+            -0.999_999_94,
+        ];
+        v.extend((0..2000).map(|k| (k as f32 - 1000.0) * 0.037));
+        for x in v {
+            assert_eq!(floor(x).to_bits(), x.floor().to_bits(), "{x}");
+        }
+        assert!(floor(f32::NAN).is_nan());
+    }
+
+    /// The fixed-size searches give the same bits as the general one, inside and at the border.
+    #[test]
+    fn fixed_size_search_matches_general_search() {
+        let pyr = Pyramid::new(&texture(96, 80)).unwrap();
+        let lev = &pyr.levels[1];
+        let mut sc = SearchScratch::default();
+        let mut checked = 0;
+        for (r, rad) in [(2, 2), (2, 1), (2, 3), (2, 4), (3, 2)] {
+            for k in 0..60 {
+                let (cx, cy) = ((k * 7) % 48, (k * 5) % 40);
+                let tpl = Template::at_integer(lev, cx as isize, cy as isize, r);
+                let (x0, y0) = (cx as f32 + 0.37 * (k % 5) as f32 - 0.6, cy as f32 + 0.29);
+                let fast = search_with(&tpl, lev, x0, y0, rad as i32, &mut sc);
+                let slow = search_any(&tpl, lev, x0, y0, rad, &mut sc);
+                let bits = |v: (f32, f32, f32, f32)| {
+                    [v.0.to_bits(), v.1.to_bits(), v.2.to_bits(), v.3.to_bits()]
+                };
+                assert_eq!(bits(fast), bits(slow), "r {r} rad {rad} at ({x0}, {y0})");
+                checked += usize::from(fast.2 > 0.0);
+            }
+        }
+        assert!(checked > 100, "{checked} searches with a positive score");
+    }
 }

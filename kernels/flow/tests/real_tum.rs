@@ -146,10 +146,18 @@ fn cached_source_templates_give_identical_edges() {
             let tpls = SourceTemplates::new(&a, built_for).unwrap();
             let cached = flow_update_with(&a, &tpls, &b, &c1, params).unwrap();
             for (k, (x, y)) in plain.target.iter().zip(&cached.target).enumerate() {
-                assert_eq!(x.map(f32::to_bits), y.map(f32::to_bits), "set {i} target {k}");
+                assert_eq!(
+                    x.map(f32::to_bits),
+                    y.map(f32::to_bits),
+                    "set {i} target {k}"
+                );
             }
             for (k, (x, y)) in plain.weight.iter().zip(&cached.weight).enumerate() {
-                assert_eq!(x.map(f32::to_bits), y.map(f32::to_bits), "set {i} weight {k}");
+                assert_eq!(
+                    x.map(f32::to_bits),
+                    y.map(f32::to_bits),
+                    "set {i} weight {k}"
+                );
                 nonzero += usize::from(x[0] > 0.0);
             }
         }
