@@ -4,7 +4,8 @@
 //! Reads a dataset with the `source.dataset` readers, decodes the images, takes camera-to-world
 //! poses from the dataset's ground truth or a TUM trajectory (associated by time stamp), GT depth
 //! when asked (metres), undistorts and downscales, then runs [`hislam_splat::train::fit_map`]
-//! (CPU trainer) and writes `DIR/map.ply` (INRIA layout) and `DIR/metrics.json`.
+//! (CPU rasterizer) or, with `--backend gpu` and the `gpu` cargo feature,
+//! `hislam_splat::train::fit_map_gpu` (WGSL rasterizer) and writes `DIR/map.ply` (INRIA layout) and `DIR/metrics.json`.
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -53,10 +54,12 @@ pub enum DepthSource {
     None,
 }
 
-/// Rasterizer backend.
+/// Rasterizer backend of the training steps (the final evaluation always renders on the CPU).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum Backend {
+    /// The CPU reference kernels (`hislam_splat::cpu`).
     Cpu,
+    /// The WGSL kernels on the first wgpu adapter (needs the `gpu` cargo feature).
     Gpu,
 }
 
@@ -111,12 +114,22 @@ pub fn run(a: &FitMapArgs) -> anyhow::Result<FitMetrics> {
     if a.iters == 0 {
         bail!("--iters must be at least 1 (got 0)");
     }
+    #[cfg(not(feature = "gpu"))]
     if a.backend == Backend::Gpu {
         bail!(
-            "--backend gpu is not available in this build: the WGSL rasterizer \
-             (hislam-splat feature `gpu`) is not wired into the trainer yet; use --backend cpu"
+            "--backend gpu is not available in this build: rebuild with `cargo build --release \
+             --features gpu` (the WGSL rasterizer on wgpu) or use --backend cpu"
         );
     }
+    // Open the device before reading any data, so that a missing adapter fails fast.
+    #[cfg(feature = "gpu")]
+    let gpu_ctx = match a.backend {
+        Backend::Gpu => Some(
+            hislam_splat::gpu::Context::new()
+                .map_err(|e| anyhow!("--backend gpu: {e}"))?,
+        ),
+        Backend::Cpu => None,
+    };
     if let Some(s) = a.scale
         && !(s > 0.0 && s <= 1.0)
     {
@@ -216,11 +229,21 @@ pub fn run(a: &FitMapArgs) -> anyhow::Result<FitMetrics> {
         )
         .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
-    let (g, m) = fit_map(views, &cfg, |it, s| {
+    let progress = |it: u64, s: &hislam_splat::train::StepStats| {
         bar.set_position(it);
         bar.set_message(format!("{:.2} dB", s.psnr));
-    })
-    .map_err(|e| anyhow!("fit-map: {e}"))?;
+    };
+    #[cfg(feature = "gpu")]
+    let (fitted, adapter) = match &gpu_ctx {
+        Some(ctx) => (
+            hislam_splat::train::fit_map_gpu(views, &cfg, ctx, progress),
+            Some(ctx.adapter_name().to_string()),
+        ),
+        None => (fit_map(views, &cfg, progress), None),
+    };
+    #[cfg(not(feature = "gpu"))]
+    let (fitted, adapter): (_, Option<String>) = (fit_map(views, &cfg, progress), None);
+    let (g, m) = fitted.map_err(|e| anyhow!("fit-map: {e}"))?;
     bar.finish_and_clear();
     std::fs::create_dir_all(&a.out)
         .with_context(|| format!("cannot create output directory {}", a.out.display()))?;
@@ -243,7 +266,11 @@ pub fn run(a: &FitMapArgs) -> anyhow::Result<FitMetrics> {
                 PoseSource::Tum(p) => p.display().to_string(),
             },
             "depth": want_depth,
-            "backend": "cpu",
+            "backend": match a.backend {
+                Backend::Cpu => "cpu",
+                Backend::Gpu => "gpu",
+            },
+            "adapter": adapter,
             "frames": used.iter().map(|(i, _)| *i).collect::<Vec<_>>(),
             "width": w1,
             "height": h1,

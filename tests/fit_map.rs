@@ -201,19 +201,21 @@ fn bad_input_gives_clear_errors() {
         &["fit-map", "--poses", "gt", "--iters", "x", "--out", o, d],
         "--iters",
     );
-    check(
-        &[
-            "fit-map",
-            "--poses",
-            "gt",
-            "--backend",
-            "gpu",
-            "--out",
-            o,
-            d,
-        ],
-        "not available in this build",
-    );
+    if !cfg!(feature = "gpu") {
+        check(
+            &[
+                "fit-map",
+                "--poses",
+                "gt",
+                "--backend",
+                "gpu",
+                "--out",
+                o,
+                d,
+            ],
+            "not available in this build",
+        );
+    }
     // A trajectory whose stamps are far from the frames'.
     let tf = out.join("far.tum");
     std::fs::write(&tf, "1000.0 0 0 0 0 0 0 1\n1001.0 0 0 0 0 0 0 1\n").unwrap();
@@ -243,4 +245,72 @@ fn bad_input_gives_clear_errors() {
         ],
         "has no ground-truth poses",
     );
+}
+
+/// `--backend gpu` (WGSL forward + backward on the first wgpu adapter, lavapipe in CI) against
+/// `--backend cpu` on the same small fit: 3 frames at 1/16 resolution (75x43), 40 steps. The
+/// metrics must track the CPU run closely (the two rasterizers agree to f32 rounding per step;
+/// see kernels/splat/tests/gpu_vs_cpu.rs) and a second GPU run must give the same map and
+/// metrics bit for bit. No adapter -> fails with a clear message unless `HISLAM_SKIP_GPU=1`.
+#[cfg(feature = "gpu")]
+#[test]
+fn gpu_backend_tracks_cpu_and_is_deterministic() {
+    if std::env::var("HISLAM_SKIP_GPU").is_ok_and(|v| v == "1") {
+        eprintln!("skipping the GPU fit-map test (HISLAM_SKIP_GPU=1)");
+        return;
+    }
+    let data = replica();
+    let run = |name: &str, backend: &str| -> (serde_json::Value, Vec<u8>) {
+        let out = tmp(name);
+        let o = out.to_str().unwrap();
+        let args = [
+            "fit-map",
+            "--poses",
+            "gt",
+            "--backend",
+            backend,
+            "--scale",
+            "0.0625",
+            "--frames",
+            "3",
+            "--iters",
+            "40",
+            "--quiet",
+            "--init-downsample=1",
+            "--out",
+            o,
+            data.to_str().unwrap(),
+        ];
+        let r = hislam(&args);
+        assert!(
+            r.status.success(),
+            "fit-map --backend {backend} failed (no Vulkan driver? install mesa-vulkan-drivers \
+             or set HISLAM_SKIP_GPU=1): {}",
+            stderr(&r)
+        );
+        let m: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+        (m, std::fs::read(out.join("map.ply")).unwrap())
+    };
+    let (mc, _) = run("cpu_small", "cpu");
+    let (mg, ply_g) = run("gpu_small", "gpu");
+    let (mg2, ply_g2) = run("gpu_small_again", "gpu");
+    println!("cpu: {mc:#}\ngpu: {mg:#}");
+    assert_eq!(mg["settings"]["backend"], "gpu");
+    assert!(mg["settings"]["adapter"].is_string(), "adapter name recorded");
+    let f = |m: &serde_json::Value, k: &str| m[k].as_f64().unwrap();
+    let (pc, pg) = (f(&mc, "psnr"), f(&mg, "psnr"));
+    let (dc, dg) = (f(&mc, "depth_l1_m"), f(&mg, "depth_l1_m"));
+    let (sc, sg) = (f(&mc, "ssim"), f(&mg, "ssim"));
+    // The fit must have done something (not two equally broken runs).
+    assert!(pc >= 20.0, "CPU PSNR {pc} dB");
+    assert!((pg - pc).abs() <= 0.05, "PSNR gpu {pg} vs cpu {pc} dB");
+    assert!((sg - sc).abs() <= 1e-3, "SSIM gpu {sg} vs cpu {sc}");
+    assert!((dg - dc).abs() <= 0.02 * dc, "depth L1 gpu {dg} vs cpu {dc} m");
+    assert_eq!(mg["gaussians"], mc["gaussians"]);
+    // Deterministic: same map and metrics bit for bit (wall time aside).
+    assert!(ply_g == ply_g2, "two GPU runs wrote different maps");
+    for k in ["psnr", "ssim", "depth_l1_m", "iterations", "gaussians"] {
+        assert_eq!(mg[k], mg2[k], "{k} differs between two GPU runs");
+    }
 }

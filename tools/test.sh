@@ -13,3 +13,5 @@ export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-/tmp/xdg-runtime}"
 mkdir -p "$XDG_RUNTIME_DIR" && chmod 0700 "$XDG_RUNTIME_DIR"
 cargo test --workspace
 cargo test -p hislam-splat --features gpu
+# `hislam fit-map --backend gpu` (root feature `gpu`): GPU vs CPU fit and GPU determinism.
+cargo test -p hislam --features gpu --test fit_map

@@ -8,11 +8,55 @@
 //! Gaussian parameters and the image-sized outputs (the memory-bandwidth floor of a pass over
 //! the same data), reported as bytes per second. Columns `fwd x` / `f+b x` are CPU time over
 //! WGSL time (> 1: the WGSL kernel is faster).
+//!
+//! Machine peaks, measured in the same run before the scenes: a single-thread f32
+//! multiply-add loop with 64 independent accumulators (auto-vectorised by this build: the
+//! compute peak of plain Rust code on one core) and a 256 MiB memcpy (one core). The achieved
+//! rates use nominal FLOP counts per evaluated (pixel, Gaussian) pair of the CPU forward
+//! (`ForwardState::pairs_evaluated`, same scene for both kernels): 37 forward, 37 + 110 forward
+//! + backward (as `benches/raster.rs`). The CPU kernel is compared with the one-core peak, the
+//! WGSL kernel on lavapipe (which uses every core) with the peak times the core count.
 
 use std::time::Instant;
 
 use hislam_splat::gpu::Context;
 use hislam_splat::{Gaussians, OutputGrads, RenderCamera, RenderOptions, cpu};
+
+/// Nominal f32 operations per (pixel, Gaussian) pair, forward and backward (see `raster.rs`).
+const FLOP_PER_PAIR_FWD: f64 = 37.0;
+const FLOP_PER_PAIR_BWD: f64 = 110.0;
+
+/// Single-thread f32 multiply-add rate (FLOP/s) of 64 independent accumulators.
+fn fma_peak() -> f64 {
+    let iters = 4_000_000u64;
+    let mut acc = [0.0f32; 64];
+    for (k, a) in acc.iter_mut().enumerate() {
+        *a = 1.0 + k as f32 * 1e-3;
+    }
+    let t0 = Instant::now();
+    for _ in 0..iters {
+        acc = std::hint::black_box(acc);
+        for a in acc.iter_mut() {
+            *a = *a * 0.999_999 + 1e-7;
+        }
+    }
+    std::hint::black_box(acc);
+    2.0 * 64.0 * iters as f64 / t0.elapsed().as_secs_f64()
+}
+
+/// Single-thread memcpy bandwidth (bytes read + written per second) of 256 MiB, best of 3.
+fn memcpy_peak() -> f64 {
+    let src = vec![1u8; 256 << 20];
+    let mut dst = vec![0u8; 256 << 20];
+    let mut best = f64::INFINITY;
+    for _ in 0..3 {
+        let t0 = Instant::now();
+        dst.copy_from_slice(std::hint::black_box(&src));
+        std::hint::black_box(&dst);
+        best = best.min(t0.elapsed().as_secs_f64());
+    }
+    2.0 * src.len() as f64 / best
+}
 
 /// Deterministic xorshift so the benchmark needs no extra dependencies.
 struct Rng(u64);
@@ -73,6 +117,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
     };
     let ctx = Context::new()?;
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let peak_flops = fma_peak();
+    let peak_bw = memcpy_peak();
+    println!(
+        "peak (same run): f32 multiply-add {:.2} GFLOP/s per core ({cores} cores: {:.2}), \
+         memcpy {:.2} GB/s (one core)",
+        peak_flops / 1e9,
+        peak_flops * cores as f64 / 1e9,
+        peak_bw / 1e9
+    );
     let (w, h) = (616u32, 344u32);
     let cam = RenderCamera {
         width: w,
@@ -102,7 +156,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
          CPU = hislam_splat::cpu (single thread), WGSL = gpu::Context on the adapter above"
     );
     println!(
-        "{:>9} {:>9} {:>11} {:>11} {:>11} {:>11} {:>8} {:>8} {:>10}",
+        "{:>9} {:>9} {:>11} {:>11} {:>11} {:>11} {:>8} {:>8} {:>10} {:>9} {:>16} {:>16}",
         "gaussians",
         "isects",
         "cpu fwd ms",
@@ -111,7 +165,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "wgsl f+b",
         "fwd x",
         "f+b x",
-        "copy GB/s"
+        "copy GB/s",
+        "pairs/px",
+        "cpu f+b GFLOP/s",
+        "wgsl f+b GFLOP/s"
     );
     for &n in &counts {
         let g = scene(n);
@@ -128,6 +185,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             println!("{n:>9} {isects:>9} backward failed: {e}");
             continue;
         }
+        let pairs = cpu::forward(&g, &cam, &opts)?.1.pairs_evaluated as f64;
+        let flop_fb = pairs * (FLOP_PER_PAIR_FWD + FLOP_PER_PAIR_BWD);
         let (mut tf, mut tfb, mut cf, mut cfb) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for _ in 0..reps.max(1) {
             let t0 = Instant::now();
@@ -151,8 +210,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let bytes = (n * 64 + p * 40) as u64;
         let copy_s = ctx.copy_bandwidth_probe(bytes)?;
         let (tf, tfb, cf, cfb) = (median(tf), median(tfb), median(cf), median(cfb));
+        let (gc, gw) = (flop_fb / cfb / 1e6, flop_fb / tfb / 1e6);
         println!(
-            "{:>9} {:>9} {:>11.1} {:>11.1} {:>11.1} {:>11.1} {:>8.2} {:>8.2} {:>10.2}",
+            "{:>9} {:>9} {:>11.1} {:>11.1} {:>11.1} {:>11.1} {:>8.2} {:>8.2} {:>10.2} {:>9.1} {:>8.2} ({:>4.1}%) {:>8.3} ({:>4.2}%)",
             n,
             isects,
             cf,
@@ -161,7 +221,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             tfb,
             cf / tf,
             cfb / tfb,
-            bytes as f64 / copy_s / 1e9
+            bytes as f64 / copy_s / 1e9,
+            pairs / p as f64,
+            gc,
+            100.0 * gc * 1e9 / peak_flops,
+            gw,
+            100.0 * gw * 1e9 / (peak_flops * cores as f64)
         );
     }
     Ok(())

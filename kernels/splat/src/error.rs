@@ -19,6 +19,9 @@ pub enum SplatError {
     /// A PLY file could not be read or written.
     #[error("PLY: {0}")]
     Ply(String),
+    /// The WGSL rasterizer failed (no adapter, device error; feature `gpu`).
+    #[error("WGSL rasterizer: {0}")]
+    Gpu(String),
     /// Other invalid input (e.g. an empty view set, a bad configuration value).
     #[error("invalid input: {0}")]
     Invalid(String),

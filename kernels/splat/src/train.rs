@@ -10,7 +10,9 @@ use crate::cpu::{backward, forward};
 use crate::error::{Result, SplatError, check_len};
 use crate::init::{InitOptions, init_from_rgbd};
 use crate::loss;
-use crate::types::{Gaussians, OutputGrads, RenderCamera, RenderOptions};
+use crate::types::{
+    GaussianGrads, Gaussians, OutputGrads, RenderCamera, RenderOptions, RenderOutput,
+};
 
 /// One posed training view.
 #[derive(Clone, Debug, PartialEq)]
@@ -91,6 +93,13 @@ pub struct StepStats {
     pub visible: usize,
 }
 
+/// The image losses of one render: total value, image gradients, depth L1 figure.
+struct StepLosses {
+    total: f64,
+    grads: OutputGrads,
+    depth_l1: Option<f64>,
+}
+
 /// Optimises Gaussians against a fixed set of posed views.
 #[derive(Clone, Debug)]
 pub struct Trainer {
@@ -123,14 +132,52 @@ impl Trainer {
         })
     }
 
-    /// One step on view `view_index`: render, losses, backward, Adam.
+    /// One step on view `view_index`: render, losses, backward, Adam (all on the CPU).
     pub fn step(&mut self, view_index: usize) -> Result<StepStats> {
-        let view = self.views.get(view_index).ok_or_else(|| {
+        let view = self.view(view_index)?;
+        let cam = view.camera;
+        let (out, state) = forward(&self.gaussians, &cam, &self.config.render)?;
+        let l = self.losses(view_index, &out)?;
+        let g = backward(
+            &self.gaussians,
+            &cam,
+            &self.config.render,
+            &state,
+            &l.grads,
+        )?;
+        let visible: Vec<bool> = state.projected.iter().map(|p| p.visible()).collect();
+        self.finish(view_index, &out, l, g, &visible)
+    }
+
+    /// [`Trainer::step`] with the forward and backward rasterizer passes on the WGSL kernels of
+    /// `ctx` (the gradients come back from the device); losses, their image gradients, the
+    /// scale regulariser and Adam stay on the CPU. Deterministic like the CPU step; its result
+    /// tracks the CPU step within the kernels' f32 rounding (see `tests/gpu_vs_cpu.rs`).
+    #[cfg(feature = "gpu")]
+    pub fn step_gpu(&mut self, ctx: &crate::gpu::Context, view_index: usize) -> Result<StepStats> {
+        let cam = self.view(view_index)?.camera;
+        let gpu_err = |e: crate::gpu::GpuError| SplatError::Gpu(e.to_string());
+        let fwd = ctx
+            .render(&self.gaussians, &cam, &self.config.render)
+            .map_err(gpu_err)?;
+        let l = self.losses(view_index, &fwd.output)?;
+        let g = ctx.backward(&fwd, &l.grads).map_err(gpu_err)?;
+        let visible = ctx.visible(&fwd).map_err(gpu_err)?;
+        let out = fwd.output;
+        self.finish(view_index, &out, l, g, &visible)
+    }
+
+    fn view(&self, view_index: usize) -> Result<&TrainView> {
+        self.views.get(view_index).ok_or_else(|| {
             SplatError::Invalid(format!("view {view_index} of {}", self.views.len()))
-        })?;
+        })
+    }
+
+    /// The image losses of a render of view `view_index` and their gradients.
+    fn losses(&self, view_index: usize, out: &RenderOutput) -> Result<StepLosses> {
+        let view = self.view(view_index)?;
         let c = &self.config;
         let cam = view.camera;
-        let (out, state) = forward(&self.gaussians, &cam, &c.render)?;
         let l1 = loss::l1_color(&out.color, &view.rgb, c.rgb_mask_threshold, c.lambda_color)?;
         let mut total = l1.value;
         let mut d_color = l1.grad;
@@ -164,7 +211,24 @@ impl Trainer {
             total += l.value;
             grads.normal = l.grad;
         }
-        let mut g = backward(&self.gaussians, &cam, &c.render, &state, &grads)?;
+        Ok(StepLosses {
+            total,
+            grads,
+            depth_l1,
+        })
+    }
+
+    /// Scale regulariser, densification statistics and the Adam update of one step.
+    fn finish(
+        &mut self,
+        view_index: usize,
+        out: &RenderOutput,
+        l: StepLosses,
+        mut g: GaussianGrads,
+        visible: &[bool],
+    ) -> Result<StepStats> {
+        let c = &self.config;
+        let mut total = l.total;
         if c.lambda_scale > 0.0 {
             let (v, gs) = loss::scale_regularizer(&self.gaussians.log_scales, c.lambda_scale);
             total += v;
@@ -174,21 +238,23 @@ impl Trainer {
                 }
             }
         }
-        let mut visible = 0;
-        for (i, p) in state.projected.iter().enumerate() {
-            if p.visible() {
-                visible += 1;
+        check_len("visibility mask", self.gaussians.len(), visible.len())?;
+        let mut n_visible = 0;
+        for (i, &v) in visible.iter().enumerate() {
+            if v {
+                n_visible += 1;
                 self.grad2d_sum[i] += g.mean2d_norm[i];
                 self.grad2d_count[i] += 1;
             }
         }
         self.adam.step(&mut self.gaussians, &g)?;
         self.iteration += 1;
+        let psnr = loss::psnr(&out.color, &self.view(view_index)?.rgb);
         Ok(StepStats {
             loss: total,
-            psnr: loss::psnr(&out.color, &view.rgb),
-            depth_l1,
-            visible,
+            psnr,
+            depth_l1: l.depth_l1,
+            visible: n_visible,
         })
     }
 
@@ -439,6 +505,29 @@ pub fn initial_gaussians(
 pub fn fit_map(
     views: Vec<TrainView>,
     cfg: &FitConfig,
+    progress: impl FnMut(u64, &StepStats),
+) -> Result<(Gaussians, FitMetrics)> {
+    fit_loop(views, cfg, |t, v| t.step(v), progress)
+}
+
+/// [`fit_map`] with every step's forward and backward rasterizer pass on the WGSL kernels of
+/// `ctx` ([`Trainer::step_gpu`]). Initialisation, losses, Adam, pruning and the final
+/// evaluation ([`Trainer::evaluate`], the CPU reference renderer) are those of [`fit_map`], so
+/// the metrics of both backends are measured the same way.
+#[cfg(feature = "gpu")]
+pub fn fit_map_gpu(
+    views: Vec<TrainView>,
+    cfg: &FitConfig,
+    ctx: &crate::gpu::Context,
+    progress: impl FnMut(u64, &StepStats),
+) -> Result<(Gaussians, FitMetrics)> {
+    fit_loop(views, cfg, |t, v| t.step_gpu(ctx, v), progress)
+}
+
+fn fit_loop(
+    views: Vec<TrainView>,
+    cfg: &FitConfig,
+    mut step: impl FnMut(&mut Trainer, usize) -> Result<StepStats>,
     mut progress: impl FnMut(u64, &StepStats),
 ) -> Result<(Gaussians, FitMetrics)> {
     if views.is_empty() {
@@ -454,7 +543,7 @@ pub fn fit_map(
             order.shuffle(&mut rng);
         }
         let v = order.pop().unwrap_or(0);
-        let stats = t.step(v)?;
+        let stats = step(&mut t, v)?;
         if cfg.prune_every > 0 && (it + 1) % cfg.prune_every == 0 {
             t.prune(cfg.prune_opacity);
         }

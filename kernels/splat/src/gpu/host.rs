@@ -752,6 +752,13 @@ impl Context {
         Ok(times[2])
     }
 
+    /// Per Gaussian of `fwd`: true when it touches at least one tile (a non-zero tile count),
+    /// as [`crate::cpu::Projected::visible`] on the CPU. Reads back one u32 per Gaussian.
+    pub fn visible(&self, fwd: &Forward) -> Result<Vec<bool>, GpuError> {
+        let counts: Vec<u32> = self.read_back(&fwd.counts, fwd.n_gauss as usize)?;
+        Ok(counts.into_iter().map(|c| c > 0).collect())
+    }
+
     /// Gradients of a loss with respect to the Gaussians of `fwd` and the camera pose, given the
     /// loss gradients with respect to its colour, depth, alpha and normal images (crate-level
     /// [`OutputGrads`]; an empty vector means no gradient through that output). The normal
