@@ -191,9 +191,25 @@ fn project_full(cam: Camera, g: GaussIn) -> ProjFull {
     // (J W)^T, whose first two columns are the rows of J W.
     let jwt = transpose(jm * w);
     o.jw = jwt;
-    let cov2 = transpose(jwt) * o.sigma * jwt;
-    o.cov = vec3<f32>(cov2[0][0], cov2[1][0], cov2[1][1]);
-    o.det = o.cov.x * o.cov.z - o.cov.y * o.cov.y;
+    // 2D covariance per axis, sum_k s_k^2 u_k u_k^T with u_k = (J W) r_k, and its determinant by
+    // Cauchy-Binet, sum_{k<l} (s_k s_l (u_k x u_l))^2: no cancellation for needles (two tiny
+    // scales), where a c - b^2 of the product T Sigma T^T loses the small eigenvalue in f32.
+    // Same evaluation order as the CPU kernel (`cov2_and_det`).
+    let t0 = jwt[0];
+    let t1 = jwt[1];
+    let u0 = vec2<f32>(dot(t0, o.rot[0]), dot(t1, o.rot[0]));
+    let u1 = vec2<f32>(dot(t0, o.rot[1]), dot(t1, o.rot[1]));
+    let u2 = vec2<f32>(dot(t0, o.rot[2]), dot(t1, o.rot[2]));
+    let s2 = o.s * o.s;
+    var cv = vec3<f32>(0.0);
+    cv = cv + s2.x * vec3<f32>(u0.x * u0.x, u0.x * u0.y, u0.y * u0.y);
+    cv = cv + s2.y * vec3<f32>(u1.x * u1.x, u1.x * u1.y, u1.y * u1.y);
+    cv = cv + s2.z * vec3<f32>(u2.x * u2.x, u2.x * u2.y, u2.y * u2.y);
+    o.cov = cv;
+    let m01 = o.s.x * o.s.y * (u0.x * u1.y - u0.y * u1.x);
+    let m02 = o.s.x * o.s.z * (u0.x * u2.y - u0.y * u2.x);
+    let m12 = o.s.y * o.s.z * (u1.x * u2.y - u1.y * u2.x);
+    o.det = m01 * m01 + m02 * m02 + m12 * m12;
     if (!(o.det > DET_MIN) || !finite3(o.cov) || !is_finite_f(o.det)) {
         return o;
     }

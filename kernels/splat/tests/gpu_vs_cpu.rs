@@ -281,11 +281,24 @@ fn degenerate_gaussians() {
     );
 }
 
-/// KNOWN FAILING: with needles (two nearly equal tiny scales) the GPU and CPU pose-independent
-/// images agree (colour 5e-6) but the rotation gradient of one needle differs by 17 %
-/// (gpu 110.7, cpu 91.6 on Gaussian 131) and its mean gradient by 3 %. The RaDe-GS plane normal
-/// of a needle is ill-defined (two equal minimal axes), so this may be conditioning, or a real
-/// difference in the ray-plane backward of one kernel; not yet resolved with finite differences.
+/// KNOWN FAILING: with needles (two scales e^-6 of the third) GPU and CPU images agree (colour
+/// 7e-6) but some rotation and mean gradients differ beyond 1e-2 of max |cpu| (2026-12-17 on an
+/// AMD EPYC lavapipe: rotation of Gaussian 45, gpu 24.6 vs cpu 9.5, tol 3.6; on an earlier
+/// Intel box Gaussian 131, gpu 110.7 vs cpu 91.6).
+///
+/// Cause (measured with `cpu::forward`/`backward` only): f32 conditioning, not a missing term in
+/// either kernel. (1) The CPU reference's own needle gradients move by ~20 % under a 1-ulp change
+/// of one input: Gaussian 131's rotation gradient goes 95.7 -> 77.9 when mean x moves by one ulp
+/// (conic bit-identical) and -> 107.1 when log-scale z does. The backward chains dL/dconic
+/// through `dΣ₂ = -C G C` (C ~ 2.5e4 px⁻²) into R and s, a sum of huge terms that cancel; the
+/// f32 result carries that rounding, so two kernels with a different operation order disagree
+/// at that level. (2) Central finite differences of the f32 forward do not converge for these
+/// Gaussians (rotation FD 14 / 62 / 82 at h = 3e-3 / 1e-3 / 3e-4 vs analytic 96), so neither
+/// side can be called wrong from them. (3) The forward conic of a needle computed as
+/// `ac - b²` of `T Σ Tᵀ` lost up to 1.9 % against an f64 evaluation (Gaussian 126); both
+/// kernels now build the 2D covariance per axis and its determinant by Cauchy-Binet
+/// (`cov2_and_det`), which removes that error but not (1). A well-conditioned backward would
+/// chain the conic gradient through `adj(A Aᵀ) A` with `A = T R S` in cross-product form.
 #[test]
 #[ignore = "known GPU/CPU gradient mismatch on needle Gaussians, see the doc comment"]
 fn degenerate_gaussians_with_needles() {

@@ -97,3 +97,72 @@ fn densify_clones_splits_and_prunes() {
     // One step still works on the densified set.
     t.step(0).unwrap();
 }
+
+/// `fit_map_gpu` (WGSL forward + backward each step, CPU losses and Adam) against `fit_map` on
+/// the same small Replica fit: 3 frames at 1/16 resolution (75x42), 40 steps. The metrics must
+/// track the CPU run closely and a second GPU run must give the same map bit for bit. No
+/// adapter -> fails with a clear message unless `HISLAM_SKIP_GPU=1`.
+#[cfg(feature = "gpu")]
+#[test]
+fn gpu_fit_tracks_cpu_fit_and_is_deterministic() {
+    use hislam_splat::train::fit_map_gpu;
+    let ctx = match hislam_splat::gpu::Context::new() {
+        Ok(c) => c,
+        Err(e) if std::env::var("HISLAM_SKIP_GPU").is_ok_and(|v| v == "1") => {
+            eprintln!("skipping GPU test (HISLAM_SKIP_GPU=1): {e}");
+            return;
+        }
+        Err(e) => panic!("no wgpu adapter ({e}): install mesa-vulkan-drivers or set HISLAM_SKIP_GPU=1"),
+    };
+    let views = common::replica::load_views(&[0, 9, 18], 16);
+    let cfg = FitConfig {
+        iterations: 40,
+        seed_every: 1,
+        init: InitOptions {
+            downsample: 1,
+            adaptive_point_size: false,
+            ..InitOptions::default()
+        },
+        ..FitConfig::default()
+    };
+    let mut first = None;
+    let (gc, mc) = fit_map(views.clone(), &cfg, |it, s| {
+        if it == 1 {
+            first = Some(*s);
+        }
+    })
+    .unwrap();
+    let mut first_gpu = None;
+    let (gg, mg) = fit_map_gpu(views.clone(), &cfg, &ctx, |it, s| {
+        if it == 1 {
+            first_gpu = Some(*s);
+        }
+    })
+    .unwrap();
+    let (gg2, mg2) = fit_map_gpu(views, &cfg, &ctx, |_, _| {}).unwrap();
+    let (first, first_gpu) = (first.unwrap(), first_gpu.unwrap());
+    println!("cpu: first {first:?}\n     final {mc:?}\ngpu: first {first_gpu:?}\n     final {mg:?}");
+    assert!(mc.psnr > first.psnr + 1.0, "the CPU fit must improve");
+    assert!((first_gpu.psnr - first.psnr).abs() < 1e-3, "first-step renders differ");
+    assert!(
+        (mg.psnr - mc.psnr).abs() <= 0.05,
+        "PSNR gpu {} vs cpu {} dB",
+        mg.psnr,
+        mc.psnr
+    );
+    assert!((mg.ssim - mc.ssim).abs() <= 1e-3, "SSIM gpu {} vs cpu {}", mg.ssim, mc.ssim);
+    let (dc, dg) = (mc.depth_l1_m.unwrap(), mg.depth_l1_m.unwrap());
+    assert!((dg - dc).abs() <= 0.02 * dc, "depth L1 gpu {dg} vs cpu {dc} m");
+    assert_eq!(mg.gaussians, mc.gaussians);
+    let max_mean_diff = gg
+        .means
+        .iter()
+        .flatten()
+        .zip(gc.means.iter().flatten())
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    println!("max |mean gpu - mean cpu| after 40 steps: {max_mean_diff:e} m");
+    assert!(max_mean_diff < 1e-3, "GPU and CPU maps drifted apart: {max_mean_diff} m");
+    assert_eq!(mg, mg2, "two GPU fits gave different metrics");
+    assert!(gg == gg2, "two GPU fits gave different maps");
+}

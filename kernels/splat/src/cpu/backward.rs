@@ -5,7 +5,7 @@
 //! Gaussian in list order (tile-major), and the per-Gaussian pose contributions in index order.
 
 use super::forward::{
-    DET_EPS, ForwardState, NP, covariance, ewa_jacobian, fov_limits, pixel_span, ray_length,
+    DET_EPS, ForwardState, NP, cov2_and_det, covariance, ewa_jacobian, fov_limits, pixel_span, ray_length,
     tile_grid,
 };
 use super::math::{
@@ -233,8 +233,7 @@ pub fn project_backward(
     let jm = ewa_jacobian(cam, lim, t);
     let tm = [mtv(wm, jm[0]), mtv(wm, jm[1])];
     let st = [mv(&sigma, tm[0]), mv(&sigma, tm[1])];
-    let (ca, cb, cc) = (dot(tm[0], st[0]), dot(tm[0], st[1]), dot(tm[1], st[1]));
-    let det = ca * cc - cb * cb;
+    let ([ca, cb, cc], det) = cov2_and_det(&tm, &rot, s);
     if !(det > DET_EPS) {
         return out;
     }
