@@ -5,7 +5,8 @@
 //! poses from the dataset's ground truth or a TUM trajectory (associated by time stamp), GT depth
 //! when asked (metres), undistorts and downscales, then runs [`hislam_splat::train::fit_map`]
 //! (CPU rasterizer) or, with `--backend gpu` and the `gpu` cargo feature,
-//! `hislam_splat::train::fit_map_gpu` (WGSL rasterizer) and writes `DIR/map.ply` (INRIA layout) and `DIR/metrics.json`.
+//! `hislam_splat::train::fit_map_gpu` (WGSL rasterizer) and writes `DIR/map.ply` (INRIA layout)
+//! and `DIR/metrics.json`.
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -114,8 +115,7 @@ pub fn run(a: &FitMapArgs) -> anyhow::Result<FitMetrics> {
     if a.iters == 0 {
         bail!("--iters must be at least 1 (got 0)");
     }
-    #[cfg(not(feature = "gpu"))]
-    if a.backend == Backend::Gpu {
+    if !cfg!(feature = "gpu") && a.backend == Backend::Gpu {
         bail!(
             "--backend gpu is not available in this build: rebuild with `cargo build --release \
              --features gpu` (the WGSL rasterizer on wgpu) or use --backend cpu"
@@ -124,10 +124,9 @@ pub fn run(a: &FitMapArgs) -> anyhow::Result<FitMetrics> {
     // Open the device before reading any data, so that a missing adapter fails fast.
     #[cfg(feature = "gpu")]
     let gpu_ctx = match a.backend {
-        Backend::Gpu => Some(
-            hislam_splat::gpu::Context::new()
-                .map_err(|e| anyhow!("--backend gpu: {e}"))?,
-        ),
+        Backend::Gpu => {
+            Some(hislam_splat::gpu::Context::new().map_err(|e| anyhow!("--backend gpu: {e}"))?)
+        }
         Backend::Cpu => None,
     };
     if let Some(s) = a.scale

@@ -297,7 +297,10 @@ fn gpu_backend_tracks_cpu_and_is_deterministic() {
     let (mg2, ply_g2) = run("gpu_small_again", "gpu");
     println!("cpu: {mc:#}\ngpu: {mg:#}");
     assert_eq!(mg["settings"]["backend"], "gpu");
-    assert!(mg["settings"]["adapter"].is_string(), "adapter name recorded");
+    assert!(
+        mg["settings"]["adapter"].is_string(),
+        "adapter name recorded"
+    );
     let f = |m: &serde_json::Value, k: &str| m[k].as_f64().unwrap();
     let (pc, pg) = (f(&mc, "psnr"), f(&mg, "psnr"));
     let (dc, dg) = (f(&mc, "depth_l1_m"), f(&mg, "depth_l1_m"));
@@ -306,7 +309,10 @@ fn gpu_backend_tracks_cpu_and_is_deterministic() {
     assert!(pc >= 20.0, "CPU PSNR {pc} dB");
     assert!((pg - pc).abs() <= 0.05, "PSNR gpu {pg} vs cpu {pc} dB");
     assert!((sg - sc).abs() <= 1e-3, "SSIM gpu {sg} vs cpu {sc}");
-    assert!((dg - dc).abs() <= 0.02 * dc, "depth L1 gpu {dg} vs cpu {dc} m");
+    assert!(
+        (dg - dc).abs() <= 0.02 * dc,
+        "depth L1 gpu {dg} vs cpu {dc} m"
+    );
     assert_eq!(mg["gaussians"], mc["gaussians"]);
     // Deterministic: same map and metrics bit for bit (wall time aside).
     assert!(ply_g == ply_g2, "two GPU runs wrote different maps");

@@ -138,13 +138,7 @@ impl Trainer {
         let cam = view.camera;
         let (out, state) = forward(&self.gaussians, &cam, &self.config.render)?;
         let l = self.losses(view_index, &out)?;
-        let g = backward(
-            &self.gaussians,
-            &cam,
-            &self.config.render,
-            &state,
-            &l.grads,
-        )?;
+        let g = backward(&self.gaussians, &cam, &self.config.render, &state, &l.grads)?;
         let visible: Vec<bool> = state.projected.iter().map(|p| p.visible()).collect();
         self.finish(view_index, &out, l, g, &visible)
     }

@@ -112,7 +112,9 @@ fn gpu_fit_tracks_cpu_fit_and_is_deterministic() {
             eprintln!("skipping GPU test (HISLAM_SKIP_GPU=1): {e}");
             return;
         }
-        Err(e) => panic!("no wgpu adapter ({e}): install mesa-vulkan-drivers or set HISLAM_SKIP_GPU=1"),
+        Err(e) => {
+            panic!("no wgpu adapter ({e}): install mesa-vulkan-drivers or set HISLAM_SKIP_GPU=1")
+        }
     };
     let views = common::replica::load_views(&[0, 9, 18], 16);
     let cfg = FitConfig {
@@ -141,18 +143,31 @@ fn gpu_fit_tracks_cpu_fit_and_is_deterministic() {
     .unwrap();
     let (gg2, mg2) = fit_map_gpu(views, &cfg, &ctx, |_, _| {}).unwrap();
     let (first, first_gpu) = (first.unwrap(), first_gpu.unwrap());
-    println!("cpu: first {first:?}\n     final {mc:?}\ngpu: first {first_gpu:?}\n     final {mg:?}");
+    println!(
+        "cpu: first {first:?}\n     final {mc:?}\ngpu: first {first_gpu:?}\n     final {mg:?}"
+    );
     assert!(mc.psnr > first.psnr + 1.0, "the CPU fit must improve");
-    assert!((first_gpu.psnr - first.psnr).abs() < 1e-3, "first-step renders differ");
+    assert!(
+        (first_gpu.psnr - first.psnr).abs() < 1e-3,
+        "first-step renders differ"
+    );
     assert!(
         (mg.psnr - mc.psnr).abs() <= 0.05,
         "PSNR gpu {} vs cpu {} dB",
         mg.psnr,
         mc.psnr
     );
-    assert!((mg.ssim - mc.ssim).abs() <= 1e-3, "SSIM gpu {} vs cpu {}", mg.ssim, mc.ssim);
+    assert!(
+        (mg.ssim - mc.ssim).abs() <= 1e-3,
+        "SSIM gpu {} vs cpu {}",
+        mg.ssim,
+        mc.ssim
+    );
     let (dc, dg) = (mc.depth_l1_m.unwrap(), mg.depth_l1_m.unwrap());
-    assert!((dg - dc).abs() <= 0.02 * dc, "depth L1 gpu {dg} vs cpu {dc} m");
+    assert!(
+        (dg - dc).abs() <= 0.02 * dc,
+        "depth L1 gpu {dg} vs cpu {dc} m"
+    );
     assert_eq!(mg.gaussians, mc.gaussians);
     let max_mean_diff = gg
         .means
@@ -162,7 +177,10 @@ fn gpu_fit_tracks_cpu_fit_and_is_deterministic() {
         .map(|(a, b)| (a - b).abs())
         .fold(0.0f32, f32::max);
     println!("max |mean gpu - mean cpu| after 40 steps: {max_mean_diff:e} m");
-    assert!(max_mean_diff < 1e-3, "GPU and CPU maps drifted apart: {max_mean_diff} m");
+    assert!(
+        max_mean_diff < 1e-3,
+        "GPU and CPU maps drifted apart: {max_mean_diff} m"
+    );
     assert_eq!(mg, mg2, "two GPU fits gave different metrics");
     assert!(gg == gg2, "two GPU fits gave different maps");
 }

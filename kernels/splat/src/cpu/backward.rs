@@ -5,8 +5,8 @@
 //! Gaussian in list order (tile-major), and the per-Gaussian pose contributions in index order.
 
 use super::forward::{
-    DET_EPS, ForwardState, NP, cov2_and_det, covariance, ewa_jacobian, fov_limits, pixel_span, ray_length,
-    tile_grid,
+    DET_EPS, ForwardState, NP, cov2_and_det, covariance, ewa_jacobian, fov_limits, pixel_span,
+    ray_length, tile_grid,
 };
 use super::math::{
     M3, V3, add_m, dot, mm, mtv, mv, outer, quat_normalize, quat_to_rot, quat_to_rot_backward,
