@@ -197,18 +197,22 @@ fn project_full(cam: Camera, g: GaussIn) -> ProjFull {
     // Same evaluation order as the CPU kernel (`cov2_and_det`).
     let t0 = jwt[0];
     let t1 = jwt[1];
-    let u0 = vec2<f32>(dot(t0, o.rot[0]), dot(t1, o.rot[0]));
-    let u1 = vec2<f32>(dot(t0, o.rot[1]), dot(t1, o.rot[1]));
-    let u2 = vec2<f32>(dot(t0, o.rot[2]), dot(t1, o.rot[2]));
+    var u: array<vec2<f32>, 3>;
+    for (var k = 0u; k < 3u; k = k + 1u) {
+        let r = o.rot[k];
+        u[k] = vec2<f32>(t0.x * r.x + t0.y * r.y + t0.z * r.z, t1.x * r.x + t1.y * r.y + t1.z * r.z);
+    }
     let s2 = o.s * o.s;
     var cv = vec3<f32>(0.0);
-    cv = cv + s2.x * vec3<f32>(u0.x * u0.x, u0.x * u0.y, u0.y * u0.y);
-    cv = cv + s2.y * vec3<f32>(u1.x * u1.x, u1.x * u1.y, u1.y * u1.y);
-    cv = cv + s2.z * vec3<f32>(u2.x * u2.x, u2.x * u2.y, u2.y * u2.y);
+    for (var k = 0u; k < 3u; k = k + 1u) {
+        cv.x = cv.x + s2[k] * u[k].x * u[k].x;
+        cv.y = cv.y + s2[k] * u[k].x * u[k].y;
+        cv.z = cv.z + s2[k] * u[k].y * u[k].y;
+    }
     o.cov = cv;
-    let m01 = o.s.x * o.s.y * (u0.x * u1.y - u0.y * u1.x);
-    let m02 = o.s.x * o.s.z * (u0.x * u2.y - u0.y * u2.x);
-    let m12 = o.s.y * o.s.z * (u1.x * u2.y - u1.y * u2.x);
+    let m01 = o.s.x * o.s.y * (u[0].x * u[1].y - u[0].y * u[1].x);
+    let m02 = o.s.x * o.s.z * (u[0].x * u[2].y - u[0].y * u[2].x);
+    let m12 = o.s.y * o.s.z * (u[1].x * u[2].y - u[1].y * u[2].x);
     o.det = m01 * m01 + m02 * m02 + m12 * m12;
     if (!(o.det > DET_MIN) || !finite3(o.cov) || !is_finite_f(o.det)) {
         return o;
