@@ -191,29 +191,9 @@ fn project_full(cam: Camera, g: GaussIn) -> ProjFull {
     // (J W)^T, whose first two columns are the rows of J W.
     let jwt = transpose(jm * w);
     o.jw = jwt;
-    // 2D covariance per axis, sum_k s_k^2 u_k u_k^T with u_k = (J W) r_k, and its determinant by
-    // Cauchy-Binet, sum_{k<l} (s_k s_l (u_k x u_l))^2: no cancellation for needles (two tiny
-    // scales), where a c - b^2 of the product T Sigma T^T loses the small eigenvalue in f32.
-    // Same evaluation order as the CPU kernel (`cov2_and_det`).
-    let t0 = jwt[0];
-    let t1 = jwt[1];
-    var u: array<vec2<f32>, 3>;
-    for (var k = 0u; k < 3u; k = k + 1u) {
-        let r = o.rot[k];
-        u[k] = vec2<f32>(t0.x * r.x + t0.y * r.y + t0.z * r.z, t1.x * r.x + t1.y * r.y + t1.z * r.z);
-    }
-    let s2 = o.s * o.s;
-    var cv = vec3<f32>(0.0);
-    for (var k = 0u; k < 3u; k = k + 1u) {
-        cv.x = cv.x + s2[k] * u[k].x * u[k].x;
-        cv.y = cv.y + s2[k] * u[k].x * u[k].y;
-        cv.z = cv.z + s2[k] * u[k].y * u[k].y;
-    }
-    o.cov = cv;
-    let m01 = o.s.x * o.s.y * (u[0].x * u[1].y - u[0].y * u[1].x);
-    let m02 = o.s.x * o.s.z * (u[0].x * u[2].y - u[0].y * u[2].x);
-    let m12 = o.s.y * o.s.z * (u[1].x * u[2].y - u[1].y * u[2].x);
-    o.det = m01 * m01 + m02 * m02 + m12 * m12;
+    let cov2 = transpose(jwt) * o.sigma * jwt;
+    o.cov = vec3<f32>(cov2[0][0], cov2[1][0], cov2[1][1]);
+    o.det = o.cov.x * o.cov.z - o.cov.y * o.cov.y;
     if (!(o.det > DET_MIN) || !finite3(o.cov) || !is_finite_f(o.det)) {
         return o;
     }

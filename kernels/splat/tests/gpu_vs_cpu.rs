@@ -294,10 +294,12 @@ fn degenerate_gaussians() {
 /// f32 result carries that rounding, so two kernels with a different operation order disagree
 /// at that level. (2) Central finite differences of the f32 forward do not converge for these
 /// Gaussians (rotation FD 14 / 62 / 82 at h = 3e-3 / 1e-3 / 3e-4 vs analytic 96), so neither
-/// side can be called wrong from them. (3) The forward conic of a needle computed as
-/// `ac - b²` of `T Σ Tᵀ` lost up to 1.9 % against an f64 evaluation (Gaussian 126); both
-/// kernels now build the 2D covariance per axis and its determinant by Cauchy-Binet
-/// (`cov2_and_det`), which removes that error but not (1). A well-conditioned backward would
+/// side can be called wrong from them. (3) The forward conic of a needle computed as `ac - b²`
+/// of `T Σ Tᵀ` is off by up to 1.9 % against an f64 evaluation (Gaussian 126; 1.1 % for 106).
+/// Tried and reverted (2026-12-17): the 2D covariance per axis (`Σ_k s_k² u_k u_kᵀ`, `u_k = T r_k`)
+/// and its determinant by Cauchy-Binet in both kernels brought the CPU conic to within 1.2e-4 of
+/// f64, but the needle scene's GPU and CPU images then differed by 3.7e-4 in alpha (7e-6 before;
+/// cause not found in time) and the gradient mismatch stayed. A well-conditioned backward would
 /// chain the conic gradient through `adj(A Aᵀ) A` with `A = T R S` in cross-product form.
 #[test]
 #[ignore = "known GPU/CPU gradient mismatch on needle Gaussians, see the doc comment"]

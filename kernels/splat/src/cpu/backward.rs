@@ -5,8 +5,8 @@
 //! Gaussian in list order (tile-major), and the per-Gaussian pose contributions in index order.
 
 use super::forward::{
-    DET_EPS, ForwardState, NP, cov2_and_det, covariance, ewa_jacobian, fov_limits, pixel_span,
-    ray_length, tile_grid,
+    DET_EPS, ForwardState, NP, covariance, ewa_jacobian, fov_limits, pixel_span, ray_length,
+    tile_grid,
 };
 use super::math::{
     M3, V3, add_m, dot, mm, mtv, mv, outer, quat_normalize, quat_to_rot, quat_to_rot_backward,
@@ -233,7 +233,8 @@ pub fn project_backward(
     let jm = ewa_jacobian(cam, lim, t);
     let tm = [mtv(wm, jm[0]), mtv(wm, jm[1])];
     let st = [mv(&sigma, tm[0]), mv(&sigma, tm[1])];
-    let ([ca, cb, cc], det) = cov2_and_det(&tm, &rot, s);
+    let (ca, cb, cc) = (dot(tm[0], st[0]), dot(tm[0], st[1]), dot(tm[1], st[1]));
+    let det = ca * cc - cb * cb;
     if !(det > DET_EPS) {
         return out;
     }

@@ -154,32 +154,6 @@ pub(crate) fn ray_plane(cam: &RenderCamera, rot: &M3, log_scale: V3, t: V3, dist
     }
 }
 
-/// The 2D covariance `(a, b, c)` of `T Σ Tᵀ` (pixels²) and its determinant, with `T = J W` (rows
-/// `tm`, world -> pixels) and `Σ = R diag(s²) Rᵀ`, evaluated per axis: `T Σ Tᵀ = Σ_k s_k² u_k u_kᵀ`
-/// with `u_k = T r_k` (`r_k`: column k of R), and the determinant by Cauchy-Binet,
-/// `Σ_{k<l} (s_k s_l (u_k × u_l))²`. Every term is non-negative, so a needle (two scales far
-/// below the third) keeps its small eigenvalue: the product form `ac - b²` of a rank-1-like
-/// matrix loses it to cancellation in f32 (relative error ~ eps (s_max / s_min)²).
-#[inline]
-pub(crate) fn cov2_and_det(tm: &[V3; 2], rot: &M3, s: V3) -> ([f32; 3], f32) {
-    let u: [[f32; 2]; 3] = std::array::from_fn(|k| {
-        let r = [rot[0][k], rot[1][k], rot[2][k]];
-        [dot(tm[0], r), dot(tm[1], r)]
-    });
-    let s2 = [s[0] * s[0], s[1] * s[1], s[2] * s[2]];
-    let mut c = [0.0f32; 3];
-    for k in 0..3 {
-        c[0] += s2[k] * u[k][0] * u[k][0];
-        c[1] += s2[k] * u[k][0] * u[k][1];
-        c[2] += s2[k] * u[k][1] * u[k][1];
-    }
-    let minor = |k: usize, l: usize| {
-        let x = s[k] * s[l] * (u[k][0] * u[l][1] - u[k][1] * u[l][0]);
-        x * x
-    };
-    (c, minor(0, 1) + minor(0, 2) + minor(1, 2))
-}
-
 /// World covariance `Σ = R diag(s²) Rᵀ`.
 pub(crate) fn covariance(rot: &M3, s: V3) -> M3 {
     let mut c = [[0.0; 3]; 3];
@@ -229,11 +203,15 @@ pub fn project(
     }
     let rot = quat_to_rot(qn);
     let s = [ls[0].exp(), ls[1].exp(), ls[2].exp()];
+    let sigma = covariance(&rot, s);
     let lim = fov_limits(cam, opts);
     let j = ewa_jacobian(cam, lim, t);
     // T = J W (2x3); cov2 = T Σ Tᵀ.
     let tm = [mtv(w, j[0]), mtv(w, j[1])];
-    let ([ca, cb, cc], det) = cov2_and_det(&tm, &rot, s);
+    let st0 = mv(&sigma, tm[0]);
+    let st1 = mv(&sigma, tm[1]);
+    let (ca, cb, cc) = (dot(tm[0], st0), dot(tm[0], st1), dot(tm[1], st1));
+    let det = ca * cc - cb * cb;
     if !(det > DET_EPS) || !det.is_finite() {
         return None;
     }
