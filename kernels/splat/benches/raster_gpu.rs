@@ -13,8 +13,8 @@
 //! multiply-add loop with 64 independent accumulators (auto-vectorised by this build: the
 //! compute peak of plain Rust code on one core) and a 256 MiB memcpy (one core). The achieved
 //! rates use nominal FLOP counts per evaluated (pixel, Gaussian) pair of the CPU forward
-//! (`ForwardState::pairs_evaluated`, same scene for both kernels): 37 forward, 37 + 110 forward
-//! + backward (as `benches/raster.rs`). The CPU kernel is compared with the one-core peak, the
+//! (`ForwardState::pairs_evaluated`, same scene for both kernels): 37 forward, 37 plus 110 for
+//! forward and backward (as `benches/raster.rs`). The CPU kernel is compared with the one-core peak, the
 //! WGSL kernel on lavapipe (which uses every core) with the peak times the core count.
 
 use std::time::Instant;
