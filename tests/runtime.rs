@@ -572,3 +572,49 @@ fn drop_oldest_counts_drops_and_still_verifies() {
     let o = hislam(&["replay", "--verify", "r.mcap"], &d);
     assert!(o.status.success(), "{:?}", text(&o));
 }
+
+#[test]
+fn request_reply_cycle_completes_at_end_of_stream_in_both_executors() {
+    let d = scratch("reqrep");
+    let mut outs = Vec::new();
+    for ex in ["threaded", "deterministic", "threaded"] {
+        let o = run_recorded(&d, "request_reply.toml", ex, "r.mcap");
+        assert_no_panic(&o);
+        assert!(o.status.success(), "{ex}: {:?}", text(&o));
+        let rec = record::read(&d.join("r.mcap")).unwrap();
+        // 40 inputs and the request sent at the end of input each got their reply.
+        let out: Vec<Vec<u8>> = rec.topics["ask.out"]
+            .iter()
+            .map(|m| m.data.clone())
+            .collect();
+        assert_eq!(out.len(), 41, "{ex}");
+        let count = &rec.topics["ask.count"];
+        assert_eq!(count.len(), 1, "{ex}");
+        assert_eq!(
+            count[0].msg.payload,
+            hislam_msgs::Payload::Scalar(41.0),
+            "{ex}"
+        );
+        let s: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(d.join("out/summary.json")).unwrap())
+                .unwrap();
+        let drops: u64 = s["timing"]["edges"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| e["drops"].as_u64().unwrap())
+            .sum();
+        assert_eq!(drops, 0, "{ex}: {s}");
+        // The end of input is in the recorded input order, so replay calls `flush` there.
+        assert!(rec.inputs["ask"].iter().any(|i| i.is_end_of_input()));
+        let o = hislam(&["replay", "--verify", "r.mcap"], &d);
+        assert!(o.status.success(), "{ex}: {:?}", text(&o));
+        assert!(text(&o).0.contains("0 divergences"), "{:?}", text(&o));
+        outs.push(out);
+    }
+    assert_eq!(
+        outs[0], outs[1],
+        "threaded and deterministic outputs differ"
+    );
+    assert_eq!(outs[0], outs[2], "two threaded runs differ");
+}

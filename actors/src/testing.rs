@@ -16,6 +16,7 @@ pub fn register(r: &mut Registry) {
     r.register(NOISE);
     r.register(FAIL_AT);
     r.register(PAD);
+    r.register(ASK);
 }
 
 fn scalar(port: &str, msg: &Message) -> Result<f64, ActorError> {
@@ -390,5 +391,96 @@ pub const PAD: ActorFactory = ActorFactory {
     build: |t: &toml::Table, _b: &BuildCtx| -> Result<Box<dyn Actor>, ParamError> {
         let p: PadParams = parse_params(t)?;
         Ok(Box::new(Pad { bytes: p.bytes }))
+    },
+};
+
+// ---------------------------------------------------------------------------------------------
+
+/// `test.ask`: a requester around a feedback cycle. Each input `x` on `a` is queued; while no
+/// request is outstanding the oldest queued `x` is sent on `req` and the actor awaits the reply
+/// on `reply` (a feedback edge); the reply `y` gives `x + y` on `out`. At the end of input one
+/// last request (`-1`) is sent, its reply emitted on `out`, and `stop` emits the number of
+/// replies on `count`. Its outputs do not depend on how `a` and `reply` interleave.
+#[derive(Serialize, Deserialize, Default)]
+pub struct Ask {
+    queue: std::collections::VecDeque<(hislam_msgs::Meta, f64)>,
+    outstanding: Option<(hislam_msgs::Meta, f64)>,
+    ended: bool,
+    final_sent: bool,
+    replies: u64,
+}
+
+impl Ask {
+    fn next(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
+        if self.outstanding.is_some() {
+            return Ok(());
+        }
+        let job = match self.queue.pop_front() {
+            Some(j) => j,
+            None if self.ended && !self.final_sent => {
+                self.final_sent = true;
+                (hislam_msgs::Meta::default(), -1.0)
+            }
+            None => return Ok(()),
+        };
+        ctx.emit("req", &job.0, Payload::Scalar(job.1))?;
+        self.outstanding = Some(job);
+        Ok(())
+    }
+}
+
+impl Actor for Ask {
+    fn step(&mut self, port: &str, msg: &Message, ctx: &mut Ctx) -> Result<(), ActorError> {
+        let x = scalar(port, msg)?;
+        if port == "reply" {
+            let Some((meta, q)) = self.outstanding.take() else {
+                return Err(ActorError::input(port, "a reply without a request"));
+            };
+            self.replies += 1;
+            ctx.emit("out", &meta, Payload::Scalar(q + x))?;
+        } else {
+            self.queue.push_back((msg.meta, x));
+        }
+        self.next(ctx)
+    }
+    fn flush(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
+        self.ended = true;
+        self.next(ctx)
+    }
+    fn awaiting_feedback(&self) -> bool {
+        self.outstanding.is_some()
+    }
+    fn stop(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
+        if self.outstanding.is_some() || !self.queue.is_empty() {
+            return Err(ActorError::failed("stopped with a request outstanding"));
+        }
+        ctx.emit_at("count", 0, 0, Payload::Scalar(self.replies as f64))
+    }
+    fn snapshot(&self) -> Result<Vec<u8>, ActorError> {
+        snap(self)
+    }
+    fn restore(&mut self, state: &[u8]) -> Result<(), ActorError> {
+        *self = unsnap(state)?;
+        Ok(())
+    }
+}
+
+/// `test.ask` factory.
+pub const ASK: ActorFactory = ActorFactory {
+    type_name: "test.ask",
+    doc: "Test requester: sends each `a` input on `req`, awaits the feedback `reply`, emits x + y on `out`; a last request at end of input; reply count on `count` at stop",
+    inputs: &[
+        PortSpec::required("a", MsgType::Scalar),
+        PortSpec::optional("reply", MsgType::Scalar),
+    ],
+    outputs: &[
+        PortSpec::required("req", MsgType::Scalar),
+        PortSpec::optional("out", MsgType::Scalar),
+        PortSpec::optional("count", MsgType::Scalar),
+    ],
+    params_schema: || schemars::schema_for!(NoParams),
+    build: |t: &toml::Table, _b: &BuildCtx| -> Result<Box<dyn Actor>, ParamError> {
+        let _: NoParams = parse_params(t)?;
+        Ok(Box::new(Ask::default()))
     },
 };

@@ -150,6 +150,71 @@ pub struct Keyframe {
     pub status: KeyframeStatus,
 }
 
+/// One keyframe as a [`FlowRequest`] shows it to the flow operator.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FlowKeyframe {
+    /// Index of the input frame that became the keyframe: its stable id (flow actors cache
+    /// images and pyramids by it).
+    pub frame: u64,
+    /// **World-to-camera** pose `T_cw` (unlike [`Pose`] messages): `x_cam = R(q) x_world + t`,
+    /// translation in the run's monocular scale.
+    pub t_cw: [f64; 3],
+    /// Unit quaternion of `T_cw`, **xyzw**.
+    pub q_cw: [f64; 4],
+    /// Current inverse depth on the coarse grid (`h * w`, row-major, inverse world units).
+    pub disp: Vec<f32>,
+}
+
+/// One call of the flow operator (the role of DROID's update operator, spec §5.5), sent by the
+/// frontend to every flow actor (shard). Per-edge arrays hold `h * w * 2` values, `(u, v)`
+/// interleaved, in coarse pixels (coarse pixel `u` is full-resolution pixel `8u`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FlowRequest {
+    /// Request id, one per operator call (from 0); replies carry it back.
+    pub id: u64,
+    /// Coarse grid size.
+    pub h: u32,
+    pub w: u32,
+    /// Coarse intrinsics `K/8`: `fx, fy, cx, cy` in coarse pixels.
+    pub intr: [f64; 4],
+    /// The keyframes the edges refer to, in frontend slot order.
+    pub keyframes: Vec<FlowKeyframe>,
+    /// Directed edges `(i, j)` as indices into `keyframes`; `i` is the source.
+    pub edges: Vec<(u32, u32)>,
+    /// Current reprojection of each source pixel into the target, per edge.
+    pub coords1: Vec<f32>,
+    /// The edge's previous target per edge (equal to its reprojection for a fresh edge).
+    pub targets: Vec<f32>,
+    /// The source keyframes of the edges (indices into `keyframes`), sorted, unique.
+    pub sources: Vec<u32>,
+    /// Keyframe images (full preprocessed resolution) not sent in an earlier request, by frame
+    /// id; a flow actor keeps them until told to forget them.
+    pub images: Vec<(u64, Arc<Frame>)>,
+    /// Frame ids that no later request refers to: drop their images and caches. Applied before
+    /// `images`.
+    pub forget: Vec<u64>,
+}
+
+/// A flow actor's answer to one [`FlowRequest`]: the edges and sources of its shard.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FlowReply {
+    /// The request's id.
+    pub id: u64,
+    /// This shard, and the number of shards the replier was configured with.
+    pub shard: u32,
+    pub shards: u32,
+    /// Indices into the request's `edges` answered here, increasing.
+    pub edges: Vec<u32>,
+    /// Per answered edge (`h * w * 2`, same layout as the request): the revised target, and the
+    /// confidence per coordinate in `[0, 1]` (0 = ignore).
+    pub targets: Vec<f32>,
+    pub weights: Vec<f32>,
+    /// Indices into the request's `sources` answered here, increasing.
+    pub sources: Vec<u32>,
+    /// Per answered source: the per-pixel depth damping `eta > 0` (`h * w`).
+    pub eta: Vec<f32>,
+}
+
 /// Message payloads. The variant name is the message type name used in port declarations.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum Payload {
@@ -169,6 +234,10 @@ pub enum Payload {
     Bytes(#[serde(with = "serde_bytes")] Vec<u8>),
     /// A keyframe estimate from the tracking frontend.
     Keyframe(Arc<Keyframe>),
+    /// A flow-operator call from the tracking frontend.
+    FlowRequest(Arc<FlowRequest>),
+    /// A flow actor's answer to a [`FlowRequest`].
+    FlowReply(Arc<FlowReply>),
 }
 
 /// The type of a payload, as named in port declarations and in `graph.toml` diagnostics.
@@ -182,6 +251,8 @@ pub enum MsgType {
     Scalar,
     Bytes,
     Keyframe,
+    FlowRequest,
+    FlowReply,
 }
 
 impl MsgType {
@@ -195,6 +266,8 @@ impl MsgType {
         MsgType::Scalar,
         MsgType::Bytes,
         MsgType::Keyframe,
+        MsgType::FlowRequest,
+        MsgType::FlowReply,
     ];
 
     /// The type's name (same as the [`Payload`] variant).
@@ -208,6 +281,8 @@ impl MsgType {
             MsgType::Scalar => "Scalar",
             MsgType::Bytes => "Bytes",
             MsgType::Keyframe => "Keyframe",
+            MsgType::FlowRequest => "FlowRequest",
+            MsgType::FlowReply => "FlowReply",
         }
     }
 }
@@ -239,6 +314,8 @@ impl Payload {
             Payload::Scalar(_) => MsgType::Scalar,
             Payload::Bytes(_) => MsgType::Bytes,
             Payload::Keyframe(_) => MsgType::Keyframe,
+            Payload::FlowRequest(_) => MsgType::FlowRequest,
+            Payload::FlowReply(_) => MsgType::FlowReply,
         }
     }
 

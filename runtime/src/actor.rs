@@ -208,6 +208,22 @@ pub trait Actor: Send {
     /// Consumes one message that arrived on input `port`.
     fn step(&mut self, port: &str, msg: &Message, ctx: &mut Ctx) -> Result<(), ActorError>;
 
+    /// Called once when every non-feedback input is exhausted (end of stream), before
+    /// [`Actor::stop`]; may emit, e.g. requests around a feedback cycle whose replies it then
+    /// awaits (see [`Actor::awaiting_feedback`]). Executors record the point at which it was called
+    /// in the actor's input order, so replay calls it at the same point.
+    fn flush(&mut self, _ctx: &mut Ctx) -> Result<(), ActorError> {
+        Ok(())
+    }
+
+    /// Whether the actor waits for a message on a feedback input (a reply to a request it sent).
+    /// After [`Actor::flush`], executors keep delivering feedback messages while this is true,
+    /// and only then call [`Actor::stop`]; an actor that still awaits feedback when nothing more
+    /// can arrive fails the run.
+    fn awaiting_feedback(&self) -> bool {
+        false
+    }
+
     /// Called once after all inputs are exhausted; may emit final messages (e.g. a trajectory).
     fn stop(&mut self, _ctx: &mut Ctx) -> Result<(), ActorError> {
         Ok(())

@@ -109,6 +109,8 @@ pub enum Event {
         /// Time of validity of the consumed message.
         stamp_ns: i64,
     },
+    /// Actor `actor` reached the end of its non-feedback inputs and [`Actor::flush`] was called.
+    EndOfInput { counter: u64, actor: usize },
 }
 
 /// Where executors report emissions and consumptions (cheap to clone; one per thread).
@@ -157,6 +159,12 @@ impl Observer {
                 port,
                 msg: msg.clone(),
             });
+        }
+    }
+    fn end_of_input(&self, actor: usize) {
+        if let Some(tx) = &self.tx {
+            let counter = self.next();
+            let _ = tx.send(Event::EndOfInput { counter, actor });
         }
     }
     fn consume(&self, actor: usize, port: usize, src: (usize, usize), meta: &Meta) {
@@ -253,6 +261,7 @@ pub enum Call<'m> {
     Start,
     Poll,
     Step(usize, &'m Message),
+    Flush,
     Stop,
 }
 
@@ -300,6 +309,7 @@ impl Slot {
                     let name = self.inputs.get(p).map(|x| x.name).unwrap_or("?");
                     actor.step(name, m, &mut ctx).map(|_| true)
                 }
+                Call::Flush => actor.flush(&mut ctx).map(|_| true),
                 Call::Stop => actor.stop(&mut ctx).map(|_| true),
             }));
             IN_ACTOR.with(|f| f.set(false));
@@ -315,6 +325,7 @@ impl Slot {
             Call::Start => " (start)".to_string(),
             Call::Poll => " (poll)".to_string(),
             Call::Stop => " (stop)".to_string(),
+            Call::Flush => " (end of input)".to_string(),
             Call::Step(p, m) => format!(
                 " (input `{}`, seq {}, frame {})",
                 self.inputs.get(p).map(|x| x.name).unwrap_or("?"),
@@ -479,15 +490,36 @@ impl Det<'_> {
                 source_frames[s] += out.iter().filter(|(p, _)| *p == 0).count() as u64;
                 live[si] = more;
                 self.deliver(s, out);
+                // Rounds until the cycles are quiet (a request/reply cycle completes before the
+                // source is polled again).
                 self.round()?;
+                while !self.next_round.is_empty() {
+                    self.round()?;
+                }
             }
-        }
-        // Only feedback messages may be left: run rounds until they settle.
-        while !self.next_round.is_empty() {
-            self.round()?;
         }
         for &a in &order {
             self.drain(a)?;
+            if !self.graph.actors[a].is_source() {
+                // End of input: `flush`, then rounds until nothing is pending (replies to what
+                // it sent come back while every later actor still runs).
+                self.obs.end_of_input(a);
+                self.call(a, Call::Flush)?;
+                loop {
+                    if !self.next_round.is_empty() || self.pending.iter().any(|p| !p.is_empty()) {
+                        self.round()?;
+                    } else {
+                        break;
+                    }
+                }
+                if self.slots[a].actor.awaiting_feedback() {
+                    return Err(ActorFailure {
+                        actor: self.slots[a].id.clone(),
+                        context: " (end of input)".into(),
+                        reason: "it awaits a feedback message but none is pending (is its feedback input wired?)".into(),
+                    });
+                }
+            }
             self.stopped[a] = true;
             // Stopped actors receive nothing: what `stop` sends to them is counted as dropped.
             self.call(a, Call::Stop)?;
@@ -737,6 +769,41 @@ pub fn run_threaded(
                                         if !my_rxs[i].1 {
                                             live_main -= 1;
                                         }
+                                    }
+                                }
+                            }
+                            // End of input: `flush`, then wait on the feedback inputs while
+                            // the actor awaits a reply.
+                            obs.end_of_input(me);
+                            let (out, _) = slot.call(Call::Flush)?;
+                            if !send_all(out) {
+                                return Ok(());
+                            }
+                            while slot.actor.awaiting_feedback() {
+                                if abort.load(Ordering::SeqCst) {
+                                    return Ok(());
+                                }
+                                if !my_rxs.iter().zip(&open).any(|((_, fb), o)| *fb && *o) {
+                                    return Err(ActorFailure {
+                                        actor: slot.id.clone(),
+                                        context: " (end of input)".into(),
+                                        reason: "it awaits a feedback message but its feedback inputs are closed or not wired".into(),
+                                    });
+                                }
+                                let Ok(i) = sel.ready_timeout(Duration::from_millis(50)) else {
+                                    continue;
+                                };
+                                match my_rxs[i].0.try_recv() {
+                                    Ok(item) => {
+                                        if !step_one(&mut slot, &obs, &my_rxs, i, item, &send_all)?
+                                        {
+                                            return Ok(());
+                                        }
+                                    }
+                                    Err(TryRecvError::Empty) => {}
+                                    Err(TryRecvError::Disconnected) => {
+                                        sel.remove(i);
+                                        open[i] = false;
                                     }
                                 }
                             }

@@ -331,6 +331,23 @@ fn writer_loop(
                     .map_err(|e| mcap_err(path, e))?;
                 bytes_since += data.len();
             }
+            Event::EndOfInput { counter, actor } => {
+                let Some(ch) = in_ch[actor] else { continue };
+                let rec = InputRecord::end_of_input();
+                let data = serde_json::to_vec(&rec).map_err(|e| RecordError::Format {
+                    path: path.to_path_buf(),
+                    reason: e.to_string(),
+                })?;
+                let header = mcap::records::MessageHeader {
+                    channel_id: ch,
+                    sequence: 0,
+                    log_time: 0,
+                    publish_time: counter,
+                };
+                w.write_to_known_channel(&header, &data)
+                    .map_err(|e| mcap_err(path, e))?;
+                bytes_since += data.len();
+            }
         }
         stats.messages += 1;
         since_flush += 1;
@@ -363,6 +380,22 @@ pub struct InputRecord {
     pub port: usize,
     pub topic: String,
     pub seq: u64,
+}
+
+impl InputRecord {
+    /// The marker of the point where the actor's non-feedback inputs ended and `flush` was called:
+    /// an empty topic (`{"port":0,"topic":"","seq":0}`).
+    pub fn end_of_input() -> InputRecord {
+        InputRecord {
+            port: 0,
+            topic: String::new(),
+            seq: 0,
+        }
+    }
+    /// Whether this is the end-of-input marker.
+    pub fn is_end_of_input(&self) -> bool {
+        self.topic.is_empty()
+    }
 }
 
 /// One recorded output message.

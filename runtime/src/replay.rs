@@ -255,6 +255,13 @@ pub fn verify(
                 .map(|(k, v)| (k.as_str(), v.as_slice()))
                 .collect();
             for ir in rec.inputs.get(&spec.id).map(Vec::as_slice).unwrap_or(&[]) {
+                if ir.is_end_of_input() {
+                    if let Err(e) = collect(slot.call(Call::Flush), &mut outs) {
+                        failed = Some(e);
+                        break;
+                    }
+                    continue;
+                }
                 let msg = by_topic.get(ir.topic.as_str()).and_then(|v| {
                     v.get(ir.seq as usize)
                         .filter(|m| m.msg.meta.seq == ir.seq)

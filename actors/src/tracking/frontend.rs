@@ -1,15 +1,25 @@
 //! `tracking.frontend`: keyframe buffer, factor graph, initialisation and the per-keyframe local
-//! update of DROID-SLAM / HI-SLAM2 (spec §6.8, §6.9), with the flow operator and BA behind the
-//! [`Correspondence`] and [`BundleAdjuster`] traits.
+//! update of DROID-SLAM / HI-SLAM2 (spec §6.8, §6.9). The flow operator is, by default in
+//! `graph.toml`, a separate `tracking.flow` actor (`flow = "actor"`): each operator call is a
+//! [`FlowRequest`] on `flow_requests` and the frontend continues when every shard's
+//! [`FlowReply`] has come back on `flow_replies` (a `feedback = true` edge). `flow = "classical"`
+//! calls the same operator in-process through the [`Correspondence`] trait (same numbers). BA is
+//! behind the [`BundleAdjuster`] trait.
+//!
+//! The frontend is a state machine: keyframes that arrive while a request is outstanding are
+//! queued and taken in arrival order once it is idle, so its outputs do not depend on how its
+//! two input ports interleave (record/replay stays exact with the threaded executor).
 //!
 //! Poses inside are world-to-camera `T_cw`; emitted poses are `T_wc`. Inverse depths are per
 //! coarse pixel (1/8 resolution) in the run's normalised scale (mean inverse depth
 //! `1 / scale_multiplier` right after initialisation).
 
+use std::collections::{BTreeSet, VecDeque};
 use std::sync::Arc;
 
 use hislam_msgs::{
-    Camera, Frame, ImageF32, Keyframe, KeyframeStatus, Message, MsgType, Payload, PoseStamped,
+    Camera, FlowKeyframe, FlowReply, FlowRequest, Frame, ImageF32, Keyframe, KeyframeStatus,
+    Message, MsgType, Payload, PoseStamped,
 };
 use hislam_runtime::{Actor, ActorError, BuildCtx, Ctx, ParamError, PortSpec, parse_params};
 use schemars::JsonSchema;
@@ -27,8 +37,12 @@ use super::se3::Se3;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct FrontendParams {
-    /// Flow operator: `"classical"` (kernels/flow; see module docs for its state).
+    /// Flow operator: `"actor"` (requests to `tracking.flow` actors wired to `flow_requests` /
+    /// `flow_replies`) or `"classical"` (kernels/flow called in-process; the same numbers).
     pub flow: String,
+    /// With `flow = "actor"`: the number of flow actors (shards) answering each request.
+    #[schemars(range(min = 1))]
+    pub flow_shards: usize,
     /// BA solver: `"kernel"` (kernels/ba) or `"reference"` (the CPU reference in `tracking::ba`).
     pub ba: String,
     /// Keyframes collected before initialisation.
@@ -77,6 +91,7 @@ impl Default for FrontendParams {
     fn default() -> Self {
         FrontendParams {
             flow: "classical".into(),
+            flow_shards: 1,
             ba: "kernel".into(),
             warmup: 12,
             min_init_keyframes: 3,
@@ -116,20 +131,81 @@ pub struct FrontendState {
     pub received: u64,
     pub lost: u64,
     pub removed: u64,
+    /// Keyframe messages waiting for the frontend to be idle.
+    pub queue: VecDeque<Message>,
+    /// The operator-call loop in progress.
+    pub iter: Option<Loop>,
+    /// The flow request awaiting its replies (`flow = "actor"`).
+    pub outstanding: Option<Outstanding>,
+    /// Id of the next flow request.
+    pub next_request: u64,
+    /// End of input seen (`flush`), and its work started.
+    pub ended: bool,
+    pub end_started: bool,
+    /// Frames whose images the flow actors hold, and frames they may forget (sent with the next
+    /// request).
+    pub flow_sent: BTreeSet<u64>,
+    pub flow_forget: Vec<u64>,
+}
+
+/// What follows an operator-call loop (the steps of spec §6.8 / §6.9 between BA blocks).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Then {
+    /// Initialisation: after the first, second and third block.
+    Init1,
+    Init2,
+    Init3,
+    /// Per-keyframe update after the `iters1` block (`t1`: slot count when the keyframe came).
+    Update1 {
+        t0: usize,
+        t1: usize,
+    },
+    /// After the `iters2` block.
+    Update2 {
+        t0: usize,
+    },
+}
+
+/// `left` more (operator call, BA on poses `[t0, n)`) pairs, then `then`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Loop {
+    pub left: usize,
+    pub t0: usize,
+    pub use_inactive: bool,
+    pub then: Then,
+}
+
+/// A flow request and the replies received so far (one slot per shard).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Outstanding {
+    pub request: Arc<FlowRequest>,
+    pub replies: Vec<Option<Arc<FlowReply>>>,
+}
+
+/// Where the frontend's flow operator lives.
+enum FlowMode {
+    /// Called in-process.
+    Local(Box<dyn Correspondence>),
+    /// `tracking.flow` actors over `flow_requests` / `flow_replies`.
+    Actors { shards: usize },
 }
 
 /// Inputs and outputs of `tracking.frontend`.
-pub const INPUTS: &[PortSpec] = &[PortSpec::required("keyframes", MsgType::Frame)];
+pub const INPUTS: &[PortSpec] = &[
+    PortSpec::required("keyframes", MsgType::Frame),
+    PortSpec::optional("flow_replies", MsgType::FlowReply),
+];
 pub const OUTPUTS: &[PortSpec] = &[
     PortSpec::optional("poses", MsgType::Pose),
     PortSpec::optional("keyframes", MsgType::Keyframe),
+    PortSpec::optional("flow_requests", MsgType::FlowRequest),
 ];
 
 /// The frontend actor.
 pub struct Frontend {
     p: FrontendParams,
     st: FrontendState,
-    flow: Box<dyn Correspondence>,
+    flow: FlowMode,
     ba: Box<dyn BundleAdjuster>,
     // Scratch buffers (not state).
     coords: Vec<f32>,
@@ -146,7 +222,7 @@ impl Frontend {
         Frontend {
             p,
             st: FrontendState::default(),
-            flow,
+            flow: FlowMode::Local(flow),
             ba,
             coords: Vec::new(),
             prob: BaProblem::default(),
@@ -157,8 +233,38 @@ impl Frontend {
     pub fn build(table: &toml::Table, _b: &BuildCtx) -> Result<Box<dyn Actor>, ParamError> {
         let p: FrontendParams = parse_params(table)?;
         let ba = super::make_ba(&p.ba)?;
-        let flow = super::make_operator(&p.flow)?;
+        if p.flow == "actor" {
+            if p.flow_shards == 0 {
+                return Err(ParamError::new(Some("flow_shards"), "must be at least 1"));
+            }
+            let shards = p.flow_shards;
+            return Ok(Box::new(Frontend::with_flow_actors(p, shards, ba)));
+        }
+        let flow = super::make_operator(&p.flow).map_err(|e| {
+            ParamError::new(
+                Some("flow"),
+                format!("{} (or `actor`: tracking.flow actors)", e.message),
+            )
+        })?;
         Ok(Box::new(Frontend::with_parts(p, flow, ba)))
+    }
+
+    /// A frontend whose flow operator is `shards` `tracking.flow` actors.
+    pub fn with_flow_actors(
+        p: FrontendParams,
+        shards: usize,
+        ba: Box<dyn BundleAdjuster>,
+    ) -> Frontend {
+        Frontend {
+            p,
+            st: FrontendState::default(),
+            flow: FlowMode::Actors {
+                shards: shards.max(1),
+            },
+            ba,
+            coords: Vec::new(),
+            prob: BaProblem::default(),
+        }
     }
 
     /// The current state (tests and diagnostics).
@@ -315,17 +421,18 @@ impl Frontend {
         self.add_edges(&pairs, remove)
     }
 
-    /// One operator call on the active edges.
-    fn operator_call(&mut self) -> Result<(), ActorError> {
+    /// Starts one operator call on the active edges. In-process (`flow = "classical"`) or with
+    /// no active edge the call completes here and `Ok(false)` is returned; with flow actors a
+    /// request is emitted and `Ok(true)` says the frontend now awaits the replies.
+    fn operator_call(&mut self, ctx: &mut Ctx) -> Result<bool, ActorError> {
         let grid = self.grid()?;
         if self.st.active.is_empty() {
-            return Ok(());
+            return Ok(false);
         }
         let hw2 = grid.hw() * 2;
         let ne = self.st.active.len();
         self.coords.resize(ne * hw2, 0.0);
         let mut targets = vec![0.0f32; ne * hw2];
-        let mut weights = vec![0.0f32; ne * hw2];
         for (k, e) in self.st.active.iter().enumerate() {
             let (si, sj) = (&self.st.slots[e.i], &self.st.slots[e.j]);
             reproject(
@@ -340,29 +447,30 @@ impl Frontend {
         let mut sources: Vec<usize> = self.st.active.iter().map(|e| e.i).collect();
         sources.sort_unstable();
         sources.dedup();
-        let mut eta = vec![0.0f32; sources.len() * grid.hw()];
         let edges: Vec<(usize, usize)> = self.st.active.iter().map(|e| (e.i, e.j)).collect();
-        {
-            let views: Vec<KeyframeView> = self
-                .st
-                .slots
-                .iter()
-                .map(|s| KeyframeView {
-                    frame: s.frame,
-                    image: s.image.as_ref(),
-                    pose: &s.pose,
-                    disp: &s.disp,
-                })
-                .collect();
-            self.flow
-                .update(
+        match &mut self.flow {
+            FlowMode::Local(op) => {
+                let mut weights = vec![0.0f32; ne * hw2];
+                let mut eta = vec![0.0f32; sources.len() * grid.hw()];
+                let views: Vec<KeyframeView> = self
+                    .st
+                    .slots
+                    .iter()
+                    .map(|s| KeyframeView {
+                        frame: s.frame,
+                        image: s.image.as_ref(),
+                        pose: &s.pose,
+                        disp: &s.disp,
+                    })
+                    .collect();
+                op.update(
                     &views,
                     FlowCall {
                         h: grid.h,
                         w: grid.w,
                         intr: grid.intr,
                         edges: &edges,
-                        coords1: &self.coords,
+                        coords1: &self.coords[..ne * hw2],
                         targets: &mut targets,
                         weights: &mut weights,
                         sources: &sources,
@@ -370,6 +478,181 @@ impl Frontend {
                     },
                 )
                 .map_err(|e| ActorError::failed(e.to_string()))?;
+                self.apply_flow(&targets, &weights, &sources, &eta)?;
+                Ok(false)
+            }
+            FlowMode::Actors { shards } => {
+                let shards = *shards;
+                // Keyframes the edges refer to, in slot order; edges and sources index them.
+                let mut used: Vec<usize> = edges.iter().flat_map(|&(i, j)| [i, j]).collect();
+                used.sort_unstable();
+                used.dedup();
+                let local = |k: usize| used.binary_search(&k).unwrap_or(0) as u32;
+                let mut images = Vec::new();
+                let mut keyframes = Vec::with_capacity(used.len());
+                for &k in &used {
+                    let s = &self.st.slots[k];
+                    if !self.st.flow_sent.contains(&s.frame) {
+                        let img = s.image.clone().ok_or_else(|| {
+                            ActorError::failed(format!(
+                                "keyframe of frame {} has no image any more",
+                                s.frame
+                            ))
+                        })?;
+                        images.push((s.frame, img));
+                        self.st.flow_sent.insert(s.frame);
+                    }
+                    keyframes.push(FlowKeyframe {
+                        frame: s.frame,
+                        t_cw: s.pose.t,
+                        q_cw: s.pose.q,
+                        disp: s.disp.clone(),
+                    });
+                }
+                let request = Arc::new(FlowRequest {
+                    id: self.st.next_request,
+                    h: grid.h as u32,
+                    w: grid.w as u32,
+                    intr: grid.intr,
+                    keyframes,
+                    edges: edges.iter().map(|&(i, j)| (local(i), local(j))).collect(),
+                    coords1: self.coords[..ne * hw2].to_vec(),
+                    targets,
+                    sources: sources.iter().map(|&s| local(s)).collect(),
+                    images,
+                    forget: std::mem::take(&mut self.st.flow_forget),
+                });
+                self.st.next_request += 1;
+                let newest = self
+                    .st
+                    .slots
+                    .last()
+                    .map_or((0, 0), |s| (s.frame, s.stamp_ns));
+                ctx.emit_at(
+                    "flow_requests",
+                    newest.0,
+                    newest.1,
+                    Payload::FlowRequest(request.clone()),
+                )?;
+                self.st.outstanding = Some(Outstanding {
+                    request,
+                    replies: vec![None; shards],
+                });
+                Ok(true)
+            }
+        }
+    }
+
+    /// Takes one flow actor's reply; when every shard has answered, merges the replies in shard
+    /// order, applies them and returns `true`.
+    fn take_reply(&mut self, reply: &Arc<FlowReply>) -> Result<bool, ActorError> {
+        let bad = |why: String| ActorError::input("flow_replies", why);
+        let Some(out) = self.st.outstanding.as_mut() else {
+            return Err(bad(format!(
+                "reply {} (shard {}) while no flow request is outstanding",
+                reply.id, reply.shard
+            )));
+        };
+        let shards = out.replies.len();
+        if reply.id != out.request.id {
+            return Err(bad(format!(
+                "reply to request {}, the outstanding request is {}",
+                reply.id, out.request.id
+            )));
+        }
+        if reply.shards as usize != shards || reply.shard as usize >= shards {
+            return Err(bad(format!(
+                "reply from shard {} of {}, but the frontend has flow_shards = {shards}",
+                reply.shard, reply.shards
+            )));
+        }
+        if out.replies[reply.shard as usize].is_some() {
+            return Err(bad(format!(
+                "a second reply from shard {} to request {}",
+                reply.shard, reply.id
+            )));
+        }
+        out.replies[reply.shard as usize] = Some(reply.clone());
+        if out.replies.iter().any(Option::is_none) {
+            return Ok(false);
+        }
+        let Some(out) = self.st.outstanding.take() else {
+            return Ok(false);
+        };
+        let r = &out.request;
+        let hw = r.h as usize * r.w as usize;
+        let (ne, ns) = (r.edges.len(), r.sources.len());
+        let mut targets = vec![0.0f32; ne * hw * 2];
+        let mut weights = vec![0.0f32; ne * hw * 2];
+        let mut eta = vec![0.0f32; ns * hw];
+        let (mut edge_seen, mut src_seen) = (vec![false; ne], vec![false; ns]);
+        for rep in out.replies.iter().flatten() {
+            if rep.targets.len() != rep.edges.len() * hw * 2
+                || rep.weights.len() != rep.edges.len() * hw * 2
+                || rep.eta.len() != rep.sources.len() * hw
+            {
+                return Err(bad(format!(
+                    "reply {} of shard {}: array lengths do not match its {} edges and {} sources on a {}x{} grid",
+                    rep.id,
+                    rep.shard,
+                    rep.edges.len(),
+                    rep.sources.len(),
+                    r.w,
+                    r.h
+                )));
+            }
+            for (n, &e) in rep.edges.iter().enumerate() {
+                let e = e as usize;
+                if e >= ne || edge_seen[e] {
+                    return Err(bad(format!(
+                        "reply {} of shard {}: edge {e} is out of range or answered twice",
+                        rep.id, rep.shard
+                    )));
+                }
+                edge_seen[e] = true;
+                let (d, s) = (e * hw * 2..(e + 1) * hw * 2, n * hw * 2..(n + 1) * hw * 2);
+                targets[d.clone()].copy_from_slice(&rep.targets[s.clone()]);
+                weights[d].copy_from_slice(&rep.weights[s]);
+            }
+            for (n, &k) in rep.sources.iter().enumerate() {
+                let k = k as usize;
+                if k >= ns || src_seen[k] {
+                    return Err(bad(format!(
+                        "reply {} of shard {}: source {k} is out of range or answered twice",
+                        rep.id, rep.shard
+                    )));
+                }
+                src_seen[k] = true;
+                eta[k * hw..(k + 1) * hw].copy_from_slice(&rep.eta[n * hw..(n + 1) * hw]);
+            }
+        }
+        if edge_seen.iter().chain(&src_seen).any(|s| !s) {
+            return Err(bad(format!(
+                "the replies to request {} leave edges or sources unanswered (shard params of the flow actors?)",
+                r.id
+            )));
+        }
+        let mut sources: Vec<usize> = self.st.active.iter().map(|e| e.i).collect();
+        sources.sort_unstable();
+        sources.dedup();
+        self.apply_flow(&targets, &weights, &sources, &eta)?;
+        Ok(true)
+    }
+
+    /// Stores an operator call's results in the active edges and the sources' damping.
+    fn apply_flow(
+        &mut self,
+        targets: &[f32],
+        weights: &[f32],
+        sources: &[usize],
+        eta: &[f32],
+    ) -> Result<(), ActorError> {
+        let grid = self.grid()?;
+        let hw2 = grid.hw() * 2;
+        if targets.len() != self.st.active.len() * hw2 || eta.len() != sources.len() * grid.hw() {
+            return Err(ActorError::failed(
+                "flow results do not match the active edges",
+            ));
         }
         for (k, e) in self.st.active.iter_mut().enumerate() {
             let (t, w) = (
@@ -394,6 +677,18 @@ impl Frontend {
             }
         }
         Ok(())
+    }
+
+    /// Tells the operator that no later call refers to the keyframe of `frame`.
+    fn forget_frame(&mut self, frame: u64) {
+        match &mut self.flow {
+            FlowMode::Local(op) => op.forget(frame),
+            FlowMode::Actors { .. } => {
+                if self.st.flow_sent.remove(&frame) {
+                    self.st.flow_forget.push(frame);
+                }
+            }
+        }
     }
 
     /// One BA call on poses `[t0, n)`; edges: active plus inactive ones with both ends `>= t0 - 3`
@@ -476,7 +771,7 @@ impl Frontend {
     /// Removes slot `r`, dropping its edges (not stored) and re-indexing the others.
     fn remove_slot(&mut self, r: usize) -> Slot {
         let slot = self.st.slots.remove(r);
-        self.flow.forget(slot.frame);
+        self.forget_frame(slot.frame);
         for set in [&mut self.st.active, &mut self.st.inactive] {
             set.retain(|e| e.i != r && e.j != r);
             for e in set.iter_mut() {
@@ -491,16 +786,102 @@ impl Frontend {
         slot
     }
 
-    fn iterate(&mut self, calls: usize, t0: usize, use_inactive: bool) -> Result<(), ActorError> {
-        for _ in 0..calls {
-            self.operator_call()?;
-            self.bundle_adjust(t0, use_inactive)?;
+    /// Schedules `calls` (operator call, BA) pairs, then `then`.
+    fn iterate(&mut self, calls: usize, t0: usize, use_inactive: bool, then: Then) {
+        self.st.iter = Some(Loop {
+            left: calls,
+            t0,
+            use_inactive,
+            then,
+        });
+    }
+
+    /// Runs until the frontend awaits flow replies or has nothing left to do: the current loop,
+    /// then queued keyframes in arrival order, then the end-of-input work.
+    fn pump(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
+        loop {
+            if self.st.outstanding.is_some() {
+                return Ok(());
+            }
+            if let Some(lp) = self.st.iter {
+                if lp.left == 0 {
+                    self.st.iter = None;
+                    self.then(lp.then, ctx)?;
+                } else if !self.operator_call(ctx)? {
+                    self.finish_call()?;
+                }
+                continue;
+            }
+            if let Some(msg) = self.st.queue.pop_front() {
+                self.begin_keyframe(&msg, ctx)?;
+                continue;
+            }
+            if self.st.ended && !self.st.end_started {
+                self.st.end_started = true;
+                self.begin_end(ctx)?;
+                continue;
+            }
+            return Ok(());
+        }
+    }
+
+    /// The BA half of a loop step, once the operator call completed.
+    fn finish_call(&mut self) -> Result<(), ActorError> {
+        let Some(lp) = self.st.iter else {
+            return Err(ActorError::failed("flow results outside an iteration"));
+        };
+        self.bundle_adjust(lp.t0, lp.use_inactive)?;
+        if let Some(l) = self.st.iter.as_mut() {
+            l.left -= 1;
         }
         Ok(())
     }
 
-    /// Initialisation on the collected keyframes (spec §6.8), without JDSA.
-    fn initialize(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
+    /// A new keyframe: a slot, then initialisation (once `warmup` are collected) or the local
+    /// update.
+    fn begin_keyframe(&mut self, msg: &Message, ctx: &mut Ctx) -> Result<(), ActorError> {
+        let Payload::Frame(frame) = &msg.payload else {
+            return Err(ActorError::input(
+                "keyframes",
+                format!("expected Frame, got {}", msg.payload.msg_type()),
+            ));
+        };
+        if !frame.camera.distortion.iter().all(|&k| k == 0.0) && self.st.received == 0 {
+            ctx.warn("tracking.frontend: frames carry lens distortion; the pinhole model ignores it (undistort in preprocessing)");
+        }
+        self.push_slot(msg, frame)?;
+        if !self.st.initialized {
+            if self.st.slots.len() >= self.p.warmup {
+                self.begin_init()?;
+            }
+            return Ok(());
+        }
+        self.begin_update()
+    }
+
+    /// End of input: initialise on a short stream.
+    fn begin_end(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
+        if self.st.initialized {
+            return Ok(());
+        }
+        if self.st.slots.len() >= self.p.min_init_keyframes.max(2) {
+            ctx.warn(format!(
+                "tracking.frontend: stream ended after {} keyframes (< warmup {}); initialised on those",
+                self.st.slots.len(),
+                self.p.warmup
+            ));
+            self.begin_init()
+        } else {
+            ctx.warn(format!(
+                "tracking.frontend: only {} keyframes, no trajectory",
+                self.st.slots.len()
+            ));
+            Ok(())
+        }
+    }
+
+    /// Initialisation on the collected keyframes (spec §6.8), without JDSA: first block.
+    fn begin_init(&mut self) -> Result<(), ActorError> {
         let n = self.st.slots.len();
         let mut pairs = Vec::new();
         for i in 0..n {
@@ -511,37 +892,97 @@ impl Frontend {
             }
         }
         self.add_edges(&pairs, false)?;
-        let it = self.p.init_iters;
-        self.iterate(it, 1, false)?;
-        self.proximity(0, 0, 2, self.p.init_nms, false)?;
-        self.iterate(it, 1, false)?;
-        // Remove redundant keyframes.
-        let grid = self.grid()?;
-        let mut removals = 0;
-        while self.st.slots.len() > self.p.init_min_keyframes && removals < self.p.init_max_removals
-        {
-            let m = self.st.slots.len();
-            let best = (0..m - 2)
-                .map(|k| {
-                    (
-                        frame_distance(&grid, &self.st.slots, k, k + 2, self.p.beta),
-                        k,
-                    )
-                })
-                .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-            match best {
-                Some((d, k)) if d < self.p.keyframe_thresh => {
-                    self.remove_slot(k + 1);
-                    self.st.removed += 1;
-                    removals += 1;
-                }
-                _ => break,
+        self.iterate(self.p.init_iters, 1, false, Then::Init1);
+        Ok(())
+    }
+
+    /// The per-keyframe local update (spec §6.9): first block.
+    fn begin_update(&mut self) -> Result<(), ActorError> {
+        let max_age = self.p.max_age;
+        let mut k = 0;
+        while k < self.st.active.len() {
+            if self.st.active[k].age > max_age {
+                let e = self.st.active.remove(k);
+                self.st.inactive.push(e);
+            } else {
+                k += 1;
             }
         }
-        self.st.active.clear();
-        self.st.inactive.clear();
-        self.proximity(0, 0, 2, self.p.init_nms, false)?;
-        self.iterate(it, 1, false)?;
+        let t1 = self.st.slots.len();
+        self.proximity(
+            t1.saturating_sub(5),
+            t1.saturating_sub(self.p.frontend_window),
+            self.p.frontend_radius,
+            self.p.frontend_nms,
+            true,
+        )?;
+        let t0 = self
+            .st
+            .active
+            .iter()
+            .map(|e| e.i)
+            .min()
+            .map_or(2, |m| (m + 1).max(2));
+        self.iterate(self.p.iters1, t0, true, Then::Update1 { t0, t1 });
+        Ok(())
+    }
+
+    /// What follows an operator-call loop.
+    fn then(&mut self, then: Then, ctx: &mut Ctx) -> Result<(), ActorError> {
+        let it = self.p.init_iters;
+        match then {
+            Then::Init1 => {
+                self.proximity(0, 0, 2, self.p.init_nms, false)?;
+                self.iterate(it, 1, false, Then::Init2);
+            }
+            Then::Init2 => {
+                // Remove redundant keyframes.
+                let grid = self.grid()?;
+                let mut removals = 0;
+                while self.st.slots.len() > self.p.init_min_keyframes
+                    && removals < self.p.init_max_removals
+                {
+                    let m = self.st.slots.len();
+                    let best = (0..m - 2)
+                        .map(|k| {
+                            (
+                                frame_distance(&grid, &self.st.slots, k, k + 2, self.p.beta),
+                                k,
+                            )
+                        })
+                        .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                    match best {
+                        Some((d, k)) if d < self.p.keyframe_thresh => {
+                            self.remove_slot(k + 1);
+                            self.st.removed += 1;
+                            removals += 1;
+                        }
+                        _ => break,
+                    }
+                }
+                self.st.active.clear();
+                self.st.inactive.clear();
+                self.proximity(0, 0, 2, self.p.init_nms, false)?;
+                self.iterate(it, 1, false, Then::Init3);
+            }
+            Then::Init3 => {
+                self.finish_init()?;
+                // An initialisation at the end of input is emitted by `stop`.
+                if !self.st.end_started {
+                    self.emit_from(ctx, 0)?;
+                }
+            }
+            Then::Update1 { t0, t1 } => self.after_update1(t0, t1, ctx)?,
+            Then::Update2 { t0 } => {
+                self.forget_old();
+                self.emit_from(ctx, self.update_from(t0))?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Scale normalisation and edge retirement at the end of initialisation.
+    fn finish_init(&mut self) -> Result<(), ActorError> {
         // Scale normalisation: mean inverse depth becomes 1 / scale_multiplier.
         let all: Vec<f32> = self
             .st
@@ -572,39 +1013,17 @@ impl Frontend {
                 k += 1;
             }
         }
-        let _ = ctx;
         Ok(())
     }
 
-    /// The per-keyframe local update (spec §6.9). Returns the first slot whose estimate changed.
-    fn update(&mut self, ctx: &mut Ctx) -> Result<usize, ActorError> {
-        let max_age = self.p.max_age;
-        let mut k = 0;
-        while k < self.st.active.len() {
-            if self.st.active[k].age > max_age {
-                let e = self.st.active.remove(k);
-                self.st.inactive.push(e);
-            } else {
-                k += 1;
-            }
-        }
-        let t1 = self.st.slots.len();
-        self.proximity(
-            t1.saturating_sub(5),
-            t1.saturating_sub(self.p.frontend_window),
-            self.p.frontend_radius,
-            self.p.frontend_nms,
-            true,
-        )?;
-        let t0 = self
-            .st
-            .active
-            .iter()
-            .map(|e| e.i)
-            .min()
-            .map_or(2, |m| (m + 1).max(2));
-        self.iterate(self.p.iters1, t0, true)?;
+    /// The first slot whose estimate an update starting at `t0` changed.
+    fn update_from(&self, t0: usize) -> usize {
+        t0.saturating_sub(3)
+            .min(self.st.slots.len().saturating_sub(1))
+    }
 
+    /// After the `iters1` block: lost tracking, keyframe removal or the `iters2` block.
+    fn after_update1(&mut self, t0: usize, t1: usize, ctx: &mut Ctx) -> Result<(), ActorError> {
         // Lost tracking: the new keyframe's edges carry (almost) no weight.
         let newest = t1 - 1;
         let (mut wsum, mut wcnt) = (0.0f64, 0usize);
@@ -629,7 +1048,7 @@ impl Frontend {
                 self.st.slots[newest - 1].frame
             ));
             self.emit_slot(ctx, &slot, KeyframeStatus::Removed)?;
-            return Ok(newest);
+            return self.emit_from(ctx, newest);
         }
 
         let grid = self.grid()?;
@@ -642,13 +1061,12 @@ impl Frontend {
             let slot = self.remove_slot(r);
             self.st.removed += 1;
             self.emit_slot(ctx, &slot, KeyframeStatus::Removed)?;
+            self.forget_old();
+            self.emit_from(ctx, self.update_from(t0))
         } else {
-            self.iterate(self.p.iters2, t0, true)?;
+            self.iterate(self.p.iters2, t0, true, Then::Update2 { t0 });
+            Ok(())
         }
-        self.forget_old();
-        Ok(t0
-            .saturating_sub(3)
-            .min(self.st.slots.len().saturating_sub(1)))
     }
 
     /// Drops images and inactive edges that can no longer take part (bounded memory).
@@ -661,7 +1079,7 @@ impl Frontend {
             if !in_use && self.st.slots[k].image.is_some() {
                 self.st.slots[k].image = None;
                 let f = self.st.slots[k].frame;
-                self.flow.forget(f);
+                self.forget_frame(f);
             }
         }
     }
@@ -717,43 +1135,46 @@ impl Frontend {
 
 impl Actor for Frontend {
     fn step(&mut self, port: &str, msg: &Message, ctx: &mut Ctx) -> Result<(), ActorError> {
-        let Payload::Frame(frame) = &msg.payload else {
-            return Err(ActorError::input(
-                port,
-                format!("expected Frame, got {}", msg.payload.msg_type()),
-            ));
-        };
-        if !frame.camera.distortion.iter().all(|&k| k == 0.0) && self.st.received == 0 {
-            ctx.warn("tracking.frontend: frames carry lens distortion; the pinhole model ignores it (undistort in preprocessing)");
-        }
-        self.push_slot(msg, frame)?;
-        if !self.st.initialized {
-            if self.st.slots.len() >= self.p.warmup {
-                self.initialize(ctx)?;
-                self.emit_from(ctx, 0)?;
+        match (port, &msg.payload) {
+            ("keyframes", Payload::Frame(_)) => {
+                self.st.queue.push_back(msg.clone());
             }
-            return Ok(());
+            ("flow_replies", Payload::FlowReply(r)) => {
+                if self.take_reply(r)? {
+                    self.finish_call()?;
+                }
+            }
+            _ => {
+                return Err(ActorError::input(
+                    port,
+                    format!("unexpected {} message", msg.payload.msg_type()),
+                ));
+            }
         }
-        let from = self.update(ctx)?;
-        self.emit_from(ctx, from)
+        self.pump(ctx)
+    }
+
+    fn flush(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
+        self.st.ended = true;
+        self.pump(ctx)
+    }
+
+    fn awaiting_feedback(&self) -> bool {
+        self.st.outstanding.is_some()
     }
 
     fn stop(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
+        if !self.st.ended {
+            // Called without `flush` (tests, recordings made before the end-of-input hook).
+            self.flush(ctx)?;
+        }
+        if self.st.outstanding.is_some() {
+            return Err(ActorError::failed(
+                "stopped while a flow request awaits its replies (is `flow_replies` wired from every tracking.flow shard?)",
+            ));
+        }
         if !self.st.initialized {
-            if self.st.slots.len() >= self.p.min_init_keyframes.max(2) {
-                ctx.warn(format!(
-                    "tracking.frontend: stream ended after {} keyframes (< warmup {}); initialised on those",
-                    self.st.slots.len(),
-                    self.p.warmup
-                ));
-                self.initialize(ctx)?;
-            } else {
-                ctx.warn(format!(
-                    "tracking.frontend: only {} keyframes, no trajectory",
-                    self.st.slots.len()
-                ));
-                return Ok(());
-            }
+            return Ok(());
         }
         self.emit_from(ctx, 0)
     }

@@ -1,5 +1,6 @@
 //! The tracking front end (spec §3.2, §6, §11.4): `tracking.motion_filter` (keyframe selection),
-//! `tracking.frontend` (keyframe buffer, factor graph, dense BA through traits) and
+//! `tracking.frontend` (keyframe buffer, factor graph, dense BA through a trait),
+//! `tracking.flow` (the flow operator as its own actor, answering the frontend's requests) and
 //! `tracking.filler` (a pose for every input frame).
 //!
 //! Numerics that belong to kernels (SE3, the BA solver, the flow operator) sit behind small traits
@@ -12,6 +13,7 @@
 pub mod ba;
 pub mod classical;
 pub mod filler;
+pub mod flow;
 pub mod frontend;
 pub mod graph;
 pub mod kernel_ba;
@@ -63,6 +65,14 @@ pub fn register(r: &mut Registry) {
         outputs: frontend::OUTPUTS,
         params_schema: || schemars::schema_for!(frontend::FrontendParams),
         build: frontend::Frontend::build,
+    });
+    r.register(ActorFactory {
+        type_name: "tracking.flow",
+        doc: "flow operator (spec 5.5): revised targets, weights and depth damping for the frontend's edges of its shard",
+        inputs: flow::INPUTS,
+        outputs: flow::OUTPUTS,
+        params_schema: || schemars::schema_for!(flow::FlowActorParams),
+        build: flow::FlowActor::build,
     });
     r.register(ActorFactory {
         type_name: "tracking.filler",
