@@ -618,3 +618,57 @@ fn request_reply_cycle_completes_at_end_of_stream_in_both_executors() {
     );
     assert_eq!(outs[0], outs[2], "two threaded runs differ");
 }
+
+/// The default graph with one flow shard in another process (iceoryx2) on the first 30 frames of
+/// TUM fr1/rpy: the same trajectory bytes as in-process, and the recording verifies.
+#[test]
+fn flow_actor_in_another_process_tracks_the_sample_identically() {
+    let data = std::env::var_os("HISLAM_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| root().join("../shared/data"))
+        .join("tum_fr1_rpy");
+    if !data.join("rgb.txt").exists() {
+        panic!("{}: missing (set HISLAM_DATA)", data.display());
+    }
+    let d = scratch("remote_flow");
+    let base = std::fs::read_to_string(root().join("graph.toml")).unwrap();
+    let base = base.replace(
+        "type = \"source.dataset\"\n",
+        "type = \"source.dataset\"\nparams = { max_frames = 30 }\n",
+    );
+    let remote = base.replace(
+        "id = \"flow1\"\ntype = \"tracking.flow\"\n",
+        "id = \"flow1\"\ntype = \"tracking.flow\"\nprocess = \"flow\"\n",
+    );
+    assert_ne!(base, remote);
+    std::fs::write(d.join("local.toml"), &base).unwrap();
+    std::fs::write(d.join("remote.toml"), &remote).unwrap();
+    let ds = data.to_str().unwrap();
+    for g in ["local", "remote"] {
+        let o = hislam(
+            &[
+                "run",
+                "--graph",
+                &format!("{g}.toml"),
+                "--out",
+                g,
+                "--record",
+                &format!("{g}.mcap"),
+                "--quiet",
+                ds,
+            ],
+            &d,
+        );
+        assert_no_panic(&o);
+        assert!(o.status.success(), "{g}: {:?}", text(&o));
+    }
+    let a = std::fs::read(d.join("local/trajectory.tum")).unwrap();
+    let b = std::fs::read(d.join("remote/trajectory.tum")).unwrap();
+    assert_eq!(String::from_utf8_lossy(&a).lines().count(), 30);
+    assert_eq!(a, b, "a flow shard in another process changed the trajectory");
+    let rec = record::read(&d.join("remote.mcap")).unwrap();
+    assert!(!rec.topics["flow1.replies"].is_empty());
+    let o = hislam(&["replay", "--verify", "remote.mcap"], &d);
+    assert!(o.status.success(), "{:?}", text(&o));
+    assert!(text(&o).0.contains("0 divergences"), "{:?}", text(&o));
+}
