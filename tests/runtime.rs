@@ -665,7 +665,10 @@ fn flow_actor_in_another_process_tracks_the_sample_identically() {
     let a = std::fs::read(d.join("local/trajectory.tum")).unwrap();
     let b = std::fs::read(d.join("remote/trajectory.tum")).unwrap();
     assert_eq!(String::from_utf8_lossy(&a).lines().count(), 30);
-    assert_eq!(a, b, "a flow shard in another process changed the trajectory");
+    assert_eq!(
+        a, b,
+        "a flow shard in another process changed the trajectory"
+    );
     let rec = record::read(&d.join("remote.mcap")).unwrap();
     assert!(!rec.topics["flow1.replies"].is_empty());
     let o = hislam(&["replay", "--verify", "remote.mcap"], &d);
