@@ -869,3 +869,106 @@ fn foxglove_image_channels_are_readable_and_ignored_by_replay() {
             .all(|c| !c.topic.starts_with("/foxglove/"))
     );
 }
+
+#[test]
+fn request_reply_cycle_completes_at_end_of_stream_in_both_executors() {
+    let d = scratch("reqrep");
+    let mut outs = Vec::new();
+    for ex in ["threaded", "deterministic", "threaded"] {
+        let o = run_recorded(&d, "request_reply.toml", ex, "r.mcap");
+        assert_no_panic(&o);
+        assert!(o.status.success(), "{ex}: {:?}", text(&o));
+        let rec = record::read(&d.join("r.mcap")).unwrap();
+        // 40 inputs and the request sent at the end of input each got their reply.
+        let out: Vec<Vec<u8>> = rec.topics["ask.out"]
+            .iter()
+            .map(|m| m.data.clone())
+            .collect();
+        assert_eq!(out.len(), 41, "{ex}");
+        let count = &rec.topics["ask.count"];
+        assert_eq!(count.len(), 1, "{ex}");
+        assert_eq!(
+            count[0].msg.payload,
+            hislam_msgs::Payload::Scalar(41.0),
+            "{ex}"
+        );
+        let s: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(d.join("out/summary.json")).unwrap())
+                .unwrap();
+        let drops: u64 = s["timing"]["edges"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| e["drops"].as_u64().unwrap())
+            .sum();
+        assert_eq!(drops, 0, "{ex}: {s}");
+        // The end of input is in the recorded input order, so replay calls `flush` there.
+        assert!(rec.inputs["ask"].iter().any(|i| i.is_end_of_input()));
+        let o = hislam(&["replay", "--verify", "r.mcap"], &d);
+        assert!(o.status.success(), "{ex}: {:?}", text(&o));
+        assert!(text(&o).0.contains("0 divergences"), "{:?}", text(&o));
+        outs.push(out);
+    }
+    assert_eq!(
+        outs[0], outs[1],
+        "threaded and deterministic outputs differ"
+    );
+    assert_eq!(outs[0], outs[2], "two threaded runs differ");
+}
+
+/// The default graph with one flow shard in another process (iceoryx2) on the first 30 frames of
+/// TUM fr1/rpy: the same trajectory bytes as in-process, and the recording verifies.
+#[test]
+fn flow_actor_in_another_process_tracks_the_sample_identically() {
+    let data = std::env::var_os("HISLAM_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| root().join("../shared/data"))
+        .join("tum_fr1_rpy");
+    if !data.join("rgb.txt").exists() {
+        panic!("{}: missing (set HISLAM_DATA)", data.display());
+    }
+    let d = scratch("remote_flow");
+    let base = std::fs::read_to_string(root().join("graph.toml")).unwrap();
+    let base = base.replace(
+        "type = \"source.dataset\"\n",
+        "type = \"source.dataset\"\nparams = { max_frames = 30 }\n",
+    );
+    let remote = base.replace(
+        "id = \"flow1\"\ntype = \"tracking.flow\"\n",
+        "id = \"flow1\"\ntype = \"tracking.flow\"\nprocess = \"flow\"\n",
+    );
+    assert_ne!(base, remote);
+    std::fs::write(d.join("local.toml"), &base).unwrap();
+    std::fs::write(d.join("remote.toml"), &remote).unwrap();
+    let ds = data.to_str().unwrap();
+    for g in ["local", "remote"] {
+        let o = hislam(
+            &[
+                "run",
+                "--graph",
+                &format!("{g}.toml"),
+                "--out",
+                g,
+                "--record",
+                &format!("{g}.mcap"),
+                "--quiet",
+                ds,
+            ],
+            &d,
+        );
+        assert_no_panic(&o);
+        assert!(o.status.success(), "{g}: {:?}", text(&o));
+    }
+    let a = std::fs::read(d.join("local/trajectory.tum")).unwrap();
+    let b = std::fs::read(d.join("remote/trajectory.tum")).unwrap();
+    assert_eq!(String::from_utf8_lossy(&a).lines().count(), 30);
+    assert_eq!(
+        a, b,
+        "a flow shard in another process changed the trajectory"
+    );
+    let rec = record::read(&d.join("remote.mcap")).unwrap();
+    assert!(!rec.topics["flow1.replies"].is_empty());
+    let o = hislam(&["replay", "--verify", "remote.mcap"], &d);
+    assert!(o.status.success(), "{:?}", text(&o));
+    assert!(text(&o).0.contains("0 divergences"), "{:?}", text(&o));
+}
