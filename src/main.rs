@@ -1,5 +1,6 @@
 //! The `hislam` command line.
 
+mod bench_tracking;
 mod fit_map;
 
 use std::io::IsTerminal;
@@ -44,6 +45,8 @@ impl From<Executor> for ExecutorKind {
 enum BenchWhat {
     /// The recorder's overhead on a run of test actors.
     Recorder,
+    /// Tracking end to end (ATE, frames/s, per-actor time, repeatability) with DSO side by side.
+    Tracking,
 }
 
 #[derive(Subcommand)]
@@ -145,6 +148,9 @@ enum Cmd {
         /// Payload bytes per message.
         #[arg(long, default_value_t = 4096)]
         bytes: usize,
+        /// Options of `bench tracking`.
+        #[command(flatten)]
+        tracking: bench_tracking::TrackingArgs,
     },
 }
 
@@ -407,7 +413,13 @@ fn real_main() -> anyhow::Result<()> {
             count,
             reps,
             bytes,
+            ..
         } => bench_recorder(&reg, count, reps, bytes)?,
+        Cmd::Bench {
+            what: BenchWhat::Tracking,
+            tracking,
+            ..
+        } => bench_tracking::run(&reg, &tracking)?,
     }
     Ok(())
 }

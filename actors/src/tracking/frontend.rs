@@ -33,7 +33,9 @@ pub struct FrontendParams {
     pub ba: String,
     /// Keyframes collected before initialisation.
     pub warmup: usize,
-    /// If the stream ends before `warmup` keyframes, initialise anyway with at least this many.
+    /// If the stream ends before `warmup` keyframes, initialise anyway with at least this many
+    /// (2: a two-view initialisation, e.g. a short clip whose motion filter kept only its first and
+    /// last frame; the filler then interpolates the frames between them).
     pub min_init_keyframes: usize,
     /// Operator calls in each of the three initialisation blocks.
     pub init_iters: usize,
@@ -79,7 +81,7 @@ impl Default for FrontendParams {
             flow: "classical".into(),
             ba: "kernel".into(),
             warmup: 12,
-            min_init_keyframes: 3,
+            min_init_keyframes: 2,
             init_iters: 8,
             init_radius: 3,
             init_nms: 2,
@@ -741,16 +743,21 @@ impl Actor for Frontend {
     fn stop(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
         if !self.st.initialized {
             if self.st.slots.len() >= self.p.min_init_keyframes.max(2) {
-                ctx.warn(format!(
-                    "tracking.frontend: stream ended after {} keyframes (< warmup {}); initialised on those",
+                let (n, first, last) = (
                     self.st.slots.len(),
+                    self.st.slots.first().map_or(0, |s| s.frame),
+                    self.st.slots.last().map_or(0, |s| s.frame),
+                );
+                ctx.warn(format!(
+                    "tracking.frontend: stream ended after {n} keyframes (< warmup {}); initialised on those (frames {first}..={last}; other frames are interpolated by the filler)",
                     self.p.warmup
                 ));
                 self.initialize(ctx)?;
             } else {
                 ctx.warn(format!(
-                    "tracking.frontend: only {} keyframes, no trajectory",
-                    self.st.slots.len()
+                    "tracking.frontend: only {} keyframe(s), fewer than min_init_keyframes = {}: no trajectory",
+                    self.st.slots.len(),
+                    self.p.min_init_keyframes.max(2)
                 ));
                 return Ok(());
             }
@@ -967,6 +974,37 @@ mod tests {
             .err()
             .unwrap();
         assert!(e.to_string().contains("bytes"), "{e}");
+    }
+
+    #[test]
+    fn two_keyframes_initialise_two_view_and_one_gives_a_clear_warning() {
+        // A short clip whose motion filter kept only its first and last frame.
+        let two = [("keyframes", frame_msg(0)), ("keyframes", frame_msg(3))];
+        let mut f = frontend(1.0, vec![]);
+        let run = drive(&mut f, OUTPUTS, &two, true).unwrap();
+        assert!(f.state().initialized);
+        let kfs = final_keyframes(&run);
+        assert_eq!(kfs.keys().copied().collect::<Vec<_>>(), vec![0, 3]);
+        // Monocular: only the direction of the baseline is observable; compare it to the truth.
+        let est = Vector3::from(kfs[&3].t) - Vector3::from(kfs[&0].t);
+        let gt = true_wc(3, 1.0).trans() - true_wc(0, 1.0).trans();
+        let cos = est.dot(&gt) / (est.norm() * gt.norm());
+        assert!(cos > 0.99, "baseline direction off: cos {cos}, est {est:?}, gt {gt:?}");
+        assert!(
+            run.warnings.iter().any(|w| w.contains("frames 0..=3")),
+            "{:?}",
+            run.warnings
+        );
+
+        let mut g = frontend(1.0, vec![]);
+        let run = drive(&mut g, OUTPUTS, &two[..1], true).unwrap();
+        assert!(!g.state().initialized);
+        assert!(final_keyframes(&run).is_empty());
+        assert!(
+            run.warnings.iter().any(|w| w.contains("no trajectory")),
+            "{:?}",
+            run.warnings
+        );
     }
 
     #[test]
