@@ -429,18 +429,21 @@ pub fn run(reg: &Registry, args: &TrackingArgs) -> anyhow::Result<()> {
         std::env::temp_dir().join(format!("hislam-bench-tracking-{}", std::process::id()))
     });
     let inputs: Vec<(String, PathBuf)> = if args.inputs.is_empty() {
-        [("tum_fr1_rpy", "TUM fr1/rpy, all frames"), ("replica_room0_20", "Replica room0, 20 frames")]
-            .iter()
-            .filter_map(|(dir, what)| {
-                let p = args.data.join(dir);
-                if p.is_dir() {
-                    Some((dir.to_string(), p))
-                } else {
-                    println!("== {dir}: skipped ({what}: {} not found)", p.display());
-                    None
-                }
-            })
-            .collect()
+        [
+            ("tum_fr1_rpy", "TUM fr1/rpy, all frames"),
+            ("replica_room0_20", "Replica room0, 20 frames"),
+        ]
+        .iter()
+        .filter_map(|(dir, what)| {
+            let p = args.data.join(dir);
+            if p.is_dir() {
+                Some((dir.to_string(), p))
+            } else {
+                println!("== {dir}: skipped ({what}: {} not found)", p.display());
+                None
+            }
+        })
+        .collect()
     } else {
         args.inputs
             .iter()

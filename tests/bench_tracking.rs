@@ -23,7 +23,9 @@ fn bench_tracking_reports_ate_and_repeatability_on_the_sample() {
     let dir = scratch("bench-tracking");
     let json = dir.join("bench.json");
     let o = Command::new(BIN)
-        .args(["bench", "tracking", "--runs", "2", "--dso", "none", "--input"])
+        .args([
+            "bench", "tracking", "--runs", "2", "--dso", "none", "--input",
+        ])
         .arg(root().join("recordings/tum_fr1_rpy_150.mcap"))
         .arg("--json")
         .arg(&json)
@@ -39,7 +41,8 @@ fn bench_tracking_reports_ate_and_repeatability_on_the_sample() {
     assert!(out.contains("bit-identical: yes"), "{out}");
     assert!(out.contains("DSO: skipped (--dso none)"), "{out}");
 
-    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     let inp = &v["inputs"][0];
     assert_eq!(inp["bit_identical"], true);
     let runs = inp["hislam"].as_array().unwrap();

@@ -989,7 +989,10 @@ mod tests {
         let est = Vector3::from(kfs[&3].t) - Vector3::from(kfs[&0].t);
         let gt = true_wc(3, 1.0).trans() - true_wc(0, 1.0).trans();
         let cos = est.dot(&gt) / (est.norm() * gt.norm());
-        assert!(cos > 0.99, "baseline direction off: cos {cos}, est {est:?}, gt {gt:?}");
+        assert!(
+            cos > 0.99,
+            "baseline direction off: cos {cos}, est {est:?}, gt {gt:?}"
+        );
         assert!(
             run.warnings.iter().any(|w| w.contains("frames 0..=3")),
             "{:?}",
