@@ -39,7 +39,8 @@ fn bench_tracking_reports_ate_and_repeatability_on_the_sample() {
     assert!(o.status.success(), "{out}\n{err}");
     assert!(out.contains("Sim3 ATE"), "{out}");
     assert!(out.contains("bit-identical: yes"), "{out}");
-    assert!(out.contains("DSO: skipped (--dso none)"), "{out}");
+    // An .mcap input is no dataset folder dso.sh could read: DSO is skipped with its reason.
+    assert!(out.contains("DSO: skipped ("), "{out}");
 
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
