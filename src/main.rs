@@ -1,5 +1,6 @@
 //! The `hislam` command line.
 
+mod bench_tracking;
 mod fit_map;
 
 use std::io::IsTerminal;
@@ -40,11 +41,13 @@ impl From<Executor> for ExecutorKind {
     }
 }
 
-#[derive(Clone, Copy, ValueEnum)]
+#[derive(Subcommand)]
 enum BenchWhat {
     /// The recorder's overhead: the real graph (with and without `--record`, interleaved), then
     /// a graph of do-nothing test actors.
-    Recorder,
+    Recorder(BenchArgs),
+    /// Tracking end to end (ATE, frames/s, per-actor time, repeatability) with DSO side by side.
+    Tracking(bench_tracking::TrackingArgs),
 }
 
 #[derive(Subcommand)]
@@ -138,12 +141,8 @@ enum Cmd {
     /// DIR/metrics.json.
     FitMap(fit_map::FitMapArgs),
     /// Benchmarks.
-    Bench {
-        #[arg(value_enum)]
-        what: BenchWhat,
-        #[command(flatten)]
-        args: BenchArgs,
-    },
+    #[command(subcommand)]
+    Bench(BenchWhat),
 }
 
 /// Options of `hislam bench recorder`.
@@ -449,15 +448,13 @@ fn real_main() -> anyhow::Result<()> {
             },
             &reg,
         )?,
-        Cmd::Bench {
-            what: BenchWhat::Recorder,
-            args,
-        } => {
+        Cmd::Bench(BenchWhat::Recorder(args)) => {
             if !args.synthetic_only {
                 bench_recorder_real(&reg, &args)?;
             }
             bench_recorder(&reg, args.count, args.synthetic_reps, args.bytes)?;
         }
+        Cmd::Bench(BenchWhat::Tracking(tracking)) => bench_tracking::run(&reg, &tracking)?,
     }
     Ok(())
 }
