@@ -5,6 +5,7 @@ use hislam_runtime::Registry;
 
 // Sources, decoding, preprocessing and sinks (dataset input and trajectory output).
 pub mod decode;
+pub mod keyframe_sink;
 pub mod preprocess;
 pub mod sinks;
 pub mod source;
@@ -28,6 +29,7 @@ pub fn register(registry: &mut Registry) {
     registry.register(decode::FACTORY);
     registry.register(preprocess::FACTORY);
     registry.register(sinks::TRAJECTORY_TUM);
+    registry.register(keyframe_sink::FACTORY);
     testing::register(registry);
     // Tracking front end.
     tracking::register(registry);

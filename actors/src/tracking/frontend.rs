@@ -21,6 +21,7 @@ use super::graph::{
     reproject,
 };
 use super::operator::{Correspondence, FlowCall, KeyframeView};
+use super::robust::{edge_health, ranges_text};
 use super::se3::Se3;
 
 /// Params of `tracking.frontend` (defaults: spec §14 and its hard-coded constants).
@@ -71,6 +72,8 @@ pub struct FrontendParams {
     /// A new keyframe whose edges have mean weight below this is declared lost (pose propagated,
     /// keyframe dropped, warning).
     pub lost_weight: f64,
+    /// ... or whose confidence-weighted residual (coarse px) is above this after `iters1` calls.
+    pub lost_residual: f64,
 }
 
 impl Default for FrontendParams {
@@ -100,6 +103,7 @@ impl Default for FrontendParams {
             eps: 0.1,
             lambda: 1e-4,
             lost_weight: 0.02,
+            lost_residual: 4.0,
         }
     }
 }
@@ -116,6 +120,9 @@ pub struct FrontendState {
     pub received: u64,
     pub lost: u64,
     pub removed: u64,
+    /// Frame ranges of keyframes lost one after the other, and whether the last one was lost.
+    pub lost_runs: Vec<(u64, u64)>,
+    pub last_lost: bool,
 }
 
 /// Inputs and outputs of `tracking.frontend`.
@@ -134,6 +141,8 @@ pub struct Frontend {
     // Scratch buffers (not state).
     coords: Vec<f32>,
     prob: BaProblem,
+    /// Set when a BA call produced non-finite values (the step is not applied).
+    diverged: bool,
 }
 
 impl Frontend {
@@ -150,6 +159,7 @@ impl Frontend {
             ba,
             coords: Vec::new(),
             prob: BaProblem::default(),
+            diverged: false,
         }
     }
 
@@ -463,7 +473,9 @@ impl Frontend {
             .solve(p, &params)
             .map_err(|e| ActorError::failed(e.to_string()))?;
         if !p.poses.iter().all(Se3::is_finite) || !p.disps.iter().all(|d| d.is_finite()) {
-            return Err(ActorError::failed("BA produced non-finite values"));
+            // Not applied; the caller undoes the update (or fails initialisation).
+            self.diverged = true;
+            return Ok(());
         }
         for (l, &k) in slots_l.iter().enumerate() {
             let s = &mut self.st.slots[k];
@@ -542,6 +554,11 @@ impl Frontend {
         self.st.inactive.clear();
         self.proximity(0, 0, 2, self.p.init_nms, false)?;
         self.iterate(it, 1, false)?;
+        if std::mem::take(&mut self.diverged) {
+            return Err(ActorError::failed(
+                "initialisation failed: BA produced non-finite values",
+            ));
+        }
         // Scale normalisation: mean inverse depth becomes 1 / scale_multiplier.
         let all: Vec<f32> = self
             .st
@@ -578,6 +595,9 @@ impl Frontend {
 
     /// The per-keyframe local update (spec §6.9). Returns the first slot whose estimate changed.
     fn update(&mut self, ctx: &mut Ctx) -> Result<usize, ActorError> {
+        // Kept to undo the whole update when the new keyframe turns out lost.
+        let before = self.st.clone();
+        self.diverged = false;
         let max_age = self.p.max_age;
         let mut k = 0;
         while k < self.st.active.len() {
@@ -605,34 +625,42 @@ impl Frontend {
             .map_or(2, |m| (m + 1).max(2));
         self.iterate(self.p.iters1, t0, true)?;
 
-        // Lost tracking: the new keyframe's edges carry (almost) no weight.
+        // Lost tracking: the new keyframe's edges carry (almost) no weight, their residual
+        // exploded, or BA diverged. The update is undone and the keyframe dropped.
         let newest = t1 - 1;
-        let (mut wsum, mut wcnt) = (0.0f64, 0usize);
-        for e in self
-            .st
-            .active
-            .iter()
-            .filter(|e| e.i == newest || e.j == newest)
-        {
-            wsum += e.weight.iter().map(|&w| w as f64).sum::<f64>();
-            wcnt += e.weight.len();
-        }
-        let wmean = if wcnt > 0 { wsum / wcnt as f64 } else { 0.0 };
-        if wmean < self.p.lost_weight {
-            let prev = self.st.slots[newest - 1].pose;
+        let grid = self.grid()?;
+        let h = edge_health(&grid, &self.st.slots, &self.st.active, newest);
+        let diverged = std::mem::take(&mut self.diverged);
+        if diverged || h.mean_weight < self.p.lost_weight || h.residual > self.p.lost_residual {
+            self.st = before;
             let mut slot = self.remove_slot(newest);
-            slot.pose = prev;
+            let prev = &self.st.slots[newest - 1];
+            slot.pose = prev.pose;
             self.st.lost += 1;
+            match self.st.lost_runs.last_mut() {
+                Some(r) if self.st.last_lost => r.1 = slot.frame,
+                _ => self.st.lost_runs.push((slot.frame, slot.frame)),
+            }
+            self.st.last_lost = true;
             ctx.warn(format!(
-                "frame {}: tracking lost (mean weight {wmean:.4} on the new keyframe), pose propagated from frame {}",
+                "frame {}: tracking lost (mean weight {:.4}, residual {:.2} coarse px{}), keyframe dropped, pose propagated from frame {}",
                 slot.frame,
-                self.st.slots[newest - 1].frame
+                h.mean_weight,
+                h.residual,
+                if diverged { ", BA diverged" } else { "" },
+                prev.frame
             ));
             self.emit_slot(ctx, &slot, KeyframeStatus::Removed)?;
             return Ok(newest);
         }
+        if std::mem::take(&mut self.st.last_lost) {
+            ctx.warn(format!(
+                "frame {}: tracking recovered (relocalised against the last good keyframe, frame {})",
+                self.st.slots[newest].frame,
+                self.st.slots[newest - 1].frame
+            ));
+        }
 
-        let grid = self.grid()?;
         let r = t1 - 2;
         let removable = t1 >= 4
             && frame_distance(&grid, &self.st.slots, t1 - 3, r, self.p.beta)
@@ -754,6 +782,13 @@ impl Actor for Frontend {
                 ));
                 return Ok(());
             }
+        }
+        if self.st.lost > 0 {
+            ctx.warn(format!(
+                "tracking.frontend: tracking lost on {} keyframes (frames {})",
+                self.st.lost,
+                ranges_text(&self.st.lost_runs)
+            ));
         }
         self.emit_from(ctx, 0)
     }

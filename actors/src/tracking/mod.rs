@@ -17,6 +17,8 @@ pub mod graph;
 pub mod kernel_ba;
 pub mod motion_filter;
 pub mod operator;
+pub mod quality;
+pub mod robust;
 pub mod se3;
 #[cfg(test)]
 pub(crate) mod synthetic;

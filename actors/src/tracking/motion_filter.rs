@@ -14,6 +14,8 @@ use hislam_runtime::{Actor, ActorError, BuildCtx, Ctx, ParamError, PortSpec, par
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
+use super::quality::frame_quality;
+
 /// Params of `tracking.motion_filter`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields, default)]
@@ -32,6 +34,20 @@ pub struct MotionFilterParams {
     pub radius: usize,
     /// Emit the last frame as a keyframe at stop (spec: the last frame is always a keyframe).
     pub last_is_keyframe: bool,
+    /// Robustness gate (docs/tracking.md "Robustness"): a frame whose coarse RMS luma gradient
+    /// (intensity in [0, 1] per coarse pixel) is below this has no usable texture (black,
+    /// constant, very dark): it never becomes a keyframe.
+    pub min_texture: f64,
+    /// A frame whose sharpness (`8 · fine / coarse` RMS gradient, ~1 for heavy blur) is below
+    /// this is too blurred to be a keyframe.
+    pub min_sharpness: f64,
+    /// A frame matching fewer than this fraction of the coarse pixels of the last keyframe (LK
+    /// residual test) has no usable flow (noise, or the reference is lost): no keyframe.
+    pub min_matched: f64,
+    /// After this many consecutive well-textured frames that match each other but not the last
+    /// keyframe, the latest becomes a keyframe anyway (re-anchoring after lost tracking); the
+    /// frontend then relocalises it against its last good keyframe or drops it.
+    pub reanchor_after: usize,
 }
 
 impl Default for MotionFilterParams {
@@ -44,6 +60,10 @@ impl Default for MotionFilterParams {
             iters: 6,
             radius: 2,
             last_is_keyframe: true,
+            min_texture: 0.004,
+            min_sharpness: 1.6,
+            min_matched: 0.15,
+            reanchor_after: 3,
         }
     }
 }
@@ -225,12 +245,72 @@ pub fn mean_flow(a: &Gray, b: &Gray, levels: usize, iters: usize, radius: usize)
     }
 }
 
+/// A run of consecutive unusable frames (first, last frame index; counts per cause).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+struct BadRun {
+    first: u64,
+    last: u64,
+    textureless: u64,
+    blurred: u64,
+    unmatched: u64,
+}
+
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 struct MfState {
     reference: Option<Gray>,
+    /// Frame index of the reference (last keyframe).
+    reference_frame: u64,
     keyframes: u64,
-    /// The latest frame that was not a keyframe (emitted at stop as the last frame).
+    /// The latest usable frame that was not a keyframe (emitted at stop as the last frame).
     pending: Option<Message>,
+    /// The open run of unusable frames.
+    bad: Option<BadRun>,
+    /// Previous frame's coarse image when it was textured and sharp but did not match the
+    /// reference, and how many such frames in a row matched their predecessor.
+    unmatched_prev: Option<Gray>,
+    unmatched_streak: usize,
+    /// Frames skipped as unusable over the run.
+    skipped: u64,
+}
+
+/// Why a frame is unusable.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Unusable {
+    Textureless,
+    Blurred,
+    Unmatched,
+}
+
+impl MotionFilter {
+    fn mark_bad(&mut self, frame: u64, why: Unusable) {
+        let r = self.st.bad.get_or_insert(BadRun {
+            first: frame,
+            last: frame,
+            ..BadRun::default()
+        });
+        r.last = frame;
+        match why {
+            Unusable::Textureless => r.textureless += 1,
+            Unusable::Blurred => r.blurred += 1,
+            Unusable::Unmatched => r.unmatched += 1,
+        }
+        self.st.skipped += 1;
+    }
+
+    /// Closes the open run of unusable frames with a warning naming its frames.
+    fn close_bad(&mut self, ctx: &mut Ctx) {
+        if let Some(r) = self.st.bad.take() {
+            ctx.warn(format!(
+                "frames {}-{}: {} unusable frames (textureless {}, blurred {}, no flow match {}), no keyframe taken; their poses are interpolated",
+                r.first,
+                r.last,
+                r.last - r.first + 1,
+                r.textureless,
+                r.blurred,
+                r.unmatched
+            ));
+        }
+    }
 }
 
 /// The motion-filter actor.
@@ -291,16 +371,60 @@ impl Actor for MotionFilter {
             ));
         }
         let g = coarse_gray(frame);
-        let m = match &self.st.reference {
-            None => f64::INFINITY,
-            Some(r) if r.w != g.w || r.h != g.h => {
-                return Err(ActorError::input(
-                    port,
-                    format!("frame {}: image size changed", msg.meta.frame),
-                ));
-            }
-            Some(r) => mean_flow(r, &g, self.p.levels, self.p.iters, self.p.radius).0,
+        if let Some(r) = &self.st.reference
+            && (r.w != g.w || r.h != g.h)
+        {
+            return Err(ActorError::input(
+                port,
+                format!("frame {}: image size changed", msg.meta.frame),
+            ));
+        }
+        let q = frame_quality(frame, &g);
+        let mut why = if (q.coarse_grad as f64) < self.p.min_texture {
+            Some(Unusable::Textureless)
+        } else if (q.sharpness() as f64) < self.p.min_sharpness {
+            Some(Unusable::Blurred)
+        } else {
+            None
         };
+        let mut reanchor = false;
+        let m = match (&self.st.reference, why) {
+            (_, Some(_)) => 0.0,
+            (None, None) => f64::INFINITY,
+            (Some(r), None) => {
+                let (m, cnt) = mean_flow(r, &g, self.p.levels, self.p.iters, self.p.radius);
+                let matched = cnt as f64 / (g.w * g.h).max(1) as f64;
+                if matched < self.p.min_matched {
+                    why = Some(Unusable::Unmatched);
+                    // Consecutive frames that agree with each other but not with the reference:
+                    // the scene is fine, the reference is lost.
+                    let agrees = self.st.unmatched_prev.as_ref().is_some_and(|p| {
+                        let (_, c) = mean_flow(p, &g, self.p.levels, self.p.iters, self.p.radius);
+                        c as f64 / (g.w * g.h).max(1) as f64 >= self.p.min_matched
+                    });
+                    self.st.unmatched_streak = if agrees {
+                        self.st.unmatched_streak + 1
+                    } else {
+                        0
+                    };
+                    self.st.unmatched_prev = Some(g.clone());
+                    if self.p.reanchor_after > 0
+                        && self.st.unmatched_streak >= self.p.reanchor_after
+                    {
+                        reanchor = true;
+                        why = None;
+                    }
+                    m
+                } else {
+                    m
+                }
+            }
+        };
+        let streak = self.st.unmatched_streak;
+        if why.is_none() {
+            self.st.unmatched_prev = None;
+            self.st.unmatched_streak = 0;
+        }
         let th = if self.st.keyframes < self.p.warmup as u64 {
             self.p.init_thresh.unwrap_or(self.p.thresh)
         } else {
@@ -311,9 +435,23 @@ impl Actor for MotionFilter {
             &msg.meta,
             Payload::Scalar(if m.is_finite() { m } else { 0.0 }),
         )?;
-        if m > th {
+        if let Some(w) = why {
+            self.mark_bad(msg.meta.frame, w);
+            return Ok(());
+        }
+        self.close_bad(ctx);
+        if reanchor {
+            ctx.warn(format!(
+                "frame {}: {} textured frames in a row do not match the last keyframe (frame {}); re-anchored on this frame",
+                msg.meta.frame,
+                streak + 1,
+                self.st.reference_frame
+            ));
+        }
+        if m > th || reanchor {
             ctx.emit("keyframes", &msg.meta, Payload::Frame(Arc::clone(frame)))?;
             self.st.reference = Some(g);
+            self.st.reference_frame = msg.meta.frame;
             self.st.keyframes += 1;
             self.st.pending = None;
         } else {
@@ -323,6 +461,13 @@ impl Actor for MotionFilter {
     }
 
     fn stop(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
+        self.close_bad(ctx);
+        if self.st.skipped > 0 {
+            ctx.warn(format!(
+                "tracking.motion_filter: {} unusable frames skipped in total",
+                self.st.skipped
+            ));
+        }
         if self.p.last_is_keyframe
             && let Some(m) = self.st.pending.take()
         {
@@ -471,5 +616,56 @@ mod tests {
         assert!(drive(&mut mf, OUTPUTS, &[("frames", bad)], false).is_err());
         let t: toml::Table = "thresh = -1.0".parse().unwrap();
         assert!(MotionFilter::build(&t, &BuildCtx::default()).is_err());
+    }
+}
+
+#[cfg(test)]
+mod measure {
+    use super::*;
+    #[test]
+    #[ignore]
+    fn measure_quality() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/tum_fr1_rpy");
+        let list = std::fs::read_to_string(dir.join("rgb.txt")).unwrap();
+        let files: Vec<String> = list.lines().filter(|l| !l.starts_with('#')).map(|l| l.split_whitespace().nth(1).unwrap().to_string()).collect();
+        let load = |k: usize| image::open(dir.join(&files[k])).unwrap().to_rgb8();
+        let to_gray = |img: &image::RgbImage| {
+            // 2x2 box to 320x240 then coarse
+            let (w, h) = (img.width() as usize / 2, img.height() as usize / 2);
+            let src = img.as_raw();
+            let mut data = vec![0u8; w * h * 3];
+            for y in 0..h { for x in 0..w { for c in 0..3 {
+                let s: u32 = [(0, 0), (1, 0), (0, 1), (1, 1)].iter().map(|(dx, dy)| src[((2 * y + dy) * 2 * w + 2 * x + dx) * 3 + c] as u32).sum();
+                data[(y * w + x) * 3 + c] = (s / 4) as u8; }}}
+            let f = Frame { image: hislam_msgs::ImageRgb8 { width: w as u32, height: h as u32, data }, camera: crate::tracking::synthetic::camera() };
+            let g = coarse_gray(&f);
+            let q = frame_quality(&f, &g);
+            println!("  quality {:?} sharp {:.3}", q, q.sharpness());
+            g
+        };
+        let stats = |g: &Gray| {
+            let n = g.data.len() as f32;
+            let m = g.data.iter().sum::<f32>() / n;
+            let sd = (g.data.iter().map(|v| (v - m) * (v - m)).sum::<f32>() / n).sqrt();
+            let mut gsum = 0.0f32;
+            for y in 0..g.h as isize { for x in 0..g.w as isize {
+                let gx = 0.5 * (g.at(x + 1, y) - g.at(x - 1, y)); let gy = 0.5 * (g.at(x, y + 1) - g.at(x, y - 1));
+                gsum += gx * gx + gy * gy; }}
+            (m, sd, (gsum / n).sqrt())
+        };
+        let r = to_gray(&load(0));
+        for k in [1usize, 2, 5, 10, 30, 60, 90, 120, 149] {
+            let img = load(k);
+            let mut variants: Vec<(&str, image::RgbImage)> = vec![("good", img.clone())];
+            let mut dark = img.clone(); dark.pixels_mut().for_each(|p| p.0.iter_mut().for_each(|v| *v = (*v as f32 * 0.05).round() as u8)); variants.push(("dark", dark));
+            let blur = image::imageops::blur(&img, 8.0); variants.push(("blur8", blur));
+            let mut s = 1u64; let mut noise = img.clone(); noise.pixels_mut().for_each(|p| p.0.iter_mut().for_each(|v| { s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407); *v = (s >> 56) as u8; })); variants.push(("noise", noise));
+            for (name, v) in variants {
+                let g = to_gray(&v);
+                let (m, sd, gr) = stats(&g);
+                let (mf, cnt) = mean_flow(&r, &g, 3, 6, 2);
+                println!("frame {k} {name}: mean {m:.3} sd {sd:.4} grad {gr:.4} flow {mf:.2} cnt {cnt} of {}", g.data.len());
+            }
+        }
     }
 }
