@@ -34,13 +34,18 @@ pub struct MotionFilterParams {
     pub radius: usize,
     /// Emit the last frame as a keyframe at stop (spec: the last frame is always a keyframe).
     pub last_is_keyframe: bool,
-    /// Robustness gate (docs/tracking.md "Robustness"): a frame whose coarse RMS luma gradient
-    /// (intensity in [0, 1] per coarse pixel) is below this has no usable texture (black,
-    /// constant, very dark): it never becomes a keyframe.
+    /// Robustness gate (docs/tracking.md "Robustness"): coarse luma gradient magnitude
+    /// (intensity in [0, 1] per coarse pixel) above which a coarse pixel counts as textured.
+    pub min_grad: f64,
+    /// A frame with fewer than this fraction of textured coarse pixels (black, constant, very
+    /// dark) never becomes a keyframe.
     pub min_texture: f64,
-    /// A frame whose sharpness (`8 · fine / coarse` RMS gradient, ~1 for heavy blur) is below
-    /// this is too blurred to be a keyframe.
+    /// A frame whose sharpness (median `8 · fine / coarse` gradient over textured pixels, ~1 for
+    /// heavy blur) is below this is too blurred to be a keyframe.
     pub min_sharpness: f64,
+    /// A frame whose sharpness is above this is noise (detail far finer than the coarse grid
+    /// everywhere; sharp natural frames measure 1.7-3.2 on TUM fr1/rpy, uniform noise ~47).
+    pub max_sharpness: f64,
     /// A frame matching fewer than this fraction of the coarse pixels of the last keyframe (LK
     /// residual test) has no usable flow (noise, or the reference is lost): no keyframe.
     pub min_matched: f64,
@@ -60,10 +65,12 @@ impl Default for MotionFilterParams {
             iters: 6,
             radius: 2,
             last_is_keyframe: true,
-            min_texture: 0.004,
-            min_sharpness: 1.6,
-            min_matched: 0.15,
-            reanchor_after: 3,
+            min_grad: 0.005,
+            min_texture: 0.5,
+            min_sharpness: 1.45,
+            max_sharpness: 8.0,
+            min_matched: 0.01,
+            reanchor_after: 2,
         }
     }
 }
@@ -252,6 +259,7 @@ struct BadRun {
     last: u64,
     textureless: u64,
     blurred: u64,
+    noisy: u64,
     unmatched: u64,
 }
 
@@ -278,6 +286,7 @@ struct MfState {
 enum Unusable {
     Textureless,
     Blurred,
+    Noisy,
     Unmatched,
 }
 
@@ -292,6 +301,7 @@ impl MotionFilter {
         match why {
             Unusable::Textureless => r.textureless += 1,
             Unusable::Blurred => r.blurred += 1,
+            Unusable::Noisy => r.noisy += 1,
             Unusable::Unmatched => r.unmatched += 1,
         }
         self.st.skipped += 1;
@@ -301,12 +311,13 @@ impl MotionFilter {
     fn close_bad(&mut self, ctx: &mut Ctx) {
         if let Some(r) = self.st.bad.take() {
             ctx.warn(format!(
-                "frames {}-{}: {} unusable frames (textureless {}, blurred {}, no flow match {}), no keyframe taken; their poses are interpolated",
+                "frames {}-{}: {} unusable frames (textureless {}, blurred {}, noise {}, no flow match {}), no keyframe taken; their poses are interpolated",
                 r.first,
                 r.last,
                 r.last - r.first + 1,
                 r.textureless,
                 r.blurred,
+                r.noisy,
                 r.unmatched
             ));
         }
@@ -379,11 +390,13 @@ impl Actor for MotionFilter {
                 format!("frame {}: image size changed", msg.meta.frame),
             ));
         }
-        let q = frame_quality(frame, &g);
-        let mut why = if (q.coarse_grad as f64) < self.p.min_texture {
+        let q = frame_quality(frame, &g, self.p.min_grad as f32);
+        let mut why = if (q.textured as f64) < self.p.min_texture {
             Some(Unusable::Textureless)
-        } else if (q.sharpness() as f64) < self.p.min_sharpness {
+        } else if (q.sharpness as f64) < self.p.min_sharpness {
             Some(Unusable::Blurred)
+        } else if (q.sharpness as f64) > self.p.max_sharpness {
+            Some(Unusable::Noisy)
         } else {
             None
         };
@@ -537,6 +550,15 @@ mod tests {
         }
     }
 
+    /// The synthetic sine textures have no detail finer than the coarse grid: by the sharpness
+    /// measure they look like heavy blur, so these tests switch the blur test off.
+    fn smooth() -> MotionFilterParams {
+        MotionFilterParams {
+            min_sharpness: 0.0,
+            ..MotionFilterParams::default()
+        }
+    }
+
     #[test]
     fn coarse_lk_recovers_a_known_shift() {
         let a = gray(&textured(0, 0.0, 0.0, false));
@@ -561,7 +583,7 @@ mod tests {
         let frames: Vec<(&str, Message)> = (0..11u64)
             .map(|k| ("frames", textured(k, 8.0 * k as f64, 0.0, false)))
             .collect();
-        let mut mf = MotionFilter::new(MotionFilterParams::default());
+        let mut mf = MotionFilter::new(smooth());
         let run = drive(&mut mf, OUT, &frames, true).unwrap();
         let kf: Vec<u64> = run
             .emitted
@@ -582,9 +604,9 @@ mod tests {
         assert!((motion[1] - 1.0).abs() < 0.25, "{motion:?}");
 
         // Snapshot mid-stream and continue: same outputs.
-        let mut a = MotionFilter::new(MotionFilterParams::default());
+        let mut a = MotionFilter::new(smooth());
         let r1 = drive(&mut a, OUT, &frames[..5], false).unwrap();
-        let mut b = MotionFilter::new(MotionFilterParams::default());
+        let mut b = MotionFilter::new(smooth());
         b.restore(&a.snapshot().unwrap()).unwrap();
         let r2 = drive(&mut b, OUT, &frames[5..], true).unwrap();
         let mut joined = r1.emitted;
@@ -597,10 +619,9 @@ mod tests {
         let frames: Vec<(&str, Message)> = (0..4u64)
             .map(|k| ("frames", textured(k, 0.0, 0.0, true)))
             .collect();
-        let mut mf = MotionFilter::new(MotionFilterParams {
-            last_is_keyframe: false,
-            ..MotionFilterParams::default()
-        });
+        // Textureless frames are never keyframes, not even the first or the last one, and the
+        // run of them is named in a warning.
+        let mut mf = MotionFilter::new(MotionFilterParams::default());
         let run = drive(&mut mf, OUTPUTS, &frames, true).unwrap();
         let kf: Vec<u64> = run
             .emitted
@@ -608,7 +629,26 @@ mod tests {
             .filter(|e| e.port == 0)
             .map(|e| e.frame)
             .collect();
-        assert_eq!(kf, vec![0]);
+        assert_eq!(kf, Vec::<u64>::new());
+        assert!(
+            run.warnings
+                .iter()
+                .any(|w| w.starts_with("frames 0-3: 4 unusable frames (textureless 4")),
+            "{:?}",
+            run.warnings
+        );
+        // Textured frames after them: the first one becomes the first keyframe.
+        let mut mf = MotionFilter::new(smooth());
+        let mut seq = frames.clone();
+        seq.extend((4..6u64).map(|k| ("frames", textured(k, 8.0 * k as f64, 0.0, false))));
+        let run = drive(&mut mf, OUTPUTS, &seq, true).unwrap();
+        let kf: Vec<u64> = run
+            .emitted
+            .iter()
+            .filter(|e| e.port == 0)
+            .map(|e| e.frame)
+            .collect();
+        assert_eq!(kf, vec![4, 5]);
         let mut bad = textured(0, 0.0, 0.0, false);
         if let Payload::Frame(f) = &mut bad.payload {
             Arc::make_mut(f).image.width = 10;
@@ -616,56 +656,5 @@ mod tests {
         assert!(drive(&mut mf, OUTPUTS, &[("frames", bad)], false).is_err());
         let t: toml::Table = "thresh = -1.0".parse().unwrap();
         assert!(MotionFilter::build(&t, &BuildCtx::default()).is_err());
-    }
-}
-
-#[cfg(test)]
-mod measure {
-    use super::*;
-    #[test]
-    #[ignore]
-    fn measure_quality() {
-        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/tum_fr1_rpy");
-        let list = std::fs::read_to_string(dir.join("rgb.txt")).unwrap();
-        let files: Vec<String> = list.lines().filter(|l| !l.starts_with('#')).map(|l| l.split_whitespace().nth(1).unwrap().to_string()).collect();
-        let load = |k: usize| image::open(dir.join(&files[k])).unwrap().to_rgb8();
-        let to_gray = |img: &image::RgbImage| {
-            // 2x2 box to 320x240 then coarse
-            let (w, h) = (img.width() as usize / 2, img.height() as usize / 2);
-            let src = img.as_raw();
-            let mut data = vec![0u8; w * h * 3];
-            for y in 0..h { for x in 0..w { for c in 0..3 {
-                let s: u32 = [(0, 0), (1, 0), (0, 1), (1, 1)].iter().map(|(dx, dy)| src[((2 * y + dy) * 2 * w + 2 * x + dx) * 3 + c] as u32).sum();
-                data[(y * w + x) * 3 + c] = (s / 4) as u8; }}}
-            let f = Frame { image: hislam_msgs::ImageRgb8 { width: w as u32, height: h as u32, data }, camera: crate::tracking::synthetic::camera() };
-            let g = coarse_gray(&f);
-            let q = frame_quality(&f, &g);
-            println!("  quality {:?} sharp {:.3}", q, q.sharpness());
-            g
-        };
-        let stats = |g: &Gray| {
-            let n = g.data.len() as f32;
-            let m = g.data.iter().sum::<f32>() / n;
-            let sd = (g.data.iter().map(|v| (v - m) * (v - m)).sum::<f32>() / n).sqrt();
-            let mut gsum = 0.0f32;
-            for y in 0..g.h as isize { for x in 0..g.w as isize {
-                let gx = 0.5 * (g.at(x + 1, y) - g.at(x - 1, y)); let gy = 0.5 * (g.at(x, y + 1) - g.at(x, y - 1));
-                gsum += gx * gx + gy * gy; }}
-            (m, sd, (gsum / n).sqrt())
-        };
-        let r = to_gray(&load(0));
-        for k in [1usize, 2, 5, 10, 30, 60, 90, 120, 149] {
-            let img = load(k);
-            let mut variants: Vec<(&str, image::RgbImage)> = vec![("good", img.clone())];
-            let mut dark = img.clone(); dark.pixels_mut().for_each(|p| p.0.iter_mut().for_each(|v| *v = (*v as f32 * 0.05).round() as u8)); variants.push(("dark", dark));
-            let blur = image::imageops::blur(&img, 8.0); variants.push(("blur8", blur));
-            let mut s = 1u64; let mut noise = img.clone(); noise.pixels_mut().for_each(|p| p.0.iter_mut().for_each(|v| { s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407); *v = (s >> 56) as u8; })); variants.push(("noise", noise));
-            for (name, v) in variants {
-                let g = to_gray(&v);
-                let (m, sd, gr) = stats(&g);
-                let (mf, cnt) = mean_flow(&r, &g, 3, 6, 2);
-                println!("frame {k} {name}: mean {m:.3} sd {sd:.4} grad {gr:.4} flow {mf:.2} cnt {cnt} of {}", g.data.len());
-            }
-        }
     }
 }
