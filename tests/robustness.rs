@@ -166,7 +166,15 @@ fn run(dir: &Path) -> Outcome {
     );
     std::fs::write(dir.join("graph.toml"), graph).unwrap();
     let o = Command::new(BIN)
-        .args(["run", "--graph", "graph.toml", "--out", "out", "--quiet", "data"])
+        .args([
+            "run",
+            "--graph",
+            "graph.toml",
+            "--out",
+            "out",
+            "--quiet",
+            "data",
+        ])
         .current_dir(dir)
         .output()
         .unwrap();
@@ -290,7 +298,7 @@ fn bad_frames_are_skipped_reported_and_do_not_corrupt_the_trajectory() {
         o.keyframes, o.warnings
     );
     assert!(
-        a_bad < a_clean + 0.02,
+        a_bad < a_clean + 0.01,
         "ATE on the good frames {a_bad:.4} m vs clean run {a_clean:.4} m"
     );
 
@@ -308,7 +316,7 @@ fn bad_frames_are_skipped_reported_and_do_not_corrupt_the_trajectory() {
         o.keyframes, o.warnings
     );
     assert!(
-        a_bad < a_clean + 0.02,
+        a_bad < a_clean + 0.01,
         "ATE on the good frames {a_bad:.4} m vs clean run {a_clean:.4} m"
     );
 }

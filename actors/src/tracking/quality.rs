@@ -25,7 +25,8 @@ pub struct FrameQuality {
 pub fn frame_quality(frame: &Frame, coarse: &Gray, min_grad: f32) -> FrameQuality {
     let (w, h) = (frame.image.width as usize, frame.image.height as usize);
     let px = &frame.image.data;
-    if px.len() != w * h * 3 || coarse.w < 3 || coarse.h < 3 || coarse.w * 8 > w || coarse.h * 8 > h {
+    if px.len() != w * h * 3 || coarse.w < 3 || coarse.h < 3 || coarse.w * 8 > w || coarse.h * 8 > h
+    {
         return FrameQuality {
             textured: 0.0,
             sharpness: 0.0,
