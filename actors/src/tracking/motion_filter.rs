@@ -3,9 +3,15 @@
 //! Each frame is reduced to a coarse grey image (1/8 resolution, box average of luma), and a dense
 //! pyramidal Lucas-Kanade flow from the last keyframe's coarse image is estimated. `m_t` is the
 //! mean flow magnitude in coarse pixels over the pixels whose LK system is well conditioned. A frame
-//! becomes a keyframe when `m_t > thresh` (or `init_thresh` before `warmup` keyframes), the first
+//! becomes a keyframe when `m_t > thresh` (or `init_thresh` before `warmup` keyframes), the first usable
 //! frame always, and the last frame at `stop()`. Frames without texture yield `m_t = 0` (no
 //! keyframe). This built-in flow is used until the dense flow of `kernels/flow` lands.
+//!
+//! Robustness gate (docs/tracking.md "Robustness"): a frame without texture, too blurred, pure
+//! noise ([`super::quality`]) or without usable flow against the last keyframe is never a keyframe
+//! (that includes the first and the last frame); each run of such frames is one summary warning
+//! naming its frame range. Consecutive frames that match each other but not the last keyframe
+//! re-anchor the reference (`reanchor_after`).
 
 use std::sync::Arc;
 
@@ -427,10 +433,8 @@ impl Actor for MotionFilter {
                         reanchor = true;
                         why = None;
                     }
-                    m
-                } else {
-                    m
                 }
+                m
             }
         };
         let streak = self.st.unmatched_streak;
