@@ -72,3 +72,104 @@ pub fn frame_quality(frame: &Frame, coarse: &Gray, min_grad: f32) -> FrameQualit
         sharpness,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use hislam_msgs::ImageRgb8;
+
+    use super::*;
+    use crate::tracking::motion_filter::{MotionFilterParams, coarse_gray};
+    use crate::tracking::synthetic::camera;
+
+    /// TUM fr1/rpy frame `k` at 320x240 (2x2 box), with `f` applied to every 640x480 byte.
+    fn tum(k: usize, f: &dyn Fn(usize, u8) -> u8) -> Frame {
+        let dir =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/tum_fr1_rpy");
+        let list = std::fs::read_to_string(dir.join("rgb.txt")).unwrap();
+        let name = list
+            .lines()
+            .filter(|l| !l.starts_with('#'))
+            .nth(k)
+            .and_then(|l| l.split_whitespace().nth(1))
+            .unwrap()
+            .to_string();
+        let img = image::open(dir.join(name)).unwrap().to_rgb8();
+        let src: Vec<u8> = img
+            .as_raw()
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| f(i, v))
+            .collect();
+        let (w, h) = (img.width() as usize / 2, img.height() as usize / 2);
+        let mut data = vec![0u8; w * h * 3];
+        for y in 0..h {
+            for x in 0..w {
+                for c in 0..3 {
+                    let s: u32 = [(0, 0), (1, 0), (0, 1), (1, 1)]
+                        .iter()
+                        .map(|(dx, dy)| src[((2 * y + dy) * 2 * w + 2 * x + dx) * 3 + c] as u32)
+                        .sum();
+                    data[(y * w + x) * 3 + c] = (s / 4) as u8;
+                }
+            }
+        }
+        Frame {
+            image: ImageRgb8 {
+                width: w as u32,
+                height: h as u32,
+                data,
+            },
+            camera: camera(),
+        }
+    }
+
+    fn blur(f: &Frame, r: isize) -> Frame {
+        let (w, h) = (f.image.width as isize, f.image.height as isize);
+        let mut out = f.clone();
+        for y in 0..h {
+            for x in 0..w {
+                for c in 0..3 {
+                    let (mut s, mut n) = (0u32, 0u32);
+                    for dy in -r..=r {
+                        for dx in -r..=r {
+                            let (xx, yy) = ((x + dx).clamp(0, w - 1), (y + dy).clamp(0, h - 1));
+                            s += f.image.data[((yy * w + xx) * 3 + c) as usize] as u32;
+                            n += 1;
+                        }
+                    }
+                    out.image.data[((y * w + x) * 3 + c) as usize] = (s / n) as u8;
+                }
+            }
+        }
+        out
+    }
+
+    /// Real frames pass the default gate; dark, constant, blurred and noise versions fail the
+    /// test meant for them.
+    #[test]
+    fn default_gate_separates_real_frames_from_bad_ones() {
+        let p = MotionFilterParams::default();
+        let q = |f: &Frame| frame_quality(f, &coarse_gray(f), p.min_grad as f32);
+        for k in [0, 40, 80] {
+            let good = q(&tum(k, &|_, v| v));
+            assert!(good.textured as f64 >= p.min_texture, "frame {k}: {good:?}");
+            assert!(
+                (p.min_sharpness..=p.max_sharpness).contains(&(good.sharpness as f64)),
+                "frame {k}: {good:?}"
+            );
+            let dark = q(&tum(k, &|_, v| (v as f32 * 0.05).round() as u8));
+            assert!((dark.textured as f64) < p.min_texture, "dark {k}: {dark:?}");
+            let grey = q(&tum(k, &|_, _| 128));
+            assert!(grey.textured == 0.0, "grey {k}: {grey:?}");
+            let b = q(&blur(&tum(k, &|_, v| v), 6));
+            assert!((b.sharpness as f64) < p.min_sharpness, "blur {k}: {b:?}");
+            let noise = q(&tum(k, &|i, _| {
+                ((i as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 56) as u8
+            }));
+            assert!(
+                (noise.sharpness as f64) > p.max_sharpness,
+                "noise {k}: {noise:?}"
+            );
+        }
+    }
+}
