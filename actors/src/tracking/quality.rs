@@ -164,7 +164,11 @@ mod tests {
             let b = q(&blur(&tum(k, &|_, v| v), 6));
             assert!((b.sharpness as f64) < p.min_sharpness, "blur {k}: {b:?}");
             let noise = q(&tum(k, &|i, _| {
-                ((i as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 56) as u8
+                // splitmix64 of the byte index: white noise.
+                let mut z = (i as u64).wrapping_add(0x9E37_79B9_7F4A_7C15);
+                z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+                z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+                ((z ^ (z >> 31)) >> 56) as u8
             }));
             assert!(
                 (noise.sharpness as f64) > p.max_sharpness,
