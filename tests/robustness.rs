@@ -56,8 +56,8 @@ fn box_blur(img: &mut image::RgbImage, r: i64) {
                         (x, (y + d).clamp(0, h - 1))
                     };
                     let p = src.get_pixel(xx as u32, yy as u32).0;
-                    for c in 0..3 {
-                        s[c] += p[c] as u32;
+                    for (sc, &pc) in s.iter_mut().zip(&p) {
+                        *sc += pc as u32;
                     }
                     n += 1;
                 }
