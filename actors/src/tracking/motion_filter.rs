@@ -3,9 +3,15 @@
 //! Each frame is reduced to a coarse grey image (1/8 resolution, box average of luma), and a dense
 //! pyramidal Lucas-Kanade flow from the last keyframe's coarse image is estimated. `m_t` is the
 //! mean flow magnitude in coarse pixels over the pixels whose LK system is well conditioned. A frame
-//! becomes a keyframe when `m_t > thresh` (or `init_thresh` before `warmup` keyframes), the first
+//! becomes a keyframe when `m_t > thresh` (or `init_thresh` before `warmup` keyframes), the first usable
 //! frame always, and the last frame at `stop()`. Frames without texture yield `m_t = 0` (no
 //! keyframe). This built-in flow is used until the dense flow of `kernels/flow` lands.
+//!
+//! Robustness gate (docs/tracking.md "Robustness"): a frame without texture, too blurred, pure
+//! noise ([`super::quality`]) or without usable flow against the last keyframe is never a keyframe
+//! (that includes the first and the last frame); each run of such frames is one summary warning
+//! naming its frame range. Consecutive frames that match each other but not the last keyframe
+//! re-anchor the reference (`reanchor_after`).
 
 use std::sync::Arc;
 
@@ -13,6 +19,8 @@ use hislam_msgs::{Frame, Message, MsgType, Payload};
 use hislam_runtime::{Actor, ActorError, BuildCtx, Ctx, ParamError, PortSpec, parse_params};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
+
+use super::quality::frame_quality;
 
 /// Params of `tracking.motion_filter`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
@@ -32,6 +40,25 @@ pub struct MotionFilterParams {
     pub radius: usize,
     /// Emit the last frame as a keyframe at stop (spec: the last frame is always a keyframe).
     pub last_is_keyframe: bool,
+    /// Robustness gate (docs/tracking.md "Robustness"): coarse luma gradient magnitude
+    /// (intensity in [0, 1] per coarse pixel) above which a coarse pixel counts as textured.
+    pub min_grad: f64,
+    /// A frame with fewer than this fraction of textured coarse pixels (black, constant, very
+    /// dark) never becomes a keyframe.
+    pub min_texture: f64,
+    /// A frame whose sharpness (median `8 · fine / coarse` gradient over textured pixels, ~1 for
+    /// heavy blur) is below this is too blurred to be a keyframe.
+    pub min_sharpness: f64,
+    /// A frame whose sharpness is above this is noise (detail far finer than the coarse grid
+    /// everywhere; sharp natural frames measure 1.7-3.2 on TUM fr1/rpy, uniform noise ~47).
+    pub max_sharpness: f64,
+    /// A frame matching fewer than this fraction of the coarse pixels of the last keyframe (LK
+    /// residual test) has no usable flow (noise, or the reference is lost): no keyframe.
+    pub min_matched: f64,
+    /// After this many consecutive well-textured frames that match each other but not the last
+    /// keyframe, the latest becomes a keyframe anyway (re-anchoring after lost tracking); the
+    /// frontend then relocalises it against its last good keyframe or drops it.
+    pub reanchor_after: usize,
 }
 
 impl Default for MotionFilterParams {
@@ -44,6 +71,12 @@ impl Default for MotionFilterParams {
             iters: 6,
             radius: 2,
             last_is_keyframe: true,
+            min_grad: 0.005,
+            min_texture: 0.5,
+            min_sharpness: 1.45,
+            max_sharpness: 8.0,
+            min_matched: 0.01,
+            reanchor_after: 2,
         }
     }
 }
@@ -225,12 +258,76 @@ pub fn mean_flow(a: &Gray, b: &Gray, levels: usize, iters: usize, radius: usize)
     }
 }
 
+/// A run of consecutive unusable frames (first, last frame index; counts per cause).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+struct BadRun {
+    first: u64,
+    last: u64,
+    textureless: u64,
+    blurred: u64,
+    noisy: u64,
+    unmatched: u64,
+}
+
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 struct MfState {
     reference: Option<Gray>,
+    /// Frame index of the reference (last keyframe).
+    reference_frame: u64,
     keyframes: u64,
-    /// The latest frame that was not a keyframe (emitted at stop as the last frame).
+    /// The latest usable frame that was not a keyframe (emitted at stop as the last frame).
     pending: Option<Message>,
+    /// The open run of unusable frames.
+    bad: Option<BadRun>,
+    /// Previous frame's coarse image when it was textured and sharp but did not match the
+    /// reference, and how many such frames in a row matched their predecessor.
+    unmatched_prev: Option<Gray>,
+    unmatched_streak: usize,
+    /// Frames skipped as unusable over the run.
+    skipped: u64,
+}
+
+/// Why a frame is unusable.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Unusable {
+    Textureless,
+    Blurred,
+    Noisy,
+    Unmatched,
+}
+
+impl MotionFilter {
+    fn mark_bad(&mut self, frame: u64, why: Unusable) {
+        let r = self.st.bad.get_or_insert(BadRun {
+            first: frame,
+            last: frame,
+            ..BadRun::default()
+        });
+        r.last = frame;
+        match why {
+            Unusable::Textureless => r.textureless += 1,
+            Unusable::Blurred => r.blurred += 1,
+            Unusable::Noisy => r.noisy += 1,
+            Unusable::Unmatched => r.unmatched += 1,
+        }
+        self.st.skipped += 1;
+    }
+
+    /// Closes the open run of unusable frames with a warning naming its frames.
+    fn close_bad(&mut self, ctx: &mut Ctx) {
+        if let Some(r) = self.st.bad.take() {
+            ctx.warn(format!(
+                "frames {}-{}: {} unusable frames (textureless {}, blurred {}, noise {}, no flow match {}), no keyframe taken; their poses are interpolated",
+                r.first,
+                r.last,
+                r.last - r.first + 1,
+                r.textureless,
+                r.blurred,
+                r.noisy,
+                r.unmatched
+            ));
+        }
+    }
 }
 
 /// The motion-filter actor.
@@ -291,16 +388,60 @@ impl Actor for MotionFilter {
             ));
         }
         let g = coarse_gray(frame);
-        let m = match &self.st.reference {
-            None => f64::INFINITY,
-            Some(r) if r.w != g.w || r.h != g.h => {
-                return Err(ActorError::input(
-                    port,
-                    format!("frame {}: image size changed", msg.meta.frame),
-                ));
-            }
-            Some(r) => mean_flow(r, &g, self.p.levels, self.p.iters, self.p.radius).0,
+        if let Some(r) = &self.st.reference
+            && (r.w != g.w || r.h != g.h)
+        {
+            return Err(ActorError::input(
+                port,
+                format!("frame {}: image size changed", msg.meta.frame),
+            ));
+        }
+        let q = frame_quality(frame, &g, self.p.min_grad as f32);
+        let mut why = if (q.textured as f64) < self.p.min_texture {
+            Some(Unusable::Textureless)
+        } else if (q.sharpness as f64) < self.p.min_sharpness {
+            Some(Unusable::Blurred)
+        } else if (q.sharpness as f64) > self.p.max_sharpness {
+            Some(Unusable::Noisy)
+        } else {
+            None
         };
+        let mut reanchor = false;
+        let m = match (&self.st.reference, why) {
+            (_, Some(_)) => 0.0,
+            (None, None) => f64::INFINITY,
+            (Some(r), None) => {
+                let (m, cnt) = mean_flow(r, &g, self.p.levels, self.p.iters, self.p.radius);
+                let matched = cnt as f64 / (g.w * g.h).max(1) as f64;
+                if matched < self.p.min_matched {
+                    why = Some(Unusable::Unmatched);
+                    // Consecutive frames that agree with each other but not with the reference:
+                    // the scene is fine, the reference is lost.
+                    let agrees = self.st.unmatched_prev.as_ref().is_some_and(|p| {
+                        let (_, c) = mean_flow(p, &g, self.p.levels, self.p.iters, self.p.radius);
+                        c as f64 / (g.w * g.h).max(1) as f64 >= self.p.min_matched
+                    });
+                    self.st.unmatched_streak = if agrees {
+                        self.st.unmatched_streak + 1
+                    } else {
+                        0
+                    };
+                    self.st.unmatched_prev = Some(g.clone());
+                    if self.p.reanchor_after > 0
+                        && self.st.unmatched_streak >= self.p.reanchor_after
+                    {
+                        reanchor = true;
+                        why = None;
+                    }
+                }
+                m
+            }
+        };
+        let streak = self.st.unmatched_streak;
+        if why.is_none() {
+            self.st.unmatched_prev = None;
+            self.st.unmatched_streak = 0;
+        }
         let th = if self.st.keyframes < self.p.warmup as u64 {
             self.p.init_thresh.unwrap_or(self.p.thresh)
         } else {
@@ -311,9 +452,23 @@ impl Actor for MotionFilter {
             &msg.meta,
             Payload::Scalar(if m.is_finite() { m } else { 0.0 }),
         )?;
-        if m > th {
+        if let Some(w) = why {
+            self.mark_bad(msg.meta.frame, w);
+            return Ok(());
+        }
+        self.close_bad(ctx);
+        if reanchor {
+            ctx.warn(format!(
+                "frame {}: {} textured frames in a row do not match the last keyframe (frame {}); re-anchored on this frame",
+                msg.meta.frame,
+                streak + 1,
+                self.st.reference_frame
+            ));
+        }
+        if m > th || reanchor {
             ctx.emit("keyframes", &msg.meta, Payload::Frame(Arc::clone(frame)))?;
             self.st.reference = Some(g);
+            self.st.reference_frame = msg.meta.frame;
             self.st.keyframes += 1;
             self.st.pending = None;
         } else {
@@ -323,6 +478,13 @@ impl Actor for MotionFilter {
     }
 
     fn stop(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
+        self.close_bad(ctx);
+        if self.st.skipped > 0 {
+            ctx.warn(format!(
+                "tracking.motion_filter: {} unusable frames skipped in total",
+                self.st.skipped
+            ));
+        }
         if self.p.last_is_keyframe
             && let Some(m) = self.st.pending.take()
         {
@@ -392,6 +554,15 @@ mod tests {
         }
     }
 
+    /// The synthetic sine textures have no detail finer than the coarse grid: by the sharpness
+    /// measure they look like heavy blur, so these tests switch the blur test off.
+    fn smooth() -> MotionFilterParams {
+        MotionFilterParams {
+            min_sharpness: 0.0,
+            ..MotionFilterParams::default()
+        }
+    }
+
     #[test]
     fn coarse_lk_recovers_a_known_shift() {
         let a = gray(&textured(0, 0.0, 0.0, false));
@@ -416,7 +587,7 @@ mod tests {
         let frames: Vec<(&str, Message)> = (0..11u64)
             .map(|k| ("frames", textured(k, 8.0 * k as f64, 0.0, false)))
             .collect();
-        let mut mf = MotionFilter::new(MotionFilterParams::default());
+        let mut mf = MotionFilter::new(smooth());
         let run = drive(&mut mf, OUT, &frames, true).unwrap();
         let kf: Vec<u64> = run
             .emitted
@@ -437,9 +608,9 @@ mod tests {
         assert!((motion[1] - 1.0).abs() < 0.25, "{motion:?}");
 
         // Snapshot mid-stream and continue: same outputs.
-        let mut a = MotionFilter::new(MotionFilterParams::default());
+        let mut a = MotionFilter::new(smooth());
         let r1 = drive(&mut a, OUT, &frames[..5], false).unwrap();
-        let mut b = MotionFilter::new(MotionFilterParams::default());
+        let mut b = MotionFilter::new(smooth());
         b.restore(&a.snapshot().unwrap()).unwrap();
         let r2 = drive(&mut b, OUT, &frames[5..], true).unwrap();
         let mut joined = r1.emitted;
@@ -452,10 +623,9 @@ mod tests {
         let frames: Vec<(&str, Message)> = (0..4u64)
             .map(|k| ("frames", textured(k, 0.0, 0.0, true)))
             .collect();
-        let mut mf = MotionFilter::new(MotionFilterParams {
-            last_is_keyframe: false,
-            ..MotionFilterParams::default()
-        });
+        // Textureless frames are never keyframes, not even the first or the last one, and the
+        // run of them is named in a warning.
+        let mut mf = MotionFilter::new(MotionFilterParams::default());
         let run = drive(&mut mf, OUTPUTS, &frames, true).unwrap();
         let kf: Vec<u64> = run
             .emitted
@@ -463,7 +633,26 @@ mod tests {
             .filter(|e| e.port == 0)
             .map(|e| e.frame)
             .collect();
-        assert_eq!(kf, vec![0]);
+        assert_eq!(kf, Vec::<u64>::new());
+        assert!(
+            run.warnings
+                .iter()
+                .any(|w| w.starts_with("frames 0-3: 4 unusable frames (textureless 4")),
+            "{:?}",
+            run.warnings
+        );
+        // Textured frames after them: the first one becomes the first keyframe.
+        let mut mf = MotionFilter::new(smooth());
+        let mut seq = frames.clone();
+        seq.extend((4..6u64).map(|k| ("frames", textured(k, 8.0 * k as f64, 0.0, false))));
+        let run = drive(&mut mf, OUTPUTS, &seq, true).unwrap();
+        let kf: Vec<u64> = run
+            .emitted
+            .iter()
+            .filter(|e| e.port == 0)
+            .map(|e| e.frame)
+            .collect();
+        assert_eq!(kf, vec![4, 5]);
         let mut bad = textured(0, 0.0, 0.0, false);
         if let Payload::Frame(f) = &mut bad.payload {
             Arc::make_mut(f).image.width = 10;
