@@ -88,6 +88,12 @@ enum Cmd {
         /// every encoded frame) or all (also RawImage of every decoded frame: large).
         #[arg(long, default_value = "compressed")]
         foxglove: String,
+        /// Chunk compression of the recording: zstd-N (level N), lz4 or none. The recorder
+        /// thread's CPU time on the default graph is about 30 % (zstd-1), 10 % (lz4) and 3 %
+        /// (none) of the run's wall time on 2 cores, for files of 72 %, 80 % and 102 % of the
+        /// message bytes (docs/benchmarks.md, "Recorder").
+        #[arg(long, default_value = "zstd-1")]
+        compression: String,
         /// Output directory (summary.json, sink outputs).
         #[arg(long, default_value = "out")]
         out: PathBuf,
@@ -322,6 +328,7 @@ fn real_main() -> anyhow::Result<()> {
             graph,
             record,
             foxglove,
+            compression,
             out,
             seed,
             executor,
@@ -330,10 +337,13 @@ fn real_main() -> anyhow::Result<()> {
         } => {
             let g = load_graph(&graph, &reg)?;
             let seed = seed.unwrap_or(g.seed);
-            let rec_opts = RecordOptions {
-                foxglove: foxglove.parse().map_err(|e| anyhow!("--foxglove: {e}"))?,
-                ..RecordOptions::default()
-            };
+            let rec_opts = record_setting(
+                &compression,
+                &RecordOptions {
+                    foxglove: foxglove.parse().map_err(|e| anyhow!("--foxglove: {e}"))?,
+                    ..RecordOptions::default()
+                },
+            )?;
             let build = BuildCtx {
                 graph_dir: g.dir.clone(),
                 input: input.clone(),

@@ -792,7 +792,7 @@ fn foxglove_image_channels_are_readable_and_ignored_by_replay() {
                 other => panic!("{other:?}"),
             };
             assert_eq!(v["format"], want.format.as_str());
-            assert_eq!(b64_decode(v["data"].as_str().unwrap()), want.data);
+            assert_eq!(b64_decode(v["data"].as_str().unwrap()), want.data.as_ref());
             let ns = frames[n_ci].msg.meta.stamp_ns as u64;
             assert_eq!(v["timestamp"]["sec"], ns / 1_000_000_000);
             assert_eq!(v["timestamp"]["nsec"], ns % 1_000_000_000);
@@ -808,7 +808,10 @@ fn foxglove_image_channels_are_readable_and_ignored_by_replay() {
             assert_eq!(v["width"], want.image.width);
             assert_eq!(v["height"], want.image.height);
             assert_eq!(v["step"], want.image.width * 3);
-            assert_eq!(b64_decode(v["data"].as_str().unwrap()), want.image.data);
+            assert_eq!(
+                b64_decode(v["data"].as_str().unwrap()),
+                want.image.data.as_ref()
+            );
             n_ri += 1;
         }
     }

@@ -596,7 +596,9 @@ fn writer_loop(
                 bytes_since += text.len();
             }
             Event::EndOfInput { counter, actor } => {
-                let Some(ch) = chans.inputs[actor] else { continue };
+                let Some(ch) = chans.inputs[actor] else {
+                    continue;
+                };
                 let rec = InputRecord::end_of_input();
                 let data = serde_json::to_vec(&rec).map_err(|e| RecordError::Format {
                     path: path.to_path_buf(),
