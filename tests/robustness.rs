@@ -218,7 +218,7 @@ fn ate(o: &Outcome, keep: &dyn Fn(usize) -> bool) -> f64 {
         .iter()
         .enumerate()
         .filter(|(k, _)| keep(*k))
-        .map(|(_, p)| p.clone())
+        .map(|(_, p)| *p)
         .collect();
     evaluate(&o.gt, &est, Align::Sim3, 0.02).unwrap().rmse
 }

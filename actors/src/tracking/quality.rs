@@ -117,7 +117,7 @@ mod tests {
             image: ImageRgb8 {
                 width: w as u32,
                 height: h as u32,
-                data,
+                data: data.into(),
             },
             camera: camera(),
         }
@@ -137,7 +137,7 @@ mod tests {
                             n += 1;
                         }
                     }
-                    out.image.data[((y * w + x) * 3 + c) as usize] = (s / n) as u8;
+                    out.image.data.make_mut()[((y * w + x) * 3 + c) as usize] = (s / n) as u8;
                 }
             }
         }
