@@ -88,11 +88,11 @@ enum Cmd {
         /// every encoded frame) or all (also RawImage of every decoded frame: large).
         #[arg(long, default_value = "compressed")]
         foxglove: String,
-        /// Chunk compression of the recording: zstd-N (level N), lz4 or none. The recorder
-        /// thread's CPU time on the default graph is about 30 % (zstd-1), 10 % (lz4) and 3 %
-        /// (none) of the run's wall time on 2 cores, for files of 72 %, 80 % and 102 % of the
-        /// message bytes (docs/benchmarks.md, "Recorder").
-        #[arg(long, default_value = "zstd-1")]
+        /// Chunk compression of the recording: none (default), lz4 or zstd-N (level N). The
+        /// recorder thread's CPU time on the default graph is about 3 % (none), 10 % (lz4) and
+        /// 30 % (zstd-1) of the run's wall time on 2 cores, for files of 102 %, 80 % and 72 % of
+        /// the message bytes (docs/benchmarks.md, "Recorder").
+        #[arg(long, default_value = "none")]
         compression: String,
         /// Output directory (summary.json, sink outputs).
         #[arg(long, default_value = "out")]
@@ -166,7 +166,7 @@ struct BenchArgs {
     reps: usize,
     /// Recorder settings to compare, comma-separated `COMPRESSION[-LEVEL]`: none, lz4, zstd,
     /// zstd-1, zstd-3, ...
-    #[arg(long, default_value = "zstd-1")]
+    #[arg(long, default_value = "none,zstd-1")]
     compression: String,
     /// Chunk size in MiB (a chunk is also finished every 256 messages).
     #[arg(long, default_value_t = 4.0)]

@@ -494,22 +494,44 @@ fn corrupt_and_truncated_recordings_give_clear_errors() {
     assert_no_panic(&o);
     assert!(!o.status.success());
     assert!(text(&o).1.contains("short.mcap"), "{:?}", text(&o));
-    // Cut and damaged at many places: never a panic; either a clean partial verify or an error.
-    for k in 1..40 {
-        let cut = good.len() * k / 40;
-        std::fs::write(d.join("cut.mcap"), &good[..cut]).unwrap();
-        let o = hislam(&["replay", "--verify", "cut.mcap"], &d);
-        assert_no_panic(&o);
-        if o.status.success() {
-            assert!(text(&o).0.contains("0 divergences"), "{:?}", text(&o));
+    // Cut and damaged at many places, in an uncompressed (the default) and a zstd recording:
+    // never a panic; either a clean partial verify or an error. (A damaged chunk size used to
+    // abort inside the mcap reader with "capacity overflow".)
+    let g = graphs().join("pipeline.toml");
+    let o = hislam(
+        &[
+            "run",
+            "--graph",
+            g.to_str().unwrap(),
+            "--record",
+            "good_zstd.mcap",
+            "--compression",
+            "zstd-1",
+            "--out",
+            "out",
+            "--quiet",
+        ],
+        &d,
+    );
+    assert!(o.status.success(), "{:?}", text(&o));
+    let good_zstd = std::fs::read(d.join("good_zstd.mcap")).unwrap();
+    for good in [&good, &good_zstd] {
+        for k in 1..40 {
+            let cut = good.len() * k / 40;
+            std::fs::write(d.join("cut.mcap"), &good[..cut]).unwrap();
+            let o = hislam(&["replay", "--verify", "cut.mcap"], &d);
+            assert_no_panic(&o);
+            if o.status.success() {
+                assert!(text(&o).0.contains("0 divergences"), "{:?}", text(&o));
+            }
+            let mut bad = good.clone();
+            for b in bad.iter_mut().skip(cut).take(64) {
+                *b ^= 0x5a;
+            }
+            std::fs::write(d.join("bad.mcap"), &bad).unwrap();
+            let o = hislam(&["replay", "--verify", "bad.mcap"], &d);
+            assert_no_panic(&o);
         }
-        let mut bad = good.clone();
-        for b in bad.iter_mut().skip(cut).take(64) {
-            *b ^= 0x5a;
-        }
-        std::fs::write(d.join("bad.mcap"), &bad).unwrap();
-        let o = hislam(&["replay", "--verify", "bad.mcap"], &d);
-        assert_no_panic(&o);
     }
 }
 
@@ -917,6 +939,67 @@ fn request_reply_cycle_completes_at_end_of_stream_in_both_executors() {
         "threaded and deterministic outputs differ"
     );
     assert_eq!(outs[0], outs[2], "two threaded runs differ");
+}
+
+/// The requesting actor of a feedback cycle placed in another process: `flush` and
+/// `awaiting_feedback` reach it over the wire (protocol revision 3), so its end-of-input request
+/// is answered exactly as in-process, in both executors. Before revision 3 the remote `ask`
+/// never saw the end of input and sent 40 requests, not 41.
+#[test]
+fn feedback_cycle_with_the_requester_in_another_process_completes() {
+    let d = scratch("reqrep_remote");
+    let text_g = std::fs::read_to_string(graphs().join("request_reply.toml")).unwrap();
+    let remote = text_g.replace(
+        "id = \"ask\"\ntype = \"test.ask\"\n",
+        "id = \"ask\"\ntype = \"test.ask\"\nprocess = \"worker\"\n",
+    );
+    assert_ne!(remote, text_g);
+    std::fs::write(d.join("remote.toml"), remote).unwrap();
+    std::fs::copy(graphs().join("request_reply.toml"), d.join("local.toml")).unwrap();
+    let mut outs = Vec::new();
+    for (g, ex) in [
+        ("local.toml", "threaded"),
+        ("remote.toml", "threaded"),
+        ("remote.toml", "deterministic"),
+    ] {
+        let o = hislam(
+            &[
+                "run",
+                "--graph",
+                g,
+                "--executor",
+                ex,
+                "--record",
+                "r.mcap",
+                "--out",
+                "out",
+                "--quiet",
+            ],
+            &d,
+        );
+        assert_no_panic(&o);
+        assert!(o.status.success(), "{g} {ex}: {:?}", text(&o));
+        let rec = record::read(&d.join("r.mcap")).unwrap();
+        let out: Vec<Vec<u8>> = rec.topics["ask.out"]
+            .iter()
+            .map(|m| m.data.clone())
+            .collect();
+        assert_eq!(out.len(), 41, "{g} {ex}");
+        assert_eq!(
+            rec.topics["ask.count"][0].msg.payload,
+            hislam_msgs::Payload::Scalar(41.0),
+            "{g} {ex}"
+        );
+        let o = hislam(&["replay", "--verify", "r.mcap"], &d);
+        assert!(o.status.success(), "{g} {ex}: {:?}", text(&o));
+        assert!(text(&o).0.contains("0 divergences"), "{:?}", text(&o));
+        outs.push(out);
+    }
+    assert_eq!(outs[0], outs[1], "remote and local outputs differ");
+    assert_eq!(
+        outs[0], outs[2],
+        "remote deterministic and local outputs differ"
+    );
 }
 
 /// The default graph with one flow shard in another process (iceoryx2) on the first 30 frames of

@@ -133,9 +133,12 @@ impl std::str::FromStr for FoxgloveImages {
 
 impl Default for RecordOptions {
     fn default() -> Self {
-        // Measured with `hislam bench recorder` on the default graph (docs/benchmarks.md).
+        // Measured with `hislam bench recorder` on the default graph (docs/benchmarks.md): zstd
+        // level 1 costs about 30 % of a 2-core run's wall time for a file 28 % smaller, lz4 10 %
+        // for 20 % smaller (decoded camera frames and flow grids compress poorly); only no
+        // compression keeps the recorder under 5 %. Users who want smaller files pick zstd.
         RecordOptions {
-            compression: Compression::Zstd,
+            compression: Compression::None,
             level: 1,
             flush_every: 256,
             flush_bytes: 4 << 20,
@@ -714,6 +717,61 @@ pub fn read(path: &Path) -> Result<Recording, RecordError> {
 
 /// [`read`], keeping only the output topics for which `keep(topic)` holds (input-order records
 /// are kept, other messages are skipped undecoded).
+/// Largest uncompressed chunk size accepted when reading (bytes). The recorder writes 4 MiB chunks;
+/// a larger declared size than this means a damaged length field.
+const MAX_CHUNK_UNCOMPRESSED: u64 = 1 << 30;
+
+/// Walks the top-level MCAP records of `bytes` (after the 8-byte magic) and returns how many bytes
+/// can be handed to the mcap reader: everything before the first chunk whose header is damaged
+/// (declared uncompressed size above [`MAX_CHUNK_UNCOMPRESSED`], or, for an uncompressed chunk,
+/// different from its stored size), with the reason. A record that runs past the end of the file is
+/// left to the reader, which reports it as truncation.
+fn plausible_prefix(bytes: &[u8]) -> (usize, Option<String>) {
+    const CHUNK_OPCODE: u8 = 0x06;
+    let u64_at = |at: usize| -> Option<u64> {
+        bytes
+            .get(at..at + 8)
+            .map(|b| u64::from_le_bytes(b.try_into().unwrap_or([0; 8])))
+    };
+    let u32_at = |at: usize| -> Option<u32> {
+        bytes
+            .get(at..at + 4)
+            .map(|b| u32::from_le_bytes(b.try_into().unwrap_or([0; 4])))
+    };
+    let mut pos = 8usize;
+    while let (Some(&op), Some(len)) = (bytes.get(pos), u64_at(pos + 1)) {
+        let body = pos + 9;
+        let Some(end) = usize::try_from(len).ok().and_then(|l| body.checked_add(l)) else {
+            break;
+        };
+        if end > bytes.len() {
+            break;
+        }
+        if op == CHUNK_OPCODE {
+            // message_start_time u64, message_end_time u64, uncompressed_size u64,
+            // uncompressed_crc u32, compression (u32 length + text), records (u64 length + bytes).
+            let declared = u64_at(body + 16);
+            let comp_len = u32_at(body + 28).map(|l| l as usize);
+            let stored = comp_len.and_then(|c| u64_at(body + 32 + c));
+            let reason = match (declared, comp_len, stored) {
+                (Some(d), _, _) if d > MAX_CHUNK_UNCOMPRESSED => Some(format!(
+                    "chunk at byte {pos} declares {d} uncompressed bytes (damaged)"
+                )),
+                (Some(d), Some(0), Some(s)) if d != s => Some(format!(
+                    "uncompressed chunk at byte {pos} declares {d} bytes but stores {s} (damaged)"
+                )),
+                (Some(_), Some(_), Some(_)) => None,
+                _ => Some(format!("chunk at byte {pos} has a damaged header")),
+            };
+            if let Some(r) = reason {
+                return (pos, Some(r));
+            }
+        }
+        pos = end;
+    }
+    (bytes.len(), None)
+}
+
 pub fn read_filtered(path: &Path, keep: &dyn Fn(&str) -> bool) -> Result<Recording, RecordError> {
     let bytes = std::fs::read(path).map_err(|e| RecordError::Io {
         path: path.to_path_buf(),
@@ -726,8 +784,11 @@ pub fn read_filtered(path: &Path, keep: &dyn Fn(&str) -> bool) -> Result<Recordi
         });
     }
     let mut rec = Recording::default();
+    // The mcap reader reserves a chunk's declared uncompressed size before it checks anything, so a
+    // damaged size field would abort the process; cut the file before such a chunk instead.
+    let (usable, bad_chunk) = plausible_prefix(&bytes);
     let flat = mcap::read::ChunkFlattener::new_with_options(
-        &bytes,
+        &bytes[..usable],
         mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs,
     )
     .map_err(|e| mcap_err(path, e))?;
@@ -788,6 +849,9 @@ pub fn read_filtered(path: &Path, keep: &dyn Fn(&str) -> bool) -> Result<Recordi
             _ => {}
         }
     }
+    if bad_chunk.is_some() {
+        rec.truncated = bad_chunk;
+    }
     if rec.run.is_empty() {
         return Err(RecordError::Format {
             path: path.to_path_buf(),
@@ -801,4 +865,96 @@ pub fn read_filtered(path: &Path, keep: &dyn Fn(&str) -> bool) -> Result<Recordi
         rec.truncated = Some("the recording ends before the run's end record".into());
     }
     Ok(rec)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A small MCAP file with run metadata and one chunk of messages, compressed or not.
+    fn small_mcap(compression: Option<mcap::Compression>) -> Vec<u8> {
+        let mut out = std::io::Cursor::new(Vec::new());
+        {
+            let mut w = mcap::WriteOptions::new()
+                .compression(compression)
+                .create(&mut out)
+                .expect("writer");
+            let mut meta = BTreeMap::new();
+            meta.insert("seed".to_string(), "1".to_string());
+            w.write_metadata(&mcap::records::Metadata {
+                name: "hislam.run".into(),
+                metadata: meta,
+            })
+            .expect("metadata");
+            let ch = w
+                .add_channel(0, "/x.out", "postcard", &BTreeMap::new())
+                .expect("channel");
+            for i in 0..50u64 {
+                w.write_to_known_channel(
+                    &mcap::records::MessageHeader {
+                        channel_id: ch,
+                        sequence: i as u32,
+                        log_time: i,
+                        publish_time: i,
+                    },
+                    &[7u8; 300],
+                )
+                .expect("message");
+            }
+            w.finish().expect("finish");
+        }
+        out.into_inner()
+    }
+
+    fn first_chunk(bytes: &[u8]) -> usize {
+        let mut pos = 8;
+        loop {
+            if bytes[pos] == 0x06 {
+                return pos;
+            }
+            let len = u64::from_le_bytes(bytes[pos + 1..pos + 9].try_into().unwrap());
+            pos += 9 + len as usize;
+        }
+    }
+
+    /// A damaged chunk size field used to abort the process inside the mcap reader (capacity
+    /// overflow); it must read as a recording truncated before that chunk.
+    #[test]
+    fn damaged_chunk_sizes_read_as_truncation_not_abort() {
+        let dir = std::env::temp_dir().join(format!("hislam-chunk-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        for compression in [
+            None,
+            Some(mcap::Compression::Zstd),
+            Some(mcap::Compression::Lz4),
+        ] {
+            let good = small_mcap(compression);
+            assert_eq!(plausible_prefix(&good), (good.len(), None));
+            let c = first_chunk(&good);
+            // uncompressed_size is the third u64 of the chunk body.
+            for (k, value) in [u64::MAX, 0x5a5a_5a5a_5a5a_5a5a, (1 << 30) + 1]
+                .into_iter()
+                .enumerate()
+            {
+                let mut bad = good.clone();
+                bad[c + 9 + 16..c + 9 + 24].copy_from_slice(&value.to_le_bytes());
+                let (usable, why) = plausible_prefix(&bad);
+                assert_eq!(usable, c, "{compression:?} {k}");
+                assert!(why.as_deref().unwrap_or("").contains("damaged"), "{why:?}");
+                let p = dir.join(format!("bad{k}.mcap"));
+                std::fs::write(&p, &bad).unwrap();
+                // Metadata precedes the chunk here, so the read succeeds and says truncated.
+                let rec = read(&p).expect("metadata before the chunk is readable");
+                assert_eq!(rec.messages, 0);
+                assert!(rec.truncated.as_deref().unwrap_or("").contains("damaged"));
+            }
+        }
+        // An uncompressed chunk whose sizes disagree is damaged too.
+        let good = small_mcap(None);
+        let c = first_chunk(&good);
+        let mut bad = good.clone();
+        bad[c + 9 + 16] ^= 1;
+        assert_eq!(plausible_prefix(&bad).0, c);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

@@ -313,6 +313,7 @@ fn serve(a: &mut Hosted, s: InSample) -> Result<(), IpcError> {
                     }
                 },
             },
+            wire::REQ_FLUSH => a.actor.flush(&mut ctx),
             wire::REQ_STOP => a.actor.stop(&mut ctx),
             wire::REQ_SNAPSHOT => a.actor.snapshot().map(|state| done_body = state),
             wire::REQ_RESTORE => match &sample {
@@ -334,6 +335,12 @@ fn serve(a: &mut Hosted, s: InSample) -> Result<(), IpcError> {
         a.chan
             .send_raw(WireHeader::new(wire::REP_WARN, h.call), w.as_bytes())?;
     }
+    done.flags = wire::DONE_HOOKS
+        | if a.actor.awaiting_feedback() {
+            wire::DONE_AWAITING_FEEDBACK
+        } else {
+            0
+        };
     match result {
         Ok(()) => a.chan.send_raw(done, &done_body)?,
         Err(e) => a.chan.send_raw(

@@ -136,6 +136,8 @@ impl RemoteHost for IceoryxHost {
         Ok(Box::new(Proxy {
             chan,
             call: Cell::new(0),
+            hooks: Cell::new(false),
+            awaiting: Cell::new(false),
             actor_id: request.actor_id.to_string(),
             inputs: request.factory.inputs,
             outputs: request.factory.outputs,
@@ -376,6 +378,10 @@ struct Proxy {
     // Field order matters: the ports drop before the process (which reaps the child).
     chan: Duplex,
     call: Cell<u64>,
+    /// From the last Done: the host understands Flush ([`wire::DONE_HOOKS`]) ...
+    hooks: Cell<bool>,
+    /// ... and its actor awaits feedback ([`wire::DONE_AWAITING_FEEDBACK`]).
+    awaiting: Cell<bool>,
     actor_id: String,
     inputs: &'static [PortSpec],
     outputs: &'static [PortSpec],
@@ -445,6 +451,10 @@ impl Proxy {
             }
             Ok(())
         })?;
+        // The hooks state travels in every Done (no extra round trip for `awaiting_feedback`).
+        self.hooks.set(done.0.flags & wire::DONE_HOOKS != 0);
+        self.awaiting
+            .set(done.0.flags & wire::DONE_AWAITING_FEEDBACK != 0);
         match item_err {
             Some(e) => Err(e),
             None => Ok(done),
@@ -483,6 +493,19 @@ impl Actor for Proxy {
         h.seq = msg.meta.seq;
         self.call(h, Body::Payload(&msg.payload), Some(ctx))?;
         Ok(())
+    }
+
+    fn flush(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
+        // A peer that never declared the hooks (e.g. an external actor written before protocol
+        // revision 3) has nothing to flush.
+        if self.hooks.get() {
+            self.call(WireHeader::new(wire::REQ_FLUSH, 0), Body::Empty, Some(ctx))?;
+        }
+        Ok(())
+    }
+
+    fn awaiting_feedback(&self) -> bool {
+        self.awaiting.get()
     }
 
     fn stop(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {

@@ -34,7 +34,8 @@ pub struct WireHeader {
     pub call: u64,
     /// Step: input port index. Emit: output port index. Done after Poll: 1 = more, 0 = exhausted.
     pub port: u32,
-    /// Reserved, 0.
+    /// Done: [`DONE_HOOKS`] | [`DONE_AWAITING_FEEDBACK`] bits (a peer that sets none of them is
+    /// never sent Flush and never awaits feedback). Otherwise 0.
     pub flags: u32,
     /// Step and Emit: the message's frame index.
     pub frame: u64,
@@ -70,6 +71,14 @@ pub const REQ_STOP: u16 = 4;
 pub const REQ_SNAPSHOT: u16 = 5;
 /// `restore` (raw state bytes).
 pub const REQ_RESTORE: u16 = 6;
+/// `flush`: end of the actor's non-feedback input (empty). Only sent to a host whose Done replies
+/// carry [`DONE_HOOKS`].
+pub const REQ_FLUSH: u16 = 7;
+
+/// Done `flags` bit: the host understands [`REQ_FLUSH`] and reports [`DONE_AWAITING_FEEDBACK`].
+pub const DONE_HOOKS: u32 = 1;
+/// Done `flags` bit: after this call the actor awaits a message on a feedback input.
+pub const DONE_AWAITING_FEEDBACK: u32 = 2;
 
 // Replies (host -> proxy), on the actor's reply service.
 /// One emitted message (postcard `Payload`; port, frame, stamp_ns in the header).
