@@ -121,12 +121,18 @@ struct ProjFull {
     qn: vec4<f32>,      // normalised quaternion
     qnorm: f32,
     s: vec3<f32>,       // scales
-    sigma: mat3x3<f32>, // world covariance
-    jw: mat3x3<f32>,    // rows 0,1 = J W, row 2 = 0 (stored as columns of the transpose)
+    j0: vec3<f32>,      // rows of the EWA Jacobian J (camera frame)
+    j1: vec3<f32>,
+    tm0: vec3<f32>,     // rows of T = J W (world frame)
+    tm1: vec3<f32>,
+    // M = T R S (2x3): column k is m_k = (u0[k], u1[k]), the screen image of local axis k (px).
+    u0: vec3<f32>,
+    u1: vec3<f32>,
+    xc: vec3<f32>,      // xc[k] = m_{k+1} x m_{k+2} (2D cross, indices mod 3), px^2
     clamp_x: bool,
     clamp_y: bool,
     cov: vec3<f32>,     // 2D covariance a, b, c
-    det: f32,
+    det: f32,           // |xc|^2 (Cauchy-Binet)
     conic: vec3<f32>,
     hfac: f32,
     sig: f32,
@@ -170,8 +176,6 @@ fn project_full(cam: Camera, g: GaussIn) -> ProjFull {
     if (!finite3(o.s)) {
         return o;
     }
-    let m = o.rot * mat3x3<f32>(vec3<f32>(o.s.x, 0.0, 0.0), vec3<f32>(0.0, o.s.y, 0.0), vec3<f32>(0.0, 0.0, o.s.z));
-    o.sigma = m * transpose(m);
 
     let fx = cam.intr.x;
     let fy = cam.intr.y;
@@ -182,18 +186,22 @@ fn project_full(cam: Camera, g: GaussIn) -> ProjFull {
     let cuy = clamp(uy, -cam.lim.y, cam.lim.y);
     o.clamp_x = cux != ux;
     o.clamp_y = cuy != uy;
-    // J (rows 0, 1; row 2 zero), built from its columns.
-    let jm = mat3x3<f32>(
-        vec3<f32>(fx * inv_z, 0.0, 0.0),
-        vec3<f32>(0.0, fy * inv_z, 0.0),
-        vec3<f32>(-fx * cux * inv_z, -fy * cuy * inv_z, 0.0),
-    );
-    // (J W)^T, whose first two columns are the rows of J W.
-    let jwt = transpose(jm * w);
-    o.jw = jwt;
-    let cov2 = transpose(jwt) * o.sigma * jwt;
-    o.cov = vec3<f32>(cov2[0][0], cov2[1][0], cov2[1][1]);
-    o.det = o.cov.x * o.cov.z - o.cov.y * o.cov.y;
+    o.j0 = vec3<f32>(fx * inv_z, 0.0, -fx * cux * inv_z);
+    o.j1 = vec3<f32>(0.0, fy * inv_z, -fy * cuy * inv_z);
+    // Rows of T = J W, then of T R (local frame), and M = T R S by columns. The 2D covariance
+    // M M^T from the columns, its determinant by Cauchy-Binet (a sum of squares: exact to a few
+    // ulps however elongated the Gaussian; `ac - b^2` cancels by the eigenvalue ratio). Same
+    // form as `cpu::forward::cov2`.
+    o.tm0 = o.j0 * w;
+    o.tm1 = o.j1 * w;
+    let tl0 = o.tm0 * o.rot;
+    let tl1 = o.tm1 * o.rot;
+    o.u0 = o.s * tl0;
+    o.u1 = o.s * tl1;
+    let n = cross(tl0, tl1);
+    o.xc = vec3<f32>(o.s.y * o.s.z * n.x, o.s.z * o.s.x * n.y, o.s.x * o.s.y * n.z);
+    o.cov = vec3<f32>(dot(o.u0, o.u0), dot(o.u0, o.u1), dot(o.u1, o.u1));
+    o.det = dot(o.xc, o.xc);
     if (!(o.det > DET_MIN) || !finite3(o.cov) || !is_finite_f(o.det)) {
         return o;
     }

@@ -100,36 +100,43 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let den = o.det + DET_MIN;
     var d_det = d_h * (DET_MIN / (den * den)) / (2.0 * o.hfac);
 
-    // Conic (c/det, -b/det, a/det) -> 2D covariance (a, b, c).
-    let a2 = o.cov.x;
-    let b2 = o.cov.y;
-    let c2 = o.cov.z;
-    let id2 = 1.0 / (o.det * o.det);
-    var d_a = d_conic.x * (-c2 * c2 * id2) + d_conic.y * (b2 * c2 * id2) + d_conic.z * (-b2 * b2 * id2);
-    var d_b = d_conic.x * (2.0 * b2 * c2 * id2) + d_conic.y * (-1.0 / o.det - 2.0 * b2 * b2 * id2)
-        + d_conic.z * (2.0 * a2 * b2 * id2);
-    var d_c = d_conic.x * (-b2 * b2 * id2) + d_conic.y * (a2 * b2 * id2) + d_conic.z * (-a2 * a2 * id2);
-    d_a = d_a + d_det * c2;
-    d_b = d_b - d_det * 2.0 * b2;
-    d_c = d_c + d_det * a2;
-
-    // cov2 = T Sigma T^T with T = J W (rows 0, 1 of jw^T).
-    let g2 = mat3x3<f32>(vec3<f32>(d_a, 0.5 * d_b, 0.0), vec3<f32>(0.5 * d_b, d_c, 0.0), vec3<f32>(0.0));
-    let tm = transpose(o.jw); // rows 0, 1 = J W, row 2 = 0
-    var d_sigma = transpose(tm) * g2 * tm;
-    let d_tm = 2.0 * g2 * tm * o.sigma; // rows 0, 1 meaningful
-    // T = J W -> dL/dJ = dL/dT W^T (2x3, stored as 3x3 with row 2 = 0)
-    let d_j = d_tm * transpose(w);
+    // Conic C = Sigma2^-1 and det(Sigma2) as functions of M (Sigma2 = M M^T, M = T R S):
+    // dL/dM = 2 (d_det det P - C G P), P = C M = adj(Sigma2) M / det, G = dL/dC. Column k of
+    // adj(Sigma2) M is sum_{l != k} (m_k x m_l) w_l with w_l = (m_l.y, -m_l.x), i.e. by
+    // components cross(u1, xc) and cross(xc, u0) over k. Never forms dL/dSigma2 (entries
+    // ~ 1/lambda_min^2), whose product with M cancels by the eigenvalue ratio in f32. Same form
+    // as `cpu::backward::project_backward`.
+    let adj_x = cross(o.u1, o.xc);
+    let adj_y = cross(o.xc, o.u0);
+    let inv_det = 1.0 / o.det;
+    let p_x = adj_x * inv_det;
+    let p_y = adj_y * inv_det;
+    let gp_x = d_conic.x * p_x + 0.5 * d_conic.y * p_y;
+    let gp_y = 0.5 * d_conic.y * p_x + d_conic.z * p_y;
+    let cgp_x = o.conic.x * gp_x + o.conic.y * gp_y;
+    let cgp_y = o.conic.y * gp_x + o.conic.z * gp_y;
+    let dm_x = 2.0 * (d_det * adj_x - cgp_x);
+    let dm_y = 2.0 * (d_det * adj_y - cgp_y);
+    // m_k = s_k (T R)_{.k}: d log s_k = dm_k . m_k; d(T R) rows, then T = (T R) R^T, R.
+    var d_log_s = dm_x * o.u0 + dm_y * o.u1;
+    let d_tl0 = dm_x * o.s;
+    let d_tl1 = dm_y * o.s;
+    let d_tm0 = o.rot * d_tl0;
+    let d_tm1 = o.rot * d_tl1;
+    var d_rot = outer(o.tm0, d_tl0) + outer(o.tm1, d_tl1);
+    // T = J W -> dL/dJ rows.
+    let d_j0 = w * d_tm0;
+    let d_j1 = w * d_tm1;
     var d_t = vec3<f32>(0.0);
     // J00 = fx / tz, J11 = fy / tz
-    d_t.z = d_t.z - d_j[0][0] * fx * iz * iz - d_j[1][1] * fy * iz * iz;
+    d_t.z = d_t.z - d_j0.x * fx * iz * iz - d_j1.y * fy * iz * iz;
     // J02 = -fx u / tz, u = clamp(tx / tz)
     let ux = t.x * iz;
     let uy = t.y * iz;
     let cux = clamp(ux, -cam.lim.x, cam.lim.x);
     let cuy = clamp(uy, -cam.lim.y, cam.lim.y);
-    let dj02 = d_j[2][0];
-    let dj12 = d_j[2][1];
+    let dj02 = d_j0.z;
+    let dj12 = d_j1.z;
     d_t.z = d_t.z + dj02 * fx * cux * iz * iz + dj12 * fy * cuy * iz * iz;
     if (!o.clamp_x) {
         // du/dtx = 1/tz, du/dtz = -tx/tz^2
@@ -189,13 +196,6 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         d_mc_pose = rot_pert_grad(o.mc, d_mc);
     }
 
-    // Sigma = M M^T, M = R S.
-    let sm = o.rot * diag3(o.s);
-    let d_m3 = 2.0 * d_sigma * sm;
-    var d_rot = d_m3 * diag3(o.s);
-    var d_s = vec3<f32>(dot(d_m3[0], o.rot[0]), dot(d_m3[1], o.rot[1]), dot(d_m3[2], o.rot[2]));
-    // Minv = R D R^T
-    var d_log_s = d_s * o.s;
     // Minv = R D R^T, D = exp(2 (lmin - log_s)); the common factor exp(2 lmin) has zero gradient
     // (rho is homogeneous of degree 0 in D), so only the per-axis -2 D_k d/dD_k remains.
     if (o.rho_ok) {
@@ -210,11 +210,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let d_q = (d_qn - o.qn * dot(o.qn, d_qn)) / o.qnorm;
     let d_mean = transpose(w) * d_t;
 
-    // Pose: d p_C / d tau = I, d p_C / d phi = -[p_C]x; W enters through Sigma_c = W Sigma W^T
-    // (dL/dSigma_c = W dL/dSigma W^T) and through Mc.
-    let d_sigma_c = w * d_sigma * transpose(w);
-    let sigma_c = w * o.sigma * transpose(w);
-    let d_phi = cross(t, d_t) + rot_pert_grad(sigma_c, d_sigma_c) + d_mc_pose;
+    // Pose: d p_C / d tau = I, d p_C / d phi = -[p_C]x; W enters through T = J W
+    // (dT = J [phi]x W: sum_i (dL/dJ_i) x J_i) and through Mc.
+    let d_phi = cross(t, d_t) + cross(d_j0, o.j0) + cross(d_j1, o.j1) + d_mc_pose;
     pose_parts[2u * gi] = vec4<f32>(d_t, 0.0);
     pose_parts[2u * gi + 1u] = vec4<f32>(d_phi, 0.0);
 

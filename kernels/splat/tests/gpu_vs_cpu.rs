@@ -7,8 +7,9 @@
 //! - images (colour, alpha, depth, normals): max absolute difference `IMG_TOL` (depth relative
 //!   to the scene depth, normals only where both kernels give a normal);
 //! - gradients: per array, max |gpu - cpu| <= `GRAD_REL` * max |cpu| + `GRAD_ABS`; the degenerate
-//!   scene with needles uses `GRAD_REL_DEGENERATE` and is a known failure (ignored, see there).
-//!   Measured on lavapipe: every other array of every scene within 1.2e-4 of max |cpu|.
+//!   scene with needles uses `GRAD_REL_DEGENERATE` (justified there).
+//!   Measured on lavapipe (2026-12-18): every array of the other scenes within 1.1e-4 of
+//!   max |cpu| (the largest: mean2d of the degenerate scene), far inside 2e-3.
 //!
 //! No adapter -> the tests fail with a clear message, unless `HISLAM_SKIP_GPU=1`.
 #![cfg(feature = "gpu")]
@@ -22,7 +23,7 @@ use rand_chacha::ChaCha8Rng;
 
 const IMG_TOL: f32 = 2e-4;
 const GRAD_REL: f32 = 2e-3;
-const GRAD_REL_DEGENERATE: f32 = 1e-2;
+const GRAD_REL_DEGENERATE: f32 = 5e-3;
 const GRAD_ABS: f32 = 1e-6;
 
 fn context() -> Option<Context> {
@@ -241,35 +242,11 @@ fn near_opaque_scene() {
     );
 }
 
-/// Discs, Gaussians behind the camera or just past the near plane, sub-pixel Gaussians and,
-/// with `needles`, needles (two scales 400x smaller than the third).
-fn degenerate_scene(cam: &RenderCamera, needles: bool) -> Gaussians {
-    let mut g = common::random_scene(5, 200, cam, 1.0, 3.0, 0.03);
-    for i in 0..g.len() {
-        match i % 5 {
-            // Flat (a disc): one scale 1e-4 of the others.
-            0 => g.log_scales[i][i % 3] -= 9.0,
-            // Needle.
-            1 if needles => {
-                g.log_scales[i][0] -= 6.0;
-                g.log_scales[i][1] -= 6.0;
-            }
-            // Behind the camera / just past the near plane.
-            2 if i % 10 == 2 => g.means[i] = common::world_point(cam, 0.0, 0.0, -1.0),
-            2 => g.means[i] = common::world_point(cam, 0.01, 0.02, 0.21),
-            // Tiny (sub-pixel).
-            3 => g.log_scales[i] = [-9.0; 3],
-            _ => {}
-        }
-    }
-    g
-}
-
 #[test]
 fn degenerate_gaussians() {
     let Some(ctx) = context() else { return };
     let cam = common::camera(64, 48);
-    let g = degenerate_scene(&cam, false);
+    let g = common::degenerate_scene(&cam, false);
     compare(
         &ctx,
         "degenerate",
@@ -281,32 +258,24 @@ fn degenerate_gaussians() {
     );
 }
 
-/// KNOWN FAILING: with needles (two scales e^-6 of the third) GPU and CPU images agree (colour
-/// 7e-6) but some rotation and mean gradients differ beyond 1e-2 of max |cpu| (2026-12-17 on an
-/// AMD EPYC lavapipe: rotation of Gaussian 45, gpu 24.6 vs cpu 9.5, tol 3.6; on an earlier
-/// Intel box Gaussian 131, gpu 110.7 vs cpu 91.6).
+/// Needles: two scales e^-6 of the third, a 2D eigenvalue ratio of about e^12. Until
+/// 2026-12-18 this failed (rotation gradients off by 2.6x between the kernels) because both
+/// projection backwards formed `dL/dΣ₂ = -C G C` (entries ~ 1/λ_min²) and multiplied it back by
+/// `T` and `Σ`: f32 rounding amplified by the eigenvalue ratio (the CPU chain alone, against
+/// f64 in `tests/needle_projection.rs`: Gaussian 36's log-scale gradient 0.64 for 2.0e-4). Both
+/// kernels now chain through `P = Σ₂⁻¹ M` in cross-product form and take `det Σ₂` by
+/// Cauchy-Binet (`cpu::forward::cov2`); the CPU chain is within 4.4e-4 of f64 on these needles.
 ///
-/// Cause (measured with `cpu::forward`/`backward` only): f32 conditioning, not a missing term in
-/// either kernel. (1) The CPU reference's own needle gradients move by ~20 % under a 1-ulp change
-/// of one input: Gaussian 131's rotation gradient goes 95.7 -> 77.9 when mean x moves by one ulp
-/// (conic bit-identical) and -> 107.1 when log-scale z does. The backward chains dL/dconic
-/// through `dΣ₂ = -C G C` (C ~ 2.5e4 px⁻²) into R and s, a sum of huge terms that cancel; the
-/// f32 result carries that rounding, so two kernels with a different operation order disagree
-/// at that level. (2) Central finite differences of the f32 forward do not converge for these
-/// Gaussians (rotation FD 14 / 62 / 82 at h = 3e-3 / 1e-3 / 3e-4 vs analytic 96), so neither
-/// side can be called wrong from them. (3) The forward conic of a needle computed as `ac - b²`
-/// of `T Σ Tᵀ` is off by up to 1.9 % against an f64 evaluation (Gaussian 126; 1.1 % for 106).
-/// Tried and reverted (2026-12-17): the 2D covariance per axis (`Σ_k s_k² u_k u_kᵀ`, `u_k = T r_k`)
-/// and its determinant by Cauchy-Binet in both kernels brought the CPU conic to within 1.2e-4 of
-/// f64, but the needle scene's GPU and CPU images then differed by 3.7e-4 in alpha (7e-6 before;
-/// cause not found in time) and the gradient mismatch stayed. A well-conditioned backward would
-/// chain the conic gradient through `adj(A Aᵀ) A` with `A = T R S` in cross-product form.
+/// Tolerance `GRAD_REL_DEGENERATE` = 5e-3 of max |cpu| per array. Measured on lavapipe (AMD
+/// EPYC, 2026-12-18): pose 2.0e-3 (a sum over all Gaussians of terms up to max |d mean| whose
+/// per-Gaussian differences, 4.5e-4 of it, come from the two kernels' different per-pixel
+/// summation order feeding the needles' sensitive chain), rotations 6.0e-4, means 4.5e-4,
+/// mean2d 4.5e-4, others <= 5.2e-5; images as in the other scenes (colour 3.8e-6).
 #[test]
-#[ignore = "known GPU/CPU gradient mismatch on needle Gaussians, see the doc comment"]
 fn degenerate_gaussians_with_needles() {
     let Some(ctx) = context() else { return };
     let cam = common::camera(64, 48);
-    let g = degenerate_scene(&cam, true);
+    let g = common::degenerate_scene(&cam, true);
     compare(
         &ctx,
         "degenerate with needles",

@@ -5,14 +5,15 @@
 //! Gaussian in list order (tile-major), and the per-Gaussian pose contributions in index order.
 
 use super::forward::{
-    DET_EPS, ForwardState, NP, covariance, ewa_jacobian, fov_limits, pixel_span, ray_length,
-    tile_grid,
+    CHUNK, DET_EPS, ForwardState, NP, RowCull, TS, cov2, ewa_jacobian, fov_limits, pixel_span,
+    ray_length, tile_grid,
 };
 use super::math::{
-    M3, V3, add_m, dot, mm, mtv, mv, outer, quat_normalize, quat_to_rot, quat_to_rot_backward,
-    sigmoid, transpose,
+    M3, V3, add_m, dot, exp_fast, mtv, mv, outer, quat_normalize, quat_to_rot,
+    quat_to_rot_backward, sigmoid,
 };
 use super::normals::normals_from_depth_backward;
+use super::par::{self, Par};
 use crate::error::{Result, SplatError, check_len};
 use crate::types::{GaussianGrads, Gaussians, OutputGrads, RenderCamera, RenderOptions, TILE_SIZE};
 
@@ -97,6 +98,19 @@ pub fn backward_tile(
     tile: u32,
     out: &mut [EntryGrad],
 ) {
+    backward_tile_cull(state, cam, opts, pg, tile, out, true);
+}
+
+/// [`backward_tile`] with the per-row culling switched on or off (same results).
+pub(crate) fn backward_tile_cull(
+    state: &ForwardState,
+    cam: &RenderCamera,
+    opts: &RenderOptions,
+    pg: &PixelGrads,
+    tile: u32,
+    out: &mut [EntryGrad],
+    cull: bool,
+) {
     let (tiles_x, _) = tile_grid(cam.width, cam.height);
     let w = cam.width as usize;
     let ox = (tile % tiles_x) * TILE_SIZE;
@@ -132,57 +146,72 @@ pub fn backward_tile(
         let [ca, cb, cc] = g.conic;
         let mut acc = [0.0f32; 12];
         let (x0, x1, y0, y1) = pixel_span(g, ox, oy);
-        for p in (y0..y1).flat_map(|y| (x0..x1).map(move |x| y * TILE_SIZE as usize + x)) {
-            if (j as u32) >= ncon[p] {
+        let rc = RowCull::new(g, opts.alpha_min, cull);
+        for y in y0..y1 {
+            let (xa, xb) = rc.span(oy + y as u32, ox, x0, x1);
+            if xa >= xb {
                 continue;
             }
-            let px = (ox + (p as u32 % TILE_SIZE)) as f32;
-            let py = (oy + (p as u32 / TILE_SIZE)) as f32;
-            let dx = g.mean2d[0] - px;
+            let py = (oy + y as u32) as f32;
             let dy = g.mean2d[1] - py;
-            let power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy;
-            if power > 0.0 {
-                continue;
+            // Branch-free over the whole tile row (vectorised), as in the forward pass.
+            let mut pw = [0.0f32; TS];
+            let mut ge = [0.0f32; TS];
+            for x in 0..TS {
+                let dx = g.mean2d[0] - (ox + x as u32) as f32;
+                let power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy;
+                pw[x] = power;
+                ge[x] = exp_fast(power);
             }
-            let gauss = power.exp();
-            let raw = g.opacity * gauss;
-            let alpha = raw.min(opts.alpha_max);
-            if alpha < opts.alpha_min {
-                continue;
+            for x in xa..xb {
+                let p = y * TS + x;
+                if (j as u32) >= ncon[p] {
+                    continue;
+                }
+                if pw[x] > 0.0 {
+                    continue;
+                }
+                let dx = g.mean2d[0] - (ox + x as u32) as f32;
+                let gauss = ge[x];
+                let raw = g.opacity * gauss;
+                let alpha = raw.min(opts.alpha_max);
+                if alpha < opts.alpha_min {
+                    continue;
+                }
+                let k = pix[p];
+                let t_g = tr[p] / (1.0 - alpha);
+                let wgt = alpha * t_g;
+                let gc = pg.color[k];
+                let (ga, gd) = (pg.alpha[k], pg.dist[k]);
+                let l = g.dist + g.ray_plane[0] * dx + g.ray_plane[1] * dy;
+                let mut dalpha = ga * (1.0 - sa[p]) + gd * (l - sd[p]);
+                for ch in 0..3 {
+                    dalpha += gc[ch] * (g.color[ch] - sc[p][ch]);
+                    acc[6 + ch] += gc[ch] * wgt;
+                }
+                dalpha *= t_g;
+                let dl = gd * wgt;
+                acc[9] += dl;
+                acc[10] += dl * dx;
+                acc[11] += dl * dy;
+                acc[0] += dl * g.ray_plane[0];
+                acc[1] += dl * g.ray_plane[1];
+                if raw < opts.alpha_max {
+                    acc[5] += dalpha * gauss;
+                    let dpow = dalpha * alpha;
+                    acc[2] += dpow * (-0.5 * dx * dx);
+                    acc[3] += dpow * (-dx * dy);
+                    acc[4] += dpow * (-0.5 * dy * dy);
+                    acc[0] += dpow * (-(ca * dx + cb * dy));
+                    acc[1] += dpow * (-(cc * dy + cb * dx));
+                }
+                for ch in 0..3 {
+                    sc[p][ch] = alpha * g.color[ch] + (1.0 - alpha) * sc[p][ch];
+                }
+                sa[p] = alpha + (1.0 - alpha) * sa[p];
+                sd[p] = alpha * l + (1.0 - alpha) * sd[p];
+                tr[p] = t_g;
             }
-            let k = pix[p];
-            let t_g = tr[p] / (1.0 - alpha);
-            let wgt = alpha * t_g;
-            let gc = pg.color[k];
-            let (ga, gd) = (pg.alpha[k], pg.dist[k]);
-            let l = g.dist + g.ray_plane[0] * dx + g.ray_plane[1] * dy;
-            let mut dalpha = ga * (1.0 - sa[p]) + gd * (l - sd[p]);
-            for ch in 0..3 {
-                dalpha += gc[ch] * (g.color[ch] - sc[p][ch]);
-                acc[6 + ch] += gc[ch] * wgt;
-            }
-            dalpha *= t_g;
-            let dl = gd * wgt;
-            acc[9] += dl;
-            acc[10] += dl * dx;
-            acc[11] += dl * dy;
-            acc[0] += dl * g.ray_plane[0];
-            acc[1] += dl * g.ray_plane[1];
-            if raw < opts.alpha_max {
-                acc[5] += dalpha * gauss;
-                let dpow = dalpha * alpha;
-                acc[2] += dpow * (-0.5 * dx * dx);
-                acc[3] += dpow * (-dx * dy);
-                acc[4] += dpow * (-0.5 * dy * dy);
-                acc[0] += dpow * (-(ca * dx + cb * dy));
-                acc[1] += dpow * (-(cc * dy + cb * dx));
-            }
-            for ch in 0..3 {
-                sc[p][ch] = alpha * g.color[ch] + (1.0 - alpha) * sc[p][ch];
-            }
-            sa[p] = alpha + (1.0 - alpha) * sa[p];
-            sd[p] = alpha * l + (1.0 - alpha) * sd[p];
-            tr[p] = t_g;
         }
         out[j] = acc;
     }
@@ -228,13 +257,11 @@ pub fn project_backward(
     ];
     let rot = quat_to_rot(qn);
     let s = [ls[0].exp(), ls[1].exp(), ls[2].exp()];
-    let sigma = covariance(&rot, s);
     let lim = fov_limits(cam, opts);
     let jm = ewa_jacobian(cam, lim, t);
     let tm = [mtv(wm, jm[0]), mtv(wm, jm[1])];
-    let st = [mv(&sigma, tm[0]), mv(&sigma, tm[1])];
-    let (ca, cb, cc) = (dot(tm[0], st[0]), dot(tm[0], st[1]), dot(tm[1], st[1]));
-    let det = ca * cc - cb * cb;
+    let cv = cov2(&rot, s, &tm);
+    let det = cv.det;
     if !(det > DET_EPS) {
         return out;
     }
@@ -249,37 +276,48 @@ pub fn project_backward(
         out.color[ch] = if col[ch] >= 0.0 { eg[6 + ch] } else { 0.0 };
     }
 
-    // Conic -> 2D covariance.
+    // Conic C = Σ₂⁻¹ and the opacity factor's det(Σ₂), as functions of M (Σ₂ = M Mᵀ):
+    // dL/dM = 2 (dL/dΣ₂) M with dL/dΣ₂ = -C G C + d_det adj(Σ₂), G = dL/dC. Forming dL/dΣ₂
+    // (entries ~ 1/λ_min²) and multiplying by M (columns ~ sqrt(λ_max)) cancels in f32 by the
+    // eigenvalue ratio; instead use P = C M = adj(Σ₂) M / det, whose column k is
+    // `Σ_{l≠k} (m_k × m_l) w_l / det` with `w_l = (m_l.y, -m_l.x)` and the crosses of [`Cov2`]:
+    // dL/dM = 2 (d_det det P - C G P), no cancellation beyond the 2D products themselves.
     let (d_a, d_b, d_c) = (eg[2], eg[3], eg[4]);
-    let d2 = det * det;
-    let ga = d_a * (-cc * cc / d2) + d_b * (cb * cc / d2) + d_c * (-cb * cb / d2) + d_det_h * cc;
-    let gb =
-        d_a * (2.0 * cb * cc / d2) + d_b * (-(ca * cc + cb * cb) / d2) + d_c * (2.0 * ca * cb / d2)
-            - 2.0 * d_det_h * cb;
-    let gc = d_a * (-cb * cb / d2) + d_b * (ca * cb / d2) + d_c * (-ca * ca / d2) + d_det_h * ca;
-    let g2 = [[ga, 0.5 * gb], [0.5 * gb, gc]];
-
-    // cov2 = T Σ Tᵀ: dΣ = Tᵀ G T, dT = 2 G T Σ.
-    let mut dsigma = [[0.0f32; 3]; 3];
-    for a in 0..3 {
-        for b in 0..3 {
-            dsigma[a][b] = (0..2)
-                .map(|k| (0..2).map(|l| tm[k][a] * g2[k][l] * tm[l][b]).sum::<f32>())
-                .sum();
-        }
-    }
-    let dtm = [
-        [
-            2.0 * (g2[0][0] * st[0][0] + g2[0][1] * st[1][0]),
-            2.0 * (g2[0][0] * st[0][1] + g2[0][1] * st[1][1]),
-            2.0 * (g2[0][0] * st[0][2] + g2[0][1] * st[1][2]),
-        ],
-        [
-            2.0 * (g2[1][0] * st[0][0] + g2[1][1] * st[1][0]),
-            2.0 * (g2[1][0] * st[0][1] + g2[1][1] * st[1][1]),
-            2.0 * (g2[1][0] * st[0][2] + g2[1][1] * st[1][2]),
-        ],
+    let x = cv.x;
+    let wv = cv.m.map(|m| [m[1], -m[0]]);
+    let comb =
+        |u: f32, p: [f32; 2], v: f32, q: [f32; 2]| [u * p[0] + v * q[0], u * p[1] + v * q[1]];
+    // adj(Σ₂) m_k (= det P_k).
+    let adjm = [
+        comb(x[2], wv[1], -x[1], wv[2]),
+        comb(-x[2], wv[0], x[0], wv[2]),
+        comb(x[1], wv[0], -x[0], wv[1]),
     ];
+    let id = 1.0 / det;
+    let conic = [cv.c * id, -cv.b * id, cv.a * id];
+    let mut dtl = [[0.0f32; 3]; 2];
+    for k in 0..3 {
+        let p = [adjm[k][0] * id, adjm[k][1] * id];
+        // G p, G = [[d_a, d_b / 2], [d_b / 2, d_c]].
+        let gp = [d_a * p[0] + 0.5 * d_b * p[1], 0.5 * d_b * p[0] + d_c * p[1]];
+        let cgp = [
+            conic[0] * gp[0] + conic[1] * gp[1],
+            conic[1] * gp[0] + conic[2] * gp[1],
+        ];
+        let dm = [
+            2.0 * (d_det_h * adjm[k][0] - cgp[0]),
+            2.0 * (d_det_h * adjm[k][1] - cgp[1]),
+        ];
+        // m_k = s_k (T R)_{·k}: d log s_k = dm · m_k, d(T R)_{ik} = dm_i s_k.
+        out.log_scale[k] += dm[0] * cv.m[k][0] + dm[1] * cv.m[k][1];
+        dtl[0][k] = dm[0] * s[k];
+        dtl[1][k] = dm[1] * s[k];
+    }
+    // (T R) rows = Rᵀ T rows: dT_i = R dTl_i, dR = Σ_i T_i dTl_iᵀ.
+    let dtm = [mv(&rot, dtl[0]), mv(&rot, dtl[1])];
+    let mut drot = [[0.0f32; 3]; 3];
+    add_m(&mut drot, &outer(tm[0], dtl[0]));
+    add_m(&mut drot, &outer(tm[1], dtl[1]));
     // T = J W.
     let dj = [mv(wm, dtm[0]), mv(wm, dtm[1])];
     add_m(&mut out.d_rot_cw, &outer(jm[0], dtm[0]));
@@ -299,19 +337,6 @@ pub fn project_backward(
         dt[2] += dj[1][2] * (2.0 * cam.fy * t[1] * iz * iz * iz);
     } else {
         dt[2] += dj[1][2] * (cam.fy * uy.clamp(-lim[1], lim[1]) * iz * iz);
-    }
-
-    // Σ = R S² Rᵀ.
-    let mut drot = [[0.0f32; 3]; 3];
-    let dsr = mm(&dsigma, &rot);
-    for a in 0..3 {
-        for k in 0..3 {
-            drot[a][k] += 2.0 * dsr[a][k] * s[k] * s[k];
-        }
-    }
-    let rdr = mm(&transpose(&rot), &dsr);
-    for k in 0..3 {
-        out.log_scale[k] += 2.0 * s[k] * s[k] * rdr[k][k];
     }
 
     // Screen mean.
@@ -450,13 +475,65 @@ fn ray_plane_backward(
 
 /// Gradients of a scalar loss w.r.t. all Gaussian parameters and the camera pose, given the
 /// loss gradients w.r.t. the rendered images. `state` must come from [`super::forward`] on the
-/// same inputs.
+/// same inputs. Runs on [`Par::default`] threads; the result does not depend on the count.
 pub fn backward(
     gs: &Gaussians,
     cam: &RenderCamera,
     opts: &RenderOptions,
     state: &ForwardState,
     grads: &OutputGrads,
+) -> Result<GaussianGrads> {
+    backward_with(gs, cam, opts, state, grads, Par::default())
+}
+
+/// Fills the gradient slot of every list entry ([`backward_tile`] per tile), one tile row per
+/// work item (a row's entries are contiguous in the tile-major list).
+pub fn backward_all(
+    state: &ForwardState,
+    cam: &RenderCamera,
+    opts: &RenderOptions,
+    pg: &PixelGrads,
+    par: Par,
+) -> Vec<EntryGrad> {
+    let (tiles_x, tiles_y) = tile_grid(cam.width, cam.height);
+    let mut entries = vec![[0.0f32; 12]; state.list.len()];
+    let mut items = Vec::with_capacity(tiles_y as usize);
+    let mut rest = entries.as_mut_slice();
+    for ty in 0..tiles_y {
+        let r = &state.tile_ranges[(ty * tiles_x) as usize..((ty + 1) * tiles_x) as usize];
+        let base = r.first().map_or(0, |f| f[0]) as usize;
+        let len = r.last().map_or(0, |l| l[1]) as usize - base;
+        let (row, tail) = rest.split_at_mut(len);
+        rest = tail;
+        items.push((ty, base, row));
+    }
+    par::map(par, items, |(ty, base, row)| {
+        for tx in 0..tiles_x {
+            let tile = ty * tiles_x + tx;
+            let [s, e] = state.tile_ranges[tile as usize];
+            backward_tile(
+                state,
+                cam,
+                opts,
+                pg,
+                tile,
+                &mut row[s as usize - base..e as usize - base],
+            );
+        }
+    });
+    entries
+}
+
+/// [`backward`] on `par` threads: the per-entry slots are filled per tile row, summed per
+/// Gaussian in list order, chained to the parameters per Gaussian chunk and the pose terms
+/// summed in index order (f64), so the result is bit-identical for every `par`.
+pub fn backward_with(
+    gs: &Gaussians,
+    cam: &RenderCamera,
+    opts: &RenderOptions,
+    state: &ForwardState,
+    grads: &OutputGrads,
+    par: Par,
 ) -> Result<GaussianGrads> {
     super::forward::check_inputs(gs, cam)?;
     if state.width != cam.width || state.height != cam.height {
@@ -478,19 +555,7 @@ pub fn backward(
     check_grad("OutputGrads.alpha", &grads.alpha, n)?;
     check_grad("OutputGrads.normal", &grads.normal, 3 * n)?;
     let pg = pixel_grads(cam, state, grads);
-    let (tiles_x, tiles_y) = tile_grid(cam.width, cam.height);
-    let mut entries = vec![[0.0f32; 12]; state.list.len()];
-    for tile in 0..tiles_x * tiles_y {
-        let [s, e] = state.tile_ranges[tile as usize];
-        backward_tile(
-            state,
-            cam,
-            opts,
-            &pg,
-            tile,
-            &mut entries[s as usize..e as usize],
-        );
-    }
+    let entries = backward_all(state, cam, opts, &pg, par);
     // Fixed-order reduction: list order (tile-major, then depth).
     let mut per_g = vec![[0.0f32; 12]; gs.len()];
     for (e, &gi) in entries.iter().zip(state.list.iter()) {
@@ -499,14 +564,27 @@ pub fn backward(
             acc[k] += e[k];
         }
     }
+    drop(entries);
+    let items: Vec<_> = per_g.chunks(CHUNK).enumerate().collect();
+    let chunks = par::map(par, items, |(c, egs)| {
+        egs.iter()
+            .enumerate()
+            .map(|(k, eg)| {
+                let i = c * CHUNK + k;
+                if !state.projected[i].visible() || eg.iter().all(|v| *v == 0.0) {
+                    None
+                } else {
+                    Some(project_backward(gs, i, cam, opts, eg))
+                }
+            })
+            .collect::<Vec<_>>()
+    });
     let mut out = GaussianGrads::zeros(gs.len());
     let mut dw = [[0.0f64; 3]; 3];
     let mut dtcw = [0.0f64; 3];
-    for (i, eg) in per_g.iter().enumerate() {
-        if !state.projected[i].visible() || eg.iter().all(|v| *v == 0.0) {
-            continue;
-        }
-        let pgr = project_backward(gs, i, cam, opts, eg);
+    for (i, pgr) in chunks.iter().flatten().enumerate() {
+        let Some(pgr) = pgr else { continue };
+        let eg = &per_g[i];
         out.means[i] = pgr.mean;
         out.rotations[i] = pgr.rotation;
         out.log_scales[i] = pgr.log_scale;
@@ -543,4 +621,99 @@ pub fn backward(
         (mmat[1][0] - mmat[0][1] + tx[2]) as f32,
     ];
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cpu::forward::{TileBuf, forward_with, rasterize_tile_cull};
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// Per-row culling changes the work, not a bit of the images or the per-entry gradients:
+    /// random Gaussians with needles, discs and large flat ones, every tile with and without.
+    #[test]
+    fn row_culling_is_exact() {
+        let cam = RenderCamera {
+            width: 100,
+            height: 70,
+            fx: 80.0,
+            fy: 85.0,
+            cx: 49.3,
+            cy: 35.6,
+            rot_cw: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+            t_cw: [0.0; 3],
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut g = Gaussians::default();
+        for i in 0..1500 {
+            let z: f32 = rng.random_range(0.5..5.0);
+            g.means.push([
+                rng.random_range(-0.7f32..0.7) * z,
+                rng.random_range(-0.5f32..0.5) * z,
+                z,
+            ]);
+            g.rotations
+                .push(std::array::from_fn(|_| rng.random_range(-1.0..1.0)));
+            let base = (0.03 * z).ln();
+            let mut ls: [f32; 3] = std::array::from_fn(|_| base + rng.random_range(-1.0..1.0));
+            match i % 4 {
+                0 => {
+                    ls[0] -= 6.0;
+                    ls[1] -= 6.0;
+                }
+                1 => ls[i % 3] -= 9.0,
+                2 => ls = ls.map(|v| v + 1.5),
+                _ => {}
+            }
+            g.log_scales.push(ls);
+            g.opacity_logits.push(rng.random_range(-3.0..6.0));
+            g.colors
+                .push(std::array::from_fn(|_| rng.random_range(0.0..1.0)));
+            g.anchors.push(0);
+        }
+        let opts = RenderOptions::default();
+        let (_, st) = forward_with(&g, &cam, &opts, Par::SERIAL).expect("forward");
+        let n = (cam.width * cam.height) as usize;
+        let og = OutputGrads {
+            color: (0..3 * n).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            depth: (0..n).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            alpha: (0..n).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            normal: Vec::new(),
+        };
+        let pg = pixel_grads(&cam, &st, &og);
+        let (tx, ty) = tile_grid(cam.width, cam.height);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let (mut culled, mut full) = (0u64, 0u64);
+        for tile in 0..tx * ty {
+            let (mut a, mut b) = (TileBuf::default(), TileBuf::default());
+            rasterize_tile_cull(&st, &cam, &opts, tile, &mut a, true);
+            rasterize_tile_cull(&st, &cam, &opts, tile, &mut b, false);
+            let flat = |t: &TileBuf| {
+                let mut v: Vec<f32> = t.color.iter().flatten().copied().collect();
+                v.extend(&t.alpha);
+                v.extend(&t.depth);
+                v.extend(&t.final_t);
+                v
+            };
+            assert!(
+                bits(&flat(&a)) == bits(&flat(&b)),
+                "tile {tile}: forward differs"
+            );
+            assert_eq!(a.n_contrib, b.n_contrib);
+            culled += a.evaluated;
+            full += b.evaluated;
+            let [s, e] = st.tile_ranges[tile as usize];
+            let len = (e - s) as usize;
+            let (mut ea, mut eb) = (vec![[0.0f32; 12]; len], vec![[0.0f32; 12]; len]);
+            backward_tile_cull(&st, &cam, &opts, &pg, tile, &mut ea, true);
+            backward_tile_cull(&st, &cam, &opts, &pg, tile, &mut eb, false);
+            let fe = |v: &[EntryGrad]| bits(&v.iter().flatten().copied().collect::<Vec<_>>());
+            assert!(fe(&ea) == fe(&eb), "tile {tile}: backward differs");
+        }
+        assert!(
+            culled < full,
+            "culling skipped nothing ({culled} of {full})"
+        );
+    }
 }

@@ -1,7 +1,8 @@
 //! Forward pass: projection (EWA), 16x16 tile binning, per-tile depth sort, front-to-back alpha
 //! blending of colour, RaDe-GS unbiased depth and alpha; normals from the rendered depth.
 
-use super::math::{M3, V3, dot, mtv, mv, quat_normalize, quat_to_rot, sigmoid};
+use super::math::{M3, V3, cross, dot, exp_fast, mtv, mv, quat_normalize, quat_to_rot, sigmoid};
+use super::par::{self, Par};
 use crate::error::{Result, SplatError, check_len};
 use crate::types::{Gaussians, RenderCamera, RenderOptions, RenderOutput, TILE_SIZE};
 
@@ -10,6 +11,9 @@ pub(crate) const DET_EPS: f32 = 1e-6;
 
 /// Pixels per tile.
 pub(crate) const NP: usize = (TILE_SIZE * TILE_SIZE) as usize;
+
+/// Pixels per tile row.
+pub(crate) const TS: usize = TILE_SIZE as usize;
 
 /// One Gaussian after projection into a camera (screen space, pixels).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -154,15 +158,52 @@ pub(crate) fn ray_plane(cam: &RenderCamera, rot: &M3, log_scale: V3, t: V3, dist
     }
 }
 
-/// World covariance `Σ = R diag(s²) Rᵀ`.
-pub(crate) fn covariance(rot: &M3, s: V3) -> M3 {
-    let mut c = [[0.0; 3]; 3];
-    for i in 0..3 {
-        for j in 0..3 {
-            c[i][j] = (0..3).map(|k| rot[i][k] * s[k] * s[k] * rot[j][k]).sum();
-        }
+/// The 2D (screen) covariance `Σ₂ = T Σ Tᵀ = M Mᵀ` of a Gaussian, with `T = J W` (2x3, px per
+/// world unit) and `M = T R S` (2x3, px): column `k` of `M` is `m_k = s_k T r_k`, the screen image
+/// of local axis `k`.
+///
+/// Numerics: `Σ₂` is assembled from the columns of `M` and its determinant by Cauchy-Binet,
+/// `det = Σ_k (m_{k+1} × m_{k+2})²` with `m_k × m_l = s_k s_l n · (r_k × r_l)`, `n = T₀ × T₁`
+/// (rows of `T` in the local frame). Every term is a square, so the determinant keeps its
+/// relative precision however elongated the Gaussian is; the textbook `ac - b²` loses the ratio
+/// of the two eigenvalues (about e^12 for a needle with two scales e^-6 of the third) in
+/// cancellation. The backward pass ([`super::backward`]) uses the same crosses.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Cov2 {
+    /// Columns `m_k` of `M` (px).
+    pub m: [[f32; 2]; 3],
+    /// `x[k] = m_{k+1} × m_{k+2}` (2D cross product, indices mod 3), px².
+    pub x: V3,
+    /// `Σ₂ = [[a, b], [b, c]]`, px².
+    pub a: f32,
+    pub b: f32,
+    pub c: f32,
+    /// `det Σ₂ = a c - b² = |x|²`, px⁴.
+    pub det: f32,
+}
+
+/// [`Cov2`] of a Gaussian with rotation `rot` (local to world), scales `s` (world units) and
+/// `tm` = the two rows of `T = J W` (world frame).
+pub(crate) fn cov2(rot: &M3, s: V3, tm: &[V3; 2]) -> Cov2 {
+    let tl = [mtv(rot, tm[0]), mtv(rot, tm[1])];
+    let m = [
+        [s[0] * tl[0][0], s[0] * tl[1][0]],
+        [s[1] * tl[0][1], s[1] * tl[1][1]],
+        [s[2] * tl[0][2], s[2] * tl[1][2]],
+    ];
+    let n = cross(tl[0], tl[1]);
+    let x = [s[1] * s[2] * n[0], s[2] * s[0] * n[1], s[0] * s[1] * n[2]];
+    let a = m[0][0] * m[0][0] + m[1][0] * m[1][0] + m[2][0] * m[2][0];
+    let b = m[0][0] * m[0][1] + m[1][0] * m[1][1] + m[2][0] * m[2][1];
+    let c = m[0][1] * m[0][1] + m[1][1] * m[1][1] + m[2][1] * m[2][1];
+    Cov2 {
+        m,
+        x,
+        a,
+        b,
+        c,
+        det: dot(x, x),
     }
-    c
 }
 
 /// Projects Gaussian `i`; `None` when it is culled, degenerate, non-finite or off-screen.
@@ -203,15 +244,12 @@ pub fn project(
     }
     let rot = quat_to_rot(qn);
     let s = [ls[0].exp(), ls[1].exp(), ls[2].exp()];
-    let sigma = covariance(&rot, s);
     let lim = fov_limits(cam, opts);
     let j = ewa_jacobian(cam, lim, t);
     // T = J W (2x3); cov2 = T Σ Tᵀ.
     let tm = [mtv(w, j[0]), mtv(w, j[1])];
-    let st0 = mv(&sigma, tm[0]);
-    let st1 = mv(&sigma, tm[1]);
-    let (ca, cb, cc) = (dot(tm[0], st0), dot(tm[0], st1), dot(tm[1], st1));
-    let det = ca * cc - cb * cb;
+    let cv = cov2(&rot, s, &tm);
+    let (ca, cb, cc, det) = (cv.a, cv.b, cv.c, cv.det);
     if !(det > DET_EPS) || !det.is_finite() {
         return None;
     }
@@ -255,32 +293,69 @@ pub fn project(
 
 /// Tile binning: per-tile Gaussian lists sorted by depth (ties by index, i.e. a stable sort).
 pub fn bin_tiles(projected: &[Projected], tiles_x: u32, tiles_y: u32) -> (Vec<u32>, Vec<[u32; 2]>) {
-    let mut keys: Vec<(u64, u32)> = Vec::new();
+    bin_tiles_with(projected, tiles_x, tiles_y, Par::SERIAL)
+}
+
+/// [`bin_tiles`] with the per-tile sorts spread over `par` (same result for any `par`): a
+/// counting sort by tile (Gaussians scattered in index order), then each tile's keys
+/// `(depth bits << 32) | index` sorted. Equal to sorting `(tile, depth, index)` globally.
+pub fn bin_tiles_with(
+    projected: &[Projected],
+    tiles_x: u32,
+    tiles_y: u32,
+    par: Par,
+) -> (Vec<u32>, Vec<[u32; 2]>) {
+    let n_tiles = (tiles_x * tiles_y) as usize;
+    let mut counts = vec![0usize; n_tiles];
+    for p in projected.iter().filter(|p| p.visible()) {
+        for ty in p.tile_min[1]..p.tile_max[1] {
+            let row = (ty * tiles_x) as usize;
+            for tx in p.tile_min[0]..p.tile_max[0] {
+                counts[row + tx as usize] += 1;
+            }
+        }
+    }
+    let mut ranges = vec![[0u32; 2]; n_tiles];
+    let mut cursor = vec![0usize; n_tiles];
+    let mut start = 0usize;
+    for tile in 0..n_tiles {
+        cursor[tile] = start;
+        ranges[tile] = [start as u32, (start + counts[tile]) as u32];
+        start += counts[tile];
+    }
+    let mut keys = vec![0u64; start];
     for (i, p) in projected.iter().enumerate() {
         if !p.visible() {
             continue;
         }
+        // depth > near > 0, so the IEEE bits order like the values.
+        let key = ((p.depth.to_bits() as u64) << 32) | i as u64;
         for ty in p.tile_min[1]..p.tile_max[1] {
+            let row = (ty * tiles_x) as usize;
             for tx in p.tile_min[0]..p.tile_max[0] {
-                let tile = (ty * tiles_x + tx) as u64;
-                // depth > near > 0, so the IEEE bits order like the values.
-                keys.push(((tile << 32) | p.depth.to_bits() as u64, i as u32));
+                let c = &mut cursor[row + tx as usize];
+                keys[*c] = key;
+                *c += 1;
             }
         }
     }
-    keys.sort_unstable();
-    let n_tiles = (tiles_x * tiles_y) as usize;
-    let mut ranges = vec![[0u32; 2]; n_tiles];
-    let mut start = 0usize;
-    for tile in 0..n_tiles {
-        let mut end = start;
-        while end < keys.len() && (keys[end].0 >> 32) as usize == tile {
-            end += 1;
-        }
-        ranges[tile] = [start as u32, end as u32];
-        start = end;
+    // One item per tile row: its tiles' keys are contiguous.
+    let mut items = Vec::with_capacity(tiles_y as usize);
+    let mut rest = keys.as_mut_slice();
+    for ty in 0..tiles_y as usize {
+        let r = &ranges[ty * tiles_x as usize..(ty + 1) * tiles_x as usize];
+        let len = r.last().map_or(0, |l| l[1]) as usize - r.first().map_or(0, |f| f[0]) as usize;
+        let (row, tail) = rest.split_at_mut(len);
+        rest = tail;
+        items.push((row, r));
     }
-    (keys.into_iter().map(|k| k.1).collect(), ranges)
+    par::map(par, items, |(row, r)| {
+        let base = r.first().map_or(0, |f| f[0]) as usize;
+        for [s, e] in r {
+            row[*s as usize - base..*e as usize - base].sort_unstable();
+        }
+    });
+    (keys.into_iter().map(|k| k as u32).collect(), ranges)
 }
 
 /// Per-pixel results of one tile, `TILE_SIZE²` pixels row-major within the tile.
@@ -332,6 +407,64 @@ pub(crate) fn pixel_span(g: &Projected, ox: u32, oy: u32) -> (usize, usize, usiz
     (x0, x1, y0, y1)
 }
 
+/// Per-row pixel culling of one projected Gaussian: the pixels of a row where
+/// `opacity e^power >= alpha_min` can pass lie in one interval, the chord of the ellipse
+/// `ca dx² + 2 cb dx dy + cc dy² <= 2 ln(opacity / alpha_min)` (f64 from the f32 conic). The
+/// interval is widened on every side (0.1 in power, 1 px in y, `1 + |slope|` px in x), far beyond
+/// the f32 rounding of the per-pixel `power`, so it only skips pixels the per-pixel test rejects:
+/// the images and gradients are those of the full square span, bit for bit (tested against a
+/// brute-force renderer).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct RowCull {
+    ok: bool,
+    mx: f64,
+    my: f64,
+    /// Chord centre `dx = slope dy`.
+    slope: f64,
+    /// Half-chord² `r - q dy²`.
+    q: f64,
+    r: f64,
+}
+
+impl RowCull {
+    /// `enabled = false`: no culling (the square span).
+    pub(crate) fn new(g: &Projected, alpha_min: f32, enabled: bool) -> Self {
+        let (ca, cb, cc) = (g.conic[0] as f64, g.conic[1] as f64, g.conic[2] as f64);
+        let k = (g.opacity as f64 / alpha_min as f64).ln() + 0.1;
+        let det = ca * cc - cb * cb;
+        let slope = -cb / ca;
+        let ok = enabled && ca > 0.0 && det > 0.0 && k > 0.0 && slope.is_finite() && k.is_finite();
+        Self {
+            ok,
+            mx: g.mean2d[0] as f64,
+            my: g.mean2d[1] as f64,
+            slope,
+            q: det / (ca * ca),
+            r: 2.0 * k / ca,
+        }
+    }
+
+    /// Tile-local `[lo, hi)` within `[x0, x1)` of the pixels of image row `py` that may pass,
+    /// for the tile with x origin `ox`.
+    #[inline]
+    pub(crate) fn span(&self, py: u32, ox: u32, x0: usize, x1: usize) -> (usize, usize) {
+        if !self.ok {
+            return (x0, x1);
+        }
+        let dy = self.my - py as f64;
+        let dye = (dy.abs() - 1.0).max(0.0);
+        let h2 = self.r - self.q * dye * dye;
+        if !(h2 >= 0.0) {
+            return (x0, x0);
+        }
+        let half = h2.sqrt() + 1.0 + self.slope.abs();
+        let c = self.mx - self.slope * dy - ox as f64;
+        let lo = ((c - half).ceil().max(x0 as f64) as usize).min(x1);
+        let hi = (((c + half).floor() + 1.0).min(x1 as f64).max(0.0) as usize).max(lo);
+        (lo, hi)
+    }
+}
+
 /// Rasterizes one tile (front-to-back over its depth-sorted list) into `buf`. Tiles are
 /// independent: a caller may render disjoint tile sets on different workers.
 pub fn rasterize_tile(
@@ -340,6 +473,19 @@ pub fn rasterize_tile(
     opts: &RenderOptions,
     tile: u32,
     buf: &mut TileBuf,
+) {
+    rasterize_tile_cull(state, cam, opts, tile, buf, true);
+}
+
+/// [`rasterize_tile`] with the per-row culling ([`RowCull`]) switched on or off (off: every
+/// pixel of the square span is evaluated; the outputs are the same, only the work differs).
+pub(crate) fn rasterize_tile_cull(
+    state: &ForwardState,
+    cam: &RenderCamera,
+    opts: &RenderOptions,
+    tile: u32,
+    buf: &mut TileBuf,
+    cull: bool,
 ) {
     let (tiles_x, _) = tile_grid(cam.width, cam.height);
     let ox = (tile % tiles_x) * TILE_SIZE;
@@ -370,37 +516,52 @@ pub fn rasterize_tile(
         let [ca, cb, cc] = g.conic;
         // Outside the radius alpha < alpha_min (see `project`): visit only the covered pixels.
         let (x0, x1, y0, y1) = pixel_span(g, ox, oy);
-        for p in (y0..y1).flat_map(|y| (x0..x1).map(move |x| y * TILE_SIZE as usize + x)) {
-            if done[p] {
+        let rc = RowCull::new(g, opts.alpha_min, cull);
+        for y in y0..y1 {
+            let (xa, xb) = rc.span(oy + y as u32, ox, x0, x1);
+            if xa >= xb {
                 continue;
             }
-            evaluated += 1;
-            let px = (ox + (p as u32 % TILE_SIZE)) as f32;
-            let py = (oy + (p as u32 / TILE_SIZE)) as f32;
-            let dx = g.mean2d[0] - px;
+            let py = (oy + y as u32) as f32;
             let dy = g.mean2d[1] - py;
-            let power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy;
-            if power > 0.0 {
-                continue;
+            // Branch-free over the whole tile row (vectorised): power and alpha per pixel.
+            let mut pw = [0.0f32; TS];
+            let mut al = [0.0f32; TS];
+            for x in 0..TS {
+                let dx = g.mean2d[0] - (ox + x as u32) as f32;
+                let power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy;
+                pw[x] = power;
+                al[x] = (g.opacity * exp_fast(power)).min(opts.alpha_max);
             }
-            let alpha = (g.opacity * power.exp()).min(opts.alpha_max);
-            if alpha < opts.alpha_min {
-                continue;
+            for x in xa..xb {
+                let p = y * TS + x;
+                if done[p] {
+                    continue;
+                }
+                evaluated += 1;
+                if pw[x] > 0.0 {
+                    continue;
+                }
+                let alpha = al[x];
+                if alpha < opts.alpha_min {
+                    continue;
+                }
+                let dx = g.mean2d[0] - (ox + x as u32) as f32;
+                let test_t = tr[p] * (1.0 - alpha);
+                if test_t < opts.transmittance_min {
+                    done[p] = true;
+                    n_done += 1;
+                    continue;
+                }
+                let w = alpha * tr[p];
+                for ch in 0..3 {
+                    acc_c[p][ch] += g.color[ch] * w;
+                }
+                acc_a[p] += w;
+                acc_d[p] += (g.dist + g.ray_plane[0] * dx + g.ray_plane[1] * dy) * w;
+                tr[p] = test_t;
+                last[p] = j as u32 + 1;
             }
-            let test_t = tr[p] * (1.0 - alpha);
-            if test_t < opts.transmittance_min {
-                done[p] = true;
-                n_done += 1;
-                continue;
-            }
-            let w = alpha * tr[p];
-            for ch in 0..3 {
-                acc_c[p][ch] += g.color[ch] * w;
-            }
-            acc_a[p] += w;
-            acc_d[p] += (g.dist + g.ray_plane[0] * dx + g.ray_plane[1] * dy) * w;
-            tr[p] = test_t;
-            last[p] = j as u32 + 1;
         }
     }
     for p in 0..np {
@@ -422,18 +583,102 @@ pub fn rasterize_tile(
 }
 
 /// Renders colour, unbiased depth, alpha and depth normals; returns the state for
-/// [`super::backward`]. Deterministic and single-threaded (tiles in row-major order).
+/// [`super::backward`]. Deterministic; runs on [`Par::default`] threads (the result does not
+/// depend on the thread count, see [`forward_with`]).
 pub fn forward(
     g: &Gaussians,
     cam: &RenderCamera,
     opts: &RenderOptions,
 ) -> Result<(RenderOutput, ForwardState)> {
+    forward_with(g, cam, opts, Par::default())
+}
+
+/// Gaussians per work item of the per-Gaussian stages.
+pub(crate) const CHUNK: usize = 4096;
+
+/// Projects every Gaussian (invisible ones get `Projected::default()`), chunks spread over `par`.
+pub fn project_all(
+    g: &Gaussians,
+    cam: &RenderCamera,
+    opts: &RenderOptions,
+    par: Par,
+) -> Vec<Projected> {
+    let mut projected = vec![Projected::default(); g.len()];
+    let items: Vec<_> = projected.chunks_mut(CHUNK).enumerate().collect();
+    par::map(par, items, |(c, out)| {
+        for (k, p) in out.iter_mut().enumerate() {
+            *p = project(g, c * CHUNK + k, cam, opts).unwrap_or_default();
+        }
+    });
+    projected
+}
+
+/// Rasterizes every tile of `state` (projected Gaussians and tile lists set) into `out` and the
+/// per-pixel state, one tile row per work item. Returns the evaluated-pair count.
+pub fn rasterize_all(
+    state: &mut ForwardState,
+    out: &mut RenderOutput,
+    cam: &RenderCamera,
+    opts: &RenderOptions,
+    par: Par,
+) -> u64 {
+    let (tiles_x, tiles_y) = tile_grid(cam.width, cam.height);
+    let w = cam.width as usize;
+    let ts = TILE_SIZE as usize;
+    let mut final_t = std::mem::take(&mut state.final_t);
+    let mut n_contrib = std::mem::take(&mut state.n_contrib);
+    let items: Vec<_> = out
+        .color
+        .chunks_mut(3 * ts * w)
+        .zip(out.alpha.chunks_mut(ts * w))
+        .zip(out.depth.chunks_mut(ts * w))
+        .zip(final_t.chunks_mut(ts * w))
+        .zip(n_contrib.chunks_mut(ts * w))
+        .enumerate()
+        .take(tiles_y as usize)
+        .collect();
+    let st: &ForwardState = state;
+    let counts = par::map(par, items, |(ty, ((((color, alpha), depth), ft), nc))| {
+        let mut buf = TileBuf::default();
+        let mut evaluated = 0u64;
+        let rows = alpha.len() / w;
+        for tx in 0..tiles_x {
+            let tile = ty as u32 * tiles_x + tx;
+            rasterize_tile(st, cam, opts, tile, &mut buf);
+            evaluated += buf.evaluated;
+            let ox = (tx * TILE_SIZE) as usize;
+            for p in 0..ts * ts {
+                let (x, y) = (ox + p % ts, p / ts);
+                if x >= w || y >= rows {
+                    continue;
+                }
+                let k = y * w + x;
+                color[3 * k..3 * k + 3].copy_from_slice(&buf.color[p]);
+                alpha[k] = buf.alpha[p];
+                depth[k] = buf.depth[p];
+                ft[k] = buf.final_t[p];
+                nc[k] = buf.n_contrib[p];
+            }
+        }
+        evaluated
+    });
+    state.final_t = final_t;
+    state.n_contrib = n_contrib;
+    counts.iter().sum()
+}
+
+/// [`forward`] on `par` threads. Tiles, tile rows and Gaussian chunks are independent work
+/// items that write disjoint outputs, so the result is bit-identical for every `par`.
+pub fn forward_with(
+    g: &Gaussians,
+    cam: &RenderCamera,
+    opts: &RenderOptions,
+    par: Par,
+) -> Result<(RenderOutput, ForwardState)> {
     check_inputs(g, cam)?;
     let (tiles_x, tiles_y) = tile_grid(cam.width, cam.height);
-    let projected: Vec<Projected> = (0..g.len())
-        .map(|i| project(g, i, cam, opts).unwrap_or_default())
-        .collect();
-    let (list, tile_ranges) = bin_tiles(&projected, tiles_x, tiles_y);
+    let projected = project_all(g, cam, opts, par);
+    let (list, tile_ranges) = bin_tiles_with(&projected, tiles_x, tiles_y, par);
     let (w, h) = (cam.width as usize, cam.height as usize);
     let mut state = ForwardState {
         width: cam.width,
@@ -443,8 +688,8 @@ pub fn forward(
         tile_ranges,
         final_t: vec![1.0; w * h],
         n_contrib: vec![0; w * h],
-        depth: vec![0.0; w * h],
-        alpha: vec![0.0; w * h],
+        depth: Vec::new(),
+        alpha: Vec::new(),
         pairs_evaluated: 0,
     };
     let mut out = RenderOutput {
@@ -455,26 +700,7 @@ pub fn forward(
         alpha: vec![0.0; w * h],
         normal: Vec::new(),
     };
-    let mut buf = TileBuf::default();
-    for tile in 0..tiles_x * tiles_y {
-        rasterize_tile(&state, cam, opts, tile, &mut buf);
-        state.pairs_evaluated += buf.evaluated;
-        let ox = ((tile % tiles_x) * TILE_SIZE) as usize;
-        let oy = ((tile / tiles_x) * TILE_SIZE) as usize;
-        for p in 0..(TILE_SIZE * TILE_SIZE) as usize {
-            let x = ox + p % TILE_SIZE as usize;
-            let y = oy + p / TILE_SIZE as usize;
-            if x >= w || y >= h {
-                continue;
-            }
-            let k = y * w + x;
-            out.color[3 * k..3 * k + 3].copy_from_slice(&buf.color[p]);
-            out.alpha[k] = buf.alpha[p];
-            out.depth[k] = buf.depth[p];
-            state.final_t[k] = buf.final_t[p];
-            state.n_contrib[k] = buf.n_contrib[p];
-        }
-    }
+    state.pairs_evaluated = rasterize_all(&mut state, &mut out, cam, opts, par);
     out.normal = super::normals::normals_from_depth(&out.depth, cam);
     state.depth.clone_from(&out.depth);
     state.alpha.clone_from(&out.alpha);

@@ -130,3 +130,52 @@ pub fn quat_to_rot_backward(q: [f32; 4], g: &M3) -> [f32; 4] {
 pub fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }
+
+/// `e^x` for the per-pixel Gaussian weights of both CPU passes: Cephes' `expf` (Cody-Waite
+/// reduction by ln 2, degree-5 polynomial, scaling by 2^n through the exponent bits). Branch-free,
+/// so the loops over a tile row vectorise; within 2 ulp of `e^x` on [-87, 88] (tested against
+/// f64). The input is clamped to [-87, 88] (NaN maps into that range): below, the weight is
+/// e^-87 ~ 1.6e-38, far under any alpha threshold.
+#[inline(always)]
+#[allow(clippy::excessive_precision, clippy::manual_clamp)]
+pub fn exp_fast(x: f32) -> f32 {
+    // 1.5 * 2^23: adding it rounds to an integer held in the low mantissa bits.
+    const MAGIC: f32 = 12_582_912.0;
+    let x = x.max(-87.0).min(88.0);
+    let t = x * std::f32::consts::LOG2_E + MAGIC;
+    let n = t - MAGIC;
+    let ni = (t.to_bits() as i32).wrapping_sub(MAGIC.to_bits() as i32);
+    let r = x - n * 0.693_359_375 - n * -2.121_944_40e-4;
+    let z = r * r;
+    let p = ((((1.987_569_150_0e-4 * r + 1.398_199_950_7e-3) * r + 8.333_451_907_3e-3) * r
+        + 4.166_579_589_4e-2)
+        * r
+        + 1.666_666_545_9e-1)
+        * r
+        + 5.000_000_120_1e-1;
+    let e = p * z + r + 1.0;
+    e * f32::from_bits(((ni + 127) as u32) << 23)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::exp_fast;
+
+    #[test]
+    fn exp_fast_is_within_2_ulp() {
+        let mut worst = 0.0f64;
+        let mut x = -87.0f32;
+        while x <= 88.0 {
+            let e = exp_fast(x) as f64;
+            let t = (x as f64).exp();
+            let ulp = (t as f32).to_bits();
+            let ulp = (f32::from_bits(ulp + 1) - f32::from_bits(ulp)) as f64;
+            worst = worst.max((e - t).abs() / ulp);
+            x += 0.000_731;
+        }
+        assert!(worst <= 2.0, "exp_fast off by {worst} ulp");
+        assert_eq!(exp_fast(0.0), 1.0);
+        assert!(exp_fast(-1e30) > 0.0 && exp_fast(-1e30) < 1e-37);
+        assert!(exp_fast(f32::NAN).is_finite());
+    }
+}

@@ -1,10 +1,16 @@
-//! CPU reference kernels: deterministic, single-threaded, structured by tile.
+//! CPU reference kernels: deterministic, structured by tile; the caller picks the thread count
+//! ([`Par`]) and the results do not depend on it.
 
 pub mod backward;
 pub mod forward;
 pub mod math;
 pub mod normals;
+pub mod par;
 
 pub use backward::backward;
-pub use forward::{ForwardState, Projected, TileBuf, forward, project, rasterize_tile, tile_grid};
+pub use backward::backward_with;
+pub use forward::{
+    ForwardState, Projected, TileBuf, forward, forward_with, project, rasterize_tile, tile_grid,
+};
 pub use normals::{normals_from_depth, normals_from_depth_backward};
+pub use par::Par;

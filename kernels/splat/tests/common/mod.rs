@@ -79,3 +79,27 @@ pub fn random_scene(
     }
     g
 }
+
+/// Discs, Gaussians behind the camera or just past the near plane, sub-pixel Gaussians and,
+/// with `needles`, needles (two scales 400x smaller than the third).
+pub fn degenerate_scene(cam: &RenderCamera, needles: bool) -> Gaussians {
+    let mut g = random_scene(5, 200, cam, 1.0, 3.0, 0.03);
+    for i in 0..g.len() {
+        match i % 5 {
+            // Flat (a disc): one scale 1e-4 of the others.
+            0 => g.log_scales[i][i % 3] -= 9.0,
+            // Needle.
+            1 if needles => {
+                g.log_scales[i][0] -= 6.0;
+                g.log_scales[i][1] -= 6.0;
+            }
+            // Behind the camera / just past the near plane.
+            2 if i % 10 == 2 => g.means[i] = world_point(cam, 0.0, 0.0, -1.0),
+            2 => g.means[i] = world_point(cam, 0.01, 0.02, 0.21),
+            // Tiny (sub-pixel).
+            3 => g.log_scales[i] = [-9.0; 3],
+            _ => {}
+        }
+    }
+    g
+}
