@@ -4,7 +4,8 @@
 //! `cargo bench -p hislam-splat --features gpu --bench raster_gpu [-- 50000 200000]`
 //!
 //! Baselines measured in the same run on the same scenes: the CPU reference kernel
-//! (`cpu::forward`, `cpu::backward`, single-threaded), and a device-side buffer copy of the
+//! (`cpu::forward`, `cpu::backward` on `cpu::Par::available()` threads, i.e. every core, as
+//! lavapipe; results identical to one thread), and a device-side buffer copy of the
 //! Gaussian parameters and the image-sized outputs (the memory-bandwidth floor of a pass over
 //! the same data), reported as bytes per second. Columns `fwd x` / `f+b x` are CPU time over
 //! WGSL time (> 1: the WGSL kernel is faster).
@@ -14,8 +15,9 @@
 //! compute peak of plain Rust code on one core) and a 256 MiB memcpy (one core). The achieved
 //! rates use nominal FLOP counts per evaluated (pixel, Gaussian) pair of the CPU forward
 //! (`ForwardState::pairs_evaluated`, same scene for both kernels): 37 forward, 37 plus 110 for
-//! forward and backward (as `benches/raster.rs`). The CPU kernel is compared with the one-core peak, the
-//! WGSL kernel on lavapipe (which uses every core) with the peak times the core count.
+//! forward and backward (as `benches/raster.rs`; since the per-row culling of 2026-12-18 the
+//! count excludes pixels outside each Gaussian's alpha ellipse). Both kernels use every core and
+//! are compared with the peak times the core count.
 
 use std::time::Instant;
 
@@ -153,7 +155,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .unwrap_or(3);
     println!(
         "image {w}x{h}, after one warm-up run, median of {reps} (HISLAM_BENCH_REPS); \
-         CPU = hislam_splat::cpu (single thread), WGSL = gpu::Context on the adapter above"
+         CPU = hislam_splat::cpu ({} threads), WGSL = gpu::Context on the adapter above",
+        cpu::Par::available().threads
     );
     println!(
         "{:>9} {:>9} {:>11} {:>11} {:>11} {:>11} {:>8} {:>8} {:>10} {:>9} {:>16} {:>16}",
@@ -224,7 +227,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             bytes as f64 / copy_s / 1e9,
             pairs / p as f64,
             gc,
-            100.0 * gc * 1e9 / peak_flops,
+            100.0 * gc * 1e9 / (peak_flops * cores as f64),
             gw,
             100.0 * gw * 1e9 / (peak_flops * cores as f64)
         );

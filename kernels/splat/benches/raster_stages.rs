@@ -123,12 +123,14 @@ fn main() {
         "bwd tiles",
         "bwd total",
         "fwd+bwd",
+        "fwd+bwd on-CPU (calling thread)",
     ];
     for n in ns {
         let g = scene(n, 7);
         for par in [Par::SERIAL, Par::available()] {
             let mut t = vec![Vec::new(); stages.len()];
             let mut hashes = Vec::new();
+            let mut pairs = 0u64;
             for _ in 0..reps {
                 let c = Instant::now();
                 let projected = project_all(&g, &cam, &opts, par);
@@ -180,13 +182,14 @@ fn main() {
                 t[8].push(f + b);
                 t[9].push(cpu_f + thread_cpu() - cpu1);
                 hashes.push(hash(&out, &gr));
+                pairs = st.pairs_evaluated;
             }
             let cells: Vec<String> = t
                 .into_iter()
                 .map(|v| format!("{:.1}", median(v) * 1e3))
                 .collect();
             println!(
-                "n {n} threads {}: {} ms; hash {:016x}{}",
+                "n {n} threads {}: {} ms; pairs/px {:.1}; hash {:016x}{}",
                 par.threads,
                 stages
                     .iter()
@@ -194,6 +197,7 @@ fn main() {
                     .map(|(s, c)| format!("{s} {c}"))
                     .collect::<Vec<_>>()
                     .join(", "),
+                pairs as f64 / n_pix as f64,
                 hashes[0],
                 if hashes.iter().all(|h| *h == hashes[0]) {
                     ""
