@@ -28,6 +28,14 @@
 //! - The RaDe-GS plane normal uses `Σ⁻¹ ∝ R diag(s_min²/s²) Rᵀ` from the scale factorisation: no
 //!   eigen-solver, no 1e-8 flat-Gaussian threshold, no overflow for flat Gaussians.
 //! - Normals are zero (no loss gradient) where a neighbour has no depth, not only on the border.
+//! - The 2D covariance is built from the columns of `M = J W R S` with its determinant by
+//!   Cauchy-Binet, and the backward chains through `Σ₂⁻¹ M` (no `-C G C`): f32-sound for
+//!   needle-shaped Gaussians (`cpu::forward::cov2`, same form in WGSL).
+//!
+//! CPU threads: [`cpu::forward()`] / [`cpu::backward()`] run on [`cpu::Par::available`] threads,
+//! `forward_with` / `backward_with` take the count; work items own disjoint outputs, so every
+//! result is bit-identical for any count. The per-pixel weight uses `cpu::math::exp_fast`
+//! (within 2 ulp of `e^x`), not libm.
 
 // Numeric kernels: index loops over small fixed-size arrays read like the maths, and negated
 // comparisons (`!(x > y)`) are deliberate: they are also true for NaN, which must be rejected.
