@@ -219,6 +219,82 @@ pub struct FlowReply {
     pub eta: Vec<f32>,
 }
 
+/// One keyframe of a [`BaRequest`]: its current estimate and whether its pose is held fixed.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BaKeyframe {
+    /// Index of the input frame that became the keyframe (its stable id; for diagnostics).
+    pub frame: u64,
+    /// **World-to-camera** pose `T_cw` (like [`FlowKeyframe`]): translation in the run's
+    /// monocular scale, unit quaternion **xyzw**.
+    pub t_cw: [f64; 3],
+    pub q_cw: [f64; 4],
+    /// The pose is a gauge / window-boundary pose: BA does not move it (its depths still move).
+    pub fixed: bool,
+    /// Inverse depth on the coarse grid (`h * w`, row-major, inverse world units).
+    pub disp: Vec<f32>,
+    /// The flow operator's raw depth damping `eta > 0` per coarse pixel (`h * w`); the solver
+    /// uses `0.2 * eta + 1e-7`.
+    pub eta: Vec<f32>,
+}
+
+/// One dense BA call (spec §6.4-6.7) from the tracking frontend to a `tracking.ba` actor: a local
+/// problem over the keyframes its edges touch plus the free window. Per-edge arrays hold
+/// `h * w * 2` values, `(u, v)` interleaved, in coarse pixels.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BaRequest {
+    /// Request id, one per BA call (from 0); the reply carries it back.
+    pub id: u64,
+    /// Coarse grid size.
+    pub h: u32,
+    pub w: u32,
+    /// Coarse intrinsics `K/8`: `fx, fy, cx, cy` in coarse pixels.
+    pub intr: [f64; 4],
+    /// The problem's keyframes in frontend slot order; the fixed ones come first.
+    pub keyframes: Vec<BaKeyframe>,
+    /// Directed edges `(i, j)` as indices into `keyframes`: source `i`'s depth observed in `j`.
+    pub edges: Vec<(u32, u32)>,
+    /// Per edge: the flow operator's target coordinates of source pixels in the target keyframe.
+    pub targets: Vec<f32>,
+    /// Per edge: the confidence of each target coordinate in `[0, 1]`.
+    pub weights: Vec<f32>,
+    /// Gauss-Newton iterations.
+    pub iters: u32,
+    /// Damping of the reduced camera system: `eps` added to its diagonal, `lambda` times it.
+    pub eps: f64,
+    pub lambda: f64,
+    /// Points whose transformed depth is below this (normalised units) are ignored.
+    pub min_depth: f64,
+    /// Multiplies the confidences (0.001, spec §6.4).
+    pub weight_scale: f64,
+    /// Lower bound on inverse depth after each step.
+    pub min_disp: f32,
+}
+
+/// One keyframe of a [`BaReply`], in the request's order.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BaKeyframeUpdate {
+    /// Updated world-to-camera pose `T_cw` (equal to the request's for a fixed keyframe).
+    pub t_cw: [f64; 3],
+    pub q_cw: [f64; 4],
+    /// Updated inverse depth (`h * w`).
+    pub disp: Vec<f32>,
+}
+
+/// A `tracking.ba` actor's answer to a [`BaRequest`]. Values may be non-finite if the solve
+/// diverged: the frontend then does not apply them.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BaReply {
+    /// The request's id.
+    pub id: u64,
+    /// Every keyframe of the request, in its order.
+    pub keyframes: Vec<BaKeyframeUpdate>,
+    /// Weighted squared residual before the first and after the last iteration.
+    pub cost_before: f64,
+    pub cost_after: f64,
+    /// Iterations whose reduced system could not be factorised (pose update set to zero).
+    pub failed_solves: u32,
+}
+
 /// Message payloads. The variant name is the message type name used in port declarations.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum Payload {
@@ -242,6 +318,10 @@ pub enum Payload {
     FlowRequest(Arc<FlowRequest>),
     /// A flow actor's answer to a [`FlowRequest`].
     FlowReply(Arc<FlowReply>),
+    /// A dense BA call from the tracking frontend.
+    BaRequest(Arc<BaRequest>),
+    /// A BA actor's answer to a [`BaRequest`].
+    BaReply(Arc<BaReply>),
 }
 
 /// The type of a payload, as named in port declarations and in `graph.toml` diagnostics.
@@ -257,6 +337,8 @@ pub enum MsgType {
     Keyframe,
     FlowRequest,
     FlowReply,
+    BaRequest,
+    BaReply,
 }
 
 impl MsgType {
@@ -272,6 +354,8 @@ impl MsgType {
         MsgType::Keyframe,
         MsgType::FlowRequest,
         MsgType::FlowReply,
+        MsgType::BaRequest,
+        MsgType::BaReply,
     ];
 
     /// The type's name (same as the [`Payload`] variant).
@@ -287,6 +371,8 @@ impl MsgType {
             MsgType::Keyframe => "Keyframe",
             MsgType::FlowRequest => "FlowRequest",
             MsgType::FlowReply => "FlowReply",
+            MsgType::BaRequest => "BaRequest",
+            MsgType::BaReply => "BaReply",
         }
     }
 }
@@ -320,6 +406,8 @@ impl Payload {
             Payload::Keyframe(_) => MsgType::Keyframe,
             Payload::FlowRequest(_) => MsgType::FlowRequest,
             Payload::FlowReply(_) => MsgType::FlowReply,
+            Payload::BaRequest(_) => MsgType::BaRequest,
+            Payload::BaReply(_) => MsgType::BaReply,
         }
     }
 
@@ -398,5 +486,56 @@ mod tests {
         assert_eq!(MsgType::Keyframe.name(), "Keyframe");
         assert!(MsgType::ALL.contains(&MsgType::Keyframe));
         assert_eq!(Payload::decode(&k.encode().unwrap()).unwrap(), k);
+    }
+
+    #[test]
+    fn ba_messages_roundtrip_with_their_wire_tags() {
+        let req = Payload::BaRequest(Arc::new(BaRequest {
+            id: 3,
+            h: 1,
+            w: 2,
+            intr: [4.0, 4.0, 1.0, 0.5],
+            keyframes: vec![BaKeyframe {
+                frame: 7,
+                t_cw: [0.0, 0.1, 0.2],
+                q_cw: [0.0, 0.0, 0.0, 1.0],
+                fixed: true,
+                disp: vec![0.5, 0.25],
+                eta: vec![1e-6, 2e-6],
+            }],
+            edges: vec![(0, 0)],
+            targets: vec![0.0, 0.0, 1.0, 0.0],
+            weights: vec![1.0; 4],
+            iters: 2,
+            eps: 0.1,
+            lambda: 1e-4,
+            min_depth: 0.25,
+            weight_scale: 0.001,
+            min_disp: 0.001,
+        }));
+        let rep = Payload::BaReply(Arc::new(BaReply {
+            id: 3,
+            keyframes: vec![BaKeyframeUpdate {
+                t_cw: [0.0, 0.1, 0.2],
+                q_cw: [0.0, 0.0, 0.0, 1.0],
+                disp: vec![f32::NAN, 0.25],
+            }],
+            cost_before: 2.0,
+            cost_after: 1.0,
+            failed_solves: 0,
+        }));
+        // Tags 10 and 11 (docs/wire-protocol.md), then the id.
+        let (a, b) = (req.encode().unwrap(), rep.encode().unwrap());
+        assert_eq!(&a[..2], &[10, 3]);
+        assert_eq!(&b[..2], &[11, 3]);
+        assert_eq!(Payload::decode(&a).unwrap(), req);
+        assert_eq!(req.msg_type(), MsgType::BaRequest);
+        assert_eq!(MsgType::BaReply.name(), "BaReply");
+        // Non-finite values survive bit for bit (the frontend decides not to apply them).
+        let Payload::BaReply(r) = Payload::decode(&b).unwrap() else {
+            panic!("not a BaReply");
+        };
+        assert!(r.keyframes[0].disp[0].is_nan());
+        assert_eq!(Payload::BaReply(r).encode().unwrap(), b);
     }
 }

@@ -3,10 +3,13 @@
 //! `graph.toml`, a separate `tracking.flow` actor (`flow = "actor"`): each operator call is a
 //! [`FlowRequest`] on `flow_requests` and the frontend continues when every shard's
 //! [`FlowReply`] has come back on `flow_replies` (a `feedback = true` edge). `flow = "classical"`
-//! calls the same operator in-process through the [`Correspondence`] trait (same numbers). BA is
-//! behind the [`BundleAdjuster`] trait.
+//! calls the same operator in-process through the [`Correspondence`] trait (same numbers). Dense
+//! BA is, the same way, a separate `tracking.ba` actor (`ba = "actor"`: a [`BaRequest`] on
+//! `ba_requests`, the [`BaReply`] on `ba_replies`) or an in-process [`BundleAdjuster`]
+//! (`ba = "kernel"` / `"reference"`, same numbers). The frontend keeps the factor graph either way.
 //!
-//! The frontend is a state machine: keyframes that arrive while a request is outstanding are
+//! The frontend is a state machine: keyframes that arrive while a request (flow or BA) is
+//! outstanding are
 //! queued and taken in arrival order once it is idle, so its outputs do not depend on how its
 //! two input ports interleave (record/replay stays exact with the threaded executor).
 //!
@@ -18,14 +21,15 @@ use std::collections::{BTreeSet, VecDeque};
 use std::sync::Arc;
 
 use hislam_msgs::{
-    Camera, FlowKeyframe, FlowReply, FlowRequest, Frame, ImageF32, Keyframe, KeyframeStatus,
-    Message, MsgType, Payload, PoseStamped,
+    BaReply, BaRequest, Camera, FlowKeyframe, FlowReply, FlowRequest, Frame, ImageF32, Keyframe,
+    KeyframeStatus, Message, MsgType, Payload, PoseStamped,
 };
 use hislam_runtime::{Actor, ActorError, BuildCtx, Ctx, ParamError, PortSpec, parse_params};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use super::ba::{BaParams, BaProblem, BundleAdjuster};
+use super::ba_actor::request_from_problem;
 use super::graph::{
     Edge, Grid, ProximitySettings, Slot, covisibility, frame_distance, mean, proximity_edges,
     reproject,
@@ -44,7 +48,9 @@ pub struct FrontendParams {
     /// With `flow = "actor"`: the number of flow actors (shards) answering each request.
     #[schemars(range(min = 1))]
     pub flow_shards: usize,
-    /// BA solver: `"kernel"` (kernels/ba) or `"reference"` (the CPU reference in `tracking::ba`).
+    /// BA solver: `"actor"` (requests to a `tracking.ba` actor wired to `ba_requests` /
+    /// `ba_replies`), or in-process `"kernel"` (kernels/ba) or `"reference"` (the CPU reference in
+    /// `tracking::ba`). `"actor"` and `"kernel"` give the same numbers with a kernel-solver actor.
     pub ba: String,
     /// Keyframes collected before initialisation.
     pub warmup: usize,
@@ -145,6 +151,10 @@ pub struct FrontendState {
     pub outstanding: Option<Outstanding>,
     /// Id of the next flow request.
     pub next_request: u64,
+    /// The BA request awaiting its reply (`ba = "actor"`).
+    pub ba_outstanding: Option<BaOutstanding>,
+    /// Id of the next BA request.
+    pub next_ba_request: u64,
     /// End of input seen (`flush`), and its work started.
     pub ended: bool,
     pub end_started: bool,
@@ -195,6 +205,21 @@ pub struct Outstanding {
     pub replies: Vec<Option<Arc<FlowReply>>>,
 }
 
+/// A BA request awaiting its reply, and the slot of each of its keyframes.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BaOutstanding {
+    pub request: Arc<BaRequest>,
+    pub slots: Vec<usize>,
+}
+
+/// Where the frontend's BA solver lives.
+enum BaMode {
+    /// Called in-process.
+    Local(Box<dyn BundleAdjuster>),
+    /// A `tracking.ba` actor over `ba_requests` / `ba_replies`.
+    Actor,
+}
+
 /// Where the frontend's flow operator lives.
 enum FlowMode {
     /// Called in-process.
@@ -207,11 +232,13 @@ enum FlowMode {
 pub const INPUTS: &[PortSpec] = &[
     PortSpec::required("keyframes", MsgType::Frame),
     PortSpec::optional("flow_replies", MsgType::FlowReply),
+    PortSpec::optional("ba_replies", MsgType::BaReply),
 ];
 pub const OUTPUTS: &[PortSpec] = &[
     PortSpec::optional("poses", MsgType::Pose),
     PortSpec::optional("keyframes", MsgType::Keyframe),
     PortSpec::optional("flow_requests", MsgType::FlowRequest),
+    PortSpec::optional("ba_requests", MsgType::BaRequest),
 ];
 
 /// The frontend actor.
@@ -219,7 +246,7 @@ pub struct Frontend {
     p: FrontendParams,
     st: FrontendState,
     flow: FlowMode,
-    ba: Box<dyn BundleAdjuster>,
+    ba: BaMode,
     // Scratch buffers (not state).
     coords: Vec<f32>,
     prob: BaProblem,
@@ -232,10 +259,14 @@ impl Frontend {
         flow: Box<dyn Correspondence>,
         ba: Box<dyn BundleAdjuster>,
     ) -> Frontend {
+        Frontend::new(p, FlowMode::Local(flow), BaMode::Local(ba))
+    }
+
+    fn new(p: FrontendParams, flow: FlowMode, ba: BaMode) -> Frontend {
         Frontend {
             p,
             st: FrontendState::default(),
-            flow: FlowMode::Local(flow),
+            flow,
             ba,
             coords: Vec::new(),
             prob: BaProblem::default(),
@@ -245,21 +276,39 @@ impl Frontend {
     /// The factory's build function.
     pub fn build(table: &toml::Table, _b: &BuildCtx) -> Result<Box<dyn Actor>, ParamError> {
         let p: FrontendParams = parse_params(table)?;
-        let ba = super::make_ba(&p.ba)?;
-        if p.flow == "actor" {
+        let ba = if p.ba == "actor" {
+            BaMode::Actor
+        } else {
+            BaMode::Local(super::make_ba(&p.ba).map_err(|e| {
+                ParamError::new(
+                    Some("ba"),
+                    format!("{} (or `actor`: a tracking.ba actor)", e.message),
+                )
+            })?)
+        };
+        let flow = if p.flow == "actor" {
             if p.flow_shards == 0 {
                 return Err(ParamError::new(Some("flow_shards"), "must be at least 1"));
             }
-            let shards = p.flow_shards;
-            return Ok(Box::new(Frontend::with_flow_actors(p, shards, ba)));
-        }
-        let flow = super::make_operator(&p.flow).map_err(|e| {
-            ParamError::new(
-                Some("flow"),
-                format!("{} (or `actor`: tracking.flow actors)", e.message),
-            )
-        })?;
-        Ok(Box::new(Frontend::with_parts(p, flow, ba)))
+            FlowMode::Actors {
+                shards: p.flow_shards,
+            }
+        } else {
+            FlowMode::Local(super::make_operator(&p.flow).map_err(|e| {
+                ParamError::new(
+                    Some("flow"),
+                    format!("{} (or `actor`: tracking.flow actors)", e.message),
+                )
+            })?)
+        };
+        Ok(Box::new(Frontend::new(p, flow, ba)))
+    }
+
+    /// The same frontend with its BA solver replaced by a `tracking.ba` actor (requests on
+    /// `ba_requests`, replies on `ba_replies`).
+    pub fn with_ba_actor(mut self) -> Frontend {
+        self.ba = BaMode::Actor;
+        self
     }
 
     /// A frontend whose flow operator is `shards` `tracking.flow` actors.
@@ -268,16 +317,13 @@ impl Frontend {
         shards: usize,
         ba: Box<dyn BundleAdjuster>,
     ) -> Frontend {
-        Frontend {
+        Frontend::new(
             p,
-            st: FrontendState::default(),
-            flow: FlowMode::Actors {
+            FlowMode::Actors {
                 shards: shards.max(1),
             },
-            ba,
-            coords: Vec::new(),
-            prob: BaProblem::default(),
-        }
+            BaMode::Local(ba),
+        )
     }
 
     /// The current state (tests and diagnostics).
@@ -705,8 +751,15 @@ impl Frontend {
     }
 
     /// One BA call on poses `[t0, n)`; edges: active plus inactive ones with both ends `>= t0 - 3`
-    /// (`use_inactive`).
-    fn bundle_adjust(&mut self, t0: usize, use_inactive: bool) -> Result<(), ActorError> {
+    /// (`use_inactive`). In-process (or with no edge) the call completes here and `Ok(false)` is
+    /// returned; with a BA actor a request is emitted and `Ok(true)` says the frontend now awaits
+    /// the reply.
+    fn bundle_adjust(
+        &mut self,
+        t0: usize,
+        use_inactive: bool,
+        ctx: &mut Ctx,
+    ) -> Result<bool, ActorError> {
         let grid = self.grid()?;
         let n = self.st.slots.len();
         let lo = t0.saturating_sub(3);
@@ -722,7 +775,7 @@ impl Frontend {
             )
             .collect();
         if edges.is_empty() {
-            return Ok(());
+            return Ok(false);
         }
         // Local problem: every slot touched by an edge, plus the free window.
         let mut used = vec![false; n];
@@ -738,7 +791,6 @@ impl Frontend {
                 slots_l.push(k);
             }
         }
-        let hw = grid.hw();
         let p = &mut self.prob;
         p.intr = grid.intr;
         p.h = grid.h;
@@ -767,18 +819,116 @@ impl Frontend {
             lambda: self.p.lambda,
             ..BaParams::FRONTEND
         };
-        self.ba
-            .solve(p, &params)
-            .map_err(|e| ActorError::failed(e.to_string()))?;
-        if !p.poses.iter().all(Se3::is_finite) || !p.disps.iter().all(|d| d.is_finite()) {
+        match &mut self.ba {
+            BaMode::Local(ba) => {
+                ba.solve(p, &params)
+                    .map_err(|e| ActorError::failed(e.to_string()))?;
+                let p = std::mem::take(&mut self.prob);
+                let applied = self.apply_ba(&slots_l, &p.poses, &p.disps);
+                self.prob = p;
+                applied?;
+                Ok(false)
+            }
+            BaMode::Actor => {
+                let frames: Vec<u64> = slots_l.iter().map(|&k| self.st.slots[k].frame).collect();
+                let request = Arc::new(request_from_problem(
+                    self.st.next_ba_request,
+                    p,
+                    &params,
+                    &frames,
+                ));
+                self.st.next_ba_request += 1;
+                let newest = self
+                    .st
+                    .slots
+                    .last()
+                    .map_or((0, 0), |s| (s.frame, s.stamp_ns));
+                ctx.emit_at(
+                    "ba_requests",
+                    newest.0,
+                    newest.1,
+                    Payload::BaRequest(request.clone()),
+                )?;
+                self.st.ba_outstanding = Some(BaOutstanding {
+                    request,
+                    slots: slots_l,
+                });
+                Ok(true)
+            }
+        }
+    }
+
+    /// Takes the BA actor's reply to the outstanding request and applies it.
+    fn take_ba_reply(&mut self, reply: &BaReply) -> Result<(), ActorError> {
+        let bad = |why: String| ActorError::input("ba_replies", why);
+        let Some(out) = self.st.ba_outstanding.take() else {
+            return Err(bad(format!(
+                "reply {} while no BA request is outstanding",
+                reply.id
+            )));
+        };
+        let r = &out.request;
+        if reply.id != r.id {
+            return Err(bad(format!(
+                "reply to request {}, the outstanding request is {}",
+                reply.id, r.id
+            )));
+        }
+        let hw = r.h as usize * r.w as usize;
+        if reply.keyframes.len() != r.keyframes.len()
+            || reply.keyframes.iter().any(|k| k.disp.len() != hw)
+        {
+            return Err(bad(format!(
+                "reply {}: {} keyframes for a request of {} on a {}x{} grid (or a wrong depth count)",
+                reply.id,
+                reply.keyframes.len(),
+                r.keyframes.len(),
+                r.w,
+                r.h
+            )));
+        }
+        let poses: Vec<Se3> = reply
+            .keyframes
+            .iter()
+            .map(|k| Se3 {
+                t: k.t_cw,
+                q: k.q_cw,
+            })
+            .collect();
+        let disps: Vec<f32> = reply
+            .keyframes
+            .iter()
+            .flat_map(|k| k.disp.iter().copied())
+            .collect();
+        self.apply_ba(&out.slots, &poses, &disps)
+    }
+
+    /// Writes a solved problem (local keyframe `l` = slot `slots_l[l]`, `disps` keyframe-major)
+    /// back to the slots, unless it holds non-finite values.
+    fn apply_ba(
+        &mut self,
+        slots_l: &[usize],
+        poses: &[Se3],
+        disps: &[f32],
+    ) -> Result<(), ActorError> {
+        let hw = self.grid()?.hw();
+        if poses.len() != slots_l.len()
+            || disps.len() != slots_l.len() * hw
+            || slots_l.iter().any(|&k| k >= self.st.slots.len())
+        {
+            return Err(ActorError::failed(
+                "BA results do not match the problem's keyframes",
+            ));
+        }
+        if !poses.iter().all(Se3::is_finite) || !disps.iter().all(|d| d.is_finite()) {
             // Not applied; the caller undoes the update (or fails initialisation).
             self.st.diverged = true;
             return Ok(());
         }
         for (l, &k) in slots_l.iter().enumerate() {
             let s = &mut self.st.slots[k];
-            s.pose = p.poses[l];
-            s.disp.copy_from_slice(&p.disps[l * hw..(l + 1) * hw]);
+            s.pose = poses[l];
+            s.disp.copy_from_slice(&disps[l * hw..(l + 1) * hw]);
         }
         Ok(())
     }
@@ -811,11 +961,11 @@ impl Frontend {
         });
     }
 
-    /// Runs until the frontend awaits flow replies or has nothing left to do: the current loop,
+    /// Runs until the frontend awaits flow or BA replies or has nothing left to do: the current loop,
     /// then queued keyframes in arrival order, then the end-of-input work.
     fn pump(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
         loop {
-            if self.st.outstanding.is_some() {
+            if self.waiting() {
                 return Ok(());
             }
             if let Some(lp) = self.st.iter {
@@ -823,7 +973,7 @@ impl Frontend {
                     self.st.iter = None;
                     self.then(lp.then, ctx)?;
                 } else if !self.operator_call(ctx)? {
-                    self.finish_call()?;
+                    self.finish_call(ctx)?;
                 }
                 continue;
             }
@@ -840,16 +990,28 @@ impl Frontend {
         }
     }
 
-    /// The BA half of a loop step, once the operator call completed.
-    fn finish_call(&mut self) -> Result<(), ActorError> {
+    /// The BA half of a loop step, once the operator call completed. With a BA actor the step
+    /// ends when its reply comes ([`Frontend::end_call`]).
+    fn finish_call(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
         let Some(lp) = self.st.iter else {
             return Err(ActorError::failed("flow results outside an iteration"));
         };
-        self.bundle_adjust(lp.t0, lp.use_inactive)?;
+        if !self.bundle_adjust(lp.t0, lp.use_inactive, ctx)? {
+            self.end_call();
+        }
+        Ok(())
+    }
+
+    /// One (operator call, BA) pair of the current loop is done.
+    fn end_call(&mut self) {
         if let Some(l) = self.st.iter.as_mut() {
             l.left -= 1;
         }
-        Ok(())
+    }
+
+    /// Whether a flow or BA request awaits its reply.
+    fn waiting(&self) -> bool {
+        self.st.outstanding.is_some() || self.st.ba_outstanding.is_some()
     }
 
     /// A new keyframe: a slot, then initialisation (once `warmup` are collected) or the local
@@ -1069,6 +1231,8 @@ impl Frontend {
                 self.st.iter = cur.iter;
                 self.st.outstanding = cur.outstanding;
                 self.st.next_request = cur.next_request;
+                self.st.ba_outstanding = cur.ba_outstanding;
+                self.st.next_ba_request = cur.next_ba_request;
                 self.st.ended = cur.ended;
                 self.st.end_started = cur.end_started;
                 self.st.flow_sent = cur.flow_sent;
@@ -1191,8 +1355,12 @@ impl Actor for Frontend {
             }
             ("flow_replies", Payload::FlowReply(r)) => {
                 if self.take_reply(r)? {
-                    self.finish_call()?;
+                    self.finish_call(ctx)?;
                 }
+            }
+            ("ba_replies", Payload::BaReply(r)) => {
+                self.take_ba_reply(r)?;
+                self.end_call();
             }
             _ => {
                 return Err(ActorError::input(
@@ -1210,7 +1378,7 @@ impl Actor for Frontend {
     }
 
     fn awaiting_feedback(&self) -> bool {
-        self.st.outstanding.is_some()
+        self.waiting()
     }
 
     fn stop(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
@@ -1221,6 +1389,11 @@ impl Actor for Frontend {
         if self.st.outstanding.is_some() {
             return Err(ActorError::failed(
                 "stopped while a flow request awaits its replies (is `flow_replies` wired from every tracking.flow shard?)",
+            ));
+        }
+        if self.st.ba_outstanding.is_some() {
+            return Err(ActorError::failed(
+                "stopped while a BA request awaits its reply (is `ba_requests` wired to a tracking.ba actor and its `replies` back to `ba_replies`?)",
             ));
         }
         if !self.st.initialized {

@@ -1,7 +1,8 @@
 //! The tracking front end (spec §3.2, §6, §11.4): `tracking.motion_filter` (keyframe selection),
 //! `tracking.frontend` (keyframe buffer, factor graph, dense BA through a trait),
-//! `tracking.flow` (the flow operator as its own actor, answering the frontend's requests) and
-//! `tracking.filler` (a pose for every input frame).
+//! `tracking.flow` (the flow operator as its own actor, answering the frontend's requests),
+//! `tracking.ba` (dense BA as its own actor, likewise) and `tracking.filler` (a pose for every
+//! input frame).
 //!
 //! Numerics that belong to kernels (SE3, the BA solver, the flow operator) sit behind small traits
 //! here ([`operator::Correspondence`], [`ba::BundleAdjuster`]) so the `kernels/flow` and
@@ -11,6 +12,7 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod ba;
+pub mod ba_actor;
 pub mod classical;
 pub mod filler;
 pub mod flow;
@@ -62,7 +64,7 @@ pub fn register(r: &mut Registry) {
     });
     r.register(ActorFactory {
         type_name: "tracking.frontend",
-        doc: "keyframe buffer, factor graph and dense BA: keyframe poses and coarse inverse depths (spec 6)",
+        doc: "keyframe buffer and factor graph; requests flow and dense BA: keyframe poses and coarse inverse depths (spec 6)",
         inputs: frontend::INPUTS,
         outputs: frontend::OUTPUTS,
         params_schema: || schemars::schema_for!(frontend::FrontendParams),
@@ -75,6 +77,14 @@ pub fn register(r: &mut Registry) {
         outputs: flow::OUTPUTS,
         params_schema: || schemars::schema_for!(flow::FlowActorParams),
         build: flow::FlowActor::build,
+    });
+    r.register(ActorFactory {
+        type_name: "tracking.ba",
+        doc: "dense BA (spec 6.4-6.7): updated poses and inverse depths for the frontend's local problem",
+        inputs: ba_actor::INPUTS,
+        outputs: ba_actor::OUTPUTS,
+        params_schema: || schemars::schema_for!(ba_actor::BaActorParams),
+        build: ba_actor::BaActor::build,
     });
     r.register(ActorFactory {
         type_name: "tracking.filler",
