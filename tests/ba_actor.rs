@@ -55,7 +55,7 @@ fn check_accepts_the_default_graph_and_rejects_miswired_ba() {
     let d = scratch("check");
     let g = default_graph();
     assert!(
-        g.contains("ba = \"actor\""),
+        g.contains("ba = \"actor\", max_factors"),
         "the default graph uses the BA actor"
     );
     let o = hislam(&["check", "graph.toml"], &root());
@@ -88,15 +88,6 @@ fn check_accepts_the_default_graph_and_rejects_miswired_ba() {
             "unwired",
             edit(&g, REQUEST_EDGE, ""),
             "actor `ba`: required input `requests` (BaRequest) is not connected",
-        ),
-        (
-            "bad_solver",
-            edit(
-                &g,
-                "params = { solver = \"kernel\" }",
-                "params = { solver = \"gpu\" }",
-            ),
-            "actor `ba` (tracking.ba): param `solver`: unknown BA solver `gpu`",
         ),
     ];
     for (name, graph, want) in cases {
@@ -147,7 +138,11 @@ fn run_30(d: &Path, graph: &str, name: &str, executor: &str, record: bool) -> (O
 fn ba_actor_tracks_the_sample_like_the_in_frontend_solver() {
     let d = scratch("same");
     let actor = default_graph();
-    let inline = edit(&actor, "ba = \"actor\"", "ba = \"kernel\"");
+    let inline = edit(
+        &actor,
+        "ba = \"actor\", max_factors",
+        "ba = \"kernel\", max_factors",
+    );
     let (o, want) = run_30(&d, &inline, "inline", "threaded", false);
     assert!(o.status.success(), "{}", text(&o));
     assert_eq!(String::from_utf8_lossy(&want).lines().count(), 30);
@@ -168,13 +163,29 @@ fn ba_actor_tracks_the_sample_like_the_in_frontend_solver() {
     }
 }
 
-/// `ba = "actor"` with no BA actor wired passes `hislam check` (the ports a frontend uses depend
-/// on its params, which the check does not read), but the run fails with an error naming the
-/// frontend's unanswered feedback instead of writing a trajectory.
+/// Mistakes `hislam check` cannot see (it checks params against their schema but does not build
+/// the actors, and which ports a frontend uses depends on its params) fail the run instead of
+/// writing a trajectory: an unknown solver name at build time, `ba = "actor"` with no BA actor
+/// wired at the end of input (the frontend's feedback never comes).
 #[test]
-fn ba_actor_mode_without_a_ba_actor_fails_the_run() {
+fn ba_mistakes_the_check_cannot_see_fail_the_run() {
     let d = scratch("missing");
     let g = default_graph();
+    let bad = edit(
+        &g,
+        "params = { solver = \"kernel\" }",
+        "params = { solver = \"gpu\" }",
+    );
+    let (o, traj) = run_30(&d, &bad, "bad", "deterministic", false);
+    assert!(
+        !o.status.success() && traj.is_empty(),
+        "ran with solver gpu"
+    );
+    assert!(
+        text(&o).contains("param `solver`") && text(&o).contains("unknown BA solver `gpu`"),
+        "{}",
+        text(&o)
+    );
     let g = edit(&g, REQUEST_EDGE, "");
     let g = edit(&g, REPLY_EDGE, "");
     let g = edit(
