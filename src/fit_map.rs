@@ -214,6 +214,10 @@ pub fn run(a: &FitMapArgs) -> anyhow::Result<FitMetrics> {
             adaptive_point_size: false,
             ..InitOptions::default()
         },
+        par: hislam_splat::cpu::Par::new(
+            std::thread::available_parallelism().map_or(1, |n| n.get()),
+            &SCOPED_THREADS,
+        ),
         ..FitConfig::default()
     };
     let show = !a.quiet && std::io::stderr().is_terminal();
@@ -561,3 +565,21 @@ mod tests {
         assert_eq!(spread(&v, None).len(), 20);
     }
 }
+
+/// Runs the CPU splatting kernels' workers on scoped threads (the kernel crate creates none).
+struct ScopedThreads;
+
+impl hislam_splat::cpu::Spawn for ScopedThreads {
+    fn run(&self, workers: usize, job: &(dyn Fn(usize) + Sync)) {
+        std::thread::scope(|s| {
+            let handles: Vec<_> = (0..workers).map(|w| s.spawn(move || job(w))).collect();
+            for h in handles {
+                if let Err(e) = h.join() {
+                    std::panic::resume_unwind(e);
+                }
+            }
+        });
+    }
+}
+
+static SCOPED_THREADS: ScopedThreads = ScopedThreads;

@@ -4,7 +4,7 @@
 //! `cargo bench -p hislam-splat --features gpu --bench raster_gpu [-- 50000 200000]`
 //!
 //! Baselines measured in the same run on the same scenes: the CPU reference kernel
-//! (`cpu::forward`, `cpu::backward` on `cpu::Par::available()` threads, i.e. every core, as
+//! (`cpu::forward`, `cpu::backward` on `threads::par_available()` threads, i.e. every core, as
 //! lavapipe; results identical to one thread), and a device-side buffer copy of the
 //! Gaussian parameters and the image-sized outputs (the memory-bandwidth floor of a pass over
 //! the same data), reported as bytes per second. Columns `fwd x` / `f+b x` are CPU time over
@@ -18,6 +18,8 @@
 //! forward and backward (as `benches/raster.rs`; since the per-row culling of 2026-12-18 the
 //! count excludes pixels outside each Gaussian's alpha ellipse). Both kernels use every core and
 //! are compared with the peak times the core count.
+#[path = "../tests/common/threads.rs"]
+mod threads;
 
 use std::time::Instant;
 
@@ -156,7 +158,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!(
         "image {w}x{h}, after one warm-up run, median of {reps} (HISLAM_BENCH_REPS); \
          CPU = hislam_splat::cpu ({} threads), WGSL = gpu::Context on the adapter above",
-        cpu::Par::available().threads
+        threads::par_available().threads
     );
     println!(
         "{:>9} {:>9} {:>11} {:>11} {:>11} {:>11} {:>8} {:>8} {:>10} {:>9} {:>16} {:>16}",

@@ -1,8 +1,10 @@
 //! `cargo bench -p hislam-splat --bench raster_stages -- [N ...]`: wall time of every stage of the
 //! CPU forward and backward passes (the scene of `benches/raster.rs`, 616x344), on one thread and
-//! on `Par::available()` threads, plus a hash of all outputs and gradients (FNV-1a over the f32
+//! on `threads::par_available()` threads, plus a hash of all outputs and gradients (FNV-1a over the f32
 //! bits) that must not depend on the thread count. `HISLAM_BENCH_REPS` repetitions (default 3,
 //! median per stage).
+#[path = "../tests/common/threads.rs"]
+mod threads;
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -127,7 +129,7 @@ fn main() {
     ];
     for n in ns {
         let g = scene(n, 7);
-        for par in [Par::SERIAL, Par::available()] {
+        for par in [Par::SERIAL, threads::par_available()] {
             let mut t = vec![Vec::new(); stages.len()];
             let mut hashes = Vec::new();
             let mut pairs = 0u64;

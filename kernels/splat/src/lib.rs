@@ -32,9 +32,10 @@
 //!   Cauchy-Binet, and the backward chains through `Σ₂⁻¹ M` (no `-C G C`): f32-sound for
 //!   needle-shaped Gaussians (`cpu::forward::cov2`, same form in WGSL).
 //!
-//! CPU threads: [`cpu::forward()`] / [`cpu::backward()`] run on [`cpu::Par::available`] threads,
-//! `forward_with` / `backward_with` take the count; work items own disjoint outputs, so every
-//! result is bit-identical for any count. The per-pixel weight uses `cpu::math::exp_fast`
+//! CPU threads: the crate creates none. [`cpu::forward()`] / [`cpu::backward()`] run on the
+//! calling thread; `forward_with` / `backward_with` take a [`cpu::Par`] whose
+//! [`cpu::par::Spawn`] the caller supplies (the `hislam` binary passes scoped threads); work
+//! items own disjoint outputs, so every result is bit-identical for any count. The per-pixel weight uses `cpu::math::exp_fast`
 //! (within 2 ulp of `e^x`), not libm.
 
 // Numeric kernels: index loops over small fixed-size arrays read like the maths, and negated

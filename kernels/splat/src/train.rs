@@ -6,7 +6,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::adam::{Adam, AdamConfig};
-use crate::cpu::{backward, forward};
+use crate::cpu::{Par, backward_with, forward_with};
 use crate::error::{Result, SplatError, check_len};
 use crate::init::{InitOptions, init_from_rgbd};
 use crate::loss;
@@ -112,6 +112,8 @@ pub struct Trainer {
     /// Densification statistics: accumulated `|dL/dmean2d|` and visibility counts.
     pub grad2d_sum: Vec<f32>,
     pub grad2d_count: Vec<u32>,
+    /// How the CPU kernels split their work (serial by default; results do not depend on it).
+    pub par: Par,
 }
 
 impl Trainer {
@@ -129,6 +131,7 @@ impl Trainer {
             iteration: 0,
             grad2d_sum: vec![0.0; n],
             grad2d_count: vec![0; n],
+            par: Par::SERIAL,
         })
     }
 
@@ -136,9 +139,16 @@ impl Trainer {
     pub fn step(&mut self, view_index: usize) -> Result<StepStats> {
         let view = self.view(view_index)?;
         let cam = view.camera;
-        let (out, state) = forward(&self.gaussians, &cam, &self.config.render)?;
+        let (out, state) = forward_with(&self.gaussians, &cam, &self.config.render, self.par)?;
         let l = self.losses(view_index, &out)?;
-        let g = backward(&self.gaussians, &cam, &self.config.render, &state, &l.grads)?;
+        let g = backward_with(
+            &self.gaussians,
+            &cam,
+            &self.config.render,
+            &state,
+            &l.grads,
+            self.par,
+        )?;
         let visible: Vec<bool> = state.projected.iter().map(|p| p.visible()).collect();
         self.finish(view_index, &out, l, g, &visible)
     }
@@ -345,7 +355,7 @@ impl Trainer {
     pub fn evaluate(&self) -> Result<FitMetrics> {
         let (mut p, mut s, mut d, mut nd) = (0.0, 0.0, 0.0, 0usize);
         for v in &self.views {
-            let (out, _) = forward(&self.gaussians, &v.camera, &self.config.render)?;
+            let (out, _) = forward_with(&self.gaussians, &v.camera, &self.config.render, self.par)?;
             p += loss::psnr(&out.color, &v.rgb);
             s += loss::ssim(
                 &out.color,
@@ -444,6 +454,9 @@ pub struct FitConfig {
     pub random_depth: [f32; 2],
     /// Seed of every random choice.
     pub seed: u64,
+    /// How the CPU kernels split their work (serial by default; the result does not depend
+    /// on it).
+    pub par: Par,
 }
 
 impl Default for FitConfig {
@@ -459,6 +472,7 @@ impl Default for FitConfig {
             densify: DensifyConfig::default(),
             random_depth: [0.5, 5.0],
             seed: 0,
+            par: Par::SERIAL,
         }
     }
 }
@@ -530,6 +544,7 @@ fn fit_loop(
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let g = initial_gaussians(&views, cfg, &mut rng)?;
     let mut t = Trainer::new(g, views, cfg.train)?;
+    t.par = cfg.par;
     let mut order: Vec<usize> = Vec::new();
     for it in 0..cfg.iterations {
         if order.is_empty() {

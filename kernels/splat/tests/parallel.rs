@@ -38,7 +38,7 @@ fn results_do_not_depend_on_the_thread_count() {
     let g1 = backward_with(&g, &cam, &opts, &s1, &og, Par::SERIAL).expect("backward");
     assert!(s1.list.len() > g.len(), "scene too sparse");
     for threads in [2, 3, 7] {
-        let par = Par::new(threads);
+        let par = common::threads::par(threads);
         let (o, s) = forward_with(&g, &cam, &opts, par).expect("forward");
         assert_eq!(o.color.len(), o1.color.len());
         for (a, b) in [
@@ -78,7 +78,7 @@ fn binning_equals_a_global_sort() {
     }
     keys.sort_unstable();
     assert!(keys.len() > g.len(), "scene too sparse");
-    for par in [Par::SERIAL, Par::new(3)] {
+    for par in [Par::SERIAL, common::threads::par(3)] {
         let (list, ranges) = bin_tiles_with(&projected, tx, ty, par);
         assert_eq!(list, keys.iter().map(|k| k.1).collect::<Vec<_>>());
         for (t, r) in ranges.iter().enumerate() {

@@ -475,7 +475,8 @@ fn ray_plane_backward(
 
 /// Gradients of a scalar loss w.r.t. all Gaussian parameters and the camera pose, given the
 /// loss gradients w.r.t. the rendered images. `state` must come from [`super::forward`] on the
-/// same inputs. Runs on [`Par::default`] threads; the result does not depend on the count.
+/// same inputs. Runs on the calling thread ([`backward_with`] splits the work; the result
+/// does not depend on the split).
 pub fn backward(
     gs: &Gaussians,
     cam: &RenderCamera,

@@ -583,8 +583,8 @@ pub(crate) fn rasterize_tile_cull(
 }
 
 /// Renders colour, unbiased depth, alpha and depth normals; returns the state for
-/// [`super::backward`]. Deterministic; runs on [`Par::default`] threads (the result does not
-/// depend on the thread count, see [`forward_with`]).
+/// [`super::backward`]. Deterministic; runs on the calling thread ([`forward_with`] splits the
+/// work; the result does not depend on the split).
 pub fn forward(
     g: &Gaussians,
     cam: &RenderCamera,

@@ -13,4 +13,4 @@ pub use forward::{
     ForwardState, Projected, TileBuf, forward, forward_with, project, rasterize_tile, tile_grid,
 };
 pub use normals::{normals_from_depth, normals_from_depth_backward};
-pub use par::Par;
+pub use par::{Par, Spawn};

@@ -7,37 +7,70 @@
 
 use std::sync::Mutex;
 
-/// Worker threads for the CPU kernels (`threads <= 1`: run on the calling thread).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// Runs concurrent workers for the kernels. Kernels never create threads themselves (the
+/// project's split: threads belong to the runtime and the binaries); a caller that wants the
+/// CPU kernels on several cores passes an implementation, e.g. one over `std::thread::scope`.
+pub trait Spawn: Sync {
+    /// Calls `job(w)` for every `w` in `0..workers`, concurrently, and returns when all calls
+    /// have returned (re-raising a worker's panic). The results must not depend on the schedule;
+    /// the kernels only use this to hand out items from a queue.
+    fn run(&self, workers: usize, job: &(dyn Fn(usize) + Sync));
+}
+
+/// How the CPU kernels split their work: `threads` workers through `spawn`, or the calling
+/// thread alone (`threads <= 1` or no spawner).
+#[derive(Clone, Copy)]
 pub struct Par {
     pub threads: usize,
+    pub spawn: Option<&'static dyn Spawn>,
+}
+
+impl std::fmt::Debug for Par {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Par({} threads)", self.workers())
+    }
 }
 
 impl Par {
     /// One thread (the calling one).
-    pub const SERIAL: Par = Par { threads: 1 };
+    pub const SERIAL: Par = Par {
+        threads: 1,
+        spawn: None,
+    };
 
-    /// `n` worker threads.
-    pub fn new(threads: usize) -> Self {
+    /// `threads` workers run by `spawn`.
+    pub fn new(threads: usize, spawn: &'static dyn Spawn) -> Self {
         Self {
             threads: threads.max(1),
+            spawn: Some(spawn),
         }
     }
 
-    /// As many threads as the OS reports available cores (1 if unknown).
-    pub fn available() -> Self {
-        Self::new(std::thread::available_parallelism().map_or(1, |n| n.get()))
+    /// The number of workers this split really uses.
+    pub fn workers(&self) -> usize {
+        if self.spawn.is_some() {
+            self.threads.max(1)
+        } else {
+            1
+        }
+    }
+}
+
+impl PartialEq for Par {
+    /// Equal when they use the same number of workers (the results never differ anyway).
+    fn eq(&self, other: &Par) -> bool {
+        self.workers() == other.workers()
     }
 }
 
 impl Default for Par {
     fn default() -> Self {
-        Self::available()
+        Self::SERIAL
     }
 }
 
-/// `items.map(f)`, in item order, with the items handed out to up to `par.threads` scoped
-/// threads as they become free.
+/// `items.map(f)`, in item order, with the items handed out to up to `par.threads` workers of
+/// `par.spawn` as they become free.
 pub(crate) fn map<I, R, F>(par: Par, items: Vec<I>, f: F) -> Vec<R>
 where
     I: Send,
@@ -45,29 +78,22 @@ where
     F: Fn(I) -> R + Sync,
 {
     let n = items.len();
-    let threads = par.threads.min(n);
-    if threads <= 1 {
+    let threads = par.workers().min(n);
+    let Some(spawn) = par.spawn.filter(|_| threads > 1) else {
         return items.into_iter().map(f).collect();
-    }
+    };
     let queue = Mutex::new(items.into_iter().enumerate());
     let next = || queue.lock().map_or(None, |mut q| q.next());
-    let mut parts: Vec<Vec<(usize, R)>> = std::thread::scope(|s| {
-        let workers: Vec<_> = (0..threads)
-            .map(|_| {
-                s.spawn(|| {
-                    let mut done = Vec::new();
-                    while let Some((k, item)) = next() {
-                        done.push((k, f(item)));
-                    }
-                    done
-                })
-            })
-            .collect();
-        workers
-            .into_iter()
-            .map(|w| w.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
-            .collect()
+    let results: Mutex<Vec<(usize, R)>> = Mutex::new(Vec::with_capacity(n));
+    spawn.run(threads, &|_worker| {
+        while let Some((k, item)) = next() {
+            let r = f(item);
+            if let Ok(mut done) = results.lock() {
+                done.push((k, r));
+            }
+        }
     });
+    let mut parts = [results.into_inner().unwrap_or_else(|e| e.into_inner())];
     let mut out: Vec<Option<R>> = (0..n).map(|_| None).collect();
     for (k, r) in parts.iter_mut().flat_map(|p| p.drain(..)) {
         out[k] = Some(r);

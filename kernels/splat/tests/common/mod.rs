@@ -2,6 +2,7 @@
 #![allow(dead_code)]
 
 pub mod replica;
+pub mod threads;
 
 use hislam_splat::{Gaussians, RenderCamera};
 use rand::{Rng, SeedableRng};
