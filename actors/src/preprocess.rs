@@ -274,17 +274,20 @@ impl Actor for Preprocess {
             }
             None => &f.image.data,
         };
-        let (cropped, cw, ch) = if self.params.crop > 0 {
-            crop_border(src, w0, h0, 3, self.params.crop).map_err(err)?
+        // No copy of the (undistorted) image when nothing is cropped.
+        let owned;
+        let (cropped, cw, ch): (&[u8], usize, usize) = if self.params.crop > 0 {
+            owned = crop_border(src, w0, h0, 3, self.params.crop).map_err(err)?;
+            (&owned.0, owned.1, owned.2)
         } else {
-            (src.to_vec(), w0, h0)
+            (src, w0, h0)
         };
         debug_assert_eq!((cw, ch), plan.cropped);
         let (ow, oh) = (plan.out.width as usize, plan.out.height as usize);
         let data = if (ow, oh) == (cw, ch) {
-            cropped
+            cropped.to_vec()
         } else {
-            resize_bilinear_u8(&cropped, cw, ch, 3, ow, oh).map_err(err)?
+            resize_bilinear_u8(cropped, cw, ch, 3, ow, oh).map_err(err)?
         };
         let out = Frame {
             image: ImageRgb8 {

@@ -100,6 +100,23 @@ pub fn resize_bilinear_u8(
     dw: usize,
     dh: usize,
 ) -> Result<Vec<u8>, ImageError> {
+    // The same code with the channel count as a constant (the inner loops unroll).
+    match c {
+        1 => resize_u8_impl(src, w, h, 1, dw, dh),
+        3 => resize_u8_impl(src, w, h, 3, dw, dh),
+        _ => resize_u8_impl(src, w, h, c, dw, dh),
+    }
+}
+
+#[inline(always)]
+fn resize_u8_impl(
+    src: &[u8],
+    w: usize,
+    h: usize,
+    c: usize,
+    dw: usize,
+    dh: usize,
+) -> Result<Vec<u8>, ImageError> {
     check_buffer(src.len(), w, h, c)?;
     if dw == 0 || dh == 0 {
         return Err(ImageError::Size(format!("target size {dw}x{dh} is empty")));

@@ -249,6 +249,60 @@ impl UndistortMap {
     }
 
     pub fn apply_u8(&self, src: &[u8], c: usize) -> Result<Vec<u8>, ImageError> {
+        match c {
+            1 => self.apply_u8_n::<1>(src),
+            3 => self.apply_u8_n::<3>(src),
+            _ => self.apply_u8_any(src, c),
+        }
+    }
+
+    /// [`UndistortMap::apply_u8`] for `C` channels known at compile time (same integer
+    /// arithmetic, same bits; the channel loop unrolls).
+    fn apply_u8_n<const C: usize>(&self, src: &[u8]) -> Result<Vec<u8>, ImageError> {
+        check_buffer(src.len(), self.width, self.height, C)?;
+        let round = 1i32 << 14;
+        let mut out = vec![0u8; src.len()];
+        let wc = self.width * C;
+        for (t, px) in self.taps.iter().zip(out.chunks_exact_mut(C)) {
+            if !t.inside {
+                if !t.outside {
+                    self.border_px(t, src, C, px);
+                }
+                continue;
+            }
+            let wt = self.weights[usize::from(t.frac)];
+            let i00 = (t.y0 as usize * self.width + t.x0 as usize) * C;
+            let (r0, r1) = (&src[i00..i00 + 2 * C], &src[i00 + wc..i00 + wc + 2 * C]);
+            for k in 0..C {
+                let v = wt[0] * i32::from(r0[k])
+                    + wt[1] * i32::from(r0[C + k])
+                    + wt[2] * i32::from(r1[k])
+                    + wt[3] * i32::from(r1[C + k]);
+                px[k] = ((v + round) >> 15).clamp(0, 255) as u8;
+            }
+        }
+        Ok(out)
+    }
+
+    /// One output pixel whose taps are partly outside the source (those read as 0).
+    fn border_px(&self, t: &Tap, src: &[u8], c: usize, px: &mut [u8]) {
+        let (w, h) = (self.width as i64, self.height as i64);
+        let wt = self.weights[usize::from(t.frac)];
+        for k in 0..c {
+            let mut acc = 0i32;
+            for (n, (dx, dy)) in [(0, 0), (1, 0), (0, 1), (1, 1)].into_iter().enumerate() {
+                let (x, y) = (i64::from(t.x0) + dx, i64::from(t.y0) + dy);
+                if x < 0 || y < 0 || x >= w || y >= h {
+                    continue;
+                }
+                acc += wt[n] * i32::from(src[(y * w + x) as usize * c + k]);
+            }
+            px[k] = ((acc + (1i32 << 14)) >> 15).clamp(0, 255) as u8;
+        }
+    }
+
+    /// [`UndistortMap::apply_u8`] for any channel count (the reference formulation).
+    fn apply_u8_any(&self, src: &[u8], c: usize) -> Result<Vec<u8>, ImageError> {
         check_buffer(src.len(), self.width, self.height, c)?;
         let (w, h) = (self.width as i64, self.height as i64);
         let round = 1i32 << 14;
@@ -311,6 +365,34 @@ mod tests {
             let (xd, yd) = distort_normalized(x, y, &TUM);
             let (xu, yu) = undistort_normalized(xd, yd, &TUM, 100);
             assert!((xu - x).abs() < 1e-9 && (yu - y).abs() < 1e-9, "{x} {y}");
+        }
+    }
+
+    /// The fixed-channel paths give the general path's bytes (TUM distortion: border pixels,
+    /// outside pixels and inside pixels all occur).
+    #[test]
+    fn fixed_channel_undistort_matches_the_general_path() {
+        let k = Intrinsics {
+            fx: 517.3,
+            fy: 516.5,
+            cx: 318.6,
+            cy: 255.3,
+        };
+        let m = UndistortMap::new(k, &TUM, 640, 480).unwrap();
+        let mut s = 7u32;
+        for c in [1usize, 3] {
+            let src: Vec<u8> = (0..640 * 480 * c)
+                .map(|_| {
+                    s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                    (s >> 24) as u8
+                })
+                .collect();
+            let fast = m.apply_u8(&src, c).unwrap();
+            let slow = m.apply_u8_any(&src, c).unwrap();
+            assert!(fast == slow, "{c} channels");
+            assert!(
+                m.taps.iter().any(|t| t.outside) && m.taps.iter().any(|t| !t.inside && !t.outside)
+            );
         }
     }
 
