@@ -154,9 +154,145 @@ pub fn coarse_gray(frame: &Frame) -> Gray {
 /// Largest mean absolute intensity residual (intensities in [0, 1]) of a pixel counted in the mean.
 const MAX_RESIDUAL: f32 = 0.03;
 
+/// `a` and its central-difference gradients `0.5 (a(x+1) - a(x-1))` (border-clamped like
+/// [`Gray::at`]) on the grid extended by `pad` pixels on every side, row-major with width
+/// `a.w + 2 pad`: the values the LK window reads, computed once per level instead of once per
+/// window sample and iteration (same expressions, same bits).
+fn padded_with_gradients(a: &Gray, pad: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let (pw, ph) = (a.w + 2 * pad, a.h + 2 * pad);
+    let (mut v, mut gx, mut gy) = (
+        Vec::with_capacity(pw * ph),
+        Vec::with_capacity(pw * ph),
+        Vec::with_capacity(pw * ph),
+    );
+    let p = pad as isize;
+    for y in 0..ph as isize {
+        for x in 0..pw as isize {
+            let (xx, yy) = (x - p, y - p);
+            v.push(a.at(xx, yy));
+            gx.push(0.5 * (a.at(xx + 1, yy) - a.at(xx - 1, yy)));
+            gy.push(0.5 * (a.at(xx, yy + 1) - a.at(xx, yy - 1)));
+        }
+    }
+    (v, gx, gy)
+}
+
 /// Dense pyramidal LK flow from `a` to `b` (same size); returns the mean flow magnitude (coarse
 /// pixels of `a`) over well-conditioned pixels, and their count.
 pub fn mean_flow(a: &Gray, b: &Gray, levels: usize, iters: usize, radius: usize) -> (f64, usize) {
+    let mut pa = vec![a.clone()];
+    let mut pb = vec![b.clone()];
+    for _ in 1..levels.max(1) {
+        let (na, nb) = (pa[pa.len() - 1].half(), pb[pb.len() - 1].half());
+        if na.w < 2 * radius + 2 || na.h < 2 * radius + 2 {
+            break;
+        }
+        pa.push(na);
+        pb.push(nb);
+    }
+    let r = radius as isize;
+    let (mut sum, mut cnt) = (0.0f64, 0usize);
+    // Per level, a flow field at that level's resolution, upsampled to the next.
+    let mut flow: Vec<[f32; 2]> = Vec::new();
+    let mut fw = 0usize;
+    for l in (0..pa.len()).rev() {
+        let (ia, ib) = (&pa[l], &pb[l]);
+        let (va, gxa, gya) = padded_with_gradients(ia, radius);
+        let pw = ia.w + 2 * radius;
+        // Index of window sample (dx, dy) of pixel (x, y) in the padded arrays.
+        let at = |x: usize, y: usize, dx: isize, dy: isize| {
+            (y as isize + r + dy) as usize * pw + (x as isize + r + dx) as usize
+        };
+        let mut next = vec![[0.0f32; 2]; ia.w * ia.h];
+        for y in 0..ia.h {
+            for x in 0..ia.w {
+                let init = if flow.is_empty() {
+                    [0.0, 0.0]
+                } else {
+                    let (px, py) = ((x / 2).min(fw - 1), (y / 2).min(flow.len() / fw - 1));
+                    let f = flow[py * fw + px];
+                    [2.0 * f[0], 2.0 * f[1]]
+                };
+                // Structure tensor of the template window.
+                let (mut sxx, mut sxy, mut syy) = (0.0f32, 0.0f32, 0.0f32);
+                for dy in -r..=r {
+                    for dx in -r..=r {
+                        let k = at(x, y, dx, dy);
+                        let (gx, gy) = (gxa[k], gya[k]);
+                        sxx += gx * gx;
+                        sxy += gx * gy;
+                        syy += gy * gy;
+                    }
+                }
+                let det = sxx * syy - sxy * sxy;
+                let tr = sxx + syy;
+                let min_eig = 0.5 * (tr - ((sxx - syy).powi(2) + 4.0 * sxy * sxy).sqrt());
+                let mut f = init;
+                if min_eig > 1e-5 && det > 0.0 {
+                    for _ in 0..iters {
+                        let (mut bx, mut by) = (0.0f32, 0.0f32);
+                        for dy in -r..=r {
+                            for dx in -r..=r {
+                                let (xx, yy) = (x as isize + dx, y as isize + dy);
+                                let k = at(x, y, dx, dy);
+                                let e = ib.sample(xx as f32 + f[0], yy as f32 + f[1]) - va[k];
+                                bx += gxa[k] * e;
+                                by += gya[k] * e;
+                            }
+                        }
+                        let du = -(syy * bx - sxy * by) / det;
+                        let dv = -(sxx * by - sxy * bx) / det;
+                        f[0] += du.clamp(-2.0, 2.0);
+                        f[1] += dv.clamp(-2.0, 2.0);
+                        if du * du + dv * dv < 1e-4 {
+                            break;
+                        }
+                    }
+                    if l == 0 {
+                        // Keep pixels that stay inside the image and match well (robust mean).
+                        let (tx, ty) = (x as f32 + f[0], y as f32 + f[1]);
+                        let inside = tx >= 0.0
+                            && ty >= 0.0
+                            && tx <= (ia.w - 1) as f32
+                            && ty <= (ia.h - 1) as f32;
+                        let mut sad = 0.0f32;
+                        for dy in -r..=r {
+                            for dx in -r..=r {
+                                let (xx, yy) = (x as isize + dx, y as isize + dy);
+                                sad += (ib.sample(xx as f32 + f[0], yy as f32 + f[1])
+                                    - va[at(x, y, dx, dy)])
+                                .abs();
+                            }
+                        }
+                        let n = ((2 * r + 1) * (2 * r + 1)) as f32;
+                        if inside && sad / n < MAX_RESIDUAL {
+                            sum += ((f[0] * f[0] + f[1] * f[1]) as f64).sqrt();
+                            cnt += 1;
+                        }
+                    }
+                }
+                next[y * ia.w + x] = f;
+            }
+        }
+        flow = next;
+        fw = ia.w;
+    }
+    if cnt == 0 {
+        (0.0, 0)
+    } else {
+        (sum / cnt as f64, cnt)
+    }
+}
+
+#[cfg(test)]
+/// The original per-sample formulation of [`mean_flow`] (test reference: same bits).
+pub fn mean_flow_reference(
+    a: &Gray,
+    b: &Gray,
+    levels: usize,
+    iters: usize,
+    radius: usize,
+) -> (f64, usize) {
     let mut pa = vec![a.clone()];
     let mut pb = vec![b.clone()];
     for _ in 1..levels.max(1) {
@@ -560,6 +696,27 @@ mod tests {
         MotionFilterParams {
             min_sharpness: 0.0,
             ..MotionFilterParams::default()
+        }
+    }
+
+    /// The precomputed-gradient LK gives the reference's bits (real frames and a shift).
+    #[test]
+    fn mean_flow_matches_the_reference_bit_for_bit() {
+        let pairs = [(0, 1.0, 0.5), (1, 7.3, -3.1), (2, -12.0, 9.0)];
+        for (k, sx, sy) in pairs {
+            let a = gray(&textured(k, 0.0, 0.0, false));
+            let b = gray(&textured(k + 1, sx, sy, false));
+            for (levels, iters, radius) in [(3, 6, 2), (2, 4, 1), (1, 8, 3)] {
+                let fast = mean_flow(&a, &b, levels, iters, radius);
+                let slow = mean_flow_reference(&a, &b, levels, iters, radius);
+                assert_eq!(
+                    fast.0.to_bits(),
+                    slow.0.to_bits(),
+                    "{sx} {sy} {levels} {radius}"
+                );
+                assert_eq!(fast.1, slow.1);
+                assert!(fast.1 > 0 || radius == 3);
+            }
         }
     }
 

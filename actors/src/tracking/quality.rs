@@ -32,10 +32,12 @@ pub fn frame_quality(frame: &Frame, coarse: &Gray, min_grad: f32) -> FrameQualit
             sharpness: 0.0,
         };
     }
-    let luma = |x: usize, y: usize| {
-        let c = &px[(y * w + x) * 3..(y * w + x) * 3 + 3];
-        (0.299 * c[0] as f32 + 0.587 * c[1] as f32 + 0.114 * c[2] as f32) / 255.0
-    };
+    // Luma of every pixel once (each is read by up to four gradients).
+    let lumas: Vec<f32> = px
+        .chunks_exact(3)
+        .map(|c| (0.299 * c[0] as f32 + 0.587 * c[1] as f32 + 0.114 * c[2] as f32) / 255.0)
+        .collect();
+    let luma = |x: usize, y: usize| lumas[y * w + x];
     let (cw, ch) = (coarse.w, coarse.h);
     let at = |x: usize, y: usize| coarse.data[y * cw + x];
     let mut ratios = Vec::new();
