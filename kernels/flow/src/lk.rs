@@ -65,6 +65,12 @@ pub fn sample_patch(img: &GrayImage, x: f32, y: f32, r: usize, out: &mut [f32]) 
     if ix >= 0 && iy >= 0 && ix + (n as isize) < w && iy + (n as isize) < h {
         let (ix, iy) = (ix as usize, iy as usize);
         match n {
+            5 if ix + 8 < img.width => return sample_wide::<5, 8>(img, ix, iy, ax, ay, out),
+            7 if ix + 8 < img.width => return sample_wide::<7, 8>(img, ix, iy, ax, ay, out),
+            9 if ix + 12 < img.width => return sample_wide::<9, 12>(img, ix, iy, ax, ay, out),
+            _ => {}
+        }
+        match n {
             3 => return sample_n::<3>(img, ix, iy, ax, ay, out),
             5 => return sample_n::<5>(img, ix, iy, ax, ay, out),
             7 => return sample_n::<7>(img, ix, iy, ax, ay, out),
@@ -130,6 +136,34 @@ fn sample_n<const N: usize>(
     }
 }
 
+/// [`sample_n`] on `W >= N` columns (whole SIMD vectors; needs `ix + W < width`), of which the
+/// first `N` are written: the same operations per column, so the same bits.
+#[inline(always)]
+fn sample_wide<const N: usize, const W: usize>(
+    img: &GrayImage,
+    ix: usize,
+    iy: usize,
+    ax: f32,
+    ay: f32,
+    out: &mut [f32],
+) {
+    let wu = img.width;
+    let d = &img.data;
+    let mut top = [0.0f32; W];
+    hlerp(&d[iy * wu + ix..iy * wu + ix + W + 1], ax, &mut top);
+    for j in 0..N {
+        let k = (iy + j + 1) * wu + ix;
+        let mut bot = [0.0f32; W];
+        hlerp(&d[k..k + W + 1], ax, &mut bot);
+        let mut row = [0.0f32; W];
+        for i in 0..W {
+            row[i] = top[i] + ay * (bot[i] - top[i]);
+        }
+        out[j * N..j * N + N].copy_from_slice(&row[..N]);
+        top = bot;
+    }
+}
+
 /// Sums an array in index order (deterministic).
 #[inline(always)]
 fn sum_n<const N: usize>(v: &[f32; N]) -> f32 {
@@ -173,6 +207,47 @@ fn moments_n<const N: usize>(
     [sum_n(&s), sum_n(&s2), sum_n(&sa), sum_n(&sb)]
 }
 
+/// [`moments_n`] computed on `W >= N` columns (`W` a multiple of 4, so that every row is whole
+/// SIMD vectors) of which only the first `N` enter the sums: each of those columns gets exactly
+/// the operations of [`moments_n`], and the final sums run over the same `N` values in the same
+/// order, so the result is bit-identical. Needs `W + 1` image values from `ix` in every row
+/// (`ix + W < width`) and `(N - 1) N + W` weight values (the extra columns read whatever follows;
+/// they are discarded).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn moments_wide<const N: usize, const W: usize>(
+    img: &GrayImage,
+    ix: usize,
+    iy: usize,
+    ax: f32,
+    ay: f32,
+    a: &[f32],
+    b: &[f32],
+) -> [f32; 4] {
+    let wu = img.width;
+    let d = &img.data;
+    let z = [0.0f32; W];
+    let (mut s, mut s2, mut sa, mut sb) = (z, z, z, z);
+    let mut top = z;
+    hlerp(&d[iy * wu + ix..iy * wu + ix + W + 1], ax, &mut top);
+    for j in 0..N {
+        let k = (iy + j + 1) * wu + ix;
+        let mut bot = z;
+        hlerp(&d[k..k + W + 1], ax, &mut bot);
+        let (aj, bj) = (&a[j * N..j * N + W], &b[j * N..j * N + W]);
+        for i in 0..W {
+            let p = top[i] + ay * (bot[i] - top[i]);
+            s[i] += p;
+            s2[i] += p * p;
+            sa[i] += aj[i] * p;
+            sb[i] += bj[i] * p;
+        }
+        top = bot;
+    }
+    let first = |v: &[f32; W]| v[..N].iter().fold(0.0f32, |acc, &x| acc + x);
+    [first(&s), first(&s2), first(&sa), first(&sb)]
+}
+
 /// Moments of the bilinearly sampled patch `p` of `img` at `(x, y)` (same geometry as
 /// [`sample_patch`], border clamped) against two weight patches (row-major, at least `(2r+1)^2`
 /// values): `(Σp, Σp², Σ a·p, Σ b·p)`. Fused so that LK and ZNCC need no intermediate buffer; the
@@ -190,6 +265,14 @@ pub fn patch_moments(img: &GrayImage, x: f32, y: f32, r: usize, a: &[f32], b: &[
     let h = img.height as isize;
     if ix >= 0 && iy >= 0 && ix + (n as isize) < w && iy + (n as isize) < h {
         let (ix, iy) = (ix as usize, iy as usize);
+        // Whole-vector rows where the image and the weight buffers are long enough.
+        let wide = |wd: usize| ix + wd < img.width && a.len().min(b.len()) >= (n - 1) * n + wd;
+        match r {
+            2 if wide(8) => return moments_wide::<5, 8>(img, ix, iy, ax, ay, a, b),
+            3 if wide(8) => return moments_wide::<7, 8>(img, ix, iy, ax, ay, a, b),
+            4 if wide(12) => return moments_wide::<9, 12>(img, ix, iy, ax, ay, a, b),
+            _ => {}
+        }
         match r {
             1 => return moments_n::<3>(img, ix, iy, ax, ay, a, b),
             2 => return moments_n::<5>(img, ix, iy, ax, ay, a, b),
@@ -709,6 +792,82 @@ mod tests {
             assert_eq!(floor(x).to_bits(), x.floor().to_bits(), "{x}");
         }
         assert!(floor(f32::NAN).is_nan());
+    }
+
+    /// The whole-vector moments give the exact-width moments' bits (every radius, positions
+    /// across the image including the right border where the wide path does not apply).
+    #[test]
+    fn wide_moments_match_exact_width_moments() {
+        let img = texture(61, 37);
+        let wa: Vec<f32> = (0..MAX_NP)
+            .map(|k| ((k * 37) % 17) as f32 * 0.1 - 0.8)
+            .collect();
+        let wb: Vec<f32> = (0..MAX_NP)
+            .map(|k| ((k * 11) % 13) as f32 * 0.07 - 0.4)
+            .collect();
+        let mut wide_used = 0;
+        for r in 1..=MAX_R {
+            let n = 2 * r + 1;
+            for k in 0..400 {
+                let x = r as f32 + (k % 50) as f32 * 1.13 + 0.01 * (k % 7) as f32;
+                let y = r as f32 + (k / 50) as f32 * 3.1 + 0.37;
+                let (fx, fy) = (x.floor(), y.floor());
+                let (ix, iy) = (fx as isize - r as isize, fy as isize - r as isize);
+                if ix < 0 || iy < 0 || ix + n as isize >= 61 || iy + n as isize >= 37 {
+                    continue;
+                }
+                let (ix, iy, ax, ay) = (ix as usize, iy as usize, x - fx, y - fy);
+                let exact = match r {
+                    1 => moments_n::<3>(&img, ix, iy, ax, ay, &wa, &wb),
+                    2 => moments_n::<5>(&img, ix, iy, ax, ay, &wa, &wb),
+                    3 => moments_n::<7>(&img, ix, iy, ax, ay, &wa, &wb),
+                    _ => moments_n::<9>(&img, ix, iy, ax, ay, &wa, &wb),
+                };
+                let got = patch_moments(&img, x, y, r, &wa, &wb);
+                assert_eq!(
+                    got.map(f32::to_bits),
+                    exact.map(f32::to_bits),
+                    "r {r} at ({x}, {y})"
+                );
+                wide_used += usize::from(r > 1 && ix + if r == 4 { 12 } else { 8 } < 61);
+            }
+        }
+        assert!(wide_used > 300, "{wide_used}");
+    }
+
+    /// The whole-vector patch sampling gives the exact-width sampling's bits.
+    #[test]
+    fn wide_sampling_matches_exact_width_sampling() {
+        let img = texture(61, 37);
+        let mut wide_used = 0;
+        for r in [2usize, 3, 4] {
+            let n = 2 * r + 1;
+            for k in 0..300 {
+                let x = r as f32 + (k % 50) as f32 * 1.13 + 0.01 * (k % 7) as f32;
+                let y = r as f32 + (k / 50) as f32 * 4.1 + 0.37;
+                let (fx, fy) = (x.floor(), y.floor());
+                let (ix, iy) = (fx as isize - r as isize, fy as isize - r as isize);
+                if ix < 0 || iy < 0 || ix + n as isize >= 61 || iy + n as isize >= 37 {
+                    continue;
+                }
+                let (ix, iy, ax, ay) = (ix as usize, iy as usize, x - fx, y - fy);
+                let mut exact = [0.0f32; MAX_N];
+                match r {
+                    2 => sample_n::<5>(&img, ix, iy, ax, ay, &mut exact),
+                    3 => sample_n::<7>(&img, ix, iy, ax, ay, &mut exact),
+                    _ => sample_n::<9>(&img, ix, iy, ax, ay, &mut exact),
+                }
+                let mut got = [0.0f32; MAX_N];
+                sample_patch(&img, x, y, r, &mut got);
+                assert_eq!(
+                    got.map(f32::to_bits),
+                    exact.map(f32::to_bits),
+                    "r {r} at ({x}, {y})"
+                );
+                wide_used += usize::from(ix + if r == 4 { 12 } else { 8 } < 61);
+            }
+        }
+        assert!(wide_used > 300, "{wide_used}");
     }
 
     /// The fixed-size searches give the same bits as the general one, inside and at the border.
