@@ -10,7 +10,8 @@
 use std::collections::BTreeMap;
 
 use hislam_flow::{
-    EtaParams, FlowParams, GrayImage, Pyramid, SourceTemplates, eta_from_weights, flow_update_with,
+    EdgeShortcuts, EtaParams, FlowParams, GrayImage, Pyramid, SourceTemplates, eta_from_weights,
+    flow_update_edge,
 };
 use nalgebra::Vector3;
 
@@ -21,6 +22,9 @@ use super::operator::{Correspondence, FlowCall, FlowError, KeyframeView};
 pub struct ClassicalFlow {
     pub params: FlowParams,
     pub eta: EtaParams,
+    /// Per-pixel shortcuts of repeated edge calls (warm start from the previous target, no
+    /// matching of pixels that get weight 0 anyway): [`hislam_flow::flow_update_edge`].
+    pub shortcuts: EdgeShortcuts,
     cache: BTreeMap<u64, Pyramid>,
     /// Source templates per keyframe (built the first time the keyframe is an edge's source).
     templates: BTreeMap<u64, SourceTemplates>,
@@ -67,6 +71,9 @@ impl Correspondence for ClassicalFlow {
         let hw = c.h * c.w;
         let [fx, fy, cx, cy] = c.intr;
         let mut coords = vec![[0.0f32; 2]; hw];
+        let mut prev = vec![[0.0f32; 2]; hw];
+        let mut depth_ok = vec![false; hw];
+        let mut skip = vec![false; hw];
         for (e, &(i, j)) in c.edges.iter().enumerate() {
             self.ensure(&kfs[i])?;
             self.ensure(&kfs[j])?;
@@ -74,18 +81,34 @@ impl Correspondence for ClassicalFlow {
             let o = e * hw * 2;
             for (k, p) in coords.iter_mut().enumerate() {
                 *p = [c.coords1[o + 2 * k], c.coords1[o + 2 * k + 1]];
+                prev[k] = [c.targets[o + 2 * k], c.targets[o + 2 * k + 1]];
             }
-            let (src, dst) = (&self.cache[&kfs[i].frame], &self.cache[&kfs[j].frame]);
-            let tpls = &self.templates[&kfs[i].frame];
-            let r = flow_update_with(src, tpls, dst, &coords, &self.params)
-                .map_err(|e| FlowError::Failed(format!("edge ({i}, {j}): {e}")))?;
+            // Depth test (§5.6 step 5) first: those pixels get weight 0, so the operator need
+            // not match them.
             let g = kfs[j].pose.compose(&kfs[i].pose.inverse());
             let (rot, t) = (g.rot_mat(), g.trans());
             for k in 0..hw {
                 let (u, v) = ((k % c.w) as f64, (k / c.w) as f64);
                 let x = rot * Vector3::new((u - cx) / fx, (v - cy) / fy, 1.0)
                     + t * kfs[i].disp[k] as f64;
-                let ok = x.z >= 0.25;
+                depth_ok[k] = x.z >= 0.25;
+                skip[k] = !depth_ok[k];
+            }
+            let (src, dst) = (&self.cache[&kfs[i].frame], &self.cache[&kfs[j].frame]);
+            let tpls = &self.templates[&kfs[i].frame];
+            let r = flow_update_edge(
+                src,
+                tpls,
+                dst,
+                &coords,
+                Some(&prev),
+                Some(&skip),
+                &self.params,
+                &self.shortcuts,
+            )
+            .map_err(|e| FlowError::Failed(format!("edge ({i}, {j}): {e}")))?;
+            for k in 0..hw {
+                let ok = depth_ok[k];
                 c.targets[o + 2 * k] = r.target[k][0];
                 c.targets[o + 2 * k + 1] = r.target[k][1];
                 c.weights[o + 2 * k] = if ok { r.weight[k][0] } else { 0.0 };

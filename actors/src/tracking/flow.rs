@@ -37,6 +37,24 @@ pub struct FlowActorParams {
     /// Number of flow actors the frontend's requests go to (the frontend's `flow_shards`).
     #[schemars(range(min = 1))]
     pub shards: usize,
+    /// Classical operator: pixels whose weight is 0 whatever the match (first grid row/column,
+    /// flat patch, prediction out of reach of the image, failed depth test) are not matched; their
+    /// target is the prediction (`hislam_flow::EdgeShortcuts::skip_unweighted`).
+    pub skip_unweighted: bool,
+    /// Classical operator: a pixel whose previous target is within this many coarse px (max
+    /// norm) of its prediction skips the integer search and starts LK at `warm_top_level`
+    /// (0 disables it).
+    #[schemars(range(min = 0.0))]
+    pub warm_radius: f32,
+    /// Classical operator: coarsest LK level of a warm-started pixel (0-2).
+    #[schemars(range(max = 2))]
+    pub warm_top_level: usize,
+    /// Classical operator: LK iterations per pyramid level (index = level; absent: the kernel's
+    /// default `[2, 2, 3, 4]`).
+    pub lk_iters: Option<[usize; 4]>,
+    /// Classical operator: LK stops once a step is below this many pixels of the level (absent:
+    /// the kernel's default 0.02).
+    pub lk_eps: Option<f32>,
 }
 
 impl Default for FlowActorParams {
@@ -45,6 +63,11 @@ impl Default for FlowActorParams {
             flow: "classical".into(),
             shard: 0,
             shards: 1,
+            skip_unweighted: true,
+            warm_radius: 0.0,
+            warm_top_level: 1,
+            lk_iters: None,
+            lk_eps: None,
         }
     }
 }
@@ -83,7 +106,39 @@ impl FlowActor {
                 format!("shard {} is not below shards = {}", p.shard, p.shards),
             ));
         }
-        let op = super::make_operator(&p.flow)?;
+        if !(p.warm_radius.is_finite() && p.warm_radius >= 0.0) {
+            return Err(ParamError::new(
+                Some("warm_radius"),
+                "must be finite and >= 0",
+            ));
+        }
+        let op: Box<dyn Correspondence> = match p.flow.as_str() {
+            "classical" => {
+                let mut c = super::classical::ClassicalFlow::default();
+                c.shortcuts = hislam_flow::EdgeShortcuts {
+                    skip_unweighted: p.skip_unweighted,
+                    warm_radius: p.warm_radius,
+                    warm_top_level: p.warm_top_level,
+                };
+                if let Some(it) = p.lk_iters {
+                    c.params.lk_iters = it;
+                }
+                if let Some(eps) = p.lk_eps {
+                    if !(eps.is_finite() && eps >= 0.0) {
+                        return Err(ParamError::new(Some("lk_eps"), "must be finite and >= 0"));
+                    }
+                    c.params.lk_eps = eps;
+                }
+                if c.shortcuts.warm_top_level > c.params.lk_top_level {
+                    return Err(ParamError::new(
+                        Some("warm_top_level"),
+                        format!("must be at most {}", c.params.lk_top_level),
+                    ));
+                }
+                Box::new(c)
+            }
+            other => super::make_operator(other)?,
+        };
         Ok(Box::new(FlowActor::with_operator(p, op)))
     }
 
@@ -268,9 +323,9 @@ mod tests {
             .map(|k| {
                 FlowActor::with_operator(
                     FlowActorParams {
-                        flow: "classical".into(),
                         shard: k,
                         shards,
+                        ..FlowActorParams::default()
                     },
                     oracle(),
                 )
@@ -379,6 +434,14 @@ mod tests {
         assert_eq!(e.key.as_deref(), Some("shard"));
         let t: toml::Table = "flow = \"nope\"".parse().unwrap();
         assert!(FlowActor::build(&t, &BuildCtx::default()).is_err());
+        let t: toml::Table = "warm_top_level = 3".parse().unwrap();
+        let e = FlowActor::build(&t, &BuildCtx::default()).err().unwrap();
+        assert_eq!(e.key.as_deref(), Some("warm_top_level"));
+        let t: toml::Table = "warm_radius = -1.0".parse().unwrap();
+        let e = FlowActor::build(&t, &BuildCtx::default()).err().unwrap();
+        assert_eq!(e.key.as_deref(), Some("warm_radius"));
+        let t: toml::Table = "lk_iters = [1, 1, 1, 1]\nlk_eps = 0.05".parse().unwrap();
+        assert!(FlowActor::build(&t, &BuildCtx::default()).is_ok());
         // A reply while nothing is outstanding names the port.
         let mut fe =
             Frontend::with_flow_actors(FrontendParams::default(), 1, Box::new(SchurBa::default()));

@@ -175,7 +175,7 @@ pub fn flow_update(
     coords1: &[[f32; 2]],
     params: &FlowParams,
 ) -> Result<FlowResult, FlowError> {
-    flow_update_strided(src, None, dst, coords1, params, 1)
+    flow_update_strided(src, None, dst, coords1, params, 1, &Hints::NONE)
 }
 
 /// Source templates of one keyframe, built once and reused by every edge call with that keyframe
@@ -257,7 +257,120 @@ pub fn flow_update_with(
             src.height(),
         ));
     }
-    flow_update_strided(src, Some(tpls), dst, coords1, params, 1)
+    flow_update_strided(src, Some(tpls), dst, coords1, params, 1, &Hints::NONE)
+}
+
+/// Per-pixel shortcuts of [`flow_update_edge`] (the frontend's repeated calls on an edge).
+#[derive(Clone, Debug, PartialEq)]
+pub struct EdgeShortcuts {
+    /// Skip the matching of pixels whose weight is certainly 0 (first row or column of the coarse
+    /// grid, flat source patch, prediction farther than `max_delta` outside the image, or `skip`
+    /// set by the caller): they get `target = coords1` and weight 0 instead of the matched
+    /// target with weight 0. Weight-0 targets carry no information (BA and the frontend ignore
+    /// them), so this changes no weight and no weighted target.
+    pub skip_unweighted: bool,
+    /// Warm start: a pixel whose previous target (the last call's output for this edge) is
+    /// within this distance (coarse px, max norm) of `coords1`, and not bit-equal to it (a fresh
+    /// edge's previous target is `coords1` itself), skips the integer search and starts LK at
+    /// `warm_top_level`. 0 disables it.
+    pub warm_radius: f32,
+    /// Coarsest LK level of a warm-started pixel (`<= lk_top_level` of the parameters).
+    pub warm_top_level: usize,
+}
+
+impl Default for EdgeShortcuts {
+    fn default() -> Self {
+        Self {
+            skip_unweighted: true,
+            warm_radius: 0.0,
+            warm_top_level: 1,
+        }
+    }
+}
+
+impl EdgeShortcuts {
+    /// No shortcut: [`flow_update_edge`] gives exactly [`flow_update_with`].
+    pub const NONE: EdgeShortcuts = EdgeShortcuts {
+        skip_unweighted: false,
+        warm_radius: 0.0,
+        warm_top_level: 0,
+    };
+}
+
+/// [`flow_update_with`] for a frontend edge with the per-pixel shortcuts of `sc`: `prev` is the
+/// edge's previous target per pixel (`coords1` for a fresh edge; `None`: no warm start), `skip`
+/// marks pixels the caller will give weight 0 anyway (e.g. the depth test of spec §5.6 step 5).
+/// Every pixel's result is a function of its own inputs (`coords1[k]`, `prev[k]`, `skip[k]`)
+/// and the two images only, so it does not depend on which other edges or pixels are computed
+/// with it. With [`EdgeShortcuts::NONE`] the result equals [`flow_update_with`] bit for bit.
+#[allow(clippy::too_many_arguments)]
+pub fn flow_update_edge(
+    src: &Pyramid,
+    tpls: &SourceTemplates,
+    dst: &Pyramid,
+    coords1: &[[f32; 2]],
+    prev: Option<&[[f32; 2]]>,
+    skip: Option<&[bool]>,
+    params: &FlowParams,
+    sc: &EdgeShortcuts,
+) -> Result<FlowResult, FlowError> {
+    if tpls.size != (src.width(), src.height()) || tpls.hw != coarse_size(src) {
+        return Err(FlowError::SizeMismatch(
+            tpls.size.0,
+            tpls.size.1,
+            src.width(),
+            src.height(),
+        ));
+    }
+    let n = coords1.len();
+    for (what, len) in [
+        ("previous targets", prev.map(<[_]>::len)),
+        ("skip mask", skip.map(<[_]>::len)),
+    ] {
+        if let Some(got) = len
+            && got != n
+        {
+            let (h, w) = tpls.hw;
+            return Err(FlowError::GridLength {
+                what,
+                got,
+                need: n,
+                w,
+                h,
+            });
+        }
+    }
+    if sc.warm_radius.is_nan() || sc.warm_radius < 0.0 || sc.warm_top_level > params.lk_top_level {
+        return Err(FlowError::Params(
+            "warm_radius must be >= 0 and warm_top_level <= lk_top_level".into(),
+        ));
+    }
+    let hints = Hints {
+        skip_unweighted: sc.skip_unweighted,
+        skip,
+        warm: if sc.warm_radius > 0.0 {
+            prev.map(|p| (p, sc.warm_radius, sc.warm_top_level))
+        } else {
+            None
+        },
+    };
+    flow_update_strided(src, Some(tpls), dst, coords1, params, 1, &hints)
+}
+
+/// The per-pixel shortcuts as [`flow_update_strided`] applies them.
+struct Hints<'a> {
+    skip_unweighted: bool,
+    skip: Option<&'a [bool]>,
+    /// Previous targets, warm radius, warm top level.
+    warm: Option<(&'a [[f32; 2]], f32, usize)>,
+}
+
+impl Hints<'_> {
+    const NONE: Hints<'static> = Hints {
+        skip_unweighted: false,
+        skip: None,
+        warm: None,
+    };
 }
 
 /// [`flow_update`] on the coarse pixels with `u % stride == stride / 2` and
@@ -270,6 +383,7 @@ fn flow_update_strided(
     coords1: &[[f32; 2]],
     params: &FlowParams,
     stride: usize,
+    hints: &Hints,
 ) -> Result<FlowResult, FlowError> {
     params.validate()?;
     let stride = stride.max(1);
@@ -302,6 +416,24 @@ fn flow_update_strided(
     for (k, c1) in coords1.iter().enumerate() {
         let (u, v) = (k % w, k / w);
         let (t, wt) = if u % stride == stride / 2 && v % stride == stride / 2 {
+            let skip = hints.skip.is_some_and(|s| s[k]);
+            // Warm start: the previous target agrees with the prediction (and is not the
+            // prediction itself, as for a fresh edge).
+            let top = match hints.warm {
+                Some((prev, rad, top)) => {
+                    let p = prev[k];
+                    let near = (p[0] - c1[0]).abs() <= rad && (p[1] - c1[1]).abs() <= rad;
+                    let same =
+                        p[0].to_bits() == c1[0].to_bits() && p[1].to_bits() == c1[1].to_bits();
+                    (near && !same).then_some(top)
+                }
+                None => None,
+            };
+            let px = PixelMode {
+                skip_unweighted: hints.skip_unweighted,
+                skip,
+                warm_top: top,
+            };
             track_pixel(
                 src,
                 tpls.map(|t| (t, k)),
@@ -310,6 +442,7 @@ fn flow_update_strided(
                 v,
                 *c1,
                 params,
+                &px,
                 &mut scratch,
             )
         } else if c1[0].is_finite() && c1[1].is_finite() {
@@ -321,6 +454,15 @@ fn flow_update_strided(
         weight.push(wt);
     }
     Ok(FlowResult { target, weight })
+}
+
+/// How one pixel is tracked ([`Hints`] resolved for it).
+struct PixelMode {
+    skip_unweighted: bool,
+    /// The caller gives this pixel weight 0.
+    skip: bool,
+    /// Warm start: no search, LK from this level.
+    warm_top: Option<usize>,
 }
 
 /// Template buffers reused across pixels.
@@ -341,6 +483,7 @@ fn track_pixel(
     v: usize,
     c1: [f32; 2],
     p: &FlowParams,
+    mode: &PixelMode,
     sc: &mut Scratch,
 ) -> ([f32; 2], [f32; 2]) {
     let own = [u as f32, v as f32];
@@ -354,9 +497,26 @@ fn track_pixel(
     if qx < -wf || qx > 2.0 * wf || qy < -hf || qy > 2.0 * hf {
         return (c1, [0.0, 0.0]);
     }
-    (qx, qy) = match_from(src, cache, dst, fu, fv, qx, qy, p.search_radius, p, sc);
     // The level-0 template: cached, or left in `sc.level` by `match_from`.
     let cached0 = cache.and_then(|(c, k)| c.get(0, p.patch_radius[0], k));
+    if mode.skip_unweighted {
+        // Pixels whose weight is 0 whatever the match (the tests below, decided before
+        // matching): the first row/column, a flat source patch, a prediction so far outside
+        // that no correction within `max_delta` reaches the image (1 px of margin for
+        // rounding), or the caller's mask.
+        let m = 8.0 * p.max_delta + 1.0;
+        let out = qx + m < p.border
+            || qy + m < p.border
+            || qx - m > wf - 1.0 - p.border
+            || qy - m > hf - 1.0 - p.border;
+        if mode.skip || u == 0 || v == 0 || out || cached0.is_some_and(|t| !t.ok) {
+            return (c1, [0.0, 0.0]);
+        }
+    }
+    (qx, qy) = match mode.warm_top {
+        Some(top) => match_from_level(src, cache, dst, fu, fv, qx, qy, 0, top, p, sc),
+        None => match_from(src, cache, dst, fu, fv, qx, qy, p.search_radius, p, sc),
+    };
     if p.retry_radius > p.search_radius {
         // A poor match gets a second, wider search from the same prediction; keep the better one.
         let z1 = cached0
@@ -446,9 +606,39 @@ fn match_from(
     dst: &Pyramid,
     fu: usize,
     fv: usize,
+    qx: f32,
+    qy: f32,
+    radius: i32,
+    p: &FlowParams,
+    sc: &mut Scratch,
+) -> (f32, f32) {
+    match_from_level(
+        src,
+        cache,
+        dst,
+        fu,
+        fv,
+        qx,
+        qy,
+        radius,
+        p.lk_top_level,
+        p,
+        sc,
+    )
+}
+
+/// [`match_from`] with LK from level `top` (`<= p.lk_top_level`) instead of `p.lk_top_level`.
+#[allow(clippy::too_many_arguments)]
+fn match_from_level(
+    src: &Pyramid,
+    cache: Option<(&SourceTemplates, usize)>,
+    dst: &Pyramid,
+    fu: usize,
+    fv: usize,
     mut qx: f32,
     mut qy: f32,
     radius: i32,
+    top: usize,
     p: &FlowParams,
     sc: &mut Scratch,
 ) -> (f32, f32) {
@@ -477,7 +667,7 @@ fn match_from(
     }
     // LK from the coarsest refined level down to level 0; the level-0 template stays in
     // `sc.level` for the confidence.
-    for l in (0..=p.lk_top_level).rev() {
+    for l in (0..=top).rev() {
         let s = (1u32 << l) as f32;
         let r = p.patch_radius[l];
         let tpl: &Template = match cache.and_then(|(c, k)| c.get(l, r, k)) {
@@ -594,7 +784,7 @@ pub fn flow_between_strided(
             ]
         })
         .collect();
-    let mut r = flow_update_strided(a, None, b, &c1, params, stride)?;
+    let mut r = flow_update_strided(a, None, b, &c1, params, stride, &Hints::NONE)?;
     if params.model_sigma.is_finite() {
         let m0 = [
             [cs, -sn, ctr[0] + shift[0] - cs * ctr[0] + sn * ctr[1]],

@@ -118,6 +118,103 @@ fn strong_roll_pair_wrong_matches_get_low_weight() {
 /// The per-keyframe template cache (`SourceTemplates` + `flow_update_with`) changes no bit of the
 /// edge update, for the default, refine and retry parameters, from a perturbed prediction; and a
 /// cache built for another parameter set (missing templates are computed on the fly) is exact too.
+/// `flow_update_edge`: with no shortcut it is `flow_update_with` bit for bit; skipping the
+/// certainly-unweighted pixels changes no weight and no weighted target (only weight-0 targets,
+/// which become the prediction); the warm start only touches pixels whose previous target is
+/// near (and not equal to) the prediction.
+#[test]
+fn edge_shortcuts_keep_every_weight_and_weighted_target() {
+    use hislam_flow::{EdgeShortcuts, SourceTemplates, flow_update_edge, flow_update_with};
+    let tum = Tum::new();
+    let p = tum.pair(300, 2);
+    let (a, b) = (Pyramid::new(&p.a).unwrap(), Pyramid::new(&p.b).unwrap());
+    let (h, w) = hislam_flow::coarse_size(&a);
+    // Predictions: a shift, some far outside the image, some not finite.
+    let c1: Vec<[f32; 2]> = hislam_flow::identity_coords(h, w)
+        .iter()
+        .enumerate()
+        .map(|(k, c)| match k % 23 {
+            0 => [c[0] - 60.0, c[1]],
+            1 => [f32::NAN, c[1]],
+            _ => {
+                let d = (k % 7) as f32 * 0.13 - 0.4;
+                [c[0] + 1.2 + d, c[1] - 0.7 + 0.5 * d]
+            }
+        })
+        .collect();
+    let params = FlowParams::default();
+    let tpls = SourceTemplates::new(&a, &params).unwrap();
+    let want = flow_update_with(&a, &tpls, &b, &c1, &params).unwrap();
+    let bits =
+        |v: &[[f32; 2]]| -> Vec<[u32; 2]> { v.iter().map(|x| x.map(f32::to_bits)).collect() };
+    let none = flow_update_edge(
+        &a,
+        &tpls,
+        &b,
+        &c1,
+        None,
+        None,
+        &params,
+        &EdgeShortcuts::NONE,
+    );
+    let none = none.unwrap();
+    assert_eq!(bits(&none.target), bits(&want.target));
+    assert_eq!(bits(&none.weight), bits(&want.weight));
+    let skip_mask: Vec<bool> = (0..h * w).map(|k| k % 11 == 5).collect();
+    let sc = EdgeShortcuts {
+        skip_unweighted: true,
+        warm_radius: 0.0,
+        warm_top_level: 0,
+    };
+    let got = flow_update_edge(&a, &tpls, &b, &c1, None, Some(&skip_mask), &params, &sc).unwrap();
+    let (mut weighted, mut skipped) = (0, 0);
+    for k in 0..h * w {
+        if skip_mask[k] {
+            assert_eq!(got.weight[k], [0.0, 0.0], "masked pixel {k}");
+            continue;
+        }
+        assert_eq!(
+            got.weight[k].map(f32::to_bits),
+            want.weight[k].map(f32::to_bits),
+            "{k}"
+        );
+        if want.weight[k] != [0.0, 0.0] {
+            weighted += 1;
+            assert_eq!(
+                got.target[k].map(f32::to_bits),
+                want.target[k].map(f32::to_bits),
+                "{k}"
+            );
+        } else if got.target[k] != want.target[k] {
+            skipped += 1;
+            assert!(got.target[k] == c1[k] || !c1[k][0].is_finite(), "{k}");
+        }
+    }
+    assert!(
+        weighted > 100 && skipped > 50,
+        "{weighted} weighted, {skipped} skipped"
+    );
+    // Warm start: previous targets equal to the prediction (a fresh edge) change nothing.
+    let warm = EdgeShortcuts {
+        skip_unweighted: false,
+        warm_radius: 0.25,
+        warm_top_level: 1,
+    };
+    let fresh = flow_update_edge(&a, &tpls, &b, &c1, Some(&c1), None, &params, &warm).unwrap();
+    assert_eq!(bits(&fresh.target), bits(&want.target));
+    // Previous targets 0.1 px off: every finite pixel is warm-started, and the result differs.
+    let prev: Vec<[f32; 2]> = c1.iter().map(|c| [c[0] + 0.1, c[1] - 0.1]).collect();
+    let warmed = flow_update_edge(&a, &tpls, &b, &c1, Some(&prev), None, &params, &warm).unwrap();
+    assert_ne!(bits(&warmed.target), bits(&want.target));
+    // Bad lengths and parameters are errors.
+    assert!(flow_update_edge(&a, &tpls, &b, &c1, Some(&prev[1..]), None, &params, &warm).is_err());
+    let bad = EdgeShortcuts {
+        warm_top_level: 3,
+        ..warm
+    };
+    assert!(flow_update_edge(&a, &tpls, &b, &c1, Some(&prev), None, &params, &bad).is_err());
+}
+
 #[test]
 fn cached_source_templates_give_identical_edges() {
     use hislam_flow::{SourceTemplates, flow_update, flow_update_with, identity_coords};
