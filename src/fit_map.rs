@@ -534,6 +534,24 @@ fn resize_depth(src: &[f32], (w0, h0): (usize, usize), (w1, h1): (usize, usize))
     out
 }
 
+/// Runs the CPU splatting kernels' workers on scoped threads (the kernel crate creates none).
+struct ScopedThreads;
+
+impl hislam_splat::cpu::Spawn for ScopedThreads {
+    fn run(&self, workers: usize, job: &(dyn Fn(usize) + Sync)) {
+        std::thread::scope(|s| {
+            let handles: Vec<_> = (0..workers).map(|w| s.spawn(move || job(w))).collect();
+            for h in handles {
+                if let Err(e) = h.join() {
+                    std::panic::resume_unwind(e);
+                }
+            }
+        });
+    }
+}
+
+static SCOPED_THREADS: ScopedThreads = ScopedThreads;
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -565,21 +583,3 @@ mod tests {
         assert_eq!(spread(&v, None).len(), 20);
     }
 }
-
-/// Runs the CPU splatting kernels' workers on scoped threads (the kernel crate creates none).
-struct ScopedThreads;
-
-impl hislam_splat::cpu::Spawn for ScopedThreads {
-    fn run(&self, workers: usize, job: &(dyn Fn(usize) + Sync)) {
-        std::thread::scope(|s| {
-            let handles: Vec<_> = (0..workers).map(|w| s.spawn(move || job(w))).collect();
-            for h in handles {
-                if let Err(e) = h.join() {
-                    std::panic::resume_unwind(e);
-                }
-            }
-        });
-    }
-}
-
-static SCOPED_THREADS: ScopedThreads = ScopedThreads;
