@@ -253,6 +253,15 @@ pub struct Frontend {
 }
 
 impl Frontend {
+    /// Frame index and time of validity (ns) of the newest keyframe slot, which requests to
+    /// the flow and BA actors carry as their metadata; `(0, 0)` with no slot.
+    fn newest_stamp(&self) -> (u64, i64) {
+        self.st
+            .slots
+            .last()
+            .map_or((0, 0), |s| (s.frame, s.stamp_ns))
+    }
+
     /// A frontend with an explicit operator and solver (tests, alternative operators).
     pub fn with_parts(
         p: FrontendParams,
@@ -582,11 +591,7 @@ impl Frontend {
                     forget: std::mem::take(&mut self.st.flow_forget),
                 });
                 self.st.next_request += 1;
-                let newest = self
-                    .st
-                    .slots
-                    .last()
-                    .map_or((0, 0), |s| (s.frame, s.stamp_ns));
+                let newest = self.newest_stamp();
                 ctx.emit_at(
                     "flow_requests",
                     newest.0,
@@ -838,11 +843,7 @@ impl Frontend {
                     &frames,
                 ));
                 self.st.next_ba_request += 1;
-                let newest = self
-                    .st
-                    .slots
-                    .last()
-                    .map_or((0, 0), |s| (s.frame, s.stamp_ns));
+                let newest = self.newest_stamp();
                 ctx.emit_at(
                     "ba_requests",
                     newest.0,
