@@ -8,10 +8,11 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use hislam_msgs::{Frame, ImageRgb8, Message, MsgType, Payload};
+use hislam_msgs::{Blob, Frame, ImageRgb8, Message, MsgType, Payload};
 use hislam_runtime::{
     Actor, ActorError, ActorFactory, BuildCtx, Ctx, ParamError, PortSpec, parse_params,
 };
+use image::ImageDecoder;
 use serde::{Deserialize, Serialize};
 
 /// Parameters of `decode` (none).
@@ -60,9 +61,28 @@ pub fn decode_rgb8(format: &str, data: &[u8], origin: &str) -> Result<ImageRgb8,
             ));
         }
     };
-    let img = image::load_from_memory_with_format(data, fmt)
-        .map_err(|e| ActorError::data(path, None, format!("cannot decode {format} image: {e}")))?;
-    let rgb = img.into_rgb8();
+    let bad = |e: image::ImageError| {
+        ActorError::data(path, None, format!("cannot decode {format} image: {e}"))
+    };
+    let decoder = image::ImageReader::with_format(std::io::Cursor::new(data), fmt)
+        .into_decoder()
+        .map_err(bad)?;
+    let (width, height) = decoder.dimensions();
+    if decoder.color_type() == image::ColorType::Rgb8
+        && let Ok(len) = usize::try_from(decoder.total_bytes())
+    {
+        // Decode straight into the buffer the frame keeps (a shared-memory arena slot when
+        // actors run in other processes, so the pixels then cross without a copy).
+        let data = Blob::try_build(len, |buf| decoder.read_image(buf)).map_err(bad)?;
+        return Ok(ImageRgb8 {
+            width,
+            height,
+            data,
+        });
+    }
+    let rgb = image::DynamicImage::from_decoder(decoder)
+        .map_err(bad)?
+        .into_rgb8();
     let (width, height) = rgb.dimensions();
     Ok(ImageRgb8 {
         width,
@@ -329,5 +349,63 @@ mod simd_tests {
             let ours = super::decode_rgb8("jpeg", &bytes, name).unwrap();
             assert_eq!(ours.data, simd, "{name}");
         }
+    }
+
+    /// The decoder writes straight into a registered blob allocator (a shared-memory arena in a
+    /// multi-process run), whose buffers start with garbage: every byte must be written, and the
+    /// pixels must equal the plain `image` decode, for RGB JPEGs (direct path) and for grey or
+    /// 16-bit PNGs (converted path).
+    #[test]
+    fn decode_into_registered_buffers_equals_plain_decode() {
+        use hislam_msgs::Blob;
+        use std::sync::Arc;
+        #[derive(Debug)]
+        struct Buf(Vec<u8>);
+        impl hislam_msgs::SharedBytes for Buf {
+            fn bytes(&self) -> &[u8] {
+                &self.0
+            }
+        }
+        struct Garbage;
+        impl hislam_msgs::BlobAlloc for Garbage {
+            fn alloc_with(&self, len: usize, fill: &mut dyn FnMut(&mut [u8])) -> Option<Blob> {
+                let mut v = vec![0xa5; len];
+                fill(&mut v);
+                Blob::shared(Arc::new(Buf(v)), 0, len)
+            }
+        }
+        let root = data_dir("tum_fr1_rpy");
+        let names = ["rgb/1305031229.528748.jpg", "rgb/1305031232.825767.jpg"];
+        let plain = |b: &[u8], f| {
+            image::load_from_memory_with_format(b, f)
+                .unwrap()
+                .into_rgb8()
+        };
+        let alloc: Arc<dyn hislam_msgs::BlobAlloc> = Arc::new(Garbage);
+        hislam_msgs::set_blob_alloc(Some(Arc::downgrade(&alloc)));
+        for name in names {
+            let bytes = std::fs::read(root.join(name)).unwrap();
+            let ours = super::decode_rgb8("jpeg", &bytes, name).unwrap();
+            assert!(ours.data.is_shared(), "{name}: decoded into the allocator");
+            assert_eq!(
+                ours.data,
+                plain(&bytes, image::ImageFormat::Jpeg).into_raw(),
+                "{name}"
+            );
+        }
+        let mut grey = Vec::new();
+        let g = image::GrayImage::from_fn(40, 30, |x, y| image::Luma([(x * 5 + y * 3) as u8]));
+        g.write_to(
+            &mut std::io::Cursor::new(&mut grey),
+            image::ImageFormat::Png,
+        )
+        .unwrap();
+        let ours = super::decode_rgb8("png", &grey, "g.png").unwrap();
+        assert_eq!(ours.data, plain(&grey, image::ImageFormat::Png).into_raw());
+        assert_eq!((ours.width, ours.height), (40, 30));
+        drop(alloc);
+        hislam_msgs::set_blob_alloc(None);
+        let heap = super::decode_rgb8("png", &grey, "g.png").unwrap();
+        assert_eq!(heap.data, ours.data);
     }
 }

@@ -6,10 +6,12 @@
 //! live. Decoding with [`crate::Payload::decode_shared`] makes every blob of at least
 //! [`MIN_SHARED`] bytes a view into the source buffer instead of a fresh `Vec<u8>`: no copy.
 
+use std::any::Any;
 use std::cell::RefCell;
 use std::fmt;
 use std::ops::Deref;
-use std::sync::Arc;
+use std::rc::Rc;
+use std::sync::{Arc, RwLock, Weak};
 
 use serde::de::{self, SeqAccess, Visitor};
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
@@ -20,6 +22,12 @@ use serde::{Deserialize, Deserializer, Serialize, Serializer};
 pub trait SharedBytes: Send + Sync + fmt::Debug {
     /// The bytes; the same slice (address and length) on every call.
     fn bytes(&self) -> &[u8];
+
+    /// The concrete owner, for a transport that recognises its own buffers (e.g. a slot of its
+    /// shared-memory arena that it can pass on by reference instead of copying). Default: none.
+    fn as_any(&self) -> Option<&dyn Any> {
+        None
+    }
 }
 
 /// Blobs shorter than this are copied even when decoded with a shared source (a copy of a few
@@ -65,6 +73,11 @@ impl Blob {
         self.shared.is_some()
     }
 
+    /// Where a shared blob's bytes live: owner, start and length within `owner.bytes()`.
+    pub fn shared_parts(&self) -> Option<(&Arc<dyn SharedBytes>, usize, usize)> {
+        self.shared.as_ref().map(|(o, s, l)| (o, *s, *l))
+    }
+
     /// The bytes.
     pub fn as_slice(&self) -> &[u8] {
         match &self.shared {
@@ -88,6 +101,59 @@ impl Blob {
             None => self.owned,
             Some((owner, start, len)) => owner.bytes()[start..start + len].to_vec(),
         }
+    }
+}
+
+/// A process-wide source of blob buffers that other processes can read without a copy: the
+/// runtime registers its shared-memory blob arena here while it runs actors in other processes
+/// ([`set_blob_alloc`]). [`Blob::try_build`] writes into such a buffer when one is free.
+pub trait BlobAlloc: Send + Sync {
+    /// A blob of `len` bytes whose contents `fill` writes (all of them), or `None` when there
+    /// is no room (the caller then uses the heap).
+    fn alloc_with(&self, len: usize, fill: &mut dyn FnMut(&mut [u8])) -> Option<Blob>;
+}
+
+static ALLOC: RwLock<Option<Weak<dyn BlobAlloc>>> = RwLock::new(None);
+
+/// Registers (or, with `None`, removes) this process's [`BlobAlloc`]. Held weakly: once the
+/// allocator is dropped, [`Blob::try_build`] uses the heap again.
+pub fn set_blob_alloc(alloc: Option<Weak<dyn BlobAlloc>>) {
+    match ALLOC.write() {
+        Ok(mut a) => *a = alloc,
+        Err(poisoned) => *poisoned.into_inner() = alloc,
+    }
+}
+
+impl Blob {
+    /// A blob of `len` bytes written by `fill`, which must write every byte (the buffer may hold
+    /// old contents). The bytes go into the registered [`BlobAlloc`] when there is one with
+    /// room (so that a transport can pass them to another process without copying), else into
+    /// a zeroed `Vec`. The value is the same either way; an error of `fill` is returned as is.
+    pub fn try_build<E>(
+        len: usize,
+        fill: impl FnOnce(&mut [u8]) -> Result<(), E>,
+    ) -> Result<Blob, E> {
+        let alloc = match ALLOC.read() {
+            Ok(a) => a.as_ref().and_then(Weak::upgrade),
+            Err(_) => None,
+        };
+        let mut fill = Some(fill);
+        if let Some(alloc) = alloc {
+            let mut result: Result<(), E> = Ok(());
+            let mut f = |buf: &mut [u8]| {
+                if let Some(fill) = fill.take() {
+                    result = fill(buf);
+                }
+            };
+            if let Some(blob) = alloc.alloc_with(len, &mut f) {
+                return result.map(|()| blob);
+            }
+        }
+        let mut v = vec![0u8; len];
+        if let Some(fill) = fill.take() {
+            fill(&mut v)?;
+        }
+        Ok(Blob::from(v))
     }
 }
 
@@ -148,8 +214,79 @@ impl PartialEq<[u8]> for Blob {
 
 impl Serialize for Blob {
     fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
-        s.serialize_bytes(self.as_slice())
+        match REF_ENCODER.with(|e| e.borrow().clone()) {
+            None => s.serialize_bytes(self.as_slice()),
+            Some(enc) => match enc.blob_ref(self) {
+                Some(r) => s.serialize_newtype_variant(REF_ENUM, 1, REF_VARIANTS[1], &r),
+                None => s.serialize_newtype_variant(
+                    REF_ENUM,
+                    0,
+                    REF_VARIANTS[0],
+                    serde_bytes::Bytes::new(self.as_slice()),
+                ),
+            },
+        }
     }
+}
+
+/// Length of a blob reference in the reference encoding (see [`with_ref_encoder`]).
+pub const BLOB_REF_LEN: usize = 24;
+
+/// A transport's reference to bytes it keeps elsewhere (e.g. a shared-memory arena slot); its
+/// meaning is the transport's business.
+pub type BlobRef = [u8; BLOB_REF_LEN];
+
+/// Decides, per blob, whether a message being encoded carries the blob's bytes or a reference.
+pub trait BlobRefEncoder {
+    /// A reference standing for `blob`'s bytes, or `None` to write the bytes inline. Called once
+    /// per blob in serialisation order for every serialisation pass run under the encoder.
+    fn blob_ref(&self, blob: &Blob) -> Option<BlobRef>;
+}
+
+/// Turns references written by a [`BlobRefEncoder`] back into blobs.
+pub trait BlobRefDecoder {
+    /// The blob a reference stands for, or an error text (bad or stale reference).
+    fn adopt(&self, r: &BlobRef) -> Result<Blob, String>;
+}
+
+const REF_ENUM: &str = "Blob";
+const REF_VARIANTS: &[&str] = &["Inline", "Ref"];
+
+thread_local! {
+    /// The reference encoder of the [`with_ref_encoder`] running on this thread, if any.
+    static REF_ENCODER: RefCell<Option<Rc<dyn BlobRefEncoder>>> = const { RefCell::new(None) };
+    /// The reference decoder of the [`with_ref_decoder`] running on this thread, if any.
+    static REF_DECODER: RefCell<Option<Rc<dyn BlobRefDecoder>>> = const { RefCell::new(None) };
+}
+
+/// Runs `f` (a serialisation) in the **reference encoding**: every [`Blob`] is written as the
+/// enum `Inline(bytes) | Ref([u8; 24])` (postcard: variant index 0 or 1, then the bytes with
+/// their length, or the 24 reference bytes), as `enc` decides. Only for a transport whose peer
+/// decodes with [`with_ref_decoder`]; recordings always use the plain encoding.
+pub fn with_ref_encoder<T>(enc: Rc<dyn BlobRefEncoder>, f: impl FnOnce() -> T) -> T {
+    struct Reset(Option<Rc<dyn BlobRefEncoder>>);
+    impl Drop for Reset {
+        fn drop(&mut self) {
+            let prev = self.0.take();
+            REF_ENCODER.with(|e| *e.borrow_mut() = prev);
+        }
+    }
+    let _reset = Reset(REF_ENCODER.with(|e| e.borrow_mut().replace(enc)));
+    f()
+}
+
+/// Runs `f` (a deserialisation) reading the reference encoding of [`with_ref_encoder`], with
+/// `dec` resolving references.
+pub fn with_ref_decoder<T>(dec: Rc<dyn BlobRefDecoder>, f: impl FnOnce() -> T) -> T {
+    struct Reset(Option<Rc<dyn BlobRefDecoder>>);
+    impl Drop for Reset {
+        fn drop(&mut self) {
+            let prev = self.0.take();
+            REF_DECODER.with(|d| *d.borrow_mut() = prev);
+        }
+    }
+    let _reset = Reset(REF_DECODER.with(|d| d.borrow_mut().replace(dec)));
+    f()
 }
 
 thread_local! {
@@ -213,7 +350,41 @@ impl<'de> Visitor<'de> for BlobVisitor {
 
 impl<'de> Deserialize<'de> for Blob {
     fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Blob, D::Error> {
+        match REF_DECODER.with(|r| r.borrow().clone()) {
+            None => d.deserialize_bytes(BlobVisitor),
+            Some(dec) => d.deserialize_enum(REF_ENUM, REF_VARIANTS, RefVisitor(dec)),
+        }
+    }
+}
+
+/// Plain bytes of an `Inline` variant (same handling as the plain encoding).
+struct InlineSeed;
+
+impl<'de> de::DeserializeSeed<'de> for InlineSeed {
+    type Value = Blob;
+    fn deserialize<D: Deserializer<'de>>(self, d: D) -> Result<Blob, D::Error> {
         d.deserialize_bytes(BlobVisitor)
+    }
+}
+
+struct RefVisitor(Rc<dyn BlobRefDecoder>);
+
+impl<'de> Visitor<'de> for RefVisitor {
+    type Value = Blob;
+    fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str("an inline or referenced byte buffer")
+    }
+    fn visit_enum<A: de::EnumAccess<'de>>(self, data: A) -> Result<Blob, A::Error> {
+        use de::VariantAccess;
+        let (idx, v): (u32, _) = data.variant()?;
+        match idx {
+            0 => v.newtype_variant_seed(InlineSeed),
+            1 => {
+                let r: BlobRef = v.newtype_variant()?;
+                self.0.adopt(&r).map_err(de::Error::custom)
+            }
+            k => Err(de::Error::custom(format!("blob variant {k} (want 0 or 1)"))),
+        }
     }
 }
 
@@ -332,5 +503,78 @@ mod tests {
         assert_eq!(src.bytes()[100], 5);
         assert_eq!(b[0], 6);
         assert_eq!(format!("{:?}", Blob::from(vec![1, 2])), "[1, 2]");
+    }
+
+    /// A toy transport: blobs of at least 8 bytes go into a side table, the message carries
+    /// their index.
+    #[derive(Default)]
+    struct Table(RefCell<Vec<Vec<u8>>>);
+    impl BlobRefEncoder for Table {
+        fn blob_ref(&self, blob: &Blob) -> Option<BlobRef> {
+            if blob.len() < 8 {
+                return None;
+            }
+            let mut t = self.0.borrow_mut();
+            t.push(blob.to_vec());
+            let mut r = [0u8; BLOB_REF_LEN];
+            r[..8].copy_from_slice(&(t.len() as u64 - 1).to_le_bytes());
+            Some(r)
+        }
+    }
+    impl BlobRefDecoder for Table {
+        fn adopt(&self, r: &BlobRef) -> Result<Blob, String> {
+            let i = u64::from_le_bytes(r[..8].try_into().unwrap()) as usize;
+            self.0
+                .borrow()
+                .get(i)
+                .map(|v| Blob::from(v.clone()))
+                .ok_or_else(|| format!("no blob {i}"))
+        }
+    }
+
+    #[test]
+    fn reference_encoding_round_trips_and_stays_scoped() {
+        let big = Payload::EncodedFrame(Arc::new(EncodedFrame {
+            format: "png".into(),
+            data: (0..5000u32).map(|i| i as u8).collect::<Vec<u8>>().into(),
+            camera: camera(),
+            origin: "x.png".into(),
+        }));
+        let small = Payload::Bytes(vec![1, 2]);
+        let table = Rc::new(Table::default());
+        let wire = with_ref_encoder(table.clone(), || big.encode().unwrap());
+        // Tag 1 (EncodedFrame), "png", then variant 1 and the 24 reference bytes.
+        assert_eq!(wire[..6], [1, 3, b'p', b'n', b'g', 1]);
+        assert_eq!(wire[6..14], 0u64.to_le_bytes());
+        assert!(wire.len() < 200, "the pixels are not in the message");
+        assert_eq!(table.0.borrow().len(), 1);
+        let back = with_ref_decoder(table.clone(), || Payload::decode(&wire).unwrap());
+        assert_eq!(back, big);
+        // Outside the scope both sides use the plain encoding again.
+        assert_eq!(Payload::decode(&big.encode().unwrap()).unwrap(), big);
+        assert!(Payload::decode(&wire).is_err() || Payload::decode(&wire).unwrap() != big);
+        // Bytes payloads are not blobs; a small Blob is inline (variant 0).
+        let f = Payload::Frame(Arc::new(Frame {
+            image: ImageRgb8 {
+                width: 1,
+                height: 1,
+                data: vec![7, 8, 9].into(),
+            },
+            camera: camera(),
+        }));
+        let wire = with_ref_encoder(table.clone(), || f.encode().unwrap());
+        assert_eq!(wire[..6], [0, 1, 1, 0, 3, 7]);
+        assert_eq!(
+            with_ref_decoder(table.clone(), || Payload::decode(&wire).unwrap()),
+            f
+        );
+        let wire = with_ref_encoder(table.clone(), || small.encode().unwrap());
+        assert_eq!(wire, small.encode().unwrap());
+        // A bad reference or variant is a decode error, not a panic.
+        let mut bad = with_ref_encoder(table.clone(), || big.encode().unwrap());
+        bad[6] = 200;
+        assert!(with_ref_decoder(table.clone(), || Payload::decode(&bad)).is_err());
+        bad[5] = 7;
+        assert!(with_ref_decoder(table, || Payload::decode(&bad)).is_err());
     }
 }

@@ -19,7 +19,10 @@ use std::sync::Arc;
 use serde::{Deserialize, Serialize};
 
 mod blob;
-pub use blob::{Blob, MIN_SHARED, SharedBytes};
+pub use blob::{
+    BLOB_REF_LEN, Blob, BlobAlloc, BlobRef, BlobRefDecoder, BlobRefEncoder, MIN_SHARED,
+    SharedBytes, set_blob_alloc, with_ref_decoder, with_ref_encoder,
+};
 
 /// Metadata carried by every message.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]

@@ -1,11 +1,13 @@
 //! Transport benchmark: per-hop latency and throughput of 640x480 RGB frames (`Payload::Frame`)
 //! (a) in-process over crossbeam channels (Arc payload, the threaded executor's path) and
 //! (b) across processes over iceoryx2 through the real proxy (`IceoryxHost`, a child OS process
-//! hosting an echo actor), with several wait strategies (spin-then-block, pure event wait).
-//! Both are ping-pong: a hop is half a round trip. Same-run baselines: a memcpy of one frame
-//! ("one copy"), postcard encode + copying decode (the two copies a hop made before receive-side
-//! zero copy), postcard encode + `decode_shared` (the one copy a hop makes now). A small message
-//! (`Payload::Pose`, 65 bytes) shows the fixed per-hop overhead.
+//! hosting an echo actor): without the blob arena (one pixel copy per hop), with the arena and
+//! heap frames (the runner copies into a slot, the echo goes back by reference), and with frames
+//! built in the arena by their producer (no pixel copy; the row checks that the echoed pixels are
+//! at the address they were sent from), with several wait strategies (spin-then-block, pure
+//! event wait). All are ping-pong: a hop is half a round trip. Same-run baselines: a memcpy of
+//! one frame ("one copy"), postcard encode + copying decode, postcard encode + `decode_shared`.
+//! A small message (`Payload::Pose`, 65 bytes) shows the fixed per-hop overhead.
 //!
 //! Run: `cargo bench -p hislam-runtime --bench transport [-- FRAMES]` (default 2000 after 200
 //! warm-up frames). This binary is also the actor host of (b) (`transport actor-host ...`).
@@ -15,7 +17,8 @@ use std::time::{Duration, Instant};
 
 use hislam_runtime::ipc::{HostArgs, IceoryxHost, host_main, set_spin};
 use hislam_runtime::msgs::{
-    Camera, Frame, ImageRgb8, Message, Meta, MsgType, Payload, Pose, PoseStamped, SharedBytes,
+    Camera, Frame, ImageRgb8, MIN_SHARED, Message, Meta, MsgType, Payload, Pose, PoseStamped,
+    SharedBytes,
 };
 use hislam_runtime::{
     Actor, ActorError, ActorFactory, BuildCtx, Ctx, Emitted, PortSpec, Registry, RemoteHost,
@@ -275,6 +278,39 @@ fn bench_crossbeam(n: usize, msgs: &[Message], what: &str, bytes: usize) -> Row 
     }
 }
 
+/// How a cross-process row moves the frame's pixels.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Pixels {
+    /// Blob arena off: every hop copies the pixels into the sample (peers without the arena).
+    Copied,
+    /// Arena on, the runner's frames on the heap: the runner -> host hop copies them into an
+    /// arena slot, the host -> runner hop passes the slot by reference.
+    Heap,
+    /// Arena on, the frames built in the arena by their producer (`Blob::try_build`): both hops
+    /// pass references, no pixel is copied.
+    Arena,
+}
+
+/// Rebuilds `m` with its pixels written by `Blob::try_build` (into the arena when registered).
+fn rebuilt(m: &Message) -> Result<Message, String> {
+    let Payload::Frame(f) = &m.payload else {
+        return Ok(m.clone());
+    };
+    let data = hislam_runtime::msgs::Blob::try_build(f.image.data.len(), |b| {
+        b.copy_from_slice(&f.image.data);
+        Ok::<(), String>(())
+    })?;
+    if !data.is_shared() {
+        return Err("the frame was not built in the arena".into());
+    }
+    let mut fr = (**f).clone();
+    fr.image.data = data;
+    Ok(Message {
+        meta: m.meta,
+        payload: Payload::Frame(Arc::new(fr)),
+    })
+}
+
 /// Ping-pong through the proxy with the wait loops spinning `spin` before they block.
 fn bench_iceoryx(
     n: usize,
@@ -283,10 +319,18 @@ fn bench_iceoryx(
     spin: Duration,
     what: &str,
     bytes: usize,
+    pixels: Pixels,
 ) -> Result<Row, String> {
     set_spin(spin);
     let exe = std::env::current_exe().map_err(|e| e.to_string())?;
-    let host = IceoryxHost::new(exe);
+    let host = IceoryxHost::new(exe).with_arena(pixels != Pixels::Copied);
+    let built: Vec<Message>;
+    let msgs = if pixels == Pixels::Arena {
+        built = msgs.iter().map(rebuilt).collect::<Result<_, _>>()?;
+        &built[..]
+    } else {
+        msgs
+    };
     let params = toml::Table::new();
     let mut proxy = host
         .spawn(&RemoteSpawn {
@@ -325,16 +369,27 @@ fn bench_iceoryx(
         {
             return Err(format!("frame {i}: pixels were copied on receive"));
         }
+        if let (Payload::Frame(a), Payload::Frame(b)) = (&emitted[0].payload, &m.payload)
+            && pixels == Pixels::Arena
+            && a.image.data.as_ptr() != b.image.data.as_ptr()
+        {
+            return Err(format!(
+                "frame {i}: pixels moved (copied) on an arena round trip"
+            ));
+        }
         if i >= WARMUP {
             hops.push(rtt / 2);
         }
     }
     let total = t0.elapsed();
+    let how = match pixels {
+        Pixels::Copied if bytes < MIN_SHARED => "no blob",
+        Pixels::Copied => "no arena (1 copy/hop)",
+        Pixels::Heap => "arena, heap frames (1 copy/2 hops)",
+        Pixels::Arena => "arena-built frames (0 copies)",
+    };
     Ok(Row {
-        name: format!(
-            "(b) {what}: iceoryx2 cross-process, spin {} us",
-            spin.as_micros()
-        ),
+        name: format!("(b) {what}: iceoryx2, {how}, spin {} us", spin.as_micros()),
         hops,
         total,
         n_hops: 2 * n,
@@ -383,13 +438,39 @@ fn main() {
         bench_codec(n, &msgs, false, px),
         bench_codec(n, &msgs, true, px),
         Ok(bench_crossbeam(n, &msgs, frame, px)),
-        bench_iceoryx(n, &msgs, echo_factory(), us(0), frame, px),
-        bench_iceoryx(n, &msgs, echo_factory(), us(20), frame, px),
-        bench_iceoryx(n, &msgs, echo_factory(), us(200), frame, px),
+        bench_iceoryx(n, &msgs, echo_factory(), us(20), frame, px, Pixels::Copied),
+        bench_iceoryx(n, &msgs, echo_factory(), us(20), frame, px, Pixels::Heap),
+        bench_iceoryx(n, &msgs, echo_factory(), us(0), frame, px, Pixels::Arena),
+        bench_iceoryx(n, &msgs, echo_factory(), us(20), frame, px, Pixels::Arena),
+        bench_iceoryx(n, &msgs, echo_factory(), us(200), frame, px, Pixels::Arena),
         Ok(bench_crossbeam(n, &poses, "pose", pose_len)),
-        bench_iceoryx(n, &poses, echo_pose_factory(), us(0), "pose", pose_len),
-        bench_iceoryx(n, &poses, echo_pose_factory(), us(20), "pose", pose_len),
-        bench_iceoryx(n, &poses, echo_pose_factory(), us(200), "pose", pose_len),
+        bench_iceoryx(
+            n,
+            &poses,
+            echo_pose_factory(),
+            us(0),
+            "pose",
+            pose_len,
+            Pixels::Copied,
+        ),
+        bench_iceoryx(
+            n,
+            &poses,
+            echo_pose_factory(),
+            us(20),
+            "pose",
+            pose_len,
+            Pixels::Copied,
+        ),
+        bench_iceoryx(
+            n,
+            &poses,
+            echo_pose_factory(),
+            us(200),
+            "pose",
+            pose_len,
+            Pixels::Copied,
+        ),
     ];
     for r in results {
         match r {
@@ -403,7 +484,8 @@ fn main() {
     print(&mut rows);
     println!(
         "hop = half a ping-pong round trip; msgs/s = hops per second of the measured loop; \
-         GB/s = msgs/s x {px} B of pixels (frames) or {pose_len} B (poses). A frame hop copies \
-         the pixels once (postcard into the loaned sample); the receiver borrows them."
+         GB/s = msgs/s x {px} B of pixels (frames) or {pose_len} B (poses). Without the arena a \
+         frame hop copies the pixels once (postcard into the loaned sample) and the receiver \
+         borrows them; with it, pixels in an arena slot travel as a 24-byte reference."
     );
 }

@@ -448,9 +448,11 @@ fn remote_outputs_equal_local() {
 /// Received frames borrow their pixels from the shared-memory sample on both sides (no copy on
 /// receive); when the receiver holds too many samples, further frames are copied instead, with
 /// the same content; releasing them makes borrowing resume.
+/// (This is the path without the blob arena, as with peers that do not map it.)
 fn frames_are_borrowed_not_copied() {
     let f = echo_frame_factory();
-    let host = host();
+    let host = host().with_arena(false);
+    assert!(!host.has_arena());
     let mut remote = spawn(&host, &f, "echo", "zc", &toml::Table::new()).expect("spawn");
     let mut rng = actor_rng(0, "echo");
     let mut step = |i: u64| -> (Payload, Payload) {
@@ -488,6 +490,66 @@ fn frames_are_borrowed_not_copied() {
     drop(remote);
     drop(host);
     assert_eq!(frame, frame_msg(99, 640, 480).payload);
+}
+
+/// With the blob arena (the default), frames cross processes as references to arena slots: the
+/// runner's heap frame is copied into a slot once, the host borrows it, echoing it back sends
+/// the same slot again (the pixels the runner gets back are at the address it sent from), and
+/// forwarding a received frame copies nothing at all. When the slots of a size class are all
+/// held, frames still arrive intact (copied into the sample). Dropping every frame frees every
+/// slot.
+fn arena_passes_frames_by_reference() {
+    let f = echo_frame_factory();
+    let host = host();
+    assert!(host.has_arena());
+    let mut remote = spawn(&host, &f, "echo", "arena", &toml::Table::new()).expect("spawn");
+    let mut rng = actor_rng(0, "echo");
+    let mut step = |msg: &Message| -> Payload {
+        let mut emitted: Vec<Emitted> = Vec::new();
+        let mut warnings = Vec::new();
+        let mut ctx = Ctx::new("echo", f.outputs, &mut emitted, &mut rng, &mut warnings);
+        remote.step("in", msg, &mut ctx).expect("step");
+        assert_eq!(emitted.len(), 2);
+        assert_eq!(emitted[0].payload, msg.payload);
+        // The host saw a shared (not copied) frame.
+        assert_eq!(emitted[1].payload, Payload::Scalar(1.0));
+        emitted.swap_remove(0).payload
+    };
+    let pixels = |p: &Payload| match p {
+        Payload::Frame(f) => f.image.data.clone(),
+        _ => panic!("not a frame"),
+    };
+    let first = step(&frame_msg(1, 640, 480));
+    let px = pixels(&first);
+    assert!(px.is_shared());
+    assert_eq!(
+        host.arena_slots_in_use(),
+        1,
+        "one slot, held by the runner's copy"
+    );
+    // Forward the received frame: same slot, same address, no new slot.
+    let msg = Message {
+        meta: frame_msg(2, 1, 1).meta,
+        payload: first.clone(),
+    };
+    let again = step(&msg);
+    assert_eq!(pixels(&again).as_ptr(), px.as_ptr());
+    assert_eq!(host.arena_slots_in_use(), 1);
+    drop((first, again, px, msg));
+    assert_eq!(host.arena_slots_in_use(), 0);
+    // Hold more frames than a size class has slots (32 of 1 MiB).
+    let kept: Vec<Payload> = (0..40).map(|i| step(&frame_msg(i, 640, 480))).collect();
+    for (i, p) in kept.iter().enumerate() {
+        assert_eq!(*p, frame_msg(i as u64, 640, 480).payload, "frame {i}");
+    }
+    assert_eq!(host.arena_slots_in_use(), 32);
+    drop(kept);
+    assert_eq!(host.arena_slots_in_use(), 0);
+    // A frame outlives its proxy and host process (the mapping stays while the blob lives).
+    let last = step(&frame_msg(77, 640, 480));
+    drop(remote);
+    drop(host);
+    assert_eq!(last, frame_msg(77, 640, 480).payload);
 }
 
 /// Actors with the same process name share one child; other names get their own.
@@ -860,6 +922,10 @@ fn main() {
         (
             "frames_are_borrowed_not_copied",
             frames_are_borrowed_not_copied,
+        ),
+        (
+            "arena_passes_frames_by_reference",
+            arena_passes_frames_by_reference,
         ),
         ("build_errors_are_reported", build_errors_are_reported),
         (

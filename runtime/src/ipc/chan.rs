@@ -1,7 +1,8 @@
 //! One side of a request/reply pair of iceoryx2 publish-subscribe services on `[u8]` slices.
 
 use std::fmt::Debug;
-use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::rc::Rc;
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -13,7 +14,8 @@ use iceoryx2::sample::Sample;
 use serde::Serialize;
 
 use super::IpcError;
-use super::wire::{self, MAGIC, VERSION, WireHeader};
+use super::arena::{Arena, RefEncoder, decode_refs};
+use super::wire::{self, FLAG_BLOB_REFS, MAGIC, VERSION, WireHeader};
 
 /// The iceoryx2 service flavour: inter-process, ports usable from any thread.
 pub(crate) type Svc = ipc_threadsafe::Service;
@@ -142,6 +144,11 @@ pub(crate) struct Duplex {
     pub(crate) out_name: String,
     /// Received samples currently kept alive by decoded payloads ([`HeldSample`]).
     held: Arc<AtomicUsize>,
+    /// The run's blob arena, when this process maps one: received references resolve in it.
+    arena: Option<Arc<Arena>>,
+    /// Payloads sent on `out` carry their large blobs as arena references (the peer maps the
+    /// same arena; see [`Duplex::send_payload`]).
+    send_refs: AtomicBool,
 }
 
 /// A received sample kept alive because a decoded payload borrows its bytes. Dropping the last
@@ -230,15 +237,87 @@ impl Duplex {
             wake,
             out_name: out.to_string(),
             held: Arc::new(AtomicUsize::new(0)),
+            arena: None,
+            send_refs: AtomicBool::new(false),
         })
+    }
+
+    /// Resolves received arena references in `arena` (and allows sending them, see
+    /// [`Duplex::set_send_refs`]).
+    pub(crate) fn with_arena(mut self, arena: Option<Arc<Arena>>) -> Duplex {
+        self.arena = arena;
+        self
+    }
+
+    /// Sends large blobs of payloads as arena references from now on (only when the peer maps
+    /// this side's arena: it said so in Ready, or it is the runner that created it).
+    pub(crate) fn set_send_refs(&self, on: bool) {
+        self.send_refs
+            .store(on && self.arena.is_some(), Ordering::Relaxed);
+    }
+
+    /// Sends a Step or Emit sample carrying `payload`: in the reference encoding (header flag
+    /// [`FLAG_BLOB_REFS`]) when [`Duplex::set_send_refs`] is on, so that blobs already in the
+    /// arena travel as 24-byte references and other large blobs are copied into it once;
+    /// otherwise the plain postcard encoding. Returns the number of receivers reached.
+    pub(crate) fn send_payload(
+        &self,
+        mut header: WireHeader,
+        payload: &Payload,
+    ) -> Result<usize, IpcError> {
+        let arena = match &self.arena {
+            Some(a) if self.send_refs.load(Ordering::Relaxed) => a,
+            _ => return self.send_ser(header, payload),
+        };
+        header.flags |= FLAG_BLOB_REFS;
+        let enc = Rc::new(RefEncoder::new(Arc::clone(arena)));
+        let n = hislam_msgs::with_ref_encoder(enc.clone(), || wire::encoded_len(payload))
+            .map_err(IpcError::Codec)?;
+        enc.rewind();
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(n)
+            .map_err(|e| IpcError::iceoryx(&format!("loan {n} bytes on `{}`", self.out_name), e))?;
+        *sample.user_header_mut() = header;
+        let written = hislam_msgs::with_ref_encoder(enc.clone(), || {
+            wire::encode_into(payload, sample.payload_mut())
+        })
+        .map_err(IpcError::Codec)?;
+        if written != n {
+            return Err(IpcError::Protocol(format!(
+                "postcard wrote {written} bytes, sized {n}"
+            )));
+        }
+        // SAFETY: `encode_into` initialised all `n` bytes of the slice (checked just above).
+        let sample = unsafe { sample.assume_init() };
+        let reached = sample
+            .send()
+            .map_err(|e| IpcError::iceoryx(&format!("send on `{}`", self.out_name), e))?;
+        if reached > 0 {
+            // The receiver owns the counts of the references now (unsent: released on drop).
+            enc.commit();
+        }
+        self.notify()?;
+        Ok(reached)
     }
 
     /// Decodes the postcard `Payload` of a received sample. Large byte buffers (frame pixels,
     /// compressed images; see [`Payload::decode_shared`]) borrow the sample instead of being
     /// copied, and keep it alive; when [`MAX_BORROWED`]` - 1` samples are already held, or the
     /// payload is small, it is decoded by copying and the sample is released at once. Either
-    /// way the value is the same.
-    pub(crate) fn decode(&self, sample: InSample) -> Result<Payload, hislam_msgs::CodecError> {
+    /// way the value is the same. A sample flagged [`FLAG_BLOB_REFS`] is in the reference
+    /// encoding: its arena references become blobs that hold their slots (no copy either).
+    pub(crate) fn decode(&self, sample: InSample) -> Result<Payload, String> {
+        if sample.user_header().flags & FLAG_BLOB_REFS != 0 {
+            let Some(arena) = &self.arena else {
+                return Err("payload refers to a blob arena this process does not map".into());
+            };
+            return decode_refs(arena, || self.decode_plain(sample));
+        }
+        self.decode_plain(sample).map_err(|e| e.to_string())
+    }
+
+    fn decode_plain(&self, sample: InSample) -> Result<Payload, hislam_msgs::CodecError> {
         let len = sample.payload().len();
         let held = self.held.load(Ordering::Acquire);
         if len < MIN_SHARED || held + 1 >= MAX_BORROWED {

@@ -10,6 +10,7 @@ use hislam_msgs::{Message, Meta};
 use rand_chacha::ChaCha8Rng;
 
 use super::IpcError;
+use super::arena::{ARENA_ENV, Arena, ArenaAlloc};
 use super::chan::{Backoff, Duplex, InSample, Svc, node};
 use super::wire::{self, BuildSpec, Names, WireHeader};
 use crate::actor::{Actor, ActorError, ActorFactory, BuildCtx, Ctx, Emitted, Registry};
@@ -74,6 +75,32 @@ impl HostArgs {
     }
 }
 
+/// Maps the blob arena whose descriptor the runner passed in [`ARENA_ENV`], if any. A missing
+/// variable means no arena (large payloads are then copied into each sample); a bad one is
+/// reported on stderr and treated the same way.
+fn inherited_arena() -> Option<Arc<Arena>> {
+    let v = std::env::var(ARENA_ENV).ok()?;
+    let Ok(fd) = v.trim().parse::<i32>() else {
+        eprintln!("actor-host: {ARENA_ENV}=`{v}` is not a file descriptor; copying payloads");
+        return None;
+    };
+    // A descriptor this process does not have open must not be adopted (it could be reused).
+    // SAFETY: fcntl(F_GETFD) only queries the descriptor table.
+    if fd < 0 || unsafe { libc::fcntl(fd, libc::F_GETFD) } < 0 {
+        eprintln!("actor-host: {ARENA_ENV}={fd} is not open here; copying payloads");
+        return None;
+    }
+    // SAFETY: the runner passed this inherited descriptor for the arena only; nothing else in
+    // this process owns it.
+    match unsafe { Arena::open_fd(fd) } {
+        Ok(a) => Some(Arc::new(a)),
+        Err(e) => {
+            eprintln!("actor-host: {e}; copying payloads");
+            None
+        }
+    }
+}
+
 struct Hosted {
     id: String,
     factory: ActorFactory,
@@ -100,6 +127,12 @@ pub fn host_main(args: HostArgs, registry: &Registry) -> Result<(), IpcError> {
         return Err(IpcError::ParentGone);
     }
     let node = node()?;
+    let arena = inherited_arena();
+    // Actors here write large outputs straight into the arena (`Blob::try_build`).
+    let alloc: Option<Arc<dyn hislam_msgs::BlobAlloc>> = arena
+        .as_ref()
+        .map(|a| Arc::new(ArenaAlloc(Arc::clone(a))) as Arc<dyn hislam_msgs::BlobAlloc>);
+    hislam_msgs::set_blob_alloc(alloc.as_ref().map(Arc::downgrade));
     let control = Duplex::new(
         &node,
         &names.control_rep(),
@@ -107,7 +140,11 @@ pub fn host_main(args: HostArgs, registry: &Registry) -> Result<(), IpcError> {
         false,
         move || parent_alive(parent),
     )?;
-    let reached = control.send_raw(WireHeader::new(wire::CTL_READY, 0), &[])?;
+    let mut ready = WireHeader::new(wire::CTL_READY, 0);
+    if arena.is_some() {
+        ready.flags = wire::READY_ARENA;
+    }
+    let reached = control.send_raw(ready, &[])?;
     if reached == 0 {
         return Err(IpcError::Protocol(
             "no proxy listens on the control service".into(),
@@ -121,6 +158,7 @@ pub fn host_main(args: HostArgs, registry: &Registry) -> Result<(), IpcError> {
         registry,
         &control,
         parent,
+        arena.as_ref(),
         &stop,
         &mut threads,
     );
@@ -144,12 +182,14 @@ pub fn host_main(args: HostArgs, registry: &Registry) -> Result<(), IpcError> {
 }
 
 /// Serves control requests until Shutdown (Ok), parent death or a failed actor thread (Err).
+#[allow(clippy::too_many_arguments)]
 fn control_loop(
     node: &iceoryx2::node::Node<Svc>,
     names: &Names,
     registry: &Registry,
     control: &Duplex,
     parent: Option<u32>,
+    arena: Option<&Arc<Arena>>,
     stop: &Arc<AtomicBool>,
     threads: &mut Vec<(String, JoinHandle<Result<(), IpcError>>)>,
 ) -> Result<(), IpcError> {
@@ -160,7 +200,7 @@ fn control_loop(
             let h = *s.user_header();
             match h.kind {
                 wire::CTL_BUILD => {
-                    let built = build(node, names, registry, &s, parent);
+                    let built = build(node, names, registry, &s, parent, arena);
                     drop(s);
                     match built {
                         Ok(a) => {
@@ -230,6 +270,7 @@ fn build(
     registry: &Registry,
     s: &InSample,
     parent: Option<u32>,
+    arena: Option<&Arc<Arena>>,
 ) -> Result<Hosted, String> {
     let spec: BuildSpec =
         postcard::from_bytes(s.payload()).map_err(|e| format!("corrupt build request: {e}"))?;
@@ -257,7 +298,10 @@ fn build(
         false,
         move || parent_alive(parent),
     )
-    .map_err(|e| format!("actor `{}`: {e}", spec.actor_id))?;
+    .map_err(|e| format!("actor `{}`: {e}", spec.actor_id))?
+    .with_arena(arena.cloned());
+    // The runner created the arena, so it always resolves references.
+    chan.set_send_refs(true);
     Ok(Hosted {
         rng: actor_rng(spec.seed, &spec.actor_id),
         id: spec.actor_id,
@@ -329,8 +373,11 @@ fn serve(a: &mut Hosted, s: InSample) -> Result<(), IpcError> {
         eh.port = u32::try_from(e.port).map_err(|_| IpcError::Protocol("port index".into()))?;
         eh.frame = e.frame;
         eh.stamp_ns = e.stamp_ns;
-        a.chan.send_ser(eh, &e.payload)?;
+        a.chan.send_payload(eh, &e.payload)?;
     }
+    // Release what the call emitted before Done, so that when the proxy sees Done this process
+    // holds no arena slot for the call's messages any more.
+    drop(emitted);
     for w in &warnings {
         a.chan
             .send_raw(WireHeader::new(wire::REP_WARN, h.call), w.as_bytes())?;

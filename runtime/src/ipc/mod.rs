@@ -7,6 +7,7 @@
 //! exactly the messages and warnings the real actor produced, so executors treat it like a local
 //! actor. The protocol is specified in `docs/wire-protocol.md` (module [`wire`]).
 
+mod arena;
 mod chan;
 mod host;
 mod proxy;
@@ -75,6 +76,9 @@ pub enum IpcError {
     /// The host's parent process (the graph runner) is gone.
     #[error("the parent process is gone")]
     ParentGone,
+    /// The shared-memory blob arena could not be created or mapped.
+    #[error("blob arena: {0}")]
+    Arena(String),
     /// An internal lock was poisoned by a panic in another thread.
     #[error("internal lock poisoned")]
     Poisoned,

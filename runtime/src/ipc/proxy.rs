@@ -13,6 +13,7 @@ use hislam_msgs::{Message, Payload};
 use iceoryx2::node::Node;
 
 use super::IpcError;
+use super::arena::{ARENA_ENV, Arena, ArenaAlloc};
 use super::chan::{Backoff, Duplex, InSample, SPIN_ENV, Svc, node, spin};
 use super::host::HostArgs;
 use super::wire::{self, BuildSpec, Names, WireHeader};
@@ -34,6 +35,12 @@ pub struct IceoryxHost {
     /// Longest wait for a new child to report ready, and for a build.
     start_timeout: Duration,
     processes: Mutex<BTreeMap<String, Weak<HostProcess>>>,
+    /// The blob arena shared with every host started (`None`: disabled or unavailable; large
+    /// payloads are then copied into each sample).
+    arena: Option<Arc<Arena>>,
+    /// The arena as this process's [`hislam_msgs::BlobAlloc`] (registered weakly while this
+    /// host lives), so that producers in the runner write large outputs straight into it.
+    alloc: Option<Arc<dyn hislam_msgs::BlobAlloc>>,
 }
 
 impl IceoryxHost {
@@ -47,7 +54,39 @@ impl IceoryxHost {
             call_timeout: None,
             start_timeout: Duration::from_secs(10),
             processes: Mutex::new(BTreeMap::new()),
+            arena: None,
+            alloc: None,
         }
+        .with_arena(true)
+    }
+
+    /// Turns the blob arena off (`false`): every payload's bytes are then copied into its sample,
+    /// as with hosts that do not map the arena. For benchmarks and tests of that path.
+    pub fn with_arena(mut self, on: bool) -> IceoryxHost {
+        if !on {
+            self.arena = None;
+            self.alloc = None;
+        } else if self.arena.is_none() {
+            // An arena that cannot be created (no memfd) only costs copies.
+            self.arena = Arena::create().ok().map(Arc::new);
+            if let Some(a) = &self.arena {
+                let alloc: Arc<dyn hislam_msgs::BlobAlloc> = Arc::new(ArenaAlloc(Arc::clone(a)));
+                hislam_msgs::set_blob_alloc(Some(Arc::downgrade(&alloc)));
+                self.alloc = Some(alloc);
+            }
+        }
+        self
+    }
+
+    /// Whether this host shares a blob arena with its children.
+    pub fn has_arena(&self) -> bool {
+        self.arena.is_some()
+    }
+
+    /// Slots of the blob arena currently held by some process (0 without an arena): large
+    /// payloads passed by reference and still alive somewhere.
+    pub fn arena_slots_in_use(&self) -> usize {
+        self.arena.as_ref().map_or(0, |a| a.in_use())
     }
 
     /// Limits the wait for each call's reply (default: no limit; a dead child is always noticed).
@@ -131,7 +170,9 @@ impl RemoteHost for IceoryxHost {
                 true,
                 || true,
             )?
+            .with_arena(self.arena.clone())
         };
+        chan.set_send_refs(process.maps_arena);
         process.control_call(request.actor_id, wire::CTL_BUILD, &spec, self.start_timeout)?;
         Ok(Box::new(Proxy {
             chan,
@@ -160,6 +201,8 @@ struct HostProcess {
     control: Mutex<Control>,
     child: Mutex<Child>,
     node: Mutex<Node<Svc>>,
+    /// The child mapped the blob arena (its Ready carried [`wire::READY_ARENA`]).
+    maps_arena: bool,
 }
 
 fn describe(status: ExitStatus) -> String {
@@ -198,17 +241,32 @@ impl HostProcess {
             service: host.prefix.clone(),
             parent: Some(std::process::id()),
         };
-        let child = Command::new(&host.host_exe)
-            .arg("actor-host")
+        let mut cmd = Command::new(&host.host_exe);
+        cmd.arg("actor-host")
             .args(args.to_args())
             .env(SPIN_ENV, spin().as_micros().to_string())
-            .stdin(Stdio::null())
-            .spawn()
-            .map_err(|source| IpcError::Spawn {
-                exe: host.host_exe.clone(),
-                source,
-            })?;
-        let p = HostProcess {
+            .stdin(Stdio::null());
+        if let Some(arena) = &host.arena {
+            let fd = arena.fd();
+            cmd.env(ARENA_ENV, fd.to_string());
+            // SAFETY: the closure runs in the forked child before exec and only calls fcntl
+            // (async-signal-safe) to let this one descriptor survive the exec.
+            unsafe {
+                std::os::unix::process::CommandExt::pre_exec(&mut cmd, move || {
+                    if libc::fcntl(fd, libc::F_SETFD, 0) != 0 {
+                        return Err(std::io::Error::last_os_error());
+                    }
+                    Ok(())
+                });
+            }
+        } else {
+            cmd.env_remove(ARENA_ENV);
+        }
+        let child = cmd.spawn().map_err(|source| IpcError::Spawn {
+            exe: host.host_exe.clone(),
+            source,
+        })?;
+        let mut p = HostProcess {
             name: name.to_string(),
             names,
             pid: child.id(),
@@ -218,8 +276,9 @@ impl HostProcess {
             }),
             child: Mutex::new(child),
             node: Mutex::new(node),
+            maps_arena: false,
         };
-        {
+        let ready = {
             let c = p.control.lock().map_err(|_| IpcError::Poisoned)?;
             let (h, _) = p.await_done(&c.chan, 0, actor, Some(host.start_timeout), |_| {
                 Err(IpcError::Protocol("unexpected reply before ready".into()))
@@ -230,7 +289,9 @@ impl HostProcess {
                     h.kind
                 )));
             }
-        }
+            h
+        };
+        p.maps_arena = host.arena.is_some() && ready.flags & wire::READY_ARENA != 0;
         Ok(p)
     }
 
@@ -407,7 +468,7 @@ impl Proxy {
         let reached = match body {
             Body::Empty => self.chan.send_raw(header, &[])?,
             Body::Raw(b) => self.chan.send_raw(header, b)?,
-            Body::Payload(x) => self.chan.send_ser(header, x)?,
+            Body::Payload(x) => self.chan.send_payload(header, x)?,
         };
         if reached == 0 {
             p.check_alive(&self.actor_id)?;
@@ -431,9 +492,7 @@ impl Proxy {
             match h.kind {
                 wire::REP_EMIT => {
                     // Pixels stay in the sample (no copy), see `Duplex::decode`.
-                    let payload = chan
-                        .decode(s)
-                        .map_err(|e| IpcError::Protocol(e.to_string()))?;
+                    let payload = chan.decode(s).map_err(IpcError::Protocol)?;
                     let Some(port) = outputs.get(h.port as usize) else {
                         return Err(IpcError::Protocol(format!(
                             "emit on output port index {}",

@@ -79,6 +79,13 @@ pub const REQ_FLUSH: u16 = 7;
 pub const DONE_HOOKS: u32 = 1;
 /// Done `flags` bit: after this call the actor awaits a message on a feedback input.
 pub const DONE_AWAITING_FEEDBACK: u32 = 2;
+/// Step and Emit `flags` bit: the payload is in the reference encoding (its blobs are
+/// `Inline(bytes)` or `Ref` to the blob arena; `docs/wire-protocol.md`, "Blob arena"). Only sent
+/// to a peer that maps the arena.
+pub const FLAG_BLOB_REFS: u32 = 4;
+/// Ready `flags` bit: the host mapped the blob arena passed to it (`HISLAM_ARENA_FD`), so Step
+/// samples to it may carry arena references.
+pub const READY_ARENA: u32 = 1;
 
 // Replies (host -> proxy), on the actor's reply service.
 /// One emitted message (postcard `Payload`; port, frame, stamp_ns in the header).
