@@ -439,7 +439,7 @@ fn load_view(
             }
             let d = match umap {
                 Some(m) => undistort_depth(&d.data, m),
-                None => d.data,
+                None => d.data.into_vec(),
             };
             Some(resize_depth(&d, (w0, h0), (w1, h1)))
         }

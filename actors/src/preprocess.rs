@@ -221,7 +221,7 @@ impl Preprocess {
         let out = ImageF32 {
             width: plan.out.width,
             height: plan.out.height,
-            data,
+            data: data.into(),
         };
         ctx.emit("depth", &msg.meta, Payload::Depth(Arc::new(out)))
     }
@@ -474,7 +474,7 @@ mod tests {
         let d = p
             .step(
                 "depth",
-                &depth_msg(3, raw.width, raw.height, raw.data.clone()),
+                &depth_msg(3, raw.width, raw.height, raw.data.to_vec()),
             )
             .unwrap();
         let Payload::Depth(d) = &d[0].payload else {
@@ -602,7 +602,7 @@ mod tests {
             payload: Payload::Depth(Arc::new(hislam_msgs::ImageF32 {
                 width: w,
                 height: h,
-                data,
+                data: data.into(),
             })),
         }
     }

@@ -216,7 +216,7 @@ impl Serialize for Blob {
     fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
         match REF_ENCODER.with(|e| e.borrow().clone()) {
             None => s.serialize_bytes(self.as_slice()),
-            Some(enc) => match enc.blob_ref(self) {
+            Some(enc) => match enc.blob_ref(self, self.shared_parts().map(|(o, st, _)| (o, st))) {
                 Some(r) => s.serialize_newtype_variant(REF_ENUM, 1, REF_VARIANTS[1], &r),
                 None => s.serialize_newtype_variant(
                     REF_ENUM,
@@ -236,11 +236,18 @@ pub const BLOB_REF_LEN: usize = 24;
 /// meaning is the transport's business.
 pub type BlobRef = [u8; BLOB_REF_LEN];
 
-/// Decides, per blob, whether a message being encoded carries the blob's bytes or a reference.
+/// Decides, per large buffer ([`Blob`], [`F32s`]), whether a message being encoded carries the
+/// buffer's bytes or a reference.
 pub trait BlobRefEncoder {
-    /// A reference standing for `blob`'s bytes, or `None` to write the bytes inline. Called once
-    /// per blob in serialisation order for every serialisation pass run under the encoder.
-    fn blob_ref(&self, blob: &Blob) -> Option<BlobRef>;
+    /// A reference standing for `bytes` (the buffer's contents; for [`F32s`] the values'
+    /// native-endian bytes), or `None` to write them inline. `shared` is where the bytes live
+    /// when the buffer is a view (owner, byte offset of `bytes` in `owner.bytes()`). Called once
+    /// per buffer in serialisation order for every serialisation pass run under the encoder.
+    fn blob_ref(
+        &self,
+        bytes: &[u8],
+        shared: Option<(&Arc<dyn SharedBytes>, usize)>,
+    ) -> Option<BlobRef>;
 }
 
 /// Turns references written by a [`BlobRefEncoder`] back into blobs.
@@ -388,6 +395,218 @@ impl<'de> Visitor<'de> for RefVisitor {
     }
 }
 
+/// A buffer of `f32` values (depth maps, flow fields, per-edge targets and weights): an owned
+/// `Vec<f32>`, or a 4-byte-aligned range of a [`SharedBytes`] (a shared-memory arena slot) kept
+/// alive by the buffer, holding the values' native-endian (little-endian) bytes.
+///
+/// Serialises exactly like a `Vec<f32>` (postcard: varint count, then 4 bytes per value), so
+/// recordings do not depend on where the values live; in the reference encoding
+/// ([`with_ref_encoder`]) it is `Inline(values) | Ref(..)` like [`Blob`]. Dereferences to
+/// `[f32]`; mutable access copies a shared buffer into an owned one first.
+#[derive(Clone, Default)]
+pub struct F32s {
+    /// The values when `shared` is `None`.
+    owned: Vec<f32>,
+    /// Where the values live when they were not copied: owner, byte offset, number of values.
+    shared: Option<(Arc<dyn SharedBytes>, usize, usize)>,
+}
+
+impl F32s {
+    /// An empty owned buffer.
+    pub const fn new() -> F32s {
+        F32s {
+            owned: Vec::new(),
+            shared: None,
+        }
+    }
+
+    /// True when the values live in a [`SharedBytes`].
+    pub fn is_shared(&self) -> bool {
+        self.shared.is_some()
+    }
+
+    /// The values.
+    pub fn as_slice(&self) -> &[f32] {
+        match &self.shared {
+            None => &self.owned,
+            Some((owner, start, n)) => {
+                let b = &owner.bytes()[*start..*start + 4 * *n];
+                // SAFETY: `from_bytes` checked that `b` is 4-aligned and 4n bytes long; every
+                // bit pattern is a valid f32; the owner keeps the bytes alive and unchanged.
+                unsafe { std::slice::from_raw_parts(b.as_ptr().cast::<f32>(), *n) }
+            }
+        }
+    }
+
+    /// The values as an owned, mutable `Vec` (copies a shared buffer once, then owns it).
+    pub fn make_mut(&mut self) -> &mut Vec<f32> {
+        if self.shared.is_some() {
+            self.owned = self.as_slice().to_vec();
+            self.shared = None;
+        }
+        &mut self.owned
+    }
+
+    /// The values as a `Vec` (no copy when owned).
+    pub fn into_vec(mut self) -> Vec<f32> {
+        self.make_mut();
+        self.owned
+    }
+
+    /// The native-endian bytes of the values.
+    fn bytes(&self) -> &[u8] {
+        let v = self.as_slice();
+        // SAFETY: f32 has no padding; any initialised f32 memory is valid as bytes.
+        unsafe { std::slice::from_raw_parts(v.as_ptr().cast::<u8>(), 4 * v.len()) }
+    }
+
+    /// Values from native-endian bytes: a view of `b` when it is shared, 4-byte aligned and a
+    /// whole number of values, else a copy. `None` if the length is not a multiple of 4.
+    pub fn from_bytes(b: Blob) -> Option<F32s> {
+        if b.len() % 4 != 0 {
+            return None;
+        }
+        let n = b.len() / 4;
+        if b.as_ptr() as usize % std::mem::align_of::<f32>() == 0
+            && let Some((owner, start, _)) = b.shared_parts()
+        {
+            return Some(F32s {
+                owned: Vec::new(),
+                shared: Some((Arc::clone(owner), start, n)),
+            });
+        }
+        Some(F32s::from(
+            b.chunks_exact(4)
+                .map(|c| f32::from_ne_bytes([c[0], c[1], c[2], c[3]]))
+                .collect::<Vec<f32>>(),
+        ))
+    }
+}
+
+impl Deref for F32s {
+    type Target = [f32];
+    fn deref(&self) -> &[f32] {
+        self.as_slice()
+    }
+}
+
+impl std::ops::DerefMut for F32s {
+    fn deref_mut(&mut self) -> &mut [f32] {
+        self.make_mut().as_mut_slice()
+    }
+}
+
+impl AsRef<[f32]> for F32s {
+    fn as_ref(&self) -> &[f32] {
+        self.as_slice()
+    }
+}
+
+impl From<Vec<f32>> for F32s {
+    fn from(v: Vec<f32>) -> F32s {
+        F32s {
+            owned: v,
+            shared: None,
+        }
+    }
+}
+
+impl From<&[f32]> for F32s {
+    fn from(v: &[f32]) -> F32s {
+        F32s::from(v.to_vec())
+    }
+}
+
+impl FromIterator<f32> for F32s {
+    fn from_iter<I: IntoIterator<Item = f32>>(it: I) -> F32s {
+        F32s::from(it.into_iter().collect::<Vec<f32>>())
+    }
+}
+
+impl<'a> IntoIterator for &'a F32s {
+    type Item = &'a f32;
+    type IntoIter = std::slice::Iter<'a, f32>;
+    fn into_iter(self) -> Self::IntoIter {
+        self.as_slice().iter()
+    }
+}
+
+impl fmt::Debug for F32s {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        fmt::Debug::fmt(self.as_slice(), f)
+    }
+}
+
+impl PartialEq for F32s {
+    fn eq(&self, other: &F32s) -> bool {
+        self.as_slice() == other.as_slice()
+    }
+}
+
+impl PartialEq<Vec<f32>> for F32s {
+    fn eq(&self, other: &Vec<f32>) -> bool {
+        self.as_slice() == other.as_slice()
+    }
+}
+
+impl PartialEq<[f32]> for F32s {
+    fn eq(&self, other: &[f32]) -> bool {
+        self.as_slice() == other
+    }
+}
+
+impl Serialize for F32s {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        match REF_ENCODER.with(|e| e.borrow().clone()) {
+            None => s.collect_seq(self.as_slice()),
+            Some(enc) => {
+                let shared = self.shared.as_ref().map(|(o, st, _)| (o, *st));
+                match enc.blob_ref(self.bytes(), shared) {
+                    Some(r) => s.serialize_newtype_variant(REF_ENUM, 1, REF_VARIANTS[1], &r),
+                    None => {
+                        s.serialize_newtype_variant(REF_ENUM, 0, REF_VARIANTS[0], self.as_slice())
+                    }
+                }
+            }
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for F32s {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<F32s, D::Error> {
+        match REF_DECODER.with(|r| r.borrow().clone()) {
+            None => Vec::<f32>::deserialize(d).map(F32s::from),
+            Some(dec) => d.deserialize_enum(REF_ENUM, REF_VARIANTS, F32sRefVisitor(dec)),
+        }
+    }
+}
+
+struct F32sRefVisitor(Rc<dyn BlobRefDecoder>);
+
+impl<'de> Visitor<'de> for F32sRefVisitor {
+    type Value = F32s;
+    fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str("inline or referenced f32 values")
+    }
+    fn visit_enum<A: de::EnumAccess<'de>>(self, data: A) -> Result<F32s, A::Error> {
+        use de::VariantAccess;
+        let (idx, v): (u32, _) = data.variant()?;
+        match idx {
+            0 => v.newtype_variant::<Vec<f32>>().map(F32s::from),
+            1 => {
+                let r: BlobRef = v.newtype_variant()?;
+                let b = self.0.adopt(&r).map_err(de::Error::custom)?;
+                let n = b.len();
+                F32s::from_bytes(b)
+                    .ok_or_else(|| de::Error::custom(format!("{n} bytes are not whole f32 values")))
+            }
+            k => Err(de::Error::custom(format!(
+                "f32 buffer variant {k} (want 0 or 1)"
+            ))),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -510,12 +729,16 @@ mod tests {
     #[derive(Default)]
     struct Table(RefCell<Vec<Vec<u8>>>);
     impl BlobRefEncoder for Table {
-        fn blob_ref(&self, blob: &Blob) -> Option<BlobRef> {
-            if blob.len() < 8 {
+        fn blob_ref(
+            &self,
+            bytes: &[u8],
+            _: Option<(&Arc<dyn SharedBytes>, usize)>,
+        ) -> Option<BlobRef> {
+            if bytes.len() < 8 {
                 return None;
             }
             let mut t = self.0.borrow_mut();
-            t.push(blob.to_vec());
+            t.push(bytes.to_vec());
             let mut r = [0u8; BLOB_REF_LEN];
             r[..8].copy_from_slice(&(t.len() as u64 - 1).to_le_bytes());
             Some(r)
@@ -576,5 +799,54 @@ mod tests {
         assert!(with_ref_decoder(table.clone(), || Payload::decode(&bad)).is_err());
         bad[5] = 7;
         assert!(with_ref_decoder(table, || Payload::decode(&bad)).is_err());
+    }
+
+    #[test]
+    fn f32s_encode_like_vec_and_pass_by_reference() {
+        #[derive(Serialize)]
+        struct OldF {
+            v: Vec<f32>,
+        }
+        #[derive(Serialize, Deserialize, PartialEq, Debug)]
+        struct NewF {
+            v: F32s,
+        }
+        for n in [0usize, 1, 3, 2000] {
+            let v: Vec<f32> = (0..n).map(|i| i as f32 * 0.25 - 3.0).collect();
+            let old = postcard::to_stdvec(&OldF { v: v.clone() }).unwrap();
+            let new = postcard::to_stdvec(&NewF {
+                v: v.clone().into(),
+            })
+            .unwrap();
+            assert_eq!(old, new, "n = {n}");
+            let back: NewF = postcard::from_bytes(&new).unwrap();
+            assert_eq!(back.v, v);
+        }
+        let table = Rc::new(Table::default());
+        let x = NewF {
+            v: (0..3000).map(|i| i as f32).collect(),
+        };
+        let wire = with_ref_encoder(table.clone(), || postcard::to_stdvec(&x).unwrap());
+        assert_eq!(wire.len(), 1 + BLOB_REF_LEN);
+        assert_eq!(table.0.borrow()[0].len(), 12_000);
+        let back: NewF = with_ref_decoder(table.clone(), || postcard::from_bytes(&wire).unwrap());
+        assert_eq!(back, x);
+        // A shared, aligned byte buffer is viewed, not copied; writing copies it first.
+        let bytes: Vec<u8> = x.v.iter().flat_map(|f| f.to_ne_bytes()).collect();
+        let src: Arc<dyn SharedBytes> = Arc::new(Buf(bytes));
+        let blob = Blob::shared(Arc::clone(&src), 0, 12_000).unwrap();
+        let aligned = blob.as_ptr() as usize % 4 == 0;
+        let mut f = F32s::from_bytes(blob).unwrap();
+        assert_eq!(f.is_shared(), aligned);
+        assert_eq!(f, x.v);
+        f[0] = 7.0;
+        assert!(!f.is_shared());
+        assert_eq!(src.bytes()[..4], 0f32.to_ne_bytes());
+        assert!(F32s::from_bytes(Blob::from(vec![0u8; 6])).is_none());
+        // Misaligned views are copied.
+        let odd = Blob::shared(Arc::clone(&src), 1, 4000).unwrap();
+        let g = F32s::from_bytes(odd).unwrap();
+        assert!(!g.is_shared());
+        assert_eq!(g.len(), 1000);
     }
 }

@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 
 mod blob;
 pub use blob::{
-    BLOB_REF_LEN, Blob, BlobAlloc, BlobRef, BlobRefDecoder, BlobRefEncoder, MIN_SHARED,
+    BLOB_REF_LEN, Blob, BlobAlloc, BlobRef, BlobRefDecoder, BlobRefEncoder, F32s, MIN_SHARED,
     SharedBytes, set_blob_alloc, with_ref_decoder, with_ref_encoder,
 };
 
@@ -79,7 +79,7 @@ pub struct ImageRgb8 {
 pub struct ImageF32 {
     pub width: u32,
     pub height: u32,
-    pub data: Vec<f32>,
+    pub data: F32s,
 }
 
 /// A camera frame from a source or a preprocessing actor.
@@ -169,7 +169,7 @@ pub struct FlowKeyframe {
     /// Unit quaternion of `T_cw`, **xyzw**.
     pub q_cw: [f64; 4],
     /// Current inverse depth on the coarse grid (`h * w`, row-major, inverse world units).
-    pub disp: Vec<f32>,
+    pub disp: F32s,
 }
 
 /// One call of the flow operator (the role of DROID's update operator, spec §5.5), sent by the
@@ -189,9 +189,9 @@ pub struct FlowRequest {
     /// Directed edges `(i, j)` as indices into `keyframes`; `i` is the source.
     pub edges: Vec<(u32, u32)>,
     /// Current reprojection of each source pixel into the target, per edge.
-    pub coords1: Vec<f32>,
+    pub coords1: F32s,
     /// The edge's previous target per edge (equal to its reprojection for a fresh edge).
-    pub targets: Vec<f32>,
+    pub targets: F32s,
     /// The source keyframes of the edges (indices into `keyframes`), sorted, unique.
     pub sources: Vec<u32>,
     /// Keyframe images (full preprocessed resolution) not sent in an earlier request, by frame
@@ -214,12 +214,12 @@ pub struct FlowReply {
     pub edges: Vec<u32>,
     /// Per answered edge (`h * w * 2`, same layout as the request): the revised target, and the
     /// confidence per coordinate in `[0, 1]` (0 = ignore).
-    pub targets: Vec<f32>,
-    pub weights: Vec<f32>,
+    pub targets: F32s,
+    pub weights: F32s,
     /// Indices into the request's `sources` answered here, increasing.
     pub sources: Vec<u32>,
     /// Per answered source: the per-pixel depth damping `eta > 0` (`h * w`).
-    pub eta: Vec<f32>,
+    pub eta: F32s,
 }
 
 /// One keyframe of a [`BaRequest`]: its current estimate and whether its pose is held fixed.
@@ -234,10 +234,10 @@ pub struct BaKeyframe {
     /// The pose is a gauge / window-boundary pose: BA does not move it (its depths still move).
     pub fixed: bool,
     /// Inverse depth on the coarse grid (`h * w`, row-major, inverse world units).
-    pub disp: Vec<f32>,
+    pub disp: F32s,
     /// The flow operator's raw depth damping `eta > 0` per coarse pixel (`h * w`); the solver
     /// uses `0.2 * eta + 1e-7`.
-    pub eta: Vec<f32>,
+    pub eta: F32s,
 }
 
 /// One dense BA call (spec §6.4-6.7) from the tracking frontend to a `tracking.ba` actor: a local
@@ -257,9 +257,9 @@ pub struct BaRequest {
     /// Directed edges `(i, j)` as indices into `keyframes`: source `i`'s depth observed in `j`.
     pub edges: Vec<(u32, u32)>,
     /// Per edge: the flow operator's target coordinates of source pixels in the target keyframe.
-    pub targets: Vec<f32>,
+    pub targets: F32s,
     /// Per edge: the confidence of each target coordinate in `[0, 1]`.
-    pub weights: Vec<f32>,
+    pub weights: F32s,
     /// Gauss-Newton iterations.
     pub iters: u32,
     /// Damping of the reduced camera system: `eps` added to its diagonal, `lambda` times it.
@@ -280,7 +280,7 @@ pub struct BaKeyframeUpdate {
     pub t_cw: [f64; 3],
     pub q_cw: [f64; 4],
     /// Updated inverse depth (`h * w`).
-    pub disp: Vec<f32>,
+    pub disp: F32s,
 }
 
 /// A `tracking.ba` actor's answer to a [`BaRequest`]. Values may be non-finite if the solve
@@ -472,7 +472,7 @@ mod tests {
             inv_depth: ImageF32 {
                 width: 2,
                 height: 1,
-                data: vec![0.5, 0.25],
+                data: vec![0.5, 0.25].into(),
             },
             camera: Camera {
                 width: 2,
@@ -503,12 +503,12 @@ mod tests {
                 t_cw: [0.0, 0.1, 0.2],
                 q_cw: [0.0, 0.0, 0.0, 1.0],
                 fixed: true,
-                disp: vec![0.5, 0.25],
-                eta: vec![1e-6, 2e-6],
+                disp: vec![0.5, 0.25].into(),
+                eta: vec![1e-6, 2e-6].into(),
             }],
             edges: vec![(0, 0)],
-            targets: vec![0.0, 0.0, 1.0, 0.0],
-            weights: vec![1.0; 4],
+            targets: vec![0.0, 0.0, 1.0, 0.0].into(),
+            weights: vec![1.0; 4].into(),
             iters: 2,
             eps: 0.1,
             lambda: 1e-4,
@@ -521,7 +521,7 @@ mod tests {
             keyframes: vec![BaKeyframeUpdate {
                 t_cw: [0.0, 0.1, 0.2],
                 q_cw: [0.0, 0.0, 0.0, 1.0],
-                disp: vec![f32::NAN, 0.25],
+                disp: vec![f32::NAN, 0.25].into(),
             }],
             cost_before: 2.0,
             cost_after: 1.0,

@@ -215,10 +215,40 @@ fn noise_factory() -> ActorFactory {
     }
 }
 
+/// Echoes depth maps (f32 buffers: the path of flow fields and inverse-depth grids).
+struct EchoDepth;
+
+const DEPTH_IN: &[PortSpec] = &[PortSpec::required("in", MsgType::Depth)];
+const DEPTH_OUT: &[PortSpec] = &[PortSpec::required("out", MsgType::Depth)];
+
+impl Actor for EchoDepth {
+    fn step(&mut self, _port: &str, msg: &Message, ctx: &mut Ctx) -> Result<(), ActorError> {
+        ctx.emit("out", &msg.meta, msg.payload.clone())
+    }
+    fn snapshot(&self) -> Result<Vec<u8>, ActorError> {
+        Ok(vec![])
+    }
+    fn restore(&mut self, _: &[u8]) -> Result<(), ActorError> {
+        Ok(())
+    }
+}
+
+fn echo_depth_factory() -> ActorFactory {
+    ActorFactory {
+        type_name: "test.echo_depth",
+        doc: "echoes depth maps",
+        inputs: DEPTH_IN,
+        outputs: DEPTH_OUT,
+        params_schema: schema,
+        build: |_, _| Ok(Box::new(EchoDepth)),
+    }
+}
+
 fn registry() -> Registry {
     let mut r = Registry::new();
     r.register(noise_factory());
     r.register(echo_frame_factory());
+    r.register(echo_depth_factory());
     r.register(ActorFactory {
         type_name: "test.slow",
         doc: "sleeps",
@@ -550,6 +580,56 @@ fn arena_passes_frames_by_reference() {
     drop(remote);
     drop(host);
     assert_eq!(last, frame_msg(77, 640, 480).payload);
+}
+
+/// f32 buffers (depth maps here; flow fields, targets and weights use the same `F32s` type)
+/// cross by reference too: the echoed values are a view of the arena slot they were copied
+/// into once, forwarding them again copies nothing, and small maps stay inline.
+fn arena_passes_f32_buffers_by_reference() {
+    use hislam_runtime::msgs::ImageF32;
+    let f = echo_depth_factory();
+    let host = host();
+    let mut remote = spawn(&host, &f, "echo", "arena_f32", &toml::Table::new()).expect("spawn");
+    let mut rng = actor_rng(0, "echo");
+    let mut step = |p: &Payload| -> Payload {
+        let mut emitted: Vec<Emitted> = Vec::new();
+        let mut warnings = Vec::new();
+        let mut ctx = Ctx::new("echo", f.outputs, &mut emitted, &mut rng, &mut warnings);
+        let msg = Message {
+            meta: frame_msg(0, 1, 1).meta,
+            payload: p.clone(),
+        };
+        remote.step("in", &msg, &mut ctx).expect("step");
+        assert_eq!(emitted.len(), 1);
+        assert_eq!(emitted[0].payload, *p);
+        emitted.swap_remove(0).payload
+    };
+    let depth = |w: u32, h: u32| {
+        Payload::Depth(Arc::new(ImageF32 {
+            width: w,
+            height: h,
+            data: (0..w * h).map(|i| i as f32 * 0.001 + 0.5).collect(),
+        }))
+    };
+    let values = |p: &Payload| match p {
+        Payload::Depth(d) => d.data.clone(),
+        _ => panic!("not a depth map"),
+    };
+    let big = depth(640, 480);
+    let back = step(&big);
+    let v = values(&back);
+    assert!(v.is_shared(), "the values are a view of an arena slot");
+    assert_eq!(host.arena_slots_in_use(), 1);
+    let again = step(&back);
+    assert_eq!(
+        values(&again).as_ptr(),
+        v.as_ptr(),
+        "forwarded without a copy"
+    );
+    let small = depth(10, 10);
+    assert!(!values(&step(&small)).is_shared());
+    drop((back, again, v));
+    assert_eq!(host.arena_slots_in_use(), 0);
 }
 
 /// Actors with the same process name share one child; other names get their own.
@@ -926,6 +1006,10 @@ fn main() {
         (
             "arena_passes_frames_by_reference",
             arena_passes_frames_by_reference,
+        ),
+        (
+            "arena_passes_f32_buffers_by_reference",
+            arena_passes_f32_buffers_by_reference,
         ),
         ("build_errors_are_reported", build_errors_are_reported),
         (

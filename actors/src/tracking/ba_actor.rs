@@ -56,8 +56,18 @@ pub fn request_from_problem(
             t_cw: pose.t,
             q_cw: pose.q,
             fixed: p.fixed.get(k).copied().unwrap_or(false),
-            disp: p.disps.get(k * hw..(k + 1) * hw).unwrap_or(&[]).to_vec(),
-            eta: p.eta.get(k * hw..(k + 1) * hw).unwrap_or(&[]).to_vec(),
+            disp: p
+                .disps
+                .get(k * hw..(k + 1) * hw)
+                .unwrap_or(&[])
+                .to_vec()
+                .into(),
+            eta: p
+                .eta
+                .get(k * hw..(k + 1) * hw)
+                .unwrap_or(&[])
+                .to_vec()
+                .into(),
         })
         .collect();
     BaRequest {
@@ -67,8 +77,8 @@ pub fn request_from_problem(
         intr: p.intr,
         keyframes,
         edges: p.edges.iter().map(|&(i, j)| (i as u32, j as u32)).collect(),
-        targets: p.targets.clone(),
-        weights: p.weights.clone(),
+        targets: p.targets.clone().into(),
+        weights: p.weights.clone().into(),
         iters: params.iters as u32,
         eps: params.eps,
         lambda: params.lambda,
@@ -123,8 +133,8 @@ pub fn problem_from_request(r: &BaRequest) -> Result<(BaProblem, BaParams), Stri
             .iter()
             .map(|&(i, j)| (i as usize, j as usize))
             .collect(),
-        targets: r.targets.clone(),
-        weights: r.weights.clone(),
+        targets: r.targets.to_vec(),
+        weights: r.weights.to_vec(),
     };
     for k in &r.keyframes {
         p.poses.push(Se3 {
@@ -158,7 +168,12 @@ pub fn reply_from_problem(id: u64, p: &BaProblem, st: &BaStats) -> BaReply {
             .map(|(k, pose)| BaKeyframeUpdate {
                 t_cw: pose.t,
                 q_cw: pose.q,
-                disp: p.disps.get(k * hw..(k + 1) * hw).unwrap_or(&[]).to_vec(),
+                disp: p
+                    .disps
+                    .get(k * hw..(k + 1) * hw)
+                    .unwrap_or(&[])
+                    .to_vec()
+                    .into(),
             })
             .collect(),
         cost_before: st.cost_before,
@@ -441,12 +456,12 @@ mod tests {
                 t_cw: [0.0; 3],
                 q_cw: [0.0, 0.0, 0.0, 1.0],
                 fixed: true,
-                disp: vec![1.0; 4],
-                eta: vec![1e-6; 4],
+                disp: vec![1.0; 4].into(),
+                eta: vec![1e-6; 4].into(),
             }],
             edges: vec![(0, 1)],
-            targets: vec![0.0; 8],
-            weights: vec![0.0; 8],
+            targets: vec![0.0; 8].into(),
+            weights: vec![0.0; 8].into(),
             iters: 1,
             eps: 0.1,
             lambda: 1e-4,

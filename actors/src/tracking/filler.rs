@@ -165,7 +165,7 @@ mod tests {
                 inv_depth: ImageF32 {
                     width: 1,
                     height: 1,
-                    data: vec![0.5],
+                    data: vec![0.5].into(),
                 },
                 camera: Camera {
                     width: 1,

@@ -192,10 +192,10 @@ impl FlowActor {
             shard: self.p.shard as u32,
             shards: n as u32,
             edges: my_edges.clone(),
-            targets: Vec::with_capacity(my_edges.len() * hw * 2),
-            weights: vec![0.0; my_edges.len() * hw * 2],
+            targets: Vec::with_capacity(my_edges.len() * hw * 2).into(),
+            weights: vec![0.0; my_edges.len() * hw * 2].into(),
             sources: my_src,
-            eta: vec![0.0; my_kf.len() * hw],
+            eta: vec![0.0; my_kf.len() * hw].into(),
         };
         if my_edges.is_empty() {
             return Ok(reply);
@@ -204,7 +204,10 @@ impl FlowActor {
         for &e in &my_edges {
             let o = e as usize * hw * 2;
             coords1.extend_from_slice(&r.coords1[o..o + hw * 2]);
-            reply.targets.extend_from_slice(&r.targets[o..o + hw * 2]);
+            reply
+                .targets
+                .make_mut()
+                .extend_from_slice(&r.targets[o..o + hw * 2]);
         }
         let poses: Vec<Se3> = r
             .keyframes
@@ -452,10 +455,10 @@ mod tests {
                 shard: 0,
                 shards: 1,
                 edges: vec![],
-                targets: vec![],
-                weights: vec![],
+                targets: hislam_msgs::F32s::new(),
+                weights: hislam_msgs::F32s::new(),
                 sources: vec![],
-                eta: vec![],
+                eta: hislam_msgs::F32s::new(),
             })),
         };
         let e = drive(

@@ -574,7 +574,7 @@ impl Frontend {
                         frame: s.frame,
                         t_cw: s.pose.t,
                         q_cw: s.pose.q,
-                        disp: s.disp.clone(),
+                        disp: s.disp.clone().into(),
                     });
                 }
                 let request = Arc::new(FlowRequest {
@@ -584,8 +584,8 @@ impl Frontend {
                     intr: grid.intr,
                     keyframes,
                     edges: edges.iter().map(|&(i, j)| (local(i), local(j))).collect(),
-                    coords1: self.coords[..ne * hw2].to_vec(),
-                    targets,
+                    coords1: self.coords[..ne * hw2].to_vec().into(),
+                    targets: targets.into(),
                     sources: sources.iter().map(|&s| local(s)).collect(),
                     images,
                     forget: std::mem::take(&mut self.st.flow_forget),
@@ -1307,7 +1307,7 @@ impl Frontend {
             inv_depth: ImageF32 {
                 width: grid.w as u32,
                 height: grid.h as u32,
-                data: s.disp.clone(),
+                data: s.disp.clone().into(),
             },
             camera: Camera {
                 width: grid.w as u32,

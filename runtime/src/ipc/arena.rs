@@ -419,9 +419,10 @@ fn decode_ref(r: &BlobRef) -> (u32, u32, u64, u64) {
     (u32_at(0), u32_at(4), u64_at(8), u64_at(16))
 }
 
-/// The [`BlobRefEncoder`] of one outgoing message: blobs already in the arena travel as
-/// references (one more count each); other blobs of at least [`MIN_SHARED`] bytes are copied
-/// into a free slot once and travel as references; the rest (small, too large, or the arena
+/// The [`BlobRefEncoder`] of one outgoing message: large buffers ([`Blob`] bytes,
+/// [`hislam_msgs::F32s`] values) already in the arena travel as references (one more count
+/// each); other buffers of at least [`MIN_SHARED`] bytes are copied into a free slot once and
+/// travel as references; the rest (small, too large, or the arena
 /// full) go inline. The first serialisation pass decides, later passes repeat its decisions.
 pub(crate) struct RefEncoder {
     arena: Arc<Arena>,
@@ -458,20 +459,24 @@ impl RefEncoder {
         self.decided.borrow().iter().flatten().count()
     }
 
-    fn decide(&self, blob: &Blob) -> Option<BlobRef> {
-        if blob.len() < MIN_SHARED {
+    fn decide(
+        &self,
+        bytes: &[u8],
+        shared: Option<(&Arc<dyn SharedBytes>, usize)>,
+    ) -> Option<BlobRef> {
+        if bytes.len() < MIN_SHARED {
             return None;
         }
-        if let Some((owner, start, len)) = blob.shared_parts()
+        if let Some((owner, start)) = shared
             && let Some(slot) = owner.as_any().and_then(|a| a.downcast_ref::<SlotRef>())
             && Arc::ptr_eq(&slot.arena, &self.arena)
         {
             self.transit.borrow_mut().push(slot.transit());
-            return Some(encode_ref(slot.id, slot.generation, start, len));
+            return Some(encode_ref(slot.id, slot.generation, start, bytes.len()));
         }
-        let mut m = self.arena.alloc(blob.len())?;
-        m.bytes_mut()[..blob.len()].copy_from_slice(blob);
-        let r = encode_ref(m.slot.id, m.slot.generation, 0, blob.len());
+        let mut m = self.arena.alloc(bytes.len())?;
+        m.bytes_mut()[..bytes.len()].copy_from_slice(bytes);
+        let r = encode_ref(m.slot.id, m.slot.generation, 0, bytes.len());
         // The allocation's own count becomes the message's.
         self.transit
             .borrow_mut()
@@ -481,14 +486,18 @@ impl RefEncoder {
 }
 
 impl BlobRefEncoder for RefEncoder {
-    fn blob_ref(&self, blob: &Blob) -> Option<BlobRef> {
+    fn blob_ref(
+        &self,
+        bytes: &[u8],
+        shared: Option<(&Arc<dyn SharedBytes>, usize)>,
+    ) -> Option<BlobRef> {
         match self.replay.get() {
             Some(i) => {
                 self.replay.set(Some(i + 1));
                 self.decided.borrow().get(i).copied().flatten()
             }
             None => {
-                let d = self.decide(blob);
+                let d = self.decide(bytes, shared);
                 self.decided.borrow_mut().push(d);
                 d
             }

@@ -14,7 +14,7 @@ mod proxy;
 pub mod wire;
 
 pub use host::{HostArgs, host_main};
-pub use proxy::IceoryxHost;
+pub use proxy::{ARENA_OFF_ENV, IceoryxHost};
 
 /// Sets how long this process's transport spins (yielding the core) waiting for a sample before
 /// it blocks on the wake-up event; default 20 us, or `HISLAM_IPC_SPIN_US` (microseconds) from the

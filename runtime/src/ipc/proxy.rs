@@ -19,6 +19,10 @@ use super::host::HostArgs;
 use super::wire::{self, BuildSpec, Names, WireHeader};
 use crate::actor::{Actor, ActorError, Ctx, PortSpec, RemoteHost, RemoteSpawn};
 
+/// Environment variable: `off` disables the blob arena of every [`IceoryxHost`] created in this
+/// process (payload bytes are then copied into each sample, as with peers without the arena).
+pub const ARENA_OFF_ENV: &str = "HISLAM_IPC_ARENA";
+
 /// Distinguishes the service prefixes of several hosts in one process.
 static HOST_COUNTER: AtomicU64 = AtomicU64::new(0);
 
@@ -45,7 +49,8 @@ pub struct IceoryxHost {
 
 impl IceoryxHost {
     /// A host that starts `<host_exe> actor-host ...` children. The service prefix is unique per
-    /// run: `hislam/<pid>-<counter>`.
+    /// run: `hislam/<pid>-<counter>`. It shares a blob arena with its children unless
+    /// [`ARENA_OFF_ENV`] is `off` (see [`IceoryxHost::with_arena`]).
     pub fn new(host_exe: impl Into<PathBuf>) -> IceoryxHost {
         let n = HOST_COUNTER.fetch_add(1, Ordering::Relaxed);
         IceoryxHost {
@@ -57,7 +62,11 @@ impl IceoryxHost {
             arena: None,
             alloc: None,
         }
-        .with_arena(true)
+        .with_arena(
+            std::env::var(ARENA_OFF_ENV)
+                .ok()
+                .is_none_or(|v| v.trim() != "off"),
+        )
     }
 
     /// Turns the blob arena off (`false`): every payload's bytes are then copied into its sample,

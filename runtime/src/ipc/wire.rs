@@ -279,7 +279,7 @@ mod tests {
         let d = Payload::Depth(std::sync::Arc::new(hislam_msgs::ImageF32 {
             width: 200,
             height: 1,
-            data: vec![1.0],
+            data: vec![1.0].into(),
         }));
         // tag 4, width 200 as varint [0xc8, 0x01], height 1, len 1, f32 LE.
         assert_eq!(d.encode().unwrap(), [4, 0xc8, 0x01, 1, 1, 0, 0, 0x80, 0x3f]);
