@@ -463,11 +463,11 @@ impl F32s {
     /// Values from native-endian bytes: a view of `b` when it is shared, 4-byte aligned and a
     /// whole number of values, else a copy. `None` if the length is not a multiple of 4.
     pub fn from_bytes(b: Blob) -> Option<F32s> {
-        if b.len() % 4 != 0 {
+        if !b.len().is_multiple_of(4) {
             return None;
         }
         let n = b.len() / 4;
-        if b.as_ptr() as usize % std::mem::align_of::<f32>() == 0
+        if (b.as_ptr() as usize).is_multiple_of(std::mem::align_of::<f32>())
             && let Some((owner, start, _)) = b.shared_parts()
         {
             return Some(F32s {
@@ -835,7 +835,7 @@ mod tests {
         let bytes: Vec<u8> = x.v.iter().flat_map(|f| f.to_ne_bytes()).collect();
         let src: Arc<dyn SharedBytes> = Arc::new(Buf(bytes));
         let blob = Blob::shared(Arc::clone(&src), 0, 12_000).unwrap();
-        let aligned = blob.as_ptr() as usize % 4 == 0;
+        let aligned = (blob.as_ptr() as usize).is_multiple_of(4);
         let mut f = F32s::from_bytes(blob).unwrap();
         assert_eq!(f.is_shared(), aligned);
         assert_eq!(f, x.v);
