@@ -42,6 +42,25 @@ fn hsum(v: [f32; LANES]) -> f32 {
     ((v[0] + v[4]) + (v[1] + v[5])) + ((v[2] + v[6]) + (v[3] + v[7]))
 }
 
+/// Border-clamped sample positions of a side-`n` bilinear patch with top-left integer sample
+/// `(ix, iy)` (`n + 1` columns and rows, `n <= 2 MAX_R + 1`): column indices and row offsets
+/// (`row * width`) into `img.data`, as [`GrayImage::at_clamped`] computes them per sample.
+#[inline(always)]
+fn clamped_axes(
+    img: &GrayImage,
+    ix: isize,
+    iy: isize,
+    n: usize,
+) -> ([usize; 2 * MAX_R + 2], [usize; 2 * MAX_R + 2]) {
+    let (mut cols, mut rows) = ([0usize; 2 * MAX_R + 2], [0usize; 2 * MAX_R + 2]);
+    let (w, h) = (img.width as isize, img.height as isize);
+    for k in 0..=n {
+        cols[k] = (ix + k as isize).clamp(0, w - 1) as usize;
+        rows[k] = (iy + k as isize).clamp(0, h - 1) as usize * img.width;
+    }
+    (cols, rows)
+}
+
 /// Samples the `(2r+1)^2` patch of `img` centred at `(x, y)` bilinearly (border clamped) into `out`
 /// (row-major). All samples share the same fractional weights (translation only), which gives a
 /// fast path when the patch lies inside the image.
@@ -87,14 +106,14 @@ pub fn sample_patch(img: &GrayImage, x: f32, y: f32, r: usize, out: &mut [f32]) 
             }
         }
     } else {
+        let (cols, rows) = clamped_axes(img, ix, iy, n);
+        let d = &img.data;
         for j in 0..n {
+            let (r0, r1) = (rows[j], rows[j + 1]);
             for i in 0..n {
-                let xx = ix + i as isize;
-                let yy = iy + j as isize;
-                out[j * n + i] = w00 * img.at_clamped(xx, yy)
-                    + w10 * img.at_clamped(xx + 1, yy)
-                    + w01 * img.at_clamped(xx, yy + 1)
-                    + w11 * img.at_clamped(xx + 1, yy + 1);
+                let (c0, c1) = (cols[i], cols[i + 1]);
+                out[j * n + i] =
+                    w00 * d[r0 + c0] + w10 * d[r0 + c1] + w01 * d[r1 + c0] + w11 * d[r1 + c1];
             }
         }
     }
@@ -207,15 +226,119 @@ fn moments_n<const N: usize>(
     [sum_n(&s), sum_n(&s2), sum_n(&sa), sum_n(&sb)]
 }
 
-/// [`moments_n`] computed on `W >= N` columns (`W` a multiple of 4, so that every row is whole
-/// SIMD vectors) of which only the first `N` enter the sums: each of those columns gets exactly
-/// the operations of [`moments_n`], and the final sums run over the same `N` values in the same
-/// order, so the result is bit-identical. Needs `W + 1` image values from `ix` in every row
-/// (`ix + W < width`) and `(N - 1) N + W` weight values (the extra columns read whatever follows;
-/// they are discarded).
+/// Four `f32` lanes with lane-wise IEEE operations: each operation is the scalar one per lane, so
+/// the bits are those of the scalar code. On x86-64 an SSE register through `std::arch` (SSE2 is
+/// part of the baseline, nothing is detected at run time): left to itself, the vectoriser packed
+/// the four accumulators of one column into a register, with scalar arithmetic and shuffles.
+/// Elsewhere a plain array.
+#[derive(Clone, Copy, Debug)]
+struct F4(
+    #[cfg(target_arch = "x86_64")] std::arch::x86_64::__m128,
+    #[cfg(not(target_arch = "x86_64"))] [f32; 4],
+);
+
+// SAFETY (every `unsafe` block of this impl): the intrinsics need SSE, which every x86-64 CPU
+// has (it is part of the target's baseline features); the one load reads a bounds-checked
+// four-element slice.
+#[cfg(target_arch = "x86_64")]
+impl F4 {
+    /// `s[o..o + 4]`.
+    #[inline(always)]
+    fn load(s: &[f32], o: usize) -> F4 {
+        let c = &s[o..o + 4];
+        F4(unsafe { std::arch::x86_64::_mm_loadu_ps(c.as_ptr()) })
+    }
+
+    #[inline(always)]
+    fn splat(x: f32) -> F4 {
+        F4(unsafe { std::arch::x86_64::_mm_set1_ps(x) })
+    }
+
+    #[inline(always)]
+    fn zero() -> F4 {
+        F4(unsafe { std::arch::x86_64::_mm_setzero_ps() })
+    }
+
+    #[inline(always)]
+    fn add(self, o: F4) -> F4 {
+        F4(unsafe { std::arch::x86_64::_mm_add_ps(self.0, o.0) })
+    }
+
+    #[inline(always)]
+    fn sub(self, o: F4) -> F4 {
+        F4(unsafe { std::arch::x86_64::_mm_sub_ps(self.0, o.0) })
+    }
+
+    #[inline(always)]
+    fn mul(self, o: F4) -> F4 {
+        F4(unsafe { std::arch::x86_64::_mm_mul_ps(self.0, o.0) })
+    }
+
+    /// The four lanes.
+    #[inline(always)]
+    fn lanes(self) -> [f32; 4] {
+        let mut out = [0.0f32; 4];
+        unsafe { std::arch::x86_64::_mm_storeu_ps(out.as_mut_ptr(), self.0) };
+        out
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+impl F4 {
+    #[inline(always)]
+    fn load(s: &[f32], o: usize) -> F4 {
+        let c = &s[o..o + 4];
+        F4([c[0], c[1], c[2], c[3]])
+    }
+
+    #[inline(always)]
+    fn splat(x: f32) -> F4 {
+        F4([x; 4])
+    }
+
+    #[inline(always)]
+    fn zero() -> F4 {
+        F4([0.0; 4])
+    }
+
+    #[inline(always)]
+    fn add(self, o: F4) -> F4 {
+        F4(std::array::from_fn(|i| self.0[i] + o.0[i]))
+    }
+
+    #[inline(always)]
+    fn sub(self, o: F4) -> F4 {
+        F4(std::array::from_fn(|i| self.0[i] - o.0[i]))
+    }
+
+    #[inline(always)]
+    fn mul(self, o: F4) -> F4 {
+        F4(std::array::from_fn(|i| self.0[i] * o.0[i]))
+    }
+
+    #[inline(always)]
+    fn lanes(self) -> [f32; 4] {
+        self.0
+    }
+}
+
+impl F4 {
+    /// `a + t * (b - a)` per lane (the linear interpolation of [`hlerp`] and [`sample_n`]).
+    #[inline(always)]
+    fn lerp(a: F4, b: F4, t: F4) -> F4 {
+        a.add(t.mul(b.sub(a)))
+    }
+}
+
+/// [`moments_n`] computed on `W = 4 C >= N` columns (`C` whole [`F4`] vectors per row) of which
+/// only the first `N` enter the sums: each of those columns gets exactly the operations of
+/// [`moments_n`], and the final sums run over the same `N` values in the same order, so the
+/// result is bit-identical. Needs `W + 1` image values from `ix` in every row (`ix + W < width`)
+/// and `(N - 1) N + W` weight values (the extra columns read whatever follows; they are
+/// discarded).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn moments_wide<const N: usize, const W: usize>(
+fn moments_wide<const N: usize, const C: usize>(
     img: &GrayImage,
     ix: usize,
     iy: usize,
@@ -226,25 +349,34 @@ fn moments_wide<const N: usize, const W: usize>(
 ) -> [f32; 4] {
     let wu = img.width;
     let d = &img.data;
-    let z = [0.0f32; W];
+    let (axv, ayv) = (F4::splat(ax), F4::splat(ay));
+    // Horizontal interpolation of vector `c` of the row starting at `k` (see `hlerp`).
+    let hl = |k: usize, c: usize| F4::lerp(F4::load(d, k + 4 * c), F4::load(d, k + 4 * c + 1), axv);
+    // One vector column at a time (7 live registers: no spills); each lane still accumulates its
+    // rows in order.
+    let z = [[0.0f32; 4]; C];
     let (mut s, mut s2, mut sa, mut sb) = (z, z, z, z);
-    let mut top = z;
-    hlerp(&d[iy * wu + ix..iy * wu + ix + W + 1], ax, &mut top);
-    for j in 0..N {
-        let k = (iy + j + 1) * wu + ix;
-        let mut bot = z;
-        hlerp(&d[k..k + W + 1], ax, &mut bot);
-        let (aj, bj) = (&a[j * N..j * N + W], &b[j * N..j * N + W]);
-        for i in 0..W {
-            let p = top[i] + ay * (bot[i] - top[i]);
-            s[i] += p;
-            s2[i] += p * p;
-            sa[i] += aj[i] * p;
-            sb[i] += bj[i] * p;
+    for c in 0..C {
+        let (mut vs, mut vs2, mut vsa, mut vsb) = (F4::zero(), F4::zero(), F4::zero(), F4::zero());
+        let mut top = hl(iy * wu + ix, c);
+        for j in 0..N {
+            let bot = hl((iy + j + 1) * wu + ix, c);
+            let p = F4::lerp(top, bot, ayv);
+            vs = vs.add(p);
+            vs2 = vs2.add(p.mul(p));
+            vsa = vsa.add(F4::load(a, j * N + 4 * c).mul(p));
+            vsb = vsb.add(F4::load(b, j * N + 4 * c).mul(p));
+            top = bot;
         }
-        top = bot;
+        (s[c], s2[c], sa[c], sb[c]) = (vs.lanes(), vs2.lanes(), vsa.lanes(), vsb.lanes());
     }
-    let first = |v: &[f32; W]| v[..N].iter().fold(0.0f32, |acc, &x| acc + x);
+    let first = |v: &[[f32; 4]; C]| {
+        let mut acc = 0.0f32;
+        for i in 0..N {
+            acc += v[i / 4][i % 4];
+        }
+        acc
+    };
     [first(&s), first(&s2), first(&sa), first(&sb)]
 }
 
@@ -268,9 +400,9 @@ pub fn patch_moments(img: &GrayImage, x: f32, y: f32, r: usize, a: &[f32], b: &[
         // Whole-vector rows where the image and the weight buffers are long enough.
         let wide = |wd: usize| ix + wd < img.width && a.len().min(b.len()) >= (n - 1) * n + wd;
         match r {
-            2 if wide(8) => return moments_wide::<5, 8>(img, ix, iy, ax, ay, a, b),
-            3 if wide(8) => return moments_wide::<7, 8>(img, ix, iy, ax, ay, a, b),
-            4 if wide(12) => return moments_wide::<9, 12>(img, ix, iy, ax, ay, a, b),
+            2 if wide(8) => return moments_wide::<5, 2>(img, ix, iy, ax, ay, a, b),
+            3 if wide(8) => return moments_wide::<7, 2>(img, ix, iy, ax, ay, a, b),
+            4 if wide(12) => return moments_wide::<9, 3>(img, ix, iy, ax, ay, a, b),
             _ => {}
         }
         match r {
@@ -288,14 +420,13 @@ pub fn patch_moments(img: &GrayImage, x: f32, y: f32, r: usize, a: &[f32], b: &[
         ax * ay,
     );
     let (mut s, mut s2, mut sa, mut sb) = (0.0f32, 0.0f32, 0.0f32, 0.0f32);
+    let (cols, rows) = clamped_axes(img, ix, iy, n);
+    let d = &img.data;
     for j in 0..n {
+        let (r0, r1) = (rows[j], rows[j + 1]);
         for i in 0..n {
-            let xx = ix + i as isize;
-            let yy = iy + j as isize;
-            let p = w00 * img.at_clamped(xx, yy)
-                + w10 * img.at_clamped(xx + 1, yy)
-                + w01 * img.at_clamped(xx, yy + 1)
-                + w11 * img.at_clamped(xx + 1, yy + 1);
+            let (c0, c1) = (cols[i], cols[i + 1]);
+            let p = w00 * d[r0 + c0] + w10 * d[r0 + c1] + w01 * d[r1 + c0] + w11 * d[r1 + c1];
             s += p;
             s2 += p * p;
             sa += a[j * n + i] * p;
