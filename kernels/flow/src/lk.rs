@@ -42,8 +42,12 @@ fn hsum(v: [f32; LANES]) -> f32 {
     ((v[0] + v[4]) + (v[1] + v[5])) + ((v[2] + v[6]) + (v[3] + v[7]))
 }
 
+/// Largest patch side of [`clamped_axes`]: the search region of the largest patch and search
+/// radius.
+const CLAMPED_MAX: usize = 2 * (MAX_R + MAX_SEARCH) + 1;
+
 /// Border-clamped sample positions of a side-`n` bilinear patch with top-left integer sample
-/// `(ix, iy)` (`n + 1` columns and rows, `n <= 2 MAX_R + 1`): column indices and row offsets
+/// `(ix, iy)` (`n + 1` columns and rows, `n <= CLAMPED_MAX`): column indices and row offsets
 /// (`row * width`) into `img.data`, as [`GrayImage::at_clamped`] computes them per sample.
 #[inline(always)]
 fn clamped_axes(
@@ -51,8 +55,8 @@ fn clamped_axes(
     ix: isize,
     iy: isize,
     n: usize,
-) -> ([usize; 2 * MAX_R + 2], [usize; 2 * MAX_R + 2]) {
-    let (mut cols, mut rows) = ([0usize; 2 * MAX_R + 2], [0usize; 2 * MAX_R + 2]);
+) -> ([usize; CLAMPED_MAX + 1], [usize; CLAMPED_MAX + 1]) {
+    let (mut cols, mut rows) = ([0usize; CLAMPED_MAX + 1], [0usize; CLAMPED_MAX + 1]);
     let (w, h) = (img.width as isize, img.height as isize);
     for k in 0..=n {
         cols[k] = (ix + k as isize).clamp(0, w - 1) as usize;
@@ -105,7 +109,7 @@ pub fn sample_patch(img: &GrayImage, x: f32, y: f32, r: usize, out: &mut [f32]) 
                 o[i] = w00 * r0[i] + w10 * r0[i + 1] + w01 * r1[i] + w11 * r1[i + 1];
             }
         }
-    } else {
+    } else if n <= CLAMPED_MAX {
         let (cols, rows) = clamped_axes(img, ix, iy, n);
         let d = &img.data;
         for j in 0..n {
@@ -114,6 +118,18 @@ pub fn sample_patch(img: &GrayImage, x: f32, y: f32, r: usize, out: &mut [f32]) 
                 let (c0, c1) = (cols[i], cols[i + 1]);
                 out[j * n + i] =
                     w00 * d[r0 + c0] + w10 * d[r0 + c1] + w01 * d[r1 + c0] + w11 * d[r1 + c1];
+            }
+        }
+    } else {
+        // The same samples, clamped one by one (patches larger than any the matcher uses).
+        for j in 0..n {
+            for i in 0..n {
+                let xx = ix + i as isize;
+                let yy = iy + j as isize;
+                out[j * n + i] = w00 * img.at_clamped(xx, yy)
+                    + w10 * img.at_clamped(xx + 1, yy)
+                    + w01 * img.at_clamped(xx, yy + 1)
+                    + w11 * img.at_clamped(xx + 1, yy + 1);
             }
         }
     }
@@ -274,6 +290,19 @@ impl F4 {
         F4(unsafe { std::arch::x86_64::_mm_mul_ps(self.0, o.0) })
     }
 
+    #[inline(always)]
+    fn div(self, o: F4) -> F4 {
+        F4(unsafe { std::arch::x86_64::_mm_div_ps(self.0, o.0) })
+    }
+
+    /// `f32::max(x, 0.0)` per lane, `f32::sqrt` per lane (both correctly rounded or exact; a NaN
+    /// lane gives 0 as with `f32::max`; the sign of a zero may differ, which no caller sees).
+    #[inline(always)]
+    fn max0_sqrt(self) -> F4 {
+        use std::arch::x86_64::{_mm_max_ps, _mm_setzero_ps, _mm_sqrt_ps};
+        F4(unsafe { _mm_sqrt_ps(_mm_max_ps(self.0, _mm_setzero_ps())) })
+    }
+
     /// The four lanes.
     #[inline(always)]
     fn lanes(self) -> [f32; 4] {
@@ -314,6 +343,16 @@ impl F4 {
     #[inline(always)]
     fn mul(self, o: F4) -> F4 {
         F4(std::array::from_fn(|i| self.0[i] * o.0[i]))
+    }
+
+    #[inline(always)]
+    fn div(self, o: F4) -> F4 {
+        F4(std::array::from_fn(|i| self.0[i] / o.0[i]))
+    }
+
+    #[inline(always)]
+    fn max0_sqrt(self) -> F4 {
+        F4(self.0.map(|x| x.max(0.0).sqrt()))
     }
 
     #[inline(always)]
@@ -420,6 +459,24 @@ pub fn patch_moments(img: &GrayImage, x: f32, y: f32, r: usize, a: &[f32], b: &[
         ax * ay,
     );
     let (mut s, mut s2, mut sa, mut sb) = (0.0f32, 0.0f32, 0.0f32, 0.0f32);
+    if n > CLAMPED_MAX {
+        // The same sums, clamped sample by sample (patches larger than any the matcher uses).
+        for j in 0..n {
+            for i in 0..n {
+                let xx = ix + i as isize;
+                let yy = iy + j as isize;
+                let p = w00 * img.at_clamped(xx, yy)
+                    + w10 * img.at_clamped(xx + 1, yy)
+                    + w01 * img.at_clamped(xx, yy + 1)
+                    + w11 * img.at_clamped(xx + 1, yy + 1);
+                s += p;
+                s2 += p * p;
+                sa += a[j * n + i] * p;
+                sb += b[j * n + i] * p;
+            }
+        }
+        return [s, s2, sa, sb];
+    }
     let (cols, rows) = clamped_axes(img, ix, iy, n);
     let d = &img.data;
     for j in 0..n {
@@ -713,76 +770,97 @@ pub fn search_with(
     // Fixed-size versions of the common shapes (same operations in the same order: identical
     // results, no loop overhead on 3-9 element loops).
     match (r, rad) {
-        (2, 2) => return search_n::<5, 5, 9>(tpl, lev, x0, y0),
-        (2, 1) => return search_n::<5, 3, 7>(tpl, lev, x0, y0),
-        (2, 3) => return search_n::<5, 7, 11>(tpl, lev, x0, y0),
-        (2, 4) => return search_n::<5, 9, 13>(tpl, lev, x0, y0),
-        (3, 2) => return search_n::<7, 5, 11>(tpl, lev, x0, y0),
+        (2, 2) => return search_n::<5, 5, 2, 9>(tpl, lev, x0, y0),
+        (2, 1) => return search_n::<5, 3, 1, 7>(tpl, lev, x0, y0),
+        (2, 3) => return search_n::<5, 7, 2, 11>(tpl, lev, x0, y0),
+        (2, 4) => return search_n::<5, 9, 3, 13>(tpl, lev, x0, y0),
+        (3, 2) => return search_n::<7, 5, 2, 11>(tpl, lev, x0, y0),
         _ => {}
     }
     search_any(tpl, lev, x0, y0, rad, sc)
 }
 
-/// [`search_with`] for patch side `N = 2r+1`, `NC = 2 rad + 1` candidates per axis and sampled
-/// region side `SIDE = N + NC - 1`, on stack arrays. Same sums in the same order as
-/// [`search_any`].
+/// Row length of the padded search buffer of [`search_n`]: room for `N - 1 + 4 NV` values for
+/// every fixed shape (at most 16).
+const SEARCH_ROW: usize = 16;
+
+/// [`search_with`] for patch side `N = 2r+1`, `NC = 2 rad + 1` candidates per axis (`NV =
+/// ceil(NC / 4)` vectors of candidates per row) and sampled region side `SIDE = N + NC - 1`, on
+/// stack arrays. Same sums in the same order as [`search_any`]: every candidate column `ox` is
+/// one lane, and the lanes past `NC` are discarded.
 #[inline(never)]
-fn search_n<const N: usize, const NC: usize, const SIDE: usize>(
+fn search_n<const N: usize, const NC: usize, const NV: usize, const SIDE: usize>(
     tpl: &Template,
     lev: &Level,
     x0: f32,
     y0: f32,
 ) -> (f32, f32, f32, f32) {
-    debug_assert!(SIDE == N + NC - 1 && tpl.r * 2 + 1 == N);
+    debug_assert!(SIDE == N + NC - 1 && tpl.r * 2 + 1 == N && NV == NC.div_ceil(4));
+    debug_assert!(N - 1 + 4 * NV <= SEARCH_ROW);
     let rad = NC / 2;
     let nf = (N * N) as f32;
-    let mut buf = [[0.0f32; SIDE]; SIDE];
-    sample_patch(&lev.img, x0, y0, SIDE / 2, buf.as_flattened_mut());
+    let mut flat = [[0.0f32; SIDE]; SIDE];
+    sample_patch(&lev.img, x0, y0, SIDE / 2, flat.as_flattened_mut());
+    let mut buf = [[0.0f32; SEARCH_ROW]; SIDE];
+    for (b, f) in buf.iter_mut().zip(&flat) {
+        b[..SIDE].copy_from_slice(f);
+    }
     // Box sums of p and p^2 over each candidate window, horizontal part per row.
-    let mut hs = [[0.0f32; NC]; SIDE];
-    let mut hs2 = [[0.0f32; NC]; SIDE];
+    let z = [F4::zero(); NV];
+    let mut hs = [z; SIDE];
+    let mut hs2 = [z; SIDE];
     for ((row, h1), h2) in buf.iter().zip(hs.iter_mut()).zip(hs2.iter_mut()) {
         for i in 0..N {
-            for ox in 0..NC {
-                let p = row[i + ox];
-                h1[ox] += p;
-                h2[ox] += p * p;
+            for c in 0..NV {
+                let p = F4::load(row, i + 4 * c);
+                h1[c] = h1[c].add(p);
+                h2[c] = h2[c].add(p.mul(p));
             }
         }
     }
-    let mut st = [[0.0f32; NC]; NC];
+    let mut st = [z; NC];
     for (oy, acc) in st.iter_mut().enumerate() {
         for j in 0..N {
             let row = &buf[oy + j];
             let tj = &tpl.t[j * N..(j + 1) * N];
             for (i, &tv) in tj.iter().enumerate() {
-                for ox in 0..NC {
-                    acc[ox] += tv * row[i + ox];
+                let tv = F4::splat(tv);
+                for (c, a) in acc.iter_mut().enumerate() {
+                    *a = a.add(tv.mul(F4::load(row, i + 4 * c)));
                 }
             }
         }
     }
-    let score = |ox: usize, oy: usize| -> f32 {
-        let (mut s, mut s2) = (0.0f32, 0.0f32);
-        for j in 0..N {
-            s += hs[oy + j][ox];
-            s2 += hs2[oy + j][ox];
+    // Scores of all candidates (std_from and the normalisation, lane-wise).
+    let (nv, minv) = (F4::splat(nf), MIN_STD);
+    let mut score = [[[0.0f32; 4]; NV]; NC];
+    for (oy, out) in score.iter_mut().enumerate() {
+        for c in 0..NV {
+            let (mut s, mut s2) = (F4::zero(), F4::zero());
+            for j in 0..N {
+                s = s.add(hs[oy + j][c]);
+                s2 = s2.add(hs2[oy + j][c]);
+            }
+            let m = s.div(nv);
+            let sd = s2.div(nv).sub(m.mul(m)).max0_sqrt();
+            let zv = st[oy][c].div(sd.mul(nv)).lanes();
+            let sdl = sd.lanes();
+            for l in 0..4 {
+                out[c][l] = if sdl[l] <= minv {
+                    0.0
+                } else {
+                    zv[l].clamp(-1.0, 1.0)
+                };
+            }
         }
-        let (_, sd) = std_from(s, s2, nf);
-        if sd <= MIN_STD {
-            0.0
-        } else {
-            (st[oy][ox] / (sd * nf)).clamp(-1.0, 1.0)
-        }
-    };
-    let zc = score(rad, rad);
+    }
+    let zc = score[rad][rad / 4][rad % 4];
     let mut best = (x0, y0, zc);
-    for oy in 0..NC {
-        for ox in 0..NC {
+    for (oy, row) in score.iter().enumerate() {
+        for (ox, &z) in row.as_flattened().iter().enumerate().take(NC) {
             if ox == rad && oy == rad {
                 continue;
             }
-            let z = score(ox, oy);
             if z > best.2 {
                 best = (x0 + ox as f32 - rad as f32, y0 + oy as f32 - rad as f32, z);
             }
@@ -999,6 +1077,68 @@ mod tests {
             }
         }
         assert!(wide_used > 300, "{wide_used}");
+    }
+
+    /// The border paths (clamped indices computed once per row and column) give the bits of
+    /// clamping every sample on its own, for patch sides up to beyond `CLAMPED_MAX`.
+    #[test]
+    fn border_paths_match_per_sample_clamping() {
+        let img = texture(23, 17);
+        let wa: Vec<f32> = (0..31 * 31)
+            .map(|k| ((k * 37) % 17) as f32 * 0.1 - 0.8)
+            .collect();
+        let wb: Vec<f32> = (0..31 * 31)
+            .map(|k| ((k * 11) % 13) as f32 * 0.07 - 0.4)
+            .collect();
+        let mut border = 0;
+        for r in [1usize, 2, 4, 6, 12, 15] {
+            let n = 2 * r + 1;
+            for k in 0..120 {
+                let x = -6.3 + (k % 12) as f32 * 3.01;
+                let y = -5.7 + (k / 12) as f32 * 2.47;
+                let (fx, fy) = (x.floor(), y.floor());
+                let (ax, ay) = (x - fx, y - fy);
+                let (ix, iy) = (fx as isize - r as isize, fy as isize - r as isize);
+                let (w00, w10, w01, w11) = (
+                    (1.0 - ax) * (1.0 - ay),
+                    ax * (1.0 - ay),
+                    (1.0 - ax) * ay,
+                    ax * ay,
+                );
+                let mut want = vec![0.0f32; n * n];
+                let (mut s, mut s2, mut sa, mut sb) = (0.0f32, 0.0f32, 0.0f32, 0.0f32);
+                for j in 0..n {
+                    for i in 0..n {
+                        let (xx, yy) = (ix + i as isize, iy + j as isize);
+                        let p = w00 * img.at_clamped(xx, yy)
+                            + w10 * img.at_clamped(xx + 1, yy)
+                            + w01 * img.at_clamped(xx, yy + 1)
+                            + w11 * img.at_clamped(xx + 1, yy + 1);
+                        want[j * n + i] = p;
+                        s += p;
+                        s2 += p * p;
+                        sa += wa[j * n + i] * p;
+                        sb += wb[j * n + i] * p;
+                    }
+                }
+                let inside = ix >= 0 && iy >= 0 && ix + (n as isize) < 23 && iy + (n as isize) < 17;
+                if inside {
+                    continue;
+                }
+                border += 1;
+                let mut got = vec![0.0f32; n * n];
+                sample_patch(&img, x, y, r, &mut got);
+                let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&got), bits(&want), "sample r {r} at ({x}, {y})");
+                let m = patch_moments(&img, x, y, r, &wa, &wb);
+                assert_eq!(
+                    bits(&m),
+                    bits(&[s, s2, sa, sb]),
+                    "moments r {r} at ({x}, {y})"
+                );
+            }
+        }
+        assert!(border > 500, "{border}");
     }
 
     /// The fixed-size searches give the same bits as the general one, inside and at the border.
