@@ -36,10 +36,12 @@ pub(crate) fn floor(x: f32) -> f32 {
     }
 }
 
-/// Sums the lanes in a fixed order (deterministic).
-#[inline]
-fn hsum(v: [f32; LANES]) -> f32 {
-    ((v[0] + v[4]) + (v[1] + v[5])) + ((v[2] + v[6]) + (v[3] + v[7]))
+/// Sums the 8 lanes of a pair of vectors (lanes 0-3, 4-7) in a fixed order (deterministic):
+/// `((v0 + v4) + (v1 + v5)) + ((v2 + v6) + (v3 + v7))`.
+#[inline(always)]
+fn hsum2(v: [F4; 2]) -> f32 {
+    let q = v[0].add(v[1]).lanes();
+    (q[0] + q[1]) + (q[2] + q[3])
 }
 
 /// Largest patch side of [`clamped_axes`]: the search region of the largest patch and search
@@ -88,9 +90,9 @@ pub fn sample_patch(img: &GrayImage, x: f32, y: f32, r: usize, out: &mut [f32]) 
     if ix >= 0 && iy >= 0 && ix + (n as isize) < w && iy + (n as isize) < h {
         let (ix, iy) = (ix as usize, iy as usize);
         match n {
-            5 if ix + 8 < img.width => return sample_wide::<5, 8>(img, ix, iy, ax, ay, out),
-            7 if ix + 8 < img.width => return sample_wide::<7, 8>(img, ix, iy, ax, ay, out),
-            9 if ix + 12 < img.width => return sample_wide::<9, 12>(img, ix, iy, ax, ay, out),
+            5 if ix + 8 < img.width => return sample_wide::<5, 2>(img, ix, iy, ax, ay, out),
+            7 if ix + 8 < img.width => return sample_wide::<7, 2>(img, ix, iy, ax, ay, out),
+            9 if ix + 12 < img.width => return sample_wide::<9, 3>(img, ix, iy, ax, ay, out),
             _ => {}
         }
         match n {
@@ -171,10 +173,10 @@ fn sample_n<const N: usize>(
     }
 }
 
-/// [`sample_n`] on `W >= N` columns (whole SIMD vectors; needs `ix + W < width`), of which the
-/// first `N` are written: the same operations per column, so the same bits.
+/// [`sample_n`] on `W = 4 C >= N` columns (`C` whole [`F4`] vectors; needs `ix + W < width`), of
+/// which the first `N` are written: the same operations per column, so the same bits.
 #[inline(always)]
-fn sample_wide<const N: usize, const W: usize>(
+fn sample_wide<const N: usize, const C: usize>(
     img: &GrayImage,
     ix: usize,
     iy: usize,
@@ -184,18 +186,21 @@ fn sample_wide<const N: usize, const W: usize>(
 ) {
     let wu = img.width;
     let d = &img.data;
-    let mut top = [0.0f32; W];
-    hlerp(&d[iy * wu + ix..iy * wu + ix + W + 1], ax, &mut top);
+    let (axv, ayv) = (F4::splat(ax), F4::splat(ay));
+    let hl = |k: usize, c: usize| F4::lerp(F4::load(d, k + 4 * c), F4::load(d, k + 4 * c + 1), axv);
+    let mut top = [F4::zero(); C];
+    for (c, t) in top.iter_mut().enumerate() {
+        *t = hl(iy * wu + ix, c);
+    }
     for j in 0..N {
         let k = (iy + j + 1) * wu + ix;
-        let mut bot = [0.0f32; W];
-        hlerp(&d[k..k + W + 1], ax, &mut bot);
-        let mut row = [0.0f32; W];
-        for i in 0..W {
-            row[i] = top[i] + ay * (bot[i] - top[i]);
+        let mut row = [[0.0f32; 4]; C];
+        for (c, (t, r)) in top.iter_mut().zip(row.iter_mut()).enumerate() {
+            let bot = hl(k, c);
+            *r = F4::lerp(*t, bot, ayv).lanes();
+            *t = bot;
         }
-        out[j * N..j * N + N].copy_from_slice(&row[..N]);
-        top = bot;
+        out[j * N..j * N + N].copy_from_slice(&row.as_flattened()[..N]);
     }
 }
 
@@ -254,8 +259,8 @@ struct F4(
 );
 
 // SAFETY (every `unsafe` block of this impl): the intrinsics need SSE, which every x86-64 CPU
-// has (it is part of the target's baseline features); the one load reads a bounds-checked
-// four-element slice.
+// has (it is part of the target's baseline features); the loads and stores access a
+// bounds-checked four-element slice or array.
 #[cfg(target_arch = "x86_64")]
 impl F4 {
     /// `s[o..o + 4]`.
@@ -263,6 +268,18 @@ impl F4 {
     fn load(s: &[f32], o: usize) -> F4 {
         let c = &s[o..o + 4];
         F4(unsafe { std::arch::x86_64::_mm_loadu_ps(c.as_ptr()) })
+    }
+
+    #[inline(always)]
+    fn from_array(a: [f32; 4]) -> F4 {
+        F4(unsafe { std::arch::x86_64::_mm_loadu_ps(a.as_ptr()) })
+    }
+
+    /// Writes the lanes to `s[o..o + 4]`.
+    #[inline(always)]
+    fn store(self, s: &mut [f32], o: usize) {
+        let c = &mut s[o..o + 4];
+        unsafe { std::arch::x86_64::_mm_storeu_ps(c.as_mut_ptr(), self.0) };
     }
 
     #[inline(always)]
@@ -318,6 +335,16 @@ impl F4 {
     fn load(s: &[f32], o: usize) -> F4 {
         let c = &s[o..o + 4];
         F4([c[0], c[1], c[2], c[3]])
+    }
+
+    #[inline(always)]
+    fn from_array(a: [f32; 4]) -> F4 {
+        F4(a)
+    }
+
+    #[inline(always)]
+    fn store(self, s: &mut [f32], o: usize) {
+        s[o..o + 4].copy_from_slice(&self.0);
     }
 
     #[inline(always)]
@@ -621,51 +648,52 @@ impl Template {
             buf[n..np].fill(0.0);
         }
         let (t, gx, gy) = (&mut self.t[..np], &mut self.gx[..np], &mut self.gy[..np]);
-        let z = [0.0f32; LANES];
+        // Each 8-lane accumulator of the scalar formulation is two `F4` halves (lanes 0-3, 4-7);
+        // `hsum2` adds them in `hsum`'s order.
+        let z = [F4::zero(); 2];
         let (mut st, mut st2, mut sx, mut sy, mut ex, mut ey) = (z, z, z, z, z, z);
-        for ((tc, xc), yc) in t
-            .chunks_exact(LANES)
-            .zip(gx.chunks_exact(LANES))
-            .zip(gy.chunks_exact(LANES))
-        {
-            for i in 0..LANES {
-                st[i] += tc[i];
-                st2[i] += tc[i] * tc[i];
-                sx[i] += xc[i];
-                sy[i] += yc[i];
-                ex[i] += xc[i] * xc[i];
-                ey[i] += yc[i] * yc[i];
+        for k in (0..np).step_by(LANES) {
+            for h in 0..2 {
+                let o = k + 4 * h;
+                let (tc, xc, yc) = (F4::load(t, o), F4::load(gx, o), F4::load(gy, o));
+                st[h] = st[h].add(tc);
+                st2[h] = st2[h].add(tc.mul(tc));
+                sx[h] = sx[h].add(xc);
+                sy[h] = sy[h].add(yc);
+                ex[h] = ex[h].add(xc.mul(xc));
+                ey[h] = ey[h].add(yc.mul(yc));
             }
         }
-        let (m, s) = std_from(hsum(st), hsum(st2), nf);
-        self.energy = [hsum(ex) / nf, hsum(ey) / nf];
+        let (m, s) = std_from(hsum2(st), hsum2(st2), nf);
+        self.energy = [hsum2(ex) / nf, hsum2(ey) / nf];
         let ok = s > MIN_STD;
         let inv = if ok { 1.0 / s } else { 0.0 };
-        let (mgx, mgy) = (hsum(sx) / nf, hsum(sy) / nf);
+        let (mgx, mgy) = (hsum2(sx) / nf, hsum2(sy) / nf);
+        let (mv, mxv, myv, invv) = (F4::splat(m), F4::splat(mgx), F4::splat(mgy), F4::splat(inv));
         let (mut a, mut b, mut c, mut gtx, mut gty) = (z, z, z, z, z);
-        for (ci, ((tc, xc), yc)) in t
-            .chunks_exact_mut(LANES)
-            .zip(gx.chunks_exact_mut(LANES))
-            .zip(gy.chunks_exact_mut(LANES))
-            .enumerate()
-        {
-            for i in 0..LANES {
+        for k in (0..np).step_by(LANES) {
+            for h in 0..2 {
+                let o = k + 4 * h;
                 // Zero past the patch: keeps the padding at 0 and out of the sums.
-                let mk = if ci * LANES + i < n { inv } else { 0.0 };
-                let tk = (tc[i] - m) * mk;
-                let xk = (xc[i] - mgx) * mk;
-                let yk = (yc[i] - mgy) * mk;
-                tc[i] = tk;
-                xc[i] = xk;
-                yc[i] = yk;
-                a[i] += xk * xk;
-                b[i] += xk * yk;
-                c[i] += yk * yk;
-                gtx[i] += xk * tk;
-                gty[i] += yk * tk;
+                let mk = if o + 4 <= n {
+                    invv
+                } else {
+                    F4::from_array(std::array::from_fn(|i| if o + i < n { inv } else { 0.0 }))
+                };
+                let tk = F4::load(t, o).sub(mv).mul(mk);
+                let xk = F4::load(gx, o).sub(mxv).mul(mk);
+                let yk = F4::load(gy, o).sub(myv).mul(mk);
+                tk.store(t, o);
+                xk.store(gx, o);
+                yk.store(gy, o);
+                a[h] = a[h].add(xk.mul(xk));
+                b[h] = b[h].add(xk.mul(yk));
+                c[h] = c[h].add(yk.mul(yk));
+                gtx[h] = gtx[h].add(xk.mul(tk));
+                gty[h] = gty[h].add(yk.mul(tk));
             }
         }
-        let (a, b, c) = (hsum(a), hsum(b), hsum(c));
+        let (a, b, c) = (hsum2(a), hsum2(b), hsum2(c));
         // Small Tikhonov term keeps edge-only patches (rank one) from producing huge steps along the
         // edge: the update along the edge direction is then ~0.
         let reg = 1e-3 * (a + c) + 1e-6;
@@ -677,7 +705,7 @@ impl Template {
         } else {
             [0.0; 3]
         };
-        self.gt = [hsum(gtx), hsum(gty)];
+        self.gt = [hsum2(gtx), hsum2(gty)];
     }
 
     /// Number of samples.
@@ -1077,6 +1105,111 @@ mod tests {
             }
         }
         assert!(wide_used > 300, "{wide_used}");
+    }
+
+    fn hsum(v: [f32; LANES]) -> f32 {
+        ((v[0] + v[4]) + (v[1] + v[5])) + ((v[2] + v[6]) + (v[3] + v[7]))
+    }
+
+    /// The scalar 8-lane `Template::finish` the `F4` version replaced.
+    fn finish_reference(tpl: &mut Template) {
+        let n = tpl.n();
+        let np = padded(n);
+        let nf = n as f32;
+        for buf in [&mut tpl.t, &mut tpl.gx, &mut tpl.gy] {
+            buf[n..np].fill(0.0);
+        }
+        let (t, gx, gy) = (&mut tpl.t[..np], &mut tpl.gx[..np], &mut tpl.gy[..np]);
+        let z = [0.0f32; LANES];
+        let (mut st, mut st2, mut sx, mut sy, mut ex, mut ey) = (z, z, z, z, z, z);
+        for ((tc, xc), yc) in t
+            .chunks_exact(LANES)
+            .zip(gx.chunks_exact(LANES))
+            .zip(gy.chunks_exact(LANES))
+        {
+            for i in 0..LANES {
+                st[i] += tc[i];
+                st2[i] += tc[i] * tc[i];
+                sx[i] += xc[i];
+                sy[i] += yc[i];
+                ex[i] += xc[i] * xc[i];
+                ey[i] += yc[i] * yc[i];
+            }
+        }
+        let (m, s) = std_from(hsum(st), hsum(st2), nf);
+        tpl.energy = [hsum(ex) / nf, hsum(ey) / nf];
+        let ok = s > MIN_STD;
+        let inv = if ok { 1.0 / s } else { 0.0 };
+        let (mgx, mgy) = (hsum(sx) / nf, hsum(sy) / nf);
+        let (mut a, mut b, mut c, mut gtx, mut gty) = (z, z, z, z, z);
+        for (ci, ((tc, xc), yc)) in t
+            .chunks_exact_mut(LANES)
+            .zip(gx.chunks_exact_mut(LANES))
+            .zip(gy.chunks_exact_mut(LANES))
+            .enumerate()
+        {
+            for i in 0..LANES {
+                // Zero past the patch: keeps the padding at 0 and out of the sums.
+                let mk = if ci * LANES + i < n { inv } else { 0.0 };
+                let tk = (tc[i] - m) * mk;
+                let xk = (xc[i] - mgx) * mk;
+                let yk = (yc[i] - mgy) * mk;
+                tc[i] = tk;
+                xc[i] = xk;
+                yc[i] = yk;
+                a[i] += xk * xk;
+                b[i] += xk * yk;
+                c[i] += yk * yk;
+                gtx[i] += xk * tk;
+                gty[i] += yk * tk;
+            }
+        }
+        let (a, b, c) = (hsum(a), hsum(b), hsum(c));
+        // Small Tikhonov term keeps edge-only patches (rank one) from producing huge steps along the
+        // edge: the update along the edge direction is then ~0.
+        let reg = 1e-3 * (a + c) + 1e-6;
+        let (a, c) = (a + reg, c + reg);
+        let det = a * c - b * b;
+        tpl.ok = ok && det > 0.0 && det.is_finite();
+        tpl.hinv = if tpl.ok {
+            [c / det, -b / det, a / det]
+        } else {
+            [0.0; 3]
+        };
+        tpl.gt = [hsum(gtx), hsum(gty)];
+    }
+
+    /// `Template::finish` on `F4` halves gives the bits of the scalar 8-lane version, for every
+    /// radius and sub-pixel templates across the image (border ones included).
+    #[test]
+    fn finish_matches_scalar_reference() {
+        let pyr = Pyramid::new(&texture(96, 80)).unwrap();
+        let mut checked = 0;
+        for l in 0..3 {
+            let lev = &pyr.levels[l];
+            for r in 1..=MAX_R {
+                for k in 0..40 {
+                    let (x, y) = (-2.3 + 1.37 * k as f32, 0.61 * k as f32 - 1.1);
+                    let got = Template::at(lev, x, y, r);
+                    let mut want = Template::empty(r);
+                    let n = (2 * r + 1) * (2 * r + 1);
+                    sample_patch(&lev.img, x, y, r, &mut want.t[..n]);
+                    sample_patch(&lev.gx, x, y, r, &mut want.gx[..n]);
+                    sample_patch(&lev.gy, x, y, r, &mut want.gy[..n]);
+                    finish_reference(&mut want);
+                    let b = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(b(&got.t), b(&want.t), "t l {l} r {r} k {k}");
+                    assert_eq!(b(&got.gx), b(&want.gx));
+                    assert_eq!(b(&got.gy), b(&want.gy));
+                    assert_eq!(b(&got.hinv), b(&want.hinv));
+                    assert_eq!(b(&got.gt), b(&want.gt));
+                    assert_eq!(b(&got.energy), b(&want.energy));
+                    assert_eq!(got.ok, want.ok);
+                    checked += usize::from(got.ok);
+                }
+            }
+        }
+        assert!(checked > 300, "{checked}");
     }
 
     /// The border paths (clamped indices computed once per row and column) give the bits of
