@@ -452,6 +452,48 @@ fn moments_wide<const N: usize, const C: usize>(
 /// inside case is specialised per patch side.
 #[inline]
 pub fn patch_moments(img: &GrayImage, x: f32, y: f32, r: usize, a: &[f32], b: &[f32]) -> [f32; 4] {
+    match r {
+        2 => moments_at::<5, 2>(img, x, y, a, b),
+        3 => moments_at::<7, 2>(img, x, y, a, b),
+        4 => moments_at::<9, 3>(img, x, y, a, b),
+        _ => moments_any(img, x, y, r, a, b),
+    }
+}
+
+/// [`patch_moments`] for a patch of side `N` (`C` vectors per row on the wide path), inlined
+/// into the LK and ZNCC loops.
+#[inline(always)]
+fn moments_at<const N: usize, const C: usize>(
+    img: &GrayImage,
+    x: f32,
+    y: f32,
+    a: &[f32],
+    b: &[f32],
+) -> [f32; 4] {
+    let r = N / 2;
+    let fx0 = floor(x);
+    let fy0 = floor(y);
+    let ax = x - fx0;
+    let ay = y - fy0;
+    let ix = fx0 as isize - r as isize;
+    let iy = fy0 as isize - r as isize;
+    let w = img.width as isize;
+    let h = img.height as isize;
+    if ix >= 0 && iy >= 0 && ix + (N as isize) < w && iy + (N as isize) < h {
+        let (ix, iy) = (ix as usize, iy as usize);
+        // Whole-vector rows where the image and the weight buffers are long enough.
+        let wd = 4 * C;
+        if ix + wd < img.width && a.len().min(b.len()) >= (N - 1) * N + wd {
+            return moments_wide::<N, C>(img, ix, iy, ax, ay, a, b);
+        }
+        return moments_n::<N>(img, ix, iy, ax, ay, a, b);
+    }
+    moments_border(img, ix, iy, ax, ay, N, a, b)
+}
+
+/// [`patch_moments`] for the other radii (no wide path).
+#[inline(never)]
+fn moments_any(img: &GrayImage, x: f32, y: f32, r: usize, a: &[f32], b: &[f32]) -> [f32; 4] {
     let n = 2 * r + 1;
     let fx0 = floor(x);
     let fy0 = floor(y);
@@ -463,14 +505,6 @@ pub fn patch_moments(img: &GrayImage, x: f32, y: f32, r: usize, a: &[f32], b: &[
     let h = img.height as isize;
     if ix >= 0 && iy >= 0 && ix + (n as isize) < w && iy + (n as isize) < h {
         let (ix, iy) = (ix as usize, iy as usize);
-        // Whole-vector rows where the image and the weight buffers are long enough.
-        let wide = |wd: usize| ix + wd < img.width && a.len().min(b.len()) >= (n - 1) * n + wd;
-        match r {
-            2 if wide(8) => return moments_wide::<5, 2>(img, ix, iy, ax, ay, a, b),
-            3 if wide(8) => return moments_wide::<7, 2>(img, ix, iy, ax, ay, a, b),
-            4 if wide(12) => return moments_wide::<9, 3>(img, ix, iy, ax, ay, a, b),
-            _ => {}
-        }
         match r {
             1 => return moments_n::<3>(img, ix, iy, ax, ay, a, b),
             2 => return moments_n::<5>(img, ix, iy, ax, ay, a, b),
@@ -479,6 +513,24 @@ pub fn patch_moments(img: &GrayImage, x: f32, y: f32, r: usize, a: &[f32], b: &[
             _ => {}
         }
     }
+    moments_border(img, ix, iy, ax, ay, n, a, b)
+}
+
+/// [`patch_moments`] of a side-`n` patch with top-left integer sample `(ix, iy)` that is not
+/// inside the image (or of a side without a specialised path): border-clamped 4-weight bilinear
+/// samples, summed in raster order.
+#[inline(never)]
+#[allow(clippy::too_many_arguments)]
+fn moments_border(
+    img: &GrayImage,
+    ix: isize,
+    iy: isize,
+    ax: f32,
+    ay: f32,
+    n: usize,
+    a: &[f32],
+    b: &[f32],
+) -> [f32; 4] {
     let (w00, w10, w01, w11) = (
         (1.0 - ax) * (1.0 - ay),
         ax * (1.0 - ay),
@@ -506,6 +558,42 @@ pub fn patch_moments(img: &GrayImage, x: f32, y: f32, r: usize, a: &[f32], b: &[
     }
     let (cols, rows) = clamped_axes(img, ix, iy, n);
     let d = &img.data;
+    if n <= 2 * MAX_R + 1 {
+        // The matcher's patches: the clamped rows gathered once into a contiguous buffer, the
+        // samples of a row on `F4` lanes (the same 4-weight formula per lane), then the sums in
+        // raster order as below.
+        let mut g = [[0.0f32; 16]; 2 * MAX_R + 2];
+        for (gk, &r) in g.iter_mut().zip(&rows[..=n]) {
+            for (gi, &c) in gk.iter_mut().zip(&cols[..=n]) {
+                *gi = d[r + c];
+            }
+        }
+        let (v00, v10, v01, v11) = (
+            F4::splat(w00),
+            F4::splat(w10),
+            F4::splat(w01),
+            F4::splat(w11),
+        );
+        let mut row = [0.0f32; 12];
+        for j in 0..n {
+            let (g0, g1) = (&g[j], &g[j + 1]);
+            for o in (0..n).step_by(4) {
+                let p = v00
+                    .mul(F4::load(g0, o))
+                    .add(v10.mul(F4::load(g0, o + 1)))
+                    .add(v01.mul(F4::load(g1, o)))
+                    .add(v11.mul(F4::load(g1, o + 1)));
+                p.store(&mut row, o);
+            }
+            for (i, &p) in row[..n].iter().enumerate() {
+                s += p;
+                s2 += p * p;
+                sa += a[j * n + i] * p;
+                sb += b[j * n + i] * p;
+            }
+        }
+        return [s, s2, sa, sb];
+    }
     for j in 0..n {
         let (r0, r1) = (rows[j], rows[j + 1]);
         for i in 0..n {
@@ -730,14 +818,42 @@ impl Template {
     /// Inverse-compositional LK from `(x, y)` in `lev`: at most `iters` Gauss-Newton steps, stopping
     /// when the step is below `eps` px. Returns the refined position. Steps are limited to `r` px
     /// each (a step larger than the patch radius is outside the linearisation's validity).
-    pub fn track(&self, lev: &Level, mut x: f32, mut y: f32, iters: usize, eps: f32) -> (f32, f32) {
+    pub fn track(&self, lev: &Level, x: f32, y: f32, iters: usize, eps: f32) -> (f32, f32) {
+        let img = &lev.img;
+        let (gx, gy) = (&self.gx[..], &self.gy[..]);
+        // The moments specialised per patch side and inlined into the loop (same function).
+        match self.r {
+            2 => self.track_with(x, y, iters, eps, |x, y| {
+                moments_at::<5, 2>(img, x, y, gx, gy)
+            }),
+            3 => self.track_with(x, y, iters, eps, |x, y| {
+                moments_at::<7, 2>(img, x, y, gx, gy)
+            }),
+            4 => self.track_with(x, y, iters, eps, |x, y| {
+                moments_at::<9, 3>(img, x, y, gx, gy)
+            }),
+            r => self.track_with(x, y, iters, eps, |x, y| patch_moments(img, x, y, r, gx, gy)),
+        }
+    }
+
+    /// [`Template::track`] with `moments(x, y)` = the moments of the patch at `(x, y)` against the
+    /// gradients.
+    #[inline(always)]
+    fn track_with(
+        &self,
+        mut x: f32,
+        mut y: f32,
+        iters: usize,
+        eps: f32,
+        moments: impl Fn(f32, f32) -> [f32; 4],
+    ) -> (f32, f32) {
         if !self.ok {
             return (x, y);
         }
         let n = self.n();
         let maxstep = self.r as f32;
         for _ in 0..iters {
-            let [s, s2, sx, sy] = patch_moments(&lev.img, x, y, self.r, &self.gx, &self.gy);
+            let [s, s2, sx, sy] = moments(x, y);
             let (_, sd) = std_from(s, s2, n as f32);
             if sd <= MIN_STD {
                 break;
