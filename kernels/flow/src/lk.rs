@@ -251,12 +251,14 @@ fn moments_n<const N: usize>(
 /// the bits are those of the scalar code. On x86-64 an SSE register through `std::arch` (SSE2 is
 /// part of the baseline, nothing is detected at run time): left to itself, the vectoriser packed
 /// the four accumulators of one column into a register, with scalar arithmetic and shuffles.
-/// Elsewhere a plain array.
+/// Elsewhere the plain-array [`F4Array`].
+#[cfg(target_arch = "x86_64")]
 #[derive(Clone, Copy, Debug)]
-struct F4(
-    #[cfg(target_arch = "x86_64")] std::arch::x86_64::__m128,
-    #[cfg(not(target_arch = "x86_64"))] [f32; 4],
-);
+struct F4(std::arch::x86_64::__m128);
+
+/// Elsewhere: [`F4Array`].
+#[cfg(not(target_arch = "x86_64"))]
+type F4 = F4Array;
 
 // SAFETY (every `unsafe` block of this impl): the intrinsics need SSE, which every x86-64 CPU
 // has (it is part of the target's baseline features); the loads and stores access a
@@ -329,17 +331,23 @@ impl F4 {
     }
 }
 
-#[cfg(not(target_arch = "x86_64"))]
-impl F4 {
+/// The portable [`F4`]: four lanes in a plain array (the compiler maps what it can to SIMD). On
+/// x86-64 only the tests use it (against the SSE version).
+#[derive(Clone, Copy, Debug)]
+#[cfg_attr(target_arch = "x86_64", allow(dead_code))]
+struct F4Array([f32; 4]);
+
+#[cfg_attr(target_arch = "x86_64", allow(dead_code))]
+impl F4Array {
     #[inline(always)]
-    fn load(s: &[f32], o: usize) -> F4 {
+    fn load(s: &[f32], o: usize) -> Self {
         let c = &s[o..o + 4];
-        F4([c[0], c[1], c[2], c[3]])
+        Self([c[0], c[1], c[2], c[3]])
     }
 
     #[inline(always)]
-    fn from_array(a: [f32; 4]) -> F4 {
-        F4(a)
+    fn from_array(a: [f32; 4]) -> Self {
+        Self(a)
     }
 
     #[inline(always)]
@@ -348,38 +356,43 @@ impl F4 {
     }
 
     #[inline(always)]
-    fn splat(x: f32) -> F4 {
-        F4([x; 4])
+    fn splat(x: f32) -> Self {
+        Self([x; 4])
     }
 
     #[inline(always)]
-    fn zero() -> F4 {
-        F4([0.0; 4])
+    fn zero() -> Self {
+        Self([0.0; 4])
     }
 
     #[inline(always)]
-    fn add(self, o: F4) -> F4 {
-        F4(std::array::from_fn(|i| self.0[i] + o.0[i]))
+    fn add(self, o: Self) -> Self {
+        Self(std::array::from_fn(|i| self.0[i] + o.0[i]))
     }
 
     #[inline(always)]
-    fn sub(self, o: F4) -> F4 {
-        F4(std::array::from_fn(|i| self.0[i] - o.0[i]))
+    fn sub(self, o: Self) -> Self {
+        Self(std::array::from_fn(|i| self.0[i] - o.0[i]))
     }
 
     #[inline(always)]
-    fn mul(self, o: F4) -> F4 {
-        F4(std::array::from_fn(|i| self.0[i] * o.0[i]))
+    fn mul(self, o: Self) -> Self {
+        Self(std::array::from_fn(|i| self.0[i] * o.0[i]))
     }
 
     #[inline(always)]
-    fn div(self, o: F4) -> F4 {
-        F4(std::array::from_fn(|i| self.0[i] / o.0[i]))
+    fn div(self, o: Self) -> Self {
+        Self(std::array::from_fn(|i| self.0[i] / o.0[i]))
     }
 
     #[inline(always)]
-    fn max0_sqrt(self) -> F4 {
-        F4(self.0.map(|x| x.max(0.0).sqrt()))
+    fn max0_sqrt(self) -> Self {
+        Self(self.0.map(|x| x.max(0.0).sqrt()))
+    }
+
+    #[inline(always)]
+    fn lerp(a: Self, b: Self, t: Self) -> Self {
+        a.add(t.mul(b.sub(a)))
     }
 
     #[inline(always)]
@@ -388,6 +401,7 @@ impl F4 {
     }
 }
 
+#[cfg(target_arch = "x86_64")]
 impl F4 {
     /// `a + t * (b - a)` per lane (the linear interpolation of [`hlerp`] and [`sample_n`]).
     #[inline(always)]
@@ -1326,6 +1340,62 @@ mod tests {
             }
         }
         assert!(checked > 300, "{checked}");
+    }
+
+    /// The SSE `F4` and the portable `F4Array` give the same bits lane by lane (the portable one
+    /// is what non-x86 builds use), on ordinary and awkward values.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn sse_lanes_match_portable_lanes() {
+        let mut v = vec![
+            0.0f32,
+            -0.0,
+            1.0,
+            -1.5,
+            1e-40,
+            -3e38,
+            3e38,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+            0.1,
+            7.25,
+        ];
+        v.extend((0..52).map(|k| ((k * 7919) % 113) as f32 * 0.37 - 20.0));
+        let b = |x: [f32; 4]| x.map(f32::to_bits);
+        for k in (0..v.len() - 8).step_by(3) {
+            let (x, y) = (F4::load(&v, k), F4::load(&v, k + 4));
+            let (xa, ya) = (F4Array::load(&v, k), F4Array::load(&v, k + 4));
+            assert_eq!(b(x.add(y).lanes()), b(xa.add(ya).lanes()), "add at {k}");
+            assert_eq!(b(x.sub(y).lanes()), b(xa.sub(ya).lanes()), "sub at {k}");
+            assert_eq!(b(x.mul(y).lanes()), b(xa.mul(ya).lanes()), "mul at {k}");
+            let (q, qa) = (x.div(y).lanes(), xa.div(ya).lanes());
+            for l in 0..4 {
+                // Division by zero or of infinities: both NaN (the payload may differ).
+                assert!(q[l].to_bits() == qa[l].to_bits() || (q[l].is_nan() && qa[l].is_nan()));
+            }
+            // max(x, 0) then sqrt: equal except for the sign of a zero, which no caller sees.
+            let (m, ma) = (x.max0_sqrt().lanes(), xa.max0_sqrt().lanes());
+            for l in 0..4 {
+                assert!(m[l].to_bits() == ma[l].to_bits() || (m[l] == 0.0 && ma[l] == 0.0));
+            }
+            let t = F4::splat(v[k + 1]);
+            let ta = F4Array::splat(v[k + 1]);
+            assert_eq!(
+                b(F4::lerp(x, y, t).lanes()),
+                b(F4Array::lerp(xa, ya, ta).lanes()),
+                "lerp at {k}"
+            );
+            let mut out = [0.0f32; 4];
+            let mut outa = [0.0f32; 4];
+            x.store(&mut out, 0);
+            xa.store(&mut outa, 0);
+            assert_eq!(b(out), b(outa));
+            assert_eq!(
+                b(F4::from_array(out).lanes()),
+                b(F4Array::from_array(out).lanes())
+            );
+        }
     }
 
     /// The border paths (clamped indices computed once per row and column) give the bits of
