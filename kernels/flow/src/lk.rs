@@ -90,9 +90,9 @@ pub fn sample_patch(img: &GrayImage, x: f32, y: f32, r: usize, out: &mut [f32]) 
     if ix >= 0 && iy >= 0 && ix + (n as isize) < w && iy + (n as isize) < h {
         let (ix, iy) = (ix as usize, iy as usize);
         match n {
-            5 if ix + 8 < img.width => return sample_wide::<5, 2>(img, ix, iy, ax, ay, out),
-            7 if ix + 8 < img.width => return sample_wide::<7, 2>(img, ix, iy, ax, ay, out),
-            9 if ix + 12 < img.width => return sample_wide::<9, 3>(img, ix, iy, ax, ay, out),
+            5 if ix + 8 < img.width => return sample_wide::<5, 2, 9>(img, ix, iy, ax, ay, out),
+            7 if ix + 8 < img.width => return sample_wide::<7, 2, 9>(img, ix, iy, ax, ay, out),
+            9 if ix + 12 < img.width => return sample_wide::<9, 3, 13>(img, ix, iy, ax, ay, out),
             _ => {}
         }
         match n {
@@ -176,7 +176,7 @@ fn sample_n<const N: usize>(
 /// [`sample_n`] on `W = 4 C >= N` columns (`C` whole [`F4`] vectors; needs `ix + W < width`), of
 /// which the first `N` are written: the same operations per column, so the same bits.
 #[inline(always)]
-fn sample_wide<const N: usize, const C: usize>(
+fn sample_wide<const N: usize, const C: usize, const W1: usize>(
     img: &GrayImage,
     ix: usize,
     iy: usize,
@@ -184,19 +184,30 @@ fn sample_wide<const N: usize, const C: usize>(
     ay: f32,
     out: &mut [f32],
 ) {
+    debug_assert!(W1 == 4 * C + 1);
     let wu = img.width;
     let d = &img.data;
     let (axv, ayv) = (F4::splat(ax), F4::splat(ay));
-    let hl = |k: usize, c: usize| F4::lerp(F4::load(d, k + 4 * c), F4::load(d, k + 4 * c + 1), axv);
+    // Image row `j` of the patch as a fixed-size array (one bounds check per row, none per lane).
+    let row_at = |j: usize| {
+        d.get((iy + j) * wu + ix..)
+            .and_then(|r| r.first_chunk::<W1>())
+    };
+    let hl = |r: &[f32; W1], c: usize| F4::lerp(F4::load(r, 4 * c), F4::load(r, 4 * c + 1), axv);
+    let Some(r0) = row_at(0) else {
+        return sample_n::<N>(img, ix, iy, ax, ay, out);
+    };
     let mut top = [F4::zero(); C];
     for (c, t) in top.iter_mut().enumerate() {
-        *t = hl(iy * wu + ix, c);
+        *t = hl(r0, c);
     }
     for j in 0..N {
-        let k = (iy + j + 1) * wu + ix;
+        let Some(r1) = row_at(j + 1) else {
+            return sample_n::<N>(img, ix, iy, ax, ay, out);
+        };
         let mut row = [[0.0f32; 4]; C];
         for (c, (t, r)) in top.iter_mut().zip(row.iter_mut()).enumerate() {
-            let bot = hl(k, c);
+            let bot = hl(r1, c);
             *r = F4::lerp(*t, bot, ayv).lanes();
             *t = bot;
         }
@@ -418,7 +429,7 @@ impl F4 {
 /// discarded).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn moments_wide<const N: usize, const C: usize>(
+fn moments_wide<const N: usize, const C: usize, const W1: usize, const AW: usize>(
     img: &GrayImage,
     ix: usize,
     iy: usize,
@@ -427,20 +438,39 @@ fn moments_wide<const N: usize, const C: usize>(
     a: &[f32],
     b: &[f32],
 ) -> [f32; 4] {
+    debug_assert!(W1 == 4 * C + 1 && AW == (N - 1) * N + 4 * C);
     let wu = img.width;
     let d = &img.data;
+    // The `N + 1` image rows (`W1` values each) and the weights as fixed-size arrays: one bounds
+    // check each, none in the loops. The callers guarantee the lengths.
+    let mut rows = [&[0.0f32; W1]; 2 * MAX_R + 2];
+    for (j, row) in rows.iter_mut().enumerate().take(N + 1) {
+        match d
+            .get((iy + j) * wu + ix..)
+            .and_then(|r| r.first_chunk::<W1>())
+        {
+            Some(r) => *row = r,
+            None => return moments_n::<N>(img, ix, iy, ax, ay, a, b),
+        }
+    }
+    let (Some(a), Some(b)) = (a.first_chunk::<AW>(), b.first_chunk::<AW>()) else {
+        return moments_n::<N>(img, ix, iy, ax, ay, a, b);
+    };
     let (axv, ayv) = (F4::splat(ax), F4::splat(ay));
-    // Horizontal interpolation of vector `c` of the row starting at `k` (see `hlerp`).
-    let hl = |k: usize, c: usize| F4::lerp(F4::load(d, k + 4 * c), F4::load(d, k + 4 * c + 1), axv);
+    // Horizontal interpolation of vector `c` of image row `j` (see `hlerp`).
+    let hl = |j: usize, c: usize| {
+        let r: &[f32] = rows[j];
+        F4::lerp(F4::load(r, 4 * c), F4::load(r, 4 * c + 1), axv)
+    };
     // One vector column at a time (7 live registers: no spills); each lane still accumulates its
     // rows in order.
     let z = [[0.0f32; 4]; C];
     let (mut s, mut s2, mut sa, mut sb) = (z, z, z, z);
     for c in 0..C {
         let (mut vs, mut vs2, mut vsa, mut vsb) = (F4::zero(), F4::zero(), F4::zero(), F4::zero());
-        let mut top = hl(iy * wu + ix, c);
+        let mut top = hl(0, c);
         for j in 0..N {
-            let bot = hl((iy + j + 1) * wu + ix, c);
+            let bot = hl(j + 1, c);
             let p = F4::lerp(top, bot, ayv);
             vs = vs.add(p);
             vs2 = vs2.add(p.mul(p));
@@ -467,9 +497,9 @@ fn moments_wide<const N: usize, const C: usize>(
 #[inline]
 pub fn patch_moments(img: &GrayImage, x: f32, y: f32, r: usize, a: &[f32], b: &[f32]) -> [f32; 4] {
     match r {
-        2 => moments_at::<5, 2>(img, x, y, a, b),
-        3 => moments_at::<7, 2>(img, x, y, a, b),
-        4 => moments_at::<9, 3>(img, x, y, a, b),
+        2 => moments_at::<5, 2, 9, 28>(img, x, y, a, b),
+        3 => moments_at::<7, 2, 9, 50>(img, x, y, a, b),
+        4 => moments_at::<9, 3, 13, 84>(img, x, y, a, b),
         _ => moments_any(img, x, y, r, a, b),
     }
 }
@@ -477,7 +507,7 @@ pub fn patch_moments(img: &GrayImage, x: f32, y: f32, r: usize, a: &[f32], b: &[
 /// [`patch_moments`] for a patch of side `N` (`C` vectors per row on the wide path), inlined
 /// into the LK and ZNCC loops.
 #[inline(always)]
-fn moments_at<const N: usize, const C: usize>(
+fn moments_at<const N: usize, const C: usize, const W1: usize, const AW: usize>(
     img: &GrayImage,
     x: f32,
     y: f32,
@@ -498,7 +528,7 @@ fn moments_at<const N: usize, const C: usize>(
         // Whole-vector rows where the image and the weight buffers are long enough.
         let wd = 4 * C;
         if ix + wd < img.width && a.len().min(b.len()) >= (N - 1) * N + wd {
-            return moments_wide::<N, C>(img, ix, iy, ax, ay, a, b);
+            return moments_wide::<N, C, W1, AW>(img, ix, iy, ax, ay, a, b);
         }
         return moments_n::<N>(img, ix, iy, ax, ay, a, b);
     }
@@ -838,13 +868,13 @@ impl Template {
         // The moments specialised per patch side and inlined into the loop (same function).
         match self.r {
             2 => self.track_with(x, y, iters, eps, |x, y| {
-                moments_at::<5, 2>(img, x, y, gx, gy)
+                moments_at::<5, 2, 9, 28>(img, x, y, gx, gy)
             }),
             3 => self.track_with(x, y, iters, eps, |x, y| {
-                moments_at::<7, 2>(img, x, y, gx, gy)
+                moments_at::<7, 2, 9, 50>(img, x, y, gx, gy)
             }),
             4 => self.track_with(x, y, iters, eps, |x, y| {
-                moments_at::<9, 3>(img, x, y, gx, gy)
+                moments_at::<9, 3, 13, 84>(img, x, y, gx, gy)
             }),
             r => self.track_with(x, y, iters, eps, |x, y| patch_moments(img, x, y, r, gx, gy)),
         }
