@@ -972,6 +972,74 @@ pub fn search_with(
 /// every fixed shape (at most 16).
 const SEARCH_ROW: usize = 16;
 
+/// The `SIDE x SIDE` bilinear search region of [`search_n`] centred at `(x, y)`, rows padded to
+/// [`SEARCH_ROW`]: in each row the first `SIDE` values are [`sample_patch`]'s (same operations, so
+/// the same bits); the values past them (more interpolated image columns, or zeros) only reach the
+/// discarded lanes past the candidates. Inside the image the rows are written straight from the
+/// vector registers (no zeroed buffer, no copy).
+#[inline(always)]
+fn search_rows<const SIDE: usize>(img: &GrayImage, x: f32, y: f32) -> [[f32; SEARCH_ROW]; SIDE] {
+    let r = SIDE / 2;
+    let (fx0, fy0) = (floor(x), floor(y));
+    let (ax, ay) = (x - fx0, y - fy0);
+    let (ix, iy) = (fx0 as isize - r as isize, fy0 as isize - r as isize);
+    // `sample_patch`'s conditions for its `sample_wide` path (which implies its inside test).
+    if ix >= 0 && iy >= 0 && iy + (SIDE as isize) < img.height as isize {
+        let (ixu, iyu) = (ix as usize, iy as usize);
+        let rows = match SIDE {
+            7 if ixu + 8 < img.width => rows_wide::<SIDE, 2, 9>(img, ixu, iyu, ax, ay),
+            9 if ixu + 12 < img.width => rows_wide::<SIDE, 3, 13>(img, ixu, iyu, ax, ay),
+            _ => None,
+        };
+        if let Some(rows) = rows {
+            return rows;
+        }
+    }
+    let mut flat = [[0.0f32; SIDE]; SIDE];
+    sample_patch(img, x, y, r, flat.as_flattened_mut());
+    let mut buf = [[0.0f32; SEARCH_ROW]; SIDE];
+    for (b, f) in buf.iter_mut().zip(&flat) {
+        b[..SIDE].copy_from_slice(f);
+    }
+    buf
+}
+
+/// [`sample_wide`] of a side-`SIDE` region (top-left integer sample `(ix, iy)`, `W = 4 C` columns,
+/// `4 C <= SEARCH_ROW`) into whole padded rows; `None` if the image rows are too short.
+#[inline(always)]
+fn rows_wide<const SIDE: usize, const C: usize, const W1: usize>(
+    img: &GrayImage,
+    ix: usize,
+    iy: usize,
+    ax: f32,
+    ay: f32,
+) -> Option<[[f32; SEARCH_ROW]; SIDE]> {
+    debug_assert!(W1 == 4 * C + 1 && 4 * C <= SEARCH_ROW);
+    let wu = img.width;
+    let d = &img.data;
+    // The last row read must exist (then so do all before it).
+    d.get((iy + SIDE) * wu + ix..)?.first_chunk::<W1>()?;
+    let (axv, ayv) = (F4::splat(ax), F4::splat(ay));
+    let row_at = |j: usize| &d[(iy + j) * wu + ix..(iy + j) * wu + ix + W1];
+    let hl = |r: &[f32], c: usize| F4::lerp(F4::load(r, 4 * c), F4::load(r, 4 * c + 1), axv);
+    let r0 = row_at(0);
+    let mut top = [F4::zero(); C];
+    for (c, t) in top.iter_mut().enumerate() {
+        *t = hl(r0, c);
+    }
+    // `from_fn` builds the rows in index order.
+    Some(std::array::from_fn(|j| {
+        let r1 = row_at(j + 1);
+        let mut row = [0.0f32; SEARCH_ROW];
+        for (c, t) in top.iter_mut().enumerate() {
+            let bot = hl(r1, c);
+            F4::lerp(*t, bot, ayv).store(&mut row, 4 * c);
+            *t = bot;
+        }
+        row
+    }))
+}
+
 /// [`search_with`] for patch side `N = 2r+1`, `NC = 2 rad + 1` candidates per axis (`NV =
 /// ceil(NC / 4)` vectors of candidates per row) and sampled region side `SIDE = N + NC - 1`, on
 /// stack arrays. Same sums in the same order as [`search_any`]: every candidate column `ox` is
@@ -987,12 +1055,7 @@ fn search_n<const N: usize, const NC: usize, const NV: usize, const SIDE: usize>
     debug_assert!(N - 1 + 4 * NV <= SEARCH_ROW);
     let rad = NC / 2;
     let nf = (N * N) as f32;
-    let mut flat = [[0.0f32; SIDE]; SIDE];
-    sample_patch(&lev.img, x0, y0, SIDE / 2, flat.as_flattened_mut());
-    let mut buf = [[0.0f32; SEARCH_ROW]; SIDE];
-    for (b, f) in buf.iter_mut().zip(&flat) {
-        b[..SIDE].copy_from_slice(f);
-    }
+    let buf = search_rows::<SIDE>(&lev.img, x0, y0);
     // Box sums of p and p^2 over each candidate window, horizontal part per row.
     let z = [F4::zero(); NV];
     let mut hs = [z; SIDE];
