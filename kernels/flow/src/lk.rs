@@ -333,6 +333,18 @@ impl F4 {
         F4(unsafe { _mm_sqrt_ps(_mm_max_ps(self.0, _mm_setzero_ps())) })
     }
 
+    /// Per lane `if sd <= min { 0.0 } else { x.clamp(-1.0, 1.0) }` (a ZNCC score). `maxps` and
+    /// `minps` return their second operand when either is NaN, so a NaN `x` stays the same NaN as
+    /// with `f32::clamp`; a NaN `sd` is not `<= min`, as in the scalar comparison.
+    #[inline(always)]
+    fn clamp1_unless_flat(self, sd: F4, min: F4) -> F4 {
+        use std::arch::x86_64::{_mm_andnot_ps, _mm_cmple_ps, _mm_max_ps, _mm_min_ps, _mm_set1_ps};
+        unsafe {
+            let c = _mm_min_ps(_mm_set1_ps(1.0), _mm_max_ps(_mm_set1_ps(-1.0), self.0));
+            F4(_mm_andnot_ps(_mm_cmple_ps(sd.0, min.0), c))
+        }
+    }
+
     /// The four lanes.
     #[inline(always)]
     fn lanes(self) -> [f32; 4] {
@@ -404,6 +416,17 @@ impl F4Array {
     #[inline(always)]
     fn lerp(a: Self, b: Self, t: Self) -> Self {
         a.add(t.mul(b.sub(a)))
+    }
+
+    #[inline(always)]
+    fn clamp1_unless_flat(self, sd: Self, min: Self) -> Self {
+        Self(std::array::from_fn(|l| {
+            if sd.0[l] <= min.0[l] {
+                0.0
+            } else {
+                self.0[l].clamp(-1.0, 1.0)
+            }
+        }))
     }
 
     #[inline(always)]
@@ -1083,7 +1106,7 @@ fn search_n<const N: usize, const NC: usize, const NV: usize, const SIDE: usize>
         }
     }
     // Scores of all candidates (std_from and the normalisation, lane-wise).
-    let (nv, minv) = (F4::splat(nf), MIN_STD);
+    let (nv, minv) = (F4::splat(nf), F4::splat(MIN_STD));
     let mut score = [[[0.0f32; 4]; NV]; NC];
     for (oy, out) in score.iter_mut().enumerate() {
         for c in 0..NV {
@@ -1094,15 +1117,10 @@ fn search_n<const N: usize, const NC: usize, const NV: usize, const SIDE: usize>
             }
             let m = s.div(nv);
             let sd = s2.div(nv).sub(m.mul(m)).max0_sqrt();
-            let zv = st[oy][c].div(sd.mul(nv)).lanes();
-            let sdl = sd.lanes();
-            for l in 0..4 {
-                out[c][l] = if sdl[l] <= minv {
-                    0.0
-                } else {
-                    zv[l].clamp(-1.0, 1.0)
-                };
-            }
+            out[c] = st[oy][c]
+                .div(sd.mul(nv))
+                .clamp1_unless_flat(sd, minv)
+                .lanes();
         }
     }
     let zc = score[rad][rad / 4][rad % 4];
@@ -1478,6 +1496,13 @@ mod tests {
                 b(F4::lerp(x, y, t).lanes()),
                 b(F4Array::lerp(xa, ya, ta).lanes()),
                 "lerp at {k}"
+            );
+            let min = F4::splat(v[k + 2]);
+            let mina = F4Array::splat(v[k + 2]);
+            assert_eq!(
+                b(x.clamp1_unless_flat(y, min).lanes()),
+                b(xa.clamp1_unless_flat(ya, mina).lanes()),
+                "clamp1_unless_flat at {k}"
             );
             let mut out = [0.0f32; 4];
             let mut outa = [0.0f32; 4];
