@@ -10,7 +10,9 @@
 
 use std::sync::Arc;
 
-use hislam_msgs::{BaKeyframe, BaKeyframeUpdate, BaReply, BaRequest, Message, MsgType, Payload};
+use hislam_msgs::{
+    BaKeyframe, BaKeyframeUpdate, BaReply, BaRequest, F32s, Message, MsgType, Payload,
+};
 use hislam_runtime::{Actor, ActorError, BuildCtx, Ctx, ParamError, PortSpec, parse_params};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -38,6 +40,11 @@ impl Default for BaActorParams {
 pub const INPUTS: &[PortSpec] = &[PortSpec::required("requests", MsgType::BaRequest)];
 pub const OUTPUTS: &[PortSpec] = &[PortSpec::optional("replies", MsgType::BaReply)];
 
+/// Keyframe `k`'s `hw` values of a per-keyframe array (empty when it is too short).
+fn grid(v: &[f32], k: usize, hw: usize) -> F32s {
+    v.get(k * hw..(k + 1) * hw).unwrap_or(&[]).into()
+}
+
 /// The request for one BA call on `p` with `params` (`frames`: the keyframes' frame ids, in the
 /// order of `p.poses`).
 pub fn request_from_problem(
@@ -56,18 +63,8 @@ pub fn request_from_problem(
             t_cw: pose.t,
             q_cw: pose.q,
             fixed: p.fixed.get(k).copied().unwrap_or(false),
-            disp: p
-                .disps
-                .get(k * hw..(k + 1) * hw)
-                .unwrap_or(&[])
-                .to_vec()
-                .into(),
-            eta: p
-                .eta
-                .get(k * hw..(k + 1) * hw)
-                .unwrap_or(&[])
-                .to_vec()
-                .into(),
+            disp: grid(&p.disps, k, hw),
+            eta: grid(&p.eta, k, hw),
         })
         .collect();
     BaRequest {
@@ -168,12 +165,7 @@ pub fn reply_from_problem(id: u64, p: &BaProblem, st: &BaStats) -> BaReply {
             .map(|(k, pose)| BaKeyframeUpdate {
                 t_cw: pose.t,
                 q_cw: pose.q,
-                disp: p
-                    .disps
-                    .get(k * hw..(k + 1) * hw)
-                    .unwrap_or(&[])
-                    .to_vec()
-                    .into(),
+                disp: grid(&p.disps, k, hw),
             })
             .collect(),
         cost_before: st.cost_before,

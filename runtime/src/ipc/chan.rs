@@ -271,34 +271,7 @@ impl Duplex {
         };
         header.flags |= FLAG_BLOB_REFS;
         let enc = Rc::new(RefEncoder::new(Arc::clone(arena)));
-        let n = hislam_msgs::with_ref_encoder(enc.clone(), || wire::encoded_len(payload))
-            .map_err(IpcError::Codec)?;
-        enc.rewind();
-        let mut sample = self
-            .publisher
-            .loan_slice_uninit(n)
-            .map_err(|e| IpcError::iceoryx(&format!("loan {n} bytes on `{}`", self.out_name), e))?;
-        *sample.user_header_mut() = header;
-        let written = hislam_msgs::with_ref_encoder(enc.clone(), || {
-            wire::encode_into(payload, sample.payload_mut())
-        })
-        .map_err(IpcError::Codec)?;
-        if written != n {
-            return Err(IpcError::Protocol(format!(
-                "postcard wrote {written} bytes, sized {n}"
-            )));
-        }
-        // SAFETY: `encode_into` initialised all `n` bytes of the slice (checked just above).
-        let sample = unsafe { sample.assume_init() };
-        let reached = sample
-            .send()
-            .map_err(|e| IpcError::iceoryx(&format!("send on `{}`", self.out_name), e))?;
-        if reached > 0 {
-            // The receiver owns the counts of the references now (unsent: released on drop).
-            enc.commit();
-        }
-        self.notify()?;
-        Ok(reached)
+        self.send_encoded(header, payload, Some(&enc))
     }
 
     /// Decodes the postcard `Payload` of a received sample. Large byte buffers (frame pixels,
@@ -341,13 +314,34 @@ impl Duplex {
         header: WireHeader,
         value: &T,
     ) -> Result<usize, IpcError> {
-        let n = wire::encoded_len(value).map_err(IpcError::Codec)?;
+        self.send_encoded(header, value, None)
+    }
+
+    /// Sizes the encoding of `value` (a counting pass), loans exactly that much, encodes into it
+    /// and sends. With `refs`, both passes run in the reference encoding (the second repeats the
+    /// first's decisions), and once the sample has reached a receiver the references' counts are
+    /// handed over (before the notification, which may fail); unsent, they are released.
+    fn send_encoded<T: Serialize + ?Sized>(
+        &self,
+        header: WireHeader,
+        value: &T,
+        refs: Option<&Rc<RefEncoder>>,
+    ) -> Result<usize, IpcError> {
+        let pass = |f: &mut dyn FnMut() -> postcard::Result<usize>| match refs {
+            Some(enc) => hislam_msgs::with_ref_encoder(enc.clone(), f),
+            None => f(),
+        };
+        let n = pass(&mut || wire::encoded_len(value)).map_err(IpcError::Codec)?;
+        if let Some(enc) = refs {
+            enc.rewind();
+        }
         let mut sample = self
             .publisher
             .loan_slice_uninit(n)
             .map_err(|e| IpcError::iceoryx(&format!("loan {n} bytes on `{}`", self.out_name), e))?;
         *sample.user_header_mut() = header;
-        let written = wire::encode_into(value, sample.payload_mut()).map_err(IpcError::Codec)?;
+        let written = pass(&mut || wire::encode_into(value, sample.payload_mut()))
+            .map_err(IpcError::Codec)?;
         if written != n {
             return Err(IpcError::Protocol(format!(
                 "postcard wrote {written} bytes, sized {n}"
@@ -355,11 +349,16 @@ impl Duplex {
         }
         // SAFETY: `encode_into` initialised all `n` bytes of the slice (checked just above).
         let sample = unsafe { sample.assume_init() };
-        let n = sample
+        let reached = sample
             .send()
             .map_err(|e| IpcError::iceoryx(&format!("send on `{}`", self.out_name), e))?;
+        if let Some(enc) = refs
+            && reached > 0
+        {
+            enc.commit();
+        }
         self.notify()?;
-        Ok(n)
+        Ok(reached)
     }
 
     fn notify(&self) -> Result<(), IpcError> {
