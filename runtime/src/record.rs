@@ -715,8 +715,6 @@ pub fn read(path: &Path) -> Result<Recording, RecordError> {
     read_filtered(path, &|_| true)
 }
 
-/// [`read`], keeping only the output topics for which `keep(topic)` holds (input-order records
-/// are kept, other messages are skipped undecoded).
 /// Largest uncompressed chunk size accepted when reading (bytes). The recorder writes 4 MiB chunks;
 /// a larger declared size than this means a damaged length field.
 const MAX_CHUNK_UNCOMPRESSED: u64 = 1 << 30;
@@ -745,6 +743,18 @@ fn plausible_prefix(bytes: &[u8]) -> (usize, Option<String>) {
             break;
         };
         if end > bytes.len() {
+            // Cut short (a killed run) or a damaged length: the reader reports truncation, but a
+            // declared size that is absurd on its own is named here.
+            if op == CHUNK_OPCODE
+                && let Some(d) = u64_at(body + 16).filter(|&d| d > MAX_CHUNK_UNCOMPRESSED)
+            {
+                return (
+                    pos,
+                    Some(format!(
+                        "chunk at byte {pos} declares {d} uncompressed bytes (damaged)"
+                    )),
+                );
+            }
             break;
         }
         if op == CHUNK_OPCODE {
@@ -772,6 +782,64 @@ fn plausible_prefix(bytes: &[u8]) -> (usize, Option<String>) {
     (bytes.len(), None)
 }
 
+/// Record-length limit handed to the mcap reader (bytes): `ChunkFlattener` sets none, and then a
+/// damaged length inside a chunk header that [`plausible_prefix`] could not see (one whose record
+/// runs past the end of the file) made the reader reserve an absurd buffer and abort with
+/// "capacity overflow". The limit is generous for real recordings (a compressed chunk may expand
+/// past the file size) and bounded for damaged ones.
+fn record_length_limit(file_len: usize) -> usize {
+    let floor = 256usize << 20;
+    file_len
+        .saturating_mul(16)
+        .clamp(floor, MAX_CHUNK_UNCOMPRESSED as usize)
+}
+
+/// The records of an MCAP file with chunks unpacked (as `mcap::read::ChunkFlattener`), end magic
+/// optional, chunk CRCs checked, and every record length bounded by [`record_length_limit`], so
+/// that a damaged file gives an error, never an abort.
+struct BoundedRecords<'a> {
+    buf: &'a [u8],
+    reader: mcap::sans_io::LinearReader,
+}
+
+impl<'a> BoundedRecords<'a> {
+    fn new(buf: &'a [u8]) -> Self {
+        let options = mcap::sans_io::LinearReaderOptions::default()
+            .with_skip_end_magic(true)
+            .with_validate_chunk_crcs(true)
+            .with_record_length_limit(record_length_limit(buf.len()));
+        Self {
+            buf,
+            reader: mcap::sans_io::LinearReader::new_with_options(options),
+        }
+    }
+}
+
+impl Iterator for BoundedRecords<'_> {
+    type Item = Result<mcap::records::Record<'static>, mcap::McapError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        use mcap::sans_io::LinearReadEvent;
+        while let Some(event) = self.reader.next_event() {
+            match event {
+                Ok(LinearReadEvent::ReadRequest(need)) => {
+                    let len = need.min(self.buf.len());
+                    self.reader.insert(len).copy_from_slice(&self.buf[..len]);
+                    self.reader.notify_read(len);
+                    self.buf = &self.buf[len..];
+                }
+                Ok(LinearReadEvent::Record { data, opcode }) => {
+                    return Some(mcap::parse_record(opcode, data).map(|r| r.into_owned()));
+                }
+                Err(e) => return Some(Err(e)),
+            }
+        }
+        None
+    }
+}
+
+/// [`read`], keeping only the output topics for which `keep(topic)` holds (input-order records
+/// are kept, other messages are skipped undecoded).
 pub fn read_filtered(path: &Path, keep: &dyn Fn(&str) -> bool) -> Result<Recording, RecordError> {
     let bytes = std::fs::read(path).map_err(|e| RecordError::Io {
         path: path.to_path_buf(),
@@ -787,11 +855,7 @@ pub fn read_filtered(path: &Path, keep: &dyn Fn(&str) -> bool) -> Result<Recordi
     // The mcap reader reserves a chunk's declared uncompressed size before it checks anything, so a
     // damaged size field would abort the process; cut the file before such a chunk instead.
     let (usable, bad_chunk) = plausible_prefix(&bytes);
-    let flat = mcap::read::ChunkFlattener::new_with_options(
-        &bytes[..usable],
-        mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs,
-    )
-    .map_err(|e| mcap_err(path, e))?;
+    let flat = BoundedRecords::new(&bytes[..usable]);
     let mut channels: BTreeMap<u16, String> = BTreeMap::new();
     for r in flat {
         let r = match r {
@@ -906,6 +970,74 @@ mod tests {
         out.into_inner()
     }
 
+    /// Like [`small_mcap`] with incompressible message bytes (fixed-seed generator), so that the
+    /// compressors store them verbatim and a damaged byte there still decompresses.
+    fn noisy_mcap(compression: Option<mcap::Compression>) -> Vec<u8> {
+        let mut out = std::io::Cursor::new(Vec::new());
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        {
+            let mut w = mcap::WriteOptions::new()
+                .compression(compression)
+                .create(&mut out)
+                .expect("writer");
+            w.write_metadata(&mcap::records::Metadata {
+                name: "hislam.run".into(),
+                metadata: BTreeMap::new(),
+            })
+            .expect("metadata");
+            let ch = w
+                .add_channel(0, "/x.out", "postcard", &BTreeMap::new())
+                .expect("channel");
+            for i in 0..8u64 {
+                let data: Vec<u8> = (0..200)
+                    .map(|_| {
+                        state ^= state << 13;
+                        state ^= state >> 7;
+                        state ^= state << 17;
+                        (state >> 24) as u8
+                    })
+                    .collect();
+                let header = mcap::records::MessageHeader {
+                    channel_id: ch,
+                    sequence: i as u32,
+                    log_time: i,
+                    publish_time: i,
+                };
+                w.write_to_known_channel(&header, &data).expect("message");
+            }
+            w.finish().expect("finish");
+        }
+        out.into_inner()
+    }
+
+    /// Damage at every byte of a recording (8 bytes XOR 0x5a) reads as an error or a truncated
+    /// recording, never a panic or an abort. A damaged record length inside a compressed chunk
+    /// used to make the mcap reader reserve that many bytes before the chunk CRC could be checked
+    /// (CI aborted with "capacity overflow" when the random damage of the integration test hit
+    /// such a field).
+    #[test]
+    fn damage_at_every_byte_never_panics() {
+        let dir = std::env::temp_dir().join(format!("hislam-fuzz-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("bad.mcap");
+        for compression in [
+            None,
+            Some(mcap::Compression::Zstd),
+            Some(mcap::Compression::Lz4),
+        ] {
+            let good = noisy_mcap(compression);
+            for at in 8..good.len() {
+                let mut bad = good.clone();
+                for b in bad.iter_mut().skip(at).take(8) {
+                    *b ^= 0x5a;
+                }
+                std::fs::write(&p, &bad).unwrap();
+                let _ = read(&p);
+            }
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
     fn first_chunk(bytes: &[u8]) -> usize {
         let mut pos = 8;
         loop {
@@ -949,6 +1081,37 @@ mod tests {
                 assert!(rec.truncated.as_deref().unwrap_or("").contains("damaged"));
             }
         }
+        // A damaged record length that runs past the end of the file, with a damaged size: the
+        // walk cannot step over such a chunk, and the reader must bound what it reserves (this
+        // aborted CI with "capacity overflow" when a random damage hit these fields).
+        for compression in [
+            None,
+            Some(mcap::Compression::Zstd),
+            Some(mcap::Compression::Lz4),
+        ] {
+            let good = small_mcap(compression);
+            let c = first_chunk(&good);
+            for (k, size) in [u64::MAX, 1 << 40, (1 << 30) - 1, 1 << 20]
+                .into_iter()
+                .enumerate()
+            {
+                let mut bad = good.clone();
+                bad[c + 1..c + 9].copy_from_slice(&0x5a5a_5a5a_5a5a_5a5au64.to_le_bytes());
+                bad[c + 9 + 16..c + 9 + 24].copy_from_slice(&size.to_le_bytes());
+                let p = dir.join(format!("long{k}.mcap"));
+                std::fs::write(&p, &bad).unwrap();
+                let rec = read(&p).expect("metadata before the chunk is readable");
+                assert_eq!(rec.messages, 0, "{compression:?} {k}");
+                assert!(rec.truncated.is_some(), "{compression:?} {k}");
+            }
+        }
+        // The reader's own bound, without the walk: a chunk that declares more than the limit is
+        // an error, not an allocation.
+        let good = small_mcap(Some(mcap::Compression::Zstd));
+        let c = first_chunk(&good);
+        let mut bad = good.clone();
+        bad[c + 9 + 16..c + 9 + 24].copy_from_slice(&(u64::MAX / 2).to_le_bytes());
+        assert!(BoundedRecords::new(&bad).any(|r| r.is_err()));
         // An uncompressed chunk whose sizes disagree is damaged too.
         let good = small_mcap(None);
         let c = first_chunk(&good);
