@@ -47,6 +47,10 @@ impl Decode {
     }
 }
 
+/// Largest decoded image accepted (bytes of RGB8; 512 MiB, the `image` crate's default
+/// allocation limit): about 13000x13000 pixels.
+pub const MAX_DECODED_BYTES: u64 = 512 << 20;
+
 /// Decodes one encoded image to RGB8; errors name `origin`.
 pub fn decode_rgb8(format: &str, data: &[u8], origin: &str) -> Result<ImageRgb8, ActorError> {
     let path = Path::new(origin);
@@ -68,6 +72,19 @@ pub fn decode_rgb8(format: &str, data: &[u8], origin: &str) -> Result<ImageRgb8,
         .into_decoder()
         .map_err(bad)?;
     let (width, height) = decoder.dimensions();
+    // A damaged header can declare any size up to 65535x65535 (JPEG) or more (PNG); refuse it
+    // before allocating (the allocation alone could abort the process).
+    let declared = u64::from(width) * u64::from(height) * 3;
+    if declared > MAX_DECODED_BYTES {
+        return Err(ActorError::data(
+            path,
+            None,
+            format!(
+                "cannot decode {format} image: its header declares {width}x{height} pixels \
+                 ({declared} bytes of RGB, more than the {MAX_DECODED_BYTES} accepted): corrupt?"
+            ),
+        ));
+    }
     if decoder.color_type() == image::ColorType::Rgb8
         && let Ok(len) = usize::try_from(decoder.total_bytes())
     {
@@ -249,6 +266,27 @@ mod tests {
             e.starts_with(&format!("{name}: cannot decode jpeg image: ")),
             "{e}"
         );
+    }
+
+    /// A JPEG whose frame header declares 60000x60000 pixels (10.8 GB of RGB): an error naming
+    /// the file, never an allocation of the declared size (which would abort the process).
+    #[test]
+    fn bad_huge_declared_size() {
+        let root = data_dir("tum_fr1_rpy");
+        let name = "rgb/1305031229.528748.jpg";
+        let mut bytes = std::fs::read(root.join(name)).unwrap();
+        let sof = bytes
+            .windows(2)
+            .position(|m| m == [0xff, 0xc0] || m == [0xff, 0xc2])
+            .expect("a start-of-frame marker");
+        // Marker, length (2), precision (1), height (2), width (2).
+        bytes[sof + 5..sof + 9].copy_from_slice(&[0xea, 0x60, 0xea, 0x60]);
+        let e = decoder()
+            .step("frames", &encoded("jpeg", bytes, 640, 480, name, 0))
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with(&format!("{name}: ")), "{e}");
+        assert!(e.contains("60000x60000"), "{e}");
     }
 
     #[test]
