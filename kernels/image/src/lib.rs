@@ -19,7 +19,10 @@ pub mod undistort;
 pub use color::{IMAGENET_MEAN, IMAGENET_STD, normalize_imagenet_chw, rgb_to_gray};
 pub use gradient::{Gradients, sobel};
 pub use pyramid::{gaussian_pyramid, pyr_down};
-pub use resize::{resize_bilinear_f32, resize_bilinear_u8, resize_nearest_f32};
+pub use resize::{
+    ResizeScratch, resize_bilinear_f32, resize_bilinear_u8, resize_bilinear_u8_into,
+    resize_nearest_f32,
+};
 pub use sample::{Border, sample_bilinear};
 pub use size::{
     Intrinsics, MAX_PIXELS, RES_PIXELS, crop_border, crop_intrinsics, scale_intrinsics, target_size,

@@ -100,16 +100,151 @@ pub fn resize_bilinear_u8(
     dw: usize,
     dh: usize,
 ) -> Result<Vec<u8>, ImageError> {
-    // The same code with the channel count as a constant (the inner loops unroll).
-    match c {
-        1 => resize_u8_impl(src, w, h, 1, dw, dh),
-        3 => resize_u8_impl(src, w, h, 3, dw, dh),
-        _ => resize_u8_impl(src, w, h, c, dw, dh),
+    let mut out = Vec::new();
+    resize_bilinear_u8_into(
+        src,
+        (w, h, c),
+        (dw, dh),
+        &mut ResizeScratch::default(),
+        &mut out,
+    )?;
+    Ok(out)
+}
+
+/// Buffers and taps of [`resize_bilinear_u8_into`], kept between calls of the same geometry
+/// (no allocation per frame).
+#[derive(Clone, Debug, Default)]
+pub struct ResizeScratch {
+    /// `(w, h, c, dw, dh)` the taps below were computed for.
+    key: (usize, usize, usize, usize, usize),
+    /// Per destination column: byte offsets (`x * c`) of both taps and their fixed-point weights.
+    xs: Vec<(usize, usize, i32, i32)>,
+    /// Per destination row: both source rows and their fixed-point weights.
+    ys: Vec<(usize, usize, i32, i32)>,
+    /// Source rows some destination row reads.
+    used: Vec<bool>,
+    /// Horizontal pass: `h` rows of `dw * c` values (source value times 2048).
+    rows: Vec<i32>,
+}
+
+const ONE: f32 = 2048.0;
+
+fn fixed(a: f32) -> (i32, i32) {
+    (
+        ((1.0 - a) * ONE).round_ties_even() as i32,
+        (a * ONE).round_ties_even() as i32,
+    )
+}
+
+impl ResizeScratch {
+    fn prepare(&mut self, (w, h, c): (usize, usize, usize), (dw, dh): (usize, usize)) {
+        if self.key == (w, h, c, dw, dh) && !self.xs.is_empty() {
+            return;
+        }
+        self.key = (w, h, c, dw, dh);
+        let tx = taps(w, dw);
+        self.xs = tx
+            .i0
+            .iter()
+            .zip(&tx.w1)
+            .map(|(&x0, &a)| {
+                let (a0, a1) = fixed(a);
+                (x0 * c, (x0 + 1).min(w - 1) * c, a0, a1)
+            })
+            .collect();
+        let scale = h as f64 / dh as f64;
+        self.used = vec![false; h];
+        self.ys = (0..dh)
+            .map(|dy| {
+                // Unclamped weight, clamped rows (OpenCV's vertical setup).
+                let f = ((dy as f64 + 0.5) * scale - 0.5) as f32;
+                let sy = f.floor();
+                let (b0, b1) = fixed(f - sy);
+                let sy = sy as i64;
+                let clip = |v: i64| v.clamp(0, h as i64 - 1) as usize;
+                let (y0, y1) = (clip(sy), clip(sy + 1));
+                self.used[y0] = true;
+                self.used[y1] = true;
+                (y0, y1, b0, b1)
+            })
+            .collect();
+        self.rows.clear();
+        self.rows.resize(h * dw * c, 0);
     }
 }
 
-#[inline(always)]
-fn resize_u8_impl(
+/// [`resize_bilinear_u8`] with `scratch` reused between calls and the result in `out` (resized
+/// to `dw * dh * c`). Same integer arithmetic, same bytes; only the source rows some output row
+/// reads go through the horizontal pass.
+pub fn resize_bilinear_u8_into(
+    src: &[u8],
+    (w, h, c): (usize, usize, usize),
+    (dw, dh): (usize, usize),
+    scratch: &mut ResizeScratch,
+    out: &mut Vec<u8>,
+) -> Result<(), ImageError> {
+    check_buffer(src.len(), w, h, c)?;
+    if dw == 0 || dh == 0 {
+        return Err(ImageError::Size(format!("target size {dw}x{dh} is empty")));
+    }
+    scratch.prepare((w, h, c), (dw, dh));
+    // The same code with the channel count as a constant (the inner loops unroll).
+    match c {
+        1 => horizontal::<1>(src, w, dw, scratch),
+        3 => horizontal::<3>(src, w, dw, scratch),
+        4 => horizontal::<4>(src, w, dw, scratch),
+        _ => horizontal_any(src, w, c, dw, scratch),
+    }
+    let n = dw * c;
+    out.clear();
+    out.resize(n * dh, 0);
+    for (orow, &(y0, y1, b0, b1)) in out.chunks_exact_mut(n).zip(&scratch.ys) {
+        let r0 = &scratch.rows[y0 * n..(y0 + 1) * n];
+        let r1 = &scratch.rows[y1 * n..(y1 + 1) * n];
+        for ((o, &v0), &v1) in orow.iter_mut().zip(r0).zip(r1) {
+            let v = (((v0 >> 4) * b0) >> 16) + (((v1 >> 4) * b1) >> 16);
+            *o = ((v + 2) >> 2).clamp(0, 255) as u8;
+        }
+    }
+    Ok(())
+}
+
+/// Horizontal pass of the used rows, `C` channels.
+fn horizontal<const C: usize>(src: &[u8], w: usize, dw: usize, s: &mut ResizeScratch) {
+    let n = dw * C;
+    for (y, (drow, &used)) in s.rows.chunks_exact_mut(n).zip(&s.used).enumerate() {
+        if !used {
+            continue;
+        }
+        let srow = &src[y * w * C..(y + 1) * w * C];
+        for (d, &(o0, o1, a0, a1)) in drow.chunks_exact_mut(C).zip(&s.xs) {
+            let (s0, s1) = (&srow[o0..o0 + C], &srow[o1..o1 + C]);
+            for k in 0..C {
+                d[k] = i32::from(s0[k]) * a0 + i32::from(s1[k]) * a1;
+            }
+        }
+    }
+}
+
+/// Horizontal pass of the used rows, any channel count.
+fn horizontal_any(src: &[u8], w: usize, c: usize, dw: usize, s: &mut ResizeScratch) {
+    let n = dw * c;
+    for (y, (drow, &used)) in s.rows.chunks_exact_mut(n).zip(&s.used).enumerate() {
+        if !used {
+            continue;
+        }
+        let srow = &src[y * w * c..(y + 1) * w * c];
+        for (d, &(o0, o1, a0, a1)) in drow.chunks_exact_mut(c).zip(&s.xs) {
+            for k in 0..c {
+                d[k] = i32::from(srow[o0 + k]) * a0 + i32::from(srow[o1 + k]) * a1;
+            }
+        }
+    }
+}
+
+/// The original formulation of [`resize_bilinear_u8`] (test reference: same bytes).
+#[cfg(test)]
+fn resize_u8_reference(
     src: &[u8],
     w: usize,
     h: usize,
@@ -208,6 +343,37 @@ pub fn resize_nearest_f32(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The reused-scratch path gives the reference bytes for down- and upsampling, odd ratios,
+    /// 1 to 5 channels, and a scratch reused across geometries.
+    #[test]
+    fn into_matches_the_reference() {
+        let mut s = 5u32;
+        let mut scratch = ResizeScratch::default();
+        let mut out = vec![0xAAu8; 3];
+        for (w, h, dw, dh) in [
+            (640, 480, 320, 240),
+            (64, 48, 16, 8),
+            (37, 23, 11, 17),
+            (9, 7, 40, 3),
+            (1200, 680, 616, 344),
+            (5, 3, 5, 3),
+            (1, 1, 3, 2),
+        ] {
+            for c in 1..=5 {
+                let src: Vec<u8> = (0..w * h * c)
+                    .map(|_| {
+                        s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                        (s >> 24) as u8
+                    })
+                    .collect();
+                let want = resize_u8_reference(&src, w, h, c, dw, dh).unwrap();
+                resize_bilinear_u8_into(&src, (w, h, c), (dw, dh), &mut scratch, &mut out).unwrap();
+                assert!(out == want, "{w}x{h}x{c} -> {dw}x{dh}");
+                assert!(resize_bilinear_u8(&src, w, h, c, dw, dh).unwrap() == want);
+            }
+        }
+    }
 
     #[test]
     fn identity_size_is_a_copy() {

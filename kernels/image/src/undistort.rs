@@ -249,19 +249,29 @@ impl UndistortMap {
     }
 
     pub fn apply_u8(&self, src: &[u8], c: usize) -> Result<Vec<u8>, ImageError> {
+        let mut out = Vec::new();
+        self.apply_u8_into(src, c, &mut out)?;
+        Ok(out)
+    }
+
+    /// [`UndistortMap::apply_u8`] into `out` (resized to the image; its allocation is reused from
+    /// call to call). Same bytes.
+    pub fn apply_u8_into(&self, src: &[u8], c: usize, out: &mut Vec<u8>) -> Result<(), ImageError> {
+        check_buffer(src.len(), self.width, self.height, c)?;
+        out.clear();
+        out.resize(src.len(), 0);
         match c {
-            1 => self.apply_u8_n::<1>(src),
-            3 => self.apply_u8_n::<3>(src),
-            _ => self.apply_u8_any(src, c),
+            1 => self.apply_u8_n::<1>(src, out),
+            3 => self.apply_u8_3(src, out),
+            _ => *out = self.apply_u8_any(src, c)?,
         }
+        Ok(())
     }
 
     /// [`UndistortMap::apply_u8`] for `C` channels known at compile time (same integer
-    /// arithmetic, same bits; the channel loop unrolls).
-    fn apply_u8_n<const C: usize>(&self, src: &[u8]) -> Result<Vec<u8>, ImageError> {
-        check_buffer(src.len(), self.width, self.height, C)?;
+    /// arithmetic, same bits; the channel loop unrolls). `out` holds zeros.
+    fn apply_u8_n<const C: usize>(&self, src: &[u8], out: &mut [u8]) {
         let round = 1i32 << 14;
-        let mut out = vec![0u8; src.len()];
         let wc = self.width * C;
         for (t, px) in self.taps.iter().zip(out.chunks_exact_mut(C)) {
             if !t.inside {
@@ -281,7 +291,46 @@ impl UndistortMap {
                 px[k] = ((v + round) >> 15).clamp(0, 255) as u8;
             }
         }
-        Ok(out)
+    }
+
+    /// Three channels: on x86-64 the inside pixels go through SSE2 ([`remap3_sse2`]: the same
+    /// integer sums, which are exact, so the same bytes); elsewhere [`Self::apply_u8_n`].
+    /// `out` holds zeros.
+    fn apply_u8_3(&self, src: &[u8], out: &mut [u8]) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            let wc = self.width * 3;
+            for (t, px) in self.taps.iter().zip(out.chunks_exact_mut(3)) {
+                if !t.inside {
+                    if !t.outside {
+                        self.border_px(t, src, 3, px);
+                    }
+                    continue;
+                }
+                let i00 = (t.y0 as usize * self.width + t.x0 as usize) * 3;
+                let wt = self.weights[usize::from(t.frac)];
+                if t.frac == 0 {
+                    // Weights (2^15, 0, 0, 0): the top-left source pixel itself.
+                    px.copy_from_slice(&src[i00..i00 + 3]);
+                } else if let (Some(r0), Some(r1)) =
+                    (src.get(i00..i00 + 8), src.get(i00 + wc..i00 + wc + 8))
+                {
+                    px.copy_from_slice(&remap3_sse2(r0, r1, &wt)[..3]);
+                } else {
+                    // The last pixels of the buffer (an 8-byte load would run past its end).
+                    let (r0, r1) = (&src[i00..i00 + 6], &src[i00 + wc..i00 + wc + 6]);
+                    for k in 0..3 {
+                        let v = wt[0] * i32::from(r0[k])
+                            + wt[1] * i32::from(r0[3 + k])
+                            + wt[2] * i32::from(r1[k])
+                            + wt[3] * i32::from(r1[3 + k]);
+                        px[k] = ((v + (1i32 << 14)) >> 15).clamp(0, 255) as u8;
+                    }
+                }
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        self.apply_u8_n::<3>(src, out);
     }
 
     /// One output pixel whose taps are partly outside the source (those read as 0).
@@ -347,6 +396,42 @@ impl UndistortMap {
     }
 }
 
+/// One inside output pixel of a 3-channel remap: `r0`, `r1` are 8 source bytes from the
+/// top-left tap of the top and bottom rows (pixels `[x0, x0 + 1]` and 2 bytes beyond), `wt` the
+/// fixed-point weights (each below 2^15: the table's only 2^15 is the zero offset, which the
+/// caller copies). Returns the 3 rounded channel values in bytes 0..3.
+///
+/// `_mm_madd_epi16` forms `a * w0 + b * w1` of each channel in exact `i32` arithmetic, so the sum
+/// `w0 tl + w1 tr + w2 bl + w3 br + 2^14 >> 15` equals the scalar one (integer addition is exact
+/// and associative here: at most 255 * 2^15 + 2^14), and `packus` clamps to 0..=255 as `clamp`.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn remap3_sse2(r0: &[u8], r1: &[u8], wt: &[i32; 4]) -> [u8; 4] {
+    use std::arch::x86_64::*;
+    debug_assert!(wt.iter().all(|&w| (-(1 << 15)..1 << 15).contains(&w)));
+    let top: [u8; 8] = [r0[0], r0[1], r0[2], r0[3], r0[4], r0[5], r0[6], r0[7]];
+    let bot: [u8; 8] = [r1[0], r1[1], r1[2], r1[3], r1[4], r1[5], r1[6], r1[7]];
+    let pair = |a: i32, b: i32| (b << 16) | (a & 0xffff);
+    // SAFETY: SSE2 is part of the x86-64 baseline; the two loads read the 8-byte arrays above.
+    let v = unsafe {
+        let z = _mm_setzero_si128();
+        let t16 = _mm_unpacklo_epi8(_mm_loadl_epi64(top.as_ptr().cast()), z);
+        let b16 = _mm_unpacklo_epi8(_mm_loadl_epi64(bot.as_ptr().cast()), z);
+        // [c0 c1 c2 d0 d1 d2 . .] -> [c0 d0 c1 d1 c2 d2 . .] (tap pairs per channel).
+        let t = _mm_unpacklo_epi16(t16, _mm_srli_si128::<6>(t16));
+        let b = _mm_unpacklo_epi16(b16, _mm_srli_si128::<6>(b16));
+        let st = _mm_madd_epi16(t, _mm_set1_epi32(pair(wt[0], wt[1])));
+        let sb = _mm_madd_epi16(b, _mm_set1_epi32(pair(wt[2], wt[3])));
+        let s = _mm_srai_epi32::<15>(_mm_add_epi32(
+            _mm_add_epi32(st, sb),
+            _mm_set1_epi32(1 << 14),
+        ));
+        let p = _mm_packus_epi16(_mm_packs_epi32(s, s), z);
+        _mm_cvtsi128_si32(p)
+    };
+    v.to_le_bytes()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -393,6 +478,63 @@ mod tests {
             assert!(
                 m.taps.iter().any(|t| t.outside) && m.taps.iter().any(|t| !t.inside && !t.outside)
             );
+        }
+    }
+
+    /// Every weight except the zero offset's 2^15 fits the `i16` lanes of the SSE2 remap.
+    #[test]
+    fn nonzero_offset_weights_fit_i16() {
+        let t = weight_table();
+        assert!(t[1..].iter().flatten().all(|&w| i16::try_from(w).is_ok()));
+    }
+
+    /// The reused-buffer path writes every byte (outside pixels included) and gives the reference
+    /// bytes, also for maps whose inside taps reach the last source pixel (the 8-byte-load
+    /// fallback) and a small shift (border, copy and blend pixels).
+    #[test]
+    fn into_reused_buffer_matches_the_general_path() {
+        let k = Intrinsics {
+            fx: 517.3,
+            fy: 516.5,
+            cx: 318.6,
+            cy: 255.3,
+        };
+        let small = Intrinsics {
+            fx: 30.0,
+            fy: 30.0,
+            cx: 8.3,
+            cy: 6.1,
+        };
+        let mild = Distortion {
+            k1: -0.02,
+            p1: 0.001,
+            ..Default::default()
+        };
+        // The last output pixel of the fourth map blends the last 2x2 source pixels.
+        let mut last = UndistortMap::new(small, &Distortion::default(), 17, 13).unwrap();
+        let n = last.taps.len();
+        last.taps[n - 1] = tap(15.3, 11.6, 17, 13);
+        assert!(last.taps[n - 1].inside && last.taps[n - 1].frac != 0);
+        let maps = [
+            UndistortMap::new(k, &TUM, 640, 480).unwrap(),
+            UndistortMap::new(small, &mild, 17, 13).unwrap(),
+            UndistortMap::new(small, &Distortion::default(), 17, 13).unwrap(),
+            last,
+        ];
+        let mut s = 99u32;
+        let mut out = vec![0xABu8; 7];
+        for m in &maps {
+            for c in [1usize, 2, 3] {
+                let src: Vec<u8> = (0..m.width * m.height * c)
+                    .map(|_| {
+                        s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                        (s >> 24) as u8
+                    })
+                    .collect();
+                out.iter_mut().for_each(|v| *v = 0xAB);
+                m.apply_u8_into(&src, c, &mut out).unwrap();
+                assert!(out == m.apply_u8_any(&src, c).unwrap(), "{c} channels");
+            }
         }
     }
 
