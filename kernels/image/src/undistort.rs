@@ -106,6 +106,10 @@ pub struct UndistortMap {
     pub map: Vec<[f32; 2]>,
     /// Per output pixel: the bilinear taps.
     taps: Vec<Tap>,
+    /// Per output pixel, for 3-channel images: the byte offset of the top-left tap and the
+    /// weight pairs `(w0, w1)`, `(w2, w3)` packed as `i16` halves, for inside pixels with a
+    /// non-zero offset whose 8-byte loads stay in the image ([`FAST3_NONE`] otherwise).
+    fast3: Vec<(u32, u32, u32)>,
     /// Fixed-point weights by sub-pixel offset.
     weights: Vec<[i32; 4]>,
 }
@@ -220,12 +224,15 @@ impl UndistortMap {
                 taps.push(tap(su, sv, width, height));
             }
         }
+        let weights = weight_table();
+        let fast3 = fast3_taps(&taps, &weights, width, height);
         Ok(UndistortMap {
             width,
             height,
             map,
             taps,
-            weights: weight_table(),
+            fast3,
+            weights,
         })
     }
 
@@ -258,11 +265,17 @@ impl UndistortMap {
     /// call to call). Same bytes.
     pub fn apply_u8_into(&self, src: &[u8], c: usize, out: &mut Vec<u8>) -> Result<(), ImageError> {
         check_buffer(src.len(), self.width, self.height, c)?;
-        out.clear();
-        out.resize(src.len(), 0);
         match c {
-            1 => self.apply_u8_n::<1>(src, out),
-            3 => self.apply_u8_3(src, out),
+            // Writes every byte: no zero fill needed.
+            3 => {
+                out.resize(src.len(), 0);
+                self.apply_u8_3(src, out);
+            }
+            1 => {
+                out.clear();
+                out.resize(src.len(), 0);
+                self.apply_u8_n::<1>(src, out);
+            }
             _ => *out = self.apply_u8_any(src, c)?,
         }
         Ok(())
@@ -293,31 +306,36 @@ impl UndistortMap {
         }
     }
 
-    /// Three channels: on x86-64 the inside pixels go through SSE2 ([`remap3_sse2`]: the same
-    /// integer sums, which are exact, so the same bytes); elsewhere [`Self::apply_u8_n`].
-    /// `out` holds zeros.
+    /// Three channels, writing every byte of `out`: on x86-64 the inside pixels of
+    /// [`UndistortMap::fast3`] go through SSE2 ([`remap3_sse2`]: the same integer sums, which
+    /// are exact, so the same bytes); elsewhere [`Self::apply_u8_n`].
     fn apply_u8_3(&self, src: &[u8], out: &mut [u8]) {
         #[cfg(target_arch = "x86_64")]
         {
             let wc = self.width * 3;
-            for (t, px) in self.taps.iter().zip(out.chunks_exact_mut(3)) {
-                if !t.inside {
-                    if !t.outside {
-                        self.border_px(t, src, 3, px);
+            let n = self.taps.len();
+            for (i, (t, &(o, w01, w23))) in self.taps.iter().zip(&self.fast3).enumerate() {
+                if o != FAST3_NONE {
+                    let o = o as usize;
+                    let v = remap3_sse2(&src[o..o + 8], &src[o + wc..o + wc + 8], w01, w23);
+                    // A 4-byte store: its last byte is the next pixel's first, which that
+                    // pixel writes next (every branch below writes all its bytes).
+                    if i + 1 < n {
+                        out[i * 3..i * 3 + 4].copy_from_slice(&v);
+                    } else {
+                        out[i * 3..i * 3 + 3].copy_from_slice(&v[..3]);
                     }
                     continue;
                 }
-                let i00 = (t.y0 as usize * self.width + t.x0 as usize) * 3;
-                let wt = self.weights[usize::from(t.frac)];
-                if t.frac == 0 {
-                    // Weights (2^15, 0, 0, 0): the top-left source pixel itself.
-                    px.copy_from_slice(&src[i00..i00 + 3]);
-                } else if let (Some(r0), Some(r1)) =
-                    (src.get(i00..i00 + 8), src.get(i00 + wc..i00 + wc + 8))
-                {
-                    px.copy_from_slice(&remap3_sse2(r0, r1, &wt)[..3]);
+                let px = &mut out[i * 3..i * 3 + 3];
+                if t.outside {
+                    px.fill(0);
+                } else if !t.inside {
+                    px.fill(0);
+                    self.border_px(t, src, 3, px);
                 } else {
-                    // The last pixels of the buffer (an 8-byte load would run past its end).
+                    let i00 = (t.y0 as usize * self.width + t.x0 as usize) * 3;
+                    let wt = self.weights[usize::from(t.frac)];
                     let (r0, r1) = (&src[i00..i00 + 6], &src[i00 + wc..i00 + wc + 6]);
                     for k in 0..3 {
                         let v = wt[0] * i32::from(r0[k])
@@ -330,7 +348,10 @@ impl UndistortMap {
             }
         }
         #[cfg(not(target_arch = "x86_64"))]
-        self.apply_u8_n::<3>(src, out);
+        {
+            out.fill(0);
+            self.apply_u8_n::<3>(src, out);
+        }
     }
 
     /// One output pixel whose taps are partly outside the source (those read as 0).
@@ -396,32 +417,55 @@ impl UndistortMap {
     }
 }
 
+/// [`UndistortMap::fast3`] entry of a pixel that takes the general path.
+const FAST3_NONE: u32 = u32::MAX;
+
+/// The [`UndistortMap::fast3`] entries of `taps` for a `w x h` 3-channel image.
+fn fast3_taps(taps: &[Tap], weights: &[[i32; 4]], w: usize, h: usize) -> Vec<(u32, u32, u32)> {
+    let len = w * h * 3;
+    let pair = |a: i32, b: i32| ((b as u32) << 16) | (a as u32 & 0xffff);
+    taps.iter()
+        .map(|t| {
+            let wt = weights[usize::from(t.frac)];
+            let fits = wt.iter().all(|&v| i16::try_from(v).is_ok());
+            if !(t.inside && t.frac != 0 && fits) {
+                return (FAST3_NONE, 0, 0);
+            }
+            // Inside: x0, y0 >= 0.
+            let o = (t.y0 as usize * w + t.x0 as usize) * 3;
+            if o + w * 3 + 8 <= len && o < FAST3_NONE as usize {
+                (o as u32, pair(wt[0], wt[1]), pair(wt[2], wt[3]))
+            } else {
+                (FAST3_NONE, 0, 0)
+            }
+        })
+        .collect()
+}
+
 /// One inside output pixel of a 3-channel remap: `r0`, `r1` are 8 source bytes from the
-/// top-left tap of the top and bottom rows (pixels `[x0, x0 + 1]` and 2 bytes beyond), `wt` the
-/// fixed-point weights (each below 2^15: the table's only 2^15 is the zero offset, which the
-/// caller copies). Returns the 3 rounded channel values in bytes 0..3.
+/// top-left tap of the top and bottom rows (pixels `[x0, x0 + 1]` and 2 bytes beyond), `w01`,
+/// `w23` the fixed-point weights as `i16` pairs (low half for the left tap). Returns the 3
+/// rounded channel values in bytes 0..3 (byte 3 is meaningless).
 ///
 /// `_mm_madd_epi16` forms `a * w0 + b * w1` of each channel in exact `i32` arithmetic, so the sum
 /// `w0 tl + w1 tr + w2 bl + w3 br + 2^14 >> 15` equals the scalar one (integer addition is exact
 /// and associative here: at most 255 * 2^15 + 2^14), and `packus` clamps to 0..=255 as `clamp`.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
-fn remap3_sse2(r0: &[u8], r1: &[u8], wt: &[i32; 4]) -> [u8; 4] {
+fn remap3_sse2(r0: &[u8], r1: &[u8], w01: u32, w23: u32) -> [u8; 4] {
     use std::arch::x86_64::*;
-    debug_assert!(wt.iter().all(|&w| (-(1 << 15)..1 << 15).contains(&w)));
-    let top: [u8; 8] = [r0[0], r0[1], r0[2], r0[3], r0[4], r0[5], r0[6], r0[7]];
-    let bot: [u8; 8] = [r1[0], r1[1], r1[2], r1[3], r1[4], r1[5], r1[6], r1[7]];
-    let pair = |a: i32, b: i32| (b << 16) | (a & 0xffff);
-    // SAFETY: SSE2 is part of the x86-64 baseline; the two loads read the 8-byte arrays above.
+    let top = u64::from_le_bytes([r0[0], r0[1], r0[2], r0[3], r0[4], r0[5], r0[6], r0[7]]);
+    let bot = u64::from_le_bytes([r1[0], r1[1], r1[2], r1[3], r1[4], r1[5], r1[6], r1[7]]);
+    // SAFETY: SSE2 is part of the x86-64 baseline; no memory is accessed.
     let v = unsafe {
         let z = _mm_setzero_si128();
-        let t16 = _mm_unpacklo_epi8(_mm_loadl_epi64(top.as_ptr().cast()), z);
-        let b16 = _mm_unpacklo_epi8(_mm_loadl_epi64(bot.as_ptr().cast()), z);
+        let t16 = _mm_unpacklo_epi8(_mm_cvtsi64_si128(top as i64), z);
+        let b16 = _mm_unpacklo_epi8(_mm_cvtsi64_si128(bot as i64), z);
         // [c0 c1 c2 d0 d1 d2 . .] -> [c0 d0 c1 d1 c2 d2 . .] (tap pairs per channel).
         let t = _mm_unpacklo_epi16(t16, _mm_srli_si128::<6>(t16));
         let b = _mm_unpacklo_epi16(b16, _mm_srli_si128::<6>(b16));
-        let st = _mm_madd_epi16(t, _mm_set1_epi32(pair(wt[0], wt[1])));
-        let sb = _mm_madd_epi16(b, _mm_set1_epi32(pair(wt[2], wt[3])));
+        let st = _mm_madd_epi16(t, _mm_set1_epi32(w01 as i32));
+        let sb = _mm_madd_epi16(b, _mm_set1_epi32(w23 as i32));
         let s = _mm_srai_epi32::<15>(_mm_add_epi32(
             _mm_add_epi32(st, sb),
             _mm_set1_epi32(1 << 14),
