@@ -18,8 +18,8 @@
 use std::sync::Arc;
 
 use hislam_image::{
-    Distortion, Intrinsics, RES_PIXELS, UndistortMap, crop_border, crop_intrinsics,
-    resize_bilinear_u8, resize_nearest_f32, scale_intrinsics, target_size,
+    Distortion, Intrinsics, RES_PIXELS, ResizeScratch, UndistortMap, crop_border, crop_intrinsics,
+    resize_bilinear_u8_into, resize_nearest_f32, scale_intrinsics, target_size,
 };
 use hislam_msgs::{Camera, Frame, ImageF32, ImageRgb8, Message, MsgType, Payload};
 use hislam_runtime::{
@@ -88,6 +88,10 @@ pub struct Preprocess {
     plan: Option<Plan>,
     /// Depth maps received before the first frame, in arrival order.
     pending: Vec<Message>,
+    /// The undistorted frame (allocation reused from frame to frame).
+    undist: Vec<u8>,
+    /// Taps and row buffer of the resize, kept between frames.
+    resize: ResizeScratch,
 }
 
 impl Preprocess {
@@ -111,6 +115,8 @@ impl Preprocess {
             params,
             plan: None,
             pending: Vec::new(),
+            undist: Vec::new(),
+            resize: ResizeScratch::default(),
         })
     }
 
@@ -266,11 +272,11 @@ impl Actor for Preprocess {
         };
         let err = |e: hislam_image::ImageError| ActorError::input(port, e.to_string());
         let (w0, h0) = (f.image.width as usize, f.image.height as usize);
-        let undist;
         let src: &[u8] = match &plan.map {
             Some(m) => {
-                undist = m.apply_u8(&f.image.data, 3).map_err(err)?;
-                &undist
+                m.apply_u8_into(&f.image.data, 3, &mut self.undist)
+                    .map_err(err)?;
+                &self.undist
             }
             None => &f.image.data,
         };
@@ -287,7 +293,10 @@ impl Actor for Preprocess {
         let data = if (ow, oh) == (cw, ch) {
             cropped.to_vec()
         } else {
-            resize_bilinear_u8(cropped, cw, ch, 3, ow, oh).map_err(err)?
+            let mut out = Vec::new();
+            resize_bilinear_u8_into(cropped, (cw, ch, 3), (ow, oh), &mut self.resize, &mut out)
+                .map_err(err)?;
+            out
         };
         let out = Frame {
             image: ImageRgb8 {

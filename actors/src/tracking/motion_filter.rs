@@ -177,6 +177,133 @@ fn padded_with_gradients(a: &Gray, pad: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>)
     (v, gx, gy)
 }
 
+/// `floor(x)` for finite `x` of magnitude below 2^23 (every such `f32` with a fraction), through
+/// an integer truncation instead of the `floorf` call that baseline x86-64 (no SSE4.1) compiles
+/// `f32::floor` to. Same value and sign as `x.floor()` (-0.0 stays -0.0); `None` outside that
+/// range and for NaN, where the caller falls back to `f32::floor`.
+#[inline(always)]
+fn floor_small(x: f32) -> Option<(f32, isize)> {
+    if x.abs() < 8_388_608.0 {
+        let t = x as i32;
+        let (t, f) = if (t as f32) > x {
+            (t - 1, (t - 1) as f32)
+        } else {
+            (t, t as f32)
+        };
+        Some((f.copysign(x), t as isize))
+    } else {
+        None
+    }
+}
+
+/// [`Gray::sample`] of one image through a copy padded by `pad` border-clamped pixels on every
+/// side: a sample whose four taps lie in the padded grid reads them without clamping (the padded
+/// values are those [`Gray::at`] returns there), any other falls back to [`Gray::sample`]. Same
+/// expressions in the same order, same bits.
+struct PaddedSampler<'a> {
+    img: &'a Gray,
+    pad: isize,
+    /// Padded width and height (pixels).
+    pw: isize,
+    ph: isize,
+    data: Vec<f32>,
+}
+
+impl<'a> PaddedSampler<'a> {
+    fn new(img: &'a Gray, pad: usize) -> PaddedSampler<'a> {
+        let (pw, ph) = (img.w + 2 * pad, img.h + 2 * pad);
+        let p = pad as isize;
+        let mut data = Vec::with_capacity(pw * ph);
+        for y in 0..ph as isize {
+            for x in 0..pw as isize {
+                data.push(img.at(x - p, y - p));
+            }
+        }
+        PaddedSampler {
+            img,
+            pad: p,
+            pw: pw as isize,
+            ph: ph as isize,
+            data,
+        }
+    }
+
+    #[inline(always)]
+    fn sample(&self, x: f32, y: f32) -> f32 {
+        if let (Some((x0, xi)), Some((y0, yi))) = (floor_small(x), floor_small(y)) {
+            let (px, py) = (xi + self.pad, yi + self.pad);
+            if px >= 0 && py >= 0 && px + 1 < self.pw && py + 1 < self.ph {
+                let (ax, ay) = (x - x0, y - y0);
+                let k = (py * self.pw + px) as usize;
+                let pw = self.pw as usize;
+                let d = &self.data[k..k + pw + 2];
+                let a = d[0] * (1.0 - ax) + d[1] * ax;
+                let b = d[pw] * (1.0 - ax) + d[pw + 1] * ax;
+                return a * (1.0 - ay) + b * ay;
+            }
+        }
+        self.img.sample(x, y)
+    }
+
+    /// Calls `visit(dx, dy, sample)` for the `(2r + 1)²` samples at `(x + dx + f0, y + dy + f1)`,
+    /// `dy` outer and `dx` inner (the order of the LK sums), each the bits of [`Self::sample`].
+    /// The sample columns share their floor and weight along a column (`(x + dx) as f32 + f0`
+    /// does not depend on `dy`), so they are computed once per column and row when the whole
+    /// window lies in the padded grid.
+    #[inline(always)]
+    fn window(
+        &self,
+        x: usize,
+        y: usize,
+        r: isize,
+        f: [f32; 2],
+        mut visit: impl FnMut(isize, isize, f32),
+    ) {
+        const N: usize = 16;
+        let n = (2 * r + 1) as usize;
+        if n <= N {
+            let axis = |c: usize, f: f32, lim: isize, out: &mut [(usize, f32, f32); N]| -> bool {
+                for (i, o) in out[..n].iter_mut().enumerate() {
+                    let s = (c as isize + i as isize - r) as f32 + f;
+                    let Some((s0, si)) = floor_small(s) else {
+                        return false;
+                    };
+                    let p = si + self.pad;
+                    if p < 0 || p + 1 >= lim {
+                        return false;
+                    }
+                    let a = s - s0;
+                    *o = (p as usize, a, 1.0 - a);
+                }
+                true
+            };
+            let mut cx = [(0usize, 0f32, 0f32); N];
+            let mut cy = [(0usize, 0f32, 0f32); N];
+            if axis(x, f[0], self.pw, &mut cx) && axis(y, f[1], self.ph, &mut cy) {
+                let pw = self.pw as usize;
+                for (j, &(py, ay, ay1)) in cy[..n].iter().enumerate() {
+                    let (r0, r1) = (
+                        &self.data[py * pw..(py + 1) * pw],
+                        &self.data[(py + 1) * pw..(py + 2) * pw],
+                    );
+                    for (i, &(px, ax, ax1)) in cx[..n].iter().enumerate() {
+                        let a = r0[px] * ax1 + r0[px + 1] * ax;
+                        let b = r1[px] * ax1 + r1[px + 1] * ax;
+                        visit(i as isize - r, j as isize - r, a * ay1 + b * ay);
+                    }
+                }
+                return;
+            }
+        }
+        for dy in -r..=r {
+            for dx in -r..=r {
+                let (xx, yy) = (x as isize + dx, y as isize + dy);
+                visit(dx, dy, self.sample(xx as f32 + f[0], yy as f32 + f[1]));
+            }
+        }
+    }
+}
+
 /// Dense pyramidal LK flow from `a` to `b` (same size); returns the mean flow magnitude (coarse
 /// pixels of `a`) over well-conditioned pixels, and their count.
 pub fn mean_flow(a: &Gray, b: &Gray, levels: usize, iters: usize, radius: usize) -> (f64, usize) {
@@ -198,6 +325,9 @@ pub fn mean_flow(a: &Gray, b: &Gray, levels: usize, iters: usize, radius: usize)
     for l in (0..pa.len()).rev() {
         let (ia, ib) = (&pa[l], &pb[l]);
         let (va, gxa, gya) = padded_with_gradients(ia, radius);
+        // Flow steps are clamped to 2 px per iteration: a margin of radius + 8 keeps nearly
+        // every sample on the fast path.
+        let sb = PaddedSampler::new(ib, radius + 8);
         let pw = ia.w + 2 * radius;
         // Index of window sample (dx, dy) of pixel (x, y) in the padded arrays.
         let at = |x: usize, y: usize, dx: isize, dy: isize| {
@@ -231,15 +361,12 @@ pub fn mean_flow(a: &Gray, b: &Gray, levels: usize, iters: usize, radius: usize)
                 if min_eig > 1e-5 && det > 0.0 {
                     for _ in 0..iters {
                         let (mut bx, mut by) = (0.0f32, 0.0f32);
-                        for dy in -r..=r {
-                            for dx in -r..=r {
-                                let (xx, yy) = (x as isize + dx, y as isize + dy);
-                                let k = at(x, y, dx, dy);
-                                let e = ib.sample(xx as f32 + f[0], yy as f32 + f[1]) - va[k];
-                                bx += gxa[k] * e;
-                                by += gya[k] * e;
-                            }
-                        }
+                        sb.window(x, y, r, f, |dx, dy, s| {
+                            let k = at(x, y, dx, dy);
+                            let e = s - va[k];
+                            bx += gxa[k] * e;
+                            by += gya[k] * e;
+                        });
                         let du = -(syy * bx - sxy * by) / det;
                         let dv = -(sxx * by - sxy * bx) / det;
                         f[0] += du.clamp(-2.0, 2.0);
@@ -256,14 +383,9 @@ pub fn mean_flow(a: &Gray, b: &Gray, levels: usize, iters: usize, radius: usize)
                             && tx <= (ia.w - 1) as f32
                             && ty <= (ia.h - 1) as f32;
                         let mut sad = 0.0f32;
-                        for dy in -r..=r {
-                            for dx in -r..=r {
-                                let (xx, yy) = (x as isize + dx, y as isize + dy);
-                                sad += (ib.sample(xx as f32 + f[0], yy as f32 + f[1])
-                                    - va[at(x, y, dx, dy)])
-                                .abs();
-                            }
-                        }
+                        sb.window(x, y, r, f, |dx, dy, s| {
+                            sad += (s - va[at(x, y, dx, dy)]).abs();
+                        });
                         let n = ((2 * r + 1) * (2 * r + 1)) as f32;
                         if inside && sad / n < MAX_RESIDUAL {
                             sum += ((f[0] * f[0] + f[1] * f[1]) as f64).sqrt();
@@ -697,6 +819,91 @@ mod tests {
             min_sharpness: 0.0,
             ..MotionFilterParams::default()
         }
+    }
+
+    /// The integer floor and the padded sampler give `f32::floor` and `Gray::sample` bit for bit,
+    /// inside, near and far outside the image, at -0.0, integers, and huge or non-finite values.
+    #[test]
+    fn padded_sampler_matches_gray_sample_bit_for_bit() {
+        let g = gray(&textured(3, 1.5, -2.0, false));
+        let sb = PaddedSampler::new(&g, 3);
+        let mut s = 12345u32;
+        let mut rnd = || {
+            s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            (s >> 8) as f32 / (1u32 << 24) as f32
+        };
+        let mut xs: Vec<f32> = vec![
+            0.0,
+            -0.0,
+            -1e-30,
+            1e-30,
+            -0.5,
+            -1.0,
+            -3.0,
+            -3.000_001,
+            -4.0,
+            2.0,
+            8_388_607.5,
+            8_388_608.0,
+            -8_388_609.0,
+            1e30,
+            -1e30,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+            (g.w - 1) as f32,
+            g.w as f32 + 1.999,
+            g.w as f32 + 2.0,
+        ];
+        for _ in 0..4000 {
+            xs.push((rnd() - 0.2) * 1.4 * g.w as f32);
+        }
+        for &x in &xs {
+            if let Some((f, i)) = floor_small(x) {
+                assert_eq!(f.to_bits(), x.floor().to_bits(), "{x}");
+                assert_eq!(i, x.floor() as isize, "{x}");
+            } else {
+                assert!(!(x.abs() < 8_388_608.0), "{x}");
+            }
+        }
+        // `Gray::sample` itself overflows `isize` (debug builds panic) on huge coordinates.
+        xs.retain(|x| !(x.abs() > 1e15));
+        for (n, &x) in xs.iter().enumerate() {
+            let y = xs[(n * 7 + 3) % xs.len()] * g.h as f32 / g.w as f32;
+            for (u, v) in [(x, y), (y, x), (x, x * 0.5)] {
+                assert_eq!(
+                    sb.sample(u, v).to_bits(),
+                    g.sample(u, v).to_bits(),
+                    "{u} {v}"
+                );
+            }
+        }
+        // Windows (radius 0 to 8: the last takes the per-sample path) at every pixel, with
+        // displacements that keep them inside, push them across the padded border, or are huge.
+        let mut seen = 0usize;
+        for r in [0isize, 1, 2, 3, 8] {
+            for y in 0..g.h {
+                for x in 0..g.w {
+                    let n = (y * g.w + x) * 7 % xs.len();
+                    let f = [xs[n] * 0.1, xs[(n + 5) % xs.len()] * 0.07];
+                    let mut got = Vec::new();
+                    sb.window(x, y, r, f, |dx, dy, s| got.push((dx, dy, s.to_bits())));
+                    let mut want = Vec::new();
+                    for dy in -r..=r {
+                        for dx in -r..=r {
+                            let (u, v) = (
+                                (x as isize + dx) as f32 + f[0],
+                                (y as isize + dy) as f32 + f[1],
+                            );
+                            want.push((dx, dy, g.sample(u, v).to_bits()));
+                        }
+                    }
+                    assert_eq!(got, want, "{x} {y} {r} {f:?}");
+                    seen += got.len();
+                }
+            }
+        }
+        assert!(seen > 0);
     }
 
     /// The precomputed-gradient LK gives the reference's bits (real frames and a shift).
