@@ -191,7 +191,7 @@ pub fn resize_bilinear_u8_into(
     // The same code with the channel count as a constant (the inner loops unroll).
     match c {
         1 => horizontal::<1>(src, w, dw, scratch),
-        3 => horizontal::<3>(src, w, dw, scratch),
+        3 => horizontal3(src, w, dw, scratch),
         4 => horizontal::<4>(src, w, dw, scratch),
         _ => horizontal_any(src, w, c, dw, scratch),
     }
@@ -224,6 +224,50 @@ fn horizontal<const C: usize>(src: &[u8], w: usize, dw: usize, s: &mut ResizeScr
             }
         }
     }
+}
+
+/// Horizontal pass of the used rows, 3 channels: on x86-64 a destination pixel whose taps are
+/// adjacent source pixels goes through SSE2 (`_mm_madd_epi16` of the tap pairs: exact `i32`
+/// products and sums of values below 2^8 and weights at most 2^11, so the same integers), its four
+/// `i32` lanes stored at once (the fourth is the next pixel's first channel, written next).
+fn horizontal3(src: &[u8], w: usize, dw: usize, s: &mut ResizeScratch) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::*;
+        let n = dw * 3;
+        for (y, (drow, &used)) in s.rows.chunks_exact_mut(n).zip(&s.used).enumerate() {
+            if !used {
+                continue;
+            }
+            let srow = &src[y * w * 3..(y + 1) * w * 3];
+            for (j, &(o0, o1, a0, a1)) in s.xs.iter().enumerate() {
+                if o1 == o0 + 3 && o0 + 8 <= srow.len() && j + 1 < dw {
+                    let b = &srow[o0..o0 + 8];
+                    let v = u64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]);
+                    let wp = ((a1 as u32) << 16) | (a0 as u32 & 0xffff);
+                    let d = &mut drow[j * 3..j * 3 + 4];
+                    // SAFETY: SSE2 is part of the x86-64 baseline; the store writes the
+                    // bounds-checked 4-element slice `d`.
+                    unsafe {
+                        let v16 =
+                            _mm_unpacklo_epi8(_mm_cvtsi64_si128(v as i64), _mm_setzero_si128());
+                        // [c0 c1 c2 d0 d1 d2 . .] -> [c0 d0 c1 d1 c2 d2 . .].
+                        let t = _mm_unpacklo_epi16(v16, _mm_srli_si128::<6>(v16));
+                        let r = _mm_madd_epi16(t, _mm_set1_epi32(wp as i32));
+                        _mm_storeu_si128(d.as_mut_ptr().cast(), r);
+                    }
+                } else {
+                    let (s0, s1) = (&srow[o0..o0 + 3], &srow[o1..o1 + 3]);
+                    let d = &mut drow[j * 3..j * 3 + 3];
+                    for k in 0..3 {
+                        d[k] = i32::from(s0[k]) * a0 + i32::from(s1[k]) * a1;
+                    }
+                }
+            }
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    horizontal::<3>(src, w, dw, s);
 }
 
 /// Horizontal pass of the used rows, any channel count.
