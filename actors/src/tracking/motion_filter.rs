@@ -863,11 +863,11 @@ mod tests {
                 assert_eq!(f.to_bits(), x.floor().to_bits(), "{x}");
                 assert_eq!(i, x.floor() as isize, "{x}");
             } else {
-                assert!(!(x.abs() < 8_388_608.0), "{x}");
+                assert!(x.is_nan() || x.abs() >= 8_388_608.0, "{x}");
             }
         }
         // `Gray::sample` itself overflows `isize` (debug builds panic) on huge coordinates.
-        xs.retain(|x| !(x.abs() > 1e15));
+        xs.retain(|x| x.is_nan() || x.abs() <= 1e15);
         for (n, &x) in xs.iter().enumerate() {
             let y = xs[(n * 7 + 3) % xs.len()] * g.h as f32 / g.w as f32;
             for (u, v) in [(x, y), (y, x), (x, x * 0.5)] {
