@@ -80,23 +80,32 @@ pub fn frame_distance_dir(grid: &Grid, ti: &Se3, tj: &Se3, disp_i: &[f32], beta:
     let (r, t) = (g.rot_mat(), g.trans());
     let [fx, fy, cx, cy] = grid.intr;
     let (mut num, mut den) = (0.0, 0.0);
-    for k in 0..grid.hw() {
-        let (u, v) = ((k % grid.w) as f64, (k / grid.w) as f64);
-        let x0 = Vector3::new((u - cx) / fx, (v - cy) / fy, 1.0);
-        let d = disp_i[k] as f64;
-        let xf = r * x0 + t * d;
-        let xt = x0 + t * d;
-        if xf.z > 0.25 {
-            let f =
-                ((fx * xf.x / xf.z + cx - u).powi(2) + (fy * xf.y / xf.z + cy - v).powi(2)).sqrt();
-            num += beta * f;
-            den += beta;
-        }
-        if xt.z > 0.25 {
-            let f =
-                ((fx * xt.x / xt.z + cx - u).powi(2) + (fy * xt.y / xt.z + cy - v).powi(2)).sqrt();
-            num += (1.0 - beta) * f;
-            den += 1.0 - beta;
+    // The normalised coordinates per column and row (the same divisions as per pixel), and the
+    // pixels visited row by row in index order (no integer division per pixel): the same
+    // operations on the same values, so the same bits.
+    let xn: Vec<f64> = (0..grid.w).map(|u| (u as f64 - cx) / fx).collect();
+    for vi in 0..grid.h {
+        let row = &disp_i[vi * grid.w..(vi + 1) * grid.w];
+        let v = vi as f64;
+        let yn = (v - cy) / fy;
+        for (u, (&xu, &di)) in xn.iter().zip(row).enumerate() {
+            let u = u as f64;
+            let x0 = Vector3::new(xu, yn, 1.0);
+            let d = di as f64;
+            let xf = r * x0 + t * d;
+            let xt = x0 + t * d;
+            if xf.z > 0.25 {
+                let f = ((fx * xf.x / xf.z + cx - u).powi(2) + (fy * xf.y / xf.z + cy - v).powi(2))
+                    .sqrt();
+                num += beta * f;
+                den += beta;
+            }
+            if xt.z > 0.25 {
+                let f = ((fx * xt.x / xt.z + cx - u).powi(2) + (fy * xt.y / xt.z + cy - v).powi(2))
+                    .sqrt();
+                num += (1.0 - beta) * f;
+                den += 1.0 - beta;
+            }
         }
     }
     if den / (grid.hw() as f64) < 0.75 {
@@ -294,6 +303,73 @@ mod tests {
             frame_distance_dir(&g, &s2[0].pose, &s2[1].pose, &s2[0].disp, 0.3),
             1000.0
         );
+    }
+
+    /// The per-pixel formulation of `frame_distance_dir` before the row-wise loop (reference).
+    fn frame_distance_dir_reference(
+        grid: &Grid,
+        ti: &Se3,
+        tj: &Se3,
+        disp_i: &[f32],
+        beta: f64,
+    ) -> f64 {
+        let g = tj.compose(&ti.inverse());
+        let (r, t) = (g.rot_mat(), g.trans());
+        let [fx, fy, cx, cy] = grid.intr;
+        let (mut num, mut den) = (0.0, 0.0);
+        for k in 0..grid.hw() {
+            let (u, v) = ((k % grid.w) as f64, (k / grid.w) as f64);
+            let x0 = Vector3::new((u - cx) / fx, (v - cy) / fy, 1.0);
+            let d = disp_i[k] as f64;
+            let xf = r * x0 + t * d;
+            let xt = x0 + t * d;
+            if xf.z > 0.25 {
+                let f = ((fx * xf.x / xf.z + cx - u).powi(2) + (fy * xf.y / xf.z + cy - v).powi(2))
+                    .sqrt();
+                num += beta * f;
+                den += beta;
+            }
+            if xt.z > 0.25 {
+                let f = ((fx * xt.x / xt.z + cx - u).powi(2) + (fy * xt.y / xt.z + cy - v).powi(2))
+                    .sqrt();
+                num += (1.0 - beta) * f;
+                den += 1.0 - beta;
+            }
+        }
+        if den / (grid.hw() as f64) < 0.75 {
+            1000.0
+        } else {
+            num / den
+        }
+    }
+
+    #[test]
+    fn frame_distance_dir_matches_per_pixel_reference_bit_for_bit() {
+        let g = Grid {
+            h: 7,
+            w: 11,
+            intr: [9.7, 10.3, 5.1, 3.4],
+        };
+        let mut st = 0x1234_5678_9abc_def0u64;
+        let mut rnd = || {
+            st = st
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            (st >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut finite = 0;
+        for case in 0..40 {
+            let xi: [f64; 6] = std::array::from_fn(|_| (rnd() - 0.5) * 0.6);
+            let xj: [f64; 6] = std::array::from_fn(|_| (rnd() - 0.5) * 0.6);
+            let (ti, tj) = (Se3::exp(&xi), Se3::exp(&xj));
+            let disp: Vec<f32> = (0..g.hw()).map(|_| (rnd() * 2.0 - 0.2) as f32).collect();
+            let beta = [0.3, 0.0, 1.0, 0.77][case % 4];
+            let want = frame_distance_dir_reference(&g, &ti, &tj, &disp, beta);
+            let got = frame_distance_dir(&g, &ti, &tj, &disp, beta);
+            assert_eq!(got.to_bits(), want.to_bits(), "case {case}: {got} vs {want}");
+            finite += usize::from(got < 1000.0);
+        }
+        assert!(finite > 20, "{finite} of 40 cases with enough valid pixels");
     }
 
     #[test]

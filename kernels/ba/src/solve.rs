@@ -286,23 +286,13 @@ pub(crate) fn reduced_system(lin: &Linearization) -> (Vec<f64>, Vec<f64>) {
             }
             for bb in a..m {
                 let eb = &sb.e[bb * hw * 6..(bb + 1) * hw * 6];
-                let mut blk = [[0.0f64; 6]; 6];
-                for px in 0..hw {
-                    let qa = q[px];
-                    if qa == 0.0 {
-                        continue;
-                    }
-                    let va = &ea[px * 6..px * 6 + 6];
-                    let vb = &eb[px * 6..px * 6 + 6];
-                    // Diagonal slot blocks are symmetric: upper triangle only.
-                    let lo = usize::from(a == bb);
-                    for r in 0..6 {
-                        let f = va[r] * qa;
-                        for c in (r * lo)..6 {
-                            blk[r][c] += f * vb[c];
-                        }
-                    }
-                }
+                // Diagonal slot blocks are symmetric: upper triangle only. Two loops with constant
+                // bounds (unrolled); each entry gets the same products in pixel order.
+                let mut blk = if a == bb {
+                    schur_block::<true>(&q, ea, eb)
+                } else {
+                    schur_block::<false>(&q, ea, eb)
+                };
                 if a == bb {
                     for r in 1..6 {
                         for c in 0..r {
@@ -323,6 +313,30 @@ pub(crate) fn reduced_system(lin: &Linearization) -> (Vec<f64>, Vec<f64>) {
         }
     }
     (s, rhs)
+}
+
+/// `Σ_px q[px] e_a[px] e_b[px]ᵀ` over the pixels with `q != 0` (6x6, accumulated in pixel order,
+/// each term `(e_a[r] q) e_b[c]`); with `UPPER` only the entries `c >= r`.
+#[inline(always)]
+fn schur_block<const UPPER: bool>(q: &[f64], ea: &[f64], eb: &[f64]) -> [[f64; 6]; 6] {
+    let mut blk = [[0.0f64; 6]; 6];
+    for ((&qa, va), vb) in q
+        .iter()
+        .zip(ea.chunks_exact(6))
+        .zip(eb.chunks_exact(6))
+    {
+        if qa == 0.0 {
+            continue;
+        }
+        for r in 0..6 {
+            let f = va[r] * qa;
+            let lo = if UPPER { r } else { 0 };
+            for c in lo..6 {
+                blk[r][c] += f * vb[c];
+            }
+        }
+    }
+    blk
 }
 
 /// Solves the damped reduced system `(S + diag(ε + λ diag S)) Δξ = rhs` by dense Cholesky.

@@ -213,12 +213,14 @@ impl SourceTemplates {
                 continue;
             }
             let lev = &src.levels[l];
-            let tpls = (0..h * w)
-                .map(|k| {
-                    let (fu, fv) = (8 * (k % w), 8 * (k / w));
-                    Template::at_integer(lev, (fu >> l) as isize, (fv >> l) as isize, r)
-                })
-                .collect();
+            // Filled in place: `Template::at_integer` per pixel zeroed a ~1 kB temporary and moved
+            // it into the vector (same templates, `Template::fill_integer` writes every field).
+            let mut tpls = Vec::with_capacity(h * w);
+            tpls.resize_with(h * w, || Template::empty(r));
+            for (k, t) in tpls.iter_mut().enumerate() {
+                let (fu, fv) = (8 * (k % w), 8 * (k / w));
+                t.fill_integer(lev, (fu >> l) as isize, (fv >> l) as isize, r);
+            }
             sets.push((l, r, tpls));
         }
         Ok(Self {

@@ -555,7 +555,77 @@ fn moments_at<const N: usize, const C: usize, const W1: usize, const AW: usize>(
         }
         return moments_n::<N>(img, ix, iy, ax, ay, a, b);
     }
-    moments_border(img, ix, iy, ax, ay, N, a, b)
+    moments_border_n::<N, C>(img, ix, iy, ax, ay, a, b)
+}
+
+/// [`moments_border`] for the matcher's patch side `N` (`C = ceil(N / 4)` vectors per row): the
+/// same clamped taps, the same 4-weight formula on [`F4`] lanes and the same raster-order sums,
+/// with every loop bound a constant (unrolled, no zeroed buffers, one bounds check per weight
+/// patch), so the same bits.
+#[inline(never)]
+#[allow(clippy::too_many_arguments)]
+fn moments_border_n<const N: usize, const C: usize>(
+    img: &GrayImage,
+    ix: isize,
+    iy: isize,
+    ax: f32,
+    ay: f32,
+    a: &[f32],
+    b: &[f32],
+) -> [f32; 4] {
+    debug_assert!(N <= 2 * MAX_R + 1 && C == N.div_ceil(4));
+    let (w00, w10, w01, w11) = (
+        (1.0 - ax) * (1.0 - ay),
+        ax * (1.0 - ay),
+        (1.0 - ax) * ay,
+        ax * ay,
+    );
+    let (w, h) = (img.width as isize, img.height as isize);
+    // Clamped column indices and row offsets of the `N + 1` taps per axis (`clamped_axes`).
+    let cols: [usize; 2 * MAX_R + 2] =
+        std::array::from_fn(|k| (ix + k as isize).clamp(0, w - 1) as usize);
+    let rows: [usize; 2 * MAX_R + 2] =
+        std::array::from_fn(|k| (iy + k as isize).clamp(0, h - 1) as usize * img.width);
+    let d = &img.data;
+    // The clamped rows gathered once (columns past `N` are zero; they only reach the discarded
+    // lanes).
+    let g: [[f32; 16]; 2 * MAX_R + 2] = std::array::from_fn(|j| {
+        if j <= N {
+            let r = rows[j];
+            std::array::from_fn(|i| if i <= N { d[r + cols[i]] } else { 0.0 })
+        } else {
+            [0.0; 16]
+        }
+    });
+    let (a, b) = (&a[..N * N], &b[..N * N]);
+    let (v00, v10, v01, v11) = (
+        F4::splat(w00),
+        F4::splat(w10),
+        F4::splat(w01),
+        F4::splat(w11),
+    );
+    let (mut s, mut s2, mut sa, mut sb) = (0.0f32, 0.0f32, 0.0f32, 0.0f32);
+    for j in 0..N {
+        let (g0, g1) = (&g[j], &g[j + 1]);
+        let mut row = [[0.0f32; 4]; C];
+        for (c, out) in row.iter_mut().enumerate() {
+            let o = 4 * c;
+            *out = v00
+                .mul(F4::load(g0, o))
+                .add(v10.mul(F4::load(g0, o + 1)))
+                .add(v01.mul(F4::load(g1, o)))
+                .add(v11.mul(F4::load(g1, o + 1)))
+                .lanes();
+        }
+        let (aj, bj) = (&a[j * N..j * N + N], &b[j * N..j * N + N]);
+        for (i, &p) in row.as_flattened()[..N].iter().enumerate() {
+            s += p;
+            s2 += p * p;
+            sa += aj[i] * p;
+            sb += bj[i] * p;
+        }
+    }
+    [s, s2, sa, sb]
 }
 
 /// [`patch_moments`] for the other radii (no wide path).
@@ -1528,7 +1598,7 @@ mod tests {
             .map(|k| ((k * 11) % 13) as f32 * 0.07 - 0.4)
             .collect();
         let mut border = 0;
-        for r in [1usize, 2, 4, 6, 12, 15] {
+        for r in [1usize, 2, 3, 4, 6, 12, 15] {
             let n = 2 * r + 1;
             for k in 0..120 {
                 let x = -6.3 + (k % 12) as f32 * 3.01;
