@@ -582,21 +582,20 @@ fn moments_border_n<const N: usize, const C: usize>(
     );
     let (w, h) = (img.width as isize, img.height as isize);
     // Clamped column indices and row offsets of the `N + 1` taps per axis (`clamped_axes`).
-    let cols: [usize; 2 * MAX_R + 2] =
-        std::array::from_fn(|k| (ix + k as isize).clamp(0, w - 1) as usize);
-    let rows: [usize; 2 * MAX_R + 2] =
-        std::array::from_fn(|k| (iy + k as isize).clamp(0, h - 1) as usize * img.width);
+    let (mut cols, mut rows) = ([0usize; 2 * MAX_R + 2], [0usize; 2 * MAX_R + 2]);
+    for k in 0..=N {
+        cols[k] = (ix + k as isize).clamp(0, w - 1) as usize;
+        rows[k] = (iy + k as isize).clamp(0, h - 1) as usize * img.width;
+    }
     let d = &img.data;
     // The clamped rows gathered once (columns past `N` are zero; they only reach the discarded
     // lanes).
-    let g: [[f32; 16]; 2 * MAX_R + 2] = std::array::from_fn(|j| {
-        if j <= N {
-            let r = rows[j];
-            std::array::from_fn(|i| if i <= N { d[r + cols[i]] } else { 0.0 })
-        } else {
-            [0.0; 16]
+    let mut g = [[0.0f32; 16]; 2 * MAX_R + 2];
+    for (gk, &r) in g.iter_mut().zip(&rows).take(N + 1) {
+        for (gi, &c) in gk.iter_mut().zip(&cols).take(N + 1) {
+            *gi = d[r + c];
         }
-    });
+    }
     let (a, b) = (&a[..N * N], &b[..N * N]);
     let (v00, v10, v01, v11) = (
         F4::splat(w00),
