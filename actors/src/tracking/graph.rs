@@ -366,7 +366,11 @@ mod tests {
             let beta = [0.3, 0.0, 1.0, 0.77][case % 4];
             let want = frame_distance_dir_reference(&g, &ti, &tj, &disp, beta);
             let got = frame_distance_dir(&g, &ti, &tj, &disp, beta);
-            assert_eq!(got.to_bits(), want.to_bits(), "case {case}: {got} vs {want}");
+            assert_eq!(
+                got.to_bits(),
+                want.to_bits(),
+                "case {case}: {got} vs {want}"
+            );
             finite += usize::from(got < 1000.0);
         }
         assert!(finite > 20, "{finite} of 40 cases with enough valid pixels");

@@ -320,11 +320,7 @@ pub(crate) fn reduced_system(lin: &Linearization) -> (Vec<f64>, Vec<f64>) {
 #[inline(always)]
 fn schur_block<const UPPER: bool>(q: &[f64], ea: &[f64], eb: &[f64]) -> [[f64; 6]; 6] {
     let mut blk = [[0.0f64; 6]; 6];
-    for ((&qa, va), vb) in q
-        .iter()
-        .zip(ea.chunks_exact(6))
-        .zip(eb.chunks_exact(6))
-    {
+    for ((&qa, va), vb) in q.iter().zip(ea.chunks_exact(6)).zip(eb.chunks_exact(6)) {
         if qa == 0.0 {
             continue;
         }
@@ -406,4 +402,60 @@ pub(crate) fn depth_update(sb: &SourceBlock, dxi: &[f64], hw: usize, skip_first:
         out.push(inv_c(sb.c[px]) * acc);
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The Schur block loop before [`schur_block`] (one loop with a run-time lower bound).
+    fn schur_block_reference(q: &[f64], ea: &[f64], eb: &[f64], diag: bool) -> [[f64; 6]; 6] {
+        let mut blk = [[0.0f64; 6]; 6];
+        for px in 0..q.len() {
+            let qa = q[px];
+            if qa == 0.0 {
+                continue;
+            }
+            let va = &ea[px * 6..px * 6 + 6];
+            let vb = &eb[px * 6..px * 6 + 6];
+            let lo = usize::from(diag);
+            for r in 0..6 {
+                let f = va[r] * qa;
+                for c in (r * lo)..6 {
+                    blk[r][c] += f * vb[c];
+                }
+            }
+        }
+        blk
+    }
+
+    #[test]
+    fn schur_block_matches_reference_bit_for_bit() {
+        let mut st = 0x0bad_5eed_u64;
+        let mut rnd = || {
+            st = st
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            (st >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        let hw = 997;
+        // Some pixels unobserved (q = 0), values over several magnitudes (rounding matters).
+        let q: Vec<f64> = (0..hw)
+            .map(|k| if k % 7 == 3 { 0.0 } else { inv_c(rnd() + 0.6) })
+            .collect();
+        let ea: Vec<f64> = (0..hw * 6)
+            .map(|k| rnd() * (1 + k % 5) as f64 * 1e3)
+            .collect();
+        let eb: Vec<f64> = (0..hw * 6).map(|_| rnd() * 37.0).collect();
+        let bits = |m: [[f64; 6]; 6]| m.map(|r| r.map(f64::to_bits));
+        assert_eq!(
+            bits(schur_block::<true>(&q, &ea, &ea)),
+            bits(schur_block_reference(&q, &ea, &ea, true))
+        );
+        assert_eq!(
+            bits(schur_block::<false>(&q, &ea, &eb)),
+            bits(schur_block_reference(&q, &ea, &eb, false))
+        );
+        assert_ne!(schur_block::<false>(&q, &ea, &eb)[5][0], 0.0);
+    }
 }

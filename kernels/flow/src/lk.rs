@@ -352,6 +352,24 @@ impl F4 {
         unsafe { std::arch::x86_64::_mm_storeu_ps(out.as_mut_ptr(), self.0) };
         out
     }
+
+    /// The 4x4 transpose: lane `l` of output `k` is lane `k` of input `l` (shuffles only).
+    #[inline(always)]
+    fn transpose(r: [F4; 4]) -> [F4; 4] {
+        use std::arch::x86_64::{_mm_movehl_ps, _mm_movelh_ps, _mm_unpackhi_ps, _mm_unpacklo_ps};
+        unsafe {
+            let t0 = _mm_unpacklo_ps(r[0].0, r[1].0);
+            let t1 = _mm_unpacklo_ps(r[2].0, r[3].0);
+            let t2 = _mm_unpackhi_ps(r[0].0, r[1].0);
+            let t3 = _mm_unpackhi_ps(r[2].0, r[3].0);
+            [
+                F4(_mm_movelh_ps(t0, t1)),
+                F4(_mm_movehl_ps(t1, t0)),
+                F4(_mm_movelh_ps(t2, t3)),
+                F4(_mm_movehl_ps(t3, t2)),
+            ]
+        }
+    }
 }
 
 /// The portable [`F4`]: four lanes in a plain array (the compiler maps what it can to SIMD). On
@@ -432,6 +450,11 @@ impl F4Array {
     #[inline(always)]
     fn lanes(self) -> [f32; 4] {
         self.0
+    }
+
+    #[inline(always)]
+    fn transpose(r: [Self; 4]) -> [Self; 4] {
+        std::array::from_fn(|k| Self(std::array::from_fn(|l| r[l].0[k])))
     }
 }
 
@@ -555,7 +578,7 @@ fn moments_at<const N: usize, const C: usize, const W1: usize, const AW: usize>(
         }
         return moments_n::<N>(img, ix, iy, ax, ay, a, b);
     }
-    moments_border_n::<N, C>(img, ix, iy, ax, ay, a, b)
+    moments_border_n::<N, C, AW>(img, ix, iy, ax, ay, a, b)
 }
 
 /// [`moments_border`] for the matcher's patch side `N` (`C = ceil(N / 4)` vectors per row): the
@@ -564,7 +587,7 @@ fn moments_at<const N: usize, const C: usize, const W1: usize, const AW: usize>(
 /// patch), so the same bits.
 #[inline(never)]
 #[allow(clippy::too_many_arguments)]
-fn moments_border_n<const N: usize, const C: usize>(
+fn moments_border_n<const N: usize, const C: usize, const AW: usize>(
     img: &GrayImage,
     ix: isize,
     iy: isize,
@@ -596,25 +619,43 @@ fn moments_border_n<const N: usize, const C: usize>(
             *gi = d[r + c];
         }
     }
-    let (a, b) = (&a[..N * N], &b[..N * N]);
     let (v00, v10, v01, v11) = (
         F4::splat(w00),
         F4::splat(w10),
         F4::splat(w01),
         F4::splat(w11),
     );
+    let sample = |j: usize, c: usize| {
+        let (g0, g1, o) = (&g[j], &g[j + 1], 4 * c);
+        v00.mul(F4::load(g0, o))
+            .add(v10.mul(F4::load(g0, o + 1)))
+            .add(v01.mul(F4::load(g1, o)))
+            .add(v11.mul(F4::load(g1, o + 1)))
+    };
+    if let (Some(a), Some(b)) = (a.first_chunk::<AW>(), b.first_chunk::<AW>()) {
+        // The four raster-order sums as the lanes of one accumulator: the products of 4 samples
+        // `[p, p², a p, b p]` (one vector each) transposed into one vector per sample, added
+        // sample by sample (the lanes past the patch row are not added).
+        let mut acc = F4::zero();
+        for j in 0..N {
+            for c in 0..C {
+                let p = sample(j, c);
+                let o = j * N + 4 * c;
+                let (pa, pb) = (F4::load(a, o).mul(p), F4::load(b, o).mul(p));
+                let t = F4::transpose([p, p.mul(p), pa, pb]);
+                for tk in t.iter().take(N - 4 * c) {
+                    acc = acc.add(*tk);
+                }
+            }
+        }
+        return acc.lanes();
+    }
+    let (a, b) = (&a[..N * N], &b[..N * N]);
     let (mut s, mut s2, mut sa, mut sb) = (0.0f32, 0.0f32, 0.0f32, 0.0f32);
     for j in 0..N {
-        let (g0, g1) = (&g[j], &g[j + 1]);
         let mut row = [[0.0f32; 4]; C];
         for (c, out) in row.iter_mut().enumerate() {
-            let o = 4 * c;
-            *out = v00
-                .mul(F4::load(g0, o))
-                .add(v10.mul(F4::load(g0, o + 1)))
-                .add(v01.mul(F4::load(g1, o)))
-                .add(v11.mul(F4::load(g1, o + 1)))
-                .lanes();
+            *out = sample(j, c).lanes();
         }
         let (aj, bj) = (&a[j * N..j * N + N], &b[j * N..j * N + N]);
         for (i, &p) in row.as_flattened()[..N].iter().enumerate() {
@@ -1582,6 +1623,15 @@ mod tests {
                 b(F4::from_array(out).lanes()),
                 b(F4Array::from_array(out).lanes())
             );
+            let rows: [[f32; 4]; 4] =
+                std::array::from_fn(|r| std::array::from_fn(|l| v[(k + 4 * r + l) % v.len()]));
+            let t = F4::transpose(rows.map(F4::from_array));
+            let ta = F4Array::transpose(rows.map(F4Array::from_array));
+            for (o, (tv, tav)) in t.iter().zip(&ta).enumerate() {
+                let want: [f32; 4] = std::array::from_fn(|l| rows[l][o]);
+                assert_eq!(b(tv.lanes()), b(want), "transpose at {k}");
+                assert_eq!(b(tav.lanes()), b(want), "portable transpose at {k}");
+            }
         }
     }
 
@@ -1641,6 +1691,13 @@ mod tests {
                     bits(&m),
                     bits(&[s, s2, sa, sb]),
                     "moments r {r} at ({x}, {y})"
+                );
+                // Weight patches of exactly `n * n` values (no whole-vector loads past them).
+                let m = patch_moments(&img, x, y, r, &wa[..n * n], &wb[..n * n]);
+                assert_eq!(
+                    bits(&m),
+                    bits(&[s, s2, sa, sb]),
+                    "moments r {r} at ({x}, {y}), exact-length weights"
                 );
             }
         }
