@@ -87,8 +87,14 @@ impl Correspondence for ClassicalFlow {
             // not match them.
             let g = kfs[j].pose.compose(&kfs[i].pose.inverse());
             let (rot, t) = (g.rot_mat(), g.trans());
+            // Pixel column and row by counters (no integer division per pixel).
+            let (mut pu, mut pv) = (0usize, 0usize);
             for k in 0..hw {
-                let (u, v) = ((k % c.w) as f64, (k / c.w) as f64);
+                let (u, v) = (pu as f64, pv as f64);
+                pu += 1;
+                if pu == c.w {
+                    (pu, pv) = (0, pv + 1);
+                }
                 let x = rot * Vector3::new((u - cx) / fx, (v - cy) / fy, 1.0)
                     + t * kfs[i].disp[k] as f64;
                 depth_ok[k] = x.z >= 0.25;

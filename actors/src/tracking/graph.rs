@@ -64,8 +64,14 @@ pub fn reproject(grid: &Grid, ti: &Se3, tj: &Se3, disp_i: &[f32], out: &mut [f32
     let g = tj.compose(&ti.inverse());
     let (r, t) = (g.rot_mat(), g.trans());
     let [fx, fy, cx, cy] = grid.intr;
+    // Pixel column and row by counters (no integer division per pixel).
+    let (mut pu, mut pv) = (0usize, 0usize);
     for k in 0..grid.hw() {
-        let (u, v) = ((k % grid.w) as f64, (k / grid.w) as f64);
+        let (u, v) = (pu as f64, pv as f64);
+        pu += 1;
+        if pu == grid.w {
+            (pu, pv) = (0, pv + 1);
+        }
         let x = r * Vector3::new((u - cx) / fx, (v - cy) / fy, 1.0) + t * disp_i[k] as f64;
         let z = x.z.max(0.1);
         out[2 * k] = (fx * x.x / z + cx) as f32;

@@ -287,8 +287,14 @@ impl BaProblem {
             }
             let g = EdgeGeometry::new(&self.poses[e.i], &self.poses[e.j]);
             let disp = &self.disps[e.i];
+            // Pixel column and row by counters (no integer division per pixel).
+            let (mut pu, mut pv) = (0usize, 0usize);
             for p in 0..(self.h * self.w).min(e.target.len()).min(e.weight.len()) {
-                let (u, v) = ((p % self.w) as f64, (p / self.w) as f64);
+                let (u, v) = (pu as f64, pv as f64);
+                pu += 1;
+                if pu == self.w {
+                    (pu, pv) = (0, pv + 1);
+                }
                 let x = g.transform(k, u, v, disp[p] as f64);
                 if x[2].is_nan() || x[2] < MIN_DEPTH {
                     continue;

@@ -146,7 +146,14 @@ pub(crate) fn linearize_unchecked(
             let mut hjj = [[0.0f64; 6]; 6];
             let mut gj = [0.0f64; 6];
             let adt = geo.ad.transpose();
+            // Pixel column and row by counters (no integer division per pixel).
+            let (mut pu, mut pv) = (0usize, 0usize);
             for px in 0..hw {
+                let (u, v) = (pu as f64, pv as f64);
+                pu += 1;
+                if pu == p.w {
+                    (pu, pv) = (0, pv + 1);
+                }
                 let t = edge.target[px];
                 let w = edge.weight[px];
                 if !(t[0].is_finite() && t[1].is_finite() && w[0].is_finite() && w[1].is_finite()) {
@@ -156,7 +163,6 @@ pub(crate) fn linearize_unchecked(
                 if !(w[0] > 0.0 || w[1] > 0.0) {
                     continue;
                 }
-                let (u, v) = ((px % p.w) as f64, (px / p.w) as f64);
                 let Some(jac) = pixel_jacobian(&geo, k, u, v, disp[px] as f64) else {
                     continue;
                 };
