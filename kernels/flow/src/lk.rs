@@ -583,8 +583,8 @@ fn moments_at<const N: usize, const C: usize, const W1: usize, const AW: usize>(
 
 /// [`moments_border`] for the matcher's patch side `N` (`C = ceil(N / 4)` vectors per row): the
 /// same clamped taps, the same 4-weight formula on [`F4`] lanes and the same raster-order sums,
-/// with every loop bound a constant (unrolled, no zeroed buffers, one bounds check per weight
-/// patch), so the same bits.
+/// with every loop bound a constant; with weight patches of at least `AW` values the four sums
+/// run as the lanes of one accumulator (see below), so the same bits.
 #[inline(never)]
 #[allow(clippy::too_many_arguments)]
 fn moments_border_n<const N: usize, const C: usize, const AW: usize>(
