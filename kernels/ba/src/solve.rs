@@ -146,7 +146,14 @@ pub(crate) fn linearize_unchecked(
             let mut hjj = [[0.0f64; 6]; 6];
             let mut gj = [0.0f64; 6];
             let adt = geo.ad.transpose();
+            // Pixel column and row by counters (no integer division per pixel).
+            let (mut pu, mut pv) = (0usize, 0usize);
             for px in 0..hw {
+                let (u, v) = (pu as f64, pv as f64);
+                pu += 1;
+                if pu == p.w {
+                    (pu, pv) = (0, pv + 1);
+                }
                 let t = edge.target[px];
                 let w = edge.weight[px];
                 if !(t[0].is_finite() && t[1].is_finite() && w[0].is_finite() && w[1].is_finite()) {
@@ -156,7 +163,6 @@ pub(crate) fn linearize_unchecked(
                 if !(w[0] > 0.0 || w[1] > 0.0) {
                     continue;
                 }
-                let (u, v) = ((px % p.w) as f64, (px / p.w) as f64);
                 let Some(jac) = pixel_jacobian(&geo, k, u, v, disp[px] as f64) else {
                     continue;
                 };
@@ -286,23 +292,13 @@ pub(crate) fn reduced_system(lin: &Linearization) -> (Vec<f64>, Vec<f64>) {
             }
             for bb in a..m {
                 let eb = &sb.e[bb * hw * 6..(bb + 1) * hw * 6];
-                let mut blk = [[0.0f64; 6]; 6];
-                for px in 0..hw {
-                    let qa = q[px];
-                    if qa == 0.0 {
-                        continue;
-                    }
-                    let va = &ea[px * 6..px * 6 + 6];
-                    let vb = &eb[px * 6..px * 6 + 6];
-                    // Diagonal slot blocks are symmetric: upper triangle only.
-                    let lo = usize::from(a == bb);
-                    for r in 0..6 {
-                        let f = va[r] * qa;
-                        for c in (r * lo)..6 {
-                            blk[r][c] += f * vb[c];
-                        }
-                    }
-                }
+                // Diagonal slot blocks are symmetric: upper triangle only. Two loops with constant
+                // bounds (unrolled); each entry gets the same products in pixel order.
+                let mut blk = if a == bb {
+                    schur_block::<true>(&q, ea, eb)
+                } else {
+                    schur_block::<false>(&q, ea, eb)
+                };
                 if a == bb {
                     for r in 1..6 {
                         for c in 0..r {
@@ -323,6 +319,26 @@ pub(crate) fn reduced_system(lin: &Linearization) -> (Vec<f64>, Vec<f64>) {
         }
     }
     (s, rhs)
+}
+
+/// `Σ_px q[px] e_a[px] e_b[px]ᵀ` over the pixels with `q != 0` (6x6, accumulated in pixel order,
+/// each term `(e_a[r] q) e_b[c]`); with `UPPER` only the entries `c >= r`.
+#[inline(always)]
+fn schur_block<const UPPER: bool>(q: &[f64], ea: &[f64], eb: &[f64]) -> [[f64; 6]; 6] {
+    let mut blk = [[0.0f64; 6]; 6];
+    for ((&qa, va), vb) in q.iter().zip(ea.chunks_exact(6)).zip(eb.chunks_exact(6)) {
+        if qa == 0.0 {
+            continue;
+        }
+        for r in 0..6 {
+            let f = va[r] * qa;
+            let lo = if UPPER { r } else { 0 };
+            for c in lo..6 {
+                blk[r][c] += f * vb[c];
+            }
+        }
+    }
+    blk
 }
 
 /// Solves the damped reduced system `(S + diag(ε + λ diag S)) Δξ = rhs` by dense Cholesky.
@@ -392,4 +408,60 @@ pub(crate) fn depth_update(sb: &SourceBlock, dxi: &[f64], hw: usize, skip_first:
         out.push(inv_c(sb.c[px]) * acc);
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The Schur block loop before [`schur_block`] (one loop with a run-time lower bound).
+    fn schur_block_reference(q: &[f64], ea: &[f64], eb: &[f64], diag: bool) -> [[f64; 6]; 6] {
+        let mut blk = [[0.0f64; 6]; 6];
+        for px in 0..q.len() {
+            let qa = q[px];
+            if qa == 0.0 {
+                continue;
+            }
+            let va = &ea[px * 6..px * 6 + 6];
+            let vb = &eb[px * 6..px * 6 + 6];
+            let lo = usize::from(diag);
+            for r in 0..6 {
+                let f = va[r] * qa;
+                for c in (r * lo)..6 {
+                    blk[r][c] += f * vb[c];
+                }
+            }
+        }
+        blk
+    }
+
+    #[test]
+    fn schur_block_matches_reference_bit_for_bit() {
+        let mut st = 0x0bad_5eed_u64;
+        let mut rnd = || {
+            st = st
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            (st >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        let hw = 997;
+        // Some pixels unobserved (q = 0), values over several magnitudes (rounding matters).
+        let q: Vec<f64> = (0..hw)
+            .map(|k| if k % 7 == 3 { 0.0 } else { inv_c(rnd() + 0.6) })
+            .collect();
+        let ea: Vec<f64> = (0..hw * 6)
+            .map(|k| rnd() * (1 + k % 5) as f64 * 1e3)
+            .collect();
+        let eb: Vec<f64> = (0..hw * 6).map(|_| rnd() * 37.0).collect();
+        let bits = |m: [[f64; 6]; 6]| m.map(|r| r.map(f64::to_bits));
+        assert_eq!(
+            bits(schur_block::<true>(&q, &ea, &ea)),
+            bits(schur_block_reference(&q, &ea, &ea, true))
+        );
+        assert_eq!(
+            bits(schur_block::<false>(&q, &ea, &eb)),
+            bits(schur_block_reference(&q, &ea, &eb, false))
+        );
+        assert_ne!(schur_block::<false>(&q, &ea, &eb)[5][0], 0.0);
+    }
 }
