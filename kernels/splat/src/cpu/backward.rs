@@ -5,15 +5,15 @@
 //! Gaussian in list order (tile-major), and the per-Gaussian pose contributions in index order.
 
 use super::forward::{
-    CHUNK, DET_EPS, ForwardState, NP, RowCull, TS, cov2, ewa_jacobian, fov_limits, pixel_span,
-    ray_length, tile_grid,
+    CHUNK, DET_EPS, ForwardState, NP, PREFETCH_AHEAD, RowCull, cov2, ewa_jacobian, fov_limits,
+    pixel_span, prefetch, ray_length, row_px, tile_grid,
 };
 use super::math::{
-    M3, V3, add_m, dot, exp_fast, mtv, mv, outer, quat_normalize, quat_to_rot,
-    quat_to_rot_backward, sigmoid,
+    M3, V3, add_m, dot, mtv, mv, outer, quat_normalize, quat_to_rot, quat_to_rot_backward, sigmoid,
 };
 use super::normals::normals_from_depth_backward;
 use super::par::{self, Par};
+use super::row::{BwdAcc, RowG, Thresh, bwd_row};
 use crate::error::{Result, SplatError, check_len};
 use crate::types::{GaussianGrads, Gaussians, OutputGrads, RenderCamera, RenderOptions, TILE_SIZE};
 
@@ -111,6 +111,22 @@ pub(crate) fn backward_tile_cull(
     out: &mut [EntryGrad],
     cull: bool,
 ) {
+    backward_tile_impl(state, cam, opts, pg, tile, out, cull, true);
+}
+
+/// [`backward_tile_cull`] with the SSE2 row kernel (`simd`, x86_64) or the portable one (same
+/// results, see [`super::row`]).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn backward_tile_impl(
+    state: &ForwardState,
+    cam: &RenderCamera,
+    opts: &RenderOptions,
+    pg: &PixelGrads,
+    tile: u32,
+    out: &mut [EntryGrad],
+    cull: bool,
+    simd: bool,
+) {
     let (tiles_x, _) = tile_grid(cam.width, cam.height);
     let w = cam.width as usize;
     let ox = (tile % tiles_x) * TILE_SIZE;
@@ -120,98 +136,59 @@ pub(crate) fn backward_tile_cull(
     for e in out.iter_mut() {
         *e = [0.0; 12];
     }
-    let mut pix: Vec<usize> = Vec::with_capacity(NP);
-    let mut tr = [0.0f32; NP];
-    let mut sc = [[0.0f32; 3]; NP];
-    let mut sa = [0.0f32; NP];
-    let mut sd = [0.0f32; NP];
-    let mut ncon = [0u32; NP];
+    let mut s = BwdAcc::default();
     let mut max_n = 0u32;
     for p in 0..NP {
         let px = ox + (p as u32 % TILE_SIZE);
         let py = oy + (p as u32 / TILE_SIZE);
         if px >= cam.width || py >= cam.height {
-            pix.push(usize::MAX);
             continue;
         }
+        let (q, l) = (p / 4, p % 4);
         let k = py as usize * w + px as usize;
-        pix.push(k);
-        tr[p] = state.final_t[k];
-        sc[p] = opts.background;
-        ncon[p] = state.n_contrib[k];
-        max_n = max_n.max(ncon[p]);
+        s.tr[q][l] = state.final_t[k];
+        for ch in 0..3 {
+            s.sc[ch][q][l] = opts.background[ch];
+            s.gc[ch][q][l] = pg.color[k][ch];
+        }
+        s.ga[q][l] = pg.alpha[k];
+        s.gd[q][l] = pg.dist[k];
+        s.ncon[q][l] = state.n_contrib[k];
+        max_n = max_n.max(state.n_contrib[k]);
     }
+    let th = Thresh {
+        alpha_min: opts.alpha_min,
+        alpha_max: opts.alpha_max,
+        transmittance_min: opts.transmittance_min,
+    };
+    let pxs = row_px(ox);
     for j in (0..max_n as usize).rev() {
+        if let Some(ahead) = j.checked_sub(PREFETCH_AHEAD) {
+            prefetch(&state.projected[list[ahead] as usize]);
+        }
         let g = &state.projected[list[j] as usize];
         let [ca, cb, cc] = g.conic;
         let mut acc = [0.0f32; 12];
         let (x0, x1, y0, y1) = pixel_span(g, ox, oy);
         let rc = RowCull::new(g, opts.alpha_min, cull);
         for y in y0..y1 {
-            let (xa, xb) = rc.span(oy + y as u32, ox, x0, x1);
-            if xa >= xb {
+            let span = rc.span(oy + y as u32, ox, x0, x1);
+            if span.0 >= span.1 {
                 continue;
             }
             let py = (oy + y as u32) as f32;
-            let dy = g.mean2d[1] - py;
-            // Branch-free over the whole tile row (vectorised), as in the forward pass.
-            let mut pw = [0.0f32; TS];
-            let mut ge = [0.0f32; TS];
-            for x in 0..TS {
-                let dx = g.mean2d[0] - (ox + x as u32) as f32;
-                let power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy;
-                pw[x] = power;
-                ge[x] = exp_fast(power);
-            }
-            for x in xa..xb {
-                let p = y * TS + x;
-                if (j as u32) >= ncon[p] {
-                    continue;
-                }
-                if pw[x] > 0.0 {
-                    continue;
-                }
-                let dx = g.mean2d[0] - (ox + x as u32) as f32;
-                let gauss = ge[x];
-                let raw = g.opacity * gauss;
-                let alpha = raw.min(opts.alpha_max);
-                if alpha < opts.alpha_min {
-                    continue;
-                }
-                let k = pix[p];
-                let t_g = tr[p] / (1.0 - alpha);
-                let wgt = alpha * t_g;
-                let gc = pg.color[k];
-                let (ga, gd) = (pg.alpha[k], pg.dist[k]);
-                let l = g.dist + g.ray_plane[0] * dx + g.ray_plane[1] * dy;
-                let mut dalpha = ga * (1.0 - sa[p]) + gd * (l - sd[p]);
-                for ch in 0..3 {
-                    dalpha += gc[ch] * (g.color[ch] - sc[p][ch]);
-                    acc[6 + ch] += gc[ch] * wgt;
-                }
-                dalpha *= t_g;
-                let dl = gd * wgt;
-                acc[9] += dl;
-                acc[10] += dl * dx;
-                acc[11] += dl * dy;
-                acc[0] += dl * g.ray_plane[0];
-                acc[1] += dl * g.ray_plane[1];
-                if raw < opts.alpha_max {
-                    acc[5] += dalpha * gauss;
-                    let dpow = dalpha * alpha;
-                    acc[2] += dpow * (-0.5 * dx * dx);
-                    acc[3] += dpow * (-dx * dy);
-                    acc[4] += dpow * (-0.5 * dy * dy);
-                    acc[0] += dpow * (-(ca * dx + cb * dy));
-                    acc[1] += dpow * (-(cc * dy + cb * dx));
-                }
-                for ch in 0..3 {
-                    sc[p][ch] = alpha * g.color[ch] + (1.0 - alpha) * sc[p][ch];
-                }
-                sa[p] = alpha + (1.0 - alpha) * sa[p];
-                sd[p] = alpha * l + (1.0 - alpha) * sd[p];
-                tr[p] = t_g;
-            }
+            let rg = RowG {
+                mx: g.mean2d[0],
+                dy: g.mean2d[1] - py,
+                ca,
+                cb,
+                cc,
+                opacity: g.opacity,
+                color: g.color,
+                dist: g.dist,
+                rp: g.ray_plane,
+            };
+            bwd_row(&mut s, &rg, &pxs, y, span, j as u32, &th, &mut acc, simd);
         }
         out[j] = acc;
     }
@@ -627,7 +604,7 @@ pub fn backward_with(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::cpu::forward::{TileBuf, forward_with, rasterize_tile_cull};
+    use crate::cpu::forward::{TileBuf, forward_with, rasterize_tile_cull, rasterize_tile_impl};
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
@@ -702,6 +679,15 @@ mod tests {
                 "tile {tile}: forward differs"
             );
             assert_eq!(a.n_contrib, b.n_contrib);
+            // The SSE2 row kernel against the portable one (x86_64; elsewhere both are portable).
+            let mut c = TileBuf::default();
+            rasterize_tile_impl(&st, &cam, &opts, tile, &mut c, true, false);
+            assert!(
+                bits(&flat(&a)) == bits(&flat(&c)),
+                "tile {tile}: SIMD forward differs"
+            );
+            assert_eq!(a.n_contrib, c.n_contrib);
+            assert_eq!(a.evaluated, c.evaluated);
             culled += a.evaluated;
             full += b.evaluated;
             let [s, e] = st.tile_ranges[tile as usize];
@@ -711,6 +697,9 @@ mod tests {
             backward_tile_cull(&st, &cam, &opts, &pg, tile, &mut eb, false);
             let fe = |v: &[EntryGrad]| bits(&v.iter().flatten().copied().collect::<Vec<_>>());
             assert!(fe(&ea) == fe(&eb), "tile {tile}: backward differs");
+            let mut ec = vec![[0.0f32; 12]; len];
+            backward_tile_impl(&st, &cam, &opts, &pg, tile, &mut ec, true, false);
+            assert!(fe(&ea) == fe(&ec), "tile {tile}: SIMD backward differs");
         }
         assert!(
             culled < full,

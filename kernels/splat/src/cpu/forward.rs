@@ -1,8 +1,9 @@
 //! Forward pass: projection (EWA), 16x16 tile binning, per-tile depth sort, front-to-back alpha
 //! blending of colour, RaDe-GS unbiased depth and alpha; normals from the rendered depth.
 
-use super::math::{M3, V3, cross, dot, exp_fast, mtv, mv, quat_normalize, quat_to_rot, sigmoid};
+use super::math::{M3, V3, cross, dot, mtv, mv, quat_normalize, quat_to_rot, sigmoid};
 use super::par::{self, Par};
+use super::row::{FwdAcc, RowG, Thresh, fwd_row};
 use crate::error::{Result, SplatError, check_len};
 use crate::types::{Gaussians, RenderCamera, RenderOptions, RenderOutput, TILE_SIZE};
 
@@ -487,30 +488,76 @@ pub(crate) fn rasterize_tile_cull(
     buf: &mut TileBuf,
     cull: bool,
 ) {
+    rasterize_tile_impl(state, cam, opts, tile, buf, cull, true);
+}
+
+/// Tile-local pixel x coordinates `(ox + x) as f32` of a tile row.
+#[inline]
+pub(crate) fn row_px(ox: u32) -> [f32; TS] {
+    std::array::from_fn(|x| (ox + x as u32) as f32)
+}
+
+/// Requests the cache lines of `p` (a hint; no effect on results).
+#[inline(always)]
+pub(crate) fn prefetch(p: &Projected) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
+        let a = (p as *const Projected).cast::<i8>();
+        // SAFETY: prefetching is a hint and never faults; both addresses lie inside `*p`
+        // (72 bytes).
+        unsafe {
+            _mm_prefetch::<_MM_HINT_T0>(a);
+            _mm_prefetch::<_MM_HINT_T0>(a.add(std::mem::size_of::<Projected>() - 1));
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = p;
+}
+
+/// Entries ahead whose projection [`prefetch`] requests.
+pub(crate) const PREFETCH_AHEAD: usize = 8;
+
+/// [`rasterize_tile_cull`] with the SSE2 row kernel (`simd`, x86_64) or the portable one
+/// (same results, see [`super::row`]).
+pub(crate) fn rasterize_tile_impl(
+    state: &ForwardState,
+    cam: &RenderCamera,
+    opts: &RenderOptions,
+    tile: u32,
+    buf: &mut TileBuf,
+    cull: bool,
+    simd: bool,
+) {
     let (tiles_x, _) = tile_grid(cam.width, cam.height);
     let ox = (tile % tiles_x) * TILE_SIZE;
     let oy = (tile / tiles_x) * TILE_SIZE;
     let np = NP;
-    let mut acc_c = [[0.0f32; 3]; NP];
-    let mut acc_a = [0.0f32; NP];
-    let mut acc_d = [0.0f32; NP];
-    let mut tr = [1.0f32; NP];
-    let mut last = [0u32; NP];
-    let mut done = [false; NP];
+    let mut s = FwdAcc::default();
     let mut n_done = 0usize;
     let mut evaluated = 0u64;
-    for (p, d) in done.iter_mut().enumerate().take(np) {
+    for p in 0..np {
         let px = ox + (p as u32 % TILE_SIZE);
         let py = oy + (p as u32 / TILE_SIZE);
         if px >= cam.width || py >= cam.height {
-            *d = true;
+            s.done[p / 4][p % 4] = u32::MAX;
             n_done += 1;
         }
     }
+    let th = Thresh {
+        alpha_min: opts.alpha_min,
+        alpha_max: opts.alpha_max,
+        transmittance_min: opts.transmittance_min,
+    };
+    let pxs = row_px(ox);
     let [start, end] = state.tile_ranges[tile as usize];
-    for (j, &gi) in state.list[start as usize..end as usize].iter().enumerate() {
+    let list = &state.list[start as usize..end as usize];
+    for (j, &gi) in list.iter().enumerate() {
         if n_done == np {
             break;
+        }
+        if let Some(&ga) = list.get(j + PREFETCH_AHEAD) {
+            prefetch(&state.projected[ga as usize]);
         }
         let g = &state.projected[gi as usize];
         let [ca, cb, cc] = g.conic;
@@ -518,66 +565,44 @@ pub(crate) fn rasterize_tile_cull(
         let (x0, x1, y0, y1) = pixel_span(g, ox, oy);
         let rc = RowCull::new(g, opts.alpha_min, cull);
         for y in y0..y1 {
-            let (xa, xb) = rc.span(oy + y as u32, ox, x0, x1);
-            if xa >= xb {
+            let span = rc.span(oy + y as u32, ox, x0, x1);
+            if span.0 >= span.1 {
                 continue;
             }
             let py = (oy + y as u32) as f32;
-            let dy = g.mean2d[1] - py;
-            // Branch-free over the whole tile row (vectorised): power and alpha per pixel.
-            let mut pw = [0.0f32; TS];
-            let mut al = [0.0f32; TS];
-            for x in 0..TS {
-                let dx = g.mean2d[0] - (ox + x as u32) as f32;
-                let power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy;
-                pw[x] = power;
-                al[x] = (g.opacity * exp_fast(power)).min(opts.alpha_max);
-            }
-            for x in xa..xb {
-                let p = y * TS + x;
-                if done[p] {
-                    continue;
-                }
-                evaluated += 1;
-                if pw[x] > 0.0 {
-                    continue;
-                }
-                let alpha = al[x];
-                if alpha < opts.alpha_min {
-                    continue;
-                }
-                let dx = g.mean2d[0] - (ox + x as u32) as f32;
-                let test_t = tr[p] * (1.0 - alpha);
-                if test_t < opts.transmittance_min {
-                    done[p] = true;
-                    n_done += 1;
-                    continue;
-                }
-                let w = alpha * tr[p];
-                for ch in 0..3 {
-                    acc_c[p][ch] += g.color[ch] * w;
-                }
-                acc_a[p] += w;
-                acc_d[p] += (g.dist + g.ray_plane[0] * dx + g.ray_plane[1] * dy) * w;
-                tr[p] = test_t;
-                last[p] = j as u32 + 1;
-            }
+            let rg = RowG {
+                mx: g.mean2d[0],
+                dy: g.mean2d[1] - py,
+                ca,
+                cb,
+                cc,
+                opacity: g.opacity,
+                color: g.color,
+                dist: g.dist,
+                rp: g.ray_plane,
+            };
+            let (ev, fin) = fwd_row(&mut s, &rg, &pxs, y, span, j as u32 + 1, &th, simd);
+            evaluated += ev;
+            n_done += fin;
         }
     }
     for p in 0..np {
+        let (q, l) = (p / 4, p % 4);
         let px = (ox + (p as u32 % TILE_SIZE)) as f32;
         let py = (oy + (p as u32 / TILE_SIZE)) as f32;
+        let tr = s.tr[q][l];
         for ch in 0..3 {
-            buf.color[p][ch] = acc_c[p][ch] + tr[p] * opts.background[ch];
+            buf.color[p][ch] = s.c[ch][q][l] + tr * opts.background[ch];
         }
-        buf.alpha[p] = acc_a[p];
-        buf.depth[p] = if acc_a[p] > 0.0 {
-            acc_d[p] / (ray_length(cam, px, py) * acc_a[p])
+        let a = s.a[q][l];
+        buf.alpha[p] = a;
+        buf.depth[p] = if a > 0.0 {
+            s.d[q][l] / (ray_length(cam, px, py) * a)
         } else {
             0.0
         };
-        buf.final_t[p] = tr[p];
-        buf.n_contrib[p] = last[p];
+        buf.final_t[p] = tr;
+        buf.n_contrib[p] = s.last[q][l];
     }
     buf.evaluated = evaluated;
 }

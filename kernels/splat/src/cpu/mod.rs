@@ -6,6 +6,7 @@ pub mod forward;
 pub mod math;
 pub mod normals;
 pub mod par;
+mod row;
 
 pub use backward::backward;
 pub use backward::backward_with;

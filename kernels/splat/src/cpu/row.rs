@@ -1,0 +1,582 @@
+//! Per tile-row inner loops of the two tile passes, over the (up to 16) pixels of one tile row
+//! for one Gaussian: a portable scalar version and an SSE2 one (`x86_64`, where SSE2 is part of
+//! the base ISA) that evaluates four pixels per instruction.
+//!
+//! Exactness: both versions perform, per pixel, the same IEEE f32 operations in the same order
+//! (no fused multiply-add, no reassociation; the conditions of the scalar loop become lane masks
+//! with the same NaN behaviour), and the backward pass's per-Gaussian sums are added pixel by
+//! pixel in row order in both. The outputs are bit-identical (tested in `backward.rs`).
+//!
+//! Tile state is kept as structure-of-arrays in groups of four pixels: index `q = 4 y + x / 4`,
+//! lane `x % 4`, for the tile-local pixel `(x, y)`.
+
+use super::math::exp_fast;
+
+/// Four-pixel groups per tile.
+pub(crate) const NQ: usize = 64;
+
+/// A per-tile array of f32 in four-pixel groups.
+pub(crate) type Quads = [[f32; 4]; NQ];
+
+/// A per-tile array of u32 in four-pixel groups.
+pub(crate) type QuadsU = [[u32; 4]; NQ];
+
+/// One Gaussian's constants for one tile row (pixel coordinates, f32 as in the scalar code).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct RowG {
+    /// Projected mean x (px).
+    pub mx: f32,
+    /// `mean.y - py` of this row (px).
+    pub dy: f32,
+    /// Conic `(a, b, c)`.
+    pub ca: f32,
+    pub cb: f32,
+    pub cc: f32,
+    pub opacity: f32,
+    pub color: [f32; 3],
+    /// RaDe-GS centre distance and ray-plane coefficients.
+    pub dist: f32,
+    pub rp: [f32; 2],
+}
+
+/// Thresholds of [`crate::types::RenderOptions`] used by the tile loops.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Thresh {
+    pub alpha_min: f32,
+    pub alpha_max: f32,
+    pub transmittance_min: f32,
+}
+
+/// Forward tile state (front to back).
+#[derive(Clone, Debug)]
+pub(crate) struct FwdAcc {
+    pub tr: Quads,
+    pub c: [Quads; 3],
+    pub a: Quads,
+    pub d: Quads,
+    /// 1 + list position of the last blended Gaussian.
+    pub last: QuadsU,
+    /// `u32::MAX` where the pixel is finished (saturated or outside the image), else 0.
+    pub done: QuadsU,
+}
+
+impl Default for FwdAcc {
+    fn default() -> Self {
+        Self {
+            tr: [[1.0; 4]; NQ],
+            c: [[[0.0; 4]; NQ]; 3],
+            a: [[0.0; 4]; NQ],
+            d: [[0.0; 4]; NQ],
+            last: [[0; 4]; NQ],
+            done: [[0; 4]; NQ],
+        }
+    }
+}
+
+/// Backward tile state (back to front) and the tile's pixel gradients.
+#[derive(Clone, Debug)]
+pub(crate) struct BwdAcc {
+    pub tr: Quads,
+    /// Colour, alpha and distance blended behind the current Gaussian.
+    pub sc: [Quads; 3],
+    pub sa: Quads,
+    pub sd: Quads,
+    /// Per pixel number of contributing list entries (0 outside the image).
+    pub ncon: QuadsU,
+    /// Pixel gradients: colour, alpha, distance (0 outside the image).
+    pub gc: [Quads; 3],
+    pub ga: Quads,
+    pub gd: Quads,
+}
+
+impl Default for BwdAcc {
+    fn default() -> Self {
+        let z = [[0.0; 4]; NQ];
+        Self {
+            tr: z,
+            sc: [z; 3],
+            sa: z,
+            sd: z,
+            ncon: [[0; 4]; NQ],
+            gc: [z; 3],
+            ga: z,
+            gd: z,
+        }
+    }
+}
+
+/// `(q, lane)` of tile-local pixel `(x, y)`.
+#[inline(always)]
+fn ql(x: usize, y: usize) -> (usize, usize) {
+    (4 * y + x / 4, x % 4)
+}
+
+/// Forward: blends Gaussian `g` (list position `j1 - 1`) into pixels `xa..xb` of tile row `y`.
+/// `px[x]` is the image x of the row's pixel `x` as f32. Returns (pairs evaluated, pixels
+/// newly finished).
+#[inline]
+pub(crate) fn fwd_row(
+    s: &mut FwdAcc,
+    g: &RowG,
+    px: &[f32; 16],
+    y: usize,
+    (xa, xb): (usize, usize),
+    j1: u32,
+    th: &Thresh,
+    simd: bool,
+) -> (u64, usize) {
+    #[cfg(target_arch = "x86_64")]
+    if simd {
+        // SAFETY: SSE2 is part of the x86_64 base ISA.
+        return unsafe { sse::fwd_row(s, g, px, y, (xa, xb), j1, th) };
+    }
+    let _ = simd;
+    fwd_row_scalar(s, g, px, y, (xa, xb), j1, th)
+}
+
+/// The portable forward row (the reference for [`sse::fwd_row`]).
+pub(crate) fn fwd_row_scalar(
+    s: &mut FwdAcc,
+    g: &RowG,
+    px: &[f32; 16],
+    y: usize,
+    (xa, xb): (usize, usize),
+    j1: u32,
+    th: &Thresh,
+) -> (u64, usize) {
+    let (mut evaluated, mut fin) = (0u64, 0usize);
+    let dy = g.dy;
+    for x in xa..xb {
+        let (q, l) = ql(x, y);
+        if s.done[q][l] != 0 {
+            continue;
+        }
+        evaluated += 1;
+        let dx = g.mx - px[x];
+        let power = -0.5 * (g.ca * dx * dx + g.cc * dy * dy) - g.cb * dx * dy;
+        if power > 0.0 {
+            continue;
+        }
+        let alpha = (g.opacity * exp_fast(power)).min(th.alpha_max);
+        if alpha < th.alpha_min {
+            continue;
+        }
+        let tr = s.tr[q][l];
+        let test_t = tr * (1.0 - alpha);
+        if test_t < th.transmittance_min {
+            s.done[q][l] = u32::MAX;
+            fin += 1;
+            continue;
+        }
+        let w = alpha * tr;
+        for ch in 0..3 {
+            s.c[ch][q][l] += g.color[ch] * w;
+        }
+        s.a[q][l] += w;
+        s.d[q][l] += (g.dist + g.rp[0] * dx + g.rp[1] * dy) * w;
+        s.tr[q][l] = test_t;
+        s.last[q][l] = j1;
+    }
+    (evaluated, fin)
+}
+
+/// Backward: the gradient of Gaussian `g` (list position `j`) from pixels `xa..xb` of tile row
+/// `y`, added pixel by pixel into `acc` (see [`super::backward::EntryGrad`]), and the tile state
+/// moved in front of `g`.
+#[inline]
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn bwd_row(
+    s: &mut BwdAcc,
+    g: &RowG,
+    px: &[f32; 16],
+    y: usize,
+    (xa, xb): (usize, usize),
+    j: u32,
+    th: &Thresh,
+    acc: &mut [f32; 12],
+    simd: bool,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if simd {
+        // SAFETY: SSE2 is part of the x86_64 base ISA.
+        return unsafe { sse::bwd_row(s, g, px, y, (xa, xb), j, th, acc) };
+    }
+    let _ = simd;
+    bwd_row_scalar(s, g, px, y, (xa, xb), j, th, acc)
+}
+
+/// The portable backward row (the reference for [`sse::bwd_row`]).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn bwd_row_scalar(
+    s: &mut BwdAcc,
+    g: &RowG,
+    px: &[f32; 16],
+    y: usize,
+    (xa, xb): (usize, usize),
+    j: u32,
+    th: &Thresh,
+    acc: &mut [f32; 12],
+) {
+    let (ca, cb, cc) = (g.ca, g.cb, g.cc);
+    let dy = g.dy;
+    for x in xa..xb {
+        let (q, l) = ql(x, y);
+        if j >= s.ncon[q][l] {
+            continue;
+        }
+        let dx = g.mx - px[x];
+        let power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy;
+        if power > 0.0 {
+            continue;
+        }
+        let gauss = exp_fast(power);
+        let raw = g.opacity * gauss;
+        let alpha = raw.min(th.alpha_max);
+        if alpha < th.alpha_min {
+            continue;
+        }
+        let t_g = s.tr[q][l] / (1.0 - alpha);
+        let wgt = alpha * t_g;
+        let (ga, gd) = (s.ga[q][l], s.gd[q][l]);
+        let lv = g.dist + g.rp[0] * dx + g.rp[1] * dy;
+        let mut dalpha = ga * (1.0 - s.sa[q][l]) + gd * (lv - s.sd[q][l]);
+        for ch in 0..3 {
+            let gc = s.gc[ch][q][l];
+            dalpha += gc * (g.color[ch] - s.sc[ch][q][l]);
+            acc[6 + ch] += gc * wgt;
+        }
+        dalpha *= t_g;
+        let dl = gd * wgt;
+        acc[9] += dl;
+        acc[10] += dl * dx;
+        acc[11] += dl * dy;
+        acc[0] += dl * g.rp[0];
+        acc[1] += dl * g.rp[1];
+        if raw < th.alpha_max {
+            acc[5] += dalpha * gauss;
+            let dpow = dalpha * alpha;
+            acc[2] += dpow * (-0.5 * dx * dx);
+            acc[3] += dpow * (-dx * dy);
+            acc[4] += dpow * (-0.5 * dy * dy);
+            acc[0] += dpow * (-(ca * dx + cb * dy));
+            acc[1] += dpow * (-(cc * dy + cb * dx));
+        }
+        for ch in 0..3 {
+            s.sc[ch][q][l] = alpha * g.color[ch] + (1.0 - alpha) * s.sc[ch][q][l];
+        }
+        s.sa[q][l] = alpha + (1.0 - alpha) * s.sa[q][l];
+        s.sd[q][l] = alpha * lv + (1.0 - alpha) * s.sd[q][l];
+        s.tr[q][l] = t_g;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod sse {
+    //! SSE2 twins of the scalar rows: the same operations lane by lane.
+    use super::{BwdAcc, FwdAcc, RowG, Thresh};
+    use std::arch::x86_64::*;
+
+    #[inline]
+    #[target_feature(enable = "sse2")]
+    fn ld(a: &[f32; 4]) -> __m128 {
+        // SAFETY: `a` is a valid reference to 4 f32 (16 bytes); unaligned load.
+        unsafe { _mm_loadu_ps(a.as_ptr()) }
+    }
+
+    #[inline]
+    #[target_feature(enable = "sse2")]
+    fn st(a: &mut [f32; 4], v: __m128) {
+        // SAFETY: `a` is a valid exclusive reference to 4 f32; unaligned store.
+        unsafe { _mm_storeu_ps(a.as_mut_ptr(), v) }
+    }
+
+    #[inline]
+    #[target_feature(enable = "sse2")]
+    fn ldu(a: &[u32; 4]) -> __m128i {
+        // SAFETY: `a` is a valid reference to 4 u32 (16 bytes); unaligned load.
+        unsafe { _mm_loadu_si128(a.as_ptr().cast()) }
+    }
+
+    #[inline]
+    #[target_feature(enable = "sse2")]
+    fn stu(a: &mut [u32; 4], v: __m128i) {
+        // SAFETY: `a` is a valid exclusive reference to 4 u32; unaligned store.
+        unsafe { _mm_storeu_si128(a.as_mut_ptr().cast(), v) }
+    }
+
+    #[inline]
+    #[target_feature(enable = "sse2")]
+    fn c(v: f32) -> __m128 {
+        _mm_set1_ps(v)
+    }
+
+    /// `m ? a : b` per lane (`m` all-ones or all-zeros).
+    #[inline]
+    #[target_feature(enable = "sse2")]
+    fn sel(m: __m128, a: __m128, b: __m128) -> __m128 {
+        _mm_or_ps(_mm_and_ps(m, a), _mm_andnot_ps(m, b))
+    }
+
+    #[inline]
+    #[target_feature(enable = "sse2")]
+    fn neg(v: __m128) -> __m128 {
+        _mm_xor_ps(v, _mm_set1_ps(-0.0))
+    }
+
+    /// [`super::exp_fast`] on four lanes, operation for operation.
+    #[inline]
+    #[target_feature(enable = "sse2")]
+    #[allow(clippy::excessive_precision)]
+    fn exp4(x: __m128) -> __m128 {
+        const MAGIC: f32 = 12_582_912.0;
+        // x.max(-87).min(88): maxps returns the second operand for NaN, as f32::max does here.
+        let x = _mm_min_ps(_mm_max_ps(x, _mm_set1_ps(-87.0)), _mm_set1_ps(88.0));
+        let m = _mm_set1_ps(MAGIC);
+        let t = _mm_add_ps(_mm_mul_ps(x, _mm_set1_ps(std::f32::consts::LOG2_E)), m);
+        let n = _mm_sub_ps(t, m);
+        let ni = _mm_sub_epi32(_mm_castps_si128(t), _mm_set1_epi32(MAGIC.to_bits() as i32));
+        let r = _mm_sub_ps(
+            _mm_sub_ps(x, _mm_mul_ps(n, _mm_set1_ps(0.693_359_375))),
+            _mm_mul_ps(n, _mm_set1_ps(-2.121_944_40e-4)),
+        );
+        let z = _mm_mul_ps(r, r);
+        let mut p = _mm_add_ps(_mm_mul_ps(c(1.987_569_150_0e-4), r), c(1.398_199_950_7e-3));
+        p = _mm_add_ps(_mm_mul_ps(p, r), c(8.333_451_907_3e-3));
+        p = _mm_add_ps(_mm_mul_ps(p, r), c(4.166_579_589_4e-2));
+        p = _mm_add_ps(_mm_mul_ps(p, r), c(1.666_666_545_9e-1));
+        p = _mm_add_ps(_mm_mul_ps(p, r), c(5.000_000_120_1e-1));
+        let e = _mm_add_ps(_mm_add_ps(_mm_mul_ps(p, z), r), c(1.0));
+        let sc = _mm_slli_epi32::<23>(_mm_add_epi32(ni, _mm_set1_epi32(127)));
+        _mm_mul_ps(e, _mm_castsi128_ps(sc))
+    }
+
+    /// Lanes of group `g4` (pixels `4 g4 .. 4 g4 + 4` of the row) inside `[xa, xb)`.
+    #[inline]
+    #[target_feature(enable = "sse2")]
+    fn span_mask(g4: usize, xa: usize, xb: usize) -> __m128 {
+        let x = _mm_add_epi32(_mm_set1_epi32(4 * g4 as i32), _mm_setr_epi32(0, 1, 2, 3));
+        let ge = _mm_cmpgt_epi32(x, _mm_set1_epi32(xa as i32 - 1));
+        let lt = _mm_cmplt_epi32(x, _mm_set1_epi32(xb as i32));
+        _mm_castsi128_ps(_mm_and_si128(ge, lt))
+    }
+
+    /// `-0.5 * (ca dx² + cc dy²) - cb dx dy` with the scalar code's association:
+    /// `(-0.5 * ((ca dx) dx + ccdy2)) - (cb dx) dy`.
+    #[inline]
+    #[target_feature(enable = "sse2")]
+    fn power(g: &RowG, dx: __m128, ccdy2: __m128, dy: __m128) -> __m128 {
+        let q = _mm_add_ps(_mm_mul_ps(_mm_mul_ps(_mm_set1_ps(g.ca), dx), dx), ccdy2);
+        _mm_sub_ps(
+            _mm_mul_ps(_mm_set1_ps(-0.5), q),
+            _mm_mul_ps(_mm_mul_ps(_mm_set1_ps(g.cb), dx), dy),
+        )
+    }
+
+    #[target_feature(enable = "sse2")]
+    pub(super) fn fwd_row(
+        s: &mut FwdAcc,
+        g: &RowG,
+        px: &[f32; 16],
+        y: usize,
+        (xa, xb): (usize, usize),
+        j1: u32,
+        th: &Thresh,
+    ) -> (u64, usize) {
+        let (mut evaluated, mut fin) = (0u64, 0usize);
+        let dy_s = g.dy;
+        let dy = _mm_set1_ps(dy_s);
+        let ccdy2 = _mm_set1_ps(g.cc * dy_s * dy_s);
+        let rpdy = _mm_set1_ps(g.rp[1] * dy_s);
+        let one = _mm_set1_ps(1.0);
+        for g4 in xa / 4..xb.div_ceil(4) {
+            let q = 4 * y + g4;
+            let done = _mm_castsi128_ps(ldu(&s.done[q]));
+            let act = _mm_andnot_ps(done, span_mask(g4, xa, xb));
+            let am = _mm_movemask_ps(act);
+            if am == 0 {
+                continue;
+            }
+            evaluated += am.count_ones() as u64;
+            let pxv = ld(&[px[4 * g4], px[4 * g4 + 1], px[4 * g4 + 2], px[4 * g4 + 3]]);
+            let dx = _mm_sub_ps(_mm_set1_ps(g.mx), pxv);
+            let pw = power(g, dx, ccdy2, dy);
+            let alpha = _mm_min_ps(
+                _mm_mul_ps(_mm_set1_ps(g.opacity), exp4(pw)),
+                _mm_set1_ps(th.alpha_max),
+            );
+            // !(power > 0) && !(alpha < alpha_min), as the scalar `continue`s.
+            let m1 = _mm_and_ps(
+                act,
+                _mm_and_ps(
+                    _mm_cmpngt_ps(pw, _mm_setzero_ps()),
+                    _mm_cmpnlt_ps(alpha, _mm_set1_ps(th.alpha_min)),
+                ),
+            );
+            if _mm_movemask_ps(m1) == 0 {
+                continue;
+            }
+            let tr = ld(&s.tr[q]);
+            let test_t = _mm_mul_ps(tr, _mm_sub_ps(one, alpha));
+            let lt = _mm_cmplt_ps(test_t, _mm_set1_ps(th.transmittance_min));
+            let f = _mm_and_ps(m1, lt);
+            let fm = _mm_movemask_ps(f);
+            if fm != 0 {
+                fin += fm.count_ones() as usize;
+                stu(&mut s.done[q], _mm_castps_si128(_mm_or_ps(done, f)));
+            }
+            let b = _mm_andnot_ps(lt, m1);
+            if _mm_movemask_ps(b) == 0 {
+                continue;
+            }
+            let w = _mm_mul_ps(alpha, tr);
+            for ch in 0..3 {
+                let c = ld(&s.c[ch][q]);
+                let n = _mm_add_ps(c, _mm_mul_ps(_mm_set1_ps(g.color[ch]), w));
+                st(&mut s.c[ch][q], sel(b, n, c));
+            }
+            let a = ld(&s.a[q]);
+            st(&mut s.a[q], sel(b, _mm_add_ps(a, w), a));
+            let l = _mm_add_ps(
+                _mm_add_ps(_mm_set1_ps(g.dist), _mm_mul_ps(_mm_set1_ps(g.rp[0]), dx)),
+                rpdy,
+            );
+            let d = ld(&s.d[q]);
+            st(&mut s.d[q], sel(b, _mm_add_ps(d, _mm_mul_ps(l, w)), d));
+            st(&mut s.tr[q], sel(b, test_t, tr));
+            let bi = _mm_castps_si128(b);
+            let last = ldu(&s.last[q]);
+            let nl = _mm_or_si128(
+                _mm_and_si128(bi, _mm_set1_epi32(j1 as i32)),
+                _mm_andnot_si128(bi, last),
+            );
+            stu(&mut s.last[q], nl);
+        }
+        (evaluated, fin)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "sse2")]
+    pub(super) fn bwd_row(
+        s: &mut BwdAcc,
+        g: &RowG,
+        px: &[f32; 16],
+        y: usize,
+        (xa, xb): (usize, usize),
+        j: u32,
+        th: &Thresh,
+        acc: &mut [f32; 12],
+    ) {
+        let dy_s = g.dy;
+        let dy = _mm_set1_ps(dy_s);
+        let ccdy2 = _mm_set1_ps(g.cc * dy_s * dy_s);
+        let rpdy = _mm_set1_ps(g.rp[1] * dy_s);
+        let one = _mm_set1_ps(1.0);
+        let jv = _mm_set1_epi32(j as i32);
+        // Row constants of the scalar expressions `-0.5 * dy * dy`, `cb * dy`, `cc * dy`.
+        let hdy2 = _mm_set1_ps(-0.5 * dy_s * dy_s);
+        let cbdy = _mm_set1_ps(g.cb * dy_s);
+        let ccdy = _mm_set1_ps(g.cc * dy_s);
+        for g4 in xa / 4..xb.div_ceil(4) {
+            let q = 4 * y + g4;
+            // j < ncon (both < 2^31).
+            let live = _mm_castsi128_ps(_mm_cmpgt_epi32(ldu(&s.ncon[q]), jv));
+            let act0 = _mm_and_ps(live, span_mask(g4, xa, xb));
+            if _mm_movemask_ps(act0) == 0 {
+                continue;
+            }
+            let pxv = ld(&[px[4 * g4], px[4 * g4 + 1], px[4 * g4 + 2], px[4 * g4 + 3]]);
+            let dx = _mm_sub_ps(_mm_set1_ps(g.mx), pxv);
+            let pw = power(g, dx, ccdy2, dy);
+            let gauss = exp4(pw);
+            let raw = _mm_mul_ps(_mm_set1_ps(g.opacity), gauss);
+            let alpha = _mm_min_ps(raw, _mm_set1_ps(th.alpha_max));
+            let act = _mm_and_ps(
+                act0,
+                _mm_and_ps(
+                    _mm_cmpngt_ps(pw, _mm_setzero_ps()),
+                    _mm_cmpnlt_ps(alpha, _mm_set1_ps(th.alpha_min)),
+                ),
+            );
+            let am = _mm_movemask_ps(act);
+            if am == 0 {
+                continue;
+            }
+            let full = _mm_movemask_ps(_mm_and_ps(
+                act,
+                _mm_cmplt_ps(raw, _mm_set1_ps(th.alpha_max)),
+            ));
+            let oma = _mm_sub_ps(one, alpha);
+            let tr = ld(&s.tr[q]);
+            let t_g = _mm_div_ps(tr, oma);
+            let wgt = _mm_mul_ps(alpha, t_g);
+            let ga = ld(&s.ga[q]);
+            let gd = ld(&s.gd[q]);
+            let sa = ld(&s.sa[q]);
+            let sd = ld(&s.sd[q]);
+            let lv = _mm_add_ps(
+                _mm_add_ps(_mm_set1_ps(g.dist), _mm_mul_ps(_mm_set1_ps(g.rp[0]), dx)),
+                rpdy,
+            );
+            let mut dalpha = _mm_add_ps(
+                _mm_mul_ps(ga, _mm_sub_ps(one, sa)),
+                _mm_mul_ps(gd, _mm_sub_ps(lv, sd)),
+            );
+            let mut t = [[0.0f32; 4]; 14];
+            for ch in 0..3 {
+                let gc = ld(&s.gc[ch][q]);
+                let sc = ld(&s.sc[ch][q]);
+                let col = _mm_set1_ps(g.color[ch]);
+                dalpha = _mm_add_ps(dalpha, _mm_mul_ps(gc, _mm_sub_ps(col, sc)));
+                st(&mut t[6 + ch], _mm_mul_ps(gc, wgt));
+                let ns = _mm_add_ps(_mm_mul_ps(alpha, col), _mm_mul_ps(oma, sc));
+                st(&mut s.sc[ch][q], sel(act, ns, sc));
+            }
+            dalpha = _mm_mul_ps(dalpha, t_g);
+            let dl = _mm_mul_ps(gd, wgt);
+            st(&mut t[9], dl);
+            st(&mut t[10], _mm_mul_ps(dl, dx));
+            st(&mut t[11], _mm_mul_ps(dl, dy));
+            st(&mut t[0], _mm_mul_ps(dl, _mm_set1_ps(g.rp[0])));
+            st(&mut t[1], _mm_mul_ps(dl, _mm_set1_ps(g.rp[1])));
+            if full != 0 {
+                st(&mut t[5], _mm_mul_ps(dalpha, gauss));
+                let dpow = _mm_mul_ps(dalpha, alpha);
+                let hdx2 = _mm_mul_ps(_mm_mul_ps(_mm_set1_ps(-0.5), dx), dx);
+                st(&mut t[2], _mm_mul_ps(dpow, hdx2));
+                st(&mut t[3], _mm_mul_ps(dpow, _mm_mul_ps(neg(dx), dy)));
+                st(&mut t[4], _mm_mul_ps(dpow, hdy2));
+                let e0 = _mm_add_ps(_mm_mul_ps(_mm_set1_ps(g.ca), dx), cbdy);
+                st(&mut t[12], _mm_mul_ps(dpow, neg(e0)));
+                let e1 = _mm_add_ps(ccdy, _mm_mul_ps(_mm_set1_ps(g.cb), dx));
+                st(&mut t[13], _mm_mul_ps(dpow, neg(e1)));
+            }
+            let ns = _mm_add_ps(alpha, _mm_mul_ps(oma, sa));
+            st(&mut s.sa[q], sel(act, ns, sa));
+            let ns = _mm_add_ps(_mm_mul_ps(alpha, lv), _mm_mul_ps(oma, sd));
+            st(&mut s.sd[q], sel(act, ns, sd));
+            st(&mut s.tr[q], sel(act, t_g, tr));
+            // The sums in pixel order, as the scalar loop adds them.
+            for l in 0..4 {
+                if am & (1 << l) == 0 {
+                    continue;
+                }
+                acc[6] += t[6][l];
+                acc[7] += t[7][l];
+                acc[8] += t[8][l];
+                acc[9] += t[9][l];
+                acc[10] += t[10][l];
+                acc[11] += t[11][l];
+                acc[0] += t[0][l];
+                acc[1] += t[1][l];
+                if full & (1 << l) != 0 {
+                    acc[5] += t[5][l];
+                    acc[2] += t[2][l];
+                    acc[3] += t[3][l];
+                    acc[4] += t[4][l];
+                    acc[0] += t[12][l];
+                    acc[1] += t[13][l];
+                }
+            }
+        }
+    }
+}
