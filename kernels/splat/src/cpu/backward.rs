@@ -5,15 +5,15 @@
 //! Gaussian in list order (tile-major), and the per-Gaussian pose contributions in index order.
 
 use super::forward::{
-    CHUNK, DET_EPS, ForwardState, NP, PREFETCH_AHEAD, RowCull, cov2, ewa_jacobian, fov_limits,
-    pixel_span, prefetch, ray_length, row_px, tile_grid,
+    CHUNK, DET_EPS, ForwardState, NP, PREFETCH_AHEAD, cov2, ewa_jacobian, fov_limits, prefetch,
+    ray_length, row_px, tile_grid,
 };
 use super::math::{
     M3, V3, add_m, dot, mtv, mv, outer, quat_normalize, quat_to_rot, quat_to_rot_backward, sigmoid,
 };
 use super::normals::normals_from_depth_backward;
 use super::par::{self, Par};
-use super::row::{BwdAcc, RowG, Thresh, bwd_row};
+use super::row::{BwdAcc, Entry, Thresh, bwd_entry};
 use crate::error::{Result, SplatError, check_len};
 use crate::types::{GaussianGrads, Gaussians, OutputGrads, RenderCamera, RenderOptions, TILE_SIZE};
 
@@ -167,30 +167,8 @@ pub(crate) fn backward_tile_impl(
             prefetch(&state.projected[list[ahead] as usize]);
         }
         let g = &state.projected[list[j] as usize];
-        let [ca, cb, cc] = g.conic;
-        let mut acc = [0.0f32; 12];
-        let (x0, x1, y0, y1) = pixel_span(g, ox, oy);
-        let rc = RowCull::new(g, opts.alpha_min, cull);
-        for y in y0..y1 {
-            let span = rc.span(oy + y as u32, ox, x0, x1);
-            if span.0 >= span.1 {
-                continue;
-            }
-            let py = (oy + y as u32) as f32;
-            let rg = RowG {
-                mx: g.mean2d[0],
-                dy: g.mean2d[1] - py,
-                ca,
-                cb,
-                cc,
-                opacity: g.opacity,
-                color: g.color,
-                dist: g.dist,
-                rp: g.ray_plane,
-            };
-            bwd_row(&mut s, &rg, &pxs, y, span, j as u32, &th, &mut acc, simd);
-        }
-        out[j] = acc;
+        let e = Entry::new(g, ox, oy, opts.alpha_min, cull);
+        out[j] = bwd_entry(&mut s, &e, &pxs, j as u32, &th, simd);
     }
 }
 
@@ -502,6 +480,32 @@ pub fn backward_all(
     entries
 }
 
+/// Sums the per-entry slots per Gaussian in list order (tile-major, then depth). The Gaussians
+/// are split into contiguous index ranges, one work item each, and every item scans the whole
+/// list for its own Gaussians: each Gaussian's sum still runs over its entries in list order, so
+/// the result does not depend on the split (nor on `par`).
+pub fn reduce_entries(entries: &[EntryGrad], list: &[u32], n: usize, par: Par) -> Vec<EntryGrad> {
+    let mut per_g = vec![[0.0f32; 12]; n];
+    let parts = (2 * par.workers()).min(n.max(1));
+    let size = n.div_ceil(parts).max(1);
+    let items: Vec<_> = per_g.chunks_mut(size).enumerate().collect();
+    par::map(par, items, |(c, dst)| {
+        let lo = (c * size) as u32;
+        let len = dst.len() as u32;
+        for (e, &gi) in entries.iter().zip(list) {
+            // Wrapping: `gi < lo` maps above `len`.
+            let k = gi.wrapping_sub(lo);
+            if k < len {
+                let acc = &mut dst[k as usize];
+                for (a, v) in acc.iter_mut().zip(e) {
+                    *a += v;
+                }
+            }
+        }
+    });
+    per_g
+}
+
 /// [`backward`] on `par` threads: the per-entry slots are filled per tile row, summed per
 /// Gaussian in list order, chained to the parameters per Gaussian chunk and the pose terms
 /// summed in index order (f64), so the result is bit-identical for every `par`.
@@ -534,14 +538,7 @@ pub fn backward_with(
     check_grad("OutputGrads.normal", &grads.normal, 3 * n)?;
     let pg = pixel_grads(cam, state, grads);
     let entries = backward_all(state, cam, opts, &pg, par);
-    // Fixed-order reduction: list order (tile-major, then depth).
-    let mut per_g = vec![[0.0f32; 12]; gs.len()];
-    for (e, &gi) in entries.iter().zip(state.list.iter()) {
-        let acc = &mut per_g[gi as usize];
-        for k in 0..12 {
-            acc[k] += e[k];
-        }
-    }
+    let per_g = reduce_entries(&entries, &state.list, gs.len(), par);
     drop(entries);
     let items: Vec<_> = per_g.chunks(CHUNK).enumerate().collect();
     let chunks = par::map(par, items, |(c, egs)| {

@@ -1,9 +1,12 @@
 //! Forward pass: projection (EWA), 16x16 tile binning, per-tile depth sort, front-to-back alpha
 //! blending of colour, RaDe-GS unbiased depth and alpha; normals from the rendered depth.
 
-use super::math::{M3, V3, cross, dot, mtv, mv, quat_normalize, quat_to_rot, sigmoid};
+use super::math::{
+    M3, V3, ceil_f32, ceil_f64, cross, dot, floor_f32, floor_f64, mtv, mv, quat_normalize,
+    quat_to_rot, sigmoid,
+};
 use super::par::{self, Par};
-use super::row::{FwdAcc, RowG, Thresh, fwd_row};
+use super::row::{Entry, FwdAcc, Thresh, fwd_entry};
 use crate::error::{Result, SplatError, check_len};
 use crate::types::{Gaussians, RenderCamera, RenderOptions, RenderOutput, TILE_SIZE};
 
@@ -399,8 +402,8 @@ pub(crate) fn ray_length(cam: &RenderCamera, x: f32, y: f32) -> f32 {
 pub(crate) fn pixel_span(g: &Projected, ox: u32, oy: u32) -> (usize, usize, usize, usize) {
     let ts = TILE_SIZE as f32;
     let span = |m: f32, o: u32| {
-        let lo = (m - g.radius).ceil() - o as f32;
-        let hi = (m + g.radius).floor() + 1.0 - o as f32;
+        let lo = ceil_f32(m - g.radius) - o as f32;
+        let hi = floor_f32(m + g.radius) + 1.0 - o as f32;
         (lo.clamp(0.0, ts) as usize, hi.clamp(0.0, ts) as usize)
     };
     let (x0, x1) = span(g.mean2d[0], ox);
@@ -460,8 +463,8 @@ impl RowCull {
         }
         let half = h2.sqrt() + 1.0 + self.slope.abs();
         let c = self.mx - self.slope * dy - ox as f64;
-        let lo = ((c - half).ceil().max(x0 as f64) as usize).min(x1);
-        let hi = (((c + half).floor() + 1.0).min(x1 as f64).max(0.0) as usize).max(lo);
+        let lo = (ceil_f64(c - half).max(x0 as f64) as usize).min(x1);
+        let hi = ((floor_f64(c + half) + 1.0).min(x1 as f64).max(0.0) as usize).max(lo);
         (lo, hi)
     }
 }
@@ -560,31 +563,10 @@ pub(crate) fn rasterize_tile_impl(
             prefetch(&state.projected[ga as usize]);
         }
         let g = &state.projected[gi as usize];
-        let [ca, cb, cc] = g.conic;
-        // Outside the radius alpha < alpha_min (see `project`): visit only the covered pixels.
-        let (x0, x1, y0, y1) = pixel_span(g, ox, oy);
-        let rc = RowCull::new(g, opts.alpha_min, cull);
-        for y in y0..y1 {
-            let span = rc.span(oy + y as u32, ox, x0, x1);
-            if span.0 >= span.1 {
-                continue;
-            }
-            let py = (oy + y as u32) as f32;
-            let rg = RowG {
-                mx: g.mean2d[0],
-                dy: g.mean2d[1] - py,
-                ca,
-                cb,
-                cc,
-                opacity: g.opacity,
-                color: g.color,
-                dist: g.dist,
-                rp: g.ray_plane,
-            };
-            let (ev, fin) = fwd_row(&mut s, &rg, &pxs, y, span, j as u32 + 1, &th, simd);
-            evaluated += ev;
-            n_done += fin;
-        }
+        let e = Entry::new(g, ox, oy, opts.alpha_min, cull);
+        let (ev, fin) = fwd_entry(&mut s, &e, &pxs, j as u32 + 1, &th, simd);
+        evaluated += ev;
+        n_done += fin;
     }
     for p in 0..np {
         let (q, l) = (p / 4, p % 4);

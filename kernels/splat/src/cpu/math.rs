@@ -157,9 +157,101 @@ pub fn exp_fast(x: f32) -> f32 {
     e * f32::from_bits(((ni + 127) as u32) << 23)
 }
 
+/// `x.floor()` without a libm call (x86_64 without SSE4.1 has no rounding instruction); equal to
+/// it except that it may return `+0.0` for `-0.0`, which the callers (pixel bounds cast to
+/// integers) do not distinguish.
+#[inline(always)]
+pub(crate) fn floor_f64(x: f64) -> f64 {
+    if x.abs() < 4_503_599_627_370_496.0 {
+        let t = x as i64 as f64;
+        if t > x { t - 1.0 } else { t }
+    } else {
+        x
+    }
+}
+
+/// `x.ceil()` without a libm call, as [`floor_f64`] (may return `+0.0` for `-0.0` and for
+/// `(-1, 0)`).
+#[inline(always)]
+pub(crate) fn ceil_f64(x: f64) -> f64 {
+    if x.abs() < 4_503_599_627_370_496.0 {
+        let t = x as i64 as f64;
+        if t < x { t + 1.0 } else { t }
+    } else {
+        x
+    }
+}
+
+/// `x.floor()` for f32, as [`floor_f64`].
+#[inline(always)]
+pub(crate) fn floor_f32(x: f32) -> f32 {
+    if x.abs() < 8_388_608.0 {
+        let t = x as i32 as f32;
+        if t > x { t - 1.0 } else { t }
+    } else {
+        x
+    }
+}
+
+/// `x.ceil()` for f32, as [`ceil_f64`].
+#[inline(always)]
+pub(crate) fn ceil_f32(x: f32) -> f32 {
+    if x.abs() < 8_388_608.0 {
+        let t = x as i32 as f32;
+        if t < x { t + 1.0 } else { t }
+    } else {
+        x
+    }
+}
+
 #[cfg(test)]
 mod tests {
-    use super::exp_fast;
+    use super::{ceil_f32, ceil_f64, exp_fast, floor_f32, floor_f64};
+
+    /// The inline roundings equal libm's up to the sign of zero, including NaN, infinities,
+    /// halves, huge values and the edges of the exact-integer range.
+    #[test]
+    fn inline_floor_ceil_match_libm() {
+        let mut xs: Vec<f64> = vec![
+            0.0,
+            -0.0,
+            0.5,
+            -0.5,
+            1.0,
+            -1.0,
+            1.5,
+            -1.5,
+            2.0f64.powi(52) - 0.5,
+            -(2.0f64.powi(52) - 0.5),
+            2.0f64.powi(52),
+            2.0f64.powi(53) + 2.0,
+            1e300,
+            -1e300,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NAN,
+            f64::MIN_POSITIVE,
+            -f64::MIN_POSITIVE,
+        ];
+        let mut v = -70.3f64;
+        while v < 70.0 {
+            xs.push(v);
+            v += 0.173;
+        }
+        let same = |a: f64, b: f64| (a.is_nan() && b.is_nan()) || a == b;
+        for &x in &xs {
+            assert!(same(floor_f64(x), x.floor()), "floor {x}");
+            assert!(same(ceil_f64(x), x.ceil()), "ceil {x}");
+            let xf = x as f32;
+            let samef = |a: f32, b: f32| (a.is_nan() && b.is_nan()) || a == b;
+            assert!(samef(floor_f32(xf), xf.floor()), "floorf {xf}");
+            assert!(samef(ceil_f32(xf), xf.ceil()), "ceilf {xf}");
+        }
+        for xf in [8_388_607.5f32, -8_388_607.5, 8_388_608.0, 1e20, -1e20] {
+            assert_eq!(floor_f32(xf), xf.floor());
+            assert_eq!(ceil_f32(xf), xf.ceil());
+        }
+    }
 
     #[test]
     fn exp_fast_is_within_2_ulp() {

@@ -10,6 +10,7 @@
 //! Tile state is kept as structure-of-arrays in groups of four pixels: index `q = 4 y + x / 4`,
 //! lane `x % 4`, for the tile-local pixel `(x, y)`.
 
+use super::forward::{Projected, RowCull, pixel_span};
 use super::math::exp_fast;
 
 /// Four-pixel groups per tile.
@@ -21,13 +22,12 @@ pub(crate) type Quads = [[f32; 4]; NQ];
 /// A per-tile array of u32 in four-pixel groups.
 pub(crate) type QuadsU = [[u32; 4]; NQ];
 
-/// One Gaussian's constants for one tile row (pixel coordinates, f32 as in the scalar code).
+/// One list entry (a Gaussian in a tile): its constants and the pixels it may cover.
 #[derive(Clone, Copy, Debug)]
-pub(crate) struct RowG {
-    /// Projected mean x (px).
+pub(crate) struct Entry {
+    /// Projected mean (px).
     pub mx: f32,
-    /// `mean.y - py` of this row (px).
-    pub dy: f32,
+    pub my: f32,
     /// Conic `(a, b, c)`.
     pub ca: f32,
     pub cb: f32,
@@ -37,6 +37,49 @@ pub(crate) struct RowG {
     /// RaDe-GS centre distance and ray-plane coefficients.
     pub dist: f32,
     pub rp: [f32; 2],
+    /// Tile origin (image px) and the tile-local pixel rectangle `[x0, x1) x [y0, y1)`.
+    pub ox: u32,
+    pub oy: u32,
+    pub x0: usize,
+    pub x1: usize,
+    pub y0: usize,
+    pub y1: usize,
+    /// Per-row culling of the rectangle.
+    pub rc: RowCull,
+}
+
+impl Entry {
+    pub(crate) fn new(g: &Projected, ox: u32, oy: u32, alpha_min: f32, cull: bool) -> Self {
+        let (x0, x1, y0, y1) = pixel_span(g, ox, oy);
+        Self {
+            mx: g.mean2d[0],
+            my: g.mean2d[1],
+            ca: g.conic[0],
+            cb: g.conic[1],
+            cc: g.conic[2],
+            opacity: g.opacity,
+            color: g.color,
+            dist: g.dist,
+            rp: g.ray_plane,
+            ox,
+            oy,
+            x0,
+            x1,
+            y0,
+            y1,
+            rc: RowCull::new(g, alpha_min, cull),
+        }
+    }
+
+    /// The row `y`'s `mean.y - py` and culled span, `None` when empty.
+    #[inline(always)]
+    fn row(&self, y: usize) -> Option<(f32, (usize, usize))> {
+        let span = self.rc.span(self.oy + y as u32, self.ox, self.x0, self.x1);
+        if span.0 >= span.1 {
+            return None;
+        }
+        Some((self.my - (self.oy + y as u32) as f32, span))
+    }
 }
 
 /// Thresholds of [`crate::types::RenderOptions`] used by the tile loops.
@@ -111,16 +154,14 @@ fn ql(x: usize, y: usize) -> (usize, usize) {
     (4 * y + x / 4, x % 4)
 }
 
-/// Forward: blends Gaussian `g` (list position `j1 - 1`) into pixels `xa..xb` of tile row `y`.
-/// `px[x]` is the image x of the row's pixel `x` as f32. Returns (pairs evaluated, pixels
-/// newly finished).
+/// Forward: blends entry `g` (list position `j1 - 1`) into its pixels, row by row. `px[x]` is
+/// the image x of the tile's pixel column `x` as f32. Returns (pairs evaluated, pixels newly
+/// finished).
 #[inline]
-pub(crate) fn fwd_row(
+pub(crate) fn fwd_entry(
     s: &mut FwdAcc,
-    g: &RowG,
+    g: &Entry,
     px: &[f32; 16],
-    y: usize,
-    (xa, xb): (usize, usize),
     j1: u32,
     th: &Thresh,
     simd: bool,
@@ -128,16 +169,26 @@ pub(crate) fn fwd_row(
     #[cfg(target_arch = "x86_64")]
     if simd {
         // SAFETY: SSE2 is part of the x86_64 base ISA.
-        return unsafe { sse::fwd_row(s, g, px, y, (xa, xb), j1, th) };
+        return unsafe { sse::fwd_entry(s, g, px, j1, th) };
     }
     let _ = simd;
-    fwd_row_scalar(s, g, px, y, (xa, xb), j1, th)
+    let (mut evaluated, mut fin) = (0u64, 0usize);
+    for y in g.y0..g.y1 {
+        if let Some((dy, span)) = g.row(y) {
+            let (e, f) = fwd_row_scalar(s, g, dy, px, y, span, j1, th);
+            evaluated += e;
+            fin += f;
+        }
+    }
+    (evaluated, fin)
 }
 
-/// The portable forward row (the reference for [`sse::fwd_row`]).
-pub(crate) fn fwd_row_scalar(
+/// The portable forward row (the reference for the SSE2 one).
+#[allow(clippy::too_many_arguments)]
+fn fwd_row_scalar(
     s: &mut FwdAcc,
-    g: &RowG,
+    g: &Entry,
+    dy: f32,
     px: &[f32; 16],
     y: usize,
     (xa, xb): (usize, usize),
@@ -145,7 +196,6 @@ pub(crate) fn fwd_row_scalar(
     th: &Thresh,
 ) -> (u64, usize) {
     let (mut evaluated, mut fin) = (0u64, 0usize);
-    let dy = g.dy;
     for x in xa..xb {
         let (q, l) = ql(x, y);
         if s.done[q][l] != 0 {
@@ -180,36 +230,39 @@ pub(crate) fn fwd_row_scalar(
     (evaluated, fin)
 }
 
-/// Backward: the gradient of Gaussian `g` (list position `j`) from pixels `xa..xb` of tile row
-/// `y`, added pixel by pixel into `acc` (see [`super::backward::EntryGrad`]), and the tile state
-/// moved in front of `g`.
+/// Backward: the gradient of entry `g` (list position `j`) from its pixels, added pixel by
+/// pixel (rows in order) into the returned slot (see [`super::backward::EntryGrad`]), and the
+/// tile state moved in front of `g`.
 #[inline]
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn bwd_row(
+pub(crate) fn bwd_entry(
     s: &mut BwdAcc,
-    g: &RowG,
+    g: &Entry,
     px: &[f32; 16],
-    y: usize,
-    (xa, xb): (usize, usize),
     j: u32,
     th: &Thresh,
-    acc: &mut [f32; 12],
     simd: bool,
-) {
+) -> [f32; 12] {
     #[cfg(target_arch = "x86_64")]
     if simd {
         // SAFETY: SSE2 is part of the x86_64 base ISA.
-        return unsafe { sse::bwd_row(s, g, px, y, (xa, xb), j, th, acc) };
+        return unsafe { sse::bwd_entry(s, g, px, j, th) };
     }
     let _ = simd;
-    bwd_row_scalar(s, g, px, y, (xa, xb), j, th, acc)
+    let mut acc = [0.0f32; 12];
+    for y in g.y0..g.y1 {
+        if let Some((dy, span)) = g.row(y) {
+            bwd_row_scalar(s, g, dy, px, y, span, j, th, &mut acc);
+        }
+    }
+    acc
 }
 
-/// The portable backward row (the reference for [`sse::bwd_row`]).
+/// The portable backward row (the reference for the SSE2 one).
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn bwd_row_scalar(
+fn bwd_row_scalar(
     s: &mut BwdAcc,
-    g: &RowG,
+    g: &Entry,
+    dy: f32,
     px: &[f32; 16],
     y: usize,
     (xa, xb): (usize, usize),
@@ -218,7 +271,6 @@ pub(crate) fn bwd_row_scalar(
     acc: &mut [f32; 12],
 ) {
     let (ca, cb, cc) = (g.ca, g.cb, g.cc);
-    let dy = g.dy;
     for x in xa..xb {
         let (q, l) = ql(x, y);
         if j >= s.ncon[q][l] {
@@ -273,7 +325,7 @@ pub(crate) fn bwd_row_scalar(
 #[cfg(target_arch = "x86_64")]
 mod sse {
     //! SSE2 twins of the scalar rows: the same operations lane by lane.
-    use super::{BwdAcc, FwdAcc, RowG, Thresh};
+    use super::{BwdAcc, Entry, FwdAcc, Thresh};
     use std::arch::x86_64::*;
 
     #[inline]
@@ -364,7 +416,7 @@ mod sse {
     /// `(-0.5 * ((ca dx) dx + ccdy2)) - (cb dx) dy`.
     #[inline]
     #[target_feature(enable = "sse2")]
-    fn power(g: &RowG, dx: __m128, ccdy2: __m128, dy: __m128) -> __m128 {
+    fn power(g: &Entry, dx: __m128, ccdy2: __m128, dy: __m128) -> __m128 {
         let q = _mm_add_ps(_mm_mul_ps(_mm_mul_ps(_mm_set1_ps(g.ca), dx), dx), ccdy2);
         _mm_sub_ps(
             _mm_mul_ps(_mm_set1_ps(-0.5), q),
@@ -373,9 +425,31 @@ mod sse {
     }
 
     #[target_feature(enable = "sse2")]
-    pub(super) fn fwd_row(
+    pub(super) fn fwd_entry(
         s: &mut FwdAcc,
-        g: &RowG,
+        g: &Entry,
+        px: &[f32; 16],
+        j1: u32,
+        th: &Thresh,
+    ) -> (u64, usize) {
+        let (mut evaluated, mut fin) = (0u64, 0usize);
+        for y in g.y0..g.y1 {
+            if let Some((dy, span)) = g.row(y) {
+                let (e, f) = fwd_row(s, g, dy, px, y, span, j1, th);
+                evaluated += e;
+                fin += f;
+            }
+        }
+        (evaluated, fin)
+    }
+
+    #[inline]
+    #[target_feature(enable = "sse2")]
+    #[allow(clippy::too_many_arguments)]
+    fn fwd_row(
+        s: &mut FwdAcc,
+        g: &Entry,
+        dy_s: f32,
         px: &[f32; 16],
         y: usize,
         (xa, xb): (usize, usize),
@@ -383,7 +457,6 @@ mod sse {
         th: &Thresh,
     ) -> (u64, usize) {
         let (mut evaluated, mut fin) = (0u64, 0usize);
-        let dy_s = g.dy;
         let dy = _mm_set1_ps(dy_s);
         let ccdy2 = _mm_set1_ps(g.cc * dy_s * dy_s);
         let rpdy = _mm_set1_ps(g.rp[1] * dy_s);
@@ -454,11 +527,30 @@ mod sse {
         (evaluated, fin)
     }
 
+    #[target_feature(enable = "sse2")]
+    pub(super) fn bwd_entry(
+        s: &mut BwdAcc,
+        g: &Entry,
+        px: &[f32; 16],
+        j: u32,
+        th: &Thresh,
+    ) -> [f32; 12] {
+        let mut acc = [0.0f32; 12];
+        for y in g.y0..g.y1 {
+            if let Some((dy, span)) = g.row(y) {
+                bwd_row(s, g, dy, px, y, span, j, th, &mut acc);
+            }
+        }
+        acc
+    }
+
+    #[inline]
     #[allow(clippy::too_many_arguments)]
     #[target_feature(enable = "sse2")]
-    pub(super) fn bwd_row(
+    fn bwd_row(
         s: &mut BwdAcc,
-        g: &RowG,
+        g: &Entry,
+        dy_s: f32,
         px: &[f32; 16],
         y: usize,
         (xa, xb): (usize, usize),
@@ -466,7 +558,6 @@ mod sse {
         th: &Thresh,
         acc: &mut [f32; 12],
     ) {
-        let dy_s = g.dy;
         let dy = _mm_set1_ps(dy_s);
         let ccdy2 = _mm_set1_ps(g.cc * dy_s * dy_s);
         let rpdy = _mm_set1_ps(g.rp[1] * dy_s);
