@@ -708,7 +708,7 @@ pub fn forward_with(
         normal: Vec::new(),
     };
     state.pairs_evaluated = rasterize_all(&mut state, &mut out, cam, opts, par);
-    out.normal = super::normals::normals_from_depth(&out.depth, cam);
+    out.normal = super::normals::normals_from_depth_with(&out.depth, cam, par);
     state.depth.clone_from(&out.depth);
     state.alpha.clone_from(&out.alpha);
     Ok((out, state))

@@ -13,5 +13,5 @@ pub use backward::backward_with;
 pub use forward::{
     ForwardState, Projected, TileBuf, forward, forward_with, project, rasterize_tile, tile_grid,
 };
-pub use normals::{normals_from_depth, normals_from_depth_backward};
+pub use normals::{normals_from_depth, normals_from_depth_backward, normals_from_depth_with};
 pub use par::{Par, Spawn};

@@ -1,6 +1,7 @@
 //! Normals from a rendered depth map (spec 10.6) and their gradient.
 
 use super::math::{V3, cross, dot};
+use super::par::{self, Par};
 use crate::types::RenderCamera;
 
 #[inline]
@@ -46,21 +47,37 @@ fn raw(depth: &[f32], cam: &RenderCamera, x: usize, y: usize) -> Option<(V3, V3,
 /// towards the camera (`(0, 0, -1)` for a fronto-parallel plane). Zero on the border and where a
 /// neighbour has no depth.
 pub fn normals_from_depth(depth: &[f32], cam: &RenderCamera) -> Vec<f32> {
+    normals_from_depth_with(depth, cam, Par::SERIAL)
+}
+
+/// Image rows per work item of [`normals_from_depth_with`].
+const ROWS: usize = 16;
+
+/// [`normals_from_depth`] with blocks of rows spread over `par` (every pixel is computed on its
+/// own, so the result does not depend on `par`).
+pub fn normals_from_depth_with(depth: &[f32], cam: &RenderCamera, par: Par) -> Vec<f32> {
     let (w, h) = (cam.width as usize, cam.height as usize);
     let mut out = vec![0.0; 3 * w * h];
-    if depth.len() != w * h {
+    if depth.len() != w * h || w == 0 {
         return out;
     }
-    for y in 1..h.saturating_sub(1) {
-        for x in 1..w.saturating_sub(1) {
-            if let Some((_, _, n, len)) = raw(depth, cam, x, y) {
-                let k = 3 * (y * w + x);
-                out[k] = n[0] / len;
-                out[k + 1] = n[1] / len;
-                out[k + 2] = n[2] / len;
+    let items: Vec<_> = out.chunks_mut(3 * w * ROWS).enumerate().collect();
+    par::map(par, items, |(b, rows)| {
+        for (r, row) in rows.chunks_mut(3 * w).enumerate() {
+            let y = b * ROWS + r;
+            if y == 0 || y + 1 >= h {
+                continue;
+            }
+            for x in 1..w.saturating_sub(1) {
+                if let Some((_, _, n, len)) = raw(depth, cam, x, y) {
+                    let k = 3 * x;
+                    row[k] = n[0] / len;
+                    row[k + 1] = n[1] / len;
+                    row[k + 2] = n[2] / len;
+                }
             }
         }
-    }
+    });
     out
 }
 
