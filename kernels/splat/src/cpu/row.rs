@@ -37,15 +37,13 @@ pub(crate) struct Entry {
     /// RaDe-GS centre distance and ray-plane coefficients.
     pub dist: f32,
     pub rp: [f32; 2],
-    /// Tile origin (image px) and the tile-local pixel rectangle `[x0, x1) x [y0, y1)`.
-    pub ox: u32,
+    /// Tile y origin (image px) and the tile-local pixel rows `y0..y1` covered.
     pub oy: u32,
-    pub x0: usize,
-    pub x1: usize,
     pub y0: usize,
     pub y1: usize,
-    /// Per-row culling of the rectangle.
-    pub rc: RowCull,
+    /// Per tile row `y0..y1`: the culled pixel span `[lo, hi)` ([`RowCull::span`]), computed
+    /// up front in one independent loop (its f64 square roots overlap).
+    pub spans: [(u8, u8); 16],
 }
 
 impl Entry {
@@ -61,23 +59,37 @@ impl Entry {
             color: g.color,
             dist: g.dist,
             rp: g.ray_plane,
-            ox,
             oy,
-            x0,
-            x1,
             y0,
             y1,
-            rc: RowCull::new(g, alpha_min, cull),
+            spans: Self::spans(&RowCull::new(g, alpha_min, cull), ox, oy, (x0, x1, y0, y1)),
         }
+    }
+
+    #[inline(always)]
+    fn spans(
+        rc: &RowCull,
+        ox: u32,
+        oy: u32,
+        (x0, x1, y0, y1): (usize, usize, usize, usize),
+    ) -> [(u8, u8); 16] {
+        let mut sp = [(0u8, 0u8); 16];
+        for (y, s) in sp.iter_mut().enumerate().take(y1).skip(y0) {
+            let (lo, hi) = rc.span(oy + y as u32, ox, x0, x1);
+            // lo <= hi <= x1 <= 16.
+            *s = (lo as u8, hi as u8);
+        }
+        sp
     }
 
     /// The row `y`'s `mean.y - py` and culled span, `None` when empty.
     #[inline(always)]
     fn row(&self, y: usize) -> Option<(f32, (usize, usize))> {
-        let span = self.rc.span(self.oy + y as u32, self.ox, self.x0, self.x1);
-        if span.0 >= span.1 {
+        let (lo, hi) = self.spans[y];
+        if lo >= hi {
             return None;
         }
+        let span = (lo as usize, hi as usize);
         Some((self.my - (self.oy + y as u32) as f32, span))
     }
 }
