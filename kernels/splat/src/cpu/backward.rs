@@ -605,6 +605,41 @@ mod tests {
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
+    /// The branch-free integer rounding of the row spans equals the f64 one, for random conics
+    /// from round to needle-thin, means on and off the tile, and every row and column window.
+    #[test]
+    fn fast_row_span_equals_span() {
+        use crate::cpu::forward::{Projected, RowCull};
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let mut checked = 0u64;
+        for i in 0..20_000 {
+            let e: f32 = rng.random_range(-12.0..6.0);
+            let a: f32 = (rng.random_range(-1.0f32..1.0) + e).exp();
+            let c: f32 = (rng.random_range(-1.0f32..1.0) + if i % 3 == 0 { -e } else { e }).exp();
+            let b: f32 = rng.random_range(-1.0f32..1.0) * (a * c).sqrt();
+            let g = Projected {
+                mean2d: [rng.random_range(-40.0..60.0), rng.random_range(-40.0..60.0)],
+                conic: [a, b, c],
+                opacity: rng.random_range(0.001..1.0),
+                ..Projected::default()
+            };
+            let rc = RowCull::new(&g, 1.0 / 255.0, true);
+            let ox = 16 * rng.random_range(0u32..3);
+            for py in 0..48u32 {
+                let x0 = rng.random_range(0usize..=16);
+                let x1 = rng.random_range(x0..=16);
+                assert_eq!(
+                    rc.span(py, ox, x0, x1),
+                    rc.span_fast(py, ox, x0, x1),
+                    "conic {a} {b} {c}, mean {:?}, row {py}, ox {ox}, [{x0}, {x1})",
+                    g.mean2d
+                );
+                checked += 1;
+            }
+        }
+        assert!(checked > 900_000);
+    }
+
     /// Per-row culling changes the work, not a bit of the images or the per-entry gradients:
     /// random Gaussians with needles, discs and large flat ones, every tile with and without.
     #[test]

@@ -2,8 +2,7 @@
 //! blending of colour, RaDe-GS unbiased depth and alpha; normals from the rendered depth.
 
 use super::math::{
-    M3, V3, ceil_f32, ceil_f64, cross, dot, floor_f32, floor_f64, mtv, mv, quat_normalize,
-    quat_to_rot, sigmoid,
+    M3, V3, ceil_f32, cross, dot, floor_f32, mtv, mv, quat_normalize, quat_to_rot, sigmoid,
 };
 use super::par::{self, Par};
 use super::row::{Entry, FwdAcc, Thresh, fwd_entry};
@@ -450,6 +449,8 @@ impl RowCull {
 
     /// Tile-local `[lo, hi)` within `[x0, x1)` of the pixels of image row `py` that may pass,
     /// for the tile with x origin `ox`.
+    /// (The reference for [`RowCull::span_fast`], which the tile loops use.)
+    #[cfg(test)]
     #[inline]
     pub(crate) fn span(&self, py: u32, ox: u32, x0: usize, x1: usize) -> (usize, usize) {
         if !self.ok {
@@ -463,9 +464,37 @@ impl RowCull {
         }
         let half = h2.sqrt() + 1.0 + self.slope.abs();
         let c = self.mx - self.slope * dy - ox as f64;
-        let lo = (ceil_f64(c - half).max(x0 as f64) as usize).min(x1);
-        let hi = ((floor_f64(c + half) + 1.0).min(x1 as f64).max(0.0) as usize).max(lo);
+        let lo = ((c - half).ceil().max(x0 as f64) as usize).min(x1);
+        let hi = (((c + half).floor() + 1.0).min(x1 as f64).max(0.0) as usize).max(lo);
         (lo, hi)
+    }
+
+    /// [`RowCull::span`] with branch-free integer rounding (`x0 <= x1 <= 16`): the chord ends
+    /// are clamped to `[-1, 17]` first, which changes no result (beyond the tile both clamp to
+    /// the same pixel bound) and keeps the truncation to i32 exact. Equal to `span` (tested).
+    #[inline(always)]
+    pub(crate) fn span_fast(&self, py: u32, ox: u32, x0: usize, x1: usize) -> (usize, usize) {
+        if !self.ok {
+            return (x0, x1);
+        }
+        let dy = self.my - py as f64;
+        let dye = (dy.abs() - 1.0).max(0.0);
+        let h2 = self.r - self.q * dye * dye;
+        if !(h2 >= 0.0) {
+            return (x0, x0);
+        }
+        let half = h2.sqrt() + 1.0 + self.slope.abs();
+        let c = self.mx - self.slope * dy - ox as f64;
+        let (x0i, x1i) = (x0 as i32, x1 as i32);
+        let vl = (c - half).clamp(-1.0, 17.0);
+        let tl = vl as i32;
+        let ceil = tl + ((tl as f64) < vl) as i32;
+        let lo = ceil.max(x0i).min(x1i);
+        let vh = (c + half).clamp(-1.0, 17.0);
+        let th = vh as i32;
+        let floor = th - ((th as f64) > vh) as i32;
+        let hi = (floor + 1).min(x1i).max(0).max(lo);
+        (lo as usize, hi as usize)
     }
 }
 

@@ -161,29 +161,6 @@ pub fn exp_fast(x: f32) -> f32 {
 /// it except that it may return `+0.0` for `-0.0`, which the callers (pixel bounds cast to
 /// integers) do not distinguish.
 #[inline(always)]
-pub(crate) fn floor_f64(x: f64) -> f64 {
-    if x.abs() < 4_503_599_627_370_496.0 {
-        let t = x as i64 as f64;
-        if t > x { t - 1.0 } else { t }
-    } else {
-        x
-    }
-}
-
-/// `x.ceil()` without a libm call, as [`floor_f64`] (may return `+0.0` for `-0.0` and for
-/// `(-1, 0)`).
-#[inline(always)]
-pub(crate) fn ceil_f64(x: f64) -> f64 {
-    if x.abs() < 4_503_599_627_370_496.0 {
-        let t = x as i64 as f64;
-        if t < x { t + 1.0 } else { t }
-    } else {
-        x
-    }
-}
-
-/// `x.floor()` for f32, as [`floor_f64`].
-#[inline(always)]
 pub(crate) fn floor_f32(x: f32) -> f32 {
     if x.abs() < 8_388_608.0 {
         let t = x as i32 as f32;
@@ -193,7 +170,8 @@ pub(crate) fn floor_f32(x: f32) -> f32 {
     }
 }
 
-/// `x.ceil()` for f32, as [`ceil_f64`].
+/// `x.ceil()` without a libm call, as [`floor_f32`] (may return `+0.0` for `-0.0` and for
+/// `(-1, 0)`).
 #[inline(always)]
 pub(crate) fn ceil_f32(x: f32) -> f32 {
     if x.abs() < 8_388_608.0 {
@@ -206,7 +184,7 @@ pub(crate) fn ceil_f32(x: f32) -> f32 {
 
 #[cfg(test)]
 mod tests {
-    use super::{ceil_f32, ceil_f64, exp_fast, floor_f32, floor_f64};
+    use super::{ceil_f32, exp_fast, floor_f32};
 
     /// The inline roundings equal libm's up to the sign of zero, including NaN, infinities,
     /// halves, huge values and the edges of the exact-integer range.
@@ -238,10 +216,7 @@ mod tests {
             xs.push(v);
             v += 0.173;
         }
-        let same = |a: f64, b: f64| (a.is_nan() && b.is_nan()) || a == b;
         for &x in &xs {
-            assert!(same(floor_f64(x), x.floor()), "floor {x}");
-            assert!(same(ceil_f64(x), x.ceil()), "ceil {x}");
             let xf = x as f32;
             let samef = |a: f32, b: f32| (a.is_nan() && b.is_nan()) || a == b;
             assert!(samef(floor_f32(xf), xf.floor()), "floorf {xf}");

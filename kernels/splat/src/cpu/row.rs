@@ -75,7 +75,7 @@ impl Entry {
     ) -> [(u8, u8); 16] {
         let mut sp = [(0u8, 0u8); 16];
         for (y, s) in sp.iter_mut().enumerate().take(y1).skip(y0) {
-            let (lo, hi) = rc.span(oy + y as u32, ox, x0, x1);
+            let (lo, hi) = rc.span_fast(oy + y as u32, ox, x0, x1);
             // lo <= hi <= x1 <= 16.
             *s = (lo as u8, hi as u8);
         }
