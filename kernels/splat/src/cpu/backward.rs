@@ -625,6 +625,15 @@ mod tests {
             };
             let rc = RowCull::new(&g, 1.0 / 255.0, true);
             let ox = 16 * rng.random_range(0u32..3);
+            let oy = 16 * rng.random_range(0u32..3);
+            let x0 = rng.random_range(0usize..=16);
+            let x1 = rng.random_range(x0..=16);
+            let y0 = rng.random_range(0usize..=16);
+            let y1 = rng.random_range(y0..=16);
+            let (mut a4, mut b4) = ([(0u8, 0u8); 16], [(0u8, 0u8); 16]);
+            rc.spans((ox, oy), (x0, x1, y0, y1), &mut a4);
+            rc.spans_scalar((ox, oy), (x0, x1, y0, y1), &mut b4);
+            assert_eq!(a4, b4, "conic {a} {b} {c}, mean {:?}", g.mean2d);
             for py in 0..48u32 {
                 let x0 = rng.random_range(0usize..=16);
                 let x1 = rng.random_range(x0..=16);

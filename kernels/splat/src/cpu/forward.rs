@@ -469,6 +469,97 @@ impl RowCull {
         (lo, hi)
     }
 
+    /// [`RowCull::span_fast`] for the tile rows `y0..y1` (tile y origin `oy`) into `out[y]`,
+    /// two rows per SSE2 instruction on x86_64 (the same f64 operations lane by lane; tested
+    /// equal), [`RowCull::span_fast`] row by row elsewhere.
+    #[inline]
+    pub(crate) fn spans(
+        &self,
+        (ox, oy): (u32, u32),
+        (x0, x1, y0, y1): (usize, usize, usize, usize),
+        out: &mut [(u8, u8); 16],
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if self.ok {
+            // SAFETY: SSE2 is part of the x86_64 base ISA.
+            unsafe { self.spans_sse2((ox, oy), (x0, x1, y0, y1), out) };
+            return;
+        }
+        self.spans_scalar((ox, oy), (x0, x1, y0, y1), out);
+    }
+
+    /// The portable [`RowCull::spans`] (`x1 <= 16`, `y1 <= 16`).
+    pub(crate) fn spans_scalar(
+        &self,
+        (ox, oy): (u32, u32),
+        (x0, x1, y0, y1): (usize, usize, usize, usize),
+        out: &mut [(u8, u8); 16],
+    ) {
+        for (y, s) in out.iter_mut().enumerate().take(y1).skip(y0) {
+            let (lo, hi) = self.span_fast(oy + y as u32, ox, x0, x1);
+            // lo <= hi <= x1 <= 16.
+            *s = (lo as u8, hi as u8);
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "sse2")]
+    fn spans_sse2(
+        &self,
+        (ox, oy): (u32, u32),
+        (x0, x1, y0, y1): (usize, usize, usize, usize),
+        out: &mut [(u8, u8); 16],
+    ) {
+        use std::arch::x86_64::*;
+        let one = _mm_set1_pd(1.0);
+        let zero = _mm_setzero_pd();
+        let sign = _mm_set1_pd(-0.0);
+        let (x0f, x1f) = (_mm_set1_pd(x0 as f64), _mm_set1_pd(x1 as f64));
+        let (lo_c, hi_c) = (_mm_set1_pd(-1.0), _mm_set1_pd(17.0));
+        let (my, mx, q, r) = (
+            _mm_set1_pd(self.my),
+            _mm_set1_pd(self.mx),
+            _mm_set1_pd(self.q),
+            _mm_set1_pd(self.r),
+        );
+        let slope = _mm_set1_pd(self.slope);
+        let aslope = _mm_set1_pd(self.slope.abs());
+        let oxf = _mm_set1_pd(ox as f64);
+        let mut y = y0;
+        while y < y1 {
+            let py = _mm_set_pd((oy + y as u32 + 1) as f64, (oy + y as u32) as f64);
+            let dy = _mm_sub_pd(my, py);
+            let dye = _mm_max_pd(_mm_sub_pd(_mm_andnot_pd(sign, dy), one), zero);
+            let h2 = _mm_sub_pd(r, _mm_mul_pd(_mm_mul_pd(q, dye), dye));
+            let valid = _mm_cmpge_pd(h2, zero);
+            let half = _mm_add_pd(_mm_add_pd(_mm_sqrt_pd(h2), one), aslope);
+            let c = _mm_sub_pd(_mm_sub_pd(mx, _mm_mul_pd(slope, dy)), oxf);
+            let clamp = |v: __m128d| _mm_min_pd(_mm_max_pd(v, lo_c), hi_c);
+            let vl = clamp(_mm_sub_pd(c, half));
+            let tl = _mm_cvtepi32_pd(_mm_cvttpd_epi32(vl));
+            let ceil = _mm_add_pd(tl, _mm_and_pd(_mm_cmplt_pd(tl, vl), one));
+            let lo = _mm_min_pd(_mm_max_pd(ceil, x0f), x1f);
+            let vh = clamp(_mm_add_pd(c, half));
+            let th = _mm_cvtepi32_pd(_mm_cvttpd_epi32(vh));
+            let floor = _mm_sub_pd(th, _mm_and_pd(_mm_cmpgt_pd(th, vh), one));
+            let hi = _mm_max_pd(
+                _mm_max_pd(_mm_min_pd(_mm_add_pd(floor, one), x1f), zero),
+                lo,
+            );
+            let sel = |a: __m128d| _mm_or_pd(_mm_and_pd(valid, a), _mm_andnot_pd(valid, x0f));
+            let lo = _mm_cvttpd_epi32(sel(lo));
+            let hi = _mm_cvttpd_epi32(sel(hi));
+            let (l0, h0) = (_mm_cvtsi128_si32(lo), _mm_cvtsi128_si32(hi));
+            out[y] = (l0 as u8, h0 as u8);
+            if y + 1 < y1 {
+                let l1 = _mm_cvtsi128_si32(_mm_shuffle_epi32::<1>(lo));
+                let h1 = _mm_cvtsi128_si32(_mm_shuffle_epi32::<1>(hi));
+                out[y + 1] = (l1 as u8, h1 as u8);
+            }
+            y += 2;
+        }
+    }
+
     /// [`RowCull::span`] with branch-free integer rounding (`x0 <= x1 <= 16`): the chord ends
     /// are clamped to `[-1, 17]` first, which changes no result (beyond the tile both clamp to
     /// the same pixel bound) and keeps the truncation to i32 exact. Equal to `span` (tested).

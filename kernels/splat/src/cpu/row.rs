@@ -62,24 +62,12 @@ impl Entry {
             oy,
             y0,
             y1,
-            spans: Self::spans(&RowCull::new(g, alpha_min, cull), ox, oy, (x0, x1, y0, y1)),
+            spans: {
+                let mut sp = [(0u8, 0u8); 16];
+                RowCull::new(g, alpha_min, cull).spans((ox, oy), (x0, x1, y0, y1), &mut sp);
+                sp
+            },
         }
-    }
-
-    #[inline(always)]
-    fn spans(
-        rc: &RowCull,
-        ox: u32,
-        oy: u32,
-        (x0, x1, y0, y1): (usize, usize, usize, usize),
-    ) -> [(u8, u8); 16] {
-        let mut sp = [(0u8, 0u8); 16];
-        for (y, s) in sp.iter_mut().enumerate().take(y1).skip(y0) {
-            let (lo, hi) = rc.span_fast(oy + y as u32, ox, x0, x1);
-            // lo <= hi <= x1 <= 16.
-            *s = (lo as u8, hi as u8);
-        }
-        sp
     }
 
     /// The row `y`'s `mean.y - py` and culled span, `None` when empty.
