@@ -1,8 +1,11 @@
 //! Forward pass: projection (EWA), 16x16 tile binning, per-tile depth sort, front-to-back alpha
 //! blending of colour, RaDe-GS unbiased depth and alpha; normals from the rendered depth.
 
-use super::math::{M3, V3, cross, dot, exp_fast, mtv, mv, quat_normalize, quat_to_rot, sigmoid};
+use super::math::{
+    M3, V3, ceil_f32, cross, dot, floor_f32, mtv, mv, quat_normalize, quat_to_rot, sigmoid,
+};
 use super::par::{self, Par};
+use super::row::{Entry, FwdAcc, Thresh, fwd_entry};
 use crate::error::{Result, SplatError, check_len};
 use crate::types::{Gaussians, RenderCamera, RenderOptions, RenderOutput, TILE_SIZE};
 
@@ -398,8 +401,8 @@ pub(crate) fn ray_length(cam: &RenderCamera, x: f32, y: f32) -> f32 {
 pub(crate) fn pixel_span(g: &Projected, ox: u32, oy: u32) -> (usize, usize, usize, usize) {
     let ts = TILE_SIZE as f32;
     let span = |m: f32, o: u32| {
-        let lo = (m - g.radius).ceil() - o as f32;
-        let hi = (m + g.radius).floor() + 1.0 - o as f32;
+        let lo = ceil_f32(m - g.radius) - o as f32;
+        let hi = floor_f32(m + g.radius) + 1.0 - o as f32;
         (lo.clamp(0.0, ts) as usize, hi.clamp(0.0, ts) as usize)
     };
     let (x0, x1) = span(g.mean2d[0], ox);
@@ -446,6 +449,8 @@ impl RowCull {
 
     /// Tile-local `[lo, hi)` within `[x0, x1)` of the pixels of image row `py` that may pass,
     /// for the tile with x origin `ox`.
+    /// (The reference for [`RowCull::span_fast`], which the tile loops use.)
+    #[cfg(test)]
     #[inline]
     pub(crate) fn span(&self, py: u32, ox: u32, x0: usize, x1: usize) -> (usize, usize) {
         if !self.ok {
@@ -462,6 +467,125 @@ impl RowCull {
         let lo = ((c - half).ceil().max(x0 as f64) as usize).min(x1);
         let hi = (((c + half).floor() + 1.0).min(x1 as f64).max(0.0) as usize).max(lo);
         (lo, hi)
+    }
+
+    /// [`RowCull::span_fast`] for the tile rows `y0..y1` (tile y origin `oy`) into `out[y]`,
+    /// two rows per SSE2 instruction on x86_64 (the same f64 operations lane by lane; tested
+    /// equal), [`RowCull::span_fast`] row by row elsewhere.
+    #[inline]
+    pub(crate) fn spans(
+        &self,
+        (ox, oy): (u32, u32),
+        (x0, x1, y0, y1): (usize, usize, usize, usize),
+        out: &mut [(u8, u8); 16],
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if self.ok {
+            // SAFETY: SSE2 is part of the x86_64 base ISA.
+            unsafe { self.spans_sse2((ox, oy), (x0, x1, y0, y1), out) };
+            return;
+        }
+        self.spans_scalar((ox, oy), (x0, x1, y0, y1), out);
+    }
+
+    /// The portable [`RowCull::spans`] (`x1 <= 16`, `y1 <= 16`).
+    pub(crate) fn spans_scalar(
+        &self,
+        (ox, oy): (u32, u32),
+        (x0, x1, y0, y1): (usize, usize, usize, usize),
+        out: &mut [(u8, u8); 16],
+    ) {
+        for (y, s) in out.iter_mut().enumerate().take(y1).skip(y0) {
+            let (lo, hi) = self.span_fast(oy + y as u32, ox, x0, x1);
+            // lo <= hi <= x1 <= 16.
+            *s = (lo as u8, hi as u8);
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "sse2")]
+    fn spans_sse2(
+        &self,
+        (ox, oy): (u32, u32),
+        (x0, x1, y0, y1): (usize, usize, usize, usize),
+        out: &mut [(u8, u8); 16],
+    ) {
+        use std::arch::x86_64::*;
+        let one = _mm_set1_pd(1.0);
+        let zero = _mm_setzero_pd();
+        let sign = _mm_set1_pd(-0.0);
+        let (x0f, x1f) = (_mm_set1_pd(x0 as f64), _mm_set1_pd(x1 as f64));
+        let (lo_c, hi_c) = (_mm_set1_pd(-1.0), _mm_set1_pd(17.0));
+        let (my, mx, q, r) = (
+            _mm_set1_pd(self.my),
+            _mm_set1_pd(self.mx),
+            _mm_set1_pd(self.q),
+            _mm_set1_pd(self.r),
+        );
+        let slope = _mm_set1_pd(self.slope);
+        let aslope = _mm_set1_pd(self.slope.abs());
+        let oxf = _mm_set1_pd(ox as f64);
+        let mut y = y0;
+        while y < y1 {
+            let py = _mm_set_pd((oy + y as u32 + 1) as f64, (oy + y as u32) as f64);
+            let dy = _mm_sub_pd(my, py);
+            let dye = _mm_max_pd(_mm_sub_pd(_mm_andnot_pd(sign, dy), one), zero);
+            let h2 = _mm_sub_pd(r, _mm_mul_pd(_mm_mul_pd(q, dye), dye));
+            let valid = _mm_cmpge_pd(h2, zero);
+            let half = _mm_add_pd(_mm_add_pd(_mm_sqrt_pd(h2), one), aslope);
+            let c = _mm_sub_pd(_mm_sub_pd(mx, _mm_mul_pd(slope, dy)), oxf);
+            let clamp = |v: __m128d| _mm_min_pd(_mm_max_pd(v, lo_c), hi_c);
+            let vl = clamp(_mm_sub_pd(c, half));
+            let tl = _mm_cvtepi32_pd(_mm_cvttpd_epi32(vl));
+            let ceil = _mm_add_pd(tl, _mm_and_pd(_mm_cmplt_pd(tl, vl), one));
+            let lo = _mm_min_pd(_mm_max_pd(ceil, x0f), x1f);
+            let vh = clamp(_mm_add_pd(c, half));
+            let th = _mm_cvtepi32_pd(_mm_cvttpd_epi32(vh));
+            let floor = _mm_sub_pd(th, _mm_and_pd(_mm_cmpgt_pd(th, vh), one));
+            let hi = _mm_max_pd(
+                _mm_max_pd(_mm_min_pd(_mm_add_pd(floor, one), x1f), zero),
+                lo,
+            );
+            let sel = |a: __m128d| _mm_or_pd(_mm_and_pd(valid, a), _mm_andnot_pd(valid, x0f));
+            let lo = _mm_cvttpd_epi32(sel(lo));
+            let hi = _mm_cvttpd_epi32(sel(hi));
+            let (l0, h0) = (_mm_cvtsi128_si32(lo), _mm_cvtsi128_si32(hi));
+            out[y] = (l0 as u8, h0 as u8);
+            if y + 1 < y1 {
+                let l1 = _mm_cvtsi128_si32(_mm_shuffle_epi32::<1>(lo));
+                let h1 = _mm_cvtsi128_si32(_mm_shuffle_epi32::<1>(hi));
+                out[y + 1] = (l1 as u8, h1 as u8);
+            }
+            y += 2;
+        }
+    }
+
+    /// [`RowCull::span`] with branch-free integer rounding (`x0 <= x1 <= 16`): the chord ends
+    /// are clamped to `[-1, 17]` first, which changes no result (beyond the tile both clamp to
+    /// the same pixel bound) and keeps the truncation to i32 exact. Equal to `span` (tested).
+    #[inline(always)]
+    pub(crate) fn span_fast(&self, py: u32, ox: u32, x0: usize, x1: usize) -> (usize, usize) {
+        if !self.ok {
+            return (x0, x1);
+        }
+        let dy = self.my - py as f64;
+        let dye = (dy.abs() - 1.0).max(0.0);
+        let h2 = self.r - self.q * dye * dye;
+        if !(h2 >= 0.0) {
+            return (x0, x0);
+        }
+        let half = h2.sqrt() + 1.0 + self.slope.abs();
+        let c = self.mx - self.slope * dy - ox as f64;
+        let (x0i, x1i) = (x0 as i32, x1 as i32);
+        let vl = (c - half).clamp(-1.0, 17.0);
+        let tl = vl as i32;
+        let ceil = tl + ((tl as f64) < vl) as i32;
+        let lo = ceil.max(x0i).min(x1i);
+        let vh = (c + half).clamp(-1.0, 17.0);
+        let th = vh as i32;
+        let floor = th - ((th as f64) > vh) as i32;
+        let hi = (floor + 1).min(x1i).max(0).max(lo);
+        (lo as usize, hi as usize)
     }
 }
 
@@ -487,97 +611,100 @@ pub(crate) fn rasterize_tile_cull(
     buf: &mut TileBuf,
     cull: bool,
 ) {
+    rasterize_tile_impl(state, cam, opts, tile, buf, cull, true);
+}
+
+/// Tile-local pixel x coordinates `(ox + x) as f32` of a tile row.
+#[inline]
+pub(crate) fn row_px(ox: u32) -> [f32; TS] {
+    std::array::from_fn(|x| (ox + x as u32) as f32)
+}
+
+/// Requests the cache lines of `p` (a hint; no effect on results).
+#[inline(always)]
+pub(crate) fn prefetch(p: &Projected) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
+        let a = (p as *const Projected).cast::<i8>();
+        // SAFETY: prefetching is a hint and never faults; both addresses lie inside `*p`
+        // (72 bytes).
+        unsafe {
+            _mm_prefetch::<_MM_HINT_T0>(a);
+            _mm_prefetch::<_MM_HINT_T0>(a.add(std::mem::size_of::<Projected>() - 1));
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = p;
+}
+
+/// Entries ahead whose projection [`prefetch`] requests.
+pub(crate) const PREFETCH_AHEAD: usize = 8;
+
+/// [`rasterize_tile_cull`] with the SSE2 row kernel (`simd`, x86_64) or the portable one
+/// (same results, see [`super::row`]).
+pub(crate) fn rasterize_tile_impl(
+    state: &ForwardState,
+    cam: &RenderCamera,
+    opts: &RenderOptions,
+    tile: u32,
+    buf: &mut TileBuf,
+    cull: bool,
+    simd: bool,
+) {
     let (tiles_x, _) = tile_grid(cam.width, cam.height);
     let ox = (tile % tiles_x) * TILE_SIZE;
     let oy = (tile / tiles_x) * TILE_SIZE;
     let np = NP;
-    let mut acc_c = [[0.0f32; 3]; NP];
-    let mut acc_a = [0.0f32; NP];
-    let mut acc_d = [0.0f32; NP];
-    let mut tr = [1.0f32; NP];
-    let mut last = [0u32; NP];
-    let mut done = [false; NP];
+    let mut s = FwdAcc::default();
     let mut n_done = 0usize;
     let mut evaluated = 0u64;
-    for (p, d) in done.iter_mut().enumerate().take(np) {
+    for p in 0..np {
         let px = ox + (p as u32 % TILE_SIZE);
         let py = oy + (p as u32 / TILE_SIZE);
         if px >= cam.width || py >= cam.height {
-            *d = true;
+            s.done[p / 4][p % 4] = u32::MAX;
             n_done += 1;
         }
     }
+    let th = Thresh {
+        alpha_min: opts.alpha_min,
+        alpha_max: opts.alpha_max,
+        transmittance_min: opts.transmittance_min,
+    };
+    let pxs = row_px(ox);
     let [start, end] = state.tile_ranges[tile as usize];
-    for (j, &gi) in state.list[start as usize..end as usize].iter().enumerate() {
+    let list = &state.list[start as usize..end as usize];
+    for (j, &gi) in list.iter().enumerate() {
         if n_done == np {
             break;
         }
-        let g = &state.projected[gi as usize];
-        let [ca, cb, cc] = g.conic;
-        // Outside the radius alpha < alpha_min (see `project`): visit only the covered pixels.
-        let (x0, x1, y0, y1) = pixel_span(g, ox, oy);
-        let rc = RowCull::new(g, opts.alpha_min, cull);
-        for y in y0..y1 {
-            let (xa, xb) = rc.span(oy + y as u32, ox, x0, x1);
-            if xa >= xb {
-                continue;
-            }
-            let py = (oy + y as u32) as f32;
-            let dy = g.mean2d[1] - py;
-            // Branch-free over the whole tile row (vectorised): power and alpha per pixel.
-            let mut pw = [0.0f32; TS];
-            let mut al = [0.0f32; TS];
-            for x in 0..TS {
-                let dx = g.mean2d[0] - (ox + x as u32) as f32;
-                let power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy;
-                pw[x] = power;
-                al[x] = (g.opacity * exp_fast(power)).min(opts.alpha_max);
-            }
-            for x in xa..xb {
-                let p = y * TS + x;
-                if done[p] {
-                    continue;
-                }
-                evaluated += 1;
-                if pw[x] > 0.0 {
-                    continue;
-                }
-                let alpha = al[x];
-                if alpha < opts.alpha_min {
-                    continue;
-                }
-                let dx = g.mean2d[0] - (ox + x as u32) as f32;
-                let test_t = tr[p] * (1.0 - alpha);
-                if test_t < opts.transmittance_min {
-                    done[p] = true;
-                    n_done += 1;
-                    continue;
-                }
-                let w = alpha * tr[p];
-                for ch in 0..3 {
-                    acc_c[p][ch] += g.color[ch] * w;
-                }
-                acc_a[p] += w;
-                acc_d[p] += (g.dist + g.ray_plane[0] * dx + g.ray_plane[1] * dy) * w;
-                tr[p] = test_t;
-                last[p] = j as u32 + 1;
-            }
+        if let Some(&ga) = list.get(j + PREFETCH_AHEAD) {
+            prefetch(&state.projected[ga as usize]);
         }
+        let g = &state.projected[gi as usize];
+        let e = Entry::new(g, ox, oy, opts.alpha_min, cull);
+        let (ev, fin) = fwd_entry(&mut s, &e, &pxs, j as u32 + 1, &th, simd);
+        evaluated += ev;
+        n_done += fin;
     }
     for p in 0..np {
+        let (q, l) = (p / 4, p % 4);
         let px = (ox + (p as u32 % TILE_SIZE)) as f32;
         let py = (oy + (p as u32 / TILE_SIZE)) as f32;
+        let tr = s.tr[q][l];
         for ch in 0..3 {
-            buf.color[p][ch] = acc_c[p][ch] + tr[p] * opts.background[ch];
+            buf.color[p][ch] = s.c[ch][q][l] + tr * opts.background[ch];
         }
-        buf.alpha[p] = acc_a[p];
-        buf.depth[p] = if acc_a[p] > 0.0 {
-            acc_d[p] / (ray_length(cam, px, py) * acc_a[p])
+        let a = s.a[q][l];
+        buf.alpha[p] = a;
+        buf.depth[p] = if a > 0.0 {
+            s.d[q][l] / (ray_length(cam, px, py) * a)
         } else {
             0.0
         };
-        buf.final_t[p] = tr[p];
-        buf.n_contrib[p] = last[p];
+        buf.final_t[p] = tr;
+        buf.n_contrib[p] = s.last[q][l];
     }
     buf.evaluated = evaluated;
 }
@@ -701,7 +828,7 @@ pub fn forward_with(
         normal: Vec::new(),
     };
     state.pairs_evaluated = rasterize_all(&mut state, &mut out, cam, opts, par);
-    out.normal = super::normals::normals_from_depth(&out.depth, cam);
+    out.normal = super::normals::normals_from_depth_with(&out.depth, cam, par);
     state.depth.clone_from(&out.depth);
     state.alpha.clone_from(&out.alpha);
     Ok((out, state))
