@@ -94,6 +94,10 @@ enum Cmd {
         /// the message bytes (docs/benchmarks.md, "Recorder").
         #[arg(long, default_value = "none")]
         compression: String,
+        /// With --record: also record every actor's state every N of its steps (sources: polls),
+        /// so that `replay --verify --from-frame F` can start mid-recording. 0 = never.
+        #[arg(long, default_value_t = 0)]
+        snapshot_every: u64,
         /// Output directory (summary.json, sink outputs).
         #[arg(long, default_value = "out")]
         out: PathBuf,
@@ -118,6 +122,10 @@ enum Cmd {
         /// Only this actor.
         #[arg(long)]
         actor: Option<String>,
+        /// With --verify: continue each actor from its last snapshot at or before this source
+        /// frame (a run recorded with --snapshot-every N) instead of from the start.
+        #[arg(long)]
+        from_frame: Option<u64>,
         /// Output directory for a plain replay.
         #[arg(long, default_value = "out")]
         out: PathBuf,
@@ -269,6 +277,9 @@ fn execute(
         }
         r
     });
+    for f in obs.snapshot_failures() {
+        eprintln!("warning: no snapshots of actor {f}");
+    }
     drop(obs);
     if let Some(rec) = recorder {
         rec.finish(report.failure.as_ref().map(|f| f.to_string()))?;
@@ -329,18 +340,25 @@ fn real_main() -> anyhow::Result<()> {
             record,
             foxglove,
             compression,
+            snapshot_every,
             out,
             seed,
             executor,
             quiet,
             input,
         } => {
+            if snapshot_every > 0 && record.is_none() {
+                bail!(
+                    "--snapshot-every needs --record FILE (snapshots are written to the recording)"
+                );
+            }
             let g = load_graph(&graph, &reg)?;
             let seed = seed.unwrap_or(g.seed);
             let rec_opts = record_setting(
                 &compression,
                 &RecordOptions {
                     foxglove: foxglove.parse().map_err(|e| anyhow!("--foxglove: {e}"))?,
+                    snapshot_every,
                     ..RecordOptions::default()
                 },
             )?;
@@ -382,9 +400,15 @@ fn real_main() -> anyhow::Result<()> {
             file,
             verify,
             actor,
+            from_frame,
             out,
             executor,
         } => {
+            if from_frame.is_some() && !verify {
+                bail!(
+                    "--from-frame needs --verify (a plain replay re-runs the graph from its sources)"
+                );
+            }
             let rec = record::read(&file)?;
             let g = replay::graph_of(&rec, &file, &reg)?;
             let seed = rec.seed().unwrap_or(g.seed);
@@ -409,9 +433,12 @@ fn real_main() -> anyhow::Result<()> {
             }
             if verify {
                 let t0 = Instant::now();
-                let rep = replay::verify(&g, &rec, &build, actor.as_deref())?;
+                let rep = replay::verify_from(&g, &rec, &build, actor.as_deref(), from_frame)?;
                 for s in &rep.skipped {
                     println!("skipped {s}");
+                }
+                for s in &rep.resumed {
+                    println!("from {s}");
                 }
                 match &rep.divergence {
                     Some(d) => bail!("divergence: {d}"),

@@ -1058,3 +1058,183 @@ fn flow_actor_in_another_process_tracks_the_sample_identically() {
     assert!(o.status.success(), "{:?}", text(&o));
     assert!(text(&o).0.contains("0 divergences"), "{:?}", text(&o));
 }
+
+/// The number `N` of "0 divergences (N messages, ...)".
+fn compared(out: &str) -> u64 {
+    let s = out.split("0 divergences (").nth(1).unwrap();
+    s.split(' ').next().unwrap().parse().unwrap()
+}
+
+#[test]
+fn snapshots_let_verify_start_mid_recording() {
+    let d = scratch("snapshots");
+    for (g, ex) in [
+        ("pipeline.toml", "threaded"),
+        ("pipeline.toml", "deterministic"),
+        ("feedback.toml", "threaded"),
+    ] {
+        let gp = graphs().join(g);
+        let o = hislam(
+            &[
+                "run",
+                "--graph",
+                gp.to_str().unwrap(),
+                "--executor",
+                ex,
+                "--record",
+                "s.mcap",
+                "--snapshot-every",
+                if g == "pipeline.toml" { "7" } else { "2" },
+                "--out",
+                "out",
+                "--quiet",
+            ],
+            &d,
+        );
+        assert!(o.status.success(), "{g} {ex}: {:?}", text(&o));
+        let rec = record::read(&d.join("s.mcap")).unwrap();
+        assert!(!rec.snapshots.is_empty(), "{g} {ex}: no snapshots recorded");
+        let full = hislam(&["replay", "--verify", "s.mcap"], &d);
+        assert!(full.status.success(), "{g} {ex}: {:?}", text(&full));
+        let n_full = compared(&text(&full).0);
+        let from = if g == "pipeline.toml" { "60" } else { "2" };
+        let o = hislam(&["replay", "--verify", "--from-frame", from, "s.mcap"], &d);
+        let (out, err) = text(&o);
+        assert!(o.status.success(), "{g} {ex}: {out}\n{err}");
+        assert!(out.contains(": snapshot after "), "{g} {ex}: {out}");
+        let n_from = compared(&out);
+        assert!(
+            n_from < n_full,
+            "{g} {ex}: resuming compared {n_from} messages, the full verify {n_full}"
+        );
+    }
+    // A resumed actor is still checked: a change after the snapshot is found (actor, port, seq),
+    // one before it is not replayed at all.
+    let o = run_recorded(&d, "pipeline.toml", "threaded", "plain.mcap");
+    assert!(o.status.success(), "{:?}", text(&o));
+    let gp = graphs().join("pipeline.toml");
+    let o = hislam(
+        &[
+            "run",
+            "--graph",
+            gp.to_str().unwrap(),
+            "--record",
+            "s.mcap",
+            "--snapshot-every",
+            "7",
+            "--out",
+            "out",
+            "--quiet",
+        ],
+        &d,
+    );
+    assert!(o.status.success(), "{:?}", text(&o));
+    let bug = |at: &str| {
+        Command::new(BIN)
+            .args(["replay", "--verify", "--from-frame", "60", "s.mcap"])
+            .current_dir(&d)
+            .env("HISLAM_TEST_SCALE_BUG", at)
+            .output()
+            .unwrap()
+    };
+    let o = bug("90");
+    let (_, err) = text(&o);
+    assert!(!o.status.success());
+    assert!(
+        err.contains("divergence: actor scale, port out, seq 90:"),
+        "{err}"
+    );
+    let o = bug("17");
+    assert!(o.status.success(), "{:?}", text(&o));
+    // Errors: no snapshots in the recording, snapshots without a recording, a start frame
+    // without --verify.
+    let o = hislam(
+        &["replay", "--verify", "--from-frame", "5", "plain.mcap"],
+        &d,
+    );
+    let (_, err) = text(&o);
+    assert!(
+        !o.status.success() && err.contains("holds no snapshots"),
+        "{err}"
+    );
+    let o = hislam(
+        &[
+            "run",
+            "--graph",
+            gp.to_str().unwrap(),
+            "--snapshot-every",
+            "3",
+        ],
+        &d,
+    );
+    let (_, err) = text(&o);
+    assert!(
+        !o.status.success() && err.contains("needs --record"),
+        "{err}"
+    );
+    let o = hislam(&["replay", "--from-frame", "5", "s.mcap"], &d);
+    let (_, err) = text(&o);
+    assert!(
+        !o.status.success() && err.contains("needs --verify"),
+        "{err}"
+    );
+    assert_no_panic(&o);
+}
+
+/// Every actor of the tracking graph continues bit-identically from its snapshot: the
+/// snapshot holds all of its state (30 TUM frames, snapshots every 5 steps).
+#[test]
+fn tracking_graph_resumes_from_snapshots_bit_identically() {
+    let data = std::env::var_os("HISLAM_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| root().join("../shared/data"))
+        .join("tum_fr1_rpy");
+    if !data.join("rgb.txt").exists() {
+        panic!("{}: missing (set HISLAM_DATA)", data.display());
+    }
+    let d = scratch("snap_tracking");
+    let base = std::fs::read_to_string(root().join("graph.toml")).unwrap();
+    let g = base.replace(
+        "type = \"source.dataset\"\n",
+        "type = \"source.dataset\"\nparams = { max_frames = 30 }\n",
+    );
+    assert_ne!(base, g);
+    std::fs::write(d.join("g.toml"), &g).unwrap();
+    let o = hislam(
+        &[
+            "run",
+            "--graph",
+            "g.toml",
+            "--record",
+            "t.mcap",
+            "--snapshot-every",
+            "5",
+            "--foxglove",
+            "off",
+            "--out",
+            "out",
+            "--quiet",
+            data.to_str().unwrap(),
+        ],
+        &d,
+    );
+    assert_no_panic(&o);
+    assert!(o.status.success(), "{:?}", text(&o));
+    let (_, err) = text(&o);
+    assert!(!err.contains("no snapshots of actor"), "{err}");
+    // Frame 29 is the last: the flow and BA actors do most of their work once the stream ends
+    // (the front end initialises on the keyframes it has), so their snapshots are that late.
+    let o = hislam(&["replay", "--verify", "--from-frame", "29", "t.mcap"], &d);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}\n{err}");
+    assert!(out.contains("0 divergences ("), "{out}");
+    for a in [
+        "source", "decode", "pre", "motion", "frontend", "flow0", "ba", "filler",
+    ] {
+        assert!(
+            out.contains(&format!("from {a}: snapshot after ")),
+            "{a} did not resume from a snapshot:\n{out}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&d);
+}

@@ -126,6 +126,8 @@ pub const SCALE_BUG_ENV: &str = "HISLAM_TEST_SCALE_BUG";
 pub struct Scale {
     factor: f64,
     done: u64,
+    /// The deliberate change stands for code, not state: not part of the snapshot.
+    #[serde(skip)]
     bug_at: Option<u64>,
 }
 
@@ -142,7 +144,9 @@ impl Actor for Scale {
         snap(self)
     }
     fn restore(&mut self, state: &[u8]) -> Result<(), ActorError> {
+        let bug_at = self.bug_at;
         *self = unsnap(state)?;
+        self.bug_at = bug_at;
         Ok(())
     }
 }

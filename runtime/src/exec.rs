@@ -111,6 +111,32 @@ pub enum Event {
     },
     /// Actor `actor` reached the end of its non-feedback inputs and [`Actor::flush`] was called.
     EndOfInput { counter: u64, actor: usize },
+    /// The state of actor `actor` after a call ([`SlotState`], postcard-encoded), taken every
+    /// [`Observer::with_snapshots`] steps or polls.
+    Snapshot {
+        counter: u64,
+        actor: usize,
+        state: Vec<u8>,
+    },
+}
+
+/// What an executor needs to continue an actor from the middle of a run: the actor's own
+/// [`Actor::snapshot`] plus the runtime's part (input position, output sequence numbers, the
+/// position of its random generator). Replay restores it with [`Slot::restore_state`].
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct SlotState {
+    /// Input records (steps and the end-of-input flush) handled so far.
+    pub inputs: u64,
+    /// Polls so far (sources).
+    pub polls: u64,
+    /// The source frame of the message last consumed (or, for a source, last emitted).
+    pub frame: Option<u64>,
+    /// Next sequence number per output port (= messages emitted so far per port).
+    pub seqs: Vec<u64>,
+    /// Word position of the actor's ChaCha8 generator.
+    pub rng_word_pos: u128,
+    /// [`Actor::snapshot`].
+    pub actor: Vec<u8>,
 }
 
 /// Where executors report emissions and consumptions (cheap to clone; one per thread).
@@ -122,6 +148,10 @@ pub struct Observer {
     /// messages so far.
     sources: Arc<Vec<bool>>,
     frames: Arc<AtomicU64>,
+    /// Take a [`SlotState`] every this many steps (or source polls) of each actor; 0 = never.
+    snapshot_every: u64,
+    /// Snapshots that failed (the actor's `snapshot` returned an error), for the run summary.
+    snapshot_failures: Arc<Mutex<Vec<String>>>,
 }
 
 impl Observer {
@@ -138,6 +168,52 @@ impl Observer {
     pub fn with_progress(mut self, graph: &Graph) -> Observer {
         self.sources = Arc::new(graph.actors.iter().map(|a| a.is_source()).collect());
         self
+    }
+
+    /// Records each actor's [`SlotState`] every `every` steps (sources: polls), so that replay can
+    /// start from the middle of the recording; 0 disables it.
+    pub fn with_snapshots(mut self, every: u64) -> Observer {
+        self.snapshot_every = every;
+        self
+    }
+
+    /// Actors whose `snapshot` failed, with the first error of each (in the order they failed).
+    pub fn snapshot_failures(&self) -> Vec<String> {
+        self.snapshot_failures
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .clone()
+    }
+
+    /// After a step or poll of `slot`: sends its state when the period is reached.
+    fn after_call(&self, slot: &Slot) {
+        let Some(tx) = &self.tx else { return };
+        let n = slot.handled + slot.polls;
+        if self.snapshot_every == 0 || n == 0 || !n.is_multiple_of(self.snapshot_every) {
+            return;
+        }
+        let state = slot.state().and_then(|st| {
+            postcard::to_stdvec(&st).map_err(|e| ActorError::Snapshot(e.to_string()))
+        });
+        match state {
+            Ok(state) => {
+                let counter = self.next();
+                let _ = tx.send(Event::Snapshot {
+                    counter,
+                    actor: slot.index,
+                    state,
+                });
+            }
+            Err(e) => {
+                let mut f = self
+                    .snapshot_failures
+                    .lock()
+                    .unwrap_or_else(PoisonError::into_inner);
+                if !f.iter().any(|x| x.starts_with(&format!("{}:", slot.id))) {
+                    f.push(format!("{}: {e}", slot.id));
+                }
+            }
+        }
     }
 
     /// Frames emitted by sources so far (with [`Observer::with_progress`]).
@@ -237,6 +313,10 @@ pub struct Slot {
     emitted: Vec<Emitted>,
     /// Next sequence number per output port.
     seqs: Vec<u64>,
+    /// Input records handled (steps and flushes) and polls, and the last frame seen.
+    handled: u64,
+    polls: u64,
+    frame: Option<u64>,
     pub stats: ActorStats,
 }
 
@@ -278,6 +358,9 @@ impl Slot {
             rng: crate::rng::actor_rng(seed, &spec.id),
             emitted: Vec::new(),
             seqs: vec![0; spec.factory.outputs.len()],
+            handled: 0,
+            polls: 0,
+            frame: None,
             stats: ActorStats {
                 id: spec.id.clone(),
                 type_name: spec.type_name.clone(),
@@ -317,8 +400,15 @@ impl Slot {
         };
         self.stats.step_ns += t0.elapsed().as_nanos() as u64;
         self.stats.calls += 1;
-        if let Call::Step(..) = call {
-            self.stats.messages_in += 1;
+        match call {
+            Call::Step(_, m) => {
+                self.stats.messages_in += 1;
+                self.handled += 1;
+                self.frame = Some(m.meta.frame);
+            }
+            Call::Flush => self.handled += 1,
+            Call::Poll => self.polls += 1,
+            Call::Start | Call::Stop => {}
         }
         self.stats.warnings.extend(warnings);
         let context = match call {
@@ -366,7 +456,44 @@ impl Slot {
             ));
         }
         self.stats.messages_out += out.len() as u64;
+        if let Call::Poll = call
+            && let Some(f) = out.iter().map(|(_, m)| m.meta.frame).max()
+        {
+            self.frame = Some(f);
+        }
         Ok((out, more))
+    }
+
+    /// The actor's state with the runtime's part (see [`SlotState`]).
+    pub fn state(&self) -> Result<SlotState, ActorError> {
+        Ok(SlotState {
+            inputs: self.handled,
+            polls: self.polls,
+            frame: self.frame,
+            seqs: self.seqs.clone(),
+            rng_word_pos: self.rng.get_word_pos(),
+            actor: self.actor.snapshot()?,
+        })
+    }
+
+    /// Continues from `st` (taken by [`Slot::state`] on an actor of the same graph and seed):
+    /// restores the actor, its generator position and the output sequence numbers.
+    pub fn restore_state(&mut self, st: &SlotState) -> Result<(), ActorError> {
+        if st.seqs.len() != self.seqs.len() {
+            return Err(ActorError::Snapshot(format!(
+                "the snapshot has {} output ports, actor `{}` has {}",
+                st.seqs.len(),
+                self.id,
+                self.seqs.len()
+            )));
+        }
+        self.actor.restore(&st.actor)?;
+        self.rng.set_word_pos(st.rng_word_pos);
+        self.seqs.clone_from(&st.seqs);
+        self.handled = st.inputs;
+        self.polls = st.polls;
+        self.frame = st.frame;
+        Ok(())
     }
 
     fn failure(&self, context: String, e: &ActorError) -> ActorFailure {
@@ -455,6 +582,7 @@ impl Det<'_> {
         while let Some((port, msg, src)) = self.pending[a].pop_front() {
             self.obs.consume(a, port, src, &msg.meta);
             self.call(a, Call::Step(port, &msg))?;
+            self.obs.after_call(&self.slots[a]);
         }
         Ok(())
     }
@@ -490,6 +618,7 @@ impl Det<'_> {
                 source_frames[s] += out.iter().filter(|(p, _)| *p == 0).count() as u64;
                 live[si] = more;
                 self.deliver(s, out);
+                self.obs.after_call(&self.slots[s]);
                 // Rounds until the cycles are quiet (a request/reply cycle completes before the
                 // source is polled again).
                 self.round()?;
@@ -737,6 +866,7 @@ pub fn run_threaded(
                                 if !send_all(out) {
                                     return Ok(());
                                 }
+                                obs.after_call(&slot);
                                 if !more {
                                     break;
                                 }
@@ -905,5 +1035,7 @@ fn step_one(
     let (port, msg, src) = item;
     obs.consume(slot.index, port, src, &msg.meta);
     let (out, _) = slot.call(Call::Step(port, &msg))?;
-    Ok(send_all(out))
+    let sent = send_all(out);
+    obs.after_call(slot);
+    Ok(sent)
 }

@@ -10,6 +10,8 @@
 //!   MCAP sequence = the port's seq (mod 2^32);
 //! - one channel per actor with inputs, topic `/hislam/inputs/<actor>`, JSON messages
 //!   `{"port":..,"topic":..,"seq":..}`: the order in which the actor consumed its inputs;
+//! - optional snapshot channels `/hislam/snapshots/<actor>` (postcard [`crate::exec::SlotState`],
+//!   publish time = the global counter after the call it follows), added at the first snapshot;
 //! - optional Foxglove mirror channels `/foxglove/actor.port` (`foxglove.CompressedImage` of
 //!   encoded frames, `foxglove.RawImage` of decoded ones, JSON), for viewers only: [`read`]
 //!   skips them;
@@ -39,6 +41,9 @@ pub const SCHEMA_ENCODING: &str = "hislam-rust";
 pub const MESSAGE_ENCODING: &str = "postcard";
 /// Topic prefix of the input-order channels.
 pub const INPUTS_PREFIX: &str = "/hislam/inputs/";
+/// Topic prefix of the per-actor snapshot channels (`/hislam/snapshots/frontend`), written when
+/// the run records snapshots (`hislam run --snapshot-every N`).
+pub const SNAPSHOTS_PREFIX: &str = "/hislam/snapshots/";
 /// Topic prefix of the Foxglove image mirror channels (`/foxglove/source.frames`).
 pub const FOXGLOVE_PREFIX: &str = "/foxglove/";
 
@@ -102,6 +107,9 @@ pub struct RecordOptions {
     pub queue: usize,
     /// Foxglove mirror channels of the camera frames, see [`FoxgloveImages`].
     pub foxglove: FoxgloveImages,
+    /// Record each actor's state every this many steps (sources: polls), so that replay can
+    /// start mid-recording ([`crate::replay::verify_from`]); 0 = no snapshots.
+    pub snapshot_every: u64,
 }
 
 /// Which camera messages also go to Foxglove-readable mirror channels (topic
@@ -144,6 +152,7 @@ impl Default for RecordOptions {
             flush_bytes: 4 << 20,
             queue: 4096,
             foxglove: FoxgloveImages::Compressed,
+            snapshot_every: 0,
         }
     }
 }
@@ -174,6 +183,7 @@ pub struct RecordStats {
 /// A recorder running on its own thread.
 pub struct Recorder {
     tx: Option<Sender<Event>>,
+    snapshot_every: u64,
     end_tx: Sender<Option<String>>,
     handle: Option<JoinHandle<Result<RecordStats, RecordError>>>,
     path: PathBuf,
@@ -347,9 +357,11 @@ impl Recorder {
                     .collect()
             })
             .collect();
+        let ids: Vec<String> = graph.actors.iter().map(|a| a.id.clone()).collect();
         let (tx, rx) = crossbeam_channel::bounded::<Event>(opts.queue.max(1));
         let (end_tx, end_rx) = crossbeam_channel::bounded::<Option<String>>(1);
         let p = path.to_path_buf();
+        let snapshot_every = opts.snapshot_every;
         let opts = opts.clone();
         let handle = std::thread::Builder::new()
             .name("recorder".into())
@@ -359,6 +371,7 @@ impl Recorder {
                     inputs: in_ch,
                     mirror,
                     topics,
+                    ids,
                 };
                 writer_loop(w, &p, rx, end_rx, chans, opts)
             })
@@ -368,6 +381,7 @@ impl Recorder {
             })?;
         Ok(Recorder {
             tx: Some(tx),
+            snapshot_every,
             end_tx,
             handle: Some(handle),
             path: path.to_path_buf(),
@@ -377,7 +391,7 @@ impl Recorder {
     /// An observer for the executor (drop every clone before [`Recorder::finish`]).
     pub fn observer(&self) -> Observer {
         match &self.tx {
-            Some(tx) => Observer::new(tx.clone()),
+            Some(tx) => Observer::new(tx.clone()).with_snapshots(self.snapshot_every),
             None => Observer::default(),
         }
     }
@@ -405,6 +419,8 @@ struct Chans {
     /// Per actor, per output port: its Foxglove mirror channel.
     mirror: Vec<Vec<Option<(u16, MirrorKind)>>>,
     topics: Vec<Vec<String>>,
+    /// Actor ids.
+    ids: Vec<String>,
 }
 
 /// What a Foxglove mirror channel carries.
@@ -522,6 +538,9 @@ fn writer_loop(
     // Reused buffers: one allocation for the whole run, not one per message.
     let mut buf: Vec<u8> = Vec::new();
     let mut text = String::new();
+    // Snapshot channels, added at each actor's first snapshot.
+    let mut snap_schema: Option<u16> = None;
+    let mut snap_ch: BTreeMap<usize, u16> = BTreeMap::new();
     // Runs until every sender is gone.
     for ev in rx.iter() {
         let t0 = Instant::now();
@@ -598,6 +617,53 @@ fn writer_loop(
                     .map_err(|e| mcap_err(path, e))?;
                 bytes_since += text.len();
             }
+            Event::Snapshot {
+                counter,
+                actor,
+                state,
+            } => {
+                let ch = match snap_ch.get(&actor) {
+                    Some(c) => *c,
+                    None => {
+                        let sid = match snap_schema {
+                            Some(s) => s,
+                            None => {
+                                let s = w
+                                    .add_schema(
+                                        "hislam.SlotState",
+                                        SCHEMA_ENCODING,
+                                        b"hislam_runtime::exec::SlotState (postcard)",
+                                    )
+                                    .map_err(|e| mcap_err(path, e))?;
+                                snap_schema = Some(s);
+                                s
+                            }
+                        };
+                        let mut cm = BTreeMap::new();
+                        cm.insert("actor".to_string(), chans.ids[actor].clone());
+                        let c = w
+                            .add_channel(
+                                sid,
+                                &format!("{SNAPSHOTS_PREFIX}{}", chans.ids[actor]),
+                                MESSAGE_ENCODING,
+                                &cm,
+                            )
+                            .map_err(|e| mcap_err(path, e))?;
+                        snap_ch.insert(actor, c);
+                        c
+                    }
+                };
+                let header = mcap::records::MessageHeader {
+                    channel_id: ch,
+                    sequence: 0,
+                    log_time: 0,
+                    publish_time: counter,
+                };
+                w.write_to_known_channel(&header, &state)
+                    .map_err(|e| mcap_err(path, e))?;
+                bytes_since += state.len();
+                stats.bytes += state.len() as u64;
+            }
             Event::EndOfInput { counter, actor } => {
                 let Some(ch) = chans.inputs[actor] else {
                     continue;
@@ -670,6 +736,14 @@ impl InputRecord {
     }
 }
 
+/// One recorded snapshot of an actor.
+#[derive(Clone, Debug)]
+pub struct RecordedSnapshot {
+    /// Global counter (publish time): the snapshot follows every event with a smaller one.
+    pub counter: u64,
+    pub state: crate::exec::SlotState,
+}
+
 /// One recorded output message.
 #[derive(Clone, Debug)]
 pub struct RecordedMsg {
@@ -691,6 +765,8 @@ pub struct Recording {
     pub topics: BTreeMap<String, Vec<RecordedMsg>>,
     /// Input order by actor id.
     pub inputs: BTreeMap<String, Vec<InputRecord>>,
+    /// Snapshots by actor id, in recorded order.
+    pub snapshots: BTreeMap<String, Vec<RecordedSnapshot>>,
     /// Number of messages read.
     pub messages: u64,
     /// Set when reading stopped early: why, and at which byte offset the last good data ended.
@@ -883,7 +959,24 @@ pub fn read_filtered(path: &Path, keep: &dyn Fn(&str) -> bool) -> Result<Recordi
                     continue;
                 }
                 rec.messages += 1;
-                if let Some(actor) = topic.strip_prefix(INPUTS_PREFIX) {
+                if let Some(actor) = topic.strip_prefix(SNAPSHOTS_PREFIX) {
+                    if keep(topic) {
+                        let state: crate::exec::SlotState =
+                            postcard::from_bytes(&data).map_err(|e| RecordError::Format {
+                                path: path.to_path_buf(),
+                                reason: format!(
+                                    "corrupt snapshot on `{topic}` (publish time {}): {e}",
+                                    header.publish_time
+                                ),
+                            })?;
+                        rec.snapshots.entry(actor.to_string()).or_default().push(
+                            RecordedSnapshot {
+                                counter: header.publish_time,
+                                state,
+                            },
+                        );
+                    }
+                } else if let Some(actor) = topic.strip_prefix(INPUTS_PREFIX) {
                     let ir: InputRecord =
                         serde_json::from_slice(&data).map_err(|e| RecordError::Format {
                             path: path.to_path_buf(),

@@ -126,6 +126,9 @@ pub struct VerifyReport {
     pub skipped: Vec<String>,
     /// Set when the recording is incomplete: the comparison covered its complete part only.
     pub truncated: Option<String>,
+    /// With a start frame ([`verify_from`]): per actor, where it was continued from
+    /// (`frontend: snapshot after 412 inputs (frame 598)`) or that it ran from the start.
+    pub resumed: Vec<String>,
 }
 
 fn describe(m: &Message) -> String {
@@ -146,6 +149,27 @@ pub fn verify(
     build: &BuildCtx,
     only: Option<&str>,
 ) -> Result<VerifyReport, ReplayError> {
+    verify_from(graph, rec, build, only, None)
+}
+
+/// [`verify`], with each actor continued from its last recorded snapshot taken at or before
+/// source frame `from` (recorded with [`crate::exec::Observer::with_snapshots`]): the actor is
+/// built and started, its [`crate::exec::SlotState`] restored, and it is fed the recorded inputs
+/// after that point; its outputs are compared with the recorded ones from the snapshot's
+/// sequence numbers on. An actor without such a snapshot runs from the start. A recording without
+/// any snapshot is an error.
+pub fn verify_from(
+    graph: &Graph,
+    rec: &Recording,
+    build: &BuildCtx,
+    only: Option<&str>,
+    from: Option<u64>,
+) -> Result<VerifyReport, ReplayError> {
+    if from.is_some() && rec.snapshots.is_empty() {
+        return Err(ReplayError::Source(
+            "the recording holds no snapshots (record the run with `--snapshot-every N`)".into(),
+        ));
+    }
     let seed = rec.seed().unwrap_or(graph.seed);
     // A run that was killed, cut short or stopped by a failure only covers a prefix of what each
     // actor would have done: compare that prefix.
@@ -204,12 +228,39 @@ pub fn verify(
         let mut slot = Slot::new(graph, ai, actor, seed);
         let nports = spec.factory.outputs.len();
         let mut outs: Vec<Vec<Message>> = vec![Vec::new(); nports];
+        // The snapshot to continue from, if any.
+        let snap = from.and_then(|f| {
+            rec.snapshots.get(&spec.id).and_then(|v| {
+                v.iter()
+                    .rev()
+                    .find(|s| s.state.frame.is_some_and(|x| x <= f))
+            })
+        });
+        if from.is_some() {
+            report.resumed.push(match snap {
+                Some(s) => format!(
+                    "{}: snapshot after {} inputs, {} polls (frame {})",
+                    spec.id,
+                    s.state.inputs,
+                    s.state.polls,
+                    s.state.frame.map_or("-".into(), |f| f.to_string())
+                ),
+                None => format!(
+                    "{}: no snapshot at or before that frame, from the start",
+                    spec.id
+                ),
+            });
+        }
+        // Outputs before the snapshot are not re-emitted: compare from its sequence numbers on.
         let recorded: Vec<&[crate::record::RecordedMsg]> = (0..nports)
             .map(|p| {
-                rec.topics
+                let all = rec
+                    .topics
                     .get(&graph.topic(ai, p))
                     .map(Vec::as_slice)
-                    .unwrap_or(&[])
+                    .unwrap_or(&[]);
+                let skip = snap.map_or(0, |s| s.state.seqs.get(p).copied().unwrap_or(0) as usize);
+                &all[skip.min(all.len())..]
             })
             .collect();
         let rec_total: usize = recorded.iter().map(|r| r.len()).sum();
@@ -230,6 +281,17 @@ pub fn verify(
         let mut fed_all = true;
         if let Err(e) = collect(slot.call(Call::Start), &mut outs) {
             failed = Some(e);
+        }
+        let mut skip_inputs = 0usize;
+        if let Some(s) = snap
+            && failed.is_none()
+        {
+            // What `start` emitted was recorded before the snapshot.
+            outs.iter_mut().for_each(Vec::clear);
+            skip_inputs = s.state.inputs as usize;
+            if let Err(e) = slot.restore_state(&s.state) {
+                failed = Some(format!("restoring its snapshot: {e}"));
+            }
         }
         if failed.is_none() && spec.is_source() {
             loop {
@@ -254,7 +316,8 @@ pub fn verify(
                 .iter()
                 .map(|(k, v)| (k.as_str(), v.as_slice()))
                 .collect();
-            for ir in rec.inputs.get(&spec.id).map(Vec::as_slice).unwrap_or(&[]) {
+            let inputs = rec.inputs.get(&spec.id).map(Vec::as_slice).unwrap_or(&[]);
+            for ir in &inputs[skip_inputs.min(inputs.len())..] {
                 if ir.is_end_of_input() {
                     if let Err(e) = collect(slot.call(Call::Flush), &mut outs) {
                         failed = Some(e);
@@ -314,14 +377,14 @@ pub fn verify(
                     format!(
                         "actor {}, port {port}, seq {}: replay emitted a message the recording does not have ({})",
                         spec.id,
-                        want.len(),
+                        got[want.len()].meta.seq,
                         describe(&got[want.len()])
                     )
                 } else {
                     format!(
                         "actor {}, port {port}, seq {}: the recording has a message the replay did not emit ({})",
                         spec.id,
-                        got.len(),
+                        want[got.len()].msg.meta.seq,
                         describe(&want[got.len()].msg)
                     )
                 };
