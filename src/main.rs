@@ -409,8 +409,43 @@ fn real_main() -> anyhow::Result<()> {
                     "--from-frame needs --verify (a plain replay re-runs the graph from its sources)"
                 );
             }
-            let rec = record::read(&file)?;
-            let g = replay::graph_of(&rec, &file, &reg)?;
+            // Only what is needed is decoded: a plain replay needs the sources' topics, one
+            // actor's verification its inputs, outputs and snapshots.
+            let head = record::read_head(&file)?;
+            let g = replay::graph_of(&head, &file, &reg)?;
+            let mut wanted: Option<Vec<String>> = None;
+            if !verify {
+                wanted = Some(
+                    (0..g.actors.len())
+                        .filter(|&a| g.actors[a].is_source())
+                        .flat_map(|a| (0..g.actors[a].factory.outputs.len()).map(move |p| (a, p)))
+                        .map(|(a, p)| g.topic(a, p))
+                        .collect(),
+                );
+            } else if let Some(ai) = actor.as_deref().and_then(|a| g.actor_index(a)) {
+                let mut t: Vec<String> = (0..g.actors[ai].factory.outputs.len())
+                    .map(|p| g.topic(ai, p))
+                    .collect();
+                t.extend(
+                    g.edges
+                        .iter()
+                        .filter(|e| e.to.0 == ai)
+                        .map(|e| g.topic(e.from.0, e.from.1)),
+                );
+                t.push(format!("{}{}", record::SNAPSHOTS_PREFIX, g.actors[ai].id));
+                wanted = Some(t);
+            }
+            // Snapshots are large: keep only the one each actor continues from.
+            let snaps = match from_frame {
+                Some(f) => record::SnapshotFilter::LastAtOrBefore(f),
+                None => record::SnapshotFilter::None,
+            };
+            let rec = match &wanted {
+                Some(t) => {
+                    record::read_filtered_with(&file, &|topic| t.iter().any(|x| x == topic), snaps)?
+                }
+                None => record::read_filtered_with(&file, &|_| true, snaps)?,
+            };
             let seed = rec.seed().unwrap_or(g.seed);
             // Relative paths in params resolve against the recorded graph file's directory.
             let graph_dir = rec

@@ -1094,6 +1094,36 @@ fn snapshots_let_verify_start_mid_recording() {
         assert!(o.status.success(), "{g} {ex}: {:?}", text(&o));
         let rec = record::read(&d.join("s.mcap")).unwrap();
         assert!(!rec.snapshots.is_empty(), "{g} {ex}: no snapshots recorded");
+        // The reader's selections: only the snapshot each actor continues from, or none; the
+        // head alone (graph and seed, no messages).
+        let last = record::read_filtered_with(
+            &d.join("s.mcap"),
+            &|_| true,
+            record::SnapshotFilter::LastAtOrBefore(60),
+        )
+        .unwrap();
+        for (a, all) in &rec.snapshots {
+            let want = all
+                .iter()
+                .rev()
+                .find(|s| s.state.frame.is_some_and(|f| f <= 60));
+            let got = last.snapshots.get(a).and_then(|v| v.first());
+            assert_eq!(
+                want.map(|s| &s.state),
+                got.map(|s| &s.state),
+                "{g} {ex}: {a}"
+            );
+            assert!(last.snapshots.get(a).is_none_or(|v| v.len() <= 1));
+        }
+        assert_eq!(last.topics.len(), rec.topics.len());
+        let none =
+            record::read_filtered_with(&d.join("s.mcap"), &|_| true, record::SnapshotFilter::None)
+                .unwrap();
+        assert!(none.snapshots.is_empty());
+        let head = record::read_head(&d.join("s.mcap")).unwrap();
+        assert_eq!(head.graph_text(), rec.graph_text());
+        assert_eq!(head.seed(), rec.seed());
+        assert!(head.topics.is_empty() && head.inputs.is_empty());
         let full = hislam(&["replay", "--verify", "s.mcap"], &d);
         assert!(full.status.success(), "{g} {ex}: {:?}", text(&full));
         let n_full = compared(&text(&full).0);

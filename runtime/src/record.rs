@@ -800,25 +800,47 @@ const MAX_CHUNK_UNCOMPRESSED: u64 = 1 << 30;
 /// (declared uncompressed size above [`MAX_CHUNK_UNCOMPRESSED`], or, for an uncompressed chunk,
 /// different from its stored size), with the reason. A record that runs past the end of the file is
 /// left to the reader, which reports it as truncation.
+#[cfg(test)]
 fn plausible_prefix(bytes: &[u8]) -> (usize, Option<String>) {
+    let (n, why) = plausible_prefix_with(bytes.len() as u64, &mut |at, n| {
+        let at = usize::try_from(at).ok()?;
+        bytes.get(at..at.checked_add(n)?).map(<[u8]>::to_vec)
+    });
+    (n as usize, why)
+}
+
+/// [`plausible_prefix`] over a file of `len` bytes, read in small pieces (the record headers only).
+fn plausible_prefix_file(f: &mut File, len: u64) -> (u64, Option<String>) {
+    use std::io::{Read, Seek, SeekFrom};
+    plausible_prefix_with(len, &mut |at, n| {
+        f.seek(SeekFrom::Start(at)).ok()?;
+        let mut b = vec![0u8; n];
+        f.read_exact(&mut b).ok()?;
+        Some(b)
+    })
+}
+
+/// The walk of [`plausible_prefix`], with `read_at(offset, n)` giving `n` bytes at `offset` (or
+/// `None` past the end).
+fn plausible_prefix_with(
+    len: u64,
+    read_at: &mut dyn FnMut(u64, usize) -> Option<Vec<u8>>,
+) -> (u64, Option<String>) {
     const CHUNK_OPCODE: u8 = 0x06;
-    let u64_at = |at: usize| -> Option<u64> {
-        bytes
-            .get(at..at + 8)
-            .map(|b| u64::from_le_bytes(b.try_into().unwrap_or([0; 8])))
+    let mut u64_at = |at: u64| -> Option<u64> {
+        read_at(at, 8).map(|b| u64::from_le_bytes(b.try_into().unwrap_or([0; 8])))
     };
-    let u32_at = |at: usize| -> Option<u32> {
-        bytes
-            .get(at..at + 4)
-            .map(|b| u32::from_le_bytes(b.try_into().unwrap_or([0; 4])))
-    };
-    let mut pos = 8usize;
-    while let (Some(&op), Some(len)) = (bytes.get(pos), u64_at(pos + 1)) {
+    let mut pos = 8u64;
+    while let Some(op) = u64_at(pos)
+        .map(|v| (v & 0xff) as u8)
+        .filter(|_| pos + 9 <= len)
+    {
+        let Some(rlen) = u64_at(pos + 1) else { break };
         let body = pos + 9;
-        let Some(end) = usize::try_from(len).ok().and_then(|l| body.checked_add(l)) else {
+        let Some(end) = body.checked_add(rlen) else {
             break;
         };
-        if end > bytes.len() {
+        if end > len {
             // Cut short (a killed run) or a damaged length: the reader reports truncation, but a
             // declared size that is absurd on its own is named here.
             if op == CHUNK_OPCODE
@@ -837,7 +859,7 @@ fn plausible_prefix(bytes: &[u8]) -> (usize, Option<String>) {
             // message_start_time u64, message_end_time u64, uncompressed_size u64,
             // uncompressed_crc u32, compression (u32 length + text), records (u64 length + bytes).
             let declared = u64_at(body + 16);
-            let comp_len = u32_at(body + 28).map(|l| l as usize);
+            let comp_len = u64_at(body + 28).map(|v| v & 0xffff_ffff);
             let stored = comp_len.and_then(|c| u64_at(body + 32 + c));
             let reason = match (declared, comp_len, stored) {
                 (Some(d), _, _) if d > MAX_CHUNK_UNCOMPRESSED => Some(format!(
@@ -855,7 +877,7 @@ fn plausible_prefix(bytes: &[u8]) -> (usize, Option<String>) {
         }
         pos = end;
     }
-    (bytes.len(), None)
+    (len, None)
 }
 
 /// Record-length limit handed to the mcap reader (bytes): `ChunkFlattener` sets none, and then a
@@ -872,26 +894,31 @@ fn record_length_limit(file_len: usize) -> usize {
 
 /// The records of an MCAP file with chunks unpacked (as `mcap::read::ChunkFlattener`), end magic
 /// optional, chunk CRCs checked, and every record length bounded by [`record_length_limit`], so
-/// that a damaged file gives an error, never an abort.
-struct BoundedRecords<'a> {
-    buf: &'a [u8],
+/// that a damaged file gives an error, never an abort. Reads the first `len` bytes of `src`
+/// incrementally (the file is never held in memory as a whole).
+struct BoundedRecords<R: std::io::Read> {
+    src: R,
+    left: u64,
     reader: mcap::sans_io::LinearReader,
 }
 
-impl<'a> BoundedRecords<'a> {
-    fn new(buf: &'a [u8]) -> Self {
+impl<R: std::io::Read> BoundedRecords<R> {
+    fn new(src: R, len: u64) -> Self {
         let options = mcap::sans_io::LinearReaderOptions::default()
             .with_skip_end_magic(true)
             .with_validate_chunk_crcs(true)
-            .with_record_length_limit(record_length_limit(buf.len()));
+            .with_record_length_limit(record_length_limit(
+                usize::try_from(len).unwrap_or(usize::MAX),
+            ));
         Self {
-            buf,
+            src,
+            left: len,
             reader: mcap::sans_io::LinearReader::new_with_options(options),
         }
     }
 }
 
-impl Iterator for BoundedRecords<'_> {
+impl<R: std::io::Read> Iterator for BoundedRecords<R> {
     type Item = Result<mcap::records::Record<'static>, mcap::McapError>;
 
     fn next(&mut self) -> Option<Self::Item> {
@@ -899,10 +926,12 @@ impl Iterator for BoundedRecords<'_> {
         while let Some(event) = self.reader.next_event() {
             match event {
                 Ok(LinearReadEvent::ReadRequest(need)) => {
-                    let len = need.min(self.buf.len());
-                    self.reader.insert(len).copy_from_slice(&self.buf[..len]);
+                    let len = (need as u64).min(self.left) as usize;
+                    if let Err(e) = self.src.read_exact(self.reader.insert(len)) {
+                        return Some(Err(mcap::McapError::Io(e)));
+                    }
                     self.reader.notify_read(len);
-                    self.buf = &self.buf[len..];
+                    self.left -= len as u64;
                 }
                 Ok(LinearReadEvent::Record { data, opcode }) => {
                     return Some(mcap::parse_record(opcode, data).map(|r| r.into_owned()));
@@ -914,14 +943,79 @@ impl Iterator for BoundedRecords<'_> {
     }
 }
 
-/// [`read`], keeping only the output topics for which `keep(topic)` holds (input-order records
-/// are kept, other messages are skipped undecoded).
-pub fn read_filtered(path: &Path, keep: &dyn Fn(&str) -> bool) -> Result<Recording, RecordError> {
-    let bytes = std::fs::read(path).map_err(|e| RecordError::Io {
+/// Reads only the `hislam.run` metadata of a recording (the graph, seed, input), which the
+/// recorder writes before any message: from the first 64 MiB of the file, or the whole file when
+/// it is not there. The returned [`Recording`] has no messages; use it to build the graph and
+/// then [`read_filtered`] with the topics that are needed.
+pub fn read_head(path: &Path) -> Result<Recording, RecordError> {
+    use std::io::Read;
+    const PREFIX: u64 = 64 << 20;
+    let io = |e| RecordError::Io {
         path: path.to_path_buf(),
         source: e,
-    })?;
+    };
+    let f = File::open(path).map_err(io)?;
+    let mut bytes = Vec::new();
+    f.take(PREFIX).read_to_end(&mut bytes).map_err(io)?;
     if bytes.len() < 8 || &bytes[..8] != mcap::MAGIC {
+        return Err(RecordError::Format {
+            path: path.to_path_buf(),
+            reason: "not an MCAP file (bad magic)".into(),
+        });
+    }
+    for r in BoundedRecords::new(&bytes[..], bytes.len() as u64) {
+        // An error here is the cut at the prefix's end (or damage): fall back to a full read.
+        let Ok(r) = r else { break };
+        match r {
+            mcap::records::Record::Metadata(m) if m.name == "hislam.run" => {
+                return Ok(Recording {
+                    run: m.metadata,
+                    ..Recording::default()
+                });
+            }
+            mcap::records::Record::Chunk { .. } | mcap::records::Record::Message { .. } => break,
+            _ => {}
+        }
+    }
+    let mut rec = read_filtered(path, &|_| false)?;
+    rec.inputs.clear();
+    Ok(rec)
+}
+
+/// Which snapshots [`read_filtered_with`] keeps (they can be large: each holds an actor's state).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SnapshotFilter {
+    /// None.
+    None,
+    /// Every snapshot.
+    All,
+    /// Per actor, only the last one (in recorded order) whose frame is at or before this one:
+    /// the one [`crate::replay::verify_from`] continues from.
+    LastAtOrBefore(u64),
+}
+
+/// [`read`], keeping only the output topics (and snapshot channels, by their full topic
+/// `/hislam/snapshots/<actor>`) for which `keep(topic)` holds (input-order records are kept,
+/// other messages are skipped undecoded).
+pub fn read_filtered(path: &Path, keep: &dyn Fn(&str) -> bool) -> Result<Recording, RecordError> {
+    read_filtered_with(path, keep, SnapshotFilter::All)
+}
+
+/// [`read_filtered`], keeping the snapshots that `snaps` selects.
+pub fn read_filtered_with(
+    path: &Path,
+    keep: &dyn Fn(&str) -> bool,
+    snaps: SnapshotFilter,
+) -> Result<Recording, RecordError> {
+    use std::io::{Read, Seek};
+    let io = |e| RecordError::Io {
+        path: path.to_path_buf(),
+        source: e,
+    };
+    let mut f = File::open(path).map_err(io)?;
+    let len = f.metadata().map_err(io)?.len();
+    let mut magic = [0u8; 8];
+    if len < 8 || f.read_exact(&mut magic).is_err() || &magic[..] != mcap::MAGIC {
         return Err(RecordError::Format {
             path: path.to_path_buf(),
             reason: "not an MCAP file (bad magic)".into(),
@@ -930,8 +1024,9 @@ pub fn read_filtered(path: &Path, keep: &dyn Fn(&str) -> bool) -> Result<Recordi
     let mut rec = Recording::default();
     // The mcap reader reserves a chunk's declared uncompressed size before it checks anything, so a
     // damaged size field would abort the process; cut the file before such a chunk instead.
-    let (usable, bad_chunk) = plausible_prefix(&bytes);
-    let flat = BoundedRecords::new(&bytes[..usable]);
+    let (usable, bad_chunk) = plausible_prefix_file(&mut f, len);
+    f.rewind().map_err(io)?;
+    let flat = BoundedRecords::new(std::io::BufReader::with_capacity(1 << 20, f), usable);
     let mut channels: BTreeMap<u16, String> = BTreeMap::new();
     for r in flat {
         let r = match r {
@@ -960,7 +1055,7 @@ pub fn read_filtered(path: &Path, keep: &dyn Fn(&str) -> bool) -> Result<Recordi
                 }
                 rec.messages += 1;
                 if let Some(actor) = topic.strip_prefix(SNAPSHOTS_PREFIX) {
-                    if keep(topic) {
+                    if keep(topic) && snaps != SnapshotFilter::None {
                         let state: crate::exec::SlotState =
                             postcard::from_bytes(&data).map_err(|e| RecordError::Format {
                                 path: path.to_path_buf(),
@@ -969,12 +1064,20 @@ pub fn read_filtered(path: &Path, keep: &dyn Fn(&str) -> bool) -> Result<Recordi
                                     header.publish_time
                                 ),
                             })?;
-                        rec.snapshots.entry(actor.to_string()).or_default().push(
-                            RecordedSnapshot {
-                                counter: header.publish_time,
-                                state,
-                            },
-                        );
+                        let v = rec.snapshots.entry(actor.to_string()).or_default();
+                        let s = RecordedSnapshot {
+                            counter: header.publish_time,
+                            state,
+                        };
+                        match snaps {
+                            SnapshotFilter::LastAtOrBefore(f) => {
+                                if s.state.frame.is_some_and(|x| x <= f) {
+                                    v.clear();
+                                    v.push(s);
+                                }
+                            }
+                            _ => v.push(s),
+                        }
                     }
                 } else if let Some(actor) = topic.strip_prefix(INPUTS_PREFIX) {
                     let ir: InputRecord =
@@ -1204,7 +1307,7 @@ mod tests {
         let c = first_chunk(&good);
         let mut bad = good.clone();
         bad[c + 9 + 16..c + 9 + 24].copy_from_slice(&(u64::MAX / 2).to_le_bytes());
-        assert!(BoundedRecords::new(&bad).any(|r| r.is_err()));
+        assert!(BoundedRecords::new(&bad[..], bad.len() as u64).any(|r| r.is_err()));
         // An uncompressed chunk whose sizes disagree is damaged too.
         let good = small_mcap(None);
         let c = first_chunk(&good);
