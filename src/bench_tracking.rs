@@ -12,7 +12,7 @@ use std::time::Instant;
 use anyhow::{Context, anyhow, bail};
 use hislam_geom::{Align, AteReport, ate::DEFAULT_MAX_DT};
 use hislam_runtime::exec::{self, ExecutorKind, RunReport};
-use hislam_runtime::{BuildCtx, Registry, record, replay};
+use hislam_runtime::{BuildCtx, Registry, replay};
 use serde_json::{Value, json};
 
 /// Options of `hislam bench tracking`.
@@ -116,7 +116,7 @@ pub fn run_graph(
     let host = crate::remote_host()?;
     let mut actors = exec::instantiate(&g, seed, &build, Some(&host))?;
     if crate::is_mcap(input) {
-        let rec = record::read(input)?;
+        let rec = replay::read_sources(input, &g)?;
         replay::swap_sources(&g, &mut actors, &rec)?;
     }
     let report = crate::execute(

@@ -368,7 +368,7 @@ fn real_main() -> anyhow::Result<()> {
                 out_dir: Some(out.clone()),
             };
             let recording = match &input {
-                Some(i) if is_mcap(i) => Some(record::read(i)?),
+                Some(i) if is_mcap(i) => Some(replay::read_sources(i, &g)?),
                 _ => None,
             };
             let host = remote_host()?;
@@ -415,13 +415,7 @@ fn real_main() -> anyhow::Result<()> {
             let g = replay::graph_of(&head, &file, &reg)?;
             let mut wanted: Option<Vec<String>> = None;
             if !verify {
-                wanted = Some(
-                    (0..g.actors.len())
-                        .filter(|&a| g.actors[a].is_source())
-                        .flat_map(|a| (0..g.actors[a].factory.outputs.len()).map(move |p| (a, p)))
-                        .map(|(a, p)| g.topic(a, p))
-                        .collect(),
-                );
+                wanted = Some(replay::source_topics(&g));
             } else if let Some(ai) = actor.as_deref().and_then(|a| g.actor_index(a)) {
                 let mut t: Vec<String> = (0..g.actors[ai].factory.outputs.len())
                     .map(|p| g.topic(ai, p))
@@ -616,7 +610,7 @@ fn bench_recorder_real(reg: &Registry, args: &BenchArgs) -> anyhow::Result<()> {
         .map(|s| Ok((s.to_string(), record_setting(s.trim(), &base_opts)?)))
         .collect::<anyhow::Result<_>>()?;
     let recording = if is_mcap(&args.input) {
-        Some(record::read(&args.input)?)
+        Some(replay::read_sources(&args.input, &g)?)
     } else {
         None
     };

@@ -34,6 +34,26 @@ pub fn graph_of(rec: &Recording, file: &Path, registry: &Registry) -> Result<Gra
         .map_err(|e| ReplayError::Graph(e.to_string()))
 }
 
+/// The output topics of `graph`'s source actors (what [`swap_sources`] replays).
+pub fn source_topics(graph: &Graph) -> Vec<String> {
+    (0..graph.actors.len())
+        .filter(|&a| graph.actors[a].is_source())
+        .flat_map(|a| (0..graph.actors[a].factory.outputs.len()).map(move |p| (a, p)))
+        .map(|(a, p)| graph.topic(a, p))
+        .collect()
+}
+
+/// Reads from a recording only what [`swap_sources`] needs to replace `graph`'s sources: their
+/// output topics (the rest of the file is streamed past undecoded).
+pub fn read_sources(path: &Path, graph: &Graph) -> Result<Recording, crate::record::RecordError> {
+    let t = source_topics(graph);
+    crate::record::read_filtered_with(
+        path,
+        &|topic| t.iter().any(|x| x == topic),
+        crate::record::SnapshotFilter::None,
+    )
+}
+
 /// A source that re-emits recorded messages of some topics, in recorded order, one per poll.
 /// Output port `k` replays topic `topics[k]`.
 pub struct RecordedSource {
