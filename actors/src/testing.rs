@@ -488,3 +488,30 @@ pub const ASK: ActorFactory = ActorFactory {
         Ok(Box::new(Ask::default()))
     },
 };
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// Snapshots written as JSON restore every f64 bit for bit (serde_json's default parser is
+    /// off by one ulp for some 17-digit values: with it a resumed `test.sum` diverged in about 1
+    /// of 20 runs; the workspace enables `float_roundtrip`).
+    #[test]
+    fn json_snapshots_restore_f64_exactly() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut bad = 0;
+        for _ in 0..200_000 {
+            let total: f64 = rng.random_range(-1e4..1e4) * rng.random::<f64>();
+            let s = Sum { total, last: None };
+            let back: Sum = unsnap(&snap(&s).unwrap()).unwrap();
+            if back.total.to_bits() != total.to_bits() {
+                bad += 1;
+            }
+        }
+        assert_eq!(
+            bad, 0,
+            "{bad} of 200000 totals changed in a JSON snapshot round trip"
+        );
+    }
+}
