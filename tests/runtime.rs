@@ -1004,8 +1004,8 @@ fn feedback_cycle_with_the_requester_in_another_process_completes() {
 
 /// The default graph with one flow shard in another process (iceoryx2) on the first 30 frames of
 /// TUM fr1/rpy: the same trajectory bytes as in-process, and the recording verifies.
-#[test]
-fn flow_actor_in_another_process_tracks_the_sample_identically() {
+/// The shared TUM fr1/rpy folder (`HISLAM_DATA` or `../shared/data`); panics when it is absent.
+fn tum_data() -> PathBuf {
     let data = std::env::var_os("HISLAM_DATA")
         .map(PathBuf::from)
         .unwrap_or_else(|| root().join("../shared/data"))
@@ -1013,12 +1013,25 @@ fn flow_actor_in_another_process_tracks_the_sample_identically() {
     if !data.join("rgb.txt").exists() {
         panic!("{}: missing (set HISLAM_DATA)", data.display());
     }
-    let d = scratch("remote_flow");
+    data
+}
+
+/// The default `graph.toml` with its dataset source cut to the first 30 frames.
+fn default_graph_30_frames() -> String {
     let base = std::fs::read_to_string(root().join("graph.toml")).unwrap();
-    let base = base.replace(
+    let g = base.replace(
         "type = \"source.dataset\"\n",
         "type = \"source.dataset\"\nparams = { max_frames = 30 }\n",
     );
+    assert_ne!(base, g, "graph.toml has no `source.dataset` actor");
+    g
+}
+
+#[test]
+fn flow_actor_in_another_process_tracks_the_sample_identically() {
+    let data = tum_data();
+    let d = scratch("remote_flow");
+    let base = default_graph_30_frames();
     let remote = base.replace(
         "id = \"flow1\"\ntype = \"tracking.flow\"\n",
         "id = \"flow1\"\ntype = \"tracking.flow\"\nprocess = \"flow\"\n",
@@ -1215,21 +1228,9 @@ fn snapshots_let_verify_start_mid_recording() {
 /// snapshot holds all of its state (30 TUM frames, snapshots every 5 steps).
 #[test]
 fn tracking_graph_resumes_from_snapshots_bit_identically() {
-    let data = std::env::var_os("HISLAM_DATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| root().join("../shared/data"))
-        .join("tum_fr1_rpy");
-    if !data.join("rgb.txt").exists() {
-        panic!("{}: missing (set HISLAM_DATA)", data.display());
-    }
+    let data = tum_data();
     let d = scratch("snap_tracking");
-    let base = std::fs::read_to_string(root().join("graph.toml")).unwrap();
-    let g = base.replace(
-        "type = \"source.dataset\"\n",
-        "type = \"source.dataset\"\nparams = { max_frames = 30 }\n",
-    );
-    assert_ne!(base, g);
-    std::fs::write(d.join("g.toml"), &g).unwrap();
+    std::fs::write(d.join("g.toml"), default_graph_30_frames()).unwrap();
     let o = hislam(
         &[
             "run",
