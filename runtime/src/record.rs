@@ -524,6 +524,25 @@ pub fn base64_into(data: &[u8], out: &mut String) {
     }
 }
 
+/// Writes one message, header `(channel, sequence, log time, publish time)`, and returns its
+/// length.
+fn put(
+    w: &mut mcap::Writer<BufWriter<File>>,
+    path: &Path,
+    (channel_id, sequence, log_time, publish_time): (u16, u32, u64, u64),
+    data: &[u8],
+) -> Result<usize, RecordError> {
+    let header = mcap::records::MessageHeader {
+        channel_id,
+        sequence,
+        log_time,
+        publish_time,
+    };
+    w.write_to_known_channel(&header, data)
+        .map_err(|e| mcap_err(path, e))?;
+    Ok(data.len())
+}
+
 fn writer_loop(
     mut w: mcap::Writer<BufWriter<File>>,
     path: &Path,
@@ -607,15 +626,12 @@ fn writer_loop(
                         json_str(&chans.topics[src_actor][src_port])
                     );
                 }
-                let header = mcap::records::MessageHeader {
-                    channel_id: ch,
-                    sequence: seq as u32,
-                    log_time: stamp_ns.max(0) as u64,
-                    publish_time: counter,
-                };
-                w.write_to_known_channel(&header, text.as_bytes())
-                    .map_err(|e| mcap_err(path, e))?;
-                bytes_since += text.len();
+                bytes_since += put(
+                    &mut w,
+                    path,
+                    (ch, seq as u32, stamp_ns.max(0) as u64, counter),
+                    text.as_bytes(),
+                )?;
             }
             Event::Snapshot {
                 counter,
@@ -653,16 +669,9 @@ fn writer_loop(
                         c
                     }
                 };
-                let header = mcap::records::MessageHeader {
-                    channel_id: ch,
-                    sequence: 0,
-                    log_time: 0,
-                    publish_time: counter,
-                };
-                w.write_to_known_channel(&header, &state)
-                    .map_err(|e| mcap_err(path, e))?;
-                bytes_since += state.len();
-                stats.bytes += state.len() as u64;
+                let n = put(&mut w, path, (ch, 0, 0, counter), &state)?;
+                bytes_since += n;
+                stats.bytes += n as u64;
             }
             Event::EndOfInput { counter, actor } => {
                 let Some(ch) = chans.inputs[actor] else {
@@ -673,15 +682,7 @@ fn writer_loop(
                     path: path.to_path_buf(),
                     reason: e.to_string(),
                 })?;
-                let header = mcap::records::MessageHeader {
-                    channel_id: ch,
-                    sequence: 0,
-                    log_time: 0,
-                    publish_time: counter,
-                };
-                w.write_to_known_channel(&header, &data)
-                    .map_err(|e| mcap_err(path, e))?;
-                bytes_since += data.len();
+                bytes_since += put(&mut w, path, (ch, 0, 0, counter), &data)?;
             }
         }
         stats.messages += 1;

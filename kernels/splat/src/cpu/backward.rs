@@ -98,23 +98,10 @@ pub fn backward_tile(
     tile: u32,
     out: &mut [EntryGrad],
 ) {
-    backward_tile_cull(state, cam, opts, pg, tile, out, true);
+    backward_tile_impl(state, cam, opts, pg, tile, out, true, true);
 }
 
-/// [`backward_tile`] with the per-row culling switched on or off (same results).
-pub(crate) fn backward_tile_cull(
-    state: &ForwardState,
-    cam: &RenderCamera,
-    opts: &RenderOptions,
-    pg: &PixelGrads,
-    tile: u32,
-    out: &mut [EntryGrad],
-    cull: bool,
-) {
-    backward_tile_impl(state, cam, opts, pg, tile, out, cull, true);
-}
-
-/// [`backward_tile_cull`] with the SSE2 row kernel (`simd`, x86_64) or the portable one (same
+/// [`backward_tile`] with the per-row culling on or off (`cull`) and with the SSE2 row kernel (`simd`, x86_64) or the portable one (same
 /// results, see [`super::row`]).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn backward_tile_impl(
@@ -601,7 +588,7 @@ pub fn backward_with(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::cpu::forward::{TileBuf, forward_with, rasterize_tile_cull, rasterize_tile_impl};
+    use crate::cpu::forward::{TileBuf, forward_with, rasterize_tile_impl};
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
@@ -706,8 +693,8 @@ mod tests {
         let (mut culled, mut full) = (0u64, 0u64);
         for tile in 0..tx * ty {
             let (mut a, mut b) = (TileBuf::default(), TileBuf::default());
-            rasterize_tile_cull(&st, &cam, &opts, tile, &mut a, true);
-            rasterize_tile_cull(&st, &cam, &opts, tile, &mut b, false);
+            rasterize_tile_impl(&st, &cam, &opts, tile, &mut a, true, true);
+            rasterize_tile_impl(&st, &cam, &opts, tile, &mut b, false, true);
             let flat = |t: &TileBuf| {
                 let mut v: Vec<f32> = t.color.iter().flatten().copied().collect();
                 v.extend(&t.alpha);
@@ -734,8 +721,8 @@ mod tests {
             let [s, e] = st.tile_ranges[tile as usize];
             let len = (e - s) as usize;
             let (mut ea, mut eb) = (vec![[0.0f32; 12]; len], vec![[0.0f32; 12]; len]);
-            backward_tile_cull(&st, &cam, &opts, &pg, tile, &mut ea, true);
-            backward_tile_cull(&st, &cam, &opts, &pg, tile, &mut eb, false);
+            backward_tile_impl(&st, &cam, &opts, &pg, tile, &mut ea, true, true);
+            backward_tile_impl(&st, &cam, &opts, &pg, tile, &mut eb, false, true);
             let fe = |v: &[EntryGrad]| bits(&v.iter().flatten().copied().collect::<Vec<_>>());
             assert!(fe(&ea) == fe(&eb), "tile {tile}: backward differs");
             let mut ec = vec![[0.0f32; 12]; len];

@@ -598,20 +598,7 @@ pub fn rasterize_tile(
     tile: u32,
     buf: &mut TileBuf,
 ) {
-    rasterize_tile_cull(state, cam, opts, tile, buf, true);
-}
-
-/// [`rasterize_tile`] with the per-row culling ([`RowCull`]) switched on or off (off: every
-/// pixel of the square span is evaluated; the outputs are the same, only the work differs).
-pub(crate) fn rasterize_tile_cull(
-    state: &ForwardState,
-    cam: &RenderCamera,
-    opts: &RenderOptions,
-    tile: u32,
-    buf: &mut TileBuf,
-    cull: bool,
-) {
-    rasterize_tile_impl(state, cam, opts, tile, buf, cull, true);
+    rasterize_tile_impl(state, cam, opts, tile, buf, true, true);
 }
 
 /// Tile-local pixel x coordinates `(ox + x) as f32` of a tile row.
@@ -641,8 +628,9 @@ pub(crate) fn prefetch(p: &Projected) {
 /// Entries ahead whose projection [`prefetch`] requests.
 pub(crate) const PREFETCH_AHEAD: usize = 8;
 
-/// [`rasterize_tile_cull`] with the SSE2 row kernel (`simd`, x86_64) or the portable one
-/// (same results, see [`super::row`]).
+/// [`rasterize_tile`] with the per-row culling ([`RowCull`]) on or off (`cull`; off: every
+/// pixel of the square span is evaluated) and with the SSE2 row kernel (`simd`, x86_64) or the
+/// portable one: the outputs are the same, only the work differs (see [`super::row`]).
 pub(crate) fn rasterize_tile_impl(
     state: &ForwardState,
     cam: &RenderCamera,
