@@ -306,7 +306,7 @@ pub fn run(a: &FitMapArgs) -> anyhow::Result<FitMetrics> {
 }
 
 /// The camera-to-world pose of every dataset frame, if known.
-fn frame_poses(ds: &Dataset, src: &PoseSource) -> anyhow::Result<Vec<Option<Pose>>> {
+pub(crate) fn frame_poses(ds: &Dataset, src: &PoseSource) -> anyhow::Result<Vec<Option<Pose>>> {
     match src {
         PoseSource::Gt => {
             let p: Vec<Option<Pose>> = ds.frames.iter().map(|f| f.gt).collect();
@@ -445,6 +445,23 @@ fn load_view(
         }
         _ => None,
     };
+    let camera = camera_of(pose, (w1, h1), k1)
+        .ok_or_else(|| anyhow!("frame {}: pose is not finite", entry.image.display()))?;
+    Ok(TrainView {
+        camera,
+        rgb,
+        depth,
+        normal_prior: None,
+    })
+}
+
+/// The render camera of a camera-to-world `pose` (world units) with intrinsics `k` (pixels) for
+/// `w x h` images: `T_cw` is the inverse of the pose. `None` when the pose is not finite.
+pub(crate) fn camera_of(
+    pose: &Pose,
+    (w, h): (usize, usize),
+    k: Intrinsics,
+) -> Option<RenderCamera> {
     let r = quat_to_rot(pose.q);
     let mut rot_cw = [[0.0f32; 3]; 3];
     let mut t_cw = [0.0f32; 3];
@@ -455,22 +472,17 @@ fn load_view(
         t_cw[row] = -(0..3).map(|c| r[c][row] * pose.t[c]).sum::<f64>() as f32;
     }
     if !(rot_cw.iter().flatten().chain(&t_cw)).all(|v| v.is_finite()) {
-        bail!("frame {}: pose is not finite", entry.image.display());
+        return None;
     }
-    Ok(TrainView {
-        camera: RenderCamera {
-            width: w1 as u32,
-            height: h1 as u32,
-            fx: k1.fx as f32,
-            fy: k1.fy as f32,
-            cx: k1.cx as f32,
-            cy: k1.cy as f32,
-            rot_cw,
-            t_cw,
-        },
-        rgb,
-        depth,
-        normal_prior: None,
+    Some(RenderCamera {
+        width: w as u32,
+        height: h as u32,
+        fx: k.fx as f32,
+        fy: k.fy as f32,
+        cx: k.cx as f32,
+        cy: k.cy as f32,
+        rot_cw,
+        t_cw,
     })
 }
 
@@ -535,7 +547,7 @@ fn resize_depth(src: &[f32], (w0, h0): (usize, usize), (w1, h1): (usize, usize))
 }
 
 /// Runs the CPU splatting kernels' workers on scoped threads (the kernel crate creates none).
-struct ScopedThreads;
+pub(crate) struct ScopedThreads;
 
 impl hislam_splat::cpu::Spawn for ScopedThreads {
     fn run(&self, workers: usize, job: &(dyn Fn(usize) + Sync)) {
@@ -550,7 +562,7 @@ impl hislam_splat::cpu::Spawn for ScopedThreads {
     }
 }
 
-static SCOPED_THREADS: ScopedThreads = ScopedThreads;
+pub(crate) static SCOPED_THREADS: ScopedThreads = ScopedThreads;
 
 #[cfg(test)]
 mod tests {

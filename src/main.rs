@@ -1,5 +1,6 @@
 //! The `hislam` command line.
 
+mod bench_splat;
 mod bench_tracking;
 mod fit_map;
 
@@ -48,6 +49,9 @@ enum BenchWhat {
     Recorder(BenchArgs),
     /// Tracking end to end (ATE, frames/s, per-actor time, repeatability) with DSO side by side.
     Tracking(bench_tracking::TrackingArgs),
+    /// The CPU splatting kernels (forward + backward) on a fitted map's training views, against
+    /// the synthetic benchmark scene of the same size, 1 thread and every core.
+    Splat(bench_splat::SplatArgs),
 }
 
 #[derive(Subcommand)]
@@ -521,6 +525,7 @@ fn real_main() -> anyhow::Result<()> {
             bench_recorder(&reg, args.count, args.synthetic_reps, args.bytes)?;
         }
         Cmd::Bench(BenchWhat::Tracking(tracking)) => bench_tracking::run(&reg, &tracking)?,
+        Cmd::Bench(BenchWhat::Splat(splat)) => bench_splat::run(&splat)?,
     }
     Ok(())
 }

@@ -320,3 +320,106 @@ fn gpu_backend_tracks_cpu_and_is_deterministic() {
         assert_eq!(mg[k], mg2[k], "{k} differs between two GPU runs");
     }
 }
+
+/// `hislam bench splat` on a small fitted map: one row per scene and kernel with positive times
+/// and pair counts, the map's Gaussian count in the header; bad map directories give errors
+/// that name the file and the field.
+#[test]
+fn bench_splat_measures_a_fitted_map() {
+    let out = tmp("bench");
+    let o = out.to_str().unwrap();
+    let data = replica();
+    let r = hislam(&[
+        "fit-map",
+        "--poses",
+        "gt",
+        "--scale",
+        "0.125",
+        "--frames",
+        "3",
+        "--iters",
+        "5",
+        "--quiet",
+        "--out",
+        o,
+        data.to_str().unwrap(),
+    ]);
+    assert!(r.status.success(), "fit-map failed: {}", stderr(&r));
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+    let n = m["gaussians"].as_u64().unwrap();
+    let r = hislam(&["bench", "splat", "--map", o, "--views", "2", "--reps", "1"]);
+    assert!(r.status.success(), "bench splat failed: {}", stderr(&r));
+    let text = String::from_utf8_lossy(&r.stdout).into_owned();
+    println!("{text}");
+    assert!(
+        text.contains(&format!("({n} Gaussians), 2 views of 150x85")),
+        "{text}"
+    );
+    assert!(text.contains("-> 12.0 ms per forward+backward"), "{text}");
+    let rows: Vec<Vec<&str>> = text
+        .lines()
+        .filter(|l| l.starts_with("| fitted map") || l.starts_with("| synthetic"))
+        .map(|l| l.split('|').map(str::trim).collect())
+        .collect();
+    let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
+    assert_eq!(rows.len(), if cores > 1 { 4 } else { 2 }, "{text}");
+    for row in &rows {
+        // | scene | kernel | fwd | bwd | total | pairs/px | x budget |
+        let f: f64 = row[3].parse().unwrap();
+        let b: f64 = row[4].parse().unwrap();
+        let t: f64 = row[5].parse().unwrap();
+        let p: f64 = row[6].parse().unwrap();
+        assert!(f > 0.0 && b > 0.0 && (t - f - b).abs() < 0.11, "{row:?}");
+        assert!(p > 0.0, "{row:?}");
+    }
+    // The synthetic baseline has the map's size and Gaussian count.
+    assert!(
+        text.contains(&format!("synthetic random_scene ({n}, 150x85)")),
+        "{text}"
+    );
+
+    let check = |args: &[&str], want: &str| {
+        let r = hislam(args);
+        let e = stderr(&r);
+        assert!(!r.status.success(), "{args:?} must fail");
+        assert!(e.contains(want), "{args:?}: expected `{want}` in: {e}");
+    };
+    let bad = tmp("bench_bad");
+    let b = bad.to_str().unwrap();
+    check(&["bench", "splat", "--map", b], "metrics.json");
+    std::fs::copy(out.join("map.ply"), bad.join("map.ply")).unwrap();
+    let mut broken = m.clone();
+    broken["settings"]["frames"] = serde_json::json!("all");
+    std::fs::write(bad.join("metrics.json"), broken.to_string()).unwrap();
+    check(&["bench", "splat", "--map", b], "settings.frames");
+    let mut moved = m.clone();
+    moved["settings"]["input"] = serde_json::json!("/nonexistent/replica");
+    std::fs::write(bad.join("metrics.json"), moved.to_string()).unwrap();
+    check(&["bench", "splat", "--map", b], "/nonexistent/replica");
+    // ... and `--input` points at the dataset instead.
+    let r = hislam(&[
+        "bench",
+        "splat",
+        "--map",
+        b,
+        "--input",
+        data.to_str().unwrap(),
+        "--views",
+        "1",
+        "--reps",
+        "1",
+        "--backends",
+        "cpu",
+    ]);
+    assert!(r.status.success(), "--input: {}", stderr(&r));
+    std::fs::write(bad.join("map.ply"), b"ply\nformat ascii 1.0\nend_header\n").unwrap();
+    std::fs::write(bad.join("metrics.json"), m.to_string()).unwrap();
+    check(&["bench", "splat", "--map", b], "map.ply");
+    if !cfg!(feature = "gpu") {
+        check(
+            &["bench", "splat", "--backends", "gpu"],
+            "not available in this build",
+        );
+    }
+}

@@ -8,7 +8,8 @@ use std::hint::black_box;
 use std::time::Instant;
 
 use hislam_splat::cpu::{backward, forward};
-use hislam_splat::{Gaussians, OutputGrads, RenderCamera, RenderOptions};
+use hislam_splat::synthetic::{bench_camera, random_scene};
+use hislam_splat::{OutputGrads, RenderOptions};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -17,27 +18,6 @@ use rand_chacha::ChaCha8Rng;
 /// clamp/tests (4), blending of colour/alpha/distance (14). The backward pass is about 3x.
 const FLOP_PER_PAIR_FWD: f64 = 37.0;
 const FLOP_PER_PAIR_BWD: f64 = 110.0;
-
-fn scene(n: usize, seed: u64) -> Gaussians {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut g = Gaussians::default();
-    for _ in 0..n {
-        let z: f32 = rng.random_range(1.0..10.0);
-        let u = rng.random_range(-0.55f32..0.55);
-        let v = rng.random_range(-0.31f32..0.31);
-        g.means.push([u * z, v * z, z]);
-        g.rotations
-            .push(std::array::from_fn(|_| rng.random_range(-1.0..1.0)));
-        g.log_scales.push(std::array::from_fn(|_| {
-            (0.004 * z).ln() + rng.random_range(-0.5..0.5)
-        }));
-        g.opacity_logits.push(rng.random_range(-2.0..2.0));
-        g.colors
-            .push(std::array::from_fn(|_| rng.random_range(0.0..1.0)));
-        g.anchors.push(0);
-    }
-    g
-}
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -75,16 +55,7 @@ fn main() {
         bw / 1e9
     );
 
-    let cam = RenderCamera {
-        width: 616,
-        height: 344,
-        fx: 560.0,
-        fy: 560.0,
-        cx: 307.5,
-        cy: 171.5,
-        rot_cw: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
-        t_cw: [0.0; 3],
-    };
+    let cam = bench_camera();
     let opts = RenderOptions::default();
     let n_pix = (cam.width * cam.height) as usize;
     let mut rng = ChaCha8Rng::seed_from_u64(1);
@@ -101,7 +72,7 @@ fn main() {
     );
     println!("|---|---|---|---|---|---|");
     for n in [50_000usize, 200_000, 1_000_000] {
-        let g = scene(n, 7);
+        let g = random_scene(n, 7, &cam);
         let (_, st) = forward(&g, &cam, &opts).expect("forward");
         let pr = st.pairs_evaluated as f64;
         let mut tf = Vec::new();

@@ -14,32 +14,10 @@ use hislam_splat::cpu::forward::{bin_tiles_with, project_all, rasterize_all};
 use hislam_splat::cpu::{
     ForwardState, Par, backward_with, forward_with, normals_from_depth, tile_grid,
 };
-use hislam_splat::{
-    GaussianGrads, Gaussians, OutputGrads, RenderCamera, RenderOptions, RenderOutput,
-};
+use hislam_splat::synthetic::{bench_camera, random_scene};
+use hislam_splat::{GaussianGrads, OutputGrads, RenderOptions, RenderOutput};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-
-fn scene(n: usize, seed: u64) -> Gaussians {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut g = Gaussians::default();
-    for _ in 0..n {
-        let z: f32 = rng.random_range(1.0..10.0);
-        let u = rng.random_range(-0.55f32..0.55);
-        let v = rng.random_range(-0.31f32..0.31);
-        g.means.push([u * z, v * z, z]);
-        g.rotations
-            .push(std::array::from_fn(|_| rng.random_range(-1.0..1.0)));
-        g.log_scales.push(std::array::from_fn(|_| {
-            (0.004 * z).ln() + rng.random_range(-0.5..0.5)
-        }));
-        g.opacity_logits.push(rng.random_range(-2.0..2.0));
-        g.colors
-            .push(std::array::from_fn(|_| rng.random_range(0.0..1.0)));
-        g.anchors.push(0);
-    }
-    g
-}
 
 /// On-CPU time of the calling thread in seconds (`/proc/thread-self/schedstat`, Linux), so the
 /// single-thread figures hold on a loaded machine; NaN where unavailable.
@@ -93,16 +71,7 @@ fn main() {
         .filter_map(|a| a.parse().ok())
         .collect();
     let ns = if ns.is_empty() { vec![200_000] } else { ns };
-    let cam = RenderCamera {
-        width: 616,
-        height: 344,
-        fx: 560.0,
-        fy: 560.0,
-        cx: 307.5,
-        cy: 171.5,
-        rot_cw: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
-        t_cw: [0.0; 3],
-    };
+    let cam = bench_camera();
     let opts = RenderOptions::default();
     let n_pix = (cam.width * cam.height) as usize;
     let mut rng = ChaCha8Rng::seed_from_u64(1);
@@ -128,7 +97,7 @@ fn main() {
         "fwd+bwd on-CPU (calling thread)",
     ];
     for n in ns {
-        let g = scene(n, 7);
+        let g = random_scene(n, 7, &cam);
         for par in [Par::SERIAL, threads::par_available()] {
             let mut t = vec![Vec::new(); stages.len()];
             let mut hashes = Vec::new();

@@ -48,6 +48,7 @@ pub mod error;
 pub mod init;
 pub mod loss;
 pub mod ply;
+pub mod synthetic;
 pub mod train;
 pub mod types;
 
