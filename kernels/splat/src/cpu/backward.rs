@@ -13,7 +13,7 @@ use super::math::{
 };
 use super::normals::normals_from_depth_backward;
 use super::par::{self, Par};
-use super::row::{BwdAcc, Entry, Thresh, bwd_entry};
+use super::row::{BwdAcc, Entry, Isa, Thresh, bwd_entry};
 use crate::error::{Result, SplatError, check_len};
 use crate::types::{GaussianGrads, Gaussians, OutputGrads, RenderCamera, RenderOptions, TILE_SIZE};
 
@@ -98,11 +98,11 @@ pub fn backward_tile(
     tile: u32,
     out: &mut [EntryGrad],
 ) {
-    backward_tile_impl(state, cam, opts, pg, tile, out, true, true);
+    backward_tile_impl(state, cam, opts, pg, tile, out, true, Isa::best());
 }
 
-/// [`backward_tile`] with the per-row culling on or off (`cull`) and with the SSE2 row kernel (`simd`, x86_64) or the portable one (same
-/// results, see [`super::row`]).
+/// [`backward_tile`] with the per-row culling on or off (`cull`) and with the row kernels of
+/// `isa` (same results, see [`super::row`]).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn backward_tile_impl(
     state: &ForwardState,
@@ -112,7 +112,7 @@ pub(crate) fn backward_tile_impl(
     tile: u32,
     out: &mut [EntryGrad],
     cull: bool,
-    simd: bool,
+    isa: Isa,
 ) {
     let (tiles_x, _) = tile_grid(cam.width, cam.height);
     let w = cam.width as usize;
@@ -155,7 +155,7 @@ pub(crate) fn backward_tile_impl(
         }
         let g = &state.projected[list[j] as usize];
         let e = Entry::new(g, ox, oy, opts.alpha_min, cull);
-        out[j] = bwd_entry(&mut s, &e, &pxs, j as u32, &th, simd);
+        out[j] = bwd_entry(&mut s, &e, &pxs, j as u32, &th, isa);
     }
 }
 
@@ -691,10 +691,11 @@ mod tests {
         let (tx, ty) = tile_grid(cam.width, cam.height);
         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
         let (mut culled, mut full) = (0u64, 0u64);
+        let mut isas = std::collections::BTreeSet::new();
         for tile in 0..tx * ty {
             let (mut a, mut b) = (TileBuf::default(), TileBuf::default());
-            rasterize_tile_impl(&st, &cam, &opts, tile, &mut a, true, true);
-            rasterize_tile_impl(&st, &cam, &opts, tile, &mut b, false, true);
+            rasterize_tile_impl(&st, &cam, &opts, tile, &mut a, true, Isa::best());
+            rasterize_tile_impl(&st, &cam, &opts, tile, &mut b, false, Isa::best());
             let flat = |t: &TileBuf| {
                 let mut v: Vec<f32> = t.color.iter().flatten().copied().collect();
                 v.extend(&t.alpha);
@@ -707,31 +708,39 @@ mod tests {
                 "tile {tile}: forward differs"
             );
             assert_eq!(a.n_contrib, b.n_contrib);
-            // The SSE2 row kernel against the portable one (x86_64; elsewhere both are portable).
-            let mut c = TileBuf::default();
-            rasterize_tile_impl(&st, &cam, &opts, tile, &mut c, true, false);
-            assert!(
-                bits(&flat(&a)) == bits(&flat(&c)),
-                "tile {tile}: SIMD forward differs"
-            );
-            assert_eq!(a.n_contrib, c.n_contrib);
-            assert_eq!(a.evaluated, c.evaluated);
+            // Every row kernel this processor runs (portable, SSE2, AVX2) against the best one.
+            for isa in Isa::available() {
+                let mut c = TileBuf::default();
+                rasterize_tile_impl(&st, &cam, &opts, tile, &mut c, true, isa);
+                assert!(
+                    bits(&flat(&a)) == bits(&flat(&c)),
+                    "tile {tile}: {isa:?} forward differs"
+                );
+                assert_eq!(a.n_contrib, c.n_contrib, "{isa:?}");
+                assert_eq!(a.evaluated, c.evaluated, "{isa:?}");
+                isas.insert(format!("{isa:?}"));
+            }
             culled += a.evaluated;
             full += b.evaluated;
             let [s, e] = st.tile_ranges[tile as usize];
             let len = (e - s) as usize;
             let (mut ea, mut eb) = (vec![[0.0f32; 12]; len], vec![[0.0f32; 12]; len]);
-            backward_tile_impl(&st, &cam, &opts, &pg, tile, &mut ea, true, true);
-            backward_tile_impl(&st, &cam, &opts, &pg, tile, &mut eb, false, true);
+            backward_tile_impl(&st, &cam, &opts, &pg, tile, &mut ea, true, Isa::best());
+            backward_tile_impl(&st, &cam, &opts, &pg, tile, &mut eb, false, Isa::best());
             let fe = |v: &[EntryGrad]| bits(&v.iter().flatten().copied().collect::<Vec<_>>());
             assert!(fe(&ea) == fe(&eb), "tile {tile}: backward differs");
-            let mut ec = vec![[0.0f32; 12]; len];
-            backward_tile_impl(&st, &cam, &opts, &pg, tile, &mut ec, true, false);
-            assert!(fe(&ea) == fe(&ec), "tile {tile}: SIMD backward differs");
+            for isa in Isa::available() {
+                let mut ec = vec![[0.0f32; 12]; len];
+                backward_tile_impl(&st, &cam, &opts, &pg, tile, &mut ec, true, isa);
+                assert!(fe(&ea) == fe(&ec), "tile {tile}: {isa:?} backward differs");
+            }
         }
         assert!(
             culled < full,
             "culling skipped nothing ({culled} of {full})"
         );
+        println!("row kernels compared: {isas:?}");
+        #[cfg(target_arch = "x86_64")]
+        assert!(isas.contains("Sse2"), "{isas:?}");
     }
 }

@@ -5,7 +5,7 @@ use super::math::{
     M3, V3, ceil_f32, cross, dot, floor_f32, mtv, mv, quat_normalize, quat_to_rot, sigmoid,
 };
 use super::par::{self, Par};
-use super::row::{Entry, FwdAcc, Thresh, fwd_entry};
+use super::row::{Entry, FwdAcc, Isa, Thresh, fwd_entry};
 use crate::error::{Result, SplatError, check_len};
 use crate::types::{Gaussians, RenderCamera, RenderOptions, RenderOutput, TILE_SIZE};
 
@@ -598,7 +598,7 @@ pub fn rasterize_tile(
     tile: u32,
     buf: &mut TileBuf,
 ) {
-    rasterize_tile_impl(state, cam, opts, tile, buf, true, true);
+    rasterize_tile_impl(state, cam, opts, tile, buf, true, Isa::best());
 }
 
 /// Tile-local pixel x coordinates `(ox + x) as f32` of a tile row.
@@ -629,8 +629,8 @@ pub(crate) fn prefetch(p: &Projected) {
 pub(crate) const PREFETCH_AHEAD: usize = 8;
 
 /// [`rasterize_tile`] with the per-row culling ([`RowCull`]) on or off (`cull`; off: every
-/// pixel of the square span is evaluated) and with the SSE2 row kernel (`simd`, x86_64) or the
-/// portable one: the outputs are the same, only the work differs (see [`super::row`]).
+/// pixel of the square span is evaluated) and with the row kernels of `isa` (portable, SSE2 or
+/// AVX2): the outputs are the same, only the work differs (see [`super::row`]).
 pub(crate) fn rasterize_tile_impl(
     state: &ForwardState,
     cam: &RenderCamera,
@@ -638,7 +638,7 @@ pub(crate) fn rasterize_tile_impl(
     tile: u32,
     buf: &mut TileBuf,
     cull: bool,
-    simd: bool,
+    isa: Isa,
 ) {
     let (tiles_x, _) = tile_grid(cam.width, cam.height);
     let ox = (tile % tiles_x) * TILE_SIZE;
@@ -672,7 +672,7 @@ pub(crate) fn rasterize_tile_impl(
         }
         let g = &state.projected[gi as usize];
         let e = Entry::new(g, ox, oy, opts.alpha_min, cull);
-        let (ev, fin) = fwd_entry(&mut s, &e, &pxs, j as u32 + 1, &th, simd);
+        let (ev, fin) = fwd_entry(&mut s, &e, &pxs, j as u32 + 1, &th, isa);
         evaluated += ev;
         n_done += fin;
     }

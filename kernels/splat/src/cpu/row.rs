@@ -1,8 +1,9 @@
 //! Per tile-row inner loops of the two tile passes, over the (up to 16) pixels of one tile row
-//! for one Gaussian: a portable scalar version and an SSE2 one (`x86_64`, where SSE2 is part of
-//! the base ISA) that evaluates four pixels per instruction.
+//! for one Gaussian: a portable scalar version, an SSE2 one (`x86_64`, where SSE2 is part of
+//! the base ISA) that evaluates four pixels per instruction and, for the forward pass, an AVX2
+//! one (eight pixels, chosen at run time where the processor has AVX2; see [`Isa`]).
 //!
-//! Exactness: both versions perform, per pixel, the same IEEE f32 operations in the same order
+//! Exactness: all versions perform, per pixel, the same IEEE f32 operations in the same order
 //! (no fused multiply-add, no reassociation; the conditions of the scalar loop become lane masks
 //! with the same NaN behaviour), and the backward pass's per-Gaussian sums are added pixel by
 //! pixel in row order in both. The outputs are bit-identical (tested in `backward.rs`).
@@ -12,6 +13,49 @@
 
 use super::forward::{Projected, RowCull, pixel_span};
 use super::math::exp_fast;
+
+/// The instruction set of the row loops. Every choice gives the same bits (the lanes perform
+/// the scalar operations; no FMA), so a run's outputs do not depend on the machine's ISA.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Isa {
+    /// The portable loops (the reference).
+    Scalar,
+    /// Four pixels per instruction (x86_64 base ISA).
+    Sse2,
+    /// Eight pixels per instruction in the forward pass (the backward runs its SSE2 rows).
+    Avx2,
+}
+
+impl Isa {
+    /// The widest instruction set this processor runs (detected once, then cached by `std`).
+    #[inline]
+    pub(crate) fn best() -> Isa {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                Isa::Avx2
+            } else {
+                Isa::Sse2
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        Isa::Scalar
+    }
+
+    /// Every instruction set this processor runs, the reference first (for tests).
+    #[cfg(test)]
+    pub(crate) fn available() -> Vec<Isa> {
+        let mut v = vec![Isa::Scalar];
+        #[cfg(target_arch = "x86_64")]
+        {
+            v.push(Isa::Sse2);
+            if std::arch::is_x86_feature_detected!("avx2") {
+                v.push(Isa::Avx2);
+            }
+        }
+        v
+    }
+}
 
 /// Four-pixel groups per tile.
 pub(crate) const NQ: usize = 64;
@@ -164,14 +208,18 @@ pub(crate) fn fwd_entry(
     px: &[f32; 16],
     j1: u32,
     th: &Thresh,
-    simd: bool,
+    isa: Isa,
 ) -> (u64, usize) {
     #[cfg(target_arch = "x86_64")]
-    if simd {
+    match isa {
+        // SAFETY: `Isa::Avx2` is only chosen where the processor has AVX2 (`Isa::best`,
+        // `Isa::available`).
+        Isa::Avx2 => return unsafe { avx::fwd_entry(s, g, px, j1, th) },
         // SAFETY: SSE2 is part of the x86_64 base ISA.
-        return unsafe { sse::fwd_entry(s, g, px, j1, th) };
+        Isa::Sse2 => return unsafe { sse::fwd_entry(s, g, px, j1, th) },
+        Isa::Scalar => {}
     }
-    let _ = simd;
+    let _ = isa;
     let (mut evaluated, mut fin) = (0u64, 0usize);
     for y in g.y0..g.y1 {
         if let Some((dy, span)) = g.row(y) {
@@ -240,14 +288,14 @@ pub(crate) fn bwd_entry(
     px: &[f32; 16],
     j: u32,
     th: &Thresh,
-    simd: bool,
+    isa: Isa,
 ) -> [f32; 12] {
     #[cfg(target_arch = "x86_64")]
-    if simd {
+    if isa != Isa::Scalar {
         // SAFETY: SSE2 is part of the x86_64 base ISA.
         return unsafe { sse::bwd_entry(s, g, px, j, th) };
     }
-    let _ = simd;
+    let _ = isa;
     let mut acc = [0.0f32; 12];
     for y in g.y0..g.y1 {
         if let Some((dy, span)) = g.row(y) {
@@ -669,5 +717,217 @@ mod sse {
                 }
             }
         }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx {
+    //! AVX2 twin of the forward row: the SSE2 row's operations on eight lanes (two four-pixel
+    //! groups `q`, `q + 1` of the tile state, adjacent in memory), no FMA.
+    use super::{Entry, FwdAcc, Thresh};
+    use std::arch::x86_64::*;
+
+    /// Eight f32 of the tile state from group `q` on (`q + 1 < 64`: `q = 4 y + 2 g8`).
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn ld(a: &[[f32; 4]; 64], q: usize) -> __m256 {
+        debug_assert!(q + 1 < 64);
+        // SAFETY: groups q and q + 1 are 8 contiguous f32 inside `a` (q + 1 < 64).
+        unsafe { _mm256_loadu_ps(a.as_ptr().add(q).cast()) }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn st(a: &mut [[f32; 4]; 64], q: usize, v: __m256) {
+        debug_assert!(q + 1 < 64);
+        // SAFETY: as in `ld`, through an exclusive reference.
+        unsafe { _mm256_storeu_ps(a.as_mut_ptr().add(q).cast(), v) }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn ldu(a: &[[u32; 4]; 64], q: usize) -> __m256i {
+        debug_assert!(q + 1 < 64);
+        // SAFETY: as in `ld`.
+        unsafe { _mm256_loadu_si256(a.as_ptr().add(q).cast()) }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn stu(a: &mut [[u32; 4]; 64], q: usize, v: __m256i) {
+        debug_assert!(q + 1 < 64);
+        // SAFETY: as in `st`.
+        unsafe { _mm256_storeu_si256(a.as_mut_ptr().add(q).cast(), v) }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn c(v: f32) -> __m256 {
+        _mm256_set1_ps(v)
+    }
+
+    /// `m ? a : b` per lane (`m` all-ones or all-zeros).
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn sel(m: __m256, a: __m256, b: __m256) -> __m256 {
+        _mm256_or_ps(_mm256_and_ps(m, a), _mm256_andnot_ps(m, b))
+    }
+
+    /// [`super::super::math::exp_fast`] on eight lanes, operation for operation.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    #[allow(clippy::excessive_precision)]
+    fn exp8(x: __m256) -> __m256 {
+        const MAGIC: f32 = 12_582_912.0;
+        // maxps/minps return the second operand for NaN, as the SSE2 and scalar code do.
+        let x = _mm256_min_ps(_mm256_max_ps(x, c(-87.0)), c(88.0));
+        let m = c(MAGIC);
+        let t = _mm256_add_ps(_mm256_mul_ps(x, c(std::f32::consts::LOG2_E)), m);
+        let n = _mm256_sub_ps(t, m);
+        let ni = _mm256_sub_epi32(
+            _mm256_castps_si256(t),
+            _mm256_set1_epi32(MAGIC.to_bits() as i32),
+        );
+        let r = _mm256_sub_ps(
+            _mm256_sub_ps(x, _mm256_mul_ps(n, c(0.693_359_375))),
+            _mm256_mul_ps(n, c(-2.121_944_40e-4)),
+        );
+        let z = _mm256_mul_ps(r, r);
+        let mut p = _mm256_add_ps(
+            _mm256_mul_ps(c(1.987_569_150_0e-4), r),
+            c(1.398_199_950_7e-3),
+        );
+        p = _mm256_add_ps(_mm256_mul_ps(p, r), c(8.333_451_907_3e-3));
+        p = _mm256_add_ps(_mm256_mul_ps(p, r), c(4.166_579_589_4e-2));
+        p = _mm256_add_ps(_mm256_mul_ps(p, r), c(1.666_666_545_9e-1));
+        p = _mm256_add_ps(_mm256_mul_ps(p, r), c(5.000_000_120_1e-1));
+        let e = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(p, z), r), c(1.0));
+        let sc = _mm256_slli_epi32::<23>(_mm256_add_epi32(ni, _mm256_set1_epi32(127)));
+        _mm256_mul_ps(e, _mm256_castsi256_ps(sc))
+    }
+
+    /// Lanes of group `g8` (pixels `8 g8 .. 8 g8 + 8` of the row) inside `[xa, xb)`.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn span_mask(g8: usize, xa: usize, xb: usize) -> __m256 {
+        let x = _mm256_add_epi32(
+            _mm256_set1_epi32(8 * g8 as i32),
+            _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+        );
+        let ge = _mm256_cmpgt_epi32(x, _mm256_set1_epi32(xa as i32 - 1));
+        let lt = _mm256_cmpgt_epi32(_mm256_set1_epi32(xb as i32), x);
+        _mm256_castsi256_ps(_mm256_and_si256(ge, lt))
+    }
+
+    #[target_feature(enable = "avx2")]
+    pub(super) fn fwd_entry(
+        s: &mut FwdAcc,
+        g: &Entry,
+        px: &[f32; 16],
+        j1: u32,
+        th: &Thresh,
+    ) -> (u64, usize) {
+        let (mut evaluated, mut fin) = (0u64, 0usize);
+        for y in g.y0..g.y1 {
+            if let Some((dy, span)) = g.row(y) {
+                let (e, f) = fwd_row(s, g, dy, px, y, span, j1, th);
+                evaluated += e;
+                fin += f;
+            }
+        }
+        (evaluated, fin)
+    }
+
+    /// The SSE2 `fwd_row` on eight lanes: the same per-lane operations and masks.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    #[allow(clippy::too_many_arguments)]
+    fn fwd_row(
+        s: &mut FwdAcc,
+        g: &Entry,
+        dy_s: f32,
+        px: &[f32; 16],
+        y: usize,
+        (xa, xb): (usize, usize),
+        j1: u32,
+        th: &Thresh,
+    ) -> (u64, usize) {
+        let (mut evaluated, mut fin) = (0u64, 0usize);
+        let dy = c(dy_s);
+        let ccdy2 = c(g.cc * dy_s * dy_s);
+        let rpdy = c(g.rp[1] * dy_s);
+        let one = c(1.0);
+        for g8 in xa / 8..xb.div_ceil(8) {
+            let q = 4 * y + 2 * g8;
+            let done_i = ldu(&s.done, q);
+            let done = _mm256_castsi256_ps(done_i);
+            let act = _mm256_andnot_ps(done, span_mask(g8, xa, xb));
+            let am = _mm256_movemask_ps(act);
+            if am == 0 {
+                continue;
+            }
+            evaluated += am.count_ones() as u64;
+            // SAFETY: 8 g8 + 8 <= 16 (g8 < 2).
+            let pxv = unsafe { _mm256_loadu_ps(px.as_ptr().add(8 * g8)) };
+            let dx = _mm256_sub_ps(c(g.mx), pxv);
+            // `(-0.5 * ((ca dx) dx + ccdy2)) - (cb dx) dy`, the scalar association.
+            let qf = _mm256_add_ps(_mm256_mul_ps(_mm256_mul_ps(c(g.ca), dx), dx), ccdy2);
+            let pw = _mm256_sub_ps(
+                _mm256_mul_ps(c(-0.5), qf),
+                _mm256_mul_ps(_mm256_mul_ps(c(g.cb), dx), dy),
+            );
+            let alpha = _mm256_min_ps(_mm256_mul_ps(c(g.opacity), exp8(pw)), c(th.alpha_max));
+            // !(power > 0) && !(alpha < alpha_min), as the scalar `continue`s (NaN: true).
+            let m1 = _mm256_and_ps(
+                act,
+                _mm256_and_ps(
+                    _mm256_cmp_ps::<_CMP_NGT_UQ>(pw, _mm256_setzero_ps()),
+                    _mm256_cmp_ps::<_CMP_NLT_UQ>(alpha, c(th.alpha_min)),
+                ),
+            );
+            if _mm256_movemask_ps(m1) == 0 {
+                continue;
+            }
+            let tr = ld(&s.tr, q);
+            let test_t = _mm256_mul_ps(tr, _mm256_sub_ps(one, alpha));
+            let lt = _mm256_cmp_ps::<_CMP_LT_OQ>(test_t, c(th.transmittance_min));
+            let f = _mm256_and_ps(m1, lt);
+            let fm = _mm256_movemask_ps(f);
+            if fm != 0 {
+                fin += fm.count_ones() as usize;
+                stu(&mut s.done, q, _mm256_castps_si256(_mm256_or_ps(done, f)));
+            }
+            let b = _mm256_andnot_ps(lt, m1);
+            if _mm256_movemask_ps(b) == 0 {
+                continue;
+            }
+            let w = _mm256_mul_ps(alpha, tr);
+            for ch in 0..3 {
+                let cv = ld(&s.c[ch], q);
+                let n = _mm256_add_ps(cv, _mm256_mul_ps(c(g.color[ch]), w));
+                st(&mut s.c[ch], q, sel(b, n, cv));
+            }
+            let a = ld(&s.a, q);
+            st(&mut s.a, q, sel(b, _mm256_add_ps(a, w), a));
+            let l = _mm256_add_ps(
+                _mm256_add_ps(c(g.dist), _mm256_mul_ps(c(g.rp[0]), dx)),
+                rpdy,
+            );
+            let d = ld(&s.d, q);
+            st(
+                &mut s.d,
+                q,
+                sel(b, _mm256_add_ps(d, _mm256_mul_ps(l, w)), d),
+            );
+            st(&mut s.tr, q, sel(b, test_t, tr));
+            let bi = _mm256_castps_si256(b);
+            let last = ldu(&s.last, q);
+            let nl = _mm256_or_si256(
+                _mm256_and_si256(bi, _mm256_set1_epi32(j1 as i32)),
+                _mm256_andnot_si256(bi, last),
+            );
+            stu(&mut s.last, q, nl);
+        }
+        (evaluated, fin)
     }
 }
