@@ -1,12 +1,14 @@
 //! Per tile-row inner loops of the two tile passes, over the (up to 16) pixels of one tile row
 //! for one Gaussian: a portable scalar version, an SSE2 one (`x86_64`, where SSE2 is part of
-//! the base ISA) that evaluates four pixels per instruction and, for the forward pass, an AVX2
-//! one (eight pixels, chosen at run time where the processor has AVX2; see [`Isa`]).
+//! the base ISA) that evaluates four pixels per instruction and an AVX2 one (eight pixels,
+//! chosen at run time where the processor has AVX2; see [`Isa`]).
 //!
 //! Exactness: all versions perform, per pixel, the same IEEE f32 operations in the same order
 //! (no fused multiply-add, no reassociation; the conditions of the scalar loop become lane masks
-//! with the same NaN behaviour), and the backward pass's per-Gaussian sums are added pixel by
-//! pixel in row order in both. The outputs are bit-identical (tested in `backward.rs`).
+//! with the same NaN behaviour), and the backward pass's per-entry sums go into the same eight
+//! column partial sums ([`Part`]) in the same order in all of them, folded in one fixed order.
+//! The outputs are bit-identical (tested in `backward.rs`), so a run's results do not depend on
+//! the processor it runs on.
 //!
 //! Tile state is kept as structure-of-arrays in groups of four pixels: index `q = 4 y + x / 4`,
 //! lane `x % 4`, for the tile-local pixel `(x, y)`.
@@ -18,11 +20,12 @@ use super::math::exp_fast;
 /// the scalar operations; no FMA), so a run's outputs do not depend on the machine's ISA.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(crate) enum Isa {
-    /// The portable loops (the reference).
+    /// The portable loops (the reference; on x86_64 only the tests choose it).
+    #[cfg_attr(target_arch = "x86_64", allow(dead_code))]
     Scalar,
     /// Four pixels per instruction (x86_64 base ISA).
     Sse2,
-    /// Eight pixels per instruction in the forward pass (the backward runs its SSE2 rows).
+    /// Eight pixels per instruction (where the processor has AVX2).
     Avx2,
 }
 
@@ -231,7 +234,7 @@ pub(crate) fn fwd_entry(
     (evaluated, fin)
 }
 
-/// The portable forward row (the reference for the SSE2 one).
+/// The portable forward row (the reference for the SIMD ones).
 #[allow(clippy::too_many_arguments)]
 fn fwd_row_scalar(
     s: &mut FwdAcc,
@@ -278,9 +281,30 @@ fn fwd_row_scalar(
     (evaluated, fin)
 }
 
-/// Backward: the gradient of entry `g` (list position `j`) from its pixels, added pixel by
-/// pixel (rows in order) into the returned slot (see [`super::backward::EntryGrad`]), and the
-/// tile state moved in front of `g`.
+/// Per-entry gradient partial sums of the backward pass: `part[k][c]` sums term `k` over the
+/// entry's pixels in tile columns `x` with `x % 8 == c`, in pixel order (rows top to bottom,
+/// then `x < x + 8`); [`fold`] adds the eight in column order. Every row kernel (scalar, SSE2,
+/// AVX2) adds the same terms into the same partials in the same order, so their results are
+/// bit-identical, and the SIMD ones keep the partials in vector lanes instead of adding every
+/// pixel's terms one by one.
+pub(crate) type Part = [[f32; 8]; 12];
+
+/// `part[k][0] + part[k][1] + ... + part[k][7]`, left to right, for each term `k`.
+#[inline]
+pub(crate) fn fold(part: &Part) -> [f32; 12] {
+    std::array::from_fn(|k| {
+        let p = &part[k];
+        let mut v = p[0];
+        for c in 1..8 {
+            v += p[c];
+        }
+        v
+    })
+}
+
+/// Backward: the gradient of entry `g` (list position `j`) from its pixels (the sums of
+/// [`Part`], see [`super::backward::EntryGrad`] for the terms), and the tile state moved in
+/// front of `g`.
 #[inline]
 pub(crate) fn bwd_entry(
     s: &mut BwdAcc,
@@ -290,22 +314,39 @@ pub(crate) fn bwd_entry(
     th: &Thresh,
     isa: Isa,
 ) -> [f32; 12] {
+    let mut part: Part = [[0.0; 8]; 12];
     #[cfg(target_arch = "x86_64")]
-    if isa != Isa::Scalar {
+    match isa {
+        // SAFETY: `Isa::Avx2` is only chosen where the processor has AVX2.
+        Isa::Avx2 => unsafe { avx::bwd_entry(s, g, px, j, th, &mut part) },
         // SAFETY: SSE2 is part of the x86_64 base ISA.
-        return unsafe { sse::bwd_entry(s, g, px, j, th) };
+        Isa::Sse2 => unsafe { sse::bwd_entry(s, g, px, j, th, &mut part) },
+        Isa::Scalar => bwd_entry_scalar(s, g, px, j, th, &mut part),
     }
-    let _ = isa;
-    let mut acc = [0.0f32; 12];
-    for y in g.y0..g.y1 {
-        if let Some((dy, span)) = g.row(y) {
-            bwd_row_scalar(s, g, dy, px, y, span, j, th, &mut acc);
-        }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = isa;
+        bwd_entry_scalar(s, g, px, j, th, &mut part);
     }
-    acc
+    fold(&part)
 }
 
-/// The portable backward row (the reference for the SSE2 one).
+fn bwd_entry_scalar(
+    s: &mut BwdAcc,
+    g: &Entry,
+    px: &[f32; 16],
+    j: u32,
+    th: &Thresh,
+    part: &mut Part,
+) {
+    for y in g.y0..g.y1 {
+        if let Some((dy, span)) = g.row(y) {
+            bwd_row_scalar(s, g, dy, px, y, span, j, th, part);
+        }
+    }
+}
+
+/// The portable backward row (the reference for the SIMD ones).
 #[allow(clippy::too_many_arguments)]
 fn bwd_row_scalar(
     s: &mut BwdAcc,
@@ -316,7 +357,7 @@ fn bwd_row_scalar(
     (xa, xb): (usize, usize),
     j: u32,
     th: &Thresh,
-    acc: &mut [f32; 12],
+    part: &mut Part,
 ) {
     let (ca, cb, cc) = (g.ca, g.cb, g.cc);
     for x in xa..xb {
@@ -335,6 +376,7 @@ fn bwd_row_scalar(
         if alpha < th.alpha_min {
             continue;
         }
+        let c = x % 8;
         let t_g = s.tr[q][l] / (1.0 - alpha);
         let wgt = alpha * t_g;
         let (ga, gd) = (s.ga[q][l], s.gd[q][l]);
@@ -343,23 +385,23 @@ fn bwd_row_scalar(
         for ch in 0..3 {
             let gc = s.gc[ch][q][l];
             dalpha += gc * (g.color[ch] - s.sc[ch][q][l]);
-            acc[6 + ch] += gc * wgt;
+            part[6 + ch][c] += gc * wgt;
         }
         dalpha *= t_g;
         let dl = gd * wgt;
-        acc[9] += dl;
-        acc[10] += dl * dx;
-        acc[11] += dl * dy;
-        acc[0] += dl * g.rp[0];
-        acc[1] += dl * g.rp[1];
+        part[9][c] += dl;
+        part[10][c] += dl * dx;
+        part[11][c] += dl * dy;
+        part[0][c] += dl * g.rp[0];
+        part[1][c] += dl * g.rp[1];
         if raw < th.alpha_max {
-            acc[5] += dalpha * gauss;
+            part[5][c] += dalpha * gauss;
             let dpow = dalpha * alpha;
-            acc[2] += dpow * (-0.5 * dx * dx);
-            acc[3] += dpow * (-dx * dy);
-            acc[4] += dpow * (-0.5 * dy * dy);
-            acc[0] += dpow * (-(ca * dx + cb * dy));
-            acc[1] += dpow * (-(cc * dy + cb * dx));
+            part[2][c] += dpow * (-0.5 * dx * dx);
+            part[3][c] += dpow * (-dx * dy);
+            part[4][c] += dpow * (-0.5 * dy * dy);
+            part[0][c] += dpow * (-(ca * dx + cb * dy));
+            part[1][c] += dpow * (-(cc * dy + cb * dx));
         }
         for ch in 0..3 {
             s.sc[ch][q][l] = alpha * g.color[ch] + (1.0 - alpha) * s.sc[ch][q][l];
@@ -373,7 +415,7 @@ fn bwd_row_scalar(
 #[cfg(target_arch = "x86_64")]
 mod sse {
     //! SSE2 twins of the scalar rows: the same operations lane by lane.
-    use super::{BwdAcc, Entry, FwdAcc, Thresh};
+    use super::{BwdAcc, Entry, FwdAcc, Part, Thresh};
     use std::arch::x86_64::*;
 
     #[inline]
@@ -582,14 +624,26 @@ mod sse {
         px: &[f32; 16],
         j: u32,
         th: &Thresh,
-    ) -> [f32; 12] {
-        let mut acc = [0.0f32; 12];
+        part: &mut Part,
+    ) {
         for y in g.y0..g.y1 {
             if let Some((dy, span)) = g.row(y) {
-                bwd_row(s, g, dy, px, y, span, j, th, &mut acc);
+                bwd_row(s, g, dy, px, y, span, j, th, part);
             }
         }
-        acc
+    }
+
+    /// `part[k][h .. h + 4] = m ? part + t : part` per lane (columns `h + lane` mod 8).
+    #[inline]
+    #[target_feature(enable = "sse2")]
+    fn add(part: &mut Part, k: usize, h: usize, m: __m128, t: __m128) {
+        // SAFETY: `h` is 0 or 4, so `part[k][h .. h + 4]` is 4 f32 inside the row.
+        let p = unsafe { part[k].as_mut_ptr().add(h) };
+        // SAFETY: as above; unaligned load and store through the exclusive reference.
+        unsafe {
+            let v = _mm_loadu_ps(p);
+            _mm_storeu_ps(p, sel(m, _mm_add_ps(v, t), v));
+        }
     }
 
     #[inline]
@@ -604,7 +658,7 @@ mod sse {
         (xa, xb): (usize, usize),
         j: u32,
         th: &Thresh,
-        acc: &mut [f32; 12],
+        part: &mut Part,
     ) {
         let dy = _mm_set1_ps(dy_s);
         let ccdy2 = _mm_set1_ps(g.cc * dy_s * dy_s);
@@ -617,6 +671,8 @@ mod sse {
         let ccdy = _mm_set1_ps(g.cc * dy_s);
         for g4 in xa / 4..xb.div_ceil(4) {
             let q = 4 * y + g4;
+            // Partial-sum columns of this group: x % 8 = 4 (g4 % 2) + lane.
+            let h = 4 * (g4 % 2);
             // j < ncon (both < 2^31).
             let live = _mm_castsi128_ps(_mm_cmpgt_epi32(ldu(&s.ncon[q]), jv));
             let act0 = _mm_and_ps(live, span_mask(g4, xa, xb));
@@ -636,14 +692,10 @@ mod sse {
                     _mm_cmpnlt_ps(alpha, _mm_set1_ps(th.alpha_min)),
                 ),
             );
-            let am = _mm_movemask_ps(act);
-            if am == 0 {
+            if _mm_movemask_ps(act) == 0 {
                 continue;
             }
-            let full = _mm_movemask_ps(_mm_and_ps(
-                act,
-                _mm_cmplt_ps(raw, _mm_set1_ps(th.alpha_max)),
-            ));
+            let fullm = _mm_and_ps(act, _mm_cmplt_ps(raw, _mm_set1_ps(th.alpha_max)));
             let oma = _mm_sub_ps(one, alpha);
             let tr = ld(&s.tr[q]);
             let t_g = _mm_div_ps(tr, oma);
@@ -660,71 +712,48 @@ mod sse {
                 _mm_mul_ps(ga, _mm_sub_ps(one, sa)),
                 _mm_mul_ps(gd, _mm_sub_ps(lv, sd)),
             );
-            let mut t = [[0.0f32; 4]; 14];
             for ch in 0..3 {
                 let gc = ld(&s.gc[ch][q]);
                 let sc = ld(&s.sc[ch][q]);
                 let col = _mm_set1_ps(g.color[ch]);
                 dalpha = _mm_add_ps(dalpha, _mm_mul_ps(gc, _mm_sub_ps(col, sc)));
-                st(&mut t[6 + ch], _mm_mul_ps(gc, wgt));
+                add(part, 6 + ch, h, act, _mm_mul_ps(gc, wgt));
                 let ns = _mm_add_ps(_mm_mul_ps(alpha, col), _mm_mul_ps(oma, sc));
                 st(&mut s.sc[ch][q], sel(act, ns, sc));
             }
             dalpha = _mm_mul_ps(dalpha, t_g);
             let dl = _mm_mul_ps(gd, wgt);
-            st(&mut t[9], dl);
-            st(&mut t[10], _mm_mul_ps(dl, dx));
-            st(&mut t[11], _mm_mul_ps(dl, dy));
-            st(&mut t[0], _mm_mul_ps(dl, _mm_set1_ps(g.rp[0])));
-            st(&mut t[1], _mm_mul_ps(dl, _mm_set1_ps(g.rp[1])));
-            if full != 0 {
-                st(&mut t[5], _mm_mul_ps(dalpha, gauss));
+            add(part, 9, h, act, dl);
+            add(part, 10, h, act, _mm_mul_ps(dl, dx));
+            add(part, 11, h, act, _mm_mul_ps(dl, dy));
+            add(part, 0, h, act, _mm_mul_ps(dl, _mm_set1_ps(g.rp[0])));
+            add(part, 1, h, act, _mm_mul_ps(dl, _mm_set1_ps(g.rp[1])));
+            if _mm_movemask_ps(fullm) != 0 {
+                add(part, 5, h, fullm, _mm_mul_ps(dalpha, gauss));
                 let dpow = _mm_mul_ps(dalpha, alpha);
                 let hdx2 = _mm_mul_ps(_mm_mul_ps(_mm_set1_ps(-0.5), dx), dx);
-                st(&mut t[2], _mm_mul_ps(dpow, hdx2));
-                st(&mut t[3], _mm_mul_ps(dpow, _mm_mul_ps(neg(dx), dy)));
-                st(&mut t[4], _mm_mul_ps(dpow, hdy2));
+                add(part, 2, h, fullm, _mm_mul_ps(dpow, hdx2));
+                add(part, 3, h, fullm, _mm_mul_ps(dpow, _mm_mul_ps(neg(dx), dy)));
+                add(part, 4, h, fullm, _mm_mul_ps(dpow, hdy2));
                 let e0 = _mm_add_ps(_mm_mul_ps(_mm_set1_ps(g.ca), dx), cbdy);
-                st(&mut t[12], _mm_mul_ps(dpow, neg(e0)));
+                add(part, 0, h, fullm, _mm_mul_ps(dpow, neg(e0)));
                 let e1 = _mm_add_ps(ccdy, _mm_mul_ps(_mm_set1_ps(g.cb), dx));
-                st(&mut t[13], _mm_mul_ps(dpow, neg(e1)));
+                add(part, 1, h, fullm, _mm_mul_ps(dpow, neg(e1)));
             }
             let ns = _mm_add_ps(alpha, _mm_mul_ps(oma, sa));
             st(&mut s.sa[q], sel(act, ns, sa));
             let ns = _mm_add_ps(_mm_mul_ps(alpha, lv), _mm_mul_ps(oma, sd));
             st(&mut s.sd[q], sel(act, ns, sd));
             st(&mut s.tr[q], sel(act, t_g, tr));
-            // The sums in pixel order, as the scalar loop adds them.
-            for l in 0..4 {
-                if am & (1 << l) == 0 {
-                    continue;
-                }
-                acc[6] += t[6][l];
-                acc[7] += t[7][l];
-                acc[8] += t[8][l];
-                acc[9] += t[9][l];
-                acc[10] += t[10][l];
-                acc[11] += t[11][l];
-                acc[0] += t[0][l];
-                acc[1] += t[1][l];
-                if full & (1 << l) != 0 {
-                    acc[5] += t[5][l];
-                    acc[2] += t[2][l];
-                    acc[3] += t[3][l];
-                    acc[4] += t[4][l];
-                    acc[0] += t[12][l];
-                    acc[1] += t[13][l];
-                }
-            }
         }
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 mod avx {
-    //! AVX2 twin of the forward row: the SSE2 row's operations on eight lanes (two four-pixel
-    //! groups `q`, `q + 1` of the tile state, adjacent in memory), no FMA.
-    use super::{Entry, FwdAcc, Thresh};
+    //! AVX2 twins of the rows: the SSE2 rows' operations on eight lanes (two four-pixel groups
+    //! `q`, `q + 1` of the tile state, adjacent in memory), no FMA.
+    use super::{BwdAcc, Entry, FwdAcc, Part, Thresh};
     use std::arch::x86_64::*;
 
     /// Eight f32 of the tile state from group `q` on (`q + 1 < 64`: `q = 4 y + 2 g8`).
@@ -929,5 +958,141 @@ mod avx {
             stu(&mut s.last, q, nl);
         }
         (evaluated, fin)
+    }
+
+    #[target_feature(enable = "avx2")]
+    pub(super) fn bwd_entry(
+        s: &mut BwdAcc,
+        g: &Entry,
+        px: &[f32; 16],
+        j: u32,
+        th: &Thresh,
+        part: &mut Part,
+    ) {
+        for y in g.y0..g.y1 {
+            if let Some((dy, span)) = g.row(y) {
+                bwd_row(s, g, dy, px, y, span, j, th, part);
+            }
+        }
+    }
+
+    /// `part[k] = m ? part[k] + t : part[k]` per lane (lane = column x % 8).
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn add(part: &mut Part, k: usize, m: __m256, t: __m256) {
+        let p = part[k].as_mut_ptr();
+        // SAFETY: `part[k]` is 8 contiguous f32; unaligned load and store through the exclusive
+        // reference.
+        unsafe {
+            let v = _mm256_loadu_ps(p);
+            _mm256_storeu_ps(p, sel(m, _mm256_add_ps(v, t), v));
+        }
+    }
+
+    /// The SSE2 `bwd_row` on eight lanes: the same per-lane operations, masks and partials.
+    #[inline]
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx2")]
+    fn bwd_row(
+        s: &mut BwdAcc,
+        g: &Entry,
+        dy_s: f32,
+        px: &[f32; 16],
+        y: usize,
+        (xa, xb): (usize, usize),
+        j: u32,
+        th: &Thresh,
+        part: &mut Part,
+    ) {
+        let dy = c(dy_s);
+        let ccdy2 = c(g.cc * dy_s * dy_s);
+        let rpdy = c(g.rp[1] * dy_s);
+        let one = c(1.0);
+        let jv = _mm256_set1_epi32(j as i32);
+        let hdy2 = c(-0.5 * dy_s * dy_s);
+        let cbdy = c(g.cb * dy_s);
+        let ccdy = c(g.cc * dy_s);
+        let sign = c(-0.0);
+        for g8 in xa / 8..xb.div_ceil(8) {
+            let q = 4 * y + 2 * g8;
+            // j < ncon (both < 2^31).
+            let live = _mm256_castsi256_ps(_mm256_cmpgt_epi32(ldu(&s.ncon, q), jv));
+            let act0 = _mm256_and_ps(live, span_mask(g8, xa, xb));
+            if _mm256_movemask_ps(act0) == 0 {
+                continue;
+            }
+            // SAFETY: 8 g8 + 8 <= 16 (g8 < 2).
+            let pxv = unsafe { _mm256_loadu_ps(px.as_ptr().add(8 * g8)) };
+            let dx = _mm256_sub_ps(c(g.mx), pxv);
+            let qf = _mm256_add_ps(_mm256_mul_ps(_mm256_mul_ps(c(g.ca), dx), dx), ccdy2);
+            let pw = _mm256_sub_ps(
+                _mm256_mul_ps(c(-0.5), qf),
+                _mm256_mul_ps(_mm256_mul_ps(c(g.cb), dx), dy),
+            );
+            let gauss = exp8(pw);
+            let raw = _mm256_mul_ps(c(g.opacity), gauss);
+            let alpha = _mm256_min_ps(raw, c(th.alpha_max));
+            let act = _mm256_and_ps(
+                act0,
+                _mm256_and_ps(
+                    _mm256_cmp_ps::<_CMP_NGT_UQ>(pw, _mm256_setzero_ps()),
+                    _mm256_cmp_ps::<_CMP_NLT_UQ>(alpha, c(th.alpha_min)),
+                ),
+            );
+            if _mm256_movemask_ps(act) == 0 {
+                continue;
+            }
+            let fullm = _mm256_and_ps(act, _mm256_cmp_ps::<_CMP_LT_OQ>(raw, c(th.alpha_max)));
+            let oma = _mm256_sub_ps(one, alpha);
+            let tr = ld(&s.tr, q);
+            let t_g = _mm256_div_ps(tr, oma);
+            let wgt = _mm256_mul_ps(alpha, t_g);
+            let ga = ld(&s.ga, q);
+            let gd = ld(&s.gd, q);
+            let sa = ld(&s.sa, q);
+            let sd = ld(&s.sd, q);
+            let lv = _mm256_add_ps(
+                _mm256_add_ps(c(g.dist), _mm256_mul_ps(c(g.rp[0]), dx)),
+                rpdy,
+            );
+            let mut dalpha = _mm256_add_ps(
+                _mm256_mul_ps(ga, _mm256_sub_ps(one, sa)),
+                _mm256_mul_ps(gd, _mm256_sub_ps(lv, sd)),
+            );
+            for ch in 0..3 {
+                let gc = ld(&s.gc[ch], q);
+                let sc = ld(&s.sc[ch], q);
+                let col = c(g.color[ch]);
+                dalpha = _mm256_add_ps(dalpha, _mm256_mul_ps(gc, _mm256_sub_ps(col, sc)));
+                add(part, 6 + ch, act, _mm256_mul_ps(gc, wgt));
+                let ns = _mm256_add_ps(_mm256_mul_ps(alpha, col), _mm256_mul_ps(oma, sc));
+                st(&mut s.sc[ch], q, sel(act, ns, sc));
+            }
+            dalpha = _mm256_mul_ps(dalpha, t_g);
+            let dl = _mm256_mul_ps(gd, wgt);
+            add(part, 9, act, dl);
+            add(part, 10, act, _mm256_mul_ps(dl, dx));
+            add(part, 11, act, _mm256_mul_ps(dl, dy));
+            add(part, 0, act, _mm256_mul_ps(dl, c(g.rp[0])));
+            add(part, 1, act, _mm256_mul_ps(dl, c(g.rp[1])));
+            if _mm256_movemask_ps(fullm) != 0 {
+                add(part, 5, fullm, _mm256_mul_ps(dalpha, gauss));
+                let dpow = _mm256_mul_ps(dalpha, alpha);
+                let hdx2 = _mm256_mul_ps(_mm256_mul_ps(c(-0.5), dx), dx);
+                add(part, 2, fullm, _mm256_mul_ps(dpow, hdx2));
+                let ndx = _mm256_xor_ps(dx, sign);
+                add(part, 3, fullm, _mm256_mul_ps(dpow, _mm256_mul_ps(ndx, dy)));
+                add(part, 4, fullm, _mm256_mul_ps(dpow, hdy2));
+                let e0 = _mm256_add_ps(_mm256_mul_ps(c(g.ca), dx), cbdy);
+                add(part, 0, fullm, _mm256_mul_ps(dpow, _mm256_xor_ps(e0, sign)));
+                let e1 = _mm256_add_ps(ccdy, _mm256_mul_ps(c(g.cb), dx));
+                add(part, 1, fullm, _mm256_mul_ps(dpow, _mm256_xor_ps(e1, sign)));
+            }
+            let ns = _mm256_add_ps(alpha, _mm256_mul_ps(oma, sa));
+            st(&mut s.sa, q, sel(act, ns, sa));
+            let ns = _mm256_add_ps(_mm256_mul_ps(alpha, lv), _mm256_mul_ps(oma, sd));
+            st(&mut s.sd, q, sel(act, ns, sd));
+            st(&mut s.tr, q, sel(act, t_g, tr));
+        }
     }
 }
