@@ -30,8 +30,26 @@ use hislam_splat::{Gaussians, OutputGrads, RenderCamera, RenderOptions, cpu};
 const FLOP_PER_PAIR_FWD: f64 = 37.0;
 const FLOP_PER_PAIR_BWD: f64 = 110.0;
 
-/// Single-thread f32 multiply-add rate (FLOP/s) of 64 independent accumulators.
-fn fma_peak() -> f64 {
+/// Single-thread f32 multiply-add rate (FLOP/s) of 64 independent accumulators, in the widest
+/// vector instructions the CPU kernels use on this processor: AVX2 where it has it (the row
+/// kernels of `cpu::row` are chosen the same way), SSE2 (the x86_64 baseline) otherwise.
+fn fma_peak() -> (f64, &'static str) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the processor has AVX2 (checked just above).
+        return (unsafe { fma_peak_avx2() }, "AVX2, 8 lanes");
+    }
+    (fma_loop(), "baseline ISA")
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn fma_peak_avx2() -> f64 {
+    fma_loop()
+}
+
+#[inline(always)]
+fn fma_loop() -> f64 {
     let iters = 4_000_000u64;
     let mut acc = [0.0f32; 64];
     for (k, a) in acc.iter_mut().enumerate() {
@@ -122,11 +140,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     };
     let ctx = Context::new()?;
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let peak_flops = fma_peak();
+    let (peak_flops, isa) = fma_peak();
     let peak_bw = memcpy_peak();
     println!(
-        "peak (same run): f32 multiply-add {:.2} GFLOP/s per core ({cores} cores: {:.2}), \
-         memcpy {:.2} GB/s (one core)",
+        "peak (same run): f32 multiply-add ({isa}, mul + add, no FMA as the kernels) {:.2} \
+         GFLOP/s per core ({cores} cores: {:.2}), memcpy {:.2} GB/s (one core)",
         peak_flops / 1e9,
         peak_flops * cores as f64 / 1e9,
         peak_bw / 1e9
