@@ -151,6 +151,59 @@ pub struct VerifyReport {
     pub resumed: Vec<String>,
 }
 
+/// The comparison of one output port's replayed messages with its recorded ones, as they are
+/// emitted: the count, the first divergence (recorded counter, description) and the first
+/// message beyond the recorded ones (seq, description).
+struct PortCmp<'a> {
+    want: &'a [crate::record::RecordedMsg],
+    got: usize,
+    first: Option<(u64, String)>,
+    extra: Option<(u64, String)>,
+}
+
+impl<'a> PortCmp<'a> {
+    fn new(want: &'a [crate::record::RecordedMsg]) -> Self {
+        Self {
+            want,
+            got: 0,
+            first: None,
+            extra: None,
+        }
+    }
+
+    /// Compares the next replayed message of port `p` of `spec` (until the port's first
+    /// divergence; `messages` counts the comparisons).
+    fn push(&mut self, m: &Message, spec: &crate::graph::ActorSpec, p: usize, messages: &mut u64) {
+        let k = self.got;
+        self.got += 1;
+        match self.want.get(k) {
+            Some(w) if self.first.is_none() => {
+                *messages += 1;
+                let bytes = postcard::to_stdvec(m).unwrap_or_default();
+                if bytes != w.data {
+                    self.first = Some((
+                        w.counter,
+                        format!(
+                            "actor {}, port {}, seq {}: recorded {}, replayed {}",
+                            spec.id,
+                            spec.factory.outputs[p].name,
+                            w.msg.meta.seq,
+                            describe(&w.msg),
+                            describe(m)
+                        ),
+                    ));
+                }
+            }
+            Some(_) => {}
+            None => {
+                if self.extra.is_none() {
+                    self.extra = Some((m.meta.seq, describe(m)));
+                }
+            }
+        }
+    }
+}
+
 fn describe(m: &Message) -> String {
     let p = match &m.payload {
         hislam_msgs::Payload::Scalar(x) => format!("Scalar({x})"),
@@ -247,7 +300,6 @@ pub fn verify_from(
         };
         let mut slot = Slot::new(graph, ai, actor, seed);
         let nports = spec.factory.outputs.len();
-        let mut outs: Vec<Vec<Message>> = vec![Vec::new(); nports];
         // The snapshot to continue from, if any.
         let snap = from.and_then(|f| {
             rec.snapshots.get(&spec.id).and_then(|v| {
@@ -284,13 +336,20 @@ pub fn verify_from(
             })
             .collect();
         let rec_total: usize = recorded.iter().map(|r| r.len()).sum();
+        // Outputs are compared as they are emitted (nothing is kept): memory stays at the
+        // recording's, however long the run.
+        let mut cmp: Vec<PortCmp> = recorded.iter().map(|w| PortCmp::new(w)).collect();
         let collect = |r: Result<(Vec<(usize, Message)>, bool), crate::exec::ActorFailure>,
-                       outs: &mut Vec<Vec<Message>>|
+                       discard: bool,
+                       cmp: &mut [PortCmp],
+                       messages: &mut u64|
          -> Result<bool, String> {
             match r {
                 Ok((o, more)) => {
-                    for (p, m) in o {
-                        outs[p].push(m);
+                    if !discard {
+                        for (p, m) in o {
+                            cmp[p].push(&m, spec, p, messages);
+                        }
                     }
                     Ok(more)
                 }
@@ -299,15 +358,21 @@ pub fn verify_from(
         };
         let mut failed: Option<String> = None;
         let mut fed_all = true;
-        if let Err(e) = collect(slot.call(Call::Start), &mut outs) {
+        let mut messages = 0u64;
+        // What `start` emits was recorded before a snapshot the actor continues from.
+        let before_snapshot = snap.is_some();
+        if let Err(e) = collect(
+            slot.call(Call::Start),
+            before_snapshot,
+            &mut cmp,
+            &mut messages,
+        ) {
             failed = Some(e);
         }
         let mut skip_inputs = 0usize;
         if let Some(s) = snap
             && failed.is_none()
         {
-            // What `start` emitted was recorded before the snapshot.
-            outs.iter_mut().for_each(Vec::clear);
             skip_inputs = s.state.inputs as usize;
             if let Err(e) = slot.restore_state(&s.state) {
                 failed = Some(format!("restoring its snapshot: {e}"));
@@ -316,12 +381,12 @@ pub fn verify_from(
         if failed.is_none() && spec.is_source() {
             loop {
                 // A truncated recording: stop once the recorded part is covered.
-                let have: usize = outs.iter().map(Vec::len).sum();
+                let have: usize = cmp.iter().map(|c| c.got).sum();
                 if !complete && have >= rec_total {
                     fed_all = false;
                     break;
                 }
-                match collect(slot.call(Call::Poll), &mut outs) {
+                match collect(slot.call(Call::Poll), false, &mut cmp, &mut messages) {
                     Ok(true) => {}
                     Ok(false) => break,
                     Err(e) => {
@@ -339,7 +404,8 @@ pub fn verify_from(
             let inputs = rec.inputs.get(&spec.id).map(Vec::as_slice).unwrap_or(&[]);
             for ir in &inputs[skip_inputs.min(inputs.len())..] {
                 if ir.is_end_of_input() {
-                    if let Err(e) = collect(slot.call(Call::Flush), &mut outs) {
+                    if let Err(e) = collect(slot.call(Call::Flush), false, &mut cmp, &mut messages)
+                    {
                         failed = Some(e);
                         break;
                     }
@@ -354,7 +420,12 @@ pub fn verify_from(
                     fed_all = false;
                     break;
                 };
-                if let Err(e) = collect(slot.call(Call::Step(ir.port, &m.msg)), &mut outs) {
+                if let Err(e) = collect(
+                    slot.call(Call::Step(ir.port, &m.msg)),
+                    false,
+                    &mut cmp,
+                    &mut messages,
+                ) {
                     failed = Some(e);
                     break;
                 }
@@ -363,53 +434,39 @@ pub fn verify_from(
         if failed.is_none()
             && fed_all
             && complete
-            && let Err(e) = collect(slot.call(Call::Stop), &mut outs)
+            && let Err(e) = collect(slot.call(Call::Stop), false, &mut cmp, &mut messages)
         {
             failed = Some(e);
         }
         report.actors += 1;
-        // Compare, port by port; keep the divergence that came first in the recording.
+        report.messages += messages;
+        // Port by port (as emitted, see `PortCmp`); keep the divergence that came first in the
+        // recording.
         let mut first: Option<(u64, String)> = None;
-        for p in 0..nports {
-            let port = spec.factory.outputs[p].name;
-            let got = &outs[p];
-            let want = recorded[p];
-            let n = got.len().min(want.len());
-            for k in 0..n {
-                report.messages += 1;
-                let bytes = postcard::to_stdvec(&got[k]).unwrap_or_default();
-                if bytes != want[k].data {
-                    let d = format!(
-                        "actor {}, port {port}, seq {}: recorded {}, replayed {}",
-                        spec.id,
-                        want[k].msg.meta.seq,
-                        describe(&want[k].msg),
-                        describe(&got[k])
-                    );
-                    if first.as_ref().is_none_or(|f| want[k].counter < f.0) {
-                        first = Some((want[k].counter, d));
-                    }
-                    break;
-                }
+        for (p, c) in cmp.iter().enumerate() {
+            if let Some(d) = &c.first
+                && first.as_ref().is_none_or(|f| d.0 < f.0)
+            {
+                first = Some(d.clone());
             }
-            if complete && got.len() != want.len() && first.is_none() {
-                let d = if got.len() > want.len() {
+            if complete && c.got != c.want.len() && first.is_none() {
+                let port = spec.factory.outputs[p].name;
+                let d = if c.got > c.want.len() {
+                    let (seq, what) = c.extra.clone().unwrap_or_default();
                     format!(
-                        "actor {}, port {port}, seq {}: replay emitted a message the recording does not have ({})",
+                        "actor {}, port {port}, seq {seq}: replay emitted a message the recording does not have ({what})",
                         spec.id,
-                        got[want.len()].meta.seq,
-                        describe(&got[want.len()])
                     )
                 } else {
                     format!(
                         "actor {}, port {port}, seq {}: the recording has a message the replay did not emit ({})",
                         spec.id,
-                        want[got.len()].msg.meta.seq,
-                        describe(&want[got.len()].msg)
+                        c.want[c.got].msg.meta.seq,
+                        describe(&c.want[c.got].msg)
                     )
                 };
-                let c = want.get(got.len()).map(|m| m.counter).unwrap_or(u64::MAX);
-                first = Some((c, d));
+                let k = c.want.get(c.got).map(|m| m.counter).unwrap_or(u64::MAX);
+                first = Some((k, d));
             }
         }
         if let Some(f) = failed
