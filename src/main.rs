@@ -438,11 +438,16 @@ fn real_main() -> anyhow::Result<()> {
                 Some(f) => record::SnapshotFilter::LastAtOrBefore(f),
                 None => record::SnapshotFilter::None,
             };
+            // Replay and verification need the decoded messages, not their bytes as well.
+            let drop = record::Bytes::Drop;
             let rec = match &wanted {
-                Some(t) => {
-                    record::read_filtered_with(&file, &|topic| t.iter().any(|x| x == topic), snaps)?
-                }
-                None => record::read_filtered_with(&file, &|_| true, snaps)?,
+                Some(t) => record::read_messages(
+                    &file,
+                    &|topic| t.iter().any(|x| x == topic),
+                    snaps,
+                    drop,
+                )?,
+                None => record::read_messages(&file, &|_| true, snaps, drop)?,
             };
             let seed = rec.seed().unwrap_or(g.seed);
             // Relative paths in params resolve against the recorded graph file's directory.

@@ -1267,5 +1267,33 @@ fn tracking_graph_resumes_from_snapshots_bit_identically() {
             "{a} did not resume from a snapshot:\n{out}"
         );
     }
+    // Replay reads recordings without the messages' bytes (`Bytes::Drop`) and verification
+    // compares re-encoded messages: postcard's encoding must give every recorded message's
+    // bytes back, for every payload type the tracking graph records.
+    let keep = record::read(&d.join("t.mcap")).unwrap();
+    let drop = record::read_messages(
+        &d.join("t.mcap"),
+        &|_| true,
+        record::SnapshotFilter::None,
+        record::Bytes::Drop,
+    )
+    .unwrap();
+    let mut types = std::collections::BTreeSet::new();
+    for (topic, msgs) in &keep.topics {
+        let dropped = &drop.topics[topic];
+        assert_eq!(msgs.len(), dropped.len(), "{topic}");
+        for (m, dm) in msgs.iter().zip(dropped) {
+            assert!(dm.data.is_empty());
+            assert_eq!(
+                postcard::to_stdvec(&m.msg).unwrap(),
+                m.data,
+                "{topic} seq {}",
+                m.msg.meta.seq
+            );
+            assert_eq!(postcard::to_stdvec(&dm.msg).unwrap(), m.data, "{topic}");
+            types.insert(m.msg.payload.msg_type().to_string());
+        }
+    }
+    assert!(types.len() >= 6, "payload types covered: {types:?}");
     let _ = std::fs::remove_dir_all(&d);
 }

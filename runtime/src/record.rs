@@ -750,9 +750,20 @@ pub struct RecordedSnapshot {
 pub struct RecordedMsg {
     /// Global emission counter (publish time).
     pub counter: u64,
-    /// The postcard bytes as recorded.
+    /// The postcard bytes as recorded; empty when read with [`Bytes::Drop`] (`msg` alone then:
+    /// postcard's encoding is canonical, so `postcard::to_stdvec(&msg)` gives these bytes back,
+    /// tested on the bundled recording).
     pub data: Vec<u8>,
     pub msg: Message,
+}
+
+/// Whether [`read_messages`] keeps each message's recorded bytes next to the decoded message
+/// (twice the memory; what the byte-for-byte comparisons of tests want) or drops them (what
+/// replay and verification need: the decoded messages).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Bytes {
+    Keep,
+    Drop,
 }
 
 /// A recording read into memory.
@@ -1008,6 +1019,16 @@ pub fn read_filtered_with(
     keep: &dyn Fn(&str) -> bool,
     snaps: SnapshotFilter,
 ) -> Result<Recording, RecordError> {
+    read_messages(path, keep, snaps, Bytes::Keep)
+}
+
+/// [`read_filtered_with`], keeping or dropping the messages' recorded bytes (`bytes`).
+pub fn read_messages(
+    path: &Path,
+    keep: &dyn Fn(&str) -> bool,
+    snaps: SnapshotFilter,
+    bytes: Bytes,
+) -> Result<Recording, RecordError> {
     use std::io::{Read, Seek};
     let io = |e| RecordError::Io {
         path: path.to_path_buf(),
@@ -1101,7 +1122,10 @@ pub fn read_filtered_with(
                         .or_default()
                         .push(RecordedMsg {
                             counter: header.publish_time,
-                            data: data.into_owned(),
+                            data: match bytes {
+                                Bytes::Keep => data.into_owned(),
+                                Bytes::Drop => Vec::new(),
+                            },
                             msg,
                         });
                 }

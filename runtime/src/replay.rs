@@ -47,10 +47,11 @@ pub fn source_topics(graph: &Graph) -> Vec<String> {
 /// output topics (the rest of the file is streamed past undecoded).
 pub fn read_sources(path: &Path, graph: &Graph) -> Result<Recording, crate::record::RecordError> {
     let t = source_topics(graph);
-    crate::record::read_filtered_with(
+    crate::record::read_messages(
         path,
         &|topic| t.iter().any(|x| x == topic),
         crate::record::SnapshotFilter::None,
+        crate::record::Bytes::Drop,
     )
 }
 
@@ -179,8 +180,15 @@ impl<'a> PortCmp<'a> {
         match self.want.get(k) {
             Some(w) if self.first.is_none() => {
                 *messages += 1;
-                let bytes = postcard::to_stdvec(m).unwrap_or_default();
-                if bytes != w.data {
+                // Both encoded (the recorded bytes may have been dropped when reading; postcard
+                // is canonical, so re-encoding the recorded message gives its recorded bytes).
+                let got = postcard::to_stdvec(m).unwrap_or_default();
+                let differs = if w.data.is_empty() {
+                    postcard::to_stdvec(&w.msg).map_or(true, |b| b != got)
+                } else {
+                    got != w.data
+                };
+                if differs {
                     self.first = Some((
                         w.counter,
                         format!(
