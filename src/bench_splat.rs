@@ -13,10 +13,8 @@ use clap::Args;
 use hislam_actors::source::{OpenOptions, open};
 use hislam_image::Intrinsics;
 use hislam_splat::cpu::{Par, backward_with, forward_with};
-use hislam_splat::synthetic::{at_origin, bench_camera, random_scene};
+use hislam_splat::synthetic::{at_origin, bench_camera, random_output_grads, random_scene};
 use hislam_splat::{Gaussians, OutputGrads, RenderCamera, RenderOptions};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 
 use crate::fit_map::{Backend, PoseSource, SCOPED_THREADS, camera_of, frame_poses};
 
@@ -285,15 +283,7 @@ pub fn run(a: &SplatArgs) -> anyhow::Result<()> {
     });
     let (w, h) = (synth_cam.width as usize, synth_cam.height as usize);
     let n_pix = w * h;
-    let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let grads = OutputGrads {
-        color: (0..3 * n_pix)
-            .map(|_| rng.random_range(-1e-3..1e-3))
-            .collect(),
-        depth: (0..n_pix).map(|_| rng.random_range(-1e-3..1e-3)).collect(),
-        alpha: Vec::new(),
-        normal: Vec::new(),
-    };
+    let grads = random_output_grads(n_pix, 1);
     let budget_ms = 1e3 / (a.keyframes_per_s * f64::from(a.iters_per_keyframe));
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     println!(

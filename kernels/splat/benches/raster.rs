@@ -7,11 +7,9 @@
 use std::hint::black_box;
 use std::time::Instant;
 
+use hislam_splat::RenderOptions;
 use hislam_splat::cpu::{backward, forward};
-use hislam_splat::synthetic::{bench_camera, random_scene};
-use hislam_splat::{OutputGrads, RenderOptions};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use hislam_splat::synthetic::{bench_camera, random_output_grads, random_scene};
 
 /// Nominal f32 operations per evaluated (pixel, Gaussian) pair (counted by the forward pass;
 /// the backward pass evaluates at most as many): power (9), exp (~10), alpha
@@ -58,15 +56,7 @@ fn main() {
     let cam = bench_camera();
     let opts = RenderOptions::default();
     let n_pix = (cam.width * cam.height) as usize;
-    let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let grads = OutputGrads {
-        color: (0..3 * n_pix)
-            .map(|_| rng.random_range(-1e-3..1e-3))
-            .collect(),
-        depth: (0..n_pix).map(|_| rng.random_range(-1e-3..1e-3)).collect(),
-        alpha: Vec::new(),
-        normal: Vec::new(),
-    };
+    let grads = random_output_grads(n_pix, 1);
     println!(
         "| Gaussians | forward ms | fwd+bwd ms | pairs/px | fwd GFLOP/s (% of multiply-add baseline) | bwd GFLOP/s |"
     );

@@ -14,10 +14,8 @@ use hislam_splat::cpu::forward::{bin_tiles_with, project_all, rasterize_all};
 use hislam_splat::cpu::{
     ForwardState, Par, backward_with, forward_with, normals_from_depth, tile_grid,
 };
-use hislam_splat::synthetic::{bench_camera, random_scene};
-use hislam_splat::{GaussianGrads, OutputGrads, RenderOptions, RenderOutput};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use hislam_splat::synthetic::{bench_camera, random_output_grads, random_scene};
+use hislam_splat::{GaussianGrads, RenderOptions, RenderOutput};
 
 /// On-CPU time of the calling thread in seconds (`/proc/thread-self/schedstat`, Linux), so the
 /// single-thread figures hold on a loaded machine; NaN where unavailable.
@@ -74,15 +72,7 @@ fn main() {
     let cam = bench_camera();
     let opts = RenderOptions::default();
     let n_pix = (cam.width * cam.height) as usize;
-    let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let grads = OutputGrads {
-        color: (0..3 * n_pix)
-            .map(|_| rng.random_range(-1e-3..1e-3))
-            .collect(),
-        depth: (0..n_pix).map(|_| rng.random_range(-1e-3..1e-3)).collect(),
-        alpha: Vec::new(),
-        normal: Vec::new(),
-    };
+    let grads = random_output_grads(n_pix, 1);
     let (tx, ty) = tile_grid(cam.width, cam.height);
     let stages = [
         "project",

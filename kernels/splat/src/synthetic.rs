@@ -6,7 +6,7 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::types::{Gaussians, RenderCamera};
+use crate::types::{Gaussians, OutputGrads, RenderCamera};
 
 /// The benchmark camera the scene was designed for: 616x344 px, fx = fy = 560 px, at the origin
 /// looking down +z (identity `T_cw`).
@@ -52,6 +52,20 @@ pub fn random_scene(n: usize, seed: u64, cam: &RenderCamera) -> Gaussians {
         g.anchors.push(0);
     }
     g
+}
+
+/// Output gradients for timing a backward pass over `n_pix` pixels: colour and depth uniform in
+/// ±1e-3 (ChaCha8 seeded by `seed`), no alpha or normal gradients.
+pub fn random_output_grads(n_pix: usize, seed: u64) -> OutputGrads {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    OutputGrads {
+        color: (0..3 * n_pix)
+            .map(|_| rng.random_range(-1e-3..1e-3))
+            .collect(),
+        depth: (0..n_pix).map(|_| rng.random_range(-1e-3..1e-3)).collect(),
+        alpha: Vec::new(),
+        normal: Vec::new(),
+    }
 }
 
 /// A camera with `cam`'s size and intrinsics at the origin (identity `T_cw`), for
