@@ -246,6 +246,9 @@ pub fn run(a: &SplatArgs) -> anyhow::Result<()> {
             std::fs::read(&ply_path).with_context(|| format!("reading {}", ply_path.display()))?;
         let map = hislam_splat::ply::decode_ply(&bytes)
             .map_err(|e| anyhow!("{}: {e}", ply_path.display()))?;
+        if map.is_empty() {
+            bail!("{}: the map has no Gaussians", ply_path.display());
+        }
         let input = a.input.clone().unwrap_or_else(|| mv.input.clone());
         let cams = cameras(&mv, &input, a.views)?;
         let n = cams.len();

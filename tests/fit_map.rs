@@ -416,6 +416,9 @@ fn bench_splat_measures_a_fitted_map() {
     std::fs::write(bad.join("map.ply"), b"ply\nformat ascii 1.0\nend_header\n").unwrap();
     std::fs::write(bad.join("metrics.json"), m.to_string()).unwrap();
     check(&["bench", "splat", "--map", b], "map.ply");
+    let empty = hislam_splat::ply::encode_ply(&hislam_splat::Gaussians::default(), true).unwrap();
+    std::fs::write(bad.join("map.ply"), empty).unwrap();
+    check(&["bench", "splat", "--map", b], "the map has no Gaussians");
     if !cfg!(feature = "gpu") {
         check(
             &["bench", "splat", "--backends", "gpu"],
