@@ -8,10 +8,11 @@
 #   tools/device-check.sh run       # there, through the device tool with carry [".device"]:
 #                                   # writes its reports under $OUT (or /tmp/device-check)
 #
-# `run` needs no Rust toolchain and no data: the stripped `hislam` (feature gpu) and the
-# hislam-splat test binary travel in .device/bin, the Vulkan loader packages in .device/gl.
+# `run` needs no Rust toolchain and no shared data: the stripped `hislam` (feature gpu) and the
+# hislam-splat test binaries travel in .device/bin, the Vulkan loader packages in .device/gl,
+# a copy of the 20 Replica frames in .device/data (46 MB in all).
 # It also runs here (on lavapipe) to try it out, smaller:
-#   OUT=/tmp/dc REPS=1 N_LARGE=50000 tools/device-check.sh run
+#   OUT=/tmp/dc REPS=1 N_LARGE=50000 FIT_ITERS=2 FIT_SCALE=0.125 tools/device-check.sh run
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -35,6 +36,13 @@ for line in sys.stdin:
         print("test binary:", dst)
 '
     strip .device/bin/*
+    # The 20 Replica frames (17 MB, git-ignored here too) for a fit on the device.
+    local replica=../shared/data/replica_room0_20
+    if [ -d "$replica" ]; then
+        mkdir -p .device/data
+        rm -rf .device/data/replica_room0_20
+        cp -r "$replica" .device/data/
+    fi
     # The Vulkan loader and GL/EGL libraries (the device machine has the NVIDIA driver but maybe
     # no loader; see the device tool's README).
     if ! ls .device/gl/libvulkan1_*.deb >/dev/null 2>&1; then
@@ -74,8 +82,32 @@ run() {
         --reps "$reps" >"$out/bench_200k.txt" 2>&1 || rc=1
     timeout 240 .device/bin/hislam bench splat --backends gpu --gaussians "$large" \
         --reps "$reps" >"$out/bench_large.txt" 2>&1 || rc=1
+    # 3. A real map: fit-map on the 20 Replica frames at half resolution, WGSL and CPU trainer
+    #    (same seed, same steps), then the kernels on that map's training views.
+    local data=.device/data/replica_room0_20
+    if [ -d "$data" ]; then
+        local iters="${FIT_ITERS:-100}" scale="${FIT_SCALE:-0.5}"
+        for backend in gpu cpu; do
+            timeout 240 .device/bin/hislam fit-map --poses gt --depth gt --scale "$scale" \
+                --init-downsample 4 --iters "$iters" --backend "$backend" --quiet \
+                --out "/tmp/device-check-fit-$backend" "$data" >"$out/fit_$backend.txt" 2>&1 || rc=1
+            cp "/tmp/device-check-fit-$backend/metrics.json" "$out/fit_$backend.json" 2>/dev/null || rc=1
+        done
+        timeout 240 .device/bin/hislam bench splat --map /tmp/device-check-fit-cpu --input "$data" \
+            --backends cpu,gpu --views 2 --reps "$reps" >"$out/bench_map.txt" 2>&1 || rc=1
+    fi
     tail -n 3 "$out"/gpu_vs_cpu.txt "$out"/splat_lib_gpu.txt
-    cat "$out/bench_200k.txt" "$out/bench_large.txt"
+    cat "$out/bench_200k.txt" "$out/bench_large.txt" "$out/bench_map.txt" 2>/dev/null || true
+    python3 - "$out" <<'PY' || true
+import json, sys
+for b in ("gpu", "cpu"):
+    try:
+        m = json.load(open(f"{sys.argv[1]}/fit_{b}.json"))
+        print(f"fit-map {b}: PSNR {m['psnr']:.2f} dB, depth L1 {100 * (m['depth_l1_m'] or 0):.2f} cm, "
+              f"{m['gaussians']} Gaussians, {m['iterations']} steps, {m['seconds']:.1f} s")
+    except Exception as e:
+        print(f"fit-map {b}: {e}")
+PY
     return $rc
 }
 
