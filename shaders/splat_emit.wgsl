@@ -1,7 +1,7 @@
 // Forward step 2: every Gaussian writes one (tile, depth) key per touched tile at its scanned
 // offset, row-major over its tile rectangle. The payload is the emission slot; `slot_gauss`
 // maps a slot back to its Gaussian. Slots of one Gaussian are contiguous (the backward pass
-// reduces its per-tile partials in slot order). `pad_keys` fills the sort padding.
+// reduces its per-tile partials in slot order).
 
 @group(0) @binding(0) var<uniform> cam: Camera;
 @group(0) @binding(1) var<storage, read> proj: array<Proj>;
@@ -28,14 +28,4 @@ fn emit(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
             slot = slot + 1u;
         }
     }
-}
-
-@compute @workgroup_size(256)
-fn pad_keys(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = gid.x + gid.y * nwg.x * 256u + cam.counts.y;
-    if (i >= cam.counts.z) {
-        return;
-    }
-    keys[i] = vec2<u32>(0xffffffffu, 0xffffffffu);
-    vals[i] = 0xffffffffu;
 }

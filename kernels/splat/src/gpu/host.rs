@@ -12,7 +12,7 @@ const COMMON: &str = include_str!("../../../../shaders/splat_common.wgsl");
 const SRC_PROJECT: &str = include_str!("../../../../shaders/splat_project.wgsl");
 const SRC_SCAN: &str = include_str!("../../../../shaders/splat_scan.wgsl");
 const SRC_EMIT: &str = include_str!("../../../../shaders/splat_emit.wgsl");
-const SRC_SORT: &str = include_str!("../../../../shaders/splat_sort.wgsl");
+const SRC_RADIX: &str = include_str!("../../../../shaders/splat_radix.wgsl");
 const SRC_RANGES: &str = include_str!("../../../../shaders/splat_ranges.wgsl");
 const SRC_RASTER: &str = include_str!("../../../../shaders/splat_raster.wgsl");
 const SRC_NORMALS: &str = include_str!("../../../../shaders/splat_normals.wgsl");
@@ -26,7 +26,7 @@ pub const TILE: u32 = 16;
 const NPART: u64 = 12;
 /// Threads per workgroup of the 1D kernels.
 const WG: u32 = 256;
-/// Elements per workgroup of the block scan and the local sort.
+/// Elements per workgroup of the block scan.
 const BLOCK: u32 = 512;
 
 /// Errors of the WGSL rasterizer.
@@ -88,9 +88,8 @@ struct Pipelines {
     scan_blocks: wgpu::ComputePipeline,
     add_offsets: wgpu::ComputePipeline,
     emit: wgpu::ComputePipeline,
-    pad_keys: wgpu::ComputePipeline,
-    sort_global: wgpu::ComputePipeline,
-    sort_local: wgpu::ComputePipeline,
+    radix_count: wgpu::ComputePipeline,
+    radix_scatter: wgpu::ComputePipeline,
     ranges: wgpu::ComputePipeline,
     raster: wgpu::ComputePipeline,
     normals: wgpu::ComputePipeline,
@@ -218,9 +217,8 @@ impl Context {
             scan_blocks: make(SRC_SCAN, "scan_blocks"),
             add_offsets: make(SRC_SCAN, "add_offsets"),
             emit: make(SRC_EMIT, "emit"),
-            pad_keys: make(SRC_EMIT, "pad_keys"),
-            sort_global: make(SRC_SORT, "sort_global"),
-            sort_local: make(SRC_SORT, "sort_local"),
+            radix_count: make(SRC_RADIX, "radix_count"),
+            radix_scatter: make(SRC_RADIX, "radix_scatter"),
             ranges: make(SRC_RANGES, "main"),
             raster: make(SRC_RASTER, "main"),
             normals: make(SRC_NORMALS, "main"),
@@ -376,7 +374,6 @@ impl Context {
         opts: &RenderOptions,
         n_gauss: u32,
         n_isect: u32,
-        n_pad: u32,
     ) -> CameraU {
         let r = cam.rot_cw;
         CameraU {
@@ -397,7 +394,7 @@ impl Context {
                 0.0,
                 0.0,
             ],
-            counts: [n_gauss, n_isect, n_pad, 0],
+            counts: [n_gauss, n_isect, 0, 0],
             opts: [
                 opts.near,
                 opts.alpha_max,
@@ -525,7 +522,7 @@ impl Context {
 
         let cam_buf = self.upload(
             "camera",
-            &[Self::camera_uniform(cam, opts, n_gauss, 0, 0)],
+            &[Self::camera_uniform(cam, opts, n_gauss, 0)],
             wgpu::BufferUsages::UNIFORM,
         )?;
         let gauss_buf = self.upload("gaussians", &packed, wgpu::BufferUsages::STORAGE)?;
@@ -562,21 +559,13 @@ impl Context {
         } else {
             self.queue.submit([enc.finish()]);
         }
-        let n_pad = if n_isect == 0 {
-            0
-        } else {
-            n_isect
-                .max(BLOCK)
-                .checked_next_power_of_two()
-                .ok_or_else(|| GpuError::TooLarge(format!("{n_isect} tile intersections")))?
-        };
         self.queue.write_buffer(
             &cam_buf,
             0,
-            bytemuck::bytes_of(&Self::camera_uniform(cam, opts, n_gauss, n_isect, n_pad)),
+            bytemuck::bytes_of(&Self::camera_uniform(cam, opts, n_gauss, n_isect)),
         );
 
-        let np = u64::from(n_pad);
+        let np = u64::from(n_isect);
         let keys = self.storage("keys", np * 8)?;
         let vals = self.storage("vals", np * 4)?;
         let slot_gauss = self.storage("slot_gauss", u64::from(n_isect) * 4)?;
@@ -605,17 +594,7 @@ impl Context {
                 ],
             );
             self.dispatch(&mut enc, &self.pipes.emit, &bg, grid(n_gauss.div_ceil(WG)));
-            let bg = self.bind(
-                &self.pipes.pad_keys,
-                &[(0, &cam_buf), (4, &keys), (5, &vals)],
-            );
-            self.dispatch(
-                &mut enc,
-                &self.pipes.pad_keys,
-                &bg,
-                grid((n_pad - n_isect).div_ceil(WG).max(1)),
-            );
-            keep.push(self.sort(&mut enc, &keys, &vals, n_pad)?);
+            keep.push(self.radix_sort(&mut enc, &keys, &vals, n_isect, gx * gy)?);
             let bg = self.bind(
                 &self.pipes.ranges,
                 &[(0, &cam_buf), (1, &keys), (2, &ranges)],
@@ -681,53 +660,69 @@ impl Context {
         })
     }
 
-    /// Bitonic sort of `n` (a power of two >= 512) keys with their values, ascending.
-    /// Returns the parameter buffers, which must live until the commands are submitted.
-    fn sort(
+    /// Stable LSD radix sort of the first `n` (tile, depth bits) keys in `keys` (tile ids below
+    /// `n_tiles`) with their payloads `vals`, ascending, 8 bits per pass: four passes over the
+    /// depth bits, then as many over the tile id as its bytes need (`splat_radix.wgsl`). The
+    /// result is in `keys` / `vals`. Returns the buffers the recorded passes use.
+    fn radix_sort(
         &self,
         enc: &mut wgpu::CommandEncoder,
         keys: &wgpu::Buffer,
         vals: &wgpu::Buffer,
         n: u32,
+        n_tiles: u32,
     ) -> Result<Vec<wgpu::Buffer>, GpuError> {
-        let mut params = Vec::new();
-        let pairs = grid((n / 2).div_ceil(WG));
-        let blocks = grid(n / BLOCK);
-        let mut k = 2u32;
-        while k <= n {
-            let mut j = k / 2;
-            while j >= BLOCK {
-                let pb = self.upload(
-                    "sort params",
-                    &[Params4 {
-                        a: k,
-                        b: j,
-                        c: n,
-                        d: 0,
-                    }],
-                    wgpu::BufferUsages::UNIFORM,
-                )?;
-                let bg = self.bind(&self.pipes.sort_global, &[(0, &pb), (1, keys), (2, vals)]);
-                self.dispatch(enc, &self.pipes.sort_global, &bg, pairs);
-                params.push(pb);
-                j /= 2;
-            }
+        let mut keep = Vec::new();
+        let n_blocks = n.div_ceil(256).max(1);
+        let keys2 = self.storage("radix keys", u64::from(n) * 8)?;
+        let vals2 = self.storage("radix vals", u64::from(n) * 4)?;
+        let hist = self.storage("radix histograms", u64::from(n_blocks) * 256 * 4)?;
+        let tile_bytes = (32 - n_tiles.saturating_sub(1).leading_zeros())
+            .div_ceil(8)
+            .max(1);
+        let passes: Vec<(u32, u32)> = (0..4)
+            .map(|b| (1, 8 * b))
+            .chain((0..tile_bytes).map(|b| (0, 8 * b)))
+            .collect();
+        for (pi, &(word, shift)) in passes.iter().enumerate() {
+            let (src_k, src_v, dst_k, dst_v) = if pi % 2 == 0 {
+                (keys, vals, &keys2, &vals2)
+            } else {
+                (&keys2, &vals2, keys, vals)
+            };
             let pb = self.upload(
-                "sort params",
+                "radix params",
                 &[Params4 {
-                    a: k,
-                    b: j,
-                    c: n,
-                    d: 0,
+                    a: n,
+                    b: word,
+                    c: shift,
+                    d: n_blocks,
                 }],
                 wgpu::BufferUsages::UNIFORM,
             )?;
-            let bg = self.bind(&self.pipes.sort_local, &[(0, &pb), (1, keys), (2, vals)]);
-            self.dispatch(enc, &self.pipes.sort_local, &bg, blocks);
-            params.push(pb);
-            k *= 2;
+            let bg = self.bind(&self.pipes.radix_count, &[(0, &pb), (1, src_k), (3, &hist)]);
+            self.dispatch(enc, &self.pipes.radix_count, &bg, grid(n_blocks));
+            keep.push(self.scan(enc, &hist, n_blocks * 256)?);
+            let bg = self.bind(
+                &self.pipes.radix_scatter,
+                &[
+                    (0, &pb),
+                    (1, src_k),
+                    (2, src_v),
+                    (3, &hist),
+                    (4, dst_k),
+                    (5, dst_v),
+                ],
+            );
+            self.dispatch(enc, &self.pipes.radix_scatter, &bg, grid(n_blocks));
+            keep.push(pb);
         }
-        Ok(params)
+        if passes.len() % 2 == 1 {
+            enc.copy_buffer_to_buffer(&keys2, 0, keys, 0, u64::from(n) * 8);
+            enc.copy_buffer_to_buffer(&vals2, 0, vals, 0, u64::from(n) * 4);
+        }
+        keep.extend([keys2, vals2, hist]);
+        Ok(keep)
     }
 
     /// Seconds one device-side copy of `bytes` bytes takes (median of 5): the memory-bandwidth
@@ -757,6 +752,25 @@ impl Context {
     pub fn visible(&self, fwd: &Forward) -> Result<Vec<bool>, GpuError> {
         let counts: Vec<u32> = self.read_back(&fwd.counts, fwd.n_gauss as usize)?;
         Ok(counts.into_iter().map(|c| c > 0).collect())
+    }
+
+    /// The sorted tile lists of `fwd`, as [`crate::cpu::forward::bin_tiles`] returns them:
+    /// Gaussian indices grouped by tile, each group in depth order, and per tile `[start, end)`.
+    /// Reads back one u32 per intersection (tests and diagnostics).
+    pub fn tile_lists(&self, fwd: &Forward) -> Result<(Vec<u32>, Vec<[u32; 2]>), GpuError> {
+        let n = fwd.n_intersections as usize;
+        let (tx, ty) = crate::cpu::tile_grid(fwd.camera.width, fwd.camera.height);
+        let ranges: Vec<[u32; 2]> = self.read_back(&fwd.ranges, (tx * ty) as usize)?;
+        if n == 0 {
+            return Ok((Vec::new(), ranges));
+        }
+        let vals: Vec<u32> = self.read_back(&fwd.vals, n)?;
+        let slot_gauss: Vec<u32> = self.read_back(&fwd.slot_gauss, n)?;
+        let list = vals
+            .iter()
+            .map(|&v| slot_gauss.get(v as usize).copied().unwrap_or(u32::MAX))
+            .collect();
+        Ok((list, ranges))
     }
 
     /// Gradients of a loss with respect to the Gaussians of `fwd` and the camera pose, given the

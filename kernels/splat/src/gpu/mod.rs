@@ -2,11 +2,14 @@
 //!
 //! Pipeline (one WGSL file each in `shaders/`, sharing `splat_common.wgsl`):
 //! project (EWA conic, RaDe-GS ray-plane, tile counts) -> exclusive prefix sum of the counts ->
-//! emit (tile, depth) keys -> bitonic sort by (tile, depth, emission slot) -> per-tile ranges ->
-//! rasterize 16x16 tiles front to back -> normals from the rendered depth.
+//! emit (tile, depth) keys -> stable LSD radix sort by (tile, depth), 8 bits per pass, ties in
+//! emission order (the CPU binning's order, tested equal) -> per-tile ranges -> rasterize 16x16
+//! tiles front to back -> normals from the rendered depth.
 //! Backward: per (tile, Gaussian) partial gradients summed over the tile's pixels in shared memory
 //! in a fixed order, then per Gaussian summed over its tiles in a fixed order and pushed through
-//! the projection. There are no atomics, so every output is bit-identical across runs.
+//! the projection. There are no float atomics (only the sort's per-block digit histograms count
+//! with integer workgroup atomics, whose totals do not depend on the order), so every output is
+//! bit-identical across runs.
 //!
 //! API: the same types as [`crate::cpu`]: `Context::render(&Gaussians, &RenderCamera,
 //! &RenderOptions)` (options are kernel uniforms, incl. the background) and

@@ -776,3 +776,33 @@ fn empty_scene_renders_black() {
         .expect("backward");
     assert!(gr.means.is_empty());
 }
+
+/// The radix sort's tile lists equal the CPU binning exactly (Gaussian order per tile: depth,
+/// ties by index), on scenes with many equal depths (ties must keep emission order) and more
+/// than 2^16 intersections (several blocks and all six digit passes).
+#[test]
+fn tile_lists_equal_cpu_binning() {
+    let Some(ctx) = context() else { return };
+    let cam = camera(200, 120);
+    let opts = RenderOptions::default();
+    for (seed, n) in [(21u64, 300usize), (22, 6000)] {
+        let mut g = scene(seed, n, n / 10, 1.0);
+        // Every third Gaussian at the depth of its predecessor: equal sort keys in shared tiles.
+        for i in (1..n).step_by(3) {
+            let z = g.means[i - 1][2];
+            g.means[i][2] = z;
+            g.means[i][0] = g.means[i - 1][0] + 0.01;
+        }
+        let fwd = ctx.render(&g, &cam, &opts).expect("render");
+        let (list, ranges) = ctx.tile_lists(&fwd).expect("tile lists");
+        let projected = crate::cpu::forward::project_all(&g, &cam, &opts, crate::cpu::Par::SERIAL);
+        let (tx, ty) = crate::cpu::tile_grid(cam.width, cam.height);
+        let (cpu_list, cpu_ranges) = crate::cpu::forward::bin_tiles(&projected, tx, ty);
+        assert_eq!(list.len(), cpu_list.len(), "seed {seed}: intersections");
+        assert_eq!(ranges, cpu_ranges, "seed {seed}: tile ranges");
+        assert!(list == cpu_list, "seed {seed}: tile lists differ");
+        if n > 1000 {
+            assert!(list.len() > 1 << 16, "only {} intersections", list.len());
+        }
+    }
+}
