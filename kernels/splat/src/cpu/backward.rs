@@ -149,12 +149,18 @@ pub(crate) fn backward_tile_impl(
         transmittance_min: opts.transmittance_min,
     };
     let pxs = row_px(ox);
+    // The forward's spans of this tile's entries, when it recorded them (and culling is on).
+    let cached = (cull && state.spans.len() == state.list.len())
+        .then(|| &state.spans[start as usize..end as usize]);
     for j in (0..max_n as usize).rev() {
         if let Some(ahead) = j.checked_sub(PREFETCH_AHEAD) {
             prefetch(&state.projected[list[ahead] as usize]);
         }
         let g = &state.projected[list[j] as usize];
-        let e = Entry::new(g, ox, oy, opts.alpha_min, cull);
+        let e = match cached {
+            Some(sp) => Entry::with_spans(g, ox, oy, sp[j]),
+            None => Entry::new(g, ox, oy, opts.alpha_min, cull),
+        };
         out[j] = bwd_entry(&mut s, &e, &pxs, j as u32, &th, isa);
     }
 }
@@ -694,8 +700,8 @@ mod tests {
         let mut isas = std::collections::BTreeSet::new();
         for tile in 0..tx * ty {
             let (mut a, mut b) = (TileBuf::default(), TileBuf::default());
-            rasterize_tile_impl(&st, &cam, &opts, tile, &mut a, true, Isa::best());
-            rasterize_tile_impl(&st, &cam, &opts, tile, &mut b, false, Isa::best());
+            rasterize_tile_impl(&st, &cam, &opts, tile, &mut a, true, Isa::best(), None);
+            rasterize_tile_impl(&st, &cam, &opts, tile, &mut b, false, Isa::best(), None);
             let flat = |t: &TileBuf| {
                 let mut v: Vec<f32> = t.color.iter().flatten().copied().collect();
                 v.extend(&t.alpha);
@@ -711,7 +717,7 @@ mod tests {
             // Every row kernel this processor runs (portable, SSE2, AVX2) against the best one.
             for isa in Isa::available() {
                 let mut c = TileBuf::default();
-                rasterize_tile_impl(&st, &cam, &opts, tile, &mut c, true, isa);
+                rasterize_tile_impl(&st, &cam, &opts, tile, &mut c, true, isa, None);
                 assert!(
                     bits(&flat(&a)) == bits(&flat(&c)),
                     "tile {tile}: {isa:?} forward differs"

@@ -70,6 +70,10 @@ pub struct ForwardState {
     pub alpha: Vec<f32>,
     /// (pixel, Gaussian) pairs evaluated by the forward pass (work counter).
     pub pairs_evaluated: u64,
+    /// Per list entry the forward reached: its tile rows' culled pixel spans `[lo, hi)`
+    /// (tile-local columns), which the backward pass reuses instead of recomputing them. Empty
+    /// (or of another length than `list`): the backward computes them.
+    pub spans: Vec<[(u8, u8); 16]>,
 }
 
 /// Number of tiles `(x, y)` of an image.
@@ -598,7 +602,7 @@ pub fn rasterize_tile(
     tile: u32,
     buf: &mut TileBuf,
 ) {
-    rasterize_tile_impl(state, cam, opts, tile, buf, true, Isa::best());
+    rasterize_tile_impl(state, cam, opts, tile, buf, true, Isa::best(), None);
 }
 
 /// Tile-local pixel x coordinates `(ox + x) as f32` of a tile row.
@@ -630,7 +634,8 @@ pub(crate) const PREFETCH_AHEAD: usize = 8;
 
 /// [`rasterize_tile`] with the per-row culling ([`RowCull`]) on or off (`cull`; off: every
 /// pixel of the square span is evaluated) and with the row kernels of `isa` (portable, SSE2 or
-/// AVX2): the outputs are the same, only the work differs (see [`super::row`]).
+/// AVX2): the outputs are the same, only the work differs (see [`super::row`]). `spans_out`
+/// (the tile's slice of [`ForwardState::spans`]) receives the spans of every entry reached.
 pub(crate) fn rasterize_tile_impl(
     state: &ForwardState,
     cam: &RenderCamera,
@@ -639,6 +644,7 @@ pub(crate) fn rasterize_tile_impl(
     buf: &mut TileBuf,
     cull: bool,
     isa: Isa,
+    mut spans_out: Option<&mut [[(u8, u8); 16]]>,
 ) {
     let (tiles_x, _) = tile_grid(cam.width, cam.height);
     let ox = (tile % tiles_x) * TILE_SIZE;
@@ -672,6 +678,9 @@ pub(crate) fn rasterize_tile_impl(
         }
         let g = &state.projected[gi as usize];
         let e = Entry::new(g, ox, oy, opts.alpha_min, cull);
+        if let Some(out) = spans_out.as_deref_mut() {
+            out[j] = e.spans;
+        }
         let (ev, fin) = fwd_entry(&mut s, &e, &pxs, j as u32 + 1, &th, isa);
         evaluated += ev;
         n_done += fin;
@@ -742,6 +751,20 @@ pub fn rasterize_all(
     let ts = TILE_SIZE as usize;
     let mut final_t = std::mem::take(&mut state.final_t);
     let mut n_contrib = std::mem::take(&mut state.n_contrib);
+    let mut spans = std::mem::take(&mut state.spans);
+    spans.clear();
+    spans.resize(state.list.len(), [(0, 0); 16]);
+    // Each tile row's entries are contiguous in the tile-major list.
+    let mut span_rows = Vec::with_capacity(tiles_y as usize);
+    let mut rest = spans.as_mut_slice();
+    for ty in 0..tiles_y {
+        let r = &state.tile_ranges[(ty * tiles_x) as usize..((ty + 1) * tiles_x) as usize];
+        let base = r.first().map_or(0, |f| f[0]) as usize;
+        let len = r.last().map_or(0, |l| l[1]) as usize - base;
+        let (row, tail) = rest.split_at_mut(len);
+        rest = tail;
+        span_rows.push((base, row));
+    }
     let items: Vec<_> = out
         .color
         .chunks_mut(3 * ts * w)
@@ -749,36 +772,45 @@ pub fn rasterize_all(
         .zip(out.depth.chunks_mut(ts * w))
         .zip(final_t.chunks_mut(ts * w))
         .zip(n_contrib.chunks_mut(ts * w))
+        .zip(span_rows)
         .enumerate()
         .take(tiles_y as usize)
         .collect();
     let st: &ForwardState = state;
-    let counts = par::map(par, items, |(ty, ((((color, alpha), depth), ft), nc))| {
-        let mut buf = TileBuf::default();
-        let mut evaluated = 0u64;
-        let rows = alpha.len() / w;
-        for tx in 0..tiles_x {
-            let tile = ty as u32 * tiles_x + tx;
-            rasterize_tile(st, cam, opts, tile, &mut buf);
-            evaluated += buf.evaluated;
-            let ox = (tx * TILE_SIZE) as usize;
-            for p in 0..ts * ts {
-                let (x, y) = (ox + p % ts, p / ts);
-                if x >= w || y >= rows {
-                    continue;
+    let isa = Isa::best();
+    let counts = par::map(
+        par,
+        items,
+        |(ty, (((((color, alpha), depth), ft), nc), (base, sp)))| {
+            let mut buf = TileBuf::default();
+            let mut evaluated = 0u64;
+            let rows = alpha.len() / w;
+            for tx in 0..tiles_x {
+                let tile = ty as u32 * tiles_x + tx;
+                let [s, e] = st.tile_ranges[tile as usize];
+                let tile_spans = &mut sp[s as usize - base..e as usize - base];
+                rasterize_tile_impl(st, cam, opts, tile, &mut buf, true, isa, Some(tile_spans));
+                evaluated += buf.evaluated;
+                let ox = (tx * TILE_SIZE) as usize;
+                for p in 0..ts * ts {
+                    let (x, y) = (ox + p % ts, p / ts);
+                    if x >= w || y >= rows {
+                        continue;
+                    }
+                    let k = y * w + x;
+                    color[3 * k..3 * k + 3].copy_from_slice(&buf.color[p]);
+                    alpha[k] = buf.alpha[p];
+                    depth[k] = buf.depth[p];
+                    ft[k] = buf.final_t[p];
+                    nc[k] = buf.n_contrib[p];
                 }
-                let k = y * w + x;
-                color[3 * k..3 * k + 3].copy_from_slice(&buf.color[p]);
-                alpha[k] = buf.alpha[p];
-                depth[k] = buf.depth[p];
-                ft[k] = buf.final_t[p];
-                nc[k] = buf.n_contrib[p];
             }
-        }
-        evaluated
-    });
+            evaluated
+        },
+    );
     state.final_t = final_t;
     state.n_contrib = n_contrib;
+    state.spans = spans;
     counts.iter().sum()
 }
 
@@ -806,6 +838,7 @@ pub fn forward_with(
         depth: Vec::new(),
         alpha: Vec::new(),
         pairs_evaluated: 0,
+        spans: Vec::new(),
     };
     let mut out = RenderOutput {
         width: cam.width,

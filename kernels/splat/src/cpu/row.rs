@@ -117,6 +117,27 @@ impl Entry {
         }
     }
 
+    /// [`Entry::new`] with the row spans a forward pass computed for this entry (culled or not;
+    /// [`super::forward::ForwardState::spans`]).
+    pub(crate) fn with_spans(g: &Projected, ox: u32, oy: u32, spans: [(u8, u8); 16]) -> Self {
+        let (_, _, y0, y1) = pixel_span(g, ox, oy);
+        Self {
+            mx: g.mean2d[0],
+            my: g.mean2d[1],
+            ca: g.conic[0],
+            cb: g.conic[1],
+            cc: g.conic[2],
+            opacity: g.opacity,
+            color: g.color,
+            dist: g.dist,
+            rp: g.ray_plane,
+            oy,
+            y0,
+            y1,
+            spans,
+        }
+    }
+
     /// The row `y`'s `mean.y - py` and culled span, `None` when empty.
     #[inline(always)]
     fn row(&self, y: usize) -> Option<(f32, (usize, usize))> {
