@@ -636,6 +636,7 @@ pub(crate) const PREFETCH_AHEAD: usize = 8;
 /// pixel of the square span is evaluated) and with the row kernels of `isa` (portable, SSE2 or
 /// AVX2): the outputs are the same, only the work differs (see [`super::row`]). `spans_out`
 /// (the tile's slice of [`ForwardState::spans`]) receives the spans of every entry reached.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn rasterize_tile_impl(
     state: &ForwardState,
     cam: &RenderCamera,
