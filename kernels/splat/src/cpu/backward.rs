@@ -6,7 +6,7 @@
 
 use super::forward::{
     CHUNK, DET_EPS, ForwardState, NP, PREFETCH_AHEAD, cov2, ewa_jacobian, fov_limits, prefetch,
-    ray_length, row_px, tile_grid,
+    ray_length, row_px, split_tile_rows, tile_grid,
 };
 use super::math::{
     M3, V3, add_m, dot, mtv, mv, outer, quat_normalize, quat_to_rot, quat_to_rot_backward, sigmoid,
@@ -446,16 +446,11 @@ pub fn backward_all(
 ) -> Vec<EntryGrad> {
     let (tiles_x, tiles_y) = tile_grid(cam.width, cam.height);
     let mut entries = vec![[0.0f32; 12]; state.list.len()];
-    let mut items = Vec::with_capacity(tiles_y as usize);
-    let mut rest = entries.as_mut_slice();
-    for ty in 0..tiles_y {
-        let r = &state.tile_ranges[(ty * tiles_x) as usize..((ty + 1) * tiles_x) as usize];
-        let base = r.first().map_or(0, |f| f[0]) as usize;
-        let len = r.last().map_or(0, |l| l[1]) as usize - base;
-        let (row, tail) = rest.split_at_mut(len);
-        rest = tail;
-        items.push((ty, base, row));
-    }
+    let items: Vec<_> = split_tile_rows(&mut entries, &state.tile_ranges, tiles_x, tiles_y)
+        .into_iter()
+        .enumerate()
+        .map(|(ty, (base, row))| (ty as u32, base, row))
+        .collect();
     par::map(par, items, |(ty, base, row)| {
         for tx in 0..tiles_x {
             let tile = ty * tiles_x + tx;

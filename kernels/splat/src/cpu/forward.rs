@@ -755,17 +755,7 @@ pub fn rasterize_all(
     let mut spans = std::mem::take(&mut state.spans);
     spans.clear();
     spans.resize(state.list.len(), [(0, 0); 16]);
-    // Each tile row's entries are contiguous in the tile-major list.
-    let mut span_rows = Vec::with_capacity(tiles_y as usize);
-    let mut rest = spans.as_mut_slice();
-    for ty in 0..tiles_y {
-        let r = &state.tile_ranges[(ty * tiles_x) as usize..((ty + 1) * tiles_x) as usize];
-        let base = r.first().map_or(0, |f| f[0]) as usize;
-        let len = r.last().map_or(0, |l| l[1]) as usize - base;
-        let (row, tail) = rest.split_at_mut(len);
-        rest = tail;
-        span_rows.push((base, row));
-    }
+    let span_rows = split_tile_rows(&mut spans, &state.tile_ranges, tiles_x, tiles_y);
     let items: Vec<_> = out
         .color
         .chunks_mut(3 * ts * w)
@@ -813,6 +803,27 @@ pub fn rasterize_all(
     state.n_contrib = n_contrib;
     state.spans = spans;
     counts.iter().sum()
+}
+
+/// Splits a per-list-entry array into one slice per tile row (a row's entries are contiguous in
+/// the tile-major list), each with the list position of its first entry.
+pub(crate) fn split_tile_rows<'a, T>(
+    v: &'a mut [T],
+    tile_ranges: &[[u32; 2]],
+    tiles_x: u32,
+    tiles_y: u32,
+) -> Vec<(usize, &'a mut [T])> {
+    let mut rows = Vec::with_capacity(tiles_y as usize);
+    let mut rest = v;
+    for ty in 0..tiles_y {
+        let r = &tile_ranges[(ty * tiles_x) as usize..((ty + 1) * tiles_x) as usize];
+        let base = r.first().map_or(0, |f| f[0]) as usize;
+        let len = r.last().map_or(0, |l| l[1]) as usize - base;
+        let (row, tail) = rest.split_at_mut(len);
+        rest = tail;
+        rows.push((base, row));
+    }
+    rows
 }
 
 /// [`forward`] on `par` threads. Tiles, tile rows and Gaussian chunks are independent work
