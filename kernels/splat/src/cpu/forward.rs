@@ -752,9 +752,7 @@ pub fn rasterize_all(
     let ts = TILE_SIZE as usize;
     let mut final_t = std::mem::take(&mut state.final_t);
     let mut n_contrib = std::mem::take(&mut state.n_contrib);
-    let mut spans = std::mem::take(&mut state.spans);
-    spans.clear();
-    spans.resize(state.list.len(), [(0, 0); 16]);
+    let mut spans = vec![[(0u8, 0u8); 16]; state.list.len()];
     let span_rows = split_tile_rows(&mut spans, &state.tile_ranges, tiles_x, tiles_y);
     let items: Vec<_> = out
         .color

@@ -96,31 +96,20 @@ pub(crate) struct Entry {
 impl Entry {
     pub(crate) fn new(g: &Projected, ox: u32, oy: u32, alpha_min: f32, cull: bool) -> Self {
         let (x0, x1, y0, y1) = pixel_span(g, ox, oy);
-        Self {
-            mx: g.mean2d[0],
-            my: g.mean2d[1],
-            ca: g.conic[0],
-            cb: g.conic[1],
-            cc: g.conic[2],
-            opacity: g.opacity,
-            color: g.color,
-            dist: g.dist,
-            rp: g.ray_plane,
-            oy,
-            y0,
-            y1,
-            spans: {
-                let mut sp = [(0u8, 0u8); 16];
-                RowCull::new(g, alpha_min, cull).spans((ox, oy), (x0, x1, y0, y1), &mut sp);
-                sp
-            },
-        }
+        let mut sp = [(0u8, 0u8); 16];
+        RowCull::new(g, alpha_min, cull).spans((ox, oy), (x0, x1, y0, y1), &mut sp);
+        Self::from_parts(g, oy, (y0, y1), sp)
     }
 
     /// [`Entry::new`] with the row spans a forward pass computed for this entry (culled or not;
     /// [`super::forward::ForwardState::spans`]).
     pub(crate) fn with_spans(g: &Projected, ox: u32, oy: u32, spans: [(u8, u8); 16]) -> Self {
         let (_, _, y0, y1) = pixel_span(g, ox, oy);
+        Self::from_parts(g, oy, (y0, y1), spans)
+    }
+
+    #[inline(always)]
+    fn from_parts(g: &Projected, oy: u32, (y0, y1): (usize, usize), spans: [(u8, u8); 16]) -> Self {
         Self {
             mx: g.mean2d[0],
             my: g.mean2d[1],
