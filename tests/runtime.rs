@@ -1109,10 +1109,11 @@ fn snapshots_let_verify_start_mid_recording() {
         assert!(!rec.snapshots.is_empty(), "{g} {ex}: no snapshots recorded");
         // The reader's selections: only the snapshot each actor continues from, or none; the
         // head alone (graph and seed, no messages).
-        let last = record::read_filtered_with(
+        let last = record::read_messages(
             &d.join("s.mcap"),
             &|_| true,
             record::SnapshotFilter::LastAtOrBefore(60),
+            record::Bytes::Keep,
         )
         .unwrap();
         for (a, all) in &rec.snapshots {
@@ -1129,9 +1130,13 @@ fn snapshots_let_verify_start_mid_recording() {
             assert!(last.snapshots.get(a).is_none_or(|v| v.len() <= 1));
         }
         assert_eq!(last.topics.len(), rec.topics.len());
-        let none =
-            record::read_filtered_with(&d.join("s.mcap"), &|_| true, record::SnapshotFilter::None)
-                .unwrap();
+        let none = record::read_messages(
+            &d.join("s.mcap"),
+            &|_| true,
+            record::SnapshotFilter::None,
+            record::Bytes::Keep,
+        )
+        .unwrap();
         assert!(none.snapshots.is_empty());
         let head = record::read_head(&d.join("s.mcap")).unwrap();
         assert_eq!(head.graph_text(), rec.graph_text());

@@ -838,16 +838,16 @@ fn plausible_prefix_with(
     len: u64,
     read_at: &mut dyn FnMut(u64, usize) -> Option<Vec<u8>>,
 ) -> (u64, Option<String>) {
-    const CHUNK_OPCODE: u8 = 0x06;
-    let mut u64_at = |at: u64| -> Option<u64> {
-        read_at(at, 8).map(|b| u64::from_le_bytes(b.try_into().unwrap_or([0; 8])))
+    const CHUNK_OPCODE: u64 = 0x06;
+    let mut le_at = |at: u64, n: usize| -> Option<u64> {
+        let b = read_at(at, n)?;
+        Some(b.iter().rev().fold(0u64, |v, &x| (v << 8) | u64::from(x)))
     };
     let mut pos = 8u64;
-    while let Some(op) = u64_at(pos)
-        .map(|v| (v & 0xff) as u8)
-        .filter(|_| pos + 9 <= len)
-    {
-        let Some(rlen) = u64_at(pos + 1) else { break };
+    while pos + 9 <= len {
+        let (Some(op), Some(rlen)) = (le_at(pos, 1), le_at(pos + 1, 8)) else {
+            break;
+        };
         let body = pos + 9;
         let Some(end) = body.checked_add(rlen) else {
             break;
@@ -856,7 +856,7 @@ fn plausible_prefix_with(
             // Cut short (a killed run) or a damaged length: the reader reports truncation, but a
             // declared size that is absurd on its own is named here.
             if op == CHUNK_OPCODE
-                && let Some(d) = u64_at(body + 16).filter(|&d| d > MAX_CHUNK_UNCOMPRESSED)
+                && let Some(d) = le_at(body + 16, 8).filter(|&d| d > MAX_CHUNK_UNCOMPRESSED)
             {
                 return (
                     pos,
@@ -870,9 +870,9 @@ fn plausible_prefix_with(
         if op == CHUNK_OPCODE {
             // message_start_time u64, message_end_time u64, uncompressed_size u64,
             // uncompressed_crc u32, compression (u32 length + text), records (u64 length + bytes).
-            let declared = u64_at(body + 16);
-            let comp_len = u64_at(body + 28).map(|v| v & 0xffff_ffff);
-            let stored = comp_len.and_then(|c| u64_at(body + 32 + c));
+            let declared = le_at(body + 16, 8);
+            let comp_len = le_at(body + 28, 4);
+            let stored = comp_len.and_then(|c| le_at(body + 32 + c, 8));
             let reason = match (declared, comp_len, stored) {
                 (Some(d), _, _) if d > MAX_CHUNK_UNCOMPRESSED => Some(format!(
                     "chunk at byte {pos} declares {d} uncompressed bytes (damaged)"
@@ -994,7 +994,7 @@ pub fn read_head(path: &Path) -> Result<Recording, RecordError> {
     Ok(rec)
 }
 
-/// Which snapshots [`read_filtered_with`] keeps (they can be large: each holds an actor's state).
+/// Which snapshots [`read_messages`] keeps (they can be large: each holds an actor's state).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum SnapshotFilter {
     /// None.
@@ -1010,19 +1010,11 @@ pub enum SnapshotFilter {
 /// `/hislam/snapshots/<actor>`) for which `keep(topic)` holds (input-order records are kept,
 /// other messages are skipped undecoded).
 pub fn read_filtered(path: &Path, keep: &dyn Fn(&str) -> bool) -> Result<Recording, RecordError> {
-    read_filtered_with(path, keep, SnapshotFilter::All)
+    read_messages(path, keep, SnapshotFilter::All, Bytes::Keep)
 }
 
-/// [`read_filtered`], keeping the snapshots that `snaps` selects.
-pub fn read_filtered_with(
-    path: &Path,
-    keep: &dyn Fn(&str) -> bool,
-    snaps: SnapshotFilter,
-) -> Result<Recording, RecordError> {
-    read_messages(path, keep, snaps, Bytes::Keep)
-}
-
-/// [`read_filtered_with`], keeping or dropping the messages' recorded bytes (`bytes`).
+/// [`read_filtered`], keeping the snapshots that `snaps` selects and keeping or dropping the
+/// messages' recorded bytes (`bytes`).
 pub fn read_messages(
     path: &Path,
     keep: &dyn Fn(&str) -> bool,

@@ -561,8 +561,13 @@ impl McapSource {
             .iter()
             .map(|p| format!("{actor}.{}", p.name))
             .collect();
-        let rec = crate::record::read_filtered(path, &|t| topics.iter().any(|x| x == t))
-            .map_err(|e| e.to_string())?;
+        let rec = crate::record::read_messages(
+            path,
+            &|t| topics.iter().any(|x| x == t),
+            crate::record::SnapshotFilter::None,
+            crate::record::Bytes::Drop,
+        )
+        .map_err(|e| e.to_string())?;
         let mut all: Vec<(u64, usize, Message)> = Vec::new();
         for (pi, (port, topic)) in MCAP_OUTPUTS.iter().zip(&topics).enumerate() {
             for m in rec.topics.get(topic).map(Vec::as_slice).unwrap_or(&[]) {
