@@ -16,7 +16,7 @@ use hislam_splat::cpu::{Par, backward_with, forward_with};
 use hislam_splat::synthetic::{at_origin, bench_camera, random_output_grads, random_scene};
 use hislam_splat::{Gaussians, OutputGrads, RenderCamera, RenderOptions};
 
-use crate::fit_map::{Backend, PoseSource, SCOPED_THREADS, camera_of, frame_poses};
+use crate::fit_map::{Backend, PoseSource, SCOPED_THREADS, camera_of, frame_poses, spread};
 
 /// Options of `hislam bench splat`.
 #[derive(Args, Clone, Debug)]
@@ -121,15 +121,19 @@ fn read_settings(dir: &Path) -> anyhow::Result<MapViews> {
     })
 }
 
-/// The cameras of `n` of the map's training views (spread evenly).
-fn cameras(mv: &MapViews, input: &Path, n: usize) -> anyhow::Result<Vec<RenderCamera>> {
+/// The frame indices and cameras of `n` of the map's training views (spread evenly, as
+/// `fit-map --frames` picks them).
+fn cameras(
+    mv: &MapViews,
+    input: &Path,
+    n: usize,
+) -> anyhow::Result<(Vec<usize>, Vec<RenderCamera>)> {
     let ds = open(input, &OpenOptions::default())
         .with_context(|| format!("cannot open dataset {}", input.display()))?;
     let poses = frame_poses(&ds, &mv.poses)?;
-    let n = n.clamp(1, mv.frames.len());
-    let mut out = Vec::with_capacity(n);
-    for k in 0..n {
-        let i = mv.frames[k * mv.frames.len() / n];
+    let frames = spread(&mv.frames, Some(n.max(1)));
+    let mut out = Vec::with_capacity(frames.len());
+    for &i in &frames {
         let pose = poses
             .get(i)
             .copied()
@@ -140,7 +144,7 @@ fn cameras(mv: &MapViews, input: &Path, n: usize) -> anyhow::Result<Vec<RenderCa
                 .ok_or_else(|| anyhow!("{}: frame {i}: pose is not finite", input.display()))?,
         );
     }
-    Ok(out)
+    Ok((frames, out))
 }
 
 /// The WGSL kernels' device (uninhabited in a build without the `gpu` feature).
@@ -250,17 +254,14 @@ pub fn run(a: &SplatArgs) -> anyhow::Result<()> {
             bail!("{}: the map has no Gaussians", ply_path.display());
         }
         let input = a.input.clone().unwrap_or_else(|| mv.input.clone());
-        let cams = cameras(&mv, &input, a.views)?;
-        let n = cams.len();
+        let (frames, cams) = cameras(&mv, &input, a.views)?;
         header = format!(
-            "map {} ({} Gaussians), {n} views of {}x{} (frames {:?})",
+            "map {} ({} Gaussians), {} views of {}x{} (frames {frames:?})",
             dir.display(),
             map.len(),
+            cams.len(),
             mv.size.0,
             mv.size.1,
-            (0..n)
-                .map(|k| mv.frames[k * mv.frames.len() / n])
-                .collect::<Vec<_>>(),
         );
         scenes.push(Scene {
             name: "fitted map (median over views)".into(),

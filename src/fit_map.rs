@@ -371,7 +371,7 @@ fn nearest(stamps: &[i64], t: i64) -> Option<usize> {
 }
 
 /// `n` items spread evenly over `v` (first item kept), or all of them.
-fn spread<T: Copy>(v: &[T], n: Option<usize>) -> Vec<T> {
+pub(crate) fn spread<T: Copy>(v: &[T], n: Option<usize>) -> Vec<T> {
     match n {
         Some(n) if n < v.len() => (0..n).map(|k| v[k * v.len() / n]).collect(),
         _ => v.to_vec(),
