@@ -271,6 +271,8 @@ pub struct BaRequest {
     pub weight_scale: f64,
     /// Lower bound on inverse depth after each step.
     pub min_disp: f32,
+    /// Huber threshold on each pixel's reprojection residual (coarse px; `0`: least squares).
+    pub huber: f64,
 }
 
 /// One keyframe of a [`BaReply`], in the request's order.
@@ -515,6 +517,7 @@ mod tests {
             min_depth: 0.25,
             weight_scale: 0.001,
             min_disp: 0.001,
+            huber: 0.0,
         }));
         let rep = Payload::BaReply(Arc::new(BaReply {
             id: 3,

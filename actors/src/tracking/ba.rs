@@ -49,6 +49,8 @@ pub struct BaParams {
     pub weight_scale: f64,
     /// Lower bound on inverse depth after each step (0.001).
     pub min_disp: f32,
+    /// Huber threshold on each pixel's reprojection residual (coarse px); 0: least squares.
+    pub huber: f64,
 }
 
 impl BaParams {
@@ -60,6 +62,7 @@ impl BaParams {
         min_depth: 0.25,
         weight_scale: 0.001,
         min_disp: 0.001,
+        huber: 0.0,
     };
 }
 
@@ -218,7 +221,8 @@ impl SchurBa {
                 }
                 let ru = p.targets[o] as f64 - (fx * x.x / x.z + cx);
                 let rv = p.targets[o + 1] as f64 - (fy * x.y / x.z + cy);
-                cost += params.weight_scale * (wu * ru * ru + wv * rv * rv);
+                let rw = hislam_ba::huber_weight(params.huber, [ru, rv]);
+                cost += rw * params.weight_scale * (wu * ru * ru + wv * rv * rv);
             }
         }
         cost
@@ -301,6 +305,8 @@ impl SchurBa {
                 ];
                 let jdu = fx * iz * (t.x - px * t.z);
                 let jdv = fy * iz * (t.y - py * t.z);
+                let rw = hislam_ba::huber_weight(params.huber, [ru, rv]);
+                let (wu, wv) = (rw * wu, rw * wv);
                 let mut ejk = Vector6::zeros();
                 for a in 0..6 {
                     let (au, av) = (wu * ju[a], wv * jv[a]);

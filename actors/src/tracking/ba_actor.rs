@@ -82,6 +82,7 @@ pub fn request_from_problem(
         min_depth: params.min_depth,
         weight_scale: params.weight_scale,
         min_disp: params.min_disp,
+        huber: params.huber,
     }
 }
 
@@ -149,6 +150,7 @@ pub fn problem_from_request(r: &BaRequest) -> Result<(BaProblem, BaParams), Stri
         min_depth: r.min_depth,
         weight_scale: r.weight_scale,
         min_disp: r.min_disp,
+        huber: r.huber,
     };
     Ok((p, params))
 }
@@ -254,6 +256,7 @@ mod tests {
             speed: 1.0,
             clamp: 4.0,
             blind: vec![17],
+            street: false,
         })
     }
 
@@ -460,6 +463,7 @@ mod tests {
             min_depth: 0.25,
             weight_scale: 0.001,
             min_disp: 0.001,
+            huber: 0.0,
         };
         let mut a = BaActor::with_solver(kernel());
         let e = a.answer(&r).err().unwrap().to_string();

@@ -55,6 +55,14 @@ pub struct FlowActorParams {
     /// Classical operator: LK stops once a step is below this many pixels of the level (absent:
     /// the kernel's default 0.02).
     pub lk_eps: Option<f32>,
+    /// Classical operator: check each match by matching the destination patch back into the
+    /// source through the whole coarse-to-fine chain (`hislam_flow::FlowParams::fb_match`)
+    /// instead of a few level-0 LK steps, which converge back to the source for a consistently
+    /// wrong match; the confidence then marks wrong matches more reliably (costs more).
+    pub fb_match: bool,
+    /// Classical operator: radius (coarse px) of the integer ZNCC search around the prediction
+    /// (absent: the kernel's default 2).
+    pub search_radius: Option<i32>,
 }
 
 impl Default for FlowActorParams {
@@ -68,6 +76,8 @@ impl Default for FlowActorParams {
             warm_top_level: 1,
             lk_iters: None,
             lk_eps: None,
+            fb_match: false,
+            search_radius: None,
         }
     }
 }
@@ -120,6 +130,13 @@ impl FlowActor {
                     warm_radius: p.warm_radius,
                     warm_top_level: p.warm_top_level,
                 };
+                c.params.fb_match = p.fb_match;
+                if let Some(r) = p.search_radius {
+                    if !(0..=8).contains(&r) {
+                        return Err(ParamError::new(Some("search_radius"), "must be in 0..=8"));
+                    }
+                    c.params.search_radius = r;
+                }
                 if let Some(it) = p.lk_iters {
                     c.params.lk_iters = it;
                 }
@@ -302,6 +319,7 @@ mod tests {
             speed: 1.0,
             clamp: 4.0,
             blind: vec![],
+            street: false,
         })
     }
 

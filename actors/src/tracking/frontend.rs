@@ -22,7 +22,7 @@ use std::sync::Arc;
 
 use hislam_msgs::{
     BaReply, BaRequest, Camera, FlowKeyframe, FlowReply, FlowRequest, Frame, ImageF32, Keyframe,
-    KeyframeStatus, Message, MsgType, Payload, PoseStamped,
+    KeyframeStatus, Message, Meta, MsgType, Payload, PoseStamped,
 };
 use hislam_runtime::{Actor, ActorError, BuildCtx, Ctx, ParamError, PortSpec, parse_params};
 use schemars::JsonSchema;
@@ -34,6 +34,7 @@ use super::graph::{
     Edge, Grid, ProximitySettings, Slot, covisibility, frame_distance, mean, proximity_edges,
     reproject,
 };
+use super::kernel_ba::to_geom;
 use super::operator::{Correspondence, FlowCall, KeyframeView};
 use super::robust::{edge_health, ranges_text};
 use super::se3::Se3;
@@ -96,6 +97,40 @@ pub struct FrontendParams {
     pub lost_weight: f64,
     /// ... or whose confidence-weighted residual (coarse px) is above this after `iters1` calls.
     pub lost_residual: f64,
+    /// Pose prediction of a new keyframe (the start of its flow search and BA):
+    /// `"constant_velocity"` (the motion between the last two keyframes, per unit of time,
+    /// continued to the new keyframe's stamp) or `"constant_position"` (the last keyframe's pose,
+    /// DROID-SLAM's rule, spec §6.9.6).
+    pub motion_model: String,
+    /// The largest ratio of the new keyframe's time gap to the last one that the
+    /// constant-velocity prediction extrapolates (longer gaps are predicted with this ratio).
+    pub max_extrapolation: f64,
+    /// Initial inverse depth of a new keyframe: `"warp"` (the last keyframe's inverse depth carried
+    /// to the predicted pose, holes filled from their neighbours) or `"mean"` (its mean, a constant
+    /// map: DROID-SLAM's rule, spec §6.9.6).
+    pub depth_init: String,
+    /// Huber threshold (coarse px) on each pixel's reprojection residual in every BA call:
+    /// larger residuals are down-weighted by `huber / |r|`, so confidently wrong matches of a
+    /// classical operator cannot pull the poses (0: least squares, the reference).
+    pub huber: f64,
+    /// Rotation of a new keyframe, and of the keyframes initialisation starts from:
+    /// `"image"` (the global rigid image motion against the previous keyframe, within
+    /// ±`rotation_radius` coarse px: see `tracking::predict`) or `"motion"` (the motion model's
+    /// rotation; identity at initialisation, the reference).
+    pub rotation_prior: String,
+    /// Shift search radius of the `"image"` rotation prior (coarse px).
+    pub rotation_radius: i32,
+    /// Start of initialisation: `"two_view"` (relative poses of consecutive warm-up keyframes
+    /// from their own flow, a robust essential matrix or rotation only, and triangulated inverse
+    /// depths: `tracking::bootstrap`) or `"none"` (identity poses, inverse depth 1: the
+    /// reference).
+    pub init_bootstrap: String,
+    /// With `"two_view"`: the least fraction of consecutive warm-up pairs whose translation
+    /// the flow determines (enough parallax); below it the oldest warm-up keyframe is dropped
+    /// and initialisation waits for the next one.
+    pub init_min_translated: f64,
+    /// ... at most this many times (then it initialises on what it has).
+    pub init_max_deferrals: u32,
 }
 
 impl Default for FrontendParams {
@@ -127,6 +162,15 @@ impl Default for FrontendParams {
             lambda: 1e-4,
             lost_weight: 0.02,
             lost_residual: 4.0,
+            motion_model: "constant_position".into(),
+            max_extrapolation: 2.0,
+            depth_init: "mean".into(),
+            huber: 0.0,
+            rotation_prior: "motion".into(),
+            rotation_radius: 10,
+            init_bootstrap: "none".into(),
+            init_min_translated: 0.5,
+            init_max_deferrals: 8,
         }
     }
 }
@@ -169,12 +213,17 @@ pub struct FrontendState {
     pub diverged: bool,
     /// The state before the update in progress, restored when its keyframe is lost.
     pub before: Option<Box<FrontendState>>,
+    /// Initialisation attempts deferred for too little parallax, and the frames dropped then.
+    pub deferrals: u32,
+    pub deferred: Option<(u64, u64)>,
 }
 
 /// What follows an operator-call loop (the steps of spec §6.8 / §6.9 between BA blocks).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub enum Then {
-    /// Initialisation: after the first, second and third block.
+    /// Initialisation: after the bootstrap's operator call (no BA), then after the first, second
+    /// and third block.
+    Boot,
     Init1,
     Init2,
     Init3,
@@ -250,6 +299,8 @@ pub struct Frontend {
     // Scratch buffers (not state).
     coords: Vec<f32>,
     prob: BaProblem,
+    /// The image pyramid of the newest keyframe (frame index), for the rotation prior.
+    pyramids: Option<(u64, hislam_flow::Pyramid)>,
 }
 
 impl Frontend {
@@ -279,12 +330,67 @@ impl Frontend {
             ba,
             coords: Vec::new(),
             prob: BaProblem::default(),
+            pyramids: None,
         }
     }
 
     /// The factory's build function.
     pub fn build(table: &toml::Table, _b: &BuildCtx) -> Result<Box<dyn Actor>, ParamError> {
         let p: FrontendParams = parse_params(table)?;
+        if !matches!(
+            p.motion_model.as_str(),
+            "constant_velocity" | "constant_position"
+        ) {
+            return Err(ParamError::new(
+                Some("motion_model"),
+                format!(
+                    "unknown motion model `{}` (known: constant_velocity, constant_position)",
+                    p.motion_model
+                ),
+            ));
+        }
+        if !matches!(p.depth_init.as_str(), "warp" | "mean") {
+            return Err(ParamError::new(
+                Some("depth_init"),
+                format!("unknown depth init `{}` (known: warp, mean)", p.depth_init),
+            ));
+        }
+        if !matches!(p.rotation_prior.as_str(), "image" | "motion") {
+            return Err(ParamError::new(
+                Some("rotation_prior"),
+                format!(
+                    "unknown rotation prior `{}` (known: image, motion)",
+                    p.rotation_prior
+                ),
+            ));
+        }
+        if !matches!(p.init_bootstrap.as_str(), "two_view" | "none") {
+            return Err(ParamError::new(
+                Some("init_bootstrap"),
+                format!(
+                    "unknown initialisation start `{}` (known: two_view, none)",
+                    p.init_bootstrap
+                ),
+            ));
+        }
+        if !(0.0..=1.0).contains(&p.init_min_translated) {
+            return Err(ParamError::new(
+                Some("init_min_translated"),
+                "must be a fraction in [0, 1]",
+            ));
+        }
+        if !(p.huber.is_finite() && p.huber >= 0.0) {
+            return Err(ParamError::new(
+                Some("huber"),
+                "must be a finite value >= 0 (coarse px; 0 turns it off)",
+            ));
+        }
+        if !(p.max_extrapolation.is_finite() && p.max_extrapolation >= 0.0) {
+            return Err(ParamError::new(
+                Some("max_extrapolation"),
+                "must be a finite value >= 0",
+            ));
+        }
         let ba = if p.ba == "actor" {
             BaMode::Actor
         } else {
@@ -396,22 +502,102 @@ impl Frontend {
                 ));
             }
         }
-        // Constant-position prediction (spec §6.9.6): last pose, mean inverse depth of the last map.
-        let (pose, d) = match self.st.slots.last() {
-            Some(s) if self.st.initialized => (s.pose, mean(&s.disp) as f32),
-            _ => (Se3::IDENTITY, 1.0),
-        };
+        let (pose, disp) = self.predict(&grid, msg.meta, frame);
         let hw = grid.hw();
         self.st.slots.push(Slot {
             frame: msg.meta.frame,
             stamp_ns: msg.meta.stamp_ns,
             image: Some(frame.clone()),
             pose,
-            disp: vec![d; hw],
+            disp,
             eta: vec![1e-6; hw],
         });
         self.st.received += 1;
         Ok(())
+    }
+
+    /// Pose `T_cw` and inverse depth of a new keyframe stamped `stamp_ns` before its update
+    /// (`motion_model`, `depth_init`). Before initialisation: identity and 1 everywhere.
+    fn predict(&mut self, grid: &Grid, meta: Meta, frame: &Arc<Frame>) -> (Se3, Vec<f32>) {
+        let stamp_ns = meta.stamp_ns;
+        let hw = grid.hw();
+        let n = self.st.slots.len();
+        if !self.st.initialized || n == 0 {
+            return (Se3::IDENTITY, vec![1.0; hw]);
+        }
+        let rba = self.image_rotation(n - 1, meta.frame, frame, grid);
+        let last = &self.st.slots[n - 1];
+        let mut pose = match (self.p.motion_model.as_str(), n >= 2) {
+            ("constant_velocity", true) => {
+                let prev = &self.st.slots[n - 2];
+                let gap = (last.stamp_ns - prev.stamp_ns) as f64;
+                let a = if gap > 0.0 {
+                    ((stamp_ns - last.stamp_ns) as f64 / gap).clamp(0.0, self.p.max_extrapolation)
+                } else {
+                    0.0
+                };
+                let p = prev.pose.interpolate(&last.pose, 1.0 + a);
+                if p.is_finite() { p } else { last.pose }
+            }
+            _ => last.pose,
+        };
+        if let Some(rba) = rba {
+            // The motion model's camera centre, the image's rotation.
+            let c = pose.inverse().trans();
+            let rb = rba * last.pose.rot();
+            let p = Se3::from_parts(&rb, &(-(rb * c)));
+            if p.is_finite() {
+                pose = p;
+            }
+        }
+        let fallback = mean(&last.disp) as f32;
+        let disp = if self.p.depth_init == "warp" {
+            let k = hislam_ba::Intrinsics {
+                fx: grid.intr[0],
+                fy: grid.intr[1],
+                cx: grid.intr[2],
+                cy: grid.intr[3],
+            };
+            let g = to_geom(&last.pose).and_then(|ti| Ok((ti, to_geom(&pose)?)));
+            match g {
+                Ok((ti, tj)) => {
+                    let mut out = vec![0.0f32; hw];
+                    let e = hislam_ba::EdgeGeometry::new(&ti, &tj);
+                    hislam_ba::warp_inverse_depth(
+                        &e, &k, grid.h, grid.w, &last.disp, fallback, &mut out,
+                    );
+                    out
+                }
+                Err(_) => vec![fallback; hw],
+            }
+        } else {
+            vec![fallback; hw]
+        };
+        (pose, disp)
+    }
+
+    /// The `"image"` rotation prior of `frame` against slot `k` (`None` with `rotation_prior =
+    /// "motion"`, or when slot `k` has no image): `R_ba`, see [`super::predict`]. The pyramid of
+    /// the newest frame is kept for the next call (scratch, a pure function of the image).
+    fn image_rotation(
+        &mut self,
+        k: usize,
+        frame_index: u64,
+        frame: &Arc<Frame>,
+        grid: &Grid,
+    ) -> Option<nalgebra::UnitQuaternion<f64>> {
+        if self.p.rotation_prior != "image" {
+            return None;
+        }
+        let s = &self.st.slots[k];
+        let a = match self.pyramids.take() {
+            Some((f, p)) if f == s.frame => p,
+            _ => super::predict::pyramid(s.image.as_ref()?)?,
+        };
+        let b = super::predict::pyramid(frame)?;
+        let r = super::predict::image_rotation(&a, &b, grid.intr, self.p.rotation_radius);
+        self.pyramids = Some((frame_index, b));
+        r
     }
 
     /// Adds edges (skipping ones that exist, active or inactive); when `remove`, the oldest active
@@ -822,6 +1008,7 @@ impl Frontend {
         let params = BaParams {
             eps: self.p.eps,
             lambda: self.p.lambda,
+            huber: self.p.huber,
             ..BaParams::FRONTEND
         };
         match &mut self.ba {
@@ -997,7 +1184,8 @@ impl Frontend {
         let Some(lp) = self.st.iter else {
             return Err(ActorError::failed("flow results outside an iteration"));
         };
-        if !self.bundle_adjust(lp.t0, lp.use_inactive, ctx)? {
+        // The bootstrap's operator call is followed by the two-view fit, not BA.
+        if lp.then == Then::Boot || !self.bundle_adjust(lp.t0, lp.use_inactive, ctx)? {
             self.end_call();
         }
         Ok(())
@@ -1063,8 +1251,43 @@ impl Frontend {
         }
     }
 
-    /// Initialisation on the collected keyframes (spec §6.8), without JDSA: first block.
+    /// Initialisation on the collected keyframes (spec §6.8), without JDSA: first block. With
+    /// the `"image"` rotation prior the keyframes start at the rotations chained from their
+    /// images (camera centres at the origin) instead of the identity.
     fn begin_init(&mut self) -> Result<(), ActorError> {
+        let n = self.st.slots.len();
+        if self.p.rotation_prior == "image" {
+            let grid = self.grid()?;
+            for k in 1..n {
+                let (f, img) = (self.st.slots[k].frame, self.st.slots[k].image.clone());
+                let Some(img) = img else { continue };
+                let r = self.image_rotation(k - 1, f, &img, &grid);
+                let prev = self.st.slots[k - 1].pose;
+                self.st.slots[k].pose = match r {
+                    Some(rba) => Se3::from_parts(&(rba * prev.rot()), &nalgebra::Vector3::zeros()),
+                    None => prev,
+                };
+            }
+        }
+        let mut pairs = Vec::new();
+        for i in 0..n {
+            for j in 0..n {
+                if i != j && i.abs_diff(j) <= self.p.init_radius {
+                    pairs.push((i, j));
+                }
+            }
+        }
+        if self.p.init_bootstrap == "two_view" && n >= 2 {
+            let consecutive: Vec<(usize, usize)> = (1..n).map(|k| (k - 1, k)).collect();
+            self.add_edges(&consecutive, false)?;
+            self.iterate(1, 1, false, Then::Boot);
+            return Ok(());
+        }
+        self.init_blocks()
+    }
+
+    /// The first block of the reference initialisation: edges within `init_radius`.
+    fn init_blocks(&mut self) -> Result<(), ActorError> {
         let n = self.st.slots.len();
         let mut pairs = Vec::new();
         for i in 0..n {
@@ -1077,6 +1300,52 @@ impl Frontend {
         self.add_edges(&pairs, false)?;
         self.iterate(self.p.init_iters, 1, false, Then::Init1);
         Ok(())
+    }
+
+    /// After the bootstrap's operator call on the consecutive warm-up edges: the two-view poses
+    /// and depths (`tracking::bootstrap`), or, with too little parallax, the oldest warm-up
+    /// keyframe dropped to wait for the next.
+    fn after_boot(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
+        let grid = self.grid()?;
+        let seed = rand::RngCore::next_u64(ctx.rng());
+        let b = super::bootstrap::bootstrap(&grid, &self.st.slots, &self.st.active, seed);
+        self.st.active.clear();
+        let pairs = b.pairs.len();
+        let translated = b.translated_pairs();
+        let need = (self.p.init_min_translated * pairs as f64).ceil() as usize;
+        // Not at the end of input (`end_started` is set in message order, unlike `ended`, which
+        // depends on when the end arrives while keyframes are still queued).
+        if translated < need
+            && !self.st.end_started
+            && self.st.deferrals < self.p.init_max_deferrals
+            && self.st.slots.len() > 2
+        {
+            let slot = self.remove_slot(0);
+            self.st.deferrals += 1;
+            match self.st.deferred.as_mut() {
+                Some(r) => r.1 = slot.frame,
+                None => self.st.deferred = Some((slot.frame, slot.frame)),
+            }
+            return Ok(());
+        }
+        if let Some((a, z)) = self.st.deferred {
+            ctx.warn(format!(
+                "tracking.frontend: frames {a}-{z}: too little parallax to initialise ({} deferrals; translation found in {translated} of {pairs} warm-up pairs at the end); tracking starts at frame {}, earlier frames hold its pose",
+                self.st.deferrals,
+                self.st.slots.first().map_or(0, |s| s.frame)
+            ));
+        }
+        let mut all: Vec<f32> = b.disps.iter().flatten().flatten().copied().collect();
+        all.sort_by(f32::total_cmp);
+        let fill = all.get(all.len() / 2).copied().unwrap_or(1.0);
+        for (k, s) in self.st.slots.iter_mut().enumerate() {
+            s.pose = b.poses[k];
+            match &b.disps[k] {
+                Some(d) => s.disp.copy_from_slice(d),
+                None => s.disp.iter_mut().for_each(|v| *v = fill),
+            }
+        }
+        self.init_blocks()
     }
 
     /// The per-keyframe local update (spec §6.9): first block.
@@ -1118,6 +1387,7 @@ impl Frontend {
     fn then(&mut self, then: Then, ctx: &mut Ctx) -> Result<(), ActorError> {
         let it = self.p.init_iters;
         match then {
+            Then::Boot => self.after_boot(ctx)?,
             Then::Init1 => {
                 self.proximity(0, 0, 2, self.p.init_nms, false)?;
                 self.iterate(it, 1, false, Then::Init2);
@@ -1439,6 +1709,7 @@ mod tests {
                 speed,
                 clamp: 4.0,
                 blind,
+                street: false,
             }),
             Box::new(SchurBa::default()),
         )
@@ -1493,6 +1764,62 @@ mod tests {
         assert!(run.warnings.is_empty(), "{:?}", run.warnings);
     }
 
+    /// Forward driving down a street (the oracle's street scene: 0.8 units per keyframe along
+    /// the optical axis, an S-bend of ±0.2 rad yaw) with exact flow: the estimator alone (factor
+    /// graph, prediction, BA) keeps the path and its scale with every prediction rule.
+    #[test]
+    fn street_with_oracle_flow_keeps_path_and_scale() {
+        for (mm, di, huber) in [
+            ("constant_position", "mean", 0.0),
+            ("constant_velocity", "mean", 0.0),
+            ("constant_velocity", "warp", 0.5),
+        ] {
+            let p = FrontendParams {
+                motion_model: mm.into(),
+                depth_init: di.into(),
+                huber,
+                ..FrontendParams::default()
+            };
+            let mut f = Frontend::with_parts(
+                p,
+                Box::new(Oracle {
+                    speed: 1.0,
+                    clamp: 4.0,
+                    blind: vec![],
+                    street: true,
+                }),
+                Box::new(KernelBa),
+            );
+            let run = drive(&mut f, OUTPUTS, &inputs(60), true).unwrap();
+            let kfs = final_keyframes(&run);
+            assert!(kfs.len() >= 12, "{mm} {di}: {} keyframes", kfs.len());
+            let est: Vec<Vector3<f64>> = kfs.values().map(|p| Vector3::from(p.t)).collect();
+            let gt: Vec<Vector3<f64>> = kfs
+                .keys()
+                .map(|&f| crate::tracking::synthetic::street_wc(f).trans())
+                .collect();
+            // 47 units of driving: exact targets must give a near-exact path.
+            let (rmse, _) = ate_sim3(&est, &gt);
+            assert!(rmse < 0.01, "{mm} {di} huber {huber}: ATE {rmse}");
+        }
+    }
+
+    /// The prediction params are checked by name when the actor is built.
+    #[test]
+    fn unknown_prediction_rules_are_refused() {
+        let ctx = BuildCtx::default();
+        for (key, bad) in [
+            ("motion_model", "\"ballistic\""),
+            ("depth_init", "\"zero\""),
+            ("rotation_prior", "\"imu\""),
+            ("huber", "-1.0"),
+        ] {
+            let table: toml::Table = toml::from_str(&format!("{key} = {bad}")).unwrap();
+            let err = Frontend::build(&table, &ctx).err().expect("refused");
+            assert_eq!(err.key.as_deref(), Some(key), "{err:?}");
+        }
+    }
+
     #[test]
     fn kernel_ba_recovers_the_trajectory_too() {
         let mut f = Frontend::with_parts(
@@ -1501,6 +1828,7 @@ mod tests {
                 speed: 1.0,
                 clamp: 4.0,
                 blind: vec![],
+                street: false,
             }),
             Box::new(KernelBa),
         );

@@ -12,7 +12,8 @@ use super::se3::Se3;
 #[derive(Debug, Default)]
 pub struct KernelBa;
 
-fn to_geom(p: &Se3) -> Result<hislam_geom::Se3, BaError> {
+/// The frontend's pose as a `hislam_geom` pose (a unit quaternion is required).
+pub(crate) fn to_geom(p: &Se3) -> Result<hislam_geom::Se3, BaError> {
     let d = [p.t[0], p.t[1], p.t[2], p.q[0], p.q[1], p.q[2], p.q[3]];
     hislam_geom::Se3::from_data(&d).ok_or_else(|| BaError::Shape(format!("invalid pose {p:?}")))
 }
@@ -87,6 +88,7 @@ impl BundleAdjuster for KernelBa {
             lambda: params.lambda,
             weight_scale: params.weight_scale,
             disp_min: params.min_disp,
+            huber: params.huber,
             ..BaOptions::default()
         };
         let st = ba_step(&mut kp, &opts).map_err(|e| BaError::Shape(e.to_string()))?;

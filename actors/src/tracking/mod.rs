@@ -13,6 +13,7 @@
 
 pub mod ba;
 pub mod ba_actor;
+pub mod bootstrap;
 pub mod classical;
 pub mod filler;
 pub mod flow;
@@ -21,6 +22,7 @@ pub mod graph;
 pub mod kernel_ba;
 pub mod motion_filter;
 pub mod operator;
+pub mod predict;
 pub mod quality;
 pub mod robust;
 pub mod se3;

@@ -59,6 +59,12 @@ pub struct MotionFilterParams {
     /// keyframe, the latest becomes a keyframe anyway (re-anchoring after lost tracking); the
     /// frontend then relocalises it against its last good keyframe or drops it.
     pub reanchor_after: usize,
+    /// A usable frame whose LK matches cover less than this fraction of the coarse grid becomes
+    /// a keyframe even when its mean flow is below `thresh`: the mean only counts the pixels that
+    /// still match, and under forward motion the fast-moving ones (the near road, the image
+    /// border) stop matching first, so the mean stays small while the view has changed a lot.
+    /// A fraction of the image, so it transfers across cameras (0 disables it).
+    pub min_overlap: f64,
 }
 
 impl Default for MotionFilterParams {
@@ -77,6 +83,7 @@ impl Default for MotionFilterParams {
             max_sharpness: 8.0,
             min_matched: 0.01,
             reanchor_after: 2,
+            min_overlap: 0.0,
         }
     }
 }
@@ -665,12 +672,14 @@ impl Actor for MotionFilter {
             None
         };
         let mut reanchor = false;
+        let mut overlap = 1.0;
         let m = match (&self.st.reference, why) {
             (_, Some(_)) => 0.0,
             (None, None) => f64::INFINITY,
             (Some(r), None) => {
                 let (m, cnt) = mean_flow(r, &g, self.p.levels, self.p.iters, self.p.radius);
                 let matched = cnt as f64 / (g.w * g.h).max(1) as f64;
+                overlap = matched;
                 if matched < self.p.min_matched {
                     why = Some(Unusable::Unmatched);
                     // Consecutive frames that agree with each other but not with the reference:
@@ -723,7 +732,7 @@ impl Actor for MotionFilter {
                 self.st.reference_frame
             ));
         }
-        if m > th || reanchor {
+        if m > th || reanchor || overlap < self.p.min_overlap {
             ctx.emit("keyframes", &msg.meta, Payload::Frame(Arc::clone(frame)))?;
             self.st.reference = Some(g);
             self.st.reference_frame = msg.meta.frame;

@@ -69,15 +69,43 @@ pub fn frame_msg(k: u64) -> Message {
 }
 
 /// Depth (camera z) of the room along the ray `dir_c` (z = 1) from camera pose `wc`.
-fn depth(wc: &Se3, dir_c: &Vector3<f64>) -> f64 {
+/// Street scene for forward motion (camera y axis down): the road 1.6 below the camera, house
+/// fronts 5 to either side, a canopy 6 above, the street's end 300 ahead.
+const STREET_LO: [f64; 3] = [-5.0, -6.0, -20.0];
+const STREET_HI: [f64; 3] = [5.0, 1.6, 300.0];
+
+/// Camera-to-world pose of frame `k` driving down the street: 0.8 units per frame along +z with
+/// a slow lateral weave and a yaw of up to ±0.2 rad (a gentle S-bend), slight pitch jitter.
+pub fn street_wc(k: u64) -> Se3 {
+    let t = k as f64;
+    let c = Vector3::new(1.5 * (0.05 * t).sin(), 0.05 * (0.3 * t).sin(), 0.8 * t);
+    let r = UnitQuaternion::from_euler_angles(0.01 * (0.4 * t).sin(), 0.2 * (0.05 * t).sin(), 0.0);
+    Se3::from_parts(&r, &c)
+}
+
+/// The true camera-to-world pose of frame `k` in the oracle's scene.
+pub fn scene_wc(k: u64, speed: f64, street: bool) -> Se3 {
+    if street {
+        street_wc(k)
+    } else {
+        true_wc(k, speed)
+    }
+}
+
+fn depth(wc: &Se3, dir_c: &Vector3<f64>, street: bool) -> f64 {
+    let (lo, hi) = if street {
+        (STREET_LO, STREET_HI)
+    } else {
+        (LO, HI)
+    };
     let o = wc.trans();
     let d: Vector3<f64> = wc.rot_mat() * dir_c;
     let mut t = f64::INFINITY;
     for a in 0..3 {
         if d[a] > 1e-12 {
-            t = t.min((HI[a] - o[a]) / d[a]);
+            t = t.min((hi[a] - o[a]) / d[a]);
         } else if d[a] < -1e-12 {
-            t = t.min((LO[a] - o[a]) / d[a]);
+            t = t.min((lo[a] - o[a]) / d[a]);
         }
     }
     t
@@ -90,6 +118,8 @@ pub struct Oracle {
     pub clamp: f32,
     /// Frames whose edges get zero weight (simulated textureless frames).
     pub blind: Vec<u64>,
+    /// The street scene and trajectory ([`street_wc`]) instead of the box room.
+    pub street: bool,
 }
 
 impl Correspondence for Oracle {
@@ -98,15 +128,15 @@ impl Correspondence for Oracle {
         let hw = c.h * c.w;
         for (e, &(i, j)) in c.edges.iter().enumerate() {
             let (fi, fj) = (kfs[i].frame, kfs[j].frame);
-            let wci = true_wc(fi, self.speed);
-            let cwj = true_wc(fj, self.speed).inverse();
+            let wci = scene_wc(fi, self.speed, self.street);
+            let cwj = scene_wc(fj, self.speed, self.street).inverse();
             let blind = self.blind.contains(&fi) || self.blind.contains(&fj);
             let rot: Matrix3<f64> = Matrix3::identity();
             for k in 0..hw {
                 let o = (e * hw + k) * 2;
                 let (u, v) = ((k % c.w) as f64, (k / c.w) as f64);
                 let dir = rot * Vector3::new((u - cx) / fx, (v - cy) / fy, 1.0);
-                let z = depth(&wci, &dir);
+                let z = depth(&wci, &dir, self.street);
                 let xj = cwj.act(&wci.act(&(dir * z)));
                 let (pu, pv) = (fx * xj.x / xj.z + cx, fy * xj.y / xj.z + cy);
                 let inside = xj.z > 0.05

@@ -16,9 +16,9 @@ mod solve;
 pub use distance::{frame_distance, frame_distance_directed};
 pub use reproject::{
     EdgeGeometry, MIN_DEPTH, PixelJacobian, Sim3PixelJacobian, induced_coords, pixel_jacobian,
-    sim3_pixel_jacobian,
+    sim3_pixel_jacobian, warp_inverse_depth,
 };
-pub use solve::{Linearization, SourceBlock, cholesky_solve, linearize};
+pub use solve::{Linearization, SourceBlock, cholesky_solve, huber_weight, linearize};
 
 use hislam_geom::{Se3, Vec6};
 
@@ -105,6 +105,11 @@ pub struct BaOptions {
     pub weight_scale: f64,
     /// Lower bound on inverse depth after each update (spec: 0.001).
     pub disp_min: f32,
+    /// Huber threshold on each pixel's reprojection residual (coarse px): residuals beyond it
+    /// are down-weighted by `huber / |r|` (iteratively reweighted least squares), so that wrong
+    /// matches the flow operator is confident about cannot pull the poses. `0`: plain least
+    /// squares, as the reference (whose learned weights are calibrated).
+    pub huber: f64,
     /// Optional upper bound on inverse depth (spec: 10 after PGBA; none in local BA).
     pub disp_max: Option<f32>,
     /// Motion-only: depths are fixed, only poses move (trajectory filler).
@@ -124,6 +129,7 @@ impl Default for BaOptions {
             lambda: 1e-4,
             weight_scale: 0.001,
             disp_min: 0.001,
+            huber: 0.0,
             disp_max: None,
             motion_only: false,
             compat_skip_first_pose_backsub: false,
@@ -324,8 +330,14 @@ pub fn ba_step(problem: &mut BaProblem, opts: &BaOptions) -> Result<BaStats, BaE
     let t1 = opts.t1.unwrap_or(problem.poses.len());
     let mut stats = BaStats::default();
     for it in 0..opts.iterations {
-        let lin =
-            solve::linearize_unchecked(problem, opts.t0, t1, opts.weight_scale, opts.motion_only);
+        let lin = solve::linearize_unchecked(
+            problem,
+            opts.t0,
+            t1,
+            opts.weight_scale,
+            opts.huber,
+            opts.motion_only,
+        );
         if it == 0 {
             stats.initial_cost = lin.cost;
         }

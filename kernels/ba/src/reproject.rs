@@ -234,3 +234,160 @@ pub fn sim3_pixel_jacobian(
         jd,
     })
 }
+
+/// Keyframe `i`'s inverse depth carried into camera `j` (the initial depth of a new keyframe,
+/// predicted at `T_j`, from its predecessor `i`): every coarse pixel of `i` with inverse depth
+/// `d > 0` is moved by `G_ij` and lands on the nearest coarse pixel of `j` with inverse depth
+/// `d / z'` (`z'` the homogeneous depth `x'_z` of [`EdgeGeometry::transform`], so `1 / depth` in
+/// camera j, same world units); where several land on one pixel the nearest point (largest inverse
+/// depth) wins. Points behind camera j (`x'_z ≤ 0`) are dropped. Pixels of `j` that receive no
+/// point are filled by rounds of the mean of their already-filled 8-neighbours (each round reads
+/// the previous round only, so the result does not depend on the scan order); pixels that no round
+/// reaches (nothing landed at all) get `fallback`. Returns the fraction of `j`'s pixels that a point
+/// landed on.
+///
+/// Inverse depths are in `1 / world units`; `k` and the grid are the coarse grid's (`h * w` pixels,
+/// row-major); `out` has `h * w` values.
+pub fn warp_inverse_depth(
+    g: &EdgeGeometry,
+    k: &Intrinsics,
+    h: usize,
+    w: usize,
+    disp_i: &[f32],
+    fallback: f32,
+    out: &mut [f32],
+) -> f64 {
+    let hw = h * w;
+    out[..hw].fill(0.0);
+    let mut hit = 0usize;
+    for y in 0..h {
+        for x in 0..w {
+            let d = disp_i[y * w + x] as f64;
+            if !(d.is_finite() && d > 0.0) {
+                continue;
+            }
+            let p = g.transform(k, x as f64, y as f64, d);
+            if p[2].is_nan() || p[2] <= 1e-9 {
+                continue;
+            }
+            let uv = project(k, &p);
+            let (u, v) = (uv[0].round(), uv[1].round());
+            if !(u >= 0.0 && v >= 0.0 && u < w as f64 && v < h as f64) {
+                continue;
+            }
+            let q = v as usize * w + u as usize;
+            let dj = (d / p[2]) as f32;
+            if dj.is_finite() {
+                if out[q] == 0.0 {
+                    hit += 1;
+                }
+                out[q] = out[q].max(dj);
+            }
+        }
+    }
+    if hit == 0 {
+        out[..hw].fill(fallback);
+        return 0.0;
+    }
+    let mut filled: Vec<bool> = out[..hw].iter().map(|&v| v > 0.0).collect();
+    let mut left = hw - hit;
+    while left > 0 {
+        let (prev, prev_filled) = (out[..hw].to_vec(), filled.clone());
+        for y in 0..h {
+            for x in 0..w {
+                let q = y * w + x;
+                if prev_filled[q] {
+                    continue;
+                }
+                let (mut s, mut n) = (0.0f64, 0u32);
+                for (dx, dy) in [
+                    (-1, -1),
+                    (0, -1),
+                    (1, -1),
+                    (-1, 0),
+                    (1, 0),
+                    (-1, 1),
+                    (0, 1),
+                    (1, 1),
+                ] {
+                    let (xx, yy) = (x as isize + dx, y as isize + dy);
+                    if xx < 0 || yy < 0 || xx >= w as isize || yy >= h as isize {
+                        continue;
+                    }
+                    let r = yy as usize * w + xx as usize;
+                    if prev_filled[r] {
+                        s += prev[r] as f64;
+                        n += 1;
+                    }
+                }
+                if n > 0 {
+                    out[q] = (s / n as f64) as f32;
+                    filled[q] = true;
+                    left -= 1;
+                }
+            }
+        }
+    }
+    hit as f64 / hw as f64
+}
+
+#[cfg(test)]
+mod warp_tests {
+    use super::*;
+    use hislam_geom::{Se3, Vec3};
+    use nalgebra::UnitQuaternion;
+
+    const K: Intrinsics = Intrinsics {
+        fx: 30.0,
+        fy: 30.0,
+        cx: 19.5,
+        cy: 14.5,
+    };
+
+    /// A fronto-parallel wall at depth 4 seen from camera i, camera j 1 unit closer: every pixel
+    /// of j that sees the wall has inverse depth 1/3, the warp fills the rest from neighbours.
+    #[test]
+    fn forward_motion_towards_a_wall() {
+        let (h, w) = (30, 40);
+        let disp = vec![0.25f32; h * w];
+        let ti = Se3::identity();
+        // T_cw of j: the camera moved +1 along its z axis, so world points are 1 closer.
+        let tj = Se3::new(UnitQuaternion::identity(), Vec3::new(0.0, 0.0, -1.0));
+        let g = EdgeGeometry::new(&ti, &tj);
+        let mut out = vec![0.0; h * w];
+        let hit = warp_inverse_depth(&g, &K, h, w, &disp, 9.0, &mut out);
+        // Magnification 4/3: the wall points spread over the whole image with gaps between them.
+        assert!(hit > 0.4 && hit < 0.8, "hit fraction {hit}");
+        for v in &out {
+            assert!((v - 1.0 / 3.0).abs() < 1e-5, "{v}");
+        }
+    }
+
+    /// Identity motion copies, the nearest point wins where two land on one pixel, and a warp
+    /// where every point lands behind camera j gives the fallback.
+    #[test]
+    fn nearest_point_wins_and_fallback() {
+        let (h, w) = (30, 40);
+        let ti = Se3::identity();
+        let g = EdgeGeometry::new(&ti, &ti);
+        // Identity motion: the warp is a copy.
+        let disp: Vec<f32> = (0..h * w).map(|q| 0.1 + (q % 7) as f32 * 0.05).collect();
+        let mut out = vec![0.0; h * w];
+        assert_eq!(warp_inverse_depth(&g, &K, h, w, &disp, 9.0, &mut out), 1.0);
+        assert_eq!(out, disp);
+        // Far behind: every point lands behind camera j.
+        let tj = Se3::new(UnitQuaternion::identity(), Vec3::new(0.0, 0.0, -100.0));
+        let g = EdgeGeometry::new(&ti, &tj);
+        let hit = warp_inverse_depth(&g, &K, h, w, &vec![0.5; h * w], 9.0, &mut out);
+        assert_eq!(hit, 0.0);
+        assert!(out.iter().all(|&v| v == 9.0));
+        // A sideways shift: near points move further and cover far ones.
+        // (u' = u + d: a point of inverse depth 1 moves one pixel, one of 0.2 stays.)
+        let tj = Se3::new(UnitQuaternion::identity(), Vec3::new(1.0 / 30.0, 0.0, 0.0));
+        let g = EdgeGeometry::new(&ti, &tj);
+        let mut disp = vec![0.2f32; h * w];
+        disp[5 * w + 10] = 1.0; // lands on (11, 5), as does the far point of (11, 5)
+        warp_inverse_depth(&g, &K, h, w, &disp, 9.0, &mut out);
+        assert_eq!(out[5 * w + 11], 1.0);
+    }
+}

@@ -73,7 +73,26 @@ pub fn linearize(
         ..Default::default()
     };
     p.validate(&opts)?;
-    Ok(linearize_unchecked(p, t0, t1, weight_scale, motion_only))
+    Ok(linearize_unchecked(
+        p,
+        t0,
+        t1,
+        weight_scale,
+        0.0,
+        motion_only,
+    ))
+}
+
+/// Huber IRLS weight of a pixel's reprojection residual `r` (coarse px, the norm over both
+/// coordinates): 1 up to `delta`, `delta / |r|` beyond (`delta <= 0`: always 1).
+#[inline(always)]
+pub fn huber_weight(delta: f64, r: [f64; 2]) -> f64 {
+    if delta > 0.0 {
+        let n = (r[0] * r[0] + r[1] * r[1]).sqrt();
+        if n > delta { delta / n } else { 1.0 }
+    } else {
+        1.0
+    }
 }
 
 /// [`linearize`] without the input checks (the caller has validated `p` for this range).
@@ -82,6 +101,7 @@ pub(crate) fn linearize_unchecked(
     t0: usize,
     t1: usize,
     weight_scale: f64,
+    huber: f64,
     motion_only: bool,
 ) -> Linearization {
     let hw = p.h * p.w;
@@ -168,8 +188,9 @@ pub(crate) fn linearize_unchecked(
                 };
                 lin.valid_pixels += 1;
                 let mut ejp = [0.0f64; 6];
+                let rw = huber_weight(huber, [t[0] as f64 - jac.uv[0], t[1] as f64 - jac.uv[1]]);
                 for cc in 0..2 {
-                    let om = weight_scale * w[cc].max(0.0) as f64;
+                    let om = rw * weight_scale * w[cc].max(0.0) as f64;
                     if om <= 0.0 {
                         continue;
                     }

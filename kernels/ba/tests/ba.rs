@@ -600,3 +600,52 @@ fn linearize_checks_its_input() {
         Err(BaError::PixelCount { what: "weight", .. })
     ));
 }
+
+/// The Huber weight: 1 inside the threshold, `delta / |r|` outside, 1 when turned off.
+#[test]
+fn huber_weight_down_weights_large_residuals() {
+    assert_eq!(hislam_ba::huber_weight(0.5, [0.3, 0.4]), 1.0);
+    assert!((hislam_ba::huber_weight(0.5, [3.0, 4.0]) - 0.1).abs() < 1e-12);
+    assert_eq!(hislam_ba::huber_weight(0.0, [30.0, 40.0]), 1.0);
+}
+
+/// Confident wrong matches: a fifth of the targets of every edge displaced by 3 coarse px, with
+/// full weight (what a classical operator does on repeated texture). Least squares bends the poses
+/// towards them; the Huber loss (0.5 px) keeps them close to the truth.
+#[test]
+fn huber_loss_resists_confident_outliers() {
+    let (n, h, w) = (6, 12, 16);
+    let (mut p, gt, _) = small_problem(21, n, h, w, 0.0);
+    let mut r = ChaCha8Rng::seed_from_u64(22);
+    for e in &mut p.edges {
+        for (t, wt) in e.target.iter_mut().zip(e.weight.iter_mut()) {
+            if r.random_range(0.0..1.0) < 0.2 {
+                let a: f64 = r.random_range(0.0..std::f64::consts::TAU);
+                t[0] += (3.0 * a.cos()) as f32;
+                t[1] += (3.0 * a.sin()) as f32;
+                *wt = [1.0, 1.0];
+            }
+        }
+    }
+    perturb(&mut p, 23, 2, 0.02, 0.02, 0.1);
+    let pose_error = |huber: f64| {
+        let mut q = p.clone();
+        let opts = BaOptions {
+            t0: 2,
+            iterations: 4,
+            huber,
+            ..Default::default()
+        };
+        for _ in 0..8 {
+            ba_step(&mut q, &opts).expect("valid");
+        }
+        (2..n)
+            .map(|k| (gt[k].inverse() * q.poses[k]).log().norm())
+            .fold(0.0f64, f64::max)
+    };
+    let (ls, hub) = (pose_error(0.0), pose_error(0.5));
+    assert!(
+        hub < 0.5 * ls,
+        "worst pose error: least squares {ls}, Huber {hub}"
+    );
+}

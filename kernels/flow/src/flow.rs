@@ -983,7 +983,54 @@ fn model_zncc(
 /// reference's identity start cannot handle at strong roll (TUM fr1/rpy at gap 4); the search makes
 /// the start of the per-pixel matcher follow the rotation. Deterministic (fixed candidate order,
 /// ties keep the earlier candidate).
+/// The global rigid image motion from `a` to `b` (same size): the roll `angle` (radians,
+/// positive turns `+x` towards `+y`) about the coarse image centre and the `shift` (coarse px) of
+/// the model `c ↦ R (c - centre) + centre + shift` that best aligns `b` with `a` (ZNCC over the
+/// overlap; roll within ±15°, shift within ±`radius` coarse px, clamped to 0..=32; searched at
+/// 1/16, refined at 1/8 resolution). The first stage of [`flow_between`]; also the frontend's
+/// rotation prediction. Ties keep no motion.
+pub fn global_motion(a: &Pyramid, b: &Pyramid, radius: i32) -> Result<(f32, [f32; 2]), FlowError> {
+    if a.width() != b.width() || a.height() != b.height() {
+        return Err(FlowError::SizeMismatch(
+            a.width(),
+            a.height(),
+            b.width(),
+            b.height(),
+        ));
+    }
+    Ok(global_model(a, b, radius.clamp(0, 32)))
+}
+
 fn global_model(a: &Pyramid, b: &Pyramid, rad: i32) -> (f32, [f32; 2]) {
+    let f = global_fit(a, b, rad, &[1.0], &GLOBAL_ANGLES_DEG);
+    (f.angle, f.shift)
+}
+
+/// The best global similarity image model of [`global_fit`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GlobalFit {
+    /// Roll about the coarse image centre, radians (positive turns `+x` towards `+y`).
+    pub angle: f32,
+    /// Magnification about the centre (> 1: `b` sees the scene larger, as after moving forward).
+    pub scale: f32,
+    /// Shift of the centre, coarse px.
+    pub shift: [f32; 2],
+    /// ZNCC of the model over the overlap at 1/8 resolution, and of the identity model.
+    pub zncc: f32,
+    pub zncc_identity: f32,
+}
+
+/// Global similarity image model `c ↦ s R (c - centre) + centre + shift` from `a` to `b`: roll
+/// within ±15°, magnification `s` from `scales`, shift within ±`rad` coarse px, best ZNCC at 1/16
+/// then refined at 1/8 resolution (see [`global_motion`]). Rolls come from `angles_deg`
+/// (degrees), refined by ±1.5° unless the list is just `[0]`.
+pub fn global_fit(
+    a: &Pyramid,
+    b: &Pyramid,
+    rad: i32,
+    scales: &[f32],
+    angles_deg: &[f32],
+) -> GlobalFit {
     let k5 = [1.0 / 16.0, 4.0 / 16.0, 6.0 / 16.0, 4.0 / 16.0, 1.0 / 16.0];
     let a4 = crate::image::separable(&a.levels[3].img, &k5, 2);
     let b4 = crate::image::separable(&b.levels[3].img, &k5, 2);
@@ -999,62 +1046,66 @@ fn global_model(a: &Pyramid, b: &Pyramid, rad: i32) -> (f32, [f32; 2]) {
         .chain((-r4..=r4).filter(|&d| d != 0))
         .collect();
     let (wm, hm) = (w4 as f32 - 1.0, h4 as f32 - 1.0);
-    for &deg in &GLOBAL_ANGLES_DEG {
-        let th = deg.to_radians();
-        let (cs, sn) = (th.cos(), th.sin());
-        for (k, v) in bt.iter_mut().enumerate() {
-            let (x, y) = ((k % w4) as f32 - ctr4[0], (k / w4) as f32 - ctr4[1]);
-            let (bx, by) = (cs * x - sn * y + ctr4[0], sn * x + cs * y + ctr4[1]);
-            *v = if bx >= 0.0 && by >= 0.0 && bx <= wm && by <= hm {
-                b4.sample(bx, by)
-            } else {
-                f32::NAN
-            };
-        }
-        for &dy in &shifts {
-            for &dx in &shifts {
-                let (mut sa, mut sb, mut saa, mut sbb, mut sab, mut n) =
-                    (0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32, 0usize);
-                let mut total = 0usize;
-                for y in (0..h4).step_by(2) {
-                    let yb = y as i32 + dy;
-                    let row_a = &a4.data[y * w4..(y + 1) * w4];
-                    for x in (0..w4).step_by(2) {
-                        total += 1;
-                        let xb = x as i32 + dx;
-                        if yb < 0 || xb < 0 || yb >= h4 as i32 || xb >= w4 as i32 {
-                            continue;
+    let mut best_scale = 1.0f32;
+    for &sc in scales {
+        for &deg in angles_deg {
+            let th = deg.to_radians();
+            let (cs, sn) = (sc * th.cos(), sc * th.sin());
+            for (k, v) in bt.iter_mut().enumerate() {
+                let (x, y) = ((k % w4) as f32 - ctr4[0], (k / w4) as f32 - ctr4[1]);
+                let (bx, by) = (cs * x - sn * y + ctr4[0], sn * x + cs * y + ctr4[1]);
+                *v = if bx >= 0.0 && by >= 0.0 && bx <= wm && by <= hm {
+                    b4.sample(bx, by)
+                } else {
+                    f32::NAN
+                };
+            }
+            for &dy in &shifts {
+                for &dx in &shifts {
+                    let (mut sa, mut sb, mut saa, mut sbb, mut sab, mut n) =
+                        (0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32, 0usize);
+                    let mut total = 0usize;
+                    for y in (0..h4).step_by(2) {
+                        let yb = y as i32 + dy;
+                        let row_a = &a4.data[y * w4..(y + 1) * w4];
+                        for x in (0..w4).step_by(2) {
+                            total += 1;
+                            let xb = x as i32 + dx;
+                            if yb < 0 || xb < 0 || yb >= h4 as i32 || xb >= w4 as i32 {
+                                continue;
+                            }
+                            let vb = bt[yb as usize * w4 + xb as usize];
+                            if vb.is_nan() {
+                                continue;
+                            }
+                            let va = row_a[x];
+                            sa += va;
+                            sb += vb;
+                            saa += va * va;
+                            sbb += vb * vb;
+                            sab += va * vb;
+                            n += 1;
                         }
-                        let vb = bt[yb as usize * w4 + xb as usize];
-                        if vb.is_nan() {
-                            continue;
-                        }
-                        let va = row_a[x];
-                        sa += va;
-                        sb += vb;
-                        saa += va * va;
-                        sbb += vb * vb;
-                        sab += va * vb;
-                        n += 1;
                     }
-                }
-                if n * 2 < total || n == 0 {
-                    continue;
-                }
-                let nf = n as f32;
-                let (va, vb) = (saa - sa * sa / nf, sbb - sb * sb / nf);
-                if va <= 0.0 || vb <= 0.0 {
-                    continue;
-                }
-                let z = (sab - sa * sb / nf) / (va * vb).sqrt();
-                if z > best.2 {
-                    // t = R s, in level-3 px.
-                    let (sx, sy) = (dx as f32, dy as f32);
-                    best = (
-                        th,
-                        [2.0 * (cs * sx - sn * sy), 2.0 * (sn * sx + cs * sy)],
-                        z,
-                    );
+                    if n * 2 < total || n == 0 {
+                        continue;
+                    }
+                    let nf = n as f32;
+                    let (va, vb) = (saa - sa * sa / nf, sbb - sb * sb / nf);
+                    if va <= 0.0 || vb <= 0.0 {
+                        continue;
+                    }
+                    let z = (sab - sa * sb / nf) / (va * vb).sqrt();
+                    if z > best.2 {
+                        // t = s R shift, in level-3 px.
+                        let (sx, sy) = (dx as f32, dy as f32);
+                        best = (
+                            th,
+                            [2.0 * (cs * sx - sn * sy), 2.0 * (sn * sx + cs * sy)],
+                            z,
+                        );
+                        best_scale = sc;
+                    }
                 }
             }
         }
@@ -1074,9 +1125,16 @@ fn global_model(a: &Pyramid, b: &Pyramid, rad: i32) -> (f32, [f32; 2]) {
     let (th0, t0) = (best.0, [best.1[0].round(), best.1[1].round()]);
     let mut best3 = (th0, t0, f32::NEG_INFINITY);
     let step = 1.5f32.to_radians();
-    for dth in [0.0, -step, step] {
+    let zncc_identity =
+        model_zncc(&pts3, &pa3, l3b, ctr3, 1.0, 0.0, 0.0, 0.0).unwrap_or(f32::NEG_INFINITY);
+    let roll_steps: &[f32] = if angles_deg == [0.0] {
+        &[0.0]
+    } else {
+        &[0.0, -step, step]
+    };
+    for &dth in roll_steps {
         let th = th0 + dth;
-        let (cs, sn) = (th.cos(), th.sin());
+        let (cs, sn) = (best_scale * th.cos(), best_scale * th.sin());
         for dy in [0.0, -1.0, 1.0] {
             for dx in [0.0, -1.0, 1.0] {
                 let (tx, ty) = (t0[0] + dx, t0[1] + dy);
@@ -1088,7 +1146,13 @@ fn global_model(a: &Pyramid, b: &Pyramid, rad: i32) -> (f32, [f32; 2]) {
             }
         }
     }
-    (best3.0, best3.1)
+    GlobalFit {
+        angle: best3.0,
+        scale: best_scale,
+        shift: best3.1,
+        zncc: best3.2,
+        zncc_identity,
+    }
 }
 
 /// Parameters of the depth damping of spec §5.6 step 6.

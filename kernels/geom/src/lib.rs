@@ -11,6 +11,7 @@
 //! TUM files store camera→world (`T_wc`).
 
 pub mod ate;
+pub mod epipolar;
 pub mod se3;
 pub mod sim3;
 pub mod so3;
@@ -18,6 +19,7 @@ pub mod tum;
 pub mod umeyama;
 
 pub use ate::{Align, AteError, AteReport, EvalError, associate, evaluate, evaluate_tum};
+pub use epipolar::{TwoView, TwoViewModel, TwoViewParams, relative_pose};
 pub use se3::Se3;
 pub use sim3::Sim3;
 pub use tum::{StampedPose, TumError};
