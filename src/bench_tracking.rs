@@ -4,16 +4,24 @@
 //! time), the time inside each actor, frames posed / lost, and whether the trajectories of the
 //! repeated runs are bit-identical. The weights-free baseline DSO (`shared/tools/dso/dso.sh`) runs
 //! the same number of times in the same invocation, evaluated by the same ATE code.
+//!
+//! `--all` benches every dataset folder of `--data`, the `--input` ones and the made variants of
+//! fr1/rpy (`bench_variants`), gives DSO a TUM-style copy of the folders `dso.sh` cannot read
+//! (KITTI, Replica), and ends with one markdown table (also in `--json`); `--only` picks rows.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
 
 use anyhow::{Context, anyhow, bail};
+use hislam_actors::source::Layout;
 use hislam_geom::{Align, AteReport, ate::DEFAULT_MAX_DT};
 use hislam_runtime::exec::{self, ExecutorKind, RunReport};
+use hislam_runtime::graph::{self, Graph};
 use hislam_runtime::{BuildCtx, Registry, replay};
 use serde_json::{Value, json};
+
+use crate::bench_variants::{self, Variant};
 
 /// Options of `hislam bench tracking`.
 #[derive(clap::Args, Debug, Clone)]
@@ -40,6 +48,21 @@ pub struct TrackingArgs {
     /// Scratch folder for the runs' outputs (default: a folder under the system temp dir).
     #[arg(long)]
     pub scratch: Option<PathBuf>,
+    /// Every dataset folder in --data (and each --input), plus the made variants of TUM fr1/rpy
+    /// (10 Hz, grey, dark, exposure; docs/datasets.md), and one table at the end.
+    #[arg(long)]
+    pub all: bool,
+    /// Only these sequences (comma-separated names as the table shows them, e.g.
+    /// `kitti_snippet_1,tum_fr1_rpy_grey`).
+    #[arg(long, value_delimiter = ',')]
+    pub only: Vec<String>,
+    /// Cache of the made inputs (fr1/rpy variants, TUM-style copies for DSO), reused by later
+    /// runs (default: hislam-bench-made under the system temp dir).
+    #[arg(long)]
+    pub variants_dir: Option<PathBuf>,
+    /// Only make the inputs (variants, TUM-style copies for DSO), print where they are and stop.
+    #[arg(long)]
+    pub prepare_only: bool,
 }
 
 /// One hislam run of the graph on one input.
@@ -54,6 +77,9 @@ pub struct GraphRun {
     pub poses: usize,
     /// Warnings of all actors, prefixed with the actor id.
     pub warnings: Vec<String>,
+    /// Keyframes the frontend kept (active at the end of the run), from the `sink.keyframes` the
+    /// bench adds to the graph; None when the graph has no `tracking.frontend` to attach it to.
+    pub keyframes: Option<usize>,
 }
 
 impl GraphRun {
@@ -96,6 +122,38 @@ pub fn ate_files(gt: &Path, est: &Path) -> Result<AteReport, String> {
     .map_err(|e| e.to_string())
 }
 
+/// Id and output file of the `sink.keyframes` the bench adds to the graph.
+const KF_SINK: &str = "bench_keyframes";
+const KF_FILE: &str = "bench-keyframes.txt";
+
+/// The graph with a `sink.keyframes` on the frontend's `keyframes` output (the frontend
+/// re-emits changed estimates and withdraws removed keyframes; the sink keeps the final set),
+/// or the graph unchanged (false) when it has no `tracking.frontend` or the addition is refused.
+/// The sink only consumes: no other actor's inputs change.
+fn with_keyframe_sink(g: Graph, reg: &Registry) -> (Graph, bool) {
+    let Some(fe) = g.actors.iter().find(|a| {
+        a.type_name == "tracking.frontend"
+            && a.factory.outputs.iter().any(|p| p.name == "keyframes")
+    }) else {
+        return (g, false);
+    };
+    let text = format!(
+        "{}\n\n# Added by `hislam bench tracking`: the keyframes the frontend kept.\n\
+         [[actor]]\nid = \"{KF_SINK}\"\ntype = \"sink.keyframes\"\nparams = {{ path = \"{KF_FILE}\" }}\n\n\
+         [[edge]]\nfrom = \"{}.keyframes\"\nto = \"{KF_SINK}.keyframes\"\nqueue = 1024\n",
+        g.text, fe.id
+    );
+    match graph::load_str(&g.file, &g.dir, &text, reg) {
+        Ok(g2) => (g2, true),
+        Err(_) => (g, false),
+    }
+}
+
+/// Keyframes listed in a `sink.keyframes` file (one line per keyframe, `#` comments).
+fn count_keyframes(path: &Path) -> Option<usize> {
+    std::fs::read_to_string(path).ok().map(|t| count_poses(&t))
+}
+
 /// Runs `graph` on `input` (dataset folder or .mcap recording) in this process with the threaded
 /// executor, writes `out/summary.json` and the sinks' files, and evaluates the trajectory.
 pub fn run_graph(
@@ -104,7 +162,7 @@ pub fn run_graph(
     input: &Path,
     out: &Path,
 ) -> anyhow::Result<GraphRun> {
-    let g = crate::load_graph(graph, reg)?;
+    let (g, kf_sink) = with_keyframe_sink(crate::load_graph(graph, reg)?, reg);
     let seed = g.seed;
     let _ = std::fs::remove_dir_all(out);
     std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
@@ -156,6 +214,11 @@ pub fn run_graph(
         ate,
         warnings,
         report,
+        keyframes: if kf_sink {
+            count_keyframes(&out.join(KF_FILE))
+        } else {
+            None
+        },
     })
 }
 
@@ -166,6 +229,9 @@ struct DsoRun {
     posed: usize,
     total: usize,
     wall_s: f64,
+    /// DSO's initialisations and resets (console counts; None when summary.tsv lacks them).
+    inits: Option<u32>,
+    resets: Option<u32>,
     ate: Result<AteReport, String>,
 }
 
@@ -234,6 +300,7 @@ fn run_dso(dir: &Path, ds: &Path, runs: usize, out: &Path) -> anyhow::Result<Vec
         col("total")?,
         col("wall_s")?,
     );
+    let (c_inits, c_resets) = (col("inits").ok(), col("resets").ok());
     let gt = ds.join("groundtruth.txt");
     let mut res = Vec::new();
     for (n, line) in lines.enumerate() {
@@ -266,6 +333,8 @@ fn run_dso(dir: &Path, ds: &Path, runs: usize, out: &Path) -> anyhow::Result<Vec
             posed: get(c_posed)?.trim().parse().unwrap_or(0),
             total: get(c_total)?.trim().parse().unwrap_or(0),
             wall_s: get(c_wall)?.trim().parse().unwrap_or(f64::NAN),
+            inits: c_inits.and_then(|c| f.get(c)?.trim().parse().ok()),
+            resets: c_resets.and_then(|c| f.get(c)?.trim().parse().ok()),
             ate,
         });
     }
@@ -289,136 +358,562 @@ fn ate_json(a: &Result<AteReport, String>) -> Value {
     }
 }
 
+/// One sequence of the bench: its table name, its folder (or recording), and for a made
+/// variant what was done.
+#[derive(Debug, Clone)]
+struct Input {
+    name: String,
+    path: PathBuf,
+    made: Option<String>,
+}
+
+/// What DSO reads for an input: the folder itself (TUM, EuRoC), a TUM-style copy made here
+/// (KITTI, Replica, ...), or nothing (why).
+#[derive(Debug, Clone)]
+enum DsoInput {
+    Direct(PathBuf),
+    Copy(bench_variants::Made),
+    Skip(String),
+}
+
+fn dso_input(input: &Input, made_dir: &Path) -> DsoInput {
+    if crate::is_mcap(&input.path) {
+        return DsoInput::Skip("a recording, not a dataset folder dso.sh could read".into());
+    }
+    match hislam_actors::source::detect(&input.path) {
+        Ok(Layout::Tum) | Ok(Layout::Euroc) => DsoInput::Direct(input.path.clone()),
+        Ok(Layout::Folder) => DsoInput::Skip("an image folder: no ground truth".into()),
+        Ok(_) => match bench_variants::tum_for_dso(&input.path, &input.name, made_dir) {
+            Ok(m) => DsoInput::Copy(m),
+            Err(e) => DsoInput::Skip(format!("no TUM-style copy: {e:#}")),
+        },
+        Err(e) => DsoInput::Skip(format!("not a dataset folder: {e}")),
+    }
+}
+
+/// DSO's result for the table.
+#[derive(Debug, Clone)]
+enum DsoCell {
+    Skipped(String),
+    Failed(String),
+    Runs {
+        /// Median ATE over the runs that finished (`ok`) with an ATE.
+        ate: Option<f64>,
+        crashed: usize,
+        total: usize,
+        /// Medians over the runs that finished.
+        posed: Option<f64>,
+        fps: Option<f64>,
+    },
+}
+
+/// One row of the final table.
+#[derive(Debug, Clone)]
+struct Row {
+    name: String,
+    frames: Option<u64>,
+    /// hislam runs that finished, of the runs made.
+    ok: usize,
+    runs: usize,
+    /// Medians over the finished runs.
+    ate: Option<f64>,
+    posed: Option<f64>,
+    fps: Option<f64>,
+    keyframes: Option<f64>,
+    dso: DsoCell,
+}
+
+impl Row {
+    fn dso_ate(&self) -> Option<f64> {
+        match &self.dso {
+            DsoCell::Runs { ate, .. } => *ate,
+            _ => None,
+        }
+    }
+
+    fn ratio(&self) -> Option<f64> {
+        Some(self.ate? / self.dso_ate()?)
+    }
+
+    fn json(&self) -> Value {
+        let (dso_ate, crashed, total, dso_posed, dso_fps, dso_note) = match &self.dso {
+            DsoCell::Runs {
+                ate,
+                crashed,
+                total,
+                posed,
+                fps,
+            } => (*ate, Some(*crashed), Some(*total), *posed, *fps, None),
+            DsoCell::Skipped(w) => (None, None, None, None, None, Some(format!("skipped: {w}"))),
+            DsoCell::Failed(w) => (None, None, None, None, None, Some(format!("failed: {w}"))),
+        };
+        json!({
+            "name": self.name,
+            "frames": self.frames,
+            "hislam_runs": self.runs,
+            "hislam_finished": self.ok,
+            "hislam_ate_median_m": self.ate,
+            "hislam_posed_median": self.posed,
+            "hislam_frames_per_s_median": self.fps,
+            "keyframes_median": self.keyframes,
+            "dso_ate_median_m": dso_ate,
+            "dso_crashed": crashed,
+            "dso_runs": total,
+            "dso_posed_median": dso_posed,
+            "dso_frames_per_s_median": dso_fps,
+            "dso_note": dso_note,
+            "ate_ratio_hislam_over_dso": self.ratio(),
+        })
+    }
+}
+
+/// Median (mean of the two middle values for an even count); None when empty.
+fn median(v: &[f64]) -> Option<f64> {
+    let mut v: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    Some(if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    })
+}
+
+fn opt(v: Option<f64>, digits: usize) -> String {
+    v.map_or_else(|| "n/a".into(), |x| format!("{x:.digits$}"))
+}
+
+/// The compact markdown table (one row per sequence) and its notes.
+fn table(rows: &[Row], runs: usize) -> String {
+    let mut t = String::from(
+        "| sequence | frames | hislam ATE (m) | DSO ATE (m) | DSO crashed | posed hislam / DSO | frames/s hislam / DSO | keyframes | ATE hislam / DSO |\n\
+         |---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+    );
+    let mut notes = Vec::new();
+    for r in rows {
+        let frames = r.frames.map_or_else(|| "n/a".into(), |f| f.to_string());
+        let mut ate = if r.ok == 0 {
+            "failed".to_string()
+        } else {
+            opt(r.ate, 4)
+        };
+        if r.ok < r.runs && r.ok > 0 {
+            ate.push_str(&format!(" ({}/{} ran)", r.ok, r.runs));
+        }
+        let (dso_ate, crashed, dso_posed, dso_fps) = match &r.dso {
+            DsoCell::Runs {
+                ate,
+                crashed,
+                total,
+                posed,
+                fps,
+            } => (
+                if *crashed == *total {
+                    "n/a (all crashed)".into()
+                } else if ate.is_none() {
+                    notes.push(format!(
+                        "{}: the DSO runs that finished posed too few frames for an ATE (initialisation failed; inits and resets in the run log)",
+                        r.name
+                    ));
+                    "n/a (no poses)".into()
+                } else {
+                    opt(*ate, 4)
+                },
+                format!("{crashed}/{total}"),
+                opt(*posed, 0),
+                opt(*fps, 1),
+            ),
+            DsoCell::Skipped(w) => {
+                notes.push(format!("{}: DSO skipped ({w})", r.name));
+                ("skipped".into(), "-".into(), "-".into(), "-".into())
+            }
+            DsoCell::Failed(w) => {
+                notes.push(format!("{}: DSO did not run ({w})", r.name));
+                ("failed".into(), "-".into(), "-".into(), "-".into())
+            }
+        };
+        t.push_str(&format!(
+            "| {} | {frames} | {ate} | {dso_ate} | {crashed} | {} / {dso_posed} | {} / {dso_fps} | {} | {} |\n",
+            r.name,
+            opt(r.posed, 0),
+            opt(r.fps, 1),
+            opt(r.keyframes, 0),
+            r.ratio().map_or_else(|| "n/a".into(), |x| format!("{x:.2}")),
+        ));
+    }
+    t.push_str(&format!(
+        "\nATE: Sim3-aligned RMSE over all posed frames (hislam_geom, the same code for both), median over \
+         {runs} hislam run(s) and over the DSO runs that finished; posed, frames/s, keyframes: medians; \
+         keyframes: those the hislam frontend kept at the end of the run.\n"
+    ));
+    for n in notes {
+        t.push_str(&format!("- {n}\n"));
+    }
+    t
+}
+
 /// Benches one input: `runs` hislam runs, then DSO when wanted and possible. Prints as it goes
-/// and returns the JSON record.
+/// and returns the JSON record and the table row.
 fn bench_input(
     reg: &Registry,
     args: &TrackingArgs,
-    name: &str,
-    input: &Path,
+    input: &Input,
+    made_dir: &Path,
     scratch: &Path,
-) -> anyhow::Result<Value> {
-    println!("== {name}: {}", input.display());
-    let mut runs = Vec::new();
+) -> anyhow::Result<(Value, Row)> {
+    let name = input.name.as_str();
+    println!("== {name}: {}", input.path.display());
+    if let Some(m) = &input.made {
+        println!("  made by the bench: {m}");
+    }
+    let mut results: Vec<Result<GraphRun, String>> = Vec::new();
     for k in 0..args.runs {
         let out = scratch.join(format!("{name}-run{}", k + 1));
-        let r = run_graph(reg, &args.graph, input, &out)?;
-        println!(
-            "  hislam run {}: {} frames, {} posed, {} lost; Sim3 ATE {}; {:.1} s wall, {:.1} frames/s",
-            k + 1,
-            r.report.frames,
-            r.poses,
-            r.lost(),
-            fmt_ate(&r.ate),
-            r.report.wall.as_secs_f64(),
-            r.fps()
-        );
-        runs.push(r);
-    }
-    let Some(first) = runs.first() else {
-        bail!("--runs must be at least 1");
-    };
-    let identical = runs.iter().all(|r| r.trajectory == first.trajectory);
-    println!(
-        "  trajectories of the {} runs bit-identical: {}",
-        runs.len(),
-        if runs.len() < 2 {
-            "n/a (1 run)"
-        } else if identical {
-            "yes"
-        } else {
-            "NO"
+        match run_graph(reg, &args.graph, &input.path, &out) {
+            Ok(r) => {
+                println!(
+                    "  hislam run {}: {} frames, {} posed, {} lost, {} keyframes; Sim3 ATE {}; {:.1} s wall, {:.1} frames/s",
+                    k + 1,
+                    r.report.frames,
+                    r.poses,
+                    r.lost(),
+                    r.keyframes.map_or_else(|| "n/a".into(), |n| n.to_string()),
+                    fmt_ate(&r.ate),
+                    r.report.wall.as_secs_f64(),
+                    r.fps()
+                );
+                results.push(Ok(r));
+            }
+            Err(e) => {
+                println!("  hislam run {}: FAILED: {e:#}", k + 1);
+                results.push(Err(format!("{e:#}")));
+            }
         }
-    );
-    println!("  time inside each actor (s, per run; actors run in parallel threads):");
-    for (i, a) in first.report.actors.iter().enumerate() {
-        let t: Vec<String> = runs
-            .iter()
-            .map(|r| format!("{:.2}", r.report.actors[i].step_ns as f64 * 1e-9))
-            .collect();
-        println!("    {:<12} {}", a.id, t.join("  "));
     }
-    let mut warned = first.warnings.clone();
-    warned.dedup();
-    for w in warned.iter().take(10) {
-        println!("  warning (run 1): {w}");
-    }
-    if warned.len() > 10 {
-        println!("  ... {} more warnings in summary.json", warned.len() - 10);
+    let runs: Vec<&GraphRun> = results.iter().filter_map(|r| r.as_ref().ok()).collect();
+    let identical = runs.windows(2).all(|w| w[0].trajectory == w[1].trajectory);
+    if let Some(first) = runs.first() {
+        println!(
+            "  trajectories of the {} runs bit-identical: {}",
+            runs.len(),
+            if runs.len() < 2 {
+                "n/a (1 run)"
+            } else if identical {
+                "yes"
+            } else {
+                "NO"
+            }
+        );
+        println!("  time inside each actor (s, per run; actors run in parallel threads):");
+        for (i, a) in first.report.actors.iter().enumerate() {
+            let t: Vec<String> = runs
+                .iter()
+                .map(|r| {
+                    r.report
+                        .actors
+                        .get(i)
+                        .map_or_else(|| "?".into(), |a| format!("{:.2}", a.step_ns as f64 * 1e-9))
+                })
+                .collect();
+            println!("    {:<15} {}", a.id, t.join("  "));
+        }
+        let mut warned = first.warnings.clone();
+        warned.dedup();
+        for w in warned.iter().take(10) {
+            println!("  warning (run 1): {w}");
+        }
+        if warned.len() > 10 {
+            println!("  ... {} more warnings in summary.json", warned.len() - 10);
+        }
     }
 
-    let dso_json = if input.join("rgb.txt").exists() || input.join("mav0").exists() {
-        match dso_dir(args) {
-            Err(why) => {
-                println!("  DSO: skipped ({why})");
-                json!({ "skipped": why })
-            }
-            Ok(dir) => {
-                let t0 = Instant::now();
-                match run_dso(&dir, input, args.runs, &scratch.join(format!("{name}-dso"))) {
-                    Err(e) => {
-                        println!("  DSO: failed to run: {e:#}");
-                        json!({ "error": format!("{e:#}") })
-                    }
-                    Ok(d) => {
-                        for (k, r) in d.iter().enumerate() {
-                            let fps = if r.status == "ok" && r.wall_s > 0.0 {
-                                format!("{:.1}", r.total as f64 / r.wall_s)
-                            } else {
-                                "n/a".into()
-                            };
-                            println!(
-                                "  DSO run {}: [{}] {}/{} posed; Sim3 ATE {}; {:.1} s wall, {fps} frames/s",
-                                k + 1,
-                                r.status,
-                                r.posed,
-                                r.total,
-                                fmt_ate(&r.ate),
-                                r.wall_s
-                            );
-                        }
-                        let crashed = d.iter().filter(|r| r.status != "ok").count();
+    let dso_cell;
+    // What DSO reads: nothing (why), the folder itself, or a TUM-style copy made here.
+    let plan = dso_dir(args).and_then(|dir| match dso_input(input, made_dir) {
+        DsoInput::Skip(why) => Err(why),
+        DsoInput::Direct(p) => Ok((dir, p, None)),
+        DsoInput::Copy(m) => {
+            println!(
+                "  DSO input: {} ({}{})",
+                m.path.display(),
+                m.note,
+                if m.reused {
+                    "; made by an earlier run"
+                } else {
+                    ""
+                }
+            );
+            Ok((dir, m.path, Some(m.note)))
+        }
+    });
+    let dso_json = match plan {
+        Err(why) => {
+            println!("  DSO: skipped ({why})");
+            dso_cell = DsoCell::Skipped(why.clone());
+            json!({ "skipped": why })
+        }
+        Ok((dir, ds, copy_note)) => {
+            let t0 = Instant::now();
+            match run_dso(&dir, &ds, args.runs, &scratch.join(format!("{name}-dso"))) {
+                Err(e) => {
+                    println!("  DSO: failed to run: {e:#}");
+                    dso_cell = DsoCell::Failed(format!("{e:#}"));
+                    json!({ "error": format!("{e:#}"), "input": ds.display().to_string() })
+                }
+                Ok(d) => {
+                    let fps_of = |r: &DsoRun| {
+                        (r.status == "ok" && r.wall_s > 0.0).then(|| r.total as f64 / r.wall_s)
+                    };
+                    for (k, r) in d.iter().enumerate() {
+                        let n = |x: Option<u32>| x.map_or_else(|| "?".into(), |x| x.to_string());
                         println!(
-                            "  DSO: {crashed} of {} runs crashed ({:.0} s in all, images prepared once and cached)",
-                            d.len(),
-                            t0.elapsed().as_secs_f64()
+                            "  DSO run {}: [{}] {}/{} posed; Sim3 ATE {}; {} inits, {} resets; {:.1} s wall, {} frames/s",
+                            k + 1,
+                            r.status,
+                            r.posed,
+                            r.total,
+                            fmt_ate(&r.ate),
+                            n(r.inits),
+                            n(r.resets),
+                            r.wall_s,
+                            opt(fps_of(r), 1)
                         );
-                        json!({
-                            "runs": d.iter().map(|r| json!({
-                                "status": r.status, "posed": r.posed, "frames": r.total,
-                                "wall_s": r.wall_s, "ate": ate_json(&r.ate),
-                            })).collect::<Vec<_>>(),
-                            "crashed": crashed,
-                        })
                     }
+                    let crashed = d.iter().filter(|r| r.status != "ok").count();
+                    println!(
+                        "  DSO: {crashed} of {} runs crashed ({:.0} s in all, images prepared once and cached)",
+                        d.len(),
+                        t0.elapsed().as_secs_f64()
+                    );
+                    let ok: Vec<&DsoRun> = d.iter().filter(|r| r.status == "ok").collect();
+                    dso_cell = DsoCell::Runs {
+                        ate: median(
+                            &ok.iter()
+                                .filter_map(|r| r.ate.as_ref().ok().map(|a| a.rmse))
+                                .collect::<Vec<_>>(),
+                        ),
+                        crashed,
+                        total: d.len(),
+                        posed: median(&ok.iter().map(|r| r.posed as f64).collect::<Vec<_>>()),
+                        fps: median(&ok.iter().filter_map(|r| fps_of(r)).collect::<Vec<_>>()),
+                    };
+                    json!({
+                        "input": ds.display().to_string(),
+                        "input_made": copy_note,
+                        "runs": d.iter().map(|r| json!({
+                            "status": r.status, "posed": r.posed, "frames": r.total,
+                            "wall_s": r.wall_s, "inits": r.inits, "resets": r.resets,
+                            "ate": ate_json(&r.ate),
+                        })).collect::<Vec<_>>(),
+                        "crashed": crashed,
+                    })
+                }
+            }
+        }
+    };
+
+    let row = Row {
+        name: name.to_string(),
+        frames: runs.first().map(|r| r.report.frames),
+        ok: runs.len(),
+        runs: results.len(),
+        ate: median(
+            &runs
+                .iter()
+                .filter_map(|r| r.ate.as_ref().ok().map(|a| a.rmse))
+                .collect::<Vec<_>>(),
+        ),
+        posed: median(&runs.iter().map(|r| r.poses as f64).collect::<Vec<_>>()),
+        fps: median(&runs.iter().map(|r| r.fps()).collect::<Vec<_>>()),
+        keyframes: median(
+            &runs
+                .iter()
+                .filter_map(|r| r.keyframes.map(|k| k as f64))
+                .collect::<Vec<_>>(),
+        ),
+        dso: dso_cell,
+    };
+    let v = json!({
+        "name": name,
+        "input": input.path.display().to_string(),
+        "made": input.made,
+        "bit_identical": identical,
+        "hislam": results.iter().map(|r| match r {
+            Ok(r) => json!({
+                "frames": r.report.frames,
+                "posed": r.poses,
+                "lost": r.lost(),
+                "keyframes": r.keyframes,
+                "ate": ate_json(&r.ate),
+                "wall_s": r.report.wall.as_secs_f64(),
+                "frames_per_s": r.fps(),
+                "actor_s": r.report.actors.iter().map(|a| json!({
+                    "id": a.id, "s": a.step_ns as f64 * 1e-9,
+                })).collect::<Vec<_>>(),
+                "warnings": r.warnings,
+            }),
+            Err(e) => json!({ "error": e }),
+        }).collect::<Vec<_>>(),
+        "dso": dso_json,
+        "row": row.json(),
+    });
+    Ok((v, row))
+}
+
+/// The table name of an `--input` path.
+fn input_name(p: &Path) -> String {
+    p.file_stem()
+        .and_then(|s| s.to_str())
+        .unwrap_or("input")
+        .to_string()
+}
+
+/// A sequence before the variants are made: a folder, or a variant of fr1/rpy.
+#[derive(Debug, Clone)]
+enum Candidate {
+    Path(PathBuf),
+    Variant(Variant),
+}
+
+/// The sequences to bench, in order: without `--all` the two datasets of --data (or the
+/// --input ones); with it every dataset folder of --data (by name), the --input ones and the
+/// fr1/rpy variants. Then `--only`, then the variants are made (or found in the cache).
+fn select_inputs(args: &TrackingArgs, made_dir: &Path) -> anyhow::Result<Vec<Input>> {
+    let mut cand: Vec<(String, Candidate)> = Vec::new();
+    if !args.all {
+        if args.inputs.is_empty() {
+            for (dir, what) in [
+                ("tum_fr1_rpy", "TUM fr1/rpy, all frames"),
+                ("replica_room0_20", "Replica room0, 20 frames"),
+            ] {
+                let p = args.data.join(dir);
+                if p.is_dir() {
+                    cand.push((dir.to_string(), Candidate::Path(p)));
+                } else {
+                    println!("== {dir}: skipped ({what}: {} not found)", p.display());
                 }
             }
         }
     } else {
-        let why = "dso.sh reads TUM-style (rgb.txt) or EuRoC-style folders only";
-        println!("  DSO: skipped ({why})");
-        json!({ "skipped": why })
+        let mut dirs: Vec<PathBuf> = match std::fs::read_dir(&args.data) {
+            Ok(rd) => rd
+                .filter_map(Result::ok)
+                .map(|e| e.path())
+                .filter(|p| p.is_dir())
+                .collect(),
+            Err(e) => {
+                println!("== {}: no data folder ({e})", args.data.display());
+                Vec::new()
+            }
+        };
+        dirs.sort();
+        for p in dirs {
+            let name = p
+                .file_name()
+                .and_then(|s| s.to_str())
+                .unwrap_or("")
+                .to_string();
+            if name.starts_with('.') {
+                continue;
+            }
+            match hislam_actors::source::detect(&p) {
+                Ok(l) => {
+                    let variants = name == VARIANT_BASE && l == Layout::Tum;
+                    cand.push((name, Candidate::Path(p)));
+                    if variants {
+                        for v in bench_variants::VARIANTS {
+                            cand.push((v.name(VARIANT_BASE), Candidate::Variant(v)));
+                        }
+                    }
+                }
+                Err(e) => println!("== {name}: skipped (not a dataset folder: {e})"),
+            }
+        }
+        if !cand.iter().any(|(n, _)| n == VARIANT_BASE) {
+            println!(
+                "== {VARIANT_BASE} variants: skipped ({} is not a TUM folder)",
+                args.data.join(VARIANT_BASE).display()
+            );
+        }
+    }
+    for p in &args.inputs {
+        let mut name = input_name(p);
+        while cand.iter().any(|(n, _)| *n == name) {
+            name.push_str("_input");
+        }
+        cand.push((name, Candidate::Path(p.clone())));
+    }
+    if !args.only.is_empty() {
+        let names: Vec<&str> = cand.iter().map(|(n, _)| n.as_str()).collect();
+        if let Some(bad) = args.only.iter().find(|o| !names.contains(&o.as_str())) {
+            bail!(
+                "--only {bad}: no such sequence (have: {}{})",
+                names.join(", "),
+                if args.all {
+                    ""
+                } else {
+                    "; --all adds every folder of --data and the variants"
+                }
+            );
+        }
+        cand.retain(|(n, _)| args.only.contains(n));
+    }
+    let wanted: Vec<Variant> = cand
+        .iter()
+        .filter_map(|(_, c)| match c {
+            Candidate::Variant(v) => Some(*v),
+            Candidate::Path(_) => None,
+        })
+        .collect();
+    let made = if wanted.is_empty() {
+        Vec::new()
+    } else {
+        let t0 = Instant::now();
+        let m = bench_variants::make_variants(
+            &args.data.join(VARIANT_BASE),
+            VARIANT_BASE,
+            &wanted,
+            made_dir,
+        )?;
+        let built = m.iter().filter(|m| !m.reused).count();
+        println!(
+            "made {} variant(s) of {VARIANT_BASE} under {} ({built} built in {:.1} s, {} reused)",
+            m.len(),
+            made_dir.display(),
+            t0.elapsed().as_secs_f64(),
+            m.len() - built
+        );
+        m
     };
-
-    Ok(json!({
-        "name": name,
-        "input": input.display().to_string(),
-        "bit_identical": identical,
-        "hislam": runs.iter().map(|r| json!({
-            "frames": r.report.frames,
-            "posed": r.poses,
-            "lost": r.lost(),
-            "ate": ate_json(&r.ate),
-            "wall_s": r.report.wall.as_secs_f64(),
-            "frames_per_s": r.fps(),
-            "actor_s": r.report.actors.iter().map(|a| json!({
-                "id": a.id, "s": a.step_ns as f64 * 1e-9,
-            })).collect::<Vec<_>>(),
-            "warnings": r.warnings,
-        })).collect::<Vec<_>>(),
-        "dso": dso_json,
-    }))
+    let mut out = Vec::new();
+    for (name, c) in cand {
+        match c {
+            Candidate::Path(path) => out.push(Input {
+                name,
+                path,
+                made: None,
+            }),
+            Candidate::Variant(_) => {
+                let m = made
+                    .iter()
+                    .find(|m| m.name == name)
+                    .ok_or_else(|| anyhow!("variant {name} was not made"))?;
+                out.push(Input {
+                    name,
+                    path: m.path.clone(),
+                    made: Some(m.note.clone()),
+                });
+            }
+        }
+    }
+    Ok(out)
 }
+
+/// The sequence whose variants the bench makes.
+const VARIANT_BASE: &str = "tum_fr1_rpy";
 
 /// `hislam bench tracking`.
 pub fn run(reg: &Registry, args: &TrackingArgs) -> anyhow::Result<()> {
@@ -428,58 +923,69 @@ pub fn run(reg: &Registry, args: &TrackingArgs) -> anyhow::Result<()> {
     let scratch = args.scratch.clone().unwrap_or_else(|| {
         std::env::temp_dir().join(format!("hislam-bench-tracking-{}", std::process::id()))
     });
-    let inputs: Vec<(String, PathBuf)> = if args.inputs.is_empty() {
-        [
-            ("tum_fr1_rpy", "TUM fr1/rpy, all frames"),
-            ("replica_room0_20", "Replica room0, 20 frames"),
-        ]
-        .iter()
-        .filter_map(|(dir, what)| {
-            let p = args.data.join(dir);
-            if p.is_dir() {
-                Some((dir.to_string(), p))
-            } else {
-                println!("== {dir}: skipped ({what}: {} not found)", p.display());
-                None
+    let made_dir = args
+        .variants_dir
+        .clone()
+        .unwrap_or_else(|| std::env::temp_dir().join("hislam-bench-made"));
+    let inputs = select_inputs(args, &made_dir)?;
+    for i in &inputs {
+        if !i.path.exists() {
+            bail!("{}: not found", i.path.display());
+        }
+    }
+    if args.prepare_only {
+        for i in &inputs {
+            println!("input {}: {}", i.name, i.path.display());
+            if let Some(m) = &i.made {
+                println!("  made: {m}");
             }
-        })
-        .collect()
-    } else {
-        args.inputs
-            .iter()
-            .map(|p| {
-                let name = p
-                    .file_stem()
-                    .and_then(|s| s.to_str())
-                    .unwrap_or("input")
-                    .to_string();
-                (name, p.clone())
-            })
-            .collect()
-    };
+            match dso_input(i, &made_dir) {
+                DsoInput::Direct(p) => println!("  dso input: {} (read by dso.sh)", p.display()),
+                DsoInput::Copy(m) => println!("  dso input: {} ({})", m.path.display(), m.note),
+                DsoInput::Skip(w) => println!("  dso input: none ({w})"),
+            }
+        }
+        return Ok(());
+    }
     println!(
         "bench tracking: graph {}, {} run(s) per input, threaded executor",
         args.graph.display(),
         args.runs
     );
     let mut results = Vec::new();
-    for (name, input) in &inputs {
-        if !input.exists() {
-            bail!("{}: not found", input.display());
-        }
-        results.push(bench_input(reg, args, name, input, &scratch)?);
+    let mut rows = Vec::new();
+    for input in &inputs {
+        let (v, row) = bench_input(reg, args, input, &made_dir, &scratch)?;
+        results.push(v);
+        rows.push(row);
     }
     println!(
         "flow vs OpenCV DIS (end-point error and time per pair, same run): \
          `cargo bench -p hislam-flow --bench flow` (docs/benchmarks-flow.md)"
     );
+    let table = table(&rows, args.runs);
+    println!("\n{table}");
     if let Some(p) = &args.json {
-        let v = json!({ "graph": args.graph.display().to_string(), "runs": args.runs, "inputs": results });
+        let v = json!({
+            "graph": args.graph.display().to_string(),
+            "runs": args.runs,
+            "inputs": results,
+            "rows": rows.iter().map(Row::json).collect::<Vec<_>>(),
+            "table_markdown": table,
+        });
         std::fs::write(p, serde_json::to_string_pretty(&v)? + "\n")
             .with_context(|| format!("{}: cannot write", p.display()))?;
     }
     if args.scratch.is_none() {
         let _ = std::fs::remove_dir_all(&scratch);
+    }
+    let failed: Vec<&str> = rows
+        .iter()
+        .filter(|r| r.ok < r.runs)
+        .map(|r| r.name.as_str())
+        .collect();
+    if !failed.is_empty() {
+        bail!("hislam runs failed on: {}", failed.join(", "));
     }
     Ok(())
 }

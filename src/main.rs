@@ -2,6 +2,7 @@
 
 mod bench_splat;
 mod bench_tracking;
+mod bench_variants;
 mod fit_map;
 
 use std::io::IsTerminal;
