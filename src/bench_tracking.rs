@@ -232,7 +232,20 @@ struct DsoRun {
     /// DSO's initialisations and resets (console counts; None when summary.tsv lacks them).
     inits: Option<u32>,
     resets: Option<u32>,
+    /// `LOST!!` lines: DSO lost tracking and posed no frame after that.
+    lost: Option<u32>,
     ate: Result<AteReport, String>,
+}
+
+impl DsoRun {
+    /// Ran to the end without crashing and without losing track.
+    fn complete(&self) -> bool {
+        self.status == "ok" && self.lost.unwrap_or(0) == 0
+    }
+
+    fn lost_track(&self) -> bool {
+        self.status == "ok" && self.lost.unwrap_or(0) > 0
+    }
 }
 
 /// Where `dso.sh` lives, or None (with the reason) when DSO is not to run.
@@ -300,7 +313,7 @@ fn run_dso(dir: &Path, ds: &Path, runs: usize, out: &Path) -> anyhow::Result<Vec
         col("total")?,
         col("wall_s")?,
     );
-    let (c_inits, c_resets) = (col("inits").ok(), col("resets").ok());
+    let (c_inits, c_resets, c_lost) = (col("inits").ok(), col("resets").ok(), col("lost").ok());
     let gt = ds.join("groundtruth.txt");
     let mut res = Vec::new();
     for (n, line) in lines.enumerate() {
@@ -335,6 +348,7 @@ fn run_dso(dir: &Path, ds: &Path, runs: usize, out: &Path) -> anyhow::Result<Vec
             wall_s: get(c_wall)?.trim().parse().unwrap_or(f64::NAN),
             inits: c_inits.and_then(|c| f.get(c)?.trim().parse().ok()),
             resets: c_resets.and_then(|c| f.get(c)?.trim().parse().ok()),
+            lost: c_lost.and_then(|c| f.get(c)?.trim().parse().ok()),
             ate,
         });
     }
@@ -397,11 +411,14 @@ enum DsoCell {
     Skipped(String),
     Failed(String),
     Runs {
-        /// Median ATE over the runs that finished (`ok`) with an ATE.
+        /// Median ATE over the complete runs (no crash, track never lost) that have one.
         ate: Option<f64>,
         crashed: usize,
+        /// Runs that ended normally but lost track on the way (their ATE covers only the frames
+        /// before; not in the medians).
+        lost: usize,
         total: usize,
-        /// Medians over the runs that finished.
+        /// Medians over the complete runs.
         posed: Option<f64>,
         fps: Option<f64>,
     },
@@ -440,10 +457,18 @@ impl Row {
             DsoCell::Runs {
                 ate,
                 crashed,
+                lost,
                 total,
                 posed,
                 fps,
-            } => (*ate, Some(*crashed), Some(*total), *posed, *fps, None),
+            } => (
+                *ate,
+                Some(*crashed),
+                Some(*total),
+                *posed,
+                *fps,
+                (*lost > 0).then(|| format!("{lost} run(s) lost track")),
+            ),
             DsoCell::Skipped(w) => (None, None, None, None, None, Some(format!("skipped: {w}"))),
             DsoCell::Failed(w) => (None, None, None, None, None, Some(format!("failed: {w}"))),
         };
@@ -458,6 +483,10 @@ impl Row {
             "keyframes_median": self.keyframes,
             "dso_ate_median_m": dso_ate,
             "dso_crashed": crashed,
+            "dso_lost": match &self.dso {
+                DsoCell::Runs { lost, .. } => Some(*lost),
+                _ => None,
+            },
             "dso_runs": total,
             "dso_posed_median": dso_posed,
             "dso_frames_per_s_median": dso_fps,
@@ -507,12 +536,15 @@ fn table(rows: &[Row], runs: usize) -> String {
             DsoCell::Runs {
                 ate,
                 crashed,
+                lost,
                 total,
                 posed,
                 fps,
             } => (
                 if *crashed == *total {
                     "n/a (all crashed)".into()
+                } else if *crashed + *lost == *total {
+                    "n/a (crashed or lost)".into()
                 } else if ate.is_none() {
                     notes.push(format!(
                         "{}: the DSO runs that finished posed too few frames for an ATE (initialisation failed; inits and resets in the run log)",
@@ -522,7 +554,15 @@ fn table(rows: &[Row], runs: usize) -> String {
                 } else {
                     opt(*ate, 4)
                 },
-                format!("{crashed}/{total}"),
+                if *lost > 0 {
+                    notes.push(format!(
+                        "{}: {lost} DSO run(s) ended normally but lost track on the way (posed only the frames before; ATE, posed and frames/s are over the complete runs)",
+                        r.name
+                    ));
+                    format!("{crashed}/{total}, {lost} lost")
+                } else {
+                    format!("{crashed}/{total}")
+                },
                 opt(*posed, 0),
                 opt(*fps, 1),
             ),
@@ -546,7 +586,7 @@ fn table(rows: &[Row], runs: usize) -> String {
     }
     t.push_str(&format!(
         "\nATE: Sim3-aligned RMSE over all posed frames (hislam_geom, the same code for both), median over \
-         {runs} hislam run(s) and over the DSO runs that finished; posed, frames/s, keyframes: medians; \
+         {runs} hislam run(s) and over the complete DSO runs (no crash, track not lost); posed, frames/s, keyframes: medians; \
          keyframes: those the hislam frontend kept at the end of the run.\n"
     ));
     for n in notes {
@@ -665,14 +705,19 @@ fn bench_input(
                 }
                 Ok(d) => {
                     let fps_of = |r: &DsoRun| {
-                        (r.status == "ok" && r.wall_s > 0.0).then(|| r.total as f64 / r.wall_s)
+                        (r.complete() && r.wall_s > 0.0).then(|| r.total as f64 / r.wall_s)
                     };
                     for (k, r) in d.iter().enumerate() {
                         let n = |x: Option<u32>| x.map_or_else(|| "?".into(), |x| x.to_string());
                         println!(
-                            "  DSO run {}: [{}] {}/{} posed; Sim3 ATE {}; {} inits, {} resets; {:.1} s wall, {} frames/s",
+                            "  DSO run {}: [{}{}] {}/{} posed; Sim3 ATE {}; {} inits, {} resets; {:.1} s wall, {} frames/s",
                             k + 1,
                             r.status,
+                            if r.lost_track() {
+                                ", lost track: not in the medians"
+                            } else {
+                                ""
+                            },
                             r.posed,
                             r.total,
                             fmt_ate(&r.ate),
@@ -682,14 +727,17 @@ fn bench_input(
                             opt(fps_of(r), 1)
                         );
                     }
+                    let lost: Vec<&DsoRun> = d.iter().filter(|r| r.lost_track()).collect();
                     let crashed = d.iter().filter(|r| r.status != "ok").count();
                     println!(
-                        "  DSO: {crashed} of {} runs crashed ({:.0} s in all, images prepared once and cached)",
+                        "  DSO: {crashed} of {} runs crashed, {} lost track ({:.0} s in all, images prepared once and cached)",
                         d.len(),
+                        lost.len(),
                         t0.elapsed().as_secs_f64()
                     );
-                    let ok: Vec<&DsoRun> = d.iter().filter(|r| r.status == "ok").collect();
+                    let ok: Vec<&DsoRun> = d.iter().filter(|r| r.complete()).collect();
                     dso_cell = DsoCell::Runs {
+                        lost: lost.len(),
                         ate: median(
                             &ok.iter()
                                 .filter_map(|r| r.ate.as_ref().ok().map(|a| a.rmse))
@@ -706,6 +754,7 @@ fn bench_input(
                         "runs": d.iter().map(|r| json!({
                             "status": r.status, "posed": r.posed, "frames": r.total,
                             "wall_s": r.wall_s, "inits": r.inits, "resets": r.resets,
+                            "lost": r.lost, "complete": r.complete(),
                             "ate": ate_json(&r.ate),
                         })).collect::<Vec<_>>(),
                         "crashed": crashed,
@@ -947,8 +996,9 @@ pub fn run(reg: &Registry, args: &TrackingArgs) -> anyhow::Result<()> {
         }
         return Ok(());
     }
+    let load_start = crate::load_average();
     println!(
-        "bench tracking: graph {}, {} run(s) per input, threaded executor",
+        "bench tracking: graph {}, {} run(s) per input, threaded executor; load average at start {load_start}",
         args.graph.display(),
         args.runs
     );
@@ -964,11 +1014,13 @@ pub fn run(reg: &Registry, args: &TrackingArgs) -> anyhow::Result<()> {
          `cargo bench -p hislam-flow --bench flow` (docs/benchmarks-flow.md)"
     );
     let table = table(&rows, args.runs);
-    println!("\n{table}");
+    let load_end = crate::load_average();
+    println!("load average at end {load_end}\n\n{table}");
     if let Some(p) = &args.json {
         let v = json!({
             "graph": args.graph.display().to_string(),
             "runs": args.runs,
+            "load_average": { "start": load_start, "end": load_end },
             "inputs": results,
             "rows": rows.iter().map(Row::json).collect::<Vec<_>>(),
             "table_markdown": table,
