@@ -418,7 +418,7 @@ enum DsoCell {
         /// before; not in the medians).
         lost: usize,
         total: usize,
-        /// Medians over the complete runs.
+        /// Medians over the complete runs (those with an ATE when there are some).
         posed: Option<f64>,
         fps: Option<f64>,
     },
@@ -575,6 +575,15 @@ fn table(rows: &[Row], runs: usize) -> String {
                 ("failed".into(), "-".into(), "-".into(), "-".into())
             }
         };
+        if let (DsoCell::Runs { posed: Some(p), .. }, Some(f)) = (&r.dso, r.frames)
+            && *p > 0.0
+            && *p < 0.9 * f as f64
+        {
+            notes.push(format!(
+                "{}: DSO posed only {p:.0} of {f} frames (it initialised late or stopped); its ATE covers those",
+                r.name
+            ));
+        }
         t.push_str(&format!(
             "| {} | {frames} | {ate} | {dso_ate} | {crashed} | {} / {dso_posed} | {} / {dso_fps} | {} | {} |\n",
             r.name,
@@ -735,7 +744,11 @@ fn bench_input(
                         lost.len(),
                         t0.elapsed().as_secs_f64()
                     );
-                    let ok: Vec<&DsoRun> = d.iter().filter(|r| r.complete()).collect();
+                    let mut ok: Vec<&DsoRun> = d.iter().filter(|r| r.complete()).collect();
+                    // posed and frames/s of the same runs as the ATE, when some have one.
+                    if ok.iter().any(|r| r.ate.is_ok()) {
+                        ok.retain(|r| r.ate.is_ok());
+                    }
                     dso_cell = DsoCell::Runs {
                         lost: lost.len(),
                         ate: median(
