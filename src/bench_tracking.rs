@@ -238,13 +238,21 @@ struct DsoRun {
 }
 
 impl DsoRun {
-    /// Ran to the end without crashing and without losing track.
+    /// Ran to the end without crashing, never lost track, and posed at least half the frames
+    /// (an ATE over a few late poses says little): the runs of the medians.
     fn complete(&self) -> bool {
-        self.status == "ok" && self.lost.unwrap_or(0) == 0
+        self.status == "ok" && self.lost.unwrap_or(0) == 0 && 2 * self.posed >= self.total
     }
 
-    fn lost_track(&self) -> bool {
-        self.status == "ok" && self.lost.unwrap_or(0) > 0
+    /// Why a run that ended normally is not complete.
+    fn incomplete(&self) -> Option<String> {
+        if self.status != "ok" || self.complete() {
+            None
+        } else if self.lost.unwrap_or(0) > 0 {
+            Some(format!("lost track, {}/{} posed", self.posed, self.total))
+        } else {
+            Some(format!("{}/{} posed", self.posed, self.total))
+        }
     }
 }
 
@@ -414,9 +422,10 @@ enum DsoCell {
         /// Median ATE over the complete runs (no crash, track never lost) that have one.
         ate: Option<f64>,
         crashed: usize,
-        /// Runs that ended normally but lost track on the way (their ATE covers only the frames
-        /// before; not in the medians).
-        lost: usize,
+        /// Runs that ended normally but are not complete (lost track, or posed under half the
+        /// frames: DSO initialised late or not at all); not in the medians.
+        incomplete: usize,
+        incomplete_why: Vec<String>,
         total: usize,
         /// Medians over the complete runs (those with an ATE when there are some).
         posed: Option<f64>,
@@ -457,17 +466,18 @@ impl Row {
             DsoCell::Runs {
                 ate,
                 crashed,
-                lost,
+                incomplete,
                 total,
                 posed,
                 fps,
+                ..
             } => (
                 *ate,
                 Some(*crashed),
                 Some(*total),
                 *posed,
                 *fps,
-                (*lost > 0).then(|| format!("{lost} run(s) lost track")),
+                (*incomplete > 0).then(|| format!("{incomplete} run(s) incomplete")),
             ),
             DsoCell::Skipped(w) => (None, None, None, None, None, Some(format!("skipped: {w}"))),
             DsoCell::Failed(w) => (None, None, None, None, None, Some(format!("failed: {w}"))),
@@ -483,8 +493,8 @@ impl Row {
             "keyframes_median": self.keyframes,
             "dso_ate_median_m": dso_ate,
             "dso_crashed": crashed,
-            "dso_lost": match &self.dso {
-                DsoCell::Runs { lost, .. } => Some(*lost),
+            "dso_incomplete": match &self.dso {
+                DsoCell::Runs { incomplete, .. } => Some(*incomplete),
                 _ => None,
             },
             "dso_runs": total,
@@ -536,15 +546,16 @@ fn table(rows: &[Row], runs: usize) -> String {
             DsoCell::Runs {
                 ate,
                 crashed,
-                lost,
+                incomplete,
+                incomplete_why,
                 total,
                 posed,
                 fps,
             } => (
                 if *crashed == *total {
                     "n/a (all crashed)".into()
-                } else if *crashed + *lost == *total {
-                    "n/a (crashed or lost)".into()
+                } else if *crashed + *incomplete == *total {
+                    "n/a (none complete)".into()
                 } else if ate.is_none() {
                     notes.push(format!(
                         "{}: the DSO runs that finished posed too few frames for an ATE (initialisation failed; inits and resets in the run log)",
@@ -554,12 +565,13 @@ fn table(rows: &[Row], runs: usize) -> String {
                 } else {
                     opt(*ate, 4)
                 },
-                if *lost > 0 {
+                if *incomplete > 0 {
                     notes.push(format!(
-                        "{}: {lost} DSO run(s) ended normally but lost track on the way (posed only the frames before; ATE, posed and frames/s are over the complete runs)",
-                        r.name
+                        "{}: {incomplete} DSO run(s) ended normally but incomplete, not in the medians ({})",
+                        r.name,
+                        incomplete_why.join("; ")
                     ));
-                    format!("{crashed}/{total}, {lost} lost")
+                    format!("{crashed}/{total}, {incomplete} incomplete")
                 } else {
                     format!("{crashed}/{total}")
                 },
@@ -595,7 +607,7 @@ fn table(rows: &[Row], runs: usize) -> String {
     }
     t.push_str(&format!(
         "\nATE: Sim3-aligned RMSE over all posed frames (hislam_geom, the same code for both), median over \
-         {runs} hislam run(s) and over the complete DSO runs (no crash, track not lost); posed, frames/s, keyframes: medians; \
+         {runs} hislam run(s) and over the complete DSO runs (no crash, track never lost, at least half the frames posed); posed, frames/s, keyframes: medians; \
          keyframes: those the hislam frontend kept at the end of the run.\n"
     ));
     for n in notes {
@@ -722,11 +734,9 @@ fn bench_input(
                             "  DSO run {}: [{}{}] {}/{} posed; Sim3 ATE {}; {} inits, {} resets; {:.1} s wall, {} frames/s",
                             k + 1,
                             r.status,
-                            if r.lost_track() {
-                                ", lost track: not in the medians"
-                            } else {
-                                ""
-                            },
+                            r.incomplete().map_or_else(String::new, |w| format!(
+                                ", incomplete ({w}): not in the medians"
+                            )),
                             r.posed,
                             r.total,
                             fmt_ate(&r.ate),
@@ -736,12 +746,12 @@ fn bench_input(
                             opt(fps_of(r), 1)
                         );
                     }
-                    let lost: Vec<&DsoRun> = d.iter().filter(|r| r.lost_track()).collect();
+                    let incomplete: Vec<String> = d.iter().filter_map(DsoRun::incomplete).collect();
                     let crashed = d.iter().filter(|r| r.status != "ok").count();
                     println!(
-                        "  DSO: {crashed} of {} runs crashed, {} lost track ({:.0} s in all, images prepared once and cached)",
+                        "  DSO: {crashed} of {} runs crashed, {} incomplete ({:.0} s in all, images prepared once and cached)",
                         d.len(),
-                        lost.len(),
+                        incomplete.len(),
                         t0.elapsed().as_secs_f64()
                     );
                     let mut ok: Vec<&DsoRun> = d.iter().filter(|r| r.complete()).collect();
@@ -750,7 +760,8 @@ fn bench_input(
                         ok.retain(|r| r.ate.is_ok());
                     }
                     dso_cell = DsoCell::Runs {
-                        lost: lost.len(),
+                        incomplete: incomplete.len(),
+                        incomplete_why: incomplete.clone(),
                         ate: median(
                             &ok.iter()
                                 .filter_map(|r| r.ate.as_ref().ok().map(|a| a.rmse))
@@ -767,7 +778,7 @@ fn bench_input(
                         "runs": d.iter().map(|r| json!({
                             "status": r.status, "posed": r.posed, "frames": r.total,
                             "wall_s": r.wall_s, "inits": r.inits, "resets": r.resets,
-                            "lost": r.lost, "complete": r.complete(),
+                            "lost": r.lost, "complete": r.complete(), "incomplete": r.incomplete(),
                             "ate": ate_json(&r.ate),
                         })).collect::<Vec<_>>(),
                         "crashed": crashed,
