@@ -257,6 +257,7 @@ mod tests {
             clamp: 4.0,
             blind: vec![17],
             street: false,
+            capture: f32::INFINITY,
         })
     }
 

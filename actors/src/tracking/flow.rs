@@ -320,6 +320,7 @@ mod tests {
             clamp: 4.0,
             blind: vec![],
             street: false,
+            capture: f32::INFINITY,
         })
     }
 

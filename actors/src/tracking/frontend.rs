@@ -1328,6 +1328,13 @@ impl Frontend {
             }
             return Ok(());
         }
+        if translated < need {
+            ctx.warn(format!(
+                "tracking.frontend: initialised with too little parallax (translation found in {translated} of {pairs} warm-up keyframe pairs, frames {}..={}): the start is a rotation-only estimate, positions and scale stay undetermined until the camera translates",
+                self.st.slots.first().map_or(0, |s| s.frame),
+                self.st.slots.last().map_or(0, |s| s.frame)
+            ));
+        }
         if let Some((a, z)) = self.st.deferred {
             ctx.warn(format!(
                 "tracking.frontend: frames {a}-{z}: too little parallax to initialise ({} deferrals; translation found in {translated} of {pairs} warm-up pairs at the end); tracking starts at frame {}, earlier frames hold its pose",
@@ -1710,6 +1717,7 @@ mod tests {
                 clamp: 4.0,
                 blind,
                 street: false,
+                capture: f32::INFINITY,
             }),
             Box::new(SchurBa::default()),
         )
@@ -1787,6 +1795,7 @@ mod tests {
                     clamp: 4.0,
                     blind: vec![],
                     street: true,
+                    capture: f32::INFINITY,
                 }),
                 Box::new(KernelBa),
             );
@@ -1802,6 +1811,56 @@ mod tests {
             let (rmse, _) = ate_sim3(&est, &gt);
             assert!(rmse < 0.01, "{mm} {di} huber {huber}: ATE {rmse}");
         }
+    }
+
+    /// The street with a matcher of limited reach (`capture`: beyond 1.5 coarse px from the
+    /// prediction it confidently reports no motion, as a local search does) and keyframes every
+    /// 0.8 units: initialised from the identity (the reference), BA explains the confident
+    /// zero flows of the fast-moving periphery by a wrong motion; the two-view bootstrap starts it
+    /// from each consecutive pair's own flow, whose smaller displacements the matcher reaches.
+    fn street_ate(bootstrap: &str, capture: f32) -> f64 {
+        let p = FrontendParams {
+            init_bootstrap: bootstrap.into(),
+            motion_model: "constant_velocity".into(),
+            depth_init: "warp".into(),
+            huber: 0.5,
+            ..FrontendParams::default()
+        };
+        let mut f = Frontend::with_parts(
+            p,
+            Box::new(Oracle {
+                speed: 1.0,
+                clamp: 4.0,
+                blind: vec![],
+                street: true,
+                capture,
+            }),
+            Box::new(KernelBa),
+        );
+        let run = drive(&mut f, OUTPUTS, &inputs(40), true).unwrap();
+        let kfs = final_keyframes(&run);
+        let est: Vec<Vector3<f64>> = kfs.values().map(|p| Vector3::from(p.t)).collect();
+        let gt: Vec<Vector3<f64>> = kfs
+            .keys()
+            .map(|&f| crate::tracking::synthetic::street_wc(f).trans())
+            .collect();
+        ate_sim3(&est, &gt).0
+    }
+
+    #[test]
+    fn two_view_bootstrap_initialises_forward_motion_a_local_matcher_cannot() {
+        let (reference, two_view) = (street_ate("none", 1.5), street_ate("two_view", 1.5));
+        assert!(
+            two_view < 0.1,
+            "two-view bootstrap: ATE {two_view} over 31 units"
+        );
+        // Measured: reference 1.94, two-view 0.0011 (31 units of driving).
+        assert!(
+            reference > 0.5,
+            "the reference start did not fail: ATE {reference}"
+        );
+        // With exact flow both start well.
+        assert!(street_ate("two_view", f32::INFINITY) < 0.01);
     }
 
     /// The prediction params are checked by name when the actor is built.
@@ -1829,6 +1888,7 @@ mod tests {
                 clamp: 4.0,
                 blind: vec![],
                 street: false,
+                capture: f32::INFINITY,
             }),
             Box::new(KernelBa),
         );

@@ -69,3 +69,70 @@ pub fn image_rotation(
         .all(|v| v.is_finite())
         .then(|| UnitQuaternion::from_scaled_axis(w))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use hislam_msgs::{Camera, ImageRgb8};
+
+    /// A textured 320x240 frame seen through a similarity of the image plane about its centre:
+    /// shifted by `(dx, dy)` px, magnified by `s`.
+    fn frame(dx: f64, dy: f64, s: f64) -> Frame {
+        let (w, h) = (320usize, 240usize);
+        let (cx, cy) = (159.5, 119.5);
+        let mut data = Vec::with_capacity(w * h * 3);
+        for y in 0..h {
+            for x in 0..w {
+                let (xf, yf) = ((x as f64 - cx) / s + cx - dx, (y as f64 - cy) / s + cy - dy);
+                let v = 128.0
+                    + 50.0 * (xf * 0.05 + yf * 0.02).sin()
+                    + 40.0 * (yf * 0.07 - xf * 0.03).sin()
+                    + 25.0 * (0.09 * xf + 0.11 * yf).cos()
+                    + 20.0 * (0.013 * xf * yf / 40.0).sin();
+                let b = v.clamp(0.0, 255.0) as u8;
+                data.extend_from_slice(&[b, b, b]);
+            }
+        }
+        Frame {
+            image: ImageRgb8 {
+                width: w as u32,
+                height: h as u32,
+                data: data.into(),
+            },
+            camera: Camera {
+                width: w as u32,
+                height: h as u32,
+                fx: 260.0,
+                fy: 260.0,
+                cx,
+                cy,
+                distortion: vec![],
+            },
+        }
+    }
+
+    const INTR: [f64; 4] = [32.5, 32.5, 19.94, 14.94];
+
+    /// A pan by two coarse pixels is a yaw of `2 / fx`; the sign follows `R_ba`.
+    #[test]
+    fn a_pan_is_a_yaw() {
+        let a = pyramid(&frame(0.0, 0.0, 1.0)).expect("pyramid");
+        let b = pyramid(&frame(16.0, 0.0, 1.0)).expect("pyramid");
+        let r = image_rotation(&a, &b, INTR, 10).expect("rotation");
+        let w = r.scaled_axis();
+        assert!((w.y - 2.0 / INTR[0]).abs() < 0.01, "{w:?}");
+        assert!(w.x.abs() < 0.01 && w.z.abs() < 0.01, "{w:?}");
+    }
+
+    /// Moving forward magnifies the image: the magnified model explains it without any rotation
+    /// (a rigid model would report a spurious roll or shift), and no motion gives no prior.
+    #[test]
+    fn magnification_is_not_a_rotation() {
+        let a = pyramid(&frame(0.0, 0.0, 1.0)).expect("pyramid");
+        let b = pyramid(&frame(0.0, 0.0, 1.17)).expect("pyramid");
+        if let Some(r) = image_rotation(&a, &b, INTR, 10) {
+            assert!(r.angle() < 0.02, "spurious rotation {:?}", r.scaled_axis());
+        }
+        assert!(image_rotation(&a, &a, INTR, 10).is_none());
+    }
+}

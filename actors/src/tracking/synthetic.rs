@@ -120,6 +120,11 @@ pub struct Oracle {
     pub blind: Vec<u64>,
     /// The street scene and trajectory ([`street_wc`]) instead of the box room.
     pub street: bool,
+    /// Capture range of a classical matcher (coarse px): a pixel whose true target lies farther
+    /// than this from the prediction gets the prediction itself as target with full confidence
+    /// (it matched the structure it was shown, the failure mode of a local search). Infinite:
+    /// exact targets everywhere.
+    pub capture: f32,
 }
 
 impl Correspondence for Oracle {
@@ -144,8 +149,14 @@ impl Correspondence for Oracle {
                     && pv >= 0.0
                     && pu <= (c.w - 1) as f64
                     && pv <= (c.h - 1) as f64;
-                if inside && !blind {
-                    let (c0, c1) = (c.coords1[o], c.coords1[o + 1]);
+                let (c0, c1) = (c.coords1[o], c.coords1[o + 1]);
+                let miss = (pu as f32 - c0).hypot(pv as f32 - c1) > self.capture;
+                if inside && !blind && miss {
+                    c.targets[o] = c0;
+                    c.targets[o + 1] = c1;
+                    c.weights[o] = 1.0;
+                    c.weights[o + 1] = 1.0;
+                } else if inside && !blind {
                     c.targets[o] = c0 + (pu as f32 - c0).clamp(-self.clamp, self.clamp);
                     c.targets[o + 1] = c1 + (pv as f32 - c1).clamp(-self.clamp, self.clamp);
                     c.weights[o] = 1.0;
