@@ -274,28 +274,13 @@ fn made_inputs_follow_the_formulas_and_are_cached() {
         for (a, b) in [(g[1], m[3]), (g[2], m[7]), (g[3], m[11])] {
             assert!((a - b).abs() < 1e-6, "translation {g:?} vs {m:?}");
         }
-        let (x, y, z, w) = (g[4], g[5], g[6], g[7]);
-        let r = [
-            [
-                1.0 - 2.0 * (y * y + z * z),
-                2.0 * (x * y - z * w),
-                2.0 * (x * z + y * w),
-            ],
-            [
-                2.0 * (x * y + z * w),
-                1.0 - 2.0 * (x * x + z * z),
-                2.0 * (y * z - x * w),
-            ],
-            [
-                2.0 * (x * z - y * w),
-                2.0 * (y * z + x * w),
-                1.0 - 2.0 * (x * x + y * y),
-            ],
-        ];
+        let r = hislam_geom::Se3::from_data(&[g[1], g[2], g[3], g[4], g[5], g[6], g[7]])
+            .expect("a unit quaternion")
+            .rotation_matrix();
         for a in 0..3 {
             for b in 0..3 {
                 assert!(
-                    (r[a][b] - m[4 * a + b]).abs() < 1e-6,
+                    (r[(a, b)] - m[4 * a + b]).abs() < 1e-6,
                     "rotation of frame {i}: {r:?} vs {m:?}"
                 );
             }

@@ -337,41 +337,30 @@ impl Frontend {
     /// The factory's build function.
     pub fn build(table: &toml::Table, _b: &BuildCtx) -> Result<Box<dyn Actor>, ParamError> {
         let p: FrontendParams = parse_params(table)?;
-        if !matches!(
-            p.motion_model.as_str(),
-            "constant_velocity" | "constant_position"
-        ) {
-            return Err(ParamError::new(
-                Some("motion_model"),
-                format!(
-                    "unknown motion model `{}` (known: constant_velocity, constant_position)",
-                    p.motion_model
-                ),
-            ));
-        }
-        if !matches!(p.depth_init.as_str(), "warp" | "mean") {
-            return Err(ParamError::new(
-                Some("depth_init"),
-                format!("unknown depth init `{}` (known: warp, mean)", p.depth_init),
-            ));
-        }
-        if !matches!(p.rotation_prior.as_str(), "image" | "motion") {
-            return Err(ParamError::new(
-                Some("rotation_prior"),
-                format!(
-                    "unknown rotation prior `{}` (known: image, motion)",
-                    p.rotation_prior
-                ),
-            ));
-        }
-        if !matches!(p.init_bootstrap.as_str(), "two_view" | "none") {
-            return Err(ParamError::new(
-                Some("init_bootstrap"),
-                format!(
-                    "unknown initialisation start `{}` (known: two_view, none)",
-                    p.init_bootstrap
-                ),
-            ));
+        for (key, value, known) in [
+            (
+                "motion_model",
+                &p.motion_model,
+                &["constant_velocity", "constant_position"][..],
+            ),
+            ("depth_init", &p.depth_init, &["warp", "mean"][..]),
+            (
+                "rotation_prior",
+                &p.rotation_prior,
+                &["image", "motion"][..],
+            ),
+            (
+                "init_bootstrap",
+                &p.init_bootstrap,
+                &["two_view", "none"][..],
+            ),
+        ] {
+            if !known.contains(&value.as_str()) {
+                return Err(ParamError::new(
+                    Some(key),
+                    format!("unknown value `{value}` (known: {})", known.join(", ")),
+                ));
+            }
         }
         if !(0.0..=1.0).contains(&p.init_min_translated) {
             return Err(ParamError::new(

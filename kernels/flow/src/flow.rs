@@ -149,6 +149,19 @@ pub struct FlowResult {
     pub weight: Vec<[f32; 2]>,
 }
 
+/// `Ok` when two pyramids have the same full-resolution size.
+fn same_size(a: &Pyramid, b: &Pyramid) -> Result<(), FlowError> {
+    if a.width() != b.width() || a.height() != b.height() {
+        return Err(FlowError::SizeMismatch(
+            a.width(),
+            a.height(),
+            b.width(),
+            b.height(),
+        ));
+    }
+    Ok(())
+}
+
 /// Coarse grid `(h, w) = (H / 8, W / 8)` (integer division) of a pyramid.
 pub fn coarse_size(p: &Pyramid) -> (usize, usize) {
     (p.height() / 8, p.width() / 8)
@@ -389,14 +402,7 @@ fn flow_update_strided(
 ) -> Result<FlowResult, FlowError> {
     params.validate()?;
     let stride = stride.max(1);
-    if src.width() != dst.width() || src.height() != dst.height() {
-        return Err(FlowError::SizeMismatch(
-            src.width(),
-            src.height(),
-            dst.width(),
-            dst.height(),
-        ));
-    }
+    same_size(src, dst)?;
     let (h, w) = coarse_size(src);
     if coords1.len() != h * w {
         return Err(FlowError::GridLength {
@@ -764,14 +770,7 @@ pub fn flow_between_strided(
     stride: usize,
 ) -> Result<MotionFlow, FlowError> {
     let stride = stride.max(1);
-    if a.width() != b.width() || a.height() != b.height() {
-        return Err(FlowError::SizeMismatch(
-            a.width(),
-            a.height(),
-            b.width(),
-            b.height(),
-        ));
-    }
+    same_size(a, b)?;
     let (angle, shift) = global_model(a, b, global_radius.clamp(0, 32));
     let (h, w) = coarse_size(a);
     let c0 = identity_coords(h, w);
@@ -990,14 +989,7 @@ fn model_zncc(
 /// 1/16, refined at 1/8 resolution). The first stage of [`flow_between`]; also the frontend's
 /// rotation prediction. Ties keep no motion.
 pub fn global_motion(a: &Pyramid, b: &Pyramid, radius: i32) -> Result<(f32, [f32; 2]), FlowError> {
-    if a.width() != b.width() || a.height() != b.height() {
-        return Err(FlowError::SizeMismatch(
-            a.width(),
-            a.height(),
-            b.width(),
-            b.height(),
-        ));
-    }
+    same_size(a, b)?;
     Ok(global_model(a, b, radius.clamp(0, 32)))
 }
 
