@@ -46,6 +46,58 @@ impl Filler {
         Ok(Box::new(Filler::default()))
     }
 
+    /// One summary line saying how each input frame is posed: at a keyframe, interpolated
+    /// between two (with the longest run of interpolated frames), or holding the first / last
+    /// keyframe's pose before / after them (with their frame ranges).
+    fn coverage(&self) -> String {
+        let (Some(&first), Some(&last)) = (
+            self.st.keyframes.keys().next(),
+            self.st.keyframes.keys().next_back(),
+        ) else {
+            return String::new();
+        };
+        let (mut at, mut between, mut run, mut longest) = (0usize, 0usize, 0usize, 0usize);
+        let (mut before, mut after): (Vec<u64>, Vec<u64>) = (Vec::new(), Vec::new());
+        for &f in self.st.frames.keys() {
+            if self.st.keyframes.contains_key(&f) {
+                at += 1;
+                run = 0;
+            } else if f < first {
+                before.push(f);
+            } else if f > last {
+                after.push(f);
+            } else {
+                between += 1;
+                run += 1;
+                longest = longest.max(run);
+            }
+        }
+        let span = |v: &[u64]| match (v.first(), v.last()) {
+            (Some(a), Some(b)) if a == b => format!(" (frame {a})"),
+            (Some(a), Some(b)) => format!(" (frames {a}-{b})"),
+            _ => String::new(),
+        };
+        let mut text = format!(
+            "tracking.filler: {} frames posed: {at} at keyframes, {between} interpolated between keyframes (at most {longest} in a row)",
+            self.st.frames.len()
+        );
+        if !before.is_empty() {
+            text += &format!(
+                ", {} before the first keyframe hold its pose{}",
+                before.len(),
+                span(&before)
+            );
+        }
+        if !after.is_empty() {
+            text += &format!(
+                ", {} after the last keyframe hold its pose{}",
+                after.len(),
+                span(&after)
+            );
+        }
+        text
+    }
+
     /// The pose (`T_wc`) of a frame at `stamp_ns` from the keyframes, `None` without keyframes.
     fn pose_at(&self, frame: u64, stamp_ns: i64) -> Option<Pose> {
         let before = self.st.keyframes.range(..=frame).next_back();
@@ -116,6 +168,7 @@ impl Actor for Filler {
             return Ok(());
         }
         let frames: Vec<(u64, i64)> = self.st.frames.iter().map(|(&f, &s)| (f, s)).collect();
+        ctx.warn(self.coverage());
         for (frame, stamp_ns) in frames {
             if let Some(pose) = self.pose_at(frame, stamp_ns) {
                 let stamp_s = stamp_ns as f64 * 1e-9;
@@ -219,7 +272,12 @@ mod tests {
         // After the last keyframe the pose is held.
         assert_eq!(poses[12].1, poses[10].1);
         assert!((poses[10].1.t[0] - 2.0).abs() < 1e-12);
-        assert!(run.warnings.is_empty());
+        assert_eq!(
+            run.warnings,
+            [
+                "tracking.filler: 13 frames posed: 2 at keyframes, 9 interpolated between keyframes (at most 9 in a row), 2 after the last keyframe hold its pose (frames 11-12)"
+            ]
+        );
     }
 
     #[test]
