@@ -1777,27 +1777,9 @@ mod tests {
                 huber,
                 ..FrontendParams::default()
             };
-            let mut f = Frontend::with_parts(
-                p,
-                Box::new(Oracle {
-                    speed: 1.0,
-                    clamp: 4.0,
-                    blind: vec![],
-                    street: true,
-                    capture: f32::INFINITY,
-                }),
-                Box::new(KernelBa),
-            );
-            let run = drive(&mut f, OUTPUTS, &inputs(60), true).unwrap();
-            let kfs = final_keyframes(&run);
-            assert!(kfs.len() >= 12, "{mm} {di}: {} keyframes", kfs.len());
-            let est: Vec<Vector3<f64>> = kfs.values().map(|p| Vector3::from(p.t)).collect();
-            let gt: Vec<Vector3<f64>> = kfs
-                .keys()
-                .map(|&f| crate::tracking::synthetic::street_wc(f).trans())
-                .collect();
+            let (rmse, n) = street_run(p, f32::INFINITY, 60);
+            assert!(n >= 12, "{mm} {di}: {n} keyframes");
             // 47 units of driving: exact targets must give a near-exact path.
-            let (rmse, _) = ate_sim3(&est, &gt);
             assert!(rmse < 0.01, "{mm} {di} huber {huber}: ATE {rmse}");
         }
     }
@@ -1815,6 +1797,12 @@ mod tests {
             huber: 0.5,
             ..FrontendParams::default()
         };
+        street_run(p, capture, 40).0
+    }
+
+    /// `n` keyframes down the street with the oracle of reach `capture`: the Sim3 ATE of the
+    /// final keyframes and how many there are.
+    fn street_run(p: FrontendParams, capture: f32, n: u64) -> (f64, usize) {
         let mut f = Frontend::with_parts(
             p,
             Box::new(Oracle {
@@ -1826,14 +1814,14 @@ mod tests {
             }),
             Box::new(KernelBa),
         );
-        let run = drive(&mut f, OUTPUTS, &inputs(40), true).unwrap();
+        let run = drive(&mut f, OUTPUTS, &inputs(n), true).unwrap();
         let kfs = final_keyframes(&run);
         let est: Vec<Vector3<f64>> = kfs.values().map(|p| Vector3::from(p.t)).collect();
         let gt: Vec<Vector3<f64>> = kfs
             .keys()
             .map(|&f| crate::tracking::synthetic::street_wc(f).trans())
             .collect();
-        ate_sim3(&est, &gt).0
+        (ate_sim3(&est, &gt).0, kfs.len())
     }
 
     #[test]
