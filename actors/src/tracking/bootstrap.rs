@@ -41,39 +41,56 @@ impl Bootstrap {
     }
 }
 
+/// The confident matches of one edge in normalised coordinates: source pixel index, its
+/// bearing in the source and the target's in the destination, and the confidence.
+#[derive(Default)]
+struct Matches {
+    pixel: Vec<usize>,
+    a: Vec<[f64; 2]>,
+    b: Vec<[f64; 2]>,
+    w: Vec<f64>,
+}
+
+fn matches(grid: &Grid, e: &Edge) -> Matches {
+    let [fx, fy, cx, cy] = grid.intr;
+    let mut m = Matches::default();
+    for k in 0..grid.hw() {
+        let wt = 0.5 * (e.weight[2 * k] + e.weight[2 * k + 1]);
+        if wt.is_nan() || wt < MIN_WEIGHT {
+            continue;
+        }
+        let (u, v) = ((k % grid.w) as f64, (k / grid.w) as f64);
+        m.pixel.push(k);
+        m.a.push([(u - cx) / fx, (v - cy) / fy]);
+        m.b.push([
+            (e.target[2 * k] as f64 - cx) / fx,
+            (e.target[2 * k + 1] as f64 - cy) / fy,
+        ]);
+        m.w.push(wt as f64);
+    }
+    m
+}
+
 /// Relative poses of consecutive slots from the flow of the edges `(k, k + 1)` in `edges`
 /// (targets and weights of one operator call), chained from slot 0. `seed` drives RANSAC.
 pub fn bootstrap(grid: &Grid, slots: &[Slot], edges: &[Edge], seed: u64) -> Bootstrap {
     let n = slots.len();
-    let [fx, fy, cx, cy] = grid.intr;
-    let f = 0.5 * (fx + fy);
+    let f = 0.5 * (grid.intr[0] + grid.intr[1]);
     let params = TwoViewParams {
         // One coarse pixel of Sampson distance, half a coarse pixel of parallax.
         inlier: 1.0 / f,
         min_parallax: 0.5 / f,
         ..TwoViewParams::default()
     };
-    let mut rel: Vec<Option<TwoView>> = vec![None; n.saturating_sub(1)];
+    let mut rel: Vec<Option<(TwoView, Matches)>> = Vec::new();
+    rel.resize_with(n.saturating_sub(1), || None);
     let mut pairs = vec![(None, 0.0); n.saturating_sub(1)];
     for e in edges.iter().filter(|e| e.j == e.i + 1 && e.j < n) {
-        let (mut a, mut b, mut w) = (Vec::new(), Vec::new(), Vec::new());
-        for k in 0..grid.hw() {
-            let wt = 0.5 * (e.weight[2 * k] + e.weight[2 * k + 1]);
-            if wt.is_nan() || wt < MIN_WEIGHT {
-                continue;
-            }
-            let (u, v) = ((k % grid.w) as f64, (k / grid.w) as f64);
-            a.push([(u - cx) / fx, (v - cy) / fy]);
-            b.push([
-                (e.target[2 * k] as f64 - cx) / fx,
-                (e.target[2 * k + 1] as f64 - cy) / fy,
-            ]);
-            w.push(wt as f64);
-        }
+        let m = matches(grid, e);
         let s = seed ^ (e.i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-        if let Some(tv) = relative_pose(&a, &b, &w, s, &params) {
+        if let Some(tv) = relative_pose(&m.a, &m.b, &m.w, s, &params) {
             pairs[e.i] = (Some(tv.model), tv.parallax * f);
-            rel[e.i] = Some(tv);
+            rel[e.i] = Some((tv, m));
         }
     }
     // Translation length per pair: proportional to its time gap (unit for the mean gap).
@@ -86,7 +103,7 @@ pub fn bootstrap(grid: &Grid, slots: &[Slot], edges: &[Edge], seed: u64) -> Boot
     for k in 1..n {
         let prev = poses[k - 1];
         poses[k] = match &rel[k - 1] {
-            Some(tv) => {
+            Some((tv, m)) => {
                 let len = if mean_gap > 0.0 {
                     gaps[k - 1] / mean_gap
                 } else {
@@ -94,7 +111,7 @@ pub fn bootstrap(grid: &Grid, slots: &[Slot], edges: &[Edge], seed: u64) -> Boot
                 };
                 let t = tv.t * len;
                 let g = Se3::from_parts(&tv.rot, &t);
-                if let Some(d) = triangulated(grid, edges, k - 1, tv, len) {
+                if let Some(d) = triangulated(grid, m, tv, len) {
                     disps[k - 1] = Some(d);
                 }
                 g.compose(&prev)
@@ -110,30 +127,19 @@ pub fn bootstrap(grid: &Grid, slots: &[Slot], edges: &[Edge], seed: u64) -> Boot
     }
 }
 
-/// Inverse depth of slot `i` from its pair `(i, i + 1)` scaled by `len`, where the essential
-/// model holds: triangulated per confident pixel, the rest filled with the median.
-fn triangulated(grid: &Grid, edges: &[Edge], i: usize, tv: &TwoView, len: f64) -> Option<Vec<f32>> {
+/// Inverse depth of a pair's source keyframe from its matches `m`, with the translation scaled
+/// by `len`, where the essential model holds: triangulated per confident pixel, the rest filled
+/// with the median.
+fn triangulated(grid: &Grid, m: &Matches, tv: &TwoView, len: f64) -> Option<Vec<f32>> {
     if tv.model != TwoViewModel::Essential {
         return None;
     }
-    let e = edges.iter().find(|e| e.i == i && e.j == i + 1)?;
-    let [fx, fy, cx, cy] = grid.intr;
     let rot = tv.rot.to_rotation_matrix().into_inner();
     let t: Vector3<f64> = tv.t * len;
     let mut d = vec![f32::NAN; grid.hw()];
     let mut good = Vec::new();
-    for k in 0..grid.hw() {
-        let wt = 0.5 * (e.weight[2 * k] + e.weight[2 * k + 1]);
-        if wt.is_nan() || wt < MIN_WEIGHT {
-            continue;
-        }
-        let (u, v) = ((k % grid.w) as f64, (k / grid.w) as f64);
-        let a = [(u - cx) / fx, (v - cy) / fy];
-        let b = [
-            (e.target[2 * k] as f64 - cx) / fx,
-            (e.target[2 * k + 1] as f64 - cy) / fy,
-        ];
-        if let Some((za, zb)) = hislam_geom::epipolar::triangulate(&rot, &t, &a, &b)
+    for ((&k, a), b) in m.pixel.iter().zip(&m.a).zip(&m.b) {
+        if let Some((za, zb)) = hislam_geom::epipolar::triangulate(&rot, &t, a, b)
             && za > 0.0
             && zb > 0.0
         {

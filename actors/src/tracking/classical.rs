@@ -161,30 +161,9 @@ mod tests {
 
     use super::*;
     use crate::tracking::se3::Se3;
-    use crate::tracking::synthetic::camera;
 
     fn textured(sx: f64) -> Arc<Frame> {
-        let (w, h) = (320usize, 240usize);
-        let mut data = Vec::with_capacity(w * h * 3);
-        for y in 0..h {
-            for x in 0..w {
-                let (xf, yf) = (x as f64 - sx, y as f64);
-                let v = 128.0
-                    + 50.0 * (xf * 0.05 + yf * 0.02).sin()
-                    + 40.0 * (yf * 0.07 - xf * 0.03).sin()
-                    + 25.0 * (0.09 * xf + 0.11 * yf).cos();
-                let b = v.clamp(0.0, 255.0) as u8;
-                data.extend_from_slice(&[b, b, b]);
-            }
-        }
-        Arc::new(Frame {
-            image: ImageRgb8 {
-                width: w as u32,
-                height: h as u32,
-                data: data.into(),
-            },
-            camera: camera(),
-        })
+        crate::tracking::synthetic::textured(sx, 0.0, 1.0)
     }
 
     /// A pure 8-pixel shift moves the targets by one coarse pixel with confident weights.

@@ -1258,14 +1258,6 @@ impl Frontend {
                 };
             }
         }
-        let mut pairs = Vec::new();
-        for i in 0..n {
-            for j in 0..n {
-                if i != j && i.abs_diff(j) <= self.p.init_radius {
-                    pairs.push((i, j));
-                }
-            }
-        }
         if self.p.init_bootstrap == "two_view" && n >= 2 {
             let consecutive: Vec<(usize, usize)> = (1..n).map(|k| (k - 1, k)).collect();
             self.add_edges(&consecutive, false)?;

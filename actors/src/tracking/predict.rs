@@ -3,8 +3,8 @@
 //! A classical flow operator only corrects a prediction within its search range (a few coarse
 //! pixels), so a camera that turns faster than that between keyframes, or the identity poses the
 //! initialisation starts from, leave it matching the wrong structure. The global rigid image motion
-//! between two keyframes ([`hislam_flow::global_motion`]: shift and roll of the whole image, by
-//! ZNCC) is a rotation estimate that does not depend on the scene's depth: for distant structure a
+//! between two keyframes ([`hislam_flow::global_fit`]: shift, magnification and roll of the whole
+//! image, by ZNCC) is a rotation estimate that does not depend on the scene's depth: for distant structure a
 //! camera rotation `R_ba = Exp(ω)` moves the image centre by `(fx ω_y, -fy ω_x)` and rolls the
 //! image by `ω_z`. Translation moves the centre little under forward motion and is left to BA.
 
@@ -45,12 +45,8 @@ pub fn image_rotation(
     intr: [f64; 4],
     radius: i32,
 ) -> Option<UnitQuaternion<f64>> {
-    if a.width() != b.width() || a.height() != b.height() {
-        return None;
-    }
-    let r = radius.clamp(0, 32);
-    let flat = global_fit(a, b, r, &SCALES, &[0.0]);
-    let rolled = global_fit(a, b, r, &SCALES, &ROLLS_DEG);
+    let flat = global_fit(a, b, radius, &SCALES, &[0.0]).ok()?;
+    let rolled = global_fit(a, b, radius, &SCALES, &ROLLS_DEG).ok()?;
     let fit = if rolled.zncc > flat.zncc + ROLL_MARGIN {
         rolled
     } else {
@@ -73,42 +69,11 @@ pub fn image_rotation(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use hislam_msgs::{Camera, ImageRgb8};
 
-    /// A textured 320x240 frame seen through a similarity of the image plane about its centre:
-    /// shifted by `(dx, dy)` px, magnified by `s`.
     fn frame(dx: f64, dy: f64, s: f64) -> Frame {
-        let (w, h) = (320usize, 240usize);
-        let (cx, cy) = (159.5, 119.5);
-        let mut data = Vec::with_capacity(w * h * 3);
-        for y in 0..h {
-            for x in 0..w {
-                let (xf, yf) = ((x as f64 - cx) / s + cx - dx, (y as f64 - cy) / s + cy - dy);
-                let v = 128.0
-                    + 50.0 * (xf * 0.05 + yf * 0.02).sin()
-                    + 40.0 * (yf * 0.07 - xf * 0.03).sin()
-                    + 25.0 * (0.09 * xf + 0.11 * yf).cos()
-                    + 20.0 * (0.013 * xf * yf / 40.0).sin();
-                let b = v.clamp(0.0, 255.0) as u8;
-                data.extend_from_slice(&[b, b, b]);
-            }
-        }
-        Frame {
-            image: ImageRgb8 {
-                width: w as u32,
-                height: h as u32,
-                data: data.into(),
-            },
-            camera: Camera {
-                width: w as u32,
-                height: h as u32,
-                fx: 260.0,
-                fy: 260.0,
-                cx,
-                cy,
-                distortion: vec![],
-            },
-        }
+        crate::tracking::synthetic::textured(dx, dy, s)
+            .as_ref()
+            .clone()
     }
 
     const INTR: [f64; 4] = [32.5, 32.5, 19.94, 14.94];

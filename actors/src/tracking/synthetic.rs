@@ -50,6 +50,35 @@ pub fn camera() -> Camera {
 }
 
 /// A frame message (blank image; the oracle does not look at pixels).
+/// A textured grey frame of the size of [`camera`] (sums of sines, no detail finer than a few
+/// pixels) seen through a similarity of the image plane about the image centre: shifted by
+/// `(dx, dy)` px and magnified by `scale`.
+pub fn textured(dx: f64, dy: f64, scale: f64) -> Arc<Frame> {
+    let cam = camera();
+    let (w, h) = (cam.width as usize, cam.height as usize);
+    let mut data = Vec::with_capacity(w * h * 3);
+    for y in 0..h {
+        for x in 0..w {
+            let xf = (x as f64 - cam.cx) / scale + cam.cx - dx;
+            let yf = (y as f64 - cam.cy) / scale + cam.cy - dy;
+            let v = 128.0
+                + 50.0 * (xf * 0.05 + yf * 0.02).sin()
+                + 40.0 * (yf * 0.07 - xf * 0.03).sin()
+                + 25.0 * (0.09 * xf + 0.11 * yf).cos();
+            let b = v.clamp(0.0, 255.0) as u8;
+            data.extend_from_slice(&[b, b, b]);
+        }
+    }
+    Arc::new(Frame {
+        image: ImageRgb8 {
+            width: w as u32,
+            height: h as u32,
+            data: data.into(),
+        },
+        camera: cam,
+    })
+}
+
 pub fn frame_msg(k: u64) -> Message {
     Message {
         meta: Meta {

@@ -981,20 +981,9 @@ fn model_zncc(
 /// best). Returns `(angle in radians, shift in coarse px)`. A pure translation is what the
 /// reference's identity start cannot handle at strong roll (TUM fr1/rpy at gap 4); the search makes
 /// the start of the per-pixel matcher follow the rotation. Deterministic (fixed candidate order,
-/// ties keep the earlier candidate).
-/// The global rigid image motion from `a` to `b` (same size): the roll `angle` (radians,
-/// positive turns `+x` towards `+y`) about the coarse image centre and the `shift` (coarse px) of
-/// the model `c ↦ R (c - centre) + centre + shift` that best aligns `b` with `a` (ZNCC over the
-/// overlap; roll within ±15°, shift within ±`radius` coarse px, clamped to 0..=32; searched at
-/// 1/16, refined at 1/8 resolution). The first stage of [`flow_between`]; also the frontend's
-/// rotation prediction. Ties keep no motion.
-pub fn global_motion(a: &Pyramid, b: &Pyramid, radius: i32) -> Result<(f32, [f32; 2]), FlowError> {
-    same_size(a, b)?;
-    Ok(global_model(a, b, radius.clamp(0, 32)))
-}
-
+/// ties keep the earlier candidate). The rigid case of [`global_fit`]; the caller checks sizes.
 fn global_model(a: &Pyramid, b: &Pyramid, rad: i32) -> (f32, [f32; 2]) {
-    let f = global_fit(a, b, rad, &[1.0], &GLOBAL_ANGLES_DEG);
+    let f = similarity_fit(a, b, rad, &[1.0], &GLOBAL_ANGLES_DEG);
     (f.angle, f.shift)
 }
 
@@ -1012,11 +1001,24 @@ pub struct GlobalFit {
     pub zncc_identity: f32,
 }
 
-/// Global similarity image model `c ↦ s R (c - centre) + centre + shift` from `a` to `b`: roll
-/// within ±15°, magnification `s` from `scales`, shift within ±`rad` coarse px, best ZNCC at 1/16
-/// then refined at 1/8 resolution (see [`global_motion`]). Rolls come from `angles_deg`
-/// (degrees), refined by ±1.5° unless the list is just `[0]`.
+/// Global similarity image model `c ↦ s R (c - centre) + centre + shift` from `a` to `b` (same
+/// size): magnification `s` from `scales`, roll from `angles_deg` (degrees; refined by ±1.5°
+/// unless the list is just `[0]`), shift within ±`rad` coarse px (clamped to 0..=32), best ZNCC
+/// over the overlap at 1/16 then refined at 1/8 resolution; ties keep the earlier candidate. With
+/// `scales = [1]` and the default rolls this is the global stage of [`flow_between`]; the
+/// frontend's rotation prior (`tracking::predict`) searches magnifications too.
 pub fn global_fit(
+    a: &Pyramid,
+    b: &Pyramid,
+    rad: i32,
+    scales: &[f32],
+    angles_deg: &[f32],
+) -> Result<GlobalFit, FlowError> {
+    same_size(a, b)?;
+    Ok(similarity_fit(a, b, rad.clamp(0, 32), scales, angles_deg))
+}
+
+fn similarity_fit(
     a: &Pyramid,
     b: &Pyramid,
     rad: i32,

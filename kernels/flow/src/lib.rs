@@ -35,7 +35,7 @@ pub mod lk;
 pub use flow::{
     EdgeShortcuts, EtaParams, FlowParams, FlowResult, GlobalFit, MotionFlow, SourceTemplates,
     coarse_size, eta_from_weights, flow_between, flow_between_strided, flow_update,
-    flow_update_edge, flow_update_with, global_fit, global_motion, identity_coords,
+    flow_update_edge, flow_update_with, global_fit, identity_coords,
 };
 pub use image::{GrayImage, Pyramid, tracking_size};
 
