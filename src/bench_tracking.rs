@@ -39,8 +39,8 @@ pub struct TrackingArgs {
     /// Folder holding DSO's `dso.sh` (default: DATA/../tools/dso when it exists), or `none`.
     #[arg(long)]
     pub dso: Option<String>,
-    /// The graph file.
-    #[arg(long, default_value = "graph.toml")]
+    /// The graph file (default: the tracking graph, the default graph without the map).
+    #[arg(long, default_value = "graphs/tracking.toml")]
     pub graph: PathBuf,
     /// Also write the results as JSON to this file.
     #[arg(long)]

@@ -3,7 +3,7 @@
 //! Each test builds a temporary TUM-layout dataset from the first frames of
 //! `../shared/data/tum_fr1_rpy` (same stamps, calibration and ground truth), replaces runs of
 //! frames by black, constant grey, heavily box-blurred, very dark (x0.05) or pure-noise images,
-//! runs `hislam run` with the default `graph.toml` plus a `sink.keyframes`, and checks: the run
+//! runs `hislam run` with `graphs/tracking.toml` plus a `sink.keyframes`, and checks: the run
 //! succeeds, every frame has a finite pose, the summary's warnings name the bad frames, no final
 //! keyframe comes from a bad frame, no keyframe message ever carries a non-finite inverse depth,
 //! and the Sim3 ATE on the good frames stays close to the clean run's ATE on the same frames.
@@ -157,9 +157,10 @@ struct Outcome {
     nonfinite_depths: u64,
 }
 
-/// Runs the default graph (plus `sink.keyframes`) on `dir/data`.
+/// Runs the tracking graph (`graphs/tracking.toml`: the default graph without the map, plus
+/// `sink.keyframes`) on `dir/data`.
 fn run(dir: &Path) -> Outcome {
-    let mut graph = std::fs::read_to_string(root().join("graph.toml")).unwrap();
+    let mut graph = std::fs::read_to_string(root().join("graphs/tracking.toml")).unwrap();
     graph.push_str(
         "\n[[actor]]\nid = \"kfsink\"\ntype = \"sink.keyframes\"\n\n\
          [[edge]]\nfrom = \"frontend.keyframes\"\nto = \"kfsink.keyframes\"\nqueue = 1024\n",

@@ -1,6 +1,6 @@
 //! Tracking on video the tracker was not developed on (issue 12): forward driving in grey at 10 Hz
 //! on a wide image (the two KITTI odometry snippets of `../shared/data`), with the default
-//! `graph.toml`, and a sequence without parallax. Sim3 ATE by `hislam eval ate`.
+//! `graphs/tracking.toml` (the default graph without the map), and a sequence without parallax. Sim3 ATE by `hislam eval ate`.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -28,7 +28,7 @@ fn scratch(tag: &str) -> PathBuf {
 fn run(input: &Path, out: &Path) -> serde_json::Value {
     let o = Command::new(BIN)
         .current_dir(root())
-        .args(["run", "--out"])
+        .args(["run", "--graph", "graphs/tracking.toml", "--out"])
         .arg(out)
         .arg(input)
         .output()

@@ -6,6 +6,8 @@ use hislam_runtime::Registry;
 // Sources, decoding, preprocessing and sinks (dataset input and trajectory output).
 pub mod decode;
 pub mod keyframe_sink;
+// Gaussian map: update, optimiser, deformation, PLY and render sinks.
+pub mod map;
 pub mod preprocess;
 pub mod sinks;
 pub mod source;
@@ -34,6 +36,8 @@ pub fn register(registry: &mut Registry) {
     testing::register(registry);
     // Tracking front end.
     tracking::register(registry);
+    // Gaussian map.
+    map::register(registry);
 }
 
 #[cfg(test)]

@@ -116,6 +116,11 @@ fn tum_text(track: &Track) -> String {
 
 /// Writes `text` to `path` atomically: a temporary file beside it, then a rename.
 pub fn write_atomic(path: &Path, text: &str) -> Result<(), ActorError> {
+    write_atomic_bytes(path, text.as_bytes())
+}
+
+/// Writes `bytes` to `path` atomically: a temporary file beside it, then a rename.
+pub fn write_atomic_bytes(path: &Path, bytes: &[u8]) -> Result<(), ActorError> {
     let io = |source| ActorError::Io {
         path: path.to_path_buf(),
         source,
@@ -127,7 +132,7 @@ pub fn write_atomic(path: &Path, text: &str) -> Result<(), ActorError> {
     tmp.push(".tmp");
     let tmp = PathBuf::from(tmp);
     let mut f = std::fs::File::create(&tmp).map_err(io)?;
-    f.write_all(text.as_bytes()).map_err(io)?;
+    f.write_all(bytes).map_err(io)?;
     f.sync_all().map_err(io)?;
     drop(f);
     std::fs::rename(&tmp, path).map_err(io)

@@ -300,6 +300,122 @@ pub struct BaReply {
     pub failed_solves: u32,
 }
 
+/// The parameters of a set of 3D Gaussians, structure of arrays (spec 10.1), or a gradient or
+/// optimiser step of the same layout. `n` Gaussians: `means` and `log_scales` `3n` (x, y, z),
+/// `rotations` `4n` (quaternions **wxyz**, real part first, not necessarily normalised),
+/// `opacity_logits` `n` (opacity = sigmoid), `colors` `3n` (linear RGB in [0, 1]).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct GaussianParams {
+    /// Means in world coordinates (the SLAM world of the trajectory), world units.
+    pub means: F32s,
+    pub rotations: F32s,
+    /// Natural logarithms of the standard deviations along the Gaussian's axes.
+    pub log_scales: F32s,
+    pub opacity_logits: F32s,
+    pub colors: F32s,
+}
+
+/// A set of Gaussians with the keyframe each is anchored to (the input frame index of the
+/// keyframe that spawned it; clones and splits inherit it).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct GaussianSet {
+    pub params: GaussianParams,
+    pub anchors: Vec<u32>,
+}
+
+/// A change of the map's layout (which Gaussian sits at which index) since the previous
+/// [`MapAdamRequest`]; an optimiser applies them in order to its per-Gaussian state.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum LayoutChange {
+    /// This many Gaussians were appended (fresh state).
+    Append(u32),
+    /// Only the Gaussians with `true` remain, in order (one flag per Gaussian before).
+    Retain(Vec<bool>),
+    /// The state of these Gaussians (indices after the previous changes) restarts.
+    Reset(Vec<u32>),
+}
+
+/// One optimiser step of the map (`map.update` to `map.adam`, spec 10.8 / 11.3): the gradients
+/// of one iteration's loss with respect to every Gaussian parameter.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MapAdamRequest {
+    /// Request id (from 0); the reply carries it back.
+    pub id: u64,
+    /// Layout changes since the previous request, applied before the step.
+    pub layout: Vec<LayoutChange>,
+    /// dL/d(parameter), same layout as the map after `layout`.
+    pub grads: GaussianParams,
+    /// Multiplies the means' learning rate (the refinement's decay; 1 online).
+    pub lr_means_factor: f32,
+    /// Refinement only: one keyframe's camera gradients, `[dτ (3), dφ (3), da, db]` for the
+    /// left-perturbation twist `T_cw <- Exp(τ, φ) T_cw` (translation first) and the exposure
+    /// `e^a I + b`.
+    pub camera: Option<(u64, [f32; 8])>,
+}
+
+/// The step `map.adam` computed: add it to the parameters (`x += step`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MapAdamReply {
+    pub id: u64,
+    pub step: GaussianParams,
+    /// With a camera request: the twist to apply (`T_cw <- Exp(step[..6]) T_cw`) and the
+    /// exposure increments `[da, db]`.
+    pub camera: Option<(u64, [f32; 8])>,
+}
+
+/// How one keyframe moved: its world-to-camera pose before and after (translation, unit
+/// quaternion **xyzw**), and the Sim(3) scale of the update (1 for BA; depths become `z / s`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct KeyframeMotion {
+    /// The keyframe's input frame index (the anchor id of its Gaussians).
+    pub frame: u64,
+    pub old_t_cw: [f64; 3],
+    pub old_q_cw: [f64; 4],
+    pub new_t_cw: [f64; 3],
+    pub new_q_cw: [f64; 4],
+    pub scale: f64,
+}
+
+/// A map deformation (`map.update` to `map.deform`, spec 10.9): the Gaussians and the keyframes
+/// that moved.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MapDeformRequest {
+    pub id: u64,
+    pub gaussians: GaussianSet,
+    pub motions: Vec<KeyframeMotion>,
+}
+
+/// The deformed Gaussians (same order and anchors as the request's).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MapDeformReply {
+    pub id: u64,
+    pub gaussians: GaussianSet,
+    /// How many Gaussians moved.
+    pub moved: u64,
+}
+
+/// One keyframe of a [`GaussianMap`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MapKeyframe {
+    /// Input frame index and time of validity (ns) of the keyframe.
+    pub frame: u64,
+    pub stamp_ns: i64,
+    /// Camera-to-world pose `T_wc` after the refinement.
+    pub pose: Pose,
+    /// Exposure `[a, b]` of the refinement (`I' = e^a I + b`).
+    pub exposure: [f32; 2],
+}
+
+/// The Gaussian map at the end of a run (`map.update` to the map sinks): Gaussians in the
+/// frame of the trajectory (camera-to-world poses, OpenCV camera axes), its keyframes, and the
+/// camera (intrinsics, size) the map was trained at.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GaussianMap {
+    pub gaussians: GaussianSet,
+    pub keyframes: Vec<MapKeyframe>,
+    pub camera: Camera,
+}
+
 /// Message payloads. The variant name is the message type name used in port declarations.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum Payload {
@@ -327,6 +443,16 @@ pub enum Payload {
     BaRequest(Arc<BaRequest>),
     /// A BA actor's answer to a [`BaRequest`].
     BaReply(Arc<BaReply>),
+    /// A map optimiser step request (gradients).
+    MapAdamRequest(Arc<MapAdamRequest>),
+    /// A map optimiser's step.
+    MapAdamReply(Arc<MapAdamReply>),
+    /// A map deformation request.
+    MapDeformRequest(Arc<MapDeformRequest>),
+    /// The deformed Gaussians.
+    MapDeformReply(Arc<MapDeformReply>),
+    /// The final Gaussian map.
+    GaussianMap(Arc<GaussianMap>),
 }
 
 /// The type of a payload, as named in port declarations and in `graph.toml` diagnostics.
@@ -344,6 +470,11 @@ pub enum MsgType {
     FlowReply,
     BaRequest,
     BaReply,
+    MapAdamRequest,
+    MapAdamReply,
+    MapDeformRequest,
+    MapDeformReply,
+    GaussianMap,
 }
 
 impl MsgType {
@@ -361,6 +492,11 @@ impl MsgType {
         MsgType::FlowReply,
         MsgType::BaRequest,
         MsgType::BaReply,
+        MsgType::MapAdamRequest,
+        MsgType::MapAdamReply,
+        MsgType::MapDeformRequest,
+        MsgType::MapDeformReply,
+        MsgType::GaussianMap,
     ];
 
     /// The type's name (same as the [`Payload`] variant).
@@ -378,6 +514,11 @@ impl MsgType {
             MsgType::FlowReply => "FlowReply",
             MsgType::BaRequest => "BaRequest",
             MsgType::BaReply => "BaReply",
+            MsgType::MapAdamRequest => "MapAdamRequest",
+            MsgType::MapAdamReply => "MapAdamReply",
+            MsgType::MapDeformRequest => "MapDeformRequest",
+            MsgType::MapDeformReply => "MapDeformReply",
+            MsgType::GaussianMap => "GaussianMap",
         }
     }
 }
@@ -413,6 +554,11 @@ impl Payload {
             Payload::FlowReply(_) => MsgType::FlowReply,
             Payload::BaRequest(_) => MsgType::BaRequest,
             Payload::BaReply(_) => MsgType::BaReply,
+            Payload::MapAdamRequest(_) => MsgType::MapAdamRequest,
+            Payload::MapAdamReply(_) => MsgType::MapAdamReply,
+            Payload::MapDeformRequest(_) => MsgType::MapDeformRequest,
+            Payload::MapDeformReply(_) => MsgType::MapDeformReply,
+            Payload::GaussianMap(_) => MsgType::GaussianMap,
         }
     }
 

@@ -1,9 +1,10 @@
 //! Adam with per-parameter-group learning rates (spec 10.8), deterministic.
 
 use crate::error::{Result, check_len};
-use crate::types::{GaussianGrads, Gaussians};
+use crate::types::{GaussianGrads, GaussianStep, Gaussians};
 
 /// Learning rates and Adam constants. `Default` gives the reference online-mapping values.
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct AdamConfig {
     /// Means, world units per step (reference `position_lr_init * 6.0`).
@@ -39,6 +40,7 @@ impl Default for AdamConfig {
 
 /// Adam state over a set of Gaussians (first and second moments per parameter, one shared step
 /// count as in PyTorch's per-group state after densification).
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 #[derive(Clone, Debug, Default)]
 pub struct Adam {
     pub config: AdamConfig,
@@ -112,10 +114,42 @@ impl Adam {
         }
     }
 
+    /// Applies one change of the parameter layout to the moments (see [`LayoutChange`]).
+    pub fn apply_layout(&mut self, change: &LayoutChange) -> Result<()> {
+        match change {
+            LayoutChange::Append(n) => self.push(*n),
+            LayoutChange::Retain(keep) => {
+                check_len("Adam retain mask", self.len(), keep.len())?;
+                self.retain(keep)
+            }
+            LayoutChange::Reset(ids) => {
+                for &i in ids {
+                    if i >= self.len() {
+                        return Err(crate::error::SplatError::Invalid(format!(
+                            "Adam reset of Gaussian {i} of {}",
+                            self.len()
+                        )));
+                    }
+                    self.reset(i);
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// One Adam step on all groups. Non-finite gradient entries are treated as 0.
     pub fn step(&mut self, g: &mut Gaussians, grads: &GaussianGrads) -> Result<()> {
-        let n = g.len();
-        check_len("Adam moments", n, self.len())?;
+        check_len("Adam parameters", self.len(), g.len())?;
+        let d = self.delta(grads, 1.0)?;
+        g.apply_step(&d)
+    }
+
+    /// One Adam step from the gradients alone: advances the moments and returns the step to add
+    /// to the parameters (`x += step`; Adam's update does not depend on `x`). `lr_means_factor`
+    /// multiplies the means' learning rate (the refinement's decay schedule, spec 11.3; 1
+    /// online). Non-finite gradient entries are treated as 0.
+    pub fn delta(&mut self, grads: &GaussianGrads, lr_means_factor: f32) -> Result<GaussianStep> {
+        let n = self.len();
         check_len("grads.means", n, grads.means.len())?;
         check_len("grads.rotations", n, grads.rotations.len())?;
         check_len("grads.log_scales", n, grads.log_scales.len())?;
@@ -123,21 +157,12 @@ impl Adam {
         check_len("grads.colors", n, grads.colors.len())?;
         self.step += 1;
         let c = self.config;
-        let bc1 = 1.0 - (c.beta1 as f64).powi(self.step.min(i32::MAX as u64) as i32);
-        let bc2 = 1.0 - (c.beta2 as f64).powi(self.step.min(i32::MAX as u64) as i32);
         let lrs = [
-            c.lr_means,
+            c.lr_means * lr_means_factor,
             c.lr_rotations,
             c.lr_scales,
             c.lr_opacity,
             c.lr_colors,
-        ];
-        let params: [&mut [f32]; 5] = [
-            g.means.as_flattened_mut(),
-            g.rotations.as_flattened_mut(),
-            g.log_scales.as_flattened_mut(),
-            &mut g.opacity_logits,
-            g.colors.as_flattened_mut(),
         ];
         let gr: [&[f32]; 5] = [
             grads.means.as_flattened(),
@@ -146,20 +171,110 @@ impl Adam {
             &grads.opacity_logits,
             grads.colors.as_flattened(),
         ];
-        for (k, p) in params.into_iter().enumerate() {
-            let step = (lrs[k] as f64 / bc1) as f32;
-            let sq = (1.0 / bc2.sqrt()) as f32;
-            for ((x, &g0), (m, v)) in p
-                .iter_mut()
-                .zip(gr[k])
-                .zip(self.m[k].iter_mut().zip(self.v[k].iter_mut()))
-            {
-                let gv = if g0.is_finite() { g0 } else { 0.0 };
-                *m = c.beta1 * *m + (1.0 - c.beta1) * gv;
-                *v = c.beta2 * *v + (1.0 - c.beta2) * gv * gv;
-                *x -= step * *m / ((*v).sqrt() * sq + c.eps);
-            }
+        let mut out: [Vec<f32>; 5] = std::array::from_fn(|k| vec![0.0; WIDTHS[k] * n]);
+        for k in 0..5 {
+            adam_update(
+                &c,
+                self.step,
+                lrs[k],
+                gr[k],
+                &mut self.m[k],
+                &mut self.v[k],
+                &mut out[k],
+            );
         }
-        Ok(())
+        let [means, rotations, log_scales, opacity_logits, colors] = out;
+        Ok(GaussianStep {
+            means: chunks(means),
+            rotations: chunks(rotations),
+            log_scales: chunks(log_scales),
+            opacity_logits,
+            colors: chunks(colors),
+        })
+    }
+}
+
+fn chunks<const W: usize>(v: Vec<f32>) -> Vec<[f32; W]> {
+    v.chunks_exact(W)
+        .map(|c| std::array::from_fn(|i| c[i]))
+        .collect()
+}
+
+/// The Adam update of one parameter array: advances the moments `m`, `v` with the gradients
+/// `g` (non-finite entries count as 0) and writes the step `-lr m̂ / (sqrt(v̂) + eps)` to `out`
+/// (`step` is the 1-based step count of the bias corrections).
+fn adam_update(
+    c: &AdamConfig,
+    step: u64,
+    lr: f32,
+    g: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+    out: &mut [f32],
+) {
+    let bc1 = 1.0 - (c.beta1 as f64).powi(step.min(i32::MAX as u64) as i32);
+    let bc2 = 1.0 - (c.beta2 as f64).powi(step.min(i32::MAX as u64) as i32);
+    let s = (lr as f64 / bc1) as f32;
+    let sq = (1.0 / bc2.sqrt()) as f32;
+    for ((o, &g0), (m, v)) in out.iter_mut().zip(g).zip(m.iter_mut().zip(v.iter_mut())) {
+        let gv = if g0.is_finite() { g0 } else { 0.0 };
+        *m = c.beta1 * *m + (1.0 - c.beta1) * gv;
+        *v = c.beta2 * *v + (1.0 - c.beta2) * gv * gv;
+        *o = -(s * *m / ((*v).sqrt() * sq + c.eps));
+    }
+}
+
+/// A change of the Gaussians' layout (which Gaussian sits at which index) that an optimiser
+/// holding per-Gaussian state must follow, in the order it happened.
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[derive(Clone, Debug, PartialEq)]
+pub enum LayoutChange {
+    /// `n` Gaussians were appended (zero moments).
+    Append(usize),
+    /// Only the Gaussians with `keep[i]` remain, in order.
+    Retain(Vec<bool>),
+    /// The state of these Gaussians restarts from zero (e.g. after an opacity reset).
+    Reset(Vec<usize>),
+}
+
+/// Adam over a small vector with its own step count and a learning rate per entry (one
+/// keyframe's pose increment and exposure in the joint refinement, spec 11.3).
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct VecAdam {
+    pub step: u64,
+    m: Vec<f32>,
+    v: Vec<f32>,
+}
+
+impl VecAdam {
+    /// Zero moments for `n` values.
+    pub fn new(n: usize) -> Self {
+        Self {
+            step: 0,
+            m: vec![0.0; n],
+            v: vec![0.0; n],
+        }
+    }
+
+    /// One step: returns the increment of each value (`lrs[i]` is value `i`'s learning rate;
+    /// `c`'s own learning rates are not used).
+    pub fn delta(&mut self, c: &AdamConfig, grads: &[f32], lrs: &[f32]) -> Result<Vec<f32>> {
+        check_len("VecAdam grads", self.m.len(), grads.len())?;
+        check_len("VecAdam learning rates", self.m.len(), lrs.len())?;
+        self.step += 1;
+        let mut out = vec![0.0; grads.len()];
+        for i in 0..grads.len() {
+            adam_update(
+                c,
+                self.step,
+                lrs[i],
+                &grads[i..=i],
+                &mut self.m[i..=i],
+                &mut self.v[i..=i],
+                &mut out[i..=i],
+            );
+        }
+        Ok(out)
     }
 }

@@ -44,9 +44,11 @@
 
 pub mod adam;
 pub mod cpu;
+pub mod deform;
 pub mod error;
 pub mod init;
 pub mod loss;
+pub mod online;
 pub mod ply;
 pub mod synthetic;
 pub mod train;
@@ -55,7 +57,8 @@ pub mod types;
 pub use error::{Result, SplatError};
 
 pub use types::{
-    GaussianGrads, Gaussians, OutputGrads, RenderCamera, RenderOptions, RenderOutput, TILE_SIZE,
+    GaussianGrads, GaussianStep, Gaussians, OutputGrads, RenderCamera, RenderOptions, RenderOutput,
+    TILE_SIZE,
 };
 
 #[cfg(feature = "gpu")]

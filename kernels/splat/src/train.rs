@@ -15,6 +15,7 @@ use crate::types::{
 };
 
 /// One posed training view.
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 #[derive(Clone, Debug, PartialEq)]
 pub struct TrainView {
     /// Intrinsics, image size and world-to-camera pose.
@@ -28,7 +29,7 @@ pub struct TrainView {
 }
 
 impl TrainView {
-    fn check(&self, i: usize) -> Result<()> {
+    pub(crate) fn check(&self, i: usize) -> Result<()> {
         let n = (self.camera.width * self.camera.height) as usize;
         check_len("TrainView.rgb", 3 * n, self.rgb.len())
             .and_then(|_| {
@@ -47,6 +48,7 @@ impl TrainView {
 
 /// Loss weights and optimiser settings. `Default` is the reference online-mapping loss (spec
 /// 10.7) without the normal term (no prior) and with the scale regulariser.
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct TrainConfig {
     pub adam: AdamConfig,
@@ -281,37 +283,14 @@ impl Trainer {
     /// New Gaussians get zero Adam moments; the statistics are reset. Returns (added, removed).
     pub fn densify<R: Rng + ?Sized>(&mut self, cfg: &DensifyConfig, rng: &mut R) -> (usize, usize) {
         let n = self.gaussians.len();
-        let g = &mut self.gaussians;
-        let mut split = vec![false; n];
-        let mut added = 0;
-        for i in 0..n {
-            let cnt = self.grad2d_count[i];
-            if cnt == 0 || self.grad2d_sum[i] / (cnt as f32) < cfg.grad_threshold {
-                continue;
-            }
-            let ls = g.log_scales[i];
-            let smax = ls[0].max(ls[1]).max(ls[2]).exp();
-            if !smax.is_finite() {
-                continue;
-            }
-            if smax <= cfg.clone_max_scale {
-                push_copy(g, i, g.means[i], ls);
-                added += 1;
-            } else {
-                split[i] = true;
-                let (q, _) = crate::cpu::math::quat_normalize(g.rotations[i]);
-                let r = crate::cpu::math::quat_to_rot(q);
-                let s = ls.map(f32::exp);
-                let new_ls = ls.map(|v| v - 1.6f32.ln());
-                for _ in 0..2 {
-                    let z: [f32; 3] = std::array::from_fn(|k| s[k] * std_normal(rng));
-                    let d = crate::cpu::math::mv(&r, z);
-                    let m = g.means[i];
-                    push_copy(g, i, [m[0] + d[0], m[1] + d[1], m[2] + d[2]], new_ls);
-                    added += 1;
-                }
-            }
-        }
+        let (added, split) = clone_and_split(
+            &mut self.gaussians,
+            &self.grad2d_sum,
+            &self.grad2d_count,
+            cfg,
+            rng,
+        );
+        let g = &self.gaussians;
         self.adam.push(added);
         self.grad2d_sum = vec![0.0; g.len()];
         self.grad2d_count = vec![0; g.len()];
@@ -334,17 +313,11 @@ impl Trainer {
         if removed == 0 {
             return 0;
         }
-        let g = &mut self.gaussians;
+        self.gaussians.retain(keep);
         fn filt<T: Copy>(v: &mut Vec<T>, keep: &[bool]) {
             let mut it = keep.iter();
             v.retain(|_| it.next().copied().unwrap_or(true));
         }
-        filt(&mut g.means, keep);
-        filt(&mut g.rotations, keep);
-        filt(&mut g.log_scales, keep);
-        filt(&mut g.opacity_logits, keep);
-        filt(&mut g.colors, keep);
-        filt(&mut g.anchors, keep);
         filt(&mut self.grad2d_sum, keep);
         filt(&mut self.grad2d_count, keep);
         self.adam.retain(keep);
@@ -381,6 +354,7 @@ impl Trainer {
 }
 
 /// Thresholds of [`Trainer::densify`]. `Default` is the reference (spec 10.8, extent 6).
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct DensifyConfig {
     /// Mean `|dL/dmean2d|` (pixels) above which a Gaussian is densified (reference 2e-4).
@@ -402,6 +376,52 @@ impl Default for DensifyConfig {
             max_scale: 0.6,
         }
     }
+}
+
+/// The clone/split half of 3DGS densification (spec 10.8): every Gaussian whose mean
+/// accumulated `|dL/dmean2d|` (`grad_sum / count`, pixels) is at least `cfg.grad_threshold` is
+/// cloned (max scale `<= cfg.clone_max_scale`) or split in two (means drawn from the Gaussian,
+/// scales / 1.6); copies are appended and inherit the anchor. Returns how many were appended and,
+/// per original Gaussian, whether it was split (the caller removes those).
+pub fn clone_and_split<R: Rng + ?Sized>(
+    g: &mut Gaussians,
+    grad_sum: &[f32],
+    count: &[u32],
+    cfg: &DensifyConfig,
+    rng: &mut R,
+) -> (usize, Vec<bool>) {
+    let n = g.len();
+    let mut split = vec![false; n];
+    let mut added = 0;
+    for i in 0..n.min(grad_sum.len()).min(count.len()) {
+        let cnt = count[i];
+        if cnt == 0 || grad_sum[i] / (cnt as f32) < cfg.grad_threshold {
+            continue;
+        }
+        let ls = g.log_scales[i];
+        let smax = ls[0].max(ls[1]).max(ls[2]).exp();
+        if !smax.is_finite() {
+            continue;
+        }
+        if smax <= cfg.clone_max_scale {
+            push_copy(g, i, g.means[i], ls);
+            added += 1;
+        } else {
+            split[i] = true;
+            let (q, _) = crate::cpu::math::quat_normalize(g.rotations[i]);
+            let r = crate::cpu::math::quat_to_rot(q);
+            let s = ls.map(f32::exp);
+            let new_ls = ls.map(|v| v - 1.6f32.ln());
+            for _ in 0..2 {
+                let z: [f32; 3] = std::array::from_fn(|k| s[k] * std_normal(rng));
+                let d = crate::cpu::math::mv(&r, z);
+                let m = g.means[i];
+                push_copy(g, i, [m[0] + d[0], m[1] + d[1], m[2] + d[2]], new_ls);
+                added += 1;
+            }
+        }
+    }
+    (added, split)
 }
 
 fn push_copy(g: &mut Gaussians, i: usize, mean: [f32; 3], log_scale: [f32; 3]) {

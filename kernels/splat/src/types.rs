@@ -2,6 +2,7 @@
 
 /// A set of Gaussians, structure of arrays. All vectors have length `len()` (times the
 /// per-Gaussian width).
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Gaussians {
     /// Means in world coordinates, `[x, y, z]` per Gaussian.
@@ -28,6 +29,66 @@ impl Gaussians {
     pub fn is_empty(&self) -> bool {
         self.means.is_empty()
     }
+
+    /// Adds an optimiser step to the parameters (`x += step`, anchors unchanged).
+    pub fn apply_step(&mut self, d: &GaussianStep) -> crate::Result<()> {
+        let n = self.len();
+        crate::error::check_len("step.means", n, d.means.len())?;
+        crate::error::check_len("step.rotations", n, d.rotations.len())?;
+        crate::error::check_len("step.log_scales", n, d.log_scales.len())?;
+        crate::error::check_len("step.opacity_logits", n, d.opacity_logits.len())?;
+        crate::error::check_len("step.colors", n, d.colors.len())?;
+        fn add<const W: usize>(x: &mut [[f32; W]], d: &[[f32; W]]) {
+            for (a, b) in x.iter_mut().zip(d) {
+                for k in 0..W {
+                    a[k] += b[k];
+                }
+            }
+        }
+        add(&mut self.means, &d.means);
+        add(&mut self.rotations, &d.rotations);
+        add(&mut self.log_scales, &d.log_scales);
+        for (a, b) in self.opacity_logits.iter_mut().zip(&d.opacity_logits) {
+            *a += b;
+        }
+        add(&mut self.colors, &d.colors);
+        Ok(())
+    }
+
+    /// Keeps the Gaussians with `keep[i]`, in order (a shorter mask keeps the rest).
+    pub fn retain(&mut self, keep: &[bool]) {
+        fn filt<T: Copy>(v: &mut Vec<T>, keep: &[bool]) {
+            let mut it = keep.iter();
+            v.retain(|_| it.next().copied().unwrap_or(true));
+        }
+        filt(&mut self.means, keep);
+        filt(&mut self.rotations, keep);
+        filt(&mut self.log_scales, keep);
+        filt(&mut self.opacity_logits, keep);
+        filt(&mut self.colors, keep);
+        filt(&mut self.anchors, keep);
+    }
+
+    /// Appends all of `other`.
+    pub fn extend(&mut self, other: Gaussians) {
+        self.means.extend(other.means);
+        self.rotations.extend(other.rotations);
+        self.log_scales.extend(other.log_scales);
+        self.opacity_logits.extend(other.opacity_logits);
+        self.colors.extend(other.colors);
+        self.anchors.extend(other.anchors);
+    }
+}
+
+/// An optimiser's step for every Gaussian parameter (same layout as [`Gaussians`], without
+/// anchors): the parameters become `x + step`.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct GaussianStep {
+    pub means: Vec<[f32; 3]>,
+    pub rotations: Vec<[f32; 4]>,
+    pub log_scales: Vec<[f32; 3]>,
+    pub opacity_logits: Vec<f32>,
+    pub colors: Vec<[f32; 3]>,
 }
 
 /// A pinhole camera for rendering.
@@ -37,6 +98,7 @@ impl Gaussians {
 /// integer coordinates, as in the tracking code (spec section 2.4). The reference 3DGS rasterizer's
 /// extra half-pixel shift (section 10.4) is not reproduced; the same convention is used by the
 /// normals-from-depth, the depth-to-distance factor and the RGB-D initialisation.
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RenderCamera {
     /// Image size in pixels.
@@ -74,6 +136,7 @@ pub struct RenderOutput {
 pub const TILE_SIZE: u32 = 16;
 
 /// Rasterizer constants. `Default` gives the reference values (spec section 10.4).
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RenderOptions {
     /// Gaussians whose camera-frame z is `<= near` are culled (world units; reference 0.2).

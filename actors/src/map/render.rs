@@ -1,0 +1,372 @@
+//! The map's sinks: `sink.map_ply` writes the final Gaussian map as `OUT/map.ply` (INRIA 3DGS
+//! layout, in the frame of `OUT/trajectory.tum`), `sink.renders` writes the evaluation renders
+//! of spec 12.1 (every 5th frame, every keyframe and the last frame, at the trajectory filler's
+//! poses) as `OUT/renders/`.
+//!
+//! `renders/NNNNNN.png` is the 8-bit RGB render of frame `NNNNNN` (input index), no exposure
+//! applied; `renders/NNNNNN_depth.png` the 16-bit rendered z-depth times `depth_scale` (world
+//! units of the run: metres with sensor scale, the SLAM scale in monocular runs), 0 where
+//! nothing was hit; `renders/renders.json` the depth scale, the intrinsics and size the renders
+//! were made at (the map's), and per frame PSNR and SSIM against the input frame at that size,
+//! with their means over the evaluated frames and over the keyframes.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use hislam_image::resize_bilinear_u8;
+use hislam_msgs::{Frame, GaussianMap, Message, MsgType, Payload, Pose};
+use hislam_runtime::{
+    Actor, ActorError, ActorFactory, BuildCtx, Ctx, ParamError, PortSpec, parse_params,
+};
+use hislam_splat::{RenderCamera, RenderOptions, cpu, loss};
+use serde::{Deserialize, Serialize};
+
+use super::{gaussians_from_set, se3_cw_of_pose};
+use crate::sinks::write_atomic_bytes;
+
+fn resolve(ctx: &BuildCtx, p: &std::path::Path) -> PathBuf {
+    if p.is_absolute() {
+        p.to_path_buf()
+    } else {
+        ctx.out_dir
+            .clone()
+            .unwrap_or_else(|| PathBuf::from("."))
+            .join(p)
+    }
+}
+
+/// Params of `sink.map_ply`.
+#[derive(Clone, Debug, PartialEq, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PlyParams {
+    /// Output file, relative to the run's output directory.
+    #[serde(default = "default_ply")]
+    pub path: PathBuf,
+    /// Adds a `uint anchor` property (the anchor keyframe's frame index); viewers ignore it.
+    #[serde(default)]
+    pub anchors: bool,
+}
+
+fn default_ply() -> PathBuf {
+    PathBuf::from("map.ply")
+}
+
+const PLY_INPUTS: &[PortSpec] = &[PortSpec::required("map", MsgType::GaussianMap)];
+
+/// The `sink.map_ply` actor type.
+pub const PLY_FACTORY: ActorFactory = ActorFactory {
+    type_name: "sink.map_ply",
+    doc: "Writes the final Gaussian map as map.ply (INRIA 3DGS layout, frame of trajectory.tum)",
+    inputs: PLY_INPUTS,
+    outputs: &[],
+    params_schema: || schemars::schema_for!(PlyParams),
+    build: |table, ctx| {
+        let p: PlyParams = parse_params(table)?;
+        Ok(Box::new(PlySink {
+            path: resolve(ctx, &p.path),
+            anchors: p.anchors,
+            map: None,
+        }))
+    },
+};
+
+/// The `sink.map_ply` actor.
+#[derive(Debug)]
+pub struct PlySink {
+    path: PathBuf,
+    anchors: bool,
+    map: Option<Arc<GaussianMap>>,
+}
+
+impl Actor for PlySink {
+    fn step(&mut self, port: &str, msg: &Message, _ctx: &mut Ctx) -> Result<(), ActorError> {
+        match &msg.payload {
+            Payload::GaussianMap(m) => {
+                self.map = Some(m.clone());
+                Ok(())
+            }
+            p => Err(ActorError::input(
+                port,
+                format!("unexpected {}", p.msg_type()),
+            )),
+        }
+    }
+
+    fn stop(&mut self, _ctx: &mut Ctx) -> Result<(), ActorError> {
+        let Some(m) = &self.map else {
+            return Ok(());
+        };
+        let g = gaussians_from_set(&m.gaussians).map_err(|e| ActorError::input("map", e))?;
+        let bytes = hislam_splat::ply::encode_ply(&g, self.anchors)
+            .map_err(|e| ActorError::failed(format!("{}: {e}", self.path.display())))?;
+        write_atomic_bytes(&self.path, &bytes)
+    }
+
+    fn snapshot(&self) -> Result<Vec<u8>, ActorError> {
+        postcard::to_allocvec(&self.map).map_err(|e| ActorError::Snapshot(e.to_string()))
+    }
+
+    fn restore(&mut self, state: &[u8]) -> Result<(), ActorError> {
+        self.map = postcard::from_bytes(state).map_err(|e| ActorError::Snapshot(e.to_string()))?;
+        Ok(())
+    }
+}
+
+/// Params of `sink.renders`.
+#[derive(Clone, Debug, PartialEq, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RendersParams {
+    /// Output directory, relative to the run's output directory.
+    #[serde(default = "default_renders")]
+    pub dir: PathBuf,
+    /// Every this many frames is rendered (reference 5), besides the keyframes and the last.
+    #[serde(default = "default_every")]
+    pub every: u64,
+    /// 16-bit depth PNG value per world unit (reference 6553.5: 10 units full scale).
+    #[serde(default = "default_depth_scale")]
+    pub depth_scale: f64,
+    /// Write the PNGs (the JSON with the metrics is always written).
+    #[serde(default = "default_true")]
+    pub images: bool,
+}
+
+fn default_renders() -> PathBuf {
+    PathBuf::from("renders")
+}
+fn default_every() -> u64 {
+    5
+}
+fn default_depth_scale() -> f64 {
+    6553.5
+}
+fn default_true() -> bool {
+    true
+}
+
+const RENDERS_INPUTS: &[PortSpec] = &[
+    PortSpec::required("map", MsgType::GaussianMap),
+    PortSpec::required("poses", MsgType::Pose),
+    PortSpec::required("frames", MsgType::Frame),
+];
+
+/// The `sink.renders` actor type.
+pub const RENDERS_FACTORY: ActorFactory = ActorFactory {
+    type_name: "sink.renders",
+    doc: "Evaluation renders of the final map at the trajectory's poses (spec 12.1): PNGs, 16-bit depth, PSNR/SSIM JSON",
+    inputs: RENDERS_INPUTS,
+    outputs: &[],
+    params_schema: || schemars::schema_for!(RendersParams),
+    build: |table, ctx| {
+        let p: RendersParams = parse_params(table)?;
+        if p.every == 0 {
+            return Err(ParamError::new(Some("every"), "must be >= 1"));
+        }
+        if !(p.depth_scale.is_finite() && p.depth_scale > 0.0) {
+            return Err(ParamError::new(Some("depth_scale"), "must be > 0"));
+        }
+        Ok(Box::new(RendersSink {
+            dir: resolve(ctx, &p.dir),
+            p,
+            st: RendersState::default(),
+        }))
+    },
+};
+
+#[derive(Debug, Default, Serialize, Deserialize)]
+struct RendersState {
+    map: Option<Arc<GaussianMap>>,
+    poses: BTreeMap<u64, Pose>,
+    /// Frames that may be evaluated, by input index (every frame until the map says which are
+    /// keyframes).
+    frames: BTreeMap<u64, Arc<Frame>>,
+}
+
+/// The `sink.renders` actor.
+#[derive(Debug)]
+pub struct RendersSink {
+    dir: PathBuf,
+    p: RendersParams,
+    st: RendersState,
+}
+
+#[derive(Serialize)]
+struct FrameMetrics {
+    frame: u64,
+    keyframe: bool,
+    psnr: f64,
+    ssim: f64,
+}
+
+#[derive(Serialize)]
+struct RendersJson {
+    depth_scale: f64,
+    width: u32,
+    height: u32,
+    fx: f32,
+    fy: f32,
+    cx: f32,
+    cy: f32,
+    depth_units: &'static str,
+    frames: Vec<FrameMetrics>,
+    mean_psnr: f64,
+    mean_ssim: f64,
+    keyframes_mean_psnr: f64,
+    keyframes_mean_ssim: f64,
+}
+
+impl Actor for RendersSink {
+    fn step(&mut self, port: &str, msg: &Message, _ctx: &mut Ctx) -> Result<(), ActorError> {
+        match &msg.payload {
+            Payload::GaussianMap(m) => self.st.map = Some(m.clone()),
+            Payload::Pose(p) => {
+                self.st.poses.insert(msg.meta.frame, p.pose);
+            }
+            Payload::Frame(f) => {
+                self.st.frames.insert(msg.meta.frame, f.clone());
+            }
+            p => {
+                return Err(ActorError::input(
+                    port,
+                    format!("unexpected {}", p.msg_type()),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    fn stop(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
+        let Some(m) = self.st.map.clone() else {
+            return Ok(());
+        };
+        if m.gaussians.anchors.is_empty() || m.camera.width == 0 {
+            ctx.warn("renders: the map is empty, nothing rendered");
+            return Ok(());
+        }
+        let g = gaussians_from_set(&m.gaussians).map_err(|e| ActorError::input("map", e))?;
+        let keyframes: std::collections::BTreeSet<u64> =
+            m.keyframes.iter().map(|k| k.frame).collect();
+        let last = self.st.poses.keys().next_back().copied();
+        let (mw, mh) = (m.camera.width as usize, m.camera.height as usize);
+        let mut rows = Vec::new();
+        for (&f, pose) in &self.st.poses {
+            if !(f % self.p.every == 0 || keyframes.contains(&f) || Some(f) == last) {
+                continue;
+            }
+            let Some(frame) = self.st.frames.get(&f) else {
+                continue;
+            };
+            let Some(t_cw) = se3_cw_of_pose(pose) else {
+                ctx.warn(format!("renders: frame {f} has a non-finite pose; skipped"));
+                continue;
+            };
+            let r = t_cw.rotation_matrix();
+            let cam = RenderCamera {
+                width: m.camera.width,
+                height: m.camera.height,
+                fx: m.camera.fx as f32,
+                fy: m.camera.fy as f32,
+                cx: m.camera.cx as f32,
+                cy: m.camera.cy as f32,
+                rot_cw: std::array::from_fn(|i| std::array::from_fn(|j| r[(i, j)] as f32)),
+                t_cw: [t_cw.t.x as f32, t_cw.t.y as f32, t_cw.t.z as f32],
+            };
+            let (out, _) = cpu::forward(&g, &cam, &RenderOptions::default())
+                .map_err(|e| ActorError::failed(format!("renders: frame {f}: {e}")))?;
+            let (w, h) = (frame.image.width as usize, frame.image.height as usize);
+            let gt8 = resize_bilinear_u8(&frame.image.data, w, h, 3, mw, mh)
+                .map_err(|e| ActorError::failed(format!("renders: frame {f}: {e}")))?;
+            let gt: Vec<f32> = gt8.iter().map(|v| *v as f32 / 255.0).collect();
+            let clamped: Vec<f32> = out.color.iter().map(|v| v.clamp(0.0, 1.0)).collect();
+            let psnr = loss::psnr(&clamped, &gt);
+            let ssim = loss::ssim(&clamped, &gt, mw, mh)
+                .map_err(|e| ActorError::failed(format!("renders: frame {f}: {e}")))?
+                .0;
+            rows.push(FrameMetrics {
+                frame: f,
+                keyframe: keyframes.contains(&f),
+                psnr,
+                ssim,
+            });
+            if self.p.images {
+                let rgb: Vec<u8> = clamped.iter().map(|v| (v * 255.0).round() as u8).collect();
+                let depth: Vec<u16> = out
+                    .depth
+                    .iter()
+                    .map(|d| (*d as f64 * self.p.depth_scale).round().clamp(0.0, 65535.0) as u16)
+                    .collect();
+                self.write_png(&format!("{f:06}.png"), |buf| {
+                    image::RgbImage::from_raw(mw as u32, mh as u32, rgb)
+                        .map(|im| im.write_to(buf, image::ImageFormat::Png))
+                })?;
+                self.write_png(&format!("{f:06}_depth.png"), |buf| {
+                    image::ImageBuffer::<image::Luma<u16>, _>::from_raw(mw as u32, mh as u32, depth)
+                        .map(|im| im.write_to(buf, image::ImageFormat::Png))
+                })?;
+            }
+        }
+        let mean = |it: &mut dyn Iterator<Item = f64>| {
+            let v: Vec<f64> = it.collect();
+            if v.is_empty() {
+                0.0
+            } else {
+                v.iter().sum::<f64>() / v.len() as f64
+            }
+        };
+        let json = RendersJson {
+            depth_scale: self.p.depth_scale,
+            width: m.camera.width,
+            height: m.camera.height,
+            fx: m.camera.fx as f32,
+            fy: m.camera.fy as f32,
+            cx: m.camera.cx as f32,
+            cy: m.camera.cy as f32,
+            depth_units: "z-depth in the run's world units (the SLAM scale of trajectory.tum)",
+            mean_psnr: mean(&mut rows.iter().map(|r| r.psnr)),
+            mean_ssim: mean(&mut rows.iter().map(|r| r.ssim)),
+            keyframes_mean_psnr: mean(&mut rows.iter().filter(|r| r.keyframe).map(|r| r.psnr)),
+            keyframes_mean_ssim: mean(&mut rows.iter().filter(|r| r.keyframe).map(|r| r.ssim)),
+            frames: rows,
+        };
+        ctx.warn(format!(
+            "renders: {} frames at {}x{}, mean PSNR {:.2} dB, SSIM {:.3} (keyframes {:.2} dB)",
+            json.frames.len(),
+            mw,
+            mh,
+            json.mean_psnr,
+            json.mean_ssim,
+            json.keyframes_mean_psnr
+        ));
+        let text = serde_json::to_string_pretty(&json)
+            .map_err(|e| ActorError::failed(format!("renders.json: {e}")))?;
+        write_atomic_bytes(&self.dir.join("renders.json"), (text + "\n").as_bytes())
+    }
+
+    fn snapshot(&self) -> Result<Vec<u8>, ActorError> {
+        postcard::to_allocvec(&self.st).map_err(|e| ActorError::Snapshot(e.to_string()))
+    }
+
+    fn restore(&mut self, state: &[u8]) -> Result<(), ActorError> {
+        self.st = postcard::from_bytes(state).map_err(|e| ActorError::Snapshot(e.to_string()))?;
+        Ok(())
+    }
+}
+
+impl RendersSink {
+    fn write_png(
+        &self,
+        name: &str,
+        encode: impl FnOnce(&mut std::io::Cursor<Vec<u8>>) -> Option<image::ImageResult<()>>,
+    ) -> Result<(), ActorError> {
+        let path = self.dir.join(name);
+        let mut buf = std::io::Cursor::new(Vec::new());
+        match encode(&mut buf) {
+            Some(Ok(())) => write_atomic_bytes(&path, buf.get_ref()),
+            Some(Err(e)) => Err(ActorError::failed(format!("{}: {e}", path.display()))),
+            None => Err(ActorError::failed(format!(
+                "{}: wrong buffer size",
+                path.display()
+            ))),
+        }
+    }
+}

@@ -1,0 +1,909 @@
+//! `map.update`: the online Gaussian map (spec 10.2, 10.7-10.9, 11.3).
+//!
+//! Inputs: `keyframes: Keyframe` (the frontend's estimates, re-emitted as they change),
+//! `frames: Frame` (every preprocessed frame: the keyframes' images), and the replies of its two
+//! request/reply cycles, `adam_replies: MapAdamReply` and `deform_replies: MapDeformReply`
+//! (feedback edges). Outputs: `keyframes: Keyframe` (every input keyframe message passed on
+//! unchanged, then at the end the refined keyframe poses, which supersede them: the trajectory
+//! filler reads this stream, so `trajectory.tum` and the map share one frame), `adam_requests`,
+//! `deform_requests`, and `map: GaussianMap` once at the end.
+//!
+//! What happens, in input order (never in arrival-time order, so every run is bit-identical):
+//! - A keyframe joins the map once `delay` newer keyframes have come (the frontend may still
+//!   remove its newest keyframes); at the end of the stream every remaining one joins. Joining
+//!   seeds its Gaussians from its image and the tracked depth (the coarse inverse depth sampled
+//!   bilinearly at the map's resolution), then runs the mapping iterations: `init_iters` on the
+//!   first keyframe alone, `iters` per later keyframe over the window (spec 10.8), each one a
+//!   [`MapAdamRequest`] answered by `map.adam`.
+//! - A pose update of a keyframe in the map replaces its view's pose and depth; before the next
+//!   iteration the Gaussians anchored to every moved keyframe are moved by `map.deform`.
+//! - At the end: the joint pose + map refinement (`refine_iters` iterations, one random keyframe
+//!   each, exposure per keyframe; spec 11.3), then the outputs.
+//!
+//! The map renders at the frame resolution divided by `downscale` (a CPU schedule: the reference
+//! maps at the tracker's 341x640). All params are in docs/map.md.
+
+use std::collections::{BTreeMap, VecDeque};
+use std::sync::Arc;
+
+use hislam_geom::Se3;
+use hislam_image::{Border, resize_bilinear_u8, sample_bilinear};
+use hislam_msgs::{
+    Camera, Frame, GaussianMap, Keyframe, KeyframeMotion, KeyframeStatus, LayoutChange,
+    MapAdamRequest, MapDeformRequest, MapKeyframe, Message, Meta, MsgType, Payload,
+};
+use hislam_runtime::{Actor, ActorError, BuildCtx, Ctx, ParamError, PortSpec, parse_params};
+use hislam_splat::RenderCamera;
+use hislam_splat::adam;
+use hislam_splat::cpu::Par;
+use hislam_splat::online::{MapConfig, OnlineMap, RefineConfig};
+use hislam_splat::train::TrainView;
+use nalgebra::Vector6;
+use rand::Rng;
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+
+use super::{
+    gaussians_from_set, params_from_grads, parts_of_se3, pose_of_se3_cw, se3_cw_of_pose,
+    set_from_gaussians, step_from_params,
+};
+
+/// Params of `map.update`. Defaults are the reference schedule (spec 10.8, 11.3) at half the
+/// tracker's resolution; `graph.toml` sets the CPU schedule (docs/map.md).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct MapUpdateParams {
+    /// The map's images are the frames downscaled by this factor (1: the tracker's size).
+    pub downscale: f64,
+    /// A keyframe joins the map when this many newer keyframes have come.
+    pub delay: u32,
+    /// Newest keyframes in the mapping window (reference 11).
+    pub window: usize,
+    /// Random non-window keyframes per iteration (reference 2).
+    pub random_views: usize,
+    /// Views rendered per iteration: the newest and a seeded sample of the others (0: all).
+    pub views_per_iter: usize,
+    /// Iterations per keyframe (reference 10).
+    pub iters: u32,
+    /// Iterations on the first keyframe alone (reference 1050).
+    pub init_iters: u32,
+    /// Densify every this many initial iterations (reference 100).
+    pub init_densify_every: u64,
+    /// Global iteration of the initial opacity reset to 0.01 (reference 500; 0 never).
+    pub init_opacity_reset_at: u64,
+    /// Online densify/prune when `iteration % densify_every == densify_offset` (150, 50).
+    pub densify_every: u64,
+    pub densify_offset: u64,
+    /// Online prune below this opacity (reference 0.7; the newest keyframe's are spared).
+    pub min_opacity: f32,
+    /// Clone (else split) when the largest scale is at most this, world units (reference 0.06).
+    pub clone_max_scale: f32,
+    /// Prune above this largest scale, world units (reference 0.6).
+    pub max_scale: f32,
+    /// Mean screen-space gradient that triggers densification, px (reference 2e-4).
+    pub grad_threshold: f32,
+    /// Prune above this screen radius, pixels of the map's images (reference 20 at 640 px).
+    pub max_screen_radius: f32,
+    /// Unseen Gaussians get `opacity_reset_value` every this many iterations (501, 0.4).
+    pub opacity_reset_every: u64,
+    pub opacity_reset_value: f32,
+    /// 1 of this many valid pixels seeds a Gaussian: first keyframe (32) and others (64).
+    pub downsample_first: u32,
+    pub downsample: u32,
+    /// Seed scales: `"reference"` (`sqrt(point_size · knn_d²)`, about a fifth of the seed
+    /// spacing) or `"paper"` (the mean distance to the 3 nearest seeds: no holes to grow out of).
+    pub seed_scale: String,
+    /// Loss weights (spec 10.7): colour L1 0.95, inverse-depth L1 0.25, normal 0.01, scale 10.
+    pub lambda_color: f32,
+    pub lambda_depth: f32,
+    pub lambda_normal: f32,
+    pub lambda_scale: f32,
+    /// Joint pose + map refinement at the end (spec 11.3): iterations (reference 2000), SSIM
+    /// weight (0.2), pose and exposure optimisation, final factor of the means' learning rate.
+    pub refine_iters: u32,
+    pub refine_ssim: f32,
+    pub refine_poses: bool,
+    pub refine_exposure: bool,
+    pub refine_lr_final: f32,
+}
+
+impl Default for MapUpdateParams {
+    fn default() -> Self {
+        let m = MapConfig::default();
+        let r = RefineConfig::default();
+        Self {
+            downscale: 2.0,
+            delay: 3,
+            window: m.window,
+            random_views: m.random_views,
+            views_per_iter: m.views_per_iter,
+            iters: m.iters,
+            init_iters: m.init_iters,
+            init_densify_every: m.init_densify_every,
+            init_opacity_reset_at: m.init_opacity_reset_at,
+            densify_every: m.densify_every,
+            densify_offset: m.densify_offset,
+            min_opacity: m.densify.min_opacity,
+            clone_max_scale: m.densify.clone_max_scale,
+            max_scale: m.densify.max_scale,
+            grad_threshold: m.densify.grad_threshold,
+            max_screen_radius: m.max_screen_radius,
+            opacity_reset_every: m.opacity_reset_every,
+            opacity_reset_value: m.opacity_reset_value,
+            downsample_first: m.downsample_first,
+            downsample: m.downsample,
+            seed_scale: "reference".into(),
+            lambda_color: m.train.lambda_color,
+            lambda_depth: m.train.lambda_depth,
+            lambda_normal: m.train.lambda_normal,
+            lambda_scale: m.train.lambda_scale,
+            refine_iters: r.iters,
+            refine_ssim: r.lambda_ssim,
+            refine_poses: r.poses,
+            refine_exposure: r.exposure,
+            refine_lr_final: r.lr_final_factor,
+        }
+    }
+}
+
+impl MapUpdateParams {
+    fn config(&self) -> MapConfig {
+        let d = MapConfig::default();
+        MapConfig {
+            train: hislam_splat::train::TrainConfig {
+                lambda_color: self.lambda_color,
+                lambda_depth: self.lambda_depth,
+                lambda_normal: self.lambda_normal,
+                lambda_scale: self.lambda_scale,
+                ..d.train
+            },
+            window: self.window,
+            random_views: self.random_views,
+            views_per_iter: self.views_per_iter,
+            iters: self.iters,
+            init_iters: self.init_iters,
+            init_densify_every: self.init_densify_every,
+            init_opacity_reset_at: self.init_opacity_reset_at,
+            init_densify: d.init_densify,
+            densify_every: self.densify_every,
+            densify_offset: self.densify_offset,
+            densify: hislam_splat::train::DensifyConfig {
+                grad_threshold: self.grad_threshold,
+                clone_max_scale: self.clone_max_scale,
+                min_opacity: self.min_opacity,
+                max_scale: self.max_scale,
+            },
+            max_screen_radius: self.max_screen_radius,
+            opacity_reset_every: self.opacity_reset_every,
+            opacity_reset_value: self.opacity_reset_value,
+            downsample_first: self.downsample_first,
+            downsample: self.downsample,
+            adaptive_point_size: self.seed_scale != "paper",
+        }
+    }
+
+    fn refine(&self) -> RefineConfig {
+        RefineConfig {
+            iters: self.refine_iters,
+            lambda_ssim: self.refine_ssim,
+            lr_final_factor: self.refine_lr_final,
+            poses: self.refine_poses,
+            exposure: self.refine_exposure,
+        }
+    }
+
+    fn check(&self) -> Result<(), ParamError> {
+        let bad = |k: &str, why: &str| Err(ParamError::new(Some(k), why.to_string()));
+        if !(self.downscale.is_finite() && (1.0..=16.0).contains(&self.downscale)) {
+            return bad("downscale", "must be in [1, 16]");
+        }
+        if self.seed_scale != "reference" && self.seed_scale != "paper" {
+            return bad("seed_scale", "must be \"reference\" or \"paper\"");
+        }
+        if self.window == 0 {
+            return bad("window", "must be >= 1");
+        }
+        if self.downsample == 0 || self.downsample_first == 0 {
+            return bad("downsample", "must be >= 1");
+        }
+        if self.densify_every > 0 && self.densify_offset >= self.densify_every {
+            return bad("densify_offset", "must be below densify_every");
+        }
+        if !(self.opacity_reset_value > 0.0 && self.opacity_reset_value < 1.0) {
+            return bad("opacity_reset_value", "must be in (0, 1)");
+        }
+        if !(self.refine_lr_final > 0.0 && self.refine_lr_final.is_finite()) {
+            return bad("refine_lr_final", "must be > 0");
+        }
+        let ws = [
+            ("lambda_color", self.lambda_color),
+            ("lambda_depth", self.lambda_depth),
+            ("lambda_normal", self.lambda_normal),
+            ("lambda_scale", self.lambda_scale),
+            ("refine_ssim", self.refine_ssim),
+        ];
+        for (k, v) in ws {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(k, "must be finite and >= 0");
+            }
+        }
+        Ok(())
+    }
+}
+
+pub const INPUTS: &[PortSpec] = &[
+    PortSpec::required("keyframes", MsgType::Keyframe),
+    PortSpec::required("frames", MsgType::Frame),
+    PortSpec::required("adam_replies", MsgType::MapAdamReply),
+    PortSpec::required("deform_replies", MsgType::MapDeformReply),
+];
+pub const OUTPUTS: &[PortSpec] = &[
+    PortSpec::optional("keyframes", MsgType::Keyframe),
+    PortSpec::optional("adam_requests", MsgType::MapAdamRequest),
+    PortSpec::optional("deform_requests", MsgType::MapDeformRequest),
+    PortSpec::optional("map", MsgType::GaussianMap),
+];
+
+/// A keyframe waiting to join the map.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct Candidate {
+    stamp_ns: i64,
+    kf: Arc<Keyframe>,
+    frame: Arc<Frame>,
+    /// Newer keyframes seen since it came.
+    newer: u32,
+}
+
+/// What the actor is doing.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+enum Phase {
+    /// Nothing outstanding.
+    Idle,
+    /// Waiting for deformation reply `id`.
+    Deform { id: u64 },
+    /// Waiting for step `id` of a batch of mapping iterations, `left` more after it.
+    Iterate { id: u64, left: u32, initial: bool },
+    /// Waiting for refinement step `id` (iteration `it`, keyframe `kf`).
+    Refine { id: u64, it: u32, kf: u32 },
+    /// The outputs are out.
+    Done,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct State {
+    map: OnlineMap,
+    phase: Phase,
+    /// Keyframe messages not handled yet (input order).
+    pending: VecDeque<Message>,
+    /// Frames whose keyframe message may still come (newer than the newest keyframe seen).
+    frames: BTreeMap<u64, (i64, Arc<Frame>)>,
+    candidates: BTreeMap<u64, Candidate>,
+    /// Per keyframe in the map: stamp and its latest estimate from tracking.
+    in_map: BTreeMap<u64, (i64, Arc<Keyframe>)>,
+    /// Keyframes whose pose changed since their Gaussians last moved: the pose they follow.
+    motions: BTreeMap<u64, Se3Data>,
+    /// Mapping batches to run: (iterations, initial).
+    todo: VecDeque<(u32, bool)>,
+    newest_frame: Option<u64>,
+    next_id: u64,
+    ended: bool,
+    last_meta: Meta,
+    /// Sums for the summary line: online iterations' loss and PSNR.
+    psnr_sum: f64,
+    psnr_n: u64,
+    refine_psnr: Vec<f64>,
+    dropped: u64,
+}
+
+/// A `T_cw` as plain data (translation, xyzw quaternion) for snapshots.
+type Se3Data = ([f64; 3], [f64; 4]);
+
+/// The `map.update` actor.
+#[derive(Debug)]
+pub struct MapUpdate {
+    p: MapUpdateParams,
+    st: State,
+}
+
+impl MapUpdate {
+    pub fn build(table: &toml::Table, _ctx: &BuildCtx) -> Result<Box<dyn Actor>, ParamError> {
+        let p: MapUpdateParams = parse_params(table)?;
+        p.check()?;
+        Ok(Box::new(MapUpdate::new(p)))
+    }
+
+    pub fn new(p: MapUpdateParams) -> Self {
+        let map = OnlineMap::new(p.config());
+        MapUpdate {
+            p,
+            st: State {
+                map,
+                phase: Phase::Idle,
+                pending: VecDeque::new(),
+                frames: BTreeMap::new(),
+                candidates: BTreeMap::new(),
+                in_map: BTreeMap::new(),
+                motions: BTreeMap::new(),
+                todo: VecDeque::new(),
+                newest_frame: None,
+                next_id: 0,
+                ended: false,
+                last_meta: Meta::default(),
+                psnr_sum: 0.0,
+                psnr_n: 0,
+                refine_psnr: Vec::new(),
+                dropped: 0,
+            },
+        }
+    }
+
+    fn fail(&self, why: impl std::fmt::Display) -> ActorError {
+        ActorError::failed(format!("map.update: {why}"))
+    }
+
+    /// The map's view of keyframe `kf` seen in `frame`: image at the map's size, camera with
+    /// the pose, and the tracked depth sampled from the coarse inverse depth.
+    fn view_of(&self, kf: &Keyframe, frame: &Frame, id: u64) -> Result<TrainView, ActorError> {
+        let (w, h) = (frame.image.width as usize, frame.image.height as usize);
+        let c = &frame.camera;
+        let mw = ((w as f64 / self.p.downscale).round() as usize).max(8);
+        let mh = ((h as f64 / self.p.downscale).round() as usize).max(8);
+        let rgb8 = resize_bilinear_u8(&frame.image.data, w, h, 3, mw, mh)
+            .map_err(|e| self.fail(format!("frame {id}: {e}")))?;
+        let rgb: Vec<f32> = rgb8.iter().map(|v| *v as f32 / 255.0).collect();
+        // Half-pixel-centred resize: map pixel X covers frame pixel (X + 0.5) / s - 0.5.
+        let (sx, sy) = (mw as f64 / w as f64, mh as f64 / h as f64);
+        let (fx, fy) = (c.fx * sx, c.fy * sy);
+        let (cx, cy) = ((c.cx + 0.5) * sx - 0.5, (c.cy + 0.5) * sy - 0.5);
+        let t_cw = se3_cw_of_pose(&kf.pose)
+            .ok_or_else(|| self.fail(format!("keyframe {id}: non-finite pose")))?;
+        let r = t_cw.rotation_matrix();
+        let camera = RenderCamera {
+            width: mw as u32,
+            height: mh as u32,
+            fx: fx as f32,
+            fy: fy as f32,
+            cx: cx as f32,
+            cy: cy as f32,
+            rot_cw: std::array::from_fn(|i| std::array::from_fn(|j| r[(i, j)] as f32)),
+            t_cw: [t_cw.t.x as f32, t_cw.t.y as f32, t_cw.t.z as f32],
+        };
+        let depth = self.resample_depth(kf, &camera, id)?;
+        Ok(TrainView {
+            camera,
+            rgb,
+            depth: Some(depth),
+            normal_prior: None,
+        })
+    }
+
+    fn id32(&self, frame: u64) -> Result<u32, ActorError> {
+        u32::try_from(frame).map_err(|_| self.fail(format!("frame index {frame} exceeds u32")))
+    }
+
+    /// Handles one keyframe message (in input order). Returns false when it must wait for its
+    /// frame.
+    fn handle(&mut self, msg: &Message, ctx: &mut Ctx) -> Result<bool, ActorError> {
+        let Payload::Keyframe(kf) = &msg.payload else {
+            return Ok(true);
+        };
+        let f = msg.meta.frame;
+        if let Some(c) = self.st.candidates.get_mut(&f) {
+            match kf.status {
+                KeyframeStatus::Active => c.kf = kf.clone(),
+                KeyframeStatus::Removed => {
+                    self.st.candidates.remove(&f);
+                }
+            }
+            return Ok(true);
+        }
+        if self.st.in_map.contains_key(&f) {
+            let id = self.id32(f)?;
+            match kf.status {
+                KeyframeStatus::Active => {
+                    let frame_view = self.st.map.views.get(&id).map(|v| v.view.camera);
+                    if let Some(cam) = frame_view {
+                        let old = se3_of_camera(&cam);
+                        self.st
+                            .motions
+                            .entry(f)
+                            .or_insert_with(|| parts_of_se3(&old));
+                        let t_cw = se3_cw_of_pose(&kf.pose)
+                            .ok_or_else(|| self.fail(format!("keyframe {f}: non-finite pose")))?;
+                        let mv = &self.st.map.views[&id];
+                        let mut view = mv.view.clone();
+                        set_pose(&mut view.camera, &t_cw);
+                        view.depth = Some(self.resample_depth(kf, &view.camera, f)?);
+                        self.st.map.set_view(id, view).map_err(|e| self.fail(e))?;
+                    }
+                    if let Some(e) = self.st.in_map.get_mut(&f) {
+                        e.1 = kf.clone();
+                    }
+                }
+                KeyframeStatus::Removed => {
+                    self.st.map.remove_keyframe(id);
+                    self.st.in_map.remove(&f);
+                    self.st.motions.remove(&f);
+                }
+            }
+            return Ok(true);
+        }
+        if kf.status == KeyframeStatus::Removed {
+            return Ok(true);
+        }
+        // A new keyframe: it needs its frame.
+        let Some((stamp, frame)) = self.st.frames.get(&f).cloned() else {
+            if !self.st.ended {
+                return Ok(false);
+            }
+            self.st.dropped += 1;
+            ctx.warn(format!("map: keyframe {f} has no frame; not mapped"));
+            return Ok(true);
+        };
+        for c in self.st.candidates.values_mut() {
+            c.newer += 1;
+        }
+        self.st.candidates.insert(
+            f,
+            Candidate {
+                stamp_ns: stamp,
+                kf: kf.clone(),
+                frame,
+                newer: 0,
+            },
+        );
+        self.st.newest_frame = Some(self.st.newest_frame.map_or(f, |n| n.max(f)));
+        // Frames up to this keyframe can no longer become keyframes.
+        self.st.frames = self.st.frames.split_off(&(f + 1));
+        let ready: Vec<u64> = self
+            .st
+            .candidates
+            .iter()
+            .filter(|(_, c)| c.newer >= self.p.delay)
+            .map(|(k, _)| *k)
+            .collect();
+        for k in ready {
+            self.join(k, ctx)?;
+        }
+        Ok(true)
+    }
+
+    /// Inverse depth of `kf` resampled at `cam`'s pixels, as z-depth (0 = invalid).
+    fn resample_depth(
+        &self,
+        kf: &Keyframe,
+        cam: &RenderCamera,
+        f: u64,
+    ) -> Result<Vec<f32>, ActorError> {
+        let (gw, gh) = (kf.inv_depth.width as usize, kf.inv_depth.height as usize);
+        if kf.inv_depth.data.len() != gw * gh || gw == 0 || gh == 0 {
+            return Err(self.fail(format!("keyframe {f}: bad inverse-depth grid {gw}x{gh}")));
+        }
+        let g = &kf.camera;
+        let (mw, mh) = (cam.width as usize, cam.height as usize);
+        let mut depth = vec![0.0f32; mw * mh];
+        for y in 0..mh {
+            for x in 0..mw {
+                let nx = (x as f64 - cam.cx as f64) / cam.fx as f64;
+                let ny = (y as f64 - cam.cy as f64) / cam.fy as f64;
+                let u = (g.fx * nx + g.cx) as f32;
+                let v = (g.fy * ny + g.cy) as f32;
+                let d =
+                    sample_bilinear(&kf.inv_depth.data, gw, gh, u, v, Border::Clamp).unwrap_or(0.0);
+                if d.is_finite() && d > 1e-6 {
+                    depth[y * mw + x] = 1.0 / d;
+                }
+            }
+        }
+        Ok(depth)
+    }
+
+    /// Keyframe `k` joins the map; its mapping iterations are queued.
+    fn join(&mut self, k: u64, ctx: &mut Ctx) -> Result<(), ActorError> {
+        let Some(c) = self.st.candidates.remove(&k) else {
+            return Ok(());
+        };
+        let view = self.view_of(&c.kf, &c.frame, k)?;
+        let id = self.id32(k)?;
+        let first = self.st.map.views.is_empty();
+        self.st
+            .map
+            .add_keyframe(id, view, ctx.rng())
+            .map_err(|e| self.fail(format!("keyframe {k}: {e}")))?;
+        self.st.in_map.insert(k, (c.stamp_ns, c.kf));
+        if first {
+            self.st.todo.push_back((self.p.init_iters, true));
+        } else {
+            self.st.todo.push_back((self.p.iters, false));
+        }
+        Ok(())
+    }
+
+    fn new_id(&mut self) -> u64 {
+        let id = self.st.next_id;
+        self.st.next_id += 1;
+        id
+    }
+
+    /// Sends the deformation of every moved keyframe; false when nothing moved.
+    fn send_deform(&mut self, ctx: &mut Ctx) -> Result<bool, ActorError> {
+        let mut motions = Vec::new();
+        for (f, old) in std::mem::take(&mut self.st.motions) {
+            let Some(v) = self.id32(f).ok().and_then(|id| self.st.map.views.get(&id)) else {
+                continue;
+            };
+            let (nt, nq) = parts_of_se3(&se3_of_camera(&v.view.camera));
+            if (nt, nq) == old {
+                continue;
+            }
+            motions.push(KeyframeMotion {
+                frame: f,
+                old_t_cw: old.0,
+                old_q_cw: old.1,
+                new_t_cw: nt,
+                new_q_cw: nq,
+                scale: 1.0,
+            });
+        }
+        if motions.is_empty() {
+            return Ok(false);
+        }
+        let id = self.new_id();
+        let req = MapDeformRequest {
+            id,
+            gaussians: set_from_gaussians(&self.st.map.gaussians),
+            motions,
+        };
+        let meta = self.st.last_meta;
+        ctx.emit(
+            "deform_requests",
+            &meta,
+            Payload::MapDeformRequest(Arc::new(req)),
+        )?;
+        self.st.phase = Phase::Deform { id };
+        Ok(true)
+    }
+
+    /// Sends the gradients of one mapping iteration.
+    fn send_iteration(
+        &mut self,
+        left: u32,
+        initial: bool,
+        ctx: &mut Ctx,
+    ) -> Result<(), ActorError> {
+        let ids = if initial {
+            self.st
+                .map
+                .window
+                .back()
+                .copied()
+                .into_iter()
+                .collect::<Vec<_>>()
+        } else {
+            self.st.map.pick_views(ctx.rng())
+        };
+        let (grads, stats) = self
+            .st
+            .map
+            .gradients(&ids, initial, Par::SERIAL)
+            .map_err(|e| self.fail(e))?;
+        self.st.psnr_sum += stats.psnr;
+        self.st.psnr_n += 1;
+        let id = self.new_id();
+        let req = MapAdamRequest {
+            id,
+            layout: layout_msgs(self.st.map.take_layout()),
+            grads: params_from_grads(&grads),
+            lr_means_factor: 1.0,
+            camera: None,
+        };
+        let meta = self.st.last_meta;
+        ctx.emit(
+            "adam_requests",
+            &meta,
+            Payload::MapAdamRequest(Arc::new(req)),
+        )?;
+        self.st.phase = Phase::Iterate { id, left, initial };
+        Ok(())
+    }
+
+    /// Sends refinement iteration `it` (on a random keyframe).
+    fn send_refine(&mut self, it: u32, ctx: &mut Ctx) -> Result<(), ActorError> {
+        let keys: Vec<u32> = self.st.map.views.keys().copied().collect();
+        let kf = keys[ctx.rng().random_range(0..keys.len())];
+        let cfg = self.p.refine();
+        let g = self
+            .st
+            .map
+            .refine_gradients(kf, &cfg, Par::SERIAL)
+            .map_err(|e| self.fail(e))?;
+        self.st.refine_psnr.push(g.psnr);
+        let id = self.new_id();
+        let req = MapAdamRequest {
+            id,
+            layout: layout_msgs(self.st.map.take_layout()),
+            grads: params_from_grads(&g.gaussians),
+            lr_means_factor: cfg.lr_means_factor(it),
+            camera: Some((kf as u64, g.camera)),
+        };
+        let meta = self.st.last_meta;
+        ctx.emit(
+            "adam_requests",
+            &meta,
+            Payload::MapAdamRequest(Arc::new(req)),
+        )?;
+        self.st.phase = Phase::Refine { id, it, kf };
+        Ok(())
+    }
+
+    /// Runs whatever can run now, in input order, until a reply is awaited or nothing is left.
+    fn pump(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
+        while self.st.phase == Phase::Idle {
+            if let Some(&(n, initial)) = self.st.todo.front() {
+                if self.send_deform(ctx)? {
+                    return Ok(());
+                }
+                self.st.todo.pop_front();
+                if n > 0 && !self.st.map.views.is_empty() {
+                    self.send_iteration(n - 1, initial, ctx)?;
+                }
+                continue;
+            }
+            if let Some(msg) = self.st.pending.front().cloned() {
+                if !self.handle(&msg, ctx)? {
+                    return Ok(());
+                }
+                self.st.pending.pop_front();
+                continue;
+            }
+            if !self.st.ended {
+                return Ok(());
+            }
+            if let Some(k) = self.st.candidates.keys().next().copied() {
+                self.join(k, ctx)?;
+                continue;
+            }
+            if self.send_deform(ctx)? {
+                return Ok(());
+            }
+            if self.p.refine_iters > 0 && !self.st.map.views.is_empty() {
+                let started = self.st.refine_psnr.len() as u32;
+                if started < self.p.refine_iters {
+                    return self.send_refine(started, ctx);
+                }
+            }
+            return self.finish(ctx);
+        }
+        Ok(())
+    }
+
+    fn on_adam(&mut self, r: &hislam_msgs::MapAdamReply, ctx: &mut Ctx) -> Result<(), ActorError> {
+        let n = self.st.map.gaussians.len();
+        let step = step_from_params(&r.step, n).map_err(|e| self.fail(e))?;
+        match self.st.phase {
+            Phase::Iterate { id, left, initial } if id == r.id => {
+                self.st
+                    .map
+                    .apply_step(&step, initial, ctx.rng())
+                    .map_err(|e| self.fail(e))?;
+                self.st.phase = Phase::Idle;
+                if left > 0 {
+                    self.send_iteration(left - 1, initial, ctx)?;
+                }
+            }
+            Phase::Refine { id, it, kf } if id == r.id => {
+                self.st
+                    .map
+                    .gaussians
+                    .apply_step(&step)
+                    .map_err(|e| self.fail(e))?;
+                if let Some((k, d)) = r.camera {
+                    if k != kf as u64 {
+                        return Err(self.fail(format!("camera step for {k}, asked for {kf}")));
+                    }
+                    if d.iter().all(|v| v.is_finite()) {
+                        let v = self.st.map.views.get_mut(&kf).ok_or_else(|| {
+                            ActorError::failed(format!("map.update: keyframe {kf} vanished"))
+                        })?;
+                        let xi = Vector6::from_fn(|i, _| d[i] as f64);
+                        let t = Se3::exp(&xi).compose(&se3_of_camera(&v.view.camera));
+                        set_pose(&mut v.view.camera, &t);
+                        v.exposure[0] += d[6];
+                        v.exposure[1] += d[7];
+                    }
+                }
+                self.st.phase = Phase::Idle;
+                let _ = it;
+            }
+            _ => {
+                return Err(self.fail(format!(
+                    "unexpected optimiser reply {} in {:?}",
+                    r.id, self.st.phase
+                )));
+            }
+        }
+        self.pump(ctx)
+    }
+
+    fn on_deform(
+        &mut self,
+        r: &hislam_msgs::MapDeformReply,
+        ctx: &mut Ctx,
+    ) -> Result<(), ActorError> {
+        match self.st.phase {
+            Phase::Deform { id } if id == r.id => {
+                let g = gaussians_from_set(&r.gaussians).map_err(|e| self.fail(e))?;
+                if g.len() != self.st.map.gaussians.len()
+                    || g.anchors != self.st.map.gaussians.anchors
+                {
+                    return Err(self.fail("the deformation reply changed the Gaussians' layout"));
+                }
+                self.st.map.gaussians = g;
+                self.st.phase = Phase::Idle;
+                self.pump(ctx)
+            }
+            _ => Err(self.fail(format!(
+                "unexpected deformation reply {} in {:?}",
+                r.id, self.st.phase
+            ))),
+        }
+    }
+
+    /// The refined keyframes, the map and the summary line.
+    fn finish(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
+        let mut keyframes = Vec::new();
+        for (id, mv) in &self.st.map.views {
+            let f = *id as u64;
+            let Some((stamp, kf)) = self.st.in_map.get(&f) else {
+                continue;
+            };
+            let pose = pose_of_se3_cw(&se3_of_camera(&mv.view.camera));
+            let refined = Keyframe {
+                pose,
+                ..(**kf).clone()
+            };
+            ctx.emit_at("keyframes", f, *stamp, Payload::Keyframe(Arc::new(refined)))?;
+            keyframes.push(MapKeyframe {
+                frame: f,
+                stamp_ns: *stamp,
+                pose,
+                exposure: mv.exposure,
+            });
+        }
+        let cam = self.st.map.views.values().next().map(|v| v.view.camera);
+        let camera = cam.map_or(
+            Camera {
+                width: 0,
+                height: 0,
+                fx: 0.0,
+                fy: 0.0,
+                cx: 0.0,
+                cy: 0.0,
+                distortion: vec![],
+            },
+            |c| Camera {
+                width: c.width,
+                height: c.height,
+                fx: c.fx as f64,
+                fy: c.fy as f64,
+                cx: c.cx as f64,
+                cy: c.cy as f64,
+                distortion: vec![],
+            },
+        );
+        let map = GaussianMap {
+            gaussians: set_from_gaussians(&self.st.map.gaussians),
+            keyframes,
+            camera,
+        };
+        let meta = self.st.last_meta;
+        ctx.emit("map", &meta, Payload::GaussianMap(Arc::new(map)))?;
+        let c = self.st.map.counts;
+        let online = if self.st.psnr_n > 0 {
+            self.st.psnr_sum / self.st.psnr_n as f64
+        } else {
+            0.0
+        };
+        let tail = self.st.refine_psnr.len().min(100);
+        let refined = if tail > 0 {
+            let s = &self.st.refine_psnr[self.st.refine_psnr.len() - tail..];
+            s.iter().sum::<f64>() / tail as f64
+        } else {
+            0.0
+        };
+        ctx.warn(format!(
+            "map: {} keyframes, {} Gaussians ({} seeded, {} cloned or split, {} pruned), {} \
+             mapping iterations (mean training PSNR {online:.2} dB), {} refinement iterations \
+             (last {tail}: {refined:.2} dB){}",
+            self.st.map.views.len(),
+            self.st.map.gaussians.len(),
+            c.added,
+            c.cloned_or_split,
+            c.pruned,
+            c.iterations,
+            self.st.refine_psnr.len(),
+            if self.st.dropped > 0 {
+                format!(", {} keyframes without a frame", self.st.dropped)
+            } else {
+                String::new()
+            }
+        ));
+        self.st.phase = Phase::Done;
+        Ok(())
+    }
+}
+
+fn layout_msgs(v: Vec<adam::LayoutChange>) -> Vec<LayoutChange> {
+    v.into_iter()
+        .map(|c| match c {
+            adam::LayoutChange::Append(n) => LayoutChange::Append(n as u32),
+            adam::LayoutChange::Retain(k) => LayoutChange::Retain(k),
+            adam::LayoutChange::Reset(ids) => {
+                LayoutChange::Reset(ids.into_iter().map(|i| i as u32).collect())
+            }
+        })
+        .collect()
+}
+
+/// The `T_cw` of a render camera.
+fn se3_of_camera(c: &RenderCamera) -> Se3 {
+    super::se3_of_rigid(&hislam_splat::deform::RigidCw {
+        rot: c.rot_cw.map(|r| r.map(f64::from)),
+        t: c.t_cw.map(f64::from),
+    })
+}
+
+fn set_pose(c: &mut RenderCamera, t_cw: &Se3) {
+    let r = t_cw.rotation_matrix();
+    c.rot_cw = std::array::from_fn(|i| std::array::from_fn(|j| r[(i, j)] as f32));
+    c.t_cw = [t_cw.t.x as f32, t_cw.t.y as f32, t_cw.t.z as f32];
+}
+
+impl Actor for MapUpdate {
+    fn step(&mut self, port: &str, msg: &Message, ctx: &mut Ctx) -> Result<(), ActorError> {
+        match (port, &msg.payload) {
+            ("keyframes", Payload::Keyframe(_)) => {
+                self.st.last_meta = msg.meta;
+                ctx.emit("keyframes", &msg.meta, msg.payload.clone())?;
+                self.st.pending.push_back(msg.clone());
+                self.pump(ctx)
+            }
+            ("frames", Payload::Frame(f)) => {
+                let newer = self.st.newest_frame.is_none_or(|n| msg.meta.frame > n);
+                if newer {
+                    self.st
+                        .frames
+                        .insert(msg.meta.frame, (msg.meta.stamp_ns, f.clone()));
+                }
+                if self.st.last_meta.frame <= msg.meta.frame {
+                    self.st.last_meta = Meta { seq: 0, ..msg.meta };
+                }
+                self.pump(ctx)
+            }
+            ("adam_replies", Payload::MapAdamReply(r)) => self.on_adam(r, ctx),
+            ("deform_replies", Payload::MapDeformReply(r)) => self.on_deform(r, ctx),
+            _ => Err(ActorError::input(
+                port,
+                format!("unexpected {} message", msg.payload.msg_type()),
+            )),
+        }
+    }
+
+    fn flush(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
+        self.st.ended = true;
+        self.pump(ctx)
+    }
+
+    fn awaiting_feedback(&self) -> bool {
+        !matches!(self.st.phase, Phase::Idle | Phase::Done)
+    }
+
+    fn snapshot(&self) -> Result<Vec<u8>, ActorError> {
+        postcard::to_allocvec(&self.st).map_err(|e| ActorError::Snapshot(e.to_string()))
+    }
+
+    fn restore(&mut self, state: &[u8]) -> Result<(), ActorError> {
+        self.st = postcard::from_bytes(state).map_err(|e| ActorError::Snapshot(e.to_string()))?;
+        Ok(())
+    }
+}
