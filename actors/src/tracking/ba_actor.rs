@@ -18,13 +18,14 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use super::ba::{BaParams, BaProblem, BaStats, BundleAdjuster};
-use super::se3::Se3;
+use super::pose;
 
 /// Params of `tracking.ba`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct BaActorParams {
-    /// The solver: `"kernel"` (kernels/ba) or `"reference"` (the CPU reference `tracking::ba`).
+    /// The solver: `"kernel"` (`hislam_ba::ba_step`) or `"reference"` (the CPU reference
+    /// `hislam_ba::reference::SchurBa`).
     pub solver: String,
 }
 
@@ -58,13 +59,16 @@ pub fn request_from_problem(
         .poses
         .iter()
         .enumerate()
-        .map(|(k, pose)| BaKeyframe {
-            frame: frames.get(k).copied().unwrap_or(0),
-            t_cw: pose.t,
-            q_cw: pose.q,
-            fixed: p.fixed.get(k).copied().unwrap_or(false),
-            disp: grid(&p.disps, k, hw),
-            eta: grid(&p.eta, k, hw),
+        .map(|(k, pose)| {
+            let (t_cw, q_cw) = pose::parts(pose);
+            BaKeyframe {
+                frame: frames.get(k).copied().unwrap_or(0),
+                t_cw,
+                q_cw,
+                fixed: p.fixed.get(k).copied().unwrap_or(false),
+                disp: grid(&p.disps, k, hw),
+                eta: grid(&p.eta, k, hw),
+            }
         })
         .collect();
     BaRequest {
@@ -135,10 +139,7 @@ pub fn problem_from_request(r: &BaRequest) -> Result<(BaProblem, BaParams), Stri
         weights: r.weights.to_vec(),
     };
     for k in &r.keyframes {
-        p.poses.push(Se3 {
-            t: k.t_cw,
-            q: k.q_cw,
-        });
+        p.poses.push(pose::from_parts(k.t_cw, k.q_cw));
         p.fixed.push(k.fixed);
         p.disps.extend_from_slice(&k.disp);
         p.eta.extend_from_slice(&k.eta);
@@ -164,10 +165,13 @@ pub fn reply_from_problem(id: u64, p: &BaProblem, st: &BaStats) -> BaReply {
             .poses
             .iter()
             .enumerate()
-            .map(|(k, pose)| BaKeyframeUpdate {
-                t_cw: pose.t,
-                q_cw: pose.q,
-                disp: grid(&p.disps, k, hw),
+            .map(|(k, pose)| {
+                let (t_cw, q_cw) = pose::parts(pose);
+                BaKeyframeUpdate {
+                    t_cw,
+                    q_cw,
+                    disp: grid(&p.disps, k, hw),
+                }
             })
             .collect(),
         cost_before: st.cost_before,
@@ -250,6 +254,7 @@ mod tests {
     use crate::tracking::frontend::{self, Frontend, FrontendParams};
     use crate::tracking::kernel_ba::KernelBa;
     use crate::tracking::synthetic::{Oracle, drive, frame_msg};
+    use hislam_geom::{Se3, Vec6};
 
     fn oracle() -> Box<Oracle> {
         Box::new(Oracle {
@@ -394,8 +399,8 @@ mod tests {
             h,
             w,
             poses: vec![
-                Se3::IDENTITY,
-                Se3::exp(&[0.1, 0.0, 0.02, 0.01, -0.02, 0.03]),
+                Se3::identity(),
+                Se3::exp(&Vec6::new(0.1, 0.0, 0.02, 0.01, -0.02, 0.03)),
             ],
             fixed: vec![true, false],
             disps: (0..2 * hw).map(|k| 0.5 + 0.01 * k as f32).collect(),
@@ -423,10 +428,14 @@ mod tests {
         let reply = BaActor::with_solver(kernel()).answer(&r).unwrap();
         assert_eq!(reply.id, 9);
         for (k, u) in reply.keyframes.iter().enumerate() {
-            assert_eq!((u.t_cw, u.q_cw), (a.poses[k].t, a.poses[k].q));
+            assert_eq!((u.t_cw, u.q_cw), pose::parts(&a.poses[k]));
             assert_eq!(u.disp[..], a.disps[k * hw..(k + 1) * hw]);
         }
-        assert_ne!(reply.keyframes[1].t_cw, p.poses[1].t, "BA did not move");
+        assert_ne!(
+            reply.keyframes[1].t_cw,
+            pose::parts(&p.poses[1]).0,
+            "BA did not move"
+        );
     }
 
     #[test]

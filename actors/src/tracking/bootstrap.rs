@@ -10,11 +10,10 @@
 //! cannot tell a translation), chained with a translation length proportional to the time gap;
 //! each keyframe's inverse depth is triangulated from its pair. BA then refines from there.
 
-use hislam_geom::{TwoView, TwoViewModel, TwoViewParams, relative_pose};
+use hislam_geom::{Se3, TwoView, TwoViewModel, TwoViewParams, relative_pose};
 use nalgebra::Vector3;
 
 use super::graph::{Edge, Grid, Slot};
-use super::se3::Se3;
 
 /// Least mean confidence of a pixel's two coordinates for it to take part.
 const MIN_WEIGHT: f32 = 0.05;
@@ -98,7 +97,7 @@ pub fn bootstrap(grid: &Grid, slots: &[Slot], edges: &[Edge], seed: u64) -> Boot
         .map(|k| (slots[k].stamp_ns - slots[k - 1].stamp_ns).max(0) as f64)
         .collect();
     let mean_gap = gaps.iter().sum::<f64>() / gaps.len().max(1) as f64;
-    let mut poses = vec![slots.first().map_or(Se3::IDENTITY, |s| s.pose); n];
+    let mut poses = vec![slots.first().map_or(Se3::identity(), |s| s.pose); n];
     let mut disps: Vec<Option<Vec<f32>>> = vec![None; n];
     for k in 1..n {
         let prev = poses[k - 1];
@@ -110,7 +109,7 @@ pub fn bootstrap(grid: &Grid, slots: &[Slot], edges: &[Edge], seed: u64) -> Boot
                     1.0
                 };
                 let t = tv.t * len;
-                let g = Se3::from_parts(&tv.rot, &t);
+                let g = Se3::new(tv.rot, t);
                 if let Some(d) = triangulated(grid, m, tv, len) {
                     disps[k - 1] = Some(d);
                 }

@@ -86,7 +86,7 @@ impl Correspondence for ClassicalFlow {
             // Depth test (§5.6 step 5) first: those pixels get weight 0, so the operator need
             // not match them.
             let g = kfs[j].pose.compose(&kfs[i].pose.inverse());
-            let (rot, t) = (g.rot_mat(), g.trans());
+            let (rot, t) = (g.rotation_matrix(), g.t);
             // Pixel column and row by counters (no integer division per pixel).
             let (mut pu, mut pv) = (0usize, 0usize);
             for k in 0..hw {
@@ -160,7 +160,7 @@ mod tests {
     use hislam_msgs::{Frame, ImageRgb8};
 
     use super::*;
-    use crate::tracking::se3::Se3;
+    use hislam_geom::Se3;
 
     fn textured(sx: f64) -> Arc<Frame> {
         crate::tracking::synthetic::textured(sx, 0.0, 1.0)
@@ -172,7 +172,7 @@ mod tests {
         let (a, b) = (textured(0.0), textured(8.0));
         let (h, w) = (30usize, 40usize);
         let disp = vec![0.5f32; h * w];
-        let pose = Se3::IDENTITY;
+        let pose = Se3::identity();
         let kfs = [
             KeyframeView {
                 frame: 0,

@@ -13,7 +13,7 @@ use hislam_runtime::{Actor, ActorError, BuildCtx, Ctx, ParamError, PortSpec, par
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use super::se3::Se3;
+use super::pose::{from_pose_wc, to_pose_wc};
 
 /// Params of `tracking.filler` (none yet).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
@@ -114,8 +114,8 @@ impl Filler {
                 } else {
                     (frame - f0) as f64 / (f1 - f0) as f64
                 };
-                let (t0, t1) = (Se3::from_pose_wc(&p0), Se3::from_pose_wc(&p1));
-                Some(t0.interpolate(&t1, a).to_pose_wc())
+                let (t0, t1) = (from_pose_wc(&p0), from_pose_wc(&p1));
+                Some(to_pose_wc(&t0.interpolate(&t1, a)))
             }
             (None, None) => None,
         }

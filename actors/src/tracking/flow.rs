@@ -18,13 +18,14 @@
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
+use hislam_geom::Se3;
 use hislam_msgs::{FlowReply, FlowRequest, Frame, Message, MsgType, Payload};
 use hislam_runtime::{Actor, ActorError, BuildCtx, Ctx, ParamError, PortSpec, parse_params};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use super::operator::{Correspondence, FlowCall, KeyframeView};
-use super::se3::Se3;
+use super::pose;
 
 /// Params of `tracking.flow`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
@@ -229,10 +230,7 @@ impl FlowActor {
         let poses: Vec<Se3> = r
             .keyframes
             .iter()
-            .map(|k| Se3 {
-                q: k.q_cw,
-                t: k.t_cw,
-            })
+            .map(|k| pose::from_parts(k.t_cw, k.q_cw))
             .collect();
         let views: Vec<KeyframeView> = r
             .keyframes

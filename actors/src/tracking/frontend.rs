@@ -20,6 +20,7 @@
 use std::collections::{BTreeSet, VecDeque};
 use std::sync::Arc;
 
+use hislam_geom::Se3;
 use hislam_msgs::{
     BaReply, BaRequest, Camera, FlowKeyframe, FlowReply, FlowRequest, Frame, ImageF32, Keyframe,
     KeyframeStatus, Message, Meta, MsgType, Payload, PoseStamped,
@@ -34,10 +35,10 @@ use super::graph::{
     Edge, Grid, ProximitySettings, Slot, covisibility, frame_distance, mean, proximity_edges,
     reproject,
 };
-use super::kernel_ba::to_geom;
+use super::kernel_ba::renormalized;
 use super::operator::{Correspondence, FlowCall, KeyframeView};
+use super::pose;
 use super::robust::{edge_health, ranges_text};
-use super::se3::Se3;
 
 /// Params of `tracking.frontend` (defaults: spec §14 and its hard-coded constants).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
@@ -50,8 +51,9 @@ pub struct FrontendParams {
     #[schemars(range(min = 1))]
     pub flow_shards: usize,
     /// BA solver: `"actor"` (requests to a `tracking.ba` actor wired to `ba_requests` /
-    /// `ba_replies`), or in-process `"kernel"` (kernels/ba) or `"reference"` (the CPU reference in
-    /// `tracking::ba`). `"actor"` and `"kernel"` give the same numbers with a kernel-solver actor.
+    /// `ba_replies`), or in-process `"kernel"` (kernels/ba) or `"reference"` (the CPU reference
+    /// `hislam_ba::reference::SchurBa`). `"actor"` and `"kernel"` give the same numbers with a
+    /// kernel-solver actor.
     pub ba: String,
     /// Keyframes collected before initialisation.
     pub warmup: usize,
@@ -512,7 +514,7 @@ impl Frontend {
         let hw = grid.hw();
         let n = self.st.slots.len();
         if !self.st.initialized || n == 0 {
-            return (Se3::IDENTITY, vec![1.0; hw]);
+            return (Se3::identity(), vec![1.0; hw]);
         }
         let rba = self.image_rotation(n - 1, meta.frame, frame, grid);
         let last = &self.st.slots[n - 1];
@@ -532,9 +534,9 @@ impl Frontend {
         };
         if let Some(rba) = rba {
             // The motion model's camera centre, the image's rotation.
-            let c = pose.inverse().trans();
-            let rb = rba * last.pose.rot();
-            let p = Se3::from_parts(&rb, &(-(rb * c)));
+            let c = pose.inverse().t;
+            let rb = rba * last.pose.rot;
+            let p = Se3::new(rb, -(rb * c));
             if p.is_finite() {
                 pose = p;
             }
@@ -547,7 +549,7 @@ impl Frontend {
                 cx: grid.intr[2],
                 cy: grid.intr[3],
             };
-            let g = to_geom(&last.pose).and_then(|ti| Ok((ti, to_geom(&pose)?)));
+            let g = renormalized(&last.pose).and_then(|ti| Ok((ti, renormalized(&pose)?)));
             match g {
                 Ok((ti, tj)) => {
                     let mut out = vec![0.0f32; hw];
@@ -745,10 +747,11 @@ impl Frontend {
                         images.push((s.frame, img));
                         self.st.flow_sent.insert(s.frame);
                     }
+                    let (t_cw, q_cw) = pose::parts(&s.pose);
                     keyframes.push(FlowKeyframe {
                         frame: s.frame,
-                        t_cw: s.pose.t,
-                        q_cw: s.pose.q,
+                        t_cw,
+                        q_cw,
                         disp: s.disp.clone().into(),
                     });
                 }
@@ -1067,10 +1070,7 @@ impl Frontend {
         let poses: Vec<Se3> = reply
             .keyframes
             .iter()
-            .map(|k| Se3 {
-                t: k.t_cw,
-                q: k.q_cw,
-            })
+            .map(|k| pose::from_parts(k.t_cw, k.q_cw))
             .collect();
         let disps: Vec<f32> = reply
             .keyframes
@@ -1253,7 +1253,7 @@ impl Frontend {
                 let r = self.image_rotation(k - 1, f, &img, &grid);
                 let prev = self.st.slots[k - 1].pose;
                 self.st.slots[k].pose = match r {
-                    Some(rba) => Se3::from_parts(&(rba * prev.rot()), &nalgebra::Vector3::zeros()),
+                    Some(rba) => Se3::new(rba * prev.rot, nalgebra::Vector3::zeros()),
                     None => prev,
                 };
             }
@@ -1559,7 +1559,7 @@ impl Frontend {
 
     fn emit_slot(&self, ctx: &mut Ctx, s: &Slot, status: KeyframeStatus) -> Result<(), ActorError> {
         let grid = self.grid()?;
-        let pose = s.pose.to_pose_wc();
+        let pose = pose::to_pose_wc(&s.pose);
         let kf = Keyframe {
             pose,
             inv_depth: ImageF32 {
@@ -1720,7 +1720,7 @@ mod tests {
 
     fn ate(kfs: &BTreeMap<u64, Pose>, speed: f64) -> (f64, f64) {
         let est: Vec<Vector3<f64>> = kfs.values().map(|p| Vector3::from(p.t)).collect();
-        let gt: Vec<Vector3<f64>> = kfs.keys().map(|&f| true_wc(f, speed).trans()).collect();
+        let gt: Vec<Vector3<f64>> = kfs.keys().map(|&f| true_wc(f, speed).t).collect();
         ate_sim3(&est, &gt)
     }
 
@@ -1811,7 +1811,7 @@ mod tests {
         let est: Vec<Vector3<f64>> = kfs.values().map(|p| Vector3::from(p.t)).collect();
         let gt: Vec<Vector3<f64>> = kfs
             .keys()
-            .map(|&f| crate::tracking::synthetic::street_wc(f).trans())
+            .map(|&f| crate::tracking::synthetic::street_wc(f).t)
             .collect();
         (ate_sim3(&est, &gt).0, kfs.len())
     }
@@ -1989,7 +1989,7 @@ mod tests {
         assert_eq!(kfs.keys().copied().collect::<Vec<_>>(), vec![0, 3]);
         // Monocular: only the direction of the baseline is observable; compare it to the truth.
         let est = Vector3::from(kfs[&3].t) - Vector3::from(kfs[&0].t);
-        let gt = true_wc(3, 1.0).trans() - true_wc(0, 1.0).trans();
+        let gt = true_wc(3, 1.0).t - true_wc(0, 1.0).t;
         let cos = est.dot(&gt) / (est.norm() * gt.norm());
         assert!(
             cos > 0.99,

@@ -6,11 +6,10 @@
 
 use std::sync::Arc;
 
+use hislam_geom::Se3;
 use hislam_msgs::Frame;
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
-
-use super::se3::Se3;
 
 /// Camera and grid shared by every keyframe of a run.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -38,6 +37,7 @@ pub struct Slot {
     /// The image, kept while the keyframe can still get new edges.
     pub image: Option<Arc<Frame>>,
     /// World-to-camera pose `T_cw`.
+    #[serde(with = "super::pose::serde_cw")]
     pub pose: Se3,
     /// Coarse inverse depth, `h * w`.
     pub disp: Vec<f32>,
@@ -62,7 +62,7 @@ pub struct Edge {
 /// below 0.1 are clamped so the output stays finite (the operator decides validity).
 pub fn reproject(grid: &Grid, ti: &Se3, tj: &Se3, disp_i: &[f32], out: &mut [f32]) {
     let g = tj.compose(&ti.inverse());
-    let (r, t) = (g.rot_mat(), g.trans());
+    let (r, t) = (g.rotation_matrix(), g.t);
     let [fx, fy, cx, cy] = grid.intr;
     // Pixel column and row by counters (no integer division per pixel).
     let (mut pu, mut pv) = (0usize, 0usize);
@@ -83,7 +83,7 @@ pub fn reproject(grid: &Grid, ti: &Se3, tj: &Se3, disp_i: &[f32], out: &mut [f32
 /// in front of `j`.
 pub fn frame_distance_dir(grid: &Grid, ti: &Se3, tj: &Se3, disp_i: &[f32], beta: f64) -> f64 {
     let g = tj.compose(&ti.inverse());
-    let (r, t) = (g.rot_mat(), g.trans());
+    let (r, t) = (g.rotation_matrix(), g.t);
     let [fx, fy, cx, cy] = grid.intr;
     let (mut num, mut den) = (0.0, 0.0);
     // The normalised coordinates per column and row (the same divisions as per pixel), and the
@@ -269,6 +269,7 @@ pub fn proximity_edges(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use hislam_geom::Vec6;
 
     fn grid() -> Grid {
         Grid {
@@ -292,9 +293,9 @@ mod tests {
     #[test]
     fn frame_distance_zero_for_same_pose_and_grows_with_motion() {
         let g = grid();
-        let a = slot(0, Se3::IDENTITY);
-        let b = slot(1, Se3::exp(&[0.2, 0.0, 0.0, 0.0, 0.0, 0.0]));
-        let c = slot(2, Se3::exp(&[0.4, 0.0, 0.0, 0.0, 0.0, 0.0]));
+        let a = slot(0, Se3::identity());
+        let b = slot(1, Se3::exp(&Vec6::new(0.2, 0.0, 0.0, 0.0, 0.0, 0.0)));
+        let c = slot(2, Se3::exp(&Vec6::new(0.4, 0.0, 0.0, 0.0, 0.0, 0.0)));
         let s = vec![a, b, c];
         assert!(frame_distance(&g, &s, 0, 0, 0.3).abs() < 1e-12);
         let d1 = frame_distance(&g, &s, 0, 1, 0.3);
@@ -303,7 +304,7 @@ mod tests {
         assert!((d1 - 1.0).abs() < 1e-9, "{d1}");
         assert!((d2 - 2.0).abs() < 1e-9, "{d2}");
         // Moving far behind: too few valid pixels.
-        let far = slot(3, Se3::exp(&[0.0, 0.0, -5.0, 0.0, 0.0, 0.0]));
+        let far = slot(3, Se3::exp(&Vec6::new(0.0, 0.0, -5.0, 0.0, 0.0, 0.0)));
         let s2 = [s[0].clone(), far];
         assert_eq!(
             frame_distance_dir(&g, &s2[0].pose, &s2[1].pose, &s2[0].disp, 0.3),
@@ -320,7 +321,7 @@ mod tests {
         beta: f64,
     ) -> f64 {
         let g = tj.compose(&ti.inverse());
-        let (r, t) = (g.rot_mat(), g.trans());
+        let (r, t) = (g.rotation_matrix(), g.t);
         let [fx, fy, cx, cy] = grid.intr;
         let (mut num, mut den) = (0.0, 0.0);
         for k in 0..grid.hw() {
@@ -365,8 +366,8 @@ mod tests {
         };
         let mut finite = 0;
         for case in 0..40 {
-            let xi: [f64; 6] = std::array::from_fn(|_| (rnd() - 0.5) * 0.6);
-            let xj: [f64; 6] = std::array::from_fn(|_| (rnd() - 0.5) * 0.6);
+            let xi = Vec6::from_fn(|_, _| (rnd() - 0.5) * 0.6);
+            let xj = Vec6::from_fn(|_, _| (rnd() - 0.5) * 0.6);
             let (ti, tj) = (Se3::exp(&xi), Se3::exp(&xj));
             let disp: Vec<f32> = (0..g.hw()).map(|_| (rnd() * 2.0 - 0.2) as f32).collect();
             let beta = [0.3, 0.0, 1.0, 0.77][case % 4];
@@ -386,7 +387,12 @@ mod tests {
     fn proximity_forced_edges_nms_and_cap() {
         let g = grid();
         let slots: Vec<Slot> = (0..10)
-            .map(|k| slot(k, Se3::exp(&[0.05 * k as f64, 0.0, 0.0, 0.0, 0.0, 0.0])))
+            .map(|k| {
+                slot(
+                    k,
+                    Se3::exp(&Vec6::new(0.05 * k as f64, 0.0, 0.0, 0.0, 0.0, 0.0)),
+                )
+            })
             .collect();
         let s = ProximitySettings {
             src_start: 5,

@@ -1,9 +1,9 @@
 //! Adapter from the frontend's [`BundleAdjuster`] trait to `kernels/ba` ([`hislam_ba::ba_step`]).
 
 use hislam_ba::{BaOptions, Intrinsics, ba_step};
+use hislam_geom::Se3;
 
 use super::ba::{BaError, BaParams, BaProblem, BaStats, BundleAdjuster};
-use super::se3::Se3;
 
 /// Dense BA of `kernels/ba` (faer Cholesky on the reduced camera system, exact back-substitution).
 ///
@@ -12,18 +12,10 @@ use super::se3::Se3;
 #[derive(Debug, Default)]
 pub struct KernelBa;
 
-/// The frontend's pose as a `hislam_geom` pose (a unit quaternion is required).
-pub(crate) fn to_geom(p: &Se3) -> Result<hislam_geom::Se3, BaError> {
-    let d = [p.t[0], p.t[1], p.t[2], p.q[0], p.q[1], p.q[2], p.q[3]];
-    hislam_geom::Se3::from_data(&d).ok_or_else(|| BaError::Shape(format!("invalid pose {p:?}")))
-}
-
-fn from_geom(p: &hislam_geom::Se3) -> Se3 {
-    let d = p.to_data();
-    Se3 {
-        t: [d[0], d[1], d[2]],
-        q: [d[3], d[4], d[5], d[6]],
-    }
+/// `p` with its quaternion renormalised, as the kernel takes it; an error when `p` is not finite
+/// or its quaternion (near) zero.
+pub(crate) fn renormalized(p: &Se3) -> Result<Se3, BaError> {
+    Se3::from_data(&p.to_data()).ok_or_else(|| BaError::Shape(format!("invalid pose {p:?}")))
 }
 
 impl BundleAdjuster for KernelBa {
@@ -57,7 +49,7 @@ impl BundleAdjuster for KernelBa {
                 cx: p.intr[2],
                 cy: p.intr[3],
             },
-            poses: p.poses.iter().map(to_geom).collect::<Result<_, _>>()?,
+            poses: p.poses.iter().map(renormalized).collect::<Result<_, _>>()?,
             disps: p.disps.chunks_exact(hw).map(<[f32]>::to_vec).collect(),
             eta: p
                 .eta
@@ -92,9 +84,7 @@ impl BundleAdjuster for KernelBa {
             ..BaOptions::default()
         };
         let st = ba_step(&mut kp, &opts).map_err(|e| BaError::Shape(e.to_string()))?;
-        for (dst, src) in p.poses.iter_mut().zip(&kp.poses) {
-            *dst = from_geom(src);
-        }
+        p.poses.copy_from_slice(&kp.poses);
         for (k, d) in kp.disps.iter().enumerate() {
             p.disps[k * hw..(k + 1) * hw].copy_from_slice(d);
         }
@@ -110,6 +100,7 @@ impl BundleAdjuster for KernelBa {
 mod tests {
     use super::*;
     use crate::tracking::ba::SchurBa;
+    use hislam_geom::Vec6;
 
     /// The kernel and the reference solver take the same step on the same problem.
     #[test]
@@ -118,14 +109,14 @@ mod tests {
         let intr = [6.0, 6.0, 3.5, 2.5];
         let poses: Vec<Se3> = (0..3)
             .map(|k| {
-                Se3::exp(&[
+                Se3::exp(&Vec6::new(
                     0.1 * k as f64,
                     0.02,
                     -0.03 * k as f64,
                     0.01,
                     0.02 * k as f64,
                     0.0,
-                ])
+                ))
             })
             .collect();
         let edges = vec![(0, 1), (1, 0), (1, 2), (2, 1), (0, 2)];

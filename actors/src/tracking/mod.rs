@@ -4,9 +4,10 @@
 //! `tracking.ba` (dense BA as its own actor, likewise) and `tracking.filler` (a pose for every
 //! input frame).
 //!
-//! Numerics that belong to kernels (SE3, the BA solver, the flow operator) sit behind small traits
-//! here ([`operator::Correspondence`], [`ba::BundleAdjuster`]) so the `kernels/flow` and
-//! `kernels/ba` implementations plug in with thin adapters.
+//! The numerics are kernels': SE(3) is `hislam_geom`'s ([`pose`] converts it to and from the
+//! message layouts), the BA solvers are `kernels/ba`'s and the flow operator is `kernels/flow`'s.
+//! Solver and operator sit behind small traits here ([`operator::Correspondence`],
+//! [`ba::BundleAdjuster`]) with thin adapters, so alternatives and test oracles plug in.
 
 // Numeric loops index several arrays in lockstep; iterator chains would obscure them.
 #![allow(clippy::needless_range_loop)]
@@ -22,10 +23,10 @@ pub mod graph;
 pub mod kernel_ba;
 pub mod motion_filter;
 pub mod operator;
+pub mod pose;
 pub mod predict;
 pub mod quality;
 pub mod robust;
-pub mod se3;
 #[cfg(test)]
 pub(crate) mod synthetic;
 

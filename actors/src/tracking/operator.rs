@@ -3,9 +3,8 @@
 
 use std::sync::Arc;
 
+use hislam_geom::Se3;
 use hislam_msgs::Frame;
-
-use super::se3::Se3;
 
 /// What the operator may read of one keyframe.
 #[derive(Clone, Copy, Debug)]

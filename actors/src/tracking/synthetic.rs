@@ -3,6 +3,7 @@
 
 use std::sync::Arc;
 
+use hislam_geom::Se3;
 use hislam_msgs::{Camera, Frame, ImageRgb8, Message, Meta, Payload};
 use hislam_runtime::{Actor, ActorError, Ctx, Emitted, PortSpec};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
@@ -10,7 +11,6 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::operator::{Correspondence, FlowCall, FlowError, KeyframeView};
-use super::se3::Se3;
 
 /// Full-resolution camera of the synthetic frames.
 pub const W: u32 = 320;
@@ -34,7 +34,7 @@ pub fn true_wc(k: u64, speed: f64) -> Se3 {
         0.15 * (0.17 * t).sin(),
         0.25 * (0.11 * t).sin(),
     );
-    Se3::from_parts(&r, &c)
+    Se3::new(r, c)
 }
 
 pub fn camera() -> Camera {
@@ -109,7 +109,7 @@ pub fn street_wc(k: u64) -> Se3 {
     let t = k as f64;
     let c = Vector3::new(1.5 * (0.05 * t).sin(), 0.05 * (0.3 * t).sin(), 0.8 * t);
     let r = UnitQuaternion::from_euler_angles(0.01 * (0.4 * t).sin(), 0.2 * (0.05 * t).sin(), 0.0);
-    Se3::from_parts(&r, &c)
+    Se3::new(r, c)
 }
 
 /// The true camera-to-world pose of frame `k` in the oracle's scene.
@@ -127,8 +127,8 @@ fn depth(wc: &Se3, dir_c: &Vector3<f64>, street: bool) -> f64 {
     } else {
         (LO, HI)
     };
-    let o = wc.trans();
-    let d: Vector3<f64> = wc.rot_mat() * dir_c;
+    let o = wc.t;
+    let d: Vector3<f64> = wc.rotation_matrix() * dir_c;
     let mut t = f64::INFINITY;
     for a in 0..3 {
         if d[a] > 1e-12 {

@@ -5,11 +5,15 @@
 //!
 //! State units: coarse pixels for coordinates and intrinsics, inverse depth in 1/world units.
 //! Pixel `p = y·w + x` of a keyframe has coordinates `(u, v) = (x, y)`.
+//!
+//! [`mod@reference`] holds the straightforward solver on the tracking frontend's flat problem layout
+//! ([`reference::SchurBa`]), an alternative to [`ba_step`] and its test oracle.
 
 // Small fixed-size index loops (6×6 blocks, 2 coordinates) read more clearly as index loops.
 #![allow(clippy::needless_range_loop)]
 
 pub mod distance;
+pub mod reference;
 pub mod reproject;
 mod solve;
 

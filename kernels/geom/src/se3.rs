@@ -98,6 +98,14 @@ impl Se3 {
         Se3::exp(xi).compose(self)
     }
 
+    /// Geodesic interpolation `Exp(a · Log(other · self⁻¹)) · self`: `a = 0` gives `self`, `a = 1`
+    /// gives `other`, `a > 1` extrapolates along the same motion (the frontend's constant-velocity
+    /// model). Both poses must map between the same frames (e.g. both world→camera `T_cw`).
+    pub fn interpolate(&self, other: &Se3, a: f64) -> Self {
+        let xi = other.compose(&self.inverse()).log() * a;
+        Se3::exp(&xi).compose(self)
+    }
+
     /// Rotation matrix `R`.
     pub fn rotation_matrix(&self) -> Mat3 {
         self.rot.to_rotation_matrix().into_inner()

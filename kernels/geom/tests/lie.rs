@@ -53,6 +53,35 @@ fn se3_exp_log_roundtrip() {
 }
 
 #[test]
+fn se3_exp_log_edge_cases() {
+    // A long translation with a rotation far below the series thresholds, and a large rotation.
+    for xi in [
+        [0.1, -0.2, 0.3, 0.4, -0.5, 0.2],
+        [1.0, 2.0, -3.0, 1e-9, 0.0, 0.0],
+        [0.0, 0.0, 0.0, 0.0, 2.5, 0.3],
+    ] {
+        let xi = Vec6::from_column_slice(&xi);
+        let t = Se3::exp(&xi);
+        assert!((t.log() - xi).abs().max() < 1e-9, "{xi} vs {}", t.log());
+        let id = t.compose(&t.inverse());
+        assert!(id.t.norm() < 1e-12 && id.rot.angle() < 1e-12);
+    }
+}
+
+#[test]
+fn se3_interpolation() {
+    let a = Se3::exp(&Vec6::new(0.1, 0.2, 0.3, 0.1, 0.0, -0.2));
+    let b = Se3::exp(&Vec6::new(0.5, -0.2, 0.1, -0.3, 0.2, 0.1));
+    assert!(close_se3(&a.interpolate(&b, 0.0), &a, 1e-12));
+    assert!(close_se3(&a.interpolate(&b, 1.0), &b, 1e-12));
+    // Halfway twice is the whole way; a = 2 repeats the motion from a to b once more.
+    let m = a.interpolate(&b, 0.5);
+    assert!(close_se3(&(m * a.inverse() * m), &b, 1e-12));
+    let d = b * a.inverse();
+    assert!(close_se3(&a.interpolate(&b, 2.0), &(d * d * a), 1e-12));
+}
+
+#[test]
 fn se3_exp_matches_matrix_exponential() {
     let mut r = rng();
     for _ in 0..20 {
