@@ -287,7 +287,12 @@ struct State {
     newest_frame: Option<u64>,
     next_id: u64,
     ended: bool,
-    last_meta: Meta,
+    /// Meta of the requests sent now: the keyframe message being handled (input order), or at
+    /// the end the newest frame (all frames are in by then). Never the last message to arrive:
+    /// that depends on how the two input streams interleave.
+    work_meta: Meta,
+    /// The newest frame seen.
+    last_frame: Meta,
     /// Sums for the summary line: online iterations' loss and PSNR.
     psnr_sum: f64,
     psnr_n: u64,
@@ -328,7 +333,8 @@ impl MapUpdate {
                 newest_frame: None,
                 next_id: 0,
                 ended: false,
-                last_meta: Meta::default(),
+                work_meta: Meta::default(),
+                last_frame: Meta::default(),
                 psnr_sum: 0.0,
                 psnr_n: 0,
                 refine_psnr: Vec::new(),
@@ -554,7 +560,7 @@ impl MapUpdate {
             gaussians: set_from_gaussians(&self.st.map.gaussians),
             motions,
         };
-        let meta = self.st.last_meta;
+        let meta = self.st.work_meta;
         ctx.emit(
             "deform_requests",
             &meta,
@@ -597,7 +603,7 @@ impl MapUpdate {
             lr_means_factor: 1.0,
             camera: None,
         };
-        let meta = self.st.last_meta;
+        let meta = self.st.work_meta;
         ctx.emit(
             "adam_requests",
             &meta,
@@ -626,7 +632,7 @@ impl MapUpdate {
             lr_means_factor: cfg.lr_means_factor(it),
             camera: Some((kf as u64, g.camera)),
         };
-        let meta = self.st.last_meta;
+        let meta = self.st.work_meta;
         ctx.emit(
             "adam_requests",
             &meta,
@@ -650,6 +656,7 @@ impl MapUpdate {
                 continue;
             }
             if let Some(msg) = self.st.pending.front().cloned() {
+                self.st.work_meta = msg.meta;
                 if !self.handle(&msg, ctx)? {
                     return Ok(());
                 }
@@ -659,6 +666,7 @@ impl MapUpdate {
             if !self.st.ended {
                 return Ok(());
             }
+            self.st.work_meta = self.st.last_frame;
             if let Some(k) = self.st.candidates.keys().next().copied() {
                 self.join(k, ctx)?;
                 continue;
@@ -796,7 +804,7 @@ impl MapUpdate {
             keyframes,
             camera,
         };
-        let meta = self.st.last_meta;
+        let meta = self.st.work_meta;
         ctx.emit("map", &meta, Payload::GaussianMap(Arc::new(map)))?;
         let c = self.st.map.counts;
         let online = if self.st.psnr_n > 0 {
@@ -863,7 +871,6 @@ impl Actor for MapUpdate {
     fn step(&mut self, port: &str, msg: &Message, ctx: &mut Ctx) -> Result<(), ActorError> {
         match (port, &msg.payload) {
             ("keyframes", Payload::Keyframe(_)) => {
-                self.st.last_meta = msg.meta;
                 ctx.emit("keyframes", &msg.meta, msg.payload.clone())?;
                 self.st.pending.push_back(msg.clone());
                 self.pump(ctx)
@@ -875,8 +882,8 @@ impl Actor for MapUpdate {
                         .frames
                         .insert(msg.meta.frame, (msg.meta.stamp_ns, f.clone()));
                 }
-                if self.st.last_meta.frame <= msg.meta.frame {
-                    self.st.last_meta = Meta { seq: 0, ..msg.meta };
+                if self.st.last_frame.frame <= msg.meta.frame {
+                    self.st.last_frame = Meta { seq: 0, ..msg.meta };
                 }
                 self.pump(ctx)
             }
@@ -907,3 +914,7 @@ impl Actor for MapUpdate {
         Ok(())
     }
 }
+
+#[cfg(test)]
+#[path = "update_tests.rs"]
+mod tests;

@@ -1,0 +1,277 @@
+//! Tests of `map.update`: input-order independence, missing frames, params.
+use std::collections::VecDeque;
+
+use hislam_msgs::{ImageF32, Pose};
+use hislam_runtime::Emitted;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::*;
+use crate::map::adam::{MapAdam, MapAdamParams};
+use crate::map::deform::MapDeform;
+use crate::tracking::synthetic::textured;
+
+fn meta(frame: u64) -> Meta {
+    Meta {
+        seq: 0,
+        frame,
+        stamp_ns: frame as i64 * 33_000_000,
+    }
+}
+
+fn frame(k: u64) -> Message {
+    Message {
+        meta: meta(k),
+        payload: Payload::Frame(textured(0.6 * k as f64, 0.0, 1.0)),
+    }
+}
+
+/// Keyframe estimate of frame `k`: a camera moving along x, version `v` slightly off.
+fn keyframe(k: u64, v: u32, status: KeyframeStatus) -> Message {
+    let cam = textured(0.0, 0.0, 1.0).camera.clone();
+    let (gw, gh) = (cam.width / 8, cam.height / 8);
+    let kf = Keyframe {
+        pose: Pose {
+            t: [0.01 * k as f64 + 0.001 * v as f64, 0.0, 0.0],
+            q: [0.0, 0.0, 0.0, 1.0],
+        },
+        inv_depth: ImageF32 {
+            width: gw,
+            height: gh,
+            data: vec![0.5 + 0.01 * v as f32; (gw * gh) as usize].into(),
+        },
+        camera: Camera {
+            width: gw,
+            height: gh,
+            fx: cam.fx / 8.0,
+            fy: cam.fy / 8.0,
+            cx: cam.cx / 8.0,
+            cy: cam.cy / 8.0,
+            distortion: vec![],
+        },
+        status,
+    };
+    Message {
+        meta: meta(k),
+        payload: Payload::Keyframe(Arc::new(kf)),
+    }
+}
+
+fn params() -> MapUpdateParams {
+    MapUpdateParams {
+        downscale: 4.0,
+        init_iters: 8,
+        iters: 3,
+        refine_iters: 5,
+        downsample: 4,
+        downsample_first: 2,
+        views_per_iter: 2,
+        densify_every: 4,
+        densify_offset: 1,
+        ..MapUpdateParams::default()
+    }
+}
+
+/// Runs `map.update` with `map.adam` and `map.deform` wired by hand on `inputs` (in this
+/// order; replies are delivered before the next input, or with `late` after all inputs
+/// queued so far), then flushes. Returns every output (requests included) and the warnings.
+fn drive(inputs: Vec<(&'static str, Message)>, late: bool) -> (Vec<Emitted>, Vec<String>) {
+    let mut map = MapUpdate::new(params());
+    let mut adam = MapAdam::new(MapAdamParams::default());
+    let mut deform = MapDeform;
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let (mut out, mut warnings) = (Vec::new(), Vec::new());
+    let port = |name: &str| OUTPUTS.iter().position(|p| p.name == name).unwrap();
+    let mut queue: VecDeque<(&str, Message)> = inputs.into();
+    let mut flushed = false;
+    loop {
+        let (p, m) = match queue.pop_front() {
+            Some(x) => x,
+            None if !flushed => {
+                flushed = true;
+                ("<flush>", frame(0))
+            }
+            None => break,
+        };
+        let mut em = Vec::new();
+        {
+            let mut ctx = Ctx::new("map", OUTPUTS, &mut em, &mut rng, &mut warnings);
+            if p == "<flush>" {
+                map.flush(&mut ctx).unwrap();
+            } else {
+                map.step(p, &m, &mut ctx).unwrap();
+            }
+        }
+        for e in em {
+            let msg = Message {
+                meta: meta(e.frame),
+                payload: e.payload.clone(),
+            };
+            out.push(e.clone());
+            let (mut rem, mut r2, mut w2) = (Vec::new(), ChaCha8Rng::seed_from_u64(1), Vec::new());
+            if e.port == port("adam_requests") {
+                let mut c = Ctx::new(
+                    "adam",
+                    crate::map::adam::OUTPUTS,
+                    &mut rem,
+                    &mut r2,
+                    &mut w2,
+                );
+                adam.step("requests", &msg, &mut c).unwrap();
+                for r in rem {
+                    push(
+                        &mut queue,
+                        late,
+                        (
+                            "adam_replies",
+                            Message {
+                                meta: meta(r.frame),
+                                payload: r.payload,
+                            },
+                        ),
+                    );
+                }
+            } else if e.port == port("deform_requests") {
+                let mut c = Ctx::new(
+                    "deform",
+                    crate::map::deform::OUTPUTS,
+                    &mut rem,
+                    &mut r2,
+                    &mut w2,
+                );
+                deform.step("requests", &msg, &mut c).unwrap();
+                for r in rem {
+                    push(
+                        &mut queue,
+                        late,
+                        (
+                            "deform_replies",
+                            Message {
+                                meta: meta(r.frame),
+                                payload: r.payload,
+                            },
+                        ),
+                    );
+                }
+            }
+        }
+    }
+    assert!(!map.awaiting_feedback());
+    (out, warnings)
+}
+
+fn push(q: &mut VecDeque<(&'static str, Message)>, late: bool, m: (&'static str, Message)) {
+    if late {
+        q.push_back(m)
+    } else {
+        q.push_front(m)
+    }
+}
+
+/// Keyframes 0, 3, ..., 18 with pose updates of the older ones and a removed keyframe.
+fn keyframe_stream() -> Vec<Message> {
+    let mut v = Vec::new();
+    for (n, k) in (0..=18).step_by(3).enumerate() {
+        v.push(keyframe(k, 0, KeyframeStatus::Active));
+        if n >= 2 {
+            v.push(keyframe(k - 6, 1, KeyframeStatus::Active));
+        }
+        if k == 9 {
+            v.push(keyframe(9, 0, KeyframeStatus::Removed));
+        }
+    }
+    v
+}
+
+#[test]
+fn outputs_do_not_depend_on_how_keyframes_and_frames_interleave() {
+    let frames: Vec<Message> = (0..20).map(frame).collect();
+    // Frames first, then every keyframe message.
+    let mut a: Vec<(&str, Message)> = frames.iter().map(|f| ("frames", f.clone())).collect();
+    a.extend(keyframe_stream().into_iter().map(|k| ("keyframes", k)));
+    // Each keyframe message before its frame where possible (the actor must wait).
+    let mut b: Vec<(&str, Message)> = Vec::new();
+    let mut next_frame = 0;
+    for k in keyframe_stream() {
+        b.push(("keyframes", k.clone()));
+        while next_frame <= k.meta.frame {
+            b.push(("frames", frames[next_frame as usize].clone()));
+            next_frame += 1;
+        }
+    }
+    b.extend(
+        frames[next_frame as usize..]
+            .iter()
+            .map(|f| ("frames", f.clone())),
+    );
+    let (oa, wa) = drive(a, false);
+    let (ob, wb) = drive(b, true);
+    // Each output port is its own stream: compare them port by port.
+    for (p, spec) in OUTPUTS.iter().enumerate() {
+        let pa: Vec<&Emitted> = oa.iter().filter(|e| e.port == p).collect();
+        let pb: Vec<&Emitted> = ob.iter().filter(|e| e.port == p).collect();
+        assert_eq!(
+            pa.len(),
+            pb.len(),
+            "port {}: message counts differ",
+            spec.name
+        );
+        if let Some(i) = (0..pa.len()).find(|&i| pa[i] != pb[i]) {
+            panic!(
+                "port {}: message {i} depends on the interleaving (frames {} / {})",
+                spec.name, pa[i].frame, pb[i].frame
+            );
+        }
+    }
+    assert_eq!(wa, wb);
+    // The map holds the keyframes that were not removed, with trained Gaussians.
+    let map_port = OUTPUTS.iter().position(|p| p.name == "map").unwrap();
+    let maps: Vec<&Emitted> = oa.iter().filter(|e| e.port == map_port).collect();
+    assert_eq!(maps.len(), 1);
+    let Payload::GaussianMap(m) = &maps[0].payload else {
+        panic!("not a map")
+    };
+    let frames_in: Vec<u64> = m.keyframes.iter().map(|k| k.frame).collect();
+    assert_eq!(frames_in, [0, 3, 6, 12, 15, 18]);
+    assert!(!m.gaussians.anchors.is_empty());
+    assert!(
+        m.gaussians
+            .anchors
+            .iter()
+            .all(|a| frames_in.contains(&(*a as u64)))
+    );
+    assert!(
+        wa.iter().any(|w| w.starts_with("map: 6 keyframes")),
+        "{wa:?}"
+    );
+}
+
+#[test]
+fn a_keyframe_without_its_frame_is_named_and_skipped() {
+    let mut inputs: Vec<(&str, Message)> = (0..5).map(|k| ("frames", frame(k))).collect();
+    inputs.push(("keyframes", keyframe(0, 0, KeyframeStatus::Active)));
+    inputs.push(("keyframes", keyframe(3, 0, KeyframeStatus::Active)));
+    inputs.push(("keyframes", keyframe(40, 0, KeyframeStatus::Active)));
+    let (_, w) = drive(inputs, true);
+    assert!(
+        w.iter().any(|w| w.contains("keyframe 40 has no frame")),
+        "{w:?}"
+    );
+    assert!(w.iter().any(|w| w.starts_with("map: 2 keyframes")), "{w:?}");
+}
+
+#[test]
+fn bad_params_are_refused_with_their_key() {
+    for (k, v) in [
+        ("downscale", "0.5"),
+        ("seed_scale", "\"huge\""),
+        ("densify_offset", "200"),
+        ("lambda_depth", "-1.0"),
+    ] {
+        let t: toml::Table = toml::from_str(&format!("{k} = {v}")).unwrap();
+        let Err(e) = MapUpdate::build(&t, &BuildCtx::default()) else {
+            panic!("{k} = {v} accepted");
+        };
+        assert_eq!(e.key.as_deref(), Some(k), "{e}");
+    }
+}
