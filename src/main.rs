@@ -103,7 +103,11 @@ enum Cmd {
         /// so that `replay --verify --from-frame F` can start mid-recording. 0 = never.
         #[arg(long, default_value_t = 0)]
         snapshot_every: u64,
-        /// Output directory (summary.json, sink outputs).
+        /// Output directory. With the default graph: trajectory.tum (camera-to-world pose of every
+        /// frame, TUM format), groundtruth.tum (when the dataset has it), map.ply (the Gaussian
+        /// map, INRIA 3DGS layout, frame of trajectory.tum), renders/ (evaluation renders: RGB and
+        /// 16-bit depth PNGs, renders.json with depth scale, intrinsics, PSNR/SSIM) and
+        /// summary.json (frames, warnings, time per actor); docs/map.md.
         #[arg(long, default_value = "out")]
         out: PathBuf,
         /// Run seed (default: the graph's `seed`).

@@ -30,7 +30,8 @@ use hislam_geom::Se3;
 use hislam_image::{Border, resize_bilinear_u8, sample_bilinear};
 use hislam_msgs::{
     Camera, Frame, GaussianMap, Keyframe, KeyframeMotion, KeyframeStatus, LayoutChange,
-    MapAdamRequest, MapDeformRequest, MapKeyframe, Message, Meta, MsgType, Payload,
+    MapAdamReply, MapAdamRequest, MapDeformReply, MapDeformRequest, MapKeyframe, Message, Meta,
+    MsgType, Payload,
 };
 use hislam_runtime::{Actor, ActorError, BuildCtx, Ctx, ParamError, PortSpec, parse_params};
 use hislam_splat::RenderCamera;
@@ -43,6 +44,8 @@ use rand::Rng;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
+use super::adam::{MapAdam, MapAdamParams};
+use super::deform::MapDeform;
 use super::{
     gaussians_from_set, params_from_grads, parts_of_se3, pose_of_se3_cw, se3_cw_of_pose,
     set_from_gaussians, step_from_params,
@@ -53,6 +56,12 @@ use super::{
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct MapUpdateParams {
+    /// Where each iteration's Adam step is computed: `"actor"` (a request to the `map.adam`
+    /// actor on `adam_requests`) or `"kernel"` (the same computation in-process with
+    /// `map.adam`'s default params: no request messages, so recordings stay small).
+    pub optimizer: String,
+    /// Where the deformation runs: `"actor"` (`map.deform`) or `"kernel"` (in-process).
+    pub deform: String,
     /// The map's images are the frames downscaled by this factor (1: the tracker's size).
     pub downscale: f64,
     /// A keyframe joins the map when this many newer keyframes have come.
@@ -112,6 +121,8 @@ impl Default for MapUpdateParams {
         let m = MapConfig::default();
         let r = RefineConfig::default();
         Self {
+            optimizer: "actor".into(),
+            deform: "actor".into(),
             downscale: 2.0,
             delay: 3,
             window: m.window,
@@ -197,6 +208,11 @@ impl MapUpdateParams {
         if !(self.downscale.is_finite() && (1.0..=16.0).contains(&self.downscale)) {
             return bad("downscale", "must be in [1, 16]");
         }
+        for (k, v) in [("optimizer", &self.optimizer), ("deform", &self.deform)] {
+            if v != "actor" && v != "kernel" {
+                return bad(k, "must be \"actor\" or \"kernel\"");
+            }
+        }
         if self.seed_scale != "reference" && self.seed_scale != "paper" {
             return bad("seed_scale", "must be \"reference\" or \"paper\"");
         }
@@ -234,8 +250,9 @@ impl MapUpdateParams {
 pub const INPUTS: &[PortSpec] = &[
     PortSpec::required("keyframes", MsgType::Keyframe),
     PortSpec::required("frames", MsgType::Frame),
-    PortSpec::required("adam_replies", MsgType::MapAdamReply),
-    PortSpec::required("deform_replies", MsgType::MapDeformReply),
+    // Optional: with `optimizer` / `deform = "kernel"` nothing is requested.
+    PortSpec::optional("adam_replies", MsgType::MapAdamReply),
+    PortSpec::optional("deform_replies", MsgType::MapDeformReply),
 ];
 pub const OUTPUTS: &[PortSpec] = &[
     PortSpec::optional("keyframes", MsgType::Keyframe),
@@ -308,6 +325,11 @@ type Se3Data = ([f64; 3], [f64; 4]);
 pub struct MapUpdate {
     p: MapUpdateParams,
     st: State,
+    /// With `optimizer = "kernel"`: the in-process optimiser (its state is part of snapshots).
+    adam: Option<MapAdam>,
+    /// A reply computed in-process, applied by the next turn of [`MapUpdate::pump`].
+    inline_adam: Option<MapAdamReply>,
+    inline_deform: Option<MapDeformReply>,
 }
 
 impl MapUpdate {
@@ -319,8 +341,12 @@ impl MapUpdate {
 
     pub fn new(p: MapUpdateParams) -> Self {
         let map = OnlineMap::new(p.config());
+        let adam = (p.optimizer == "kernel").then(|| MapAdam::new(MapAdamParams::default()));
         MapUpdate {
             p,
+            adam,
+            inline_adam: None,
+            inline_deform: None,
             st: State {
                 map,
                 phase: Phase::Idle,
@@ -435,6 +461,14 @@ impl MapUpdate {
             return Ok(true);
         }
         if kf.status == KeyframeStatus::Removed {
+            return Ok(true);
+        }
+        // A new keyframe older than the newest one: its frame is no longer kept.
+        if self.st.newest_frame.is_some_and(|n| f <= n) {
+            self.st.dropped += 1;
+            ctx.warn(format!(
+                "map: keyframe {f} came after newer keyframes (frame no longer kept); not mapped"
+            ));
             return Ok(true);
         }
         // A new keyframe: it needs its frame.
@@ -560,12 +594,16 @@ impl MapUpdate {
             gaussians: set_from_gaussians(&self.st.map.gaussians),
             motions,
         };
-        let meta = self.st.work_meta;
-        ctx.emit(
-            "deform_requests",
-            &meta,
-            Payload::MapDeformRequest(Arc::new(req)),
-        )?;
+        if self.p.deform == "kernel" {
+            self.inline_deform = Some(MapDeform::answer(&req).map_err(|e| self.fail(e))?);
+        } else {
+            let meta = self.st.work_meta;
+            ctx.emit(
+                "deform_requests",
+                &meta,
+                Payload::MapDeformRequest(Arc::new(req)),
+            )?;
+        }
         self.st.phase = Phase::Deform { id };
         Ok(true)
     }
@@ -603,14 +641,26 @@ impl MapUpdate {
             lr_means_factor: 1.0,
             camera: None,
         };
+        self.request_step(req, ctx)?;
+        self.st.phase = Phase::Iterate { id, left, initial };
+        Ok(())
+    }
+
+    /// Sends an optimiser request, or answers it in-process (`optimizer = "kernel"`).
+    fn request_step(&mut self, req: MapAdamRequest, ctx: &mut Ctx) -> Result<(), ActorError> {
+        if let Some(a) = self.adam.as_mut() {
+            let r = a
+                .answer(&req)
+                .map_err(|e| ActorError::failed(format!("map.update: optimiser: {e}")))?;
+            self.inline_adam = Some(r);
+            return Ok(());
+        }
         let meta = self.st.work_meta;
         ctx.emit(
             "adam_requests",
             &meta,
             Payload::MapAdamRequest(Arc::new(req)),
-        )?;
-        self.st.phase = Phase::Iterate { id, left, initial };
-        Ok(())
+        )
     }
 
     /// Sends refinement iteration `it` (on a random keyframe).
@@ -632,22 +682,28 @@ impl MapUpdate {
             lr_means_factor: cfg.lr_means_factor(it),
             camera: Some((kf as u64, g.camera)),
         };
-        let meta = self.st.work_meta;
-        ctx.emit(
-            "adam_requests",
-            &meta,
-            Payload::MapAdamRequest(Arc::new(req)),
-        )?;
+        self.request_step(req, ctx)?;
         self.st.phase = Phase::Refine { id, it, kf };
         Ok(())
     }
 
     /// Runs whatever can run now, in input order, until a reply is awaited or nothing is left.
     fn pump(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
-        while self.st.phase == Phase::Idle {
+        loop {
+            if let Some(r) = self.inline_adam.take() {
+                self.apply_adam(&r, ctx)?;
+                continue;
+            }
+            if let Some(r) = self.inline_deform.take() {
+                self.apply_deform(&r)?;
+                continue;
+            }
+            if self.st.phase != Phase::Idle {
+                return Ok(());
+            }
             if let Some(&(n, initial)) = self.st.todo.front() {
                 if self.send_deform(ctx)? {
-                    return Ok(());
+                    continue;
                 }
                 self.st.todo.pop_front();
                 if n > 0 && !self.st.map.views.is_empty() {
@@ -672,20 +728,29 @@ impl MapUpdate {
                 continue;
             }
             if self.send_deform(ctx)? {
-                return Ok(());
+                continue;
             }
             if self.p.refine_iters > 0 && !self.st.map.views.is_empty() {
                 let started = self.st.refine_psnr.len() as u32;
                 if started < self.p.refine_iters {
-                    return self.send_refine(started, ctx);
+                    self.send_refine(started, ctx)?;
+                    continue;
                 }
             }
-            return self.finish(ctx);
+            if self.st.phase == Phase::Idle {
+                self.finish(ctx)?;
+            }
+            return Ok(());
         }
-        Ok(())
     }
 
-    fn on_adam(&mut self, r: &hislam_msgs::MapAdamReply, ctx: &mut Ctx) -> Result<(), ActorError> {
+    fn on_adam(&mut self, r: &MapAdamReply, ctx: &mut Ctx) -> Result<(), ActorError> {
+        self.apply_adam(r, ctx)?;
+        self.pump(ctx)
+    }
+
+    /// Applies an optimiser reply; sends the next iteration of a batch (not [`Self::pump`]).
+    fn apply_adam(&mut self, r: &MapAdamReply, ctx: &mut Ctx) -> Result<(), ActorError> {
         let n = self.st.map.gaussians.len();
         let step = step_from_params(&r.step, n).map_err(|e| self.fail(e))?;
         match self.st.phase {
@@ -730,14 +795,15 @@ impl MapUpdate {
                 )));
             }
         }
+        Ok(())
+    }
+
+    fn on_deform(&mut self, r: &MapDeformReply, ctx: &mut Ctx) -> Result<(), ActorError> {
+        self.apply_deform(r)?;
         self.pump(ctx)
     }
 
-    fn on_deform(
-        &mut self,
-        r: &hislam_msgs::MapDeformReply,
-        ctx: &mut Ctx,
-    ) -> Result<(), ActorError> {
+    fn apply_deform(&mut self, r: &MapDeformReply) -> Result<(), ActorError> {
         match self.st.phase {
             Phase::Deform { id } if id == r.id => {
                 let g = gaussians_from_set(&r.gaussians).map_err(|e| self.fail(e))?;
@@ -748,7 +814,7 @@ impl MapUpdate {
                 }
                 self.st.map.gaussians = g;
                 self.st.phase = Phase::Idle;
-                self.pump(ctx)
+                Ok(())
             }
             _ => Err(self.fail(format!(
                 "unexpected deformation reply {} in {:?}",
@@ -831,7 +897,7 @@ impl MapUpdate {
             c.iterations,
             self.st.refine_psnr.len(),
             if self.st.dropped > 0 {
-                format!(", {} keyframes without a frame", self.st.dropped)
+                format!(", {} keyframes not mapped (no frame)", self.st.dropped)
             } else {
                 String::new()
             }
@@ -906,11 +972,23 @@ impl Actor for MapUpdate {
     }
 
     fn snapshot(&self) -> Result<Vec<u8>, ActorError> {
-        postcard::to_allocvec(&self.st).map_err(|e| ActorError::Snapshot(e.to_string()))
+        let adam = self.adam.as_ref().map(|a| a.snapshot()).transpose()?;
+        postcard::to_allocvec(&(&self.st, adam)).map_err(|e| ActorError::Snapshot(e.to_string()))
     }
 
     fn restore(&mut self, state: &[u8]) -> Result<(), ActorError> {
-        self.st = postcard::from_bytes(state).map_err(|e| ActorError::Snapshot(e.to_string()))?;
+        let (st, adam): (State, Option<Vec<u8>>) =
+            postcard::from_bytes(state).map_err(|e| ActorError::Snapshot(e.to_string()))?;
+        self.st = st;
+        match (self.adam.as_mut(), adam) {
+            (Some(a), Some(b)) => a.restore(&b)?,
+            (None, None) => {}
+            _ => {
+                return Err(ActorError::Snapshot(
+                    "snapshot and params disagree on optimizer = \"kernel\"".into(),
+                ));
+            }
+        }
         Ok(())
     }
 }

@@ -76,7 +76,15 @@ fn params() -> MapUpdateParams {
 /// order; replies are delivered before the next input, or with `late` after all inputs
 /// queued so far), then flushes. Returns every output (requests included) and the warnings.
 fn drive(inputs: Vec<(&'static str, Message)>, late: bool) -> (Vec<Emitted>, Vec<String>) {
-    let mut map = MapUpdate::new(params());
+    drive_with(params(), inputs, late)
+}
+
+fn drive_with(
+    p: MapUpdateParams,
+    inputs: Vec<(&'static str, Message)>,
+    late: bool,
+) -> (Vec<Emitted>, Vec<String>) {
+    let mut map = MapUpdate::new(p);
     let mut adam = MapAdam::new(MapAdamParams::default());
     let mut deform = MapDeform;
     let mut rng = ChaCha8Rng::seed_from_u64(5);
@@ -168,13 +176,14 @@ fn push(q: &mut VecDeque<(&'static str, Message)>, late: bool, m: (&'static str,
     }
 }
 
-/// Keyframes 0, 3, ..., 18 with pose updates of the older ones and a removed keyframe.
+/// Keyframes 0, 3, ..., 18; after each, an update of the keyframe three before it (already in
+/// the map from keyframe 9 on); keyframe 9 is removed right after it came.
 fn keyframe_stream() -> Vec<Message> {
     let mut v = Vec::new();
-    for (n, k) in (0..=18).step_by(3).enumerate() {
+    for k in (0..=18).step_by(3) {
         v.push(keyframe(k, 0, KeyframeStatus::Active));
-        if n >= 2 {
-            v.push(keyframe(k - 6, 1, KeyframeStatus::Active));
+        if k >= 9 && k - 9 != 9 {
+            v.push(keyframe(k - 9, 1, KeyframeStatus::Active));
         }
         if k == 9 {
             v.push(keyframe(9, 0, KeyframeStatus::Removed));
@@ -266,6 +275,7 @@ fn bad_params_are_refused_with_their_key() {
         ("downscale", "0.5"),
         ("seed_scale", "\"huge\""),
         ("densify_offset", "200"),
+        ("optimizer", "\"sgd\""),
         ("lambda_depth", "-1.0"),
     ] {
         let t: toml::Table = toml::from_str(&format!("{k} = {v}")).unwrap();
@@ -274,4 +284,43 @@ fn bad_params_are_refused_with_their_key() {
         };
         assert_eq!(e.key.as_deref(), Some(k), "{e}");
     }
+}
+
+#[test]
+fn in_process_optimiser_and_deformation_give_the_actors_results() {
+    let mut inputs: Vec<(&str, Message)> = (0..20).map(|k| ("frames", frame(k))).collect();
+    inputs.extend(keyframe_stream().into_iter().map(|k| ("keyframes", k)));
+    let (actors, wa) = drive(inputs.clone(), false);
+    let kernel = MapUpdateParams {
+        optimizer: "kernel".into(),
+        deform: "kernel".into(),
+        ..params()
+    };
+    let (inline, wi) = drive_with(kernel, inputs, false);
+    let port = |n: &str| OUTPUTS.iter().position(|p| p.name == n).unwrap();
+    for name in ["keyframes", "map"] {
+        let a: Vec<&Emitted> = actors.iter().filter(|e| e.port == port(name)).collect();
+        let b: Vec<&Emitted> = inline.iter().filter(|e| e.port == port(name)).collect();
+        assert!(a == b, "port {name} differs between actor and kernel mode");
+    }
+    assert!(inline.iter().all(|e| e.port != port("adam_requests")));
+    assert!(inline.iter().all(|e| e.port != port("deform_requests")));
+    assert!(actors.iter().any(|e| e.port == port("deform_requests")));
+    assert_eq!(wa, wi);
+}
+
+#[test]
+fn a_late_new_keyframe_does_not_hold_up_the_others() {
+    // Keyframe 2 comes after keyframe 6: its frame is gone; it is named, the rest is mapped.
+    let mut inputs: Vec<(&str, Message)> = (0..20).map(|k| ("frames", frame(k))).collect();
+    for k in [0, 3, 6] {
+        inputs.push(("keyframes", keyframe(k, 0, KeyframeStatus::Active)));
+    }
+    inputs.push(("keyframes", keyframe(2, 0, KeyframeStatus::Active)));
+    for k in [9, 12, 15] {
+        inputs.push(("keyframes", keyframe(k, 0, KeyframeStatus::Active)));
+    }
+    let (_, w) = drive(inputs, false);
+    assert!(w.iter().any(|w| w.contains("keyframe 2")), "{w:?}");
+    assert!(w.iter().any(|w| w.starts_with("map: 6 keyframes")), "{w:?}");
 }
