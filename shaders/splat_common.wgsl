@@ -26,7 +26,8 @@ struct Camera {
     r2: vec4<f32>,
     // translation (xyz), w unused
     t: vec4<f32>,
-    // lim_x, lim_y (tangent clamps fov_clamp tan(fov/2)), unused, unused
+    // lim_x, lim_y (tangent clamps fov_clamp tan(fov/2)), dilation (px^2, added to the 2D
+    // covariance), unused
     lim: vec4<f32>,
     // number of Gaussians, number of intersections, padded sort length, unused
     counts: vec4<u32>,
@@ -131,8 +132,8 @@ struct ProjFull {
     xc: vec3<f32>,      // xc[k] = m_{k+1} x m_{k+2} (2D cross, indices mod 3), px^2
     clamp_x: bool,
     clamp_y: bool,
-    cov: vec3<f32>,     // 2D covariance a, b, c
-    det: f32,           // |xc|^2 (Cauchy-Binet)
+    cov: vec3<f32>,     // 2D covariance a, b, c, dilated (Sigma2 + d I)
+    det: f32,           // |xc|^2 + d (a + c) + d^2: det(Sigma2 + d I) (Cauchy-Binet)
     conic: vec3<f32>,
     hfac: f32,
     sig: f32,
@@ -200,9 +201,15 @@ fn project_full(cam: Camera, g: GaussIn) -> ProjFull {
     o.u1 = o.s * tl1;
     let n = cross(tl0, tl1);
     o.xc = vec3<f32>(o.s.y * o.s.z * n.x, o.s.z * o.s.x * n.y, o.s.x * o.s.y * n.z);
-    o.cov = vec3<f32>(dot(o.u0, o.u0), dot(o.u0, o.u1), dot(o.u1, o.u1));
-    o.det = dot(o.xc, o.xc);
-    if (!(o.det > DET_MIN) || !finite3(o.cov) || !is_finite_f(o.det)) {
+    // Low-pass dilation d = cam.lim.z (RenderOptions::dilation_px2): Sigma2 + d I, its
+    // determinant |xc|^2 + d (a + c) + d^2 (same order as `Cov2::dilated`).
+    let dil = cam.lim.z;
+    let ca = dot(o.u0, o.u0);
+    let cc = dot(o.u1, o.u1);
+    o.cov = vec3<f32>(ca + dil, dot(o.u0, o.u1), cc + dil);
+    let raw_det = dot(o.xc, o.xc);
+    o.det = raw_det + dil * (ca + cc) + dil * dil;
+    if (!(raw_det > DET_MIN) || !(o.det > DET_MIN) || !finite3(o.cov) || !is_finite_f(o.det)) {
         return o;
     }
     let inv_det = 1.0 / o.det;

@@ -106,8 +106,10 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     // components cross(u1, xc) and cross(xc, u0) over k. Never forms dL/dSigma2 (entries
     // ~ 1/lambda_min^2), whose product with M cancels by the eigenvalue ratio in f32. Same form
     // as `cpu::backward::project_backward`.
-    let adj_x = cross(o.u1, o.xc);
-    let adj_y = cross(o.xc, o.u0);
+    // With the dilation d: adj(Sigma2 + d I) m_k = adj(Sigma2) m_k + d m_k.
+    let dil = cam.lim.z;
+    let adj_x = cross(o.u1, o.xc) + dil * o.u0;
+    let adj_y = cross(o.xc, o.u0) + dil * o.u1;
     let inv_det = 1.0 / o.det;
     let p_x = adj_x * inv_det;
     let p_y = adj_y * inv_det;

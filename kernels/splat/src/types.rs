@@ -73,7 +73,8 @@ pub struct RenderOutput {
 /// Side length of a rasterizer tile in pixels (tiles are `TILE_SIZE x TILE_SIZE`).
 pub const TILE_SIZE: u32 = 16;
 
-/// Rasterizer constants. `Default` gives the reference values (spec section 10.4).
+/// Rasterizer constants. `Default` gives the reference values (spec section 10.4), except
+/// [`RenderOptions::dilation_px2`], which defaults to INRIA's 0.3 px² (see there).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RenderOptions {
     /// Gaussians whose camera-frame z is `<= near` are culled (world units; reference 0.2).
@@ -88,6 +89,12 @@ pub struct RenderOptions {
     pub fov_clamp: f32,
     /// Background colour, linear RGB (reference black).
     pub background: [f32; 3],
+    /// Screen-space low-pass filter, px²: `dilation_px2 · I` is added to every 2D covariance
+    /// before it is inverted (and to its determinant and radius), with no opacity compensation.
+    /// 0.3 is INRIA's 3DGS (`cov2D + 0.3 I` in diff-gaussian-rasterization) and so what
+    /// standard splat viewers render; a map trained with 0.3 renders the same there. 0 is the
+    /// HI-SLAM2 reference rasterizer (spec 10.4, "no +0.3 low-pass dilation"). Must be `>= 0`.
+    pub dilation_px2: f32,
 }
 
 impl Default for RenderOptions {
@@ -99,6 +106,7 @@ impl Default for RenderOptions {
             transmittance_min: 1e-4,
             fov_clamp: 1.3,
             background: [0.0; 3],
+            dilation_px2: 0.3,
         }
     }
 }

@@ -22,8 +22,9 @@ fn dotd(a: V, b: V) -> f64 {
 
 /// Brute force in f64: every Gaussian at every pixel, in z order, no tiles. The RaDe-GS depth
 /// slope comes from a numerical derivative of the exact ray/plane intersection distance
-/// `‖r‖ (t·n) / (r·n)` with the conjugate plane normal `n = Σ_c⁻¹ t`.
-fn brute_force(g: &Gaussians, cam: &RenderCamera) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+/// `‖r‖ (t·n) / (r·n)` with the conjugate plane normal `n = Σ_c⁻¹ t`. `dil` (px²) is added to
+/// the diagonal of the 2D covariance (INRIA's low-pass filter) after the degenerate-Gaussian cull.
+fn brute_force(g: &Gaussians, cam: &RenderCamera, dil: f64) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
     let (w, h) = (cam.width as usize, cam.height as usize);
     let wr: [[f64; 3]; 3] = cam.rot_cw.map(|r| r.map(|v| v as f64));
     let (fx, fy, cx, cy) = (cam.fx as f64, cam.fy as f64, cam.cx as f64, cam.cy as f64);
@@ -89,10 +90,11 @@ fn brute_force(g: &Gaussians, cam: &RenderCamera) -> (Vec<f64>, Vec<f64>, Vec<f6
                 .sum()
         };
         let (ca, cb, cc) = (jc(0, 0), jc(0, 1), jc(1, 1));
-        let det = ca * cc - cb * cb;
-        if det <= 1e-6 {
+        if ca * cc - cb * cb <= 1e-6 {
             continue;
         }
+        let (ca, cc) = (ca + dil, cc + dil);
+        let det = ca * cc - cb * cb;
         let o = 1.0 / (1.0 + (-(g.opacity_logits[i] as f64)).exp())
             * (det / (det + 1e-6) + 1e-6).sqrt();
         let n = mv(&prec, t);
@@ -159,10 +161,21 @@ fn brute_force(g: &Gaussians, cam: &RenderCamera) -> (Vec<f64>, Vec<f64>, Vec<f6
 
 #[test]
 fn forward_matches_brute_force() {
+    // INRIA's 0.3 px² low-pass dilation (the default) and none (the HI-SLAM2 reference).
+    for dil in [0.3f32, 0.0] {
+        forward_matches_brute_force_with(dil);
+    }
+}
+
+fn forward_matches_brute_force_with(dil: f32) {
     let cam = camera(70, 45);
     let g = random_scene(7, 400, &cam, 1.0, 5.0, 0.04);
-    let (out, _) = forward(&g, &cam, &RenderOptions::default()).unwrap();
-    let (col, alpha, depth) = brute_force(&g, &cam);
+    let opts = RenderOptions {
+        dilation_px2: dil,
+        ..RenderOptions::default()
+    };
+    let (out, _) = forward(&g, &cam, &opts).unwrap();
+    let (col, alpha, depth) = brute_force(&g, &cam, dil as f64);
     let mut worst = [0.0f64; 3];
     let mut bad = 0;
     for k in 0..alpha.len() {
@@ -267,7 +280,13 @@ fn unbiased_depth_on_a_tilted_plane() {
             push_disc(&mut g, p, n, step);
         }
     }
-    let (out, _) = forward(&g, &cam, &RenderOptions::default()).unwrap();
+    // The unbiased depth of the reference rasterizer, without the low-pass dilation (which
+    // widens the footprint of each disc beyond its plane and so blurs depth at the 1e-3 level).
+    let opts = RenderOptions {
+        dilation_px2: 0.0,
+        ..RenderOptions::default()
+    };
+    let (out, _) = forward(&g, &cam, &opts).unwrap();
     let mut worst = 0.0f32;
     let mut worst_biased = 0.0f32;
     let cn = c[0] * n[0] + c[1] * n[1] + c[2] * n[2];
@@ -320,7 +339,13 @@ fn unbiased_depth_on_a_sphere() {
         let p = std::array::from_fn(|k| c[k] + rad * d[k]);
         push_disc(&mut g, p, d, 0.03);
     }
-    let (out, _) = forward(&g, &cam, &RenderOptions::default()).unwrap();
+    // The unbiased depth of the reference rasterizer, without the low-pass dilation (which
+    // widens the footprint of each disc beyond its plane and so blurs depth at the 1e-3 level).
+    let opts = RenderOptions {
+        dilation_px2: 0.0,
+        ..RenderOptions::default()
+    };
+    let (out, _) = forward(&g, &cam, &opts).unwrap();
     let mut worst = 0.0f32;
     let mut count = 0;
     for y in 0..64 {

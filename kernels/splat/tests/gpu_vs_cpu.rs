@@ -299,6 +299,7 @@ fn non_default_options() {
         transmittance_min: 1e-3,
         fov_clamp: 1.1,
         background: [0.2, 0.5, 0.9],
+        dilation_px2: 0.7,
     };
     compare(
         &ctx,

@@ -81,6 +81,9 @@ fn screen(cam: &RenderCamera, opts: &RenderOptions, p: &Params) -> [f64; 12] {
     let tm = [mtv(&w, j[0]), mtv(&w, j[1])];
     let st = [mv(&sigma, tm[0]), mv(&sigma, tm[1])];
     let (ca, cb, cc) = (dot(tm[0], st[0]), dot(tm[0], st[1]), dot(tm[1], st[1]));
+    // INRIA's low-pass dilation (RenderOptions::dilation_px2) on the diagonal.
+    let dil = opts.dilation_px2 as f64;
+    let (ca, cc) = (ca + dil, cc + dil);
     let det = ca * cc - cb * cb;
     let eps = 1e-6f64;
     let h = (det / (det + eps) + eps).sqrt();
@@ -146,8 +149,29 @@ fn entry_grads(
 
 /// Worst `max |f32 - f64| / max |f64|` over the parameter blocks of the Gaussians with
 /// `i % 5 == class` (`None`: all), and where it occurred.
+/// Both without the low-pass dilation (the hard case: the needle's own 2D covariance) and with
+/// INRIA's 0.3 px² (the default).
 fn worst_error(g: &Gaussians, cam: &RenderCamera, class: Option<usize>) -> (f64, String) {
-    let opts = RenderOptions::default();
+    [0.0f32, 0.3]
+        .map(|dil| {
+            let opts = RenderOptions {
+                dilation_px2: dil,
+                ..RenderOptions::default()
+            };
+            let (e, at) = worst_error_with(g, cam, class, &opts);
+            (e, format!("{at} (dilation {dil} px²)"))
+        })
+        .into_iter()
+        .fold((0.0, String::new()), |a, b| if b.0 > a.0 { b } else { a })
+}
+
+fn worst_error_with(
+    g: &Gaussians,
+    cam: &RenderCamera,
+    class: Option<usize>,
+    opts: &RenderOptions,
+) -> (f64, String) {
+    let opts = *opts;
     let n = (cam.width * cam.height) as usize;
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     let mut r = |k: usize| -> Vec<f32> { (0..k).map(|_| rng.random_range(-1.0f32..1.0)).collect() };

@@ -208,9 +208,11 @@ pub fn project_backward(
     let lim = fov_limits(cam, opts);
     let jm = ewa_jacobian(cam, lim, t);
     let tm = [mtv(wm, jm[0]), mtv(wm, jm[1])];
-    let cv = cov2(&rot, s, &tm);
+    let dil = opts.dilation_px2;
+    let raw = cov2(&rot, s, &tm);
+    let cv = raw.dilated(dil);
     let det = cv.det;
-    if !(det > DET_EPS) {
+    if !(raw.det > DET_EPS) || !(det > DET_EPS) {
         return out;
     }
     let h = (det / (det + DET_EPS) + DET_EPS).sqrt();
@@ -224,7 +226,8 @@ pub fn project_backward(
         out.color[ch] = if col[ch] >= 0.0 { eg[6 + ch] } else { 0.0 };
     }
 
-    // Conic C = Σ₂⁻¹ and the opacity factor's det(Σ₂), as functions of M (Σ₂ = M Mᵀ):
+    // Conic C = Σ₂⁻¹ and the opacity factor's det(Σ₂), as functions of M (Σ₂ = M Mᵀ + d I, the
+    // constant dilation changes no derivative with respect to Σ₂):
     // dL/dM = 2 (dL/dΣ₂) M with dL/dΣ₂ = -C G C + d_det adj(Σ₂), G = dL/dC. Forming dL/dΣ₂
     // (entries ~ 1/λ_min²) and multiplying by M (columns ~ sqrt(λ_max)) cancels in f32 by the
     // eigenvalue ratio; instead use P = C M = adj(Σ₂) M / det, whose column k is
@@ -235,12 +238,14 @@ pub fn project_backward(
     let wv = cv.m.map(|m| [m[1], -m[0]]);
     let comb =
         |u: f32, p: [f32; 2], v: f32, q: [f32; 2]| [u * p[0] + v * q[0], u * p[1] + v * q[1]];
-    // adj(Σ₂) m_k (= det P_k).
+    // adj(Σ₂ + d I) m_k = adj(Σ₂) m_k + d m_k (= det P_k), d the low-pass dilation.
     let adjm = [
         comb(x[2], wv[1], -x[1], wv[2]),
         comb(-x[2], wv[0], x[0], wv[2]),
         comb(x[1], wv[0], -x[0], wv[1]),
     ];
+    let adjm: [[f32; 2]; 3] =
+        std::array::from_fn(|k| [adjm[k][0] + dil * cv.m[k][0], adjm[k][1] + dil * cv.m[k][1]]);
     let id = 1.0 / det;
     let conic = [cv.c * id, -cv.b * id, cv.a * id];
     let mut dtl = [[0.0f32; 3]; 2];

@@ -185,8 +185,24 @@ pub(crate) struct Cov2 {
     pub a: f32,
     pub b: f32,
     pub c: f32,
-    /// `det Σ₂ = a c - b² = |x|²`, px⁴.
+    /// `det Σ₂ = a c - b² = |x|²`, px⁴ (after [`Cov2::dilated`]: of `Σ₂ + d I`).
     pub det: f32,
+}
+
+impl Cov2 {
+    /// The low-pass filtered covariance `Σ₂ + d I` (`d` = [`RenderOptions::dilation_px2`], px²)
+    /// that the conic, the determinant and the radius use: `a, c` grow by `d`, and
+    /// `det = |x|² + d (a + c) + d²` (every term `>= 0`, so it keeps the Cauchy-Binet precision;
+    /// `d = 0` leaves every value bit-identical). `m` and `x` stay those of `M`: the backward
+    /// pass uses `adj(Σ₂ + d I) m_k = adj(Σ₂) m_k + d m_k`. Same expression order in WGSL.
+    pub(crate) fn dilated(self, d: f32) -> Cov2 {
+        Cov2 {
+            a: self.a + d,
+            c: self.c + d,
+            det: self.det + d * (self.a + self.c) + d * d,
+            ..self
+        }
+    }
 }
 
 /// [`Cov2`] of a Gaussian with rotation `rot` (local to world), scales `s` (world units) and
@@ -255,9 +271,12 @@ pub fn project(
     let j = ewa_jacobian(cam, lim, t);
     // T = J W (2x3); cov2 = T Σ Tᵀ.
     let tm = [mtv(w, j[0]), mtv(w, j[1])];
-    let cv = cov2(&rot, s, &tm);
+    // The reference's cull of degenerate Gaussians (det <= 1e-6 px⁴) on the undilated Σ₂, then
+    // the low-pass dilation.
+    let raw = cov2(&rot, s, &tm);
+    let cv = raw.dilated(opts.dilation_px2);
     let (ca, cb, cc, det) = (cv.a, cv.b, cv.c, cv.det);
-    if !(det > DET_EPS) || !det.is_finite() {
+    if !(raw.det > DET_EPS) || !(det > DET_EPS) || !det.is_finite() {
         return None;
     }
     let h = (det / (det + DET_EPS) + DET_EPS).sqrt();
@@ -833,6 +852,12 @@ pub fn forward_with(
     par: Par,
 ) -> Result<(RenderOutput, ForwardState)> {
     check_inputs(g, cam)?;
+    if !(opts.dilation_px2 >= 0.0 && opts.dilation_px2.is_finite()) {
+        return Err(SplatError::Invalid(format!(
+            "RenderOptions.dilation_px2 must be finite and >= 0 (got {})",
+            opts.dilation_px2
+        )));
+    }
     let (tiles_x, tiles_y) = tile_grid(cam.width, cam.height);
     let projected = project_all(g, cam, opts, par);
     let (list, tile_ranges) = bin_tiles_with(&projected, tiles_x, tiles_y, par);

@@ -144,12 +144,14 @@ fn check_options(o: &RenderOptions) -> Result<(), GpuError> {
         && o.transmittance_min < 1.0
         && o.fov_clamp > 0.0
         && o.fov_clamp.is_finite()
+        && o.dilation_px2 >= 0.0
+        && o.dilation_px2.is_finite()
         && o.background.iter().all(|v| v.is_finite());
     if ok {
         Ok(())
     } else {
         Err(GpuError::Input(format!(
-            "RenderOptions out of range (need finite near, 0 < alpha_min <= alpha_max < 1, 0 <= transmittance_min < 1, fov_clamp > 0, finite background): {o:?}"
+            "RenderOptions out of range (need finite near, 0 < alpha_min <= alpha_max < 1, 0 <= transmittance_min < 1, fov_clamp > 0, finite dilation_px2 >= 0, finite background): {o:?}"
         )))
     }
 }
@@ -391,7 +393,7 @@ impl Context {
             lim: [
                 opts.fov_clamp * cam.width as f32 / (2.0 * cam.fx),
                 opts.fov_clamp * cam.height as f32 / (2.0 * cam.fy),
-                0.0,
+                opts.dilation_px2,
                 0.0,
             ],
             counts: [n_gauss, n_isect, 0, 0],
