@@ -96,6 +96,16 @@ pub struct FitMapArgs {
     /// Seed of every random choice.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Screen-space low-pass dilation of the rasterizer, px² (`RenderOptions::dilation_px2`):
+    /// 0.3 is INRIA's 3DGS (what splat viewers render), 0 the HI-SLAM2 reference rasterizer.
+    #[arg(long, default_value_t = 0.3)]
+    pub dilation: f32,
+    /// Also write `DIR/views/`: per training view the target image and hislam's render of the
+    /// final map (`NNNNNN_gt.npy`, `NNNNNN_hislam.npy`, float32 H x W x 3, linear RGB) and
+    /// `views.json` (size, intrinsics, world-to-camera pose of each), for
+    /// `tools/ply_check.py`.
+    #[arg(long)]
+    pub views: bool,
     /// Output directory (map.ply, metrics.json).
     #[arg(long)]
     pub out: PathBuf,
@@ -142,6 +152,12 @@ pub fn run(a: &FitMapArgs) -> anyhow::Result<FitMetrics> {
     }
     if a.init_downsample == 0 {
         bail!("--init-downsample must be at least 1");
+    }
+    if !(a.dilation >= 0.0 && a.dilation.is_finite()) {
+        bail!(
+            "--dilation must be a finite value >= 0 (px²), got {}",
+            a.dilation
+        );
     }
     let want_depth = a.depth == DepthSource::Gt;
     let opts = OpenOptions {
@@ -205,7 +221,11 @@ pub fn run(a: &FitMapArgs) -> anyhow::Result<FitMetrics> {
     let n_seed = a
         .seed_every
         .unwrap_or_else(|| views.len().div_ceil(4).max(1));
+    let mut train = hislam_splat::train::TrainConfig::default();
+    train.render.dilation_px2 = a.dilation;
+    let kept_views = if a.views { views.clone() } else { Vec::new() };
     let cfg = FitConfig {
+        train,
         iterations: a.iters,
         seed_every: n_seed,
         seed: a.seed,
@@ -253,6 +273,9 @@ pub fn run(a: &FitMapArgs) -> anyhow::Result<FitMetrics> {
     let ply_path = a.out.join("map.ply");
     let ply = hislam_splat::ply::encode_ply(&g, true).map_err(|e| anyhow!("map.ply: {e}"))?;
     std::fs::write(&ply_path, ply).with_context(|| format!("writing {}", ply_path.display()))?;
+    if a.views {
+        write_views(&a.out, &g, &kept_views, &used, &cfg)?;
+    }
     let seconds = started.elapsed().as_secs_f64();
     let json = serde_json::json!({
         "psnr": m.psnr,
@@ -282,6 +305,7 @@ pub fn run(a: &FitMapArgs) -> anyhow::Result<FitMetrics> {
             "seed_every": n_seed,
             "init_downsample": a.init_downsample,
             "seed": a.seed,
+            "dilation_px2": a.dilation,
         },
     });
     let mpath = a.out.join("metrics.json");
@@ -303,6 +327,82 @@ pub fn run(a: &FitMapArgs) -> anyhow::Result<FitMetrics> {
         );
     }
     Ok(m)
+}
+
+/// Writes `dir/views/`: `views.json` and, per view, the target and hislam's render of `g`
+/// (CPU reference renderer, the fit's render options) as float32 `.npy` (H x W x 3).
+fn write_views(
+    dir: &std::path::Path,
+    g: &hislam_splat::Gaussians,
+    views: &[TrainView],
+    used: &[(usize, Pose)],
+    cfg: &FitConfig,
+) -> anyhow::Result<()> {
+    let vdir = dir.join("views");
+    std::fs::create_dir_all(&vdir).with_context(|| format!("cannot create {}", vdir.display()))?;
+    let opts = &cfg.train.render;
+    let mut list = Vec::with_capacity(views.len());
+    for (v, (frame, _)) in views.iter().zip(used) {
+        let c = &v.camera;
+        let (out, _) = hislam_splat::cpu::forward_with(g, c, opts, cfg.par)
+            .map_err(|e| anyhow!("rendering view {frame}: {e}"))?;
+        let shape = [c.height as usize, c.width as usize, 3];
+        let (gt, render) = (
+            format!("{frame:06}_gt.npy"),
+            format!("{frame:06}_hislam.npy"),
+        );
+        for (name, data) in [(&gt, &v.rgb), (&render, &out.color)] {
+            let p = vdir.join(name);
+            std::fs::write(&p, npy_f32(&shape, data))
+                .with_context(|| format!("writing {}", p.display()))?;
+        }
+        list.push(serde_json::json!({
+            "frame": frame,
+            "width": c.width, "height": c.height,
+            "fx": c.fx, "fy": c.fy, "cx": c.cx, "cy": c.cy,
+            "rot_cw": c.rot_cw, "t_cw": c.t_cw,
+            "gt": gt, "hislam": render,
+        }));
+    }
+    let json = serde_json::json!({
+        "ply": "../map.ply",
+        "convention": "T_cw world-to-camera, OpenCV axes (x right, y down, z forward); pixel \
+            (x, y) is the ray through ((x - cx) / fx, (y - cy) / fy, 1) (pixel centres at integers); \
+            images linear RGB in [0, 1], H x W x 3 float32",
+        "render_options": {
+            "near": opts.near, "alpha_max": opts.alpha_max, "alpha_min": opts.alpha_min,
+            "transmittance_min": opts.transmittance_min, "fov_clamp": opts.fov_clamp,
+            "background": opts.background, "dilation_px2": opts.dilation_px2,
+        },
+        "views": list,
+    });
+    let p = vdir.join("views.json");
+    let text = serde_json::to_string_pretty(&json).context("views.json")?;
+    std::fs::write(&p, text + "\n").with_context(|| format!("writing {}", p.display()))?;
+    Ok(())
+}
+
+/// A float32 little-endian `.npy` file (format 1.0, C order) of `data` with `shape`.
+fn npy_f32(shape: &[usize], data: &[f32]) -> Vec<u8> {
+    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
+    let mut header = format!(
+        "{{'descr': '<f4', 'fortran_order': False, 'shape': ({},), }}",
+        dims.join(", ")
+    );
+    // Magic (6) + version (2) + length (2) + header, padded with spaces to a multiple of 64,
+    // ending in a newline.
+    while (10 + header.len() + 1) % 64 != 0 {
+        header.push(' ');
+    }
+    header.push('\n');
+    let mut out = Vec::with_capacity(10 + header.len() + 4 * data.len());
+    out.extend_from_slice(b"\x93NUMPY\x01\x00");
+    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    out.extend_from_slice(header.as_bytes());
+    for v in data {
+        out.extend_from_slice(&v.to_le_bytes());
+    }
+    out
 }
 
 /// The camera-to-world pose of every dataset frame, if known.
