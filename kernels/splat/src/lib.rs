@@ -22,6 +22,11 @@
 //! [`train`] (`Trainer::step`, `fit_map`, the library entry of `hislam fit-map`).
 //!
 //! Differences from the reference rasterizer, each deliberate and tested:
+//! - INRIA's screen-space low-pass filter, `Σ₂ + 0.3 I` px² without opacity compensation
+//!   ([`RenderOptions::dilation_px2`], 0 gives the HI-SLAM2 reference), so that a map trained
+//!   here renders the same in INRIA-convention viewers given its PLY and `T_cw`, `K`. For an
+//!   INRIA camera built from the field of view only (principal point at the centre), hislam's
+//!   pixel convention agrees exactly when `cx = (W - 1) / 2`, `cy = (H - 1) / 2` (Replica).
 //! - The screen radius is where alpha falls below `alpha_min`
 //!   (`sqrt(2 ln(opacity / alpha_min) λ_max)`) instead of `3 sqrt(λ_max)`: tile binning then drops
 //!   nothing the per-pixel rule would blend, so the tiled result equals a brute-force renderer.
