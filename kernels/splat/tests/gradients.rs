@@ -72,8 +72,8 @@ fn weights(seed: u64, out: &RenderOutput, use_normal: bool) -> Weights {
     w
 }
 
-fn loss(g: &Gaussians, cam: &RenderCamera, w: &Weights) -> f64 {
-    let (out, _) = forward(g, cam, &smooth_opts()).unwrap();
+fn loss(g: &Gaussians, cam: &RenderCamera, w: &Weights, opts: &RenderOptions) -> f64 {
+    let (out, _) = forward(g, cam, opts).unwrap();
     let dotw = |a: &[f32], b: &[f32]| {
         a.iter()
             .zip(b)
@@ -105,10 +105,14 @@ fn check(name: &str, analytic: &[f32], fd: &[f64], tol: f64) {
     );
 }
 
-fn run(seed: u64, use_normal: bool) {
+/// `dil`: the low-pass dilation (px²), INRIA's 0.3 (the default) or the reference's 0.
+fn run(seed: u64, use_normal: bool, dil: f32) {
     let cam = camera(28, 22);
     let g = scene(seed, &cam);
-    let opts = smooth_opts();
+    let opts = RenderOptions {
+        dilation_px2: dil,
+        ..smooth_opts()
+    };
     let (out, state) = forward(&g, &cam, &opts).unwrap();
     let w = weights(seed + 1, &out, use_normal);
     let grads = OutputGrads {
@@ -135,7 +139,7 @@ fn run(seed: u64, use_normal: bool) {
         f(&mut gp, eps);
         let mut gm = g.clone();
         f(&mut gm, -eps);
-        (loss(&gp, &cam, &w) - loss(&gm, &cam, &w)) / (2.0 * eps as f64)
+        (loss(&gp, &cam, &w, &opts) - loss(&gm, &cam, &w, &opts)) / (2.0 * eps as f64)
     };
     let n = g.len();
     let (mut a_m, mut f_m, mut a_r, mut f_r, mut a_s, mut f_s) =
@@ -170,7 +174,7 @@ fn run(seed: u64, use_normal: bool) {
         let lp = |s: f64| {
             let mut xi = [0.0f64; 6];
             xi[k] = s * eps;
-            loss(&g, &perturb(&cam, xi), &w)
+            loss(&g, &perturb(&cam, xi), &w, &opts)
         };
         f_p.push((lp(1.0) - lp(-1.0)) / (2.0 * eps));
     }
@@ -219,13 +223,21 @@ fn perturb(cam: &RenderCamera, xi: [f64; 6]) -> RenderCamera {
 #[test]
 fn gradients_match_finite_differences() {
     for seed in [1, 2, 3] {
-        run(seed, false);
+        run(seed, false, 0.3);
+    }
+}
+
+#[test]
+fn gradients_without_dilation_match_finite_differences() {
+    // The scenes of the test above as it was before the dilation (the reference rasterizer).
+    for seed in [1, 2, 3] {
+        run(seed, false, 0.0);
     }
 }
 
 #[test]
 fn gradients_through_depth_normals_match_finite_differences() {
-    run(5, true);
+    run(5, true, 0.3);
 }
 
 #[test]
