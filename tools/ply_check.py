@@ -1,15 +1,16 @@
 #!/usr/bin/env python3
 """Renders a hislam map.ply with an independent INRIA-convention rasterizer and compares.
 
-The renderer is gswarp (PyPI, Apache-2.0): a port of INRIA's diff-gaussian-rasterization to
-NVIDIA Warp. It needs a CUDA device: on Warp's CPU device gswarp's projection and binning
-run, but its tile renderer does not (Warp runs tile kernels with block_dim 1 on the CPU, so the
-cooperative 256-pixel tile loads see one Gaussian per batch: measured 4.4 dB against hislam's
-render on the Replica map, a black image for a single Gaussian). Without CUDA the script says so
-and exits with status 3, so a caller can report the check as skipped. It reads the PLY exactly as an INRIA viewer does (f_dc through SH degree 0,
-sigmoid opacity, exp scales, normalised wxyz quaternions) and builds the INRIA camera from the
-field of view only (principal point at the image centre, like every INRIA viewer), so it sees
-what a standard splat viewer shows.
+The renderer is gswarp (PyPI, Apache-2.0), a port of INRIA's diff-gaussian-rasterization to
+NVIDIA Warp, run on Warp's CPU device (no GPU needed): gswarp's own preprocessing (INRIA
+projection through the view and projection matrices, EWA covariance with the 0.3 px^2
+dilation, SH degree 0 colour with the +0.5 and the clamp at 0, 3-sigma radius, 16x16 tile
+binning and per-tile depth sort). Its tile renderer cannot run on the CPU (Warp runs tile kernels
+with block_dim 1 there, so its cooperative 256-Gaussian batches see one Gaussian: a black image
+for one Gaussian, 4.4 dB on the Replica map), so the blending is `blend_kernel` below, a line by
+line port of INRIA's renderCUDA (per pixel, front to back over its tile's sorted list; skip
+power > 0 and alpha < 1/255, alpha = min(0.99, o exp(power)), stop before T < 1e-4). On a CUDA
+machine `--blend gswarp` uses gswarp's own renderer instead.
 
 Input: the `views/` folder that `hislam fit-map --views` writes (views.json, per view the
 target `NNNNNN_gt.npy` and hislam's render `NNNNNN_hislam.npy`). Output: per-view and mean
@@ -19,10 +20,12 @@ stdout and as JSON with --json.
     tools/ply_check.py --setup VENV               # creates VENV, installs the pinned packages
     VENV/bin/python tools/ply_check.py VIEWS_DIR [--ply MAP] [--json OUT] [--principal K]
 
-`--principal centred` (default) is the INRIA camera (cx = (W - 1) / 2 in hislam's
-pixel-centre-at-integer convention, cy likewise); `--principal K` shifts the INRIA projection
-matrix to the views' (cx, cy) as HI-SLAM2 does (its P[0,2] = (2 cx - W) / W, which puts the
-principal point at cx - 0.5 in hislam's convention): a measure of the half-pixel convention.
+`--principal K` (default) offsets the INRIA projection matrix so that the principal point is the
+views' (cx, cy) in hislam's convention (pixel centres at integers): the map rendered with the
+views' poses and intrinsics. `--principal centred` is what an INRIA viewer does with a field of
+view alone (cx = (W - 1) / 2, cy = (H - 1) / 2 in that convention; equal to K for Replica at full
+size). `--principal hislam2` is HI-SLAM2's matrix from K (P[0,2] = (2 cx - W) / W), half a pixel
+off in hislam's convention.
 """
 
 from __future__ import annotations
@@ -41,10 +44,17 @@ PINS = ["gswarp==1.1.0", "warp-lang==1.20.1", "torch==2.16.0", "numpy"]
 
 
 def setup(venv: str) -> None:
-    if not os.path.exists(os.path.join(venv, "bin", "python")):
-        subprocess.check_call([sys.executable, "-m", "venv", venv])
     py = os.path.join(venv, "bin", "python")
-    subprocess.check_call([py, "-m", "pip", "install", "-q", *PINS])
+    if not os.path.exists(py):
+        subprocess.check_call([sys.executable, "-m", "venv", venv])
+    probe = "import gswarp, warp, torch; assert gswarp.__version__ == '1.1.0'"
+    if subprocess.call([py, "-c", probe], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) == 0:
+        return
+    # One retry: a first install of the large wheels has failed once here for no lasting reason.
+    if subprocess.call([py, "-m", "pip", "install", "-q", *PINS]) != 0:
+        subprocess.check_call([py, "-m", "pip", "install", "-q", *PINS])
+    # Compile gswarp's Warp kernels once (cached under ~/.cache/warp).
+    subprocess.check_call([py, "-c", "import warp; warp.init()"], stdout=subprocess.DEVNULL)
 
 
 def read_ply(path: str):
@@ -102,6 +112,12 @@ def inria_camera(view, principal: str):
     p[0, 0] = 1.0 / tanx
     p[1, 1] = 1.0 / tany
     if principal == "K":
+        # ndc2Pix(v, S) = ((v + 1) S - 1) / 2, so this offset puts the principal point at
+        # (cx, cy) in hislam's pixel-centre-at-integer convention: exactly hislam's camera.
+        p[0, 2] = (2.0 * view["cx"] + 1.0 - w) / w
+        p[1, 2] = (2.0 * view["cy"] + 1.0 - h) / h
+    elif principal == "hislam2":
+        # HI-SLAM2's getProjectionMatrix from K: the principal point lands at cx - 0.5.
         p[0, 2] = (2.0 * view["cx"] - w) / w
         p[1, 2] = (2.0 * view["cy"] - h) / h
     p[3, 2] = 1.0
@@ -112,6 +128,94 @@ def inria_camera(view, principal: str):
     campos = torch.linalg.inv(world_view)[3, :3]
     f32 = lambda t: t.to(torch.float32).contiguous()  # noqa: E731
     return f32(world_view), f32(full), f32(campos), tanx, tany
+
+
+_BLEND = None
+
+
+def blend_kernel():
+    """INRIA's renderCUDA, one thread per pixel (no shared memory), as a Warp kernel."""
+    global _BLEND
+    if _BLEND is not None:
+        return _BLEND
+    import warp as wp
+
+    @wp.kernel
+    def blend(
+        ranges: wp.array(dtype=wp.int32),
+        point_list: wp.array(dtype=wp.int32),
+        xy: wp.array(dtype=wp.vec2),
+        conic_opacity: wp.array(dtype=wp.vec4),
+        rgb: wp.array(dtype=wp.vec3),
+        width: int,
+        grid_x: int,
+        out: wp.array(dtype=wp.vec3),
+    ):
+        tid = wp.tid()
+        px = tid % width
+        py = tid // width
+        tile = (py // 16) * grid_x + px // 16
+        start = ranges[2 * tile]
+        end = ranges[2 * tile + 1]
+        t = float(1.0)
+        c = wp.vec3(0.0, 0.0, 0.0)
+        for k in range(start, end):
+            gi = point_list[k]
+            d = xy[gi] - wp.vec2(float(px), float(py))
+            co = conic_opacity[gi]
+            power = -0.5 * (co[0] * d[0] * d[0] + co[2] * d[1] * d[1]) - co[1] * d[0] * d[1]
+            if power > 0.0:
+                continue
+            alpha = wp.min(0.99, co[3] * wp.exp(power))
+            if alpha < 1.0 / 255.0:
+                continue
+            test_t = t * (1.0 - alpha)
+            if test_t < 0.0001:
+                break
+            c = c + rgb[gi] * (alpha * t)
+            t = test_t
+        out[tid] = c
+
+    _BLEND = blend
+    return blend
+
+
+def render_cpu(g, view, principal: str):
+    """gswarp's preprocessing and binning on Warp's CPU device, then [`blend_kernel`]."""
+    import numpy as np
+    import torch
+    import warp as wp
+    from gswarp._internal.backends.warp.binning_ops import _build_binning_state
+    from gswarp._internal.backends.warp.preprocess_ops import preprocess_gaussians
+
+    wv, full, campos, tanx, tany = inria_camera(view, principal)
+    w, h = int(view["width"]), int(view["height"])
+    n = g["xyz"].shape[0]
+    rot = g["rot"] / np.linalg.norm(g["rot"], axis=1, keepdims=True)
+    t = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))  # noqa: E731
+    with torch.no_grad():
+        pre = preprocess_gaussians(
+            t(g["xyz"]), wv, full, h, w, tanx, tany,
+            scales=t(np.exp(g["scale"])), rotations=t(rot), scale_modifier=1.0,
+            shs=t(g["f_dc"]).reshape(n, 1, 3), degree=0, campos=campos,
+            opacities=t(1.0 / (1.0 + np.exp(-g["opacity"]))).reshape(n, 1), prefiltered=False,
+        )
+        b = _build_binning_state(pre, h, w)
+    arr = lambda x, dt: wp.from_torch(x.detach().contiguous(), dtype=dt)  # noqa: E731
+    out = wp.zeros(w * h, dtype=wp.vec3, device="cpu")
+    wp.launch(
+        blend_kernel(), dim=w * h, device="cpu",
+        inputs=[
+            arr(b.ranges.reshape(-1).to(torch.int32), wp.int32),
+            arr(b.point_list.reshape(-1).to(torch.int32), wp.int32),
+            arr(pre.points_xy_image.reshape(-1, 2).to(torch.float32), wp.vec2),
+            arr(pre.conic_opacity.reshape(-1, 4).to(torch.float32), wp.vec4),
+            arr(pre.rgb.reshape(-1, 3).to(torch.float32), wp.vec3),
+            w, int(b.grid_x),
+        ],
+        outputs=[out],
+    )
+    return out.numpy().reshape(h, w, 3)
 
 
 def render_gswarp(g, view, principal: str):
@@ -173,7 +277,10 @@ def main() -> int:
     ap.add_argument("views", nargs="?", help="the views/ folder of `hislam fit-map --views`")
     ap.add_argument("--ply", help="map to render (default: views.json's, ../map.ply)")
     ap.add_argument("--json", help="write the figures here")
-    ap.add_argument("--principal", choices=["centred", "K"], default="centred")
+    ap.add_argument("--principal", choices=["K", "centred", "hislam2"], default="K")
+    ap.add_argument("--blend", choices=["inria", "gswarp"], default="inria",
+                    help="inria: gswarp preprocessing + the INRIA blend port on the CPU; "
+                         "gswarp: gswarp's own tile renderer (CUDA only)")
     ap.add_argument("--setup", metavar="VENV", help="create VENV with the pinned packages and exit")
     a = ap.parse_args()
     if a.setup:
@@ -184,10 +291,11 @@ def main() -> int:
     import numpy as np
     import torch
 
-    if not torch.cuda.is_available():
-        print("ply_check: skipped: gswarp's tile renderer needs a CUDA device (Warp's CPU device "
-              "runs tile kernels with block_dim 1 and renders wrong images)", file=sys.stderr)
+    if a.blend == "gswarp" and not torch.cuda.is_available():
+        print("ply_check: --blend gswarp needs a CUDA device (Warp's CPU device runs tile kernels "
+              "with block_dim 1 and renders wrong images); use --blend inria", file=sys.stderr)
         return 3
+    render = render_gswarp if a.blend == "gswarp" else render_cpu
 
     with open(os.path.join(a.views, "views.json")) as f:
         meta = json.load(f)
@@ -198,7 +306,7 @@ def main() -> int:
     for v in meta["views"]:
         gt = np.load(os.path.join(a.views, v["gt"]))
         hs = np.load(os.path.join(a.views, v["hislam"]))
-        gw = render_gswarp(g, v, a.principal)
+        gw = render(g, v, a.principal)
         if gw.shape != hs.shape:
             raise ValueError(f"frame {v['frame']}: gswarp {gw.shape} vs hislam {hs.shape}")
         rows.append(
@@ -210,7 +318,7 @@ def main() -> int:
             }
         )
     mean = {k: float(np.mean([r[k] for r in rows])) for k in ("gswarp_vs_hislam", "gswarp_vs_gt", "hislam_vs_gt")}
-    print(f"{len(g['xyz'])} Gaussians, {len(rows)} views, principal point {a.principal}, "
+    print(f"{len(g['xyz'])} Gaussians, {len(rows)} views, principal point {a.principal}, blend {a.blend}, "
           f"render options {meta.get('render_options')}, {time.time() - t0:.1f} s")
     print("| frame | gswarp vs hislam (dB) | gswarp vs GT (dB) | hislam vs GT (dB) |")
     print("|---:|---:|---:|---:|")
@@ -219,7 +327,7 @@ def main() -> int:
     print(f"| mean | {mean['gswarp_vs_hislam']:.2f} | {mean['gswarp_vs_gt']:.2f} | {mean['hislam_vs_gt']:.2f} |")
     if a.json:
         with open(a.json, "w") as f:
-            json.dump({"mean": mean, "views": rows, "principal": a.principal, "gaussians": len(g["xyz"])}, f, indent=2)
+            json.dump({"mean": mean, "views": rows, "principal": a.principal, "blend": a.blend, "gaussians": len(g["xyz"])}, f, indent=2)
     return 0
 
 
