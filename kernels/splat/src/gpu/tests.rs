@@ -213,10 +213,13 @@ fn project64(cam: &RenderCamera, pose: &Pose64, p: &[f64; 14]) -> Option<P64> {
     let jw = mm(&j, &w);
     let cov = mm(&mm(&jw, &sigma), &tr(&jw));
     let (a, b, c) = (cov[0][0], cov[0][1], cov[1][1]);
-    let det = a * c - b * b;
-    if det <= 1e-6 {
+    if a * c - b * b <= 1e-6 {
         return None;
     }
+    // The default low-pass dilation (INRIA's 0.3 px²), after the degenerate cull.
+    let dil = f64::from(RenderOptions::default().dilation_px2);
+    let (a, c) = (a + dil, c + dil);
+    let det = a * c - b * b;
     let conic = [c / det, -b / det, a / det];
     let h = (det / (det + 1e-6) + 1e-6).sqrt();
     let opacity = h / (1.0 + (-p[10]).exp());
