@@ -10,7 +10,8 @@ with block_dim 1 there, so its cooperative 256-Gaussian batches see one Gaussian
 for one Gaussian, 4.4 dB on the Replica map), so the blending is `blend_kernel` below, a line by
 line port of INRIA's renderCUDA (per pixel, front to back over its tile's sorted list; skip
 power > 0 and alpha < 1/255, alpha = min(0.99, o exp(power)), stop before T < 1e-4). On a CUDA
-machine `--blend gswarp` uses gswarp's own renderer instead.
+machine `--blend gswarp` uses gswarp's own renderer instead (not yet run: no CUDA machine was
+available when this was written).
 
 Input: the `views/` folder that `hislam fit-map --views` writes (views.json, per view the
 target `NNNNNN_gt.npy` and hislam's render `NNNNNN_hislam.npy`). Output: per-view and mean
