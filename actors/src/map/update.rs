@@ -546,10 +546,17 @@ impl MapUpdate {
         let view = self.view_of(&c.kf, &c.frame, k)?;
         let id = self.id32(k)?;
         let first = self.st.map.views.is_empty();
-        self.st
+        let seeded = self
+            .st
             .map
             .add_keyframe(id, view, ctx.rng())
             .map_err(|e| self.fail(format!("keyframe {k}: {e}")))?;
+        if seeded == 0 {
+            ctx.warn(format!(
+                "map: keyframe {k} has no valid tracked depth; no Gaussians seeded from it \
+                 (it still supervises the colour)"
+            ));
+        }
         self.st.in_map.insert(k, (c.stamp_ns, c.kf));
         if first {
             self.st.todo.push_back((self.p.init_iters, true));
@@ -631,6 +638,14 @@ impl MapUpdate {
             .map
             .gradients(&ids, initial, Par::SERIAL)
             .map_err(|e| self.fail(e))?;
+        let bad = nonfinite(&grads);
+        if bad > 0 {
+            ctx.warn(format!(
+                "map: iteration {} (keyframe {}): {bad} non-finite gradient values, treated as 0",
+                self.st.map.iteration,
+                self.st.map.window.front().copied().unwrap_or(0)
+            ));
+        }
         self.st.psnr_sum += stats.psnr;
         self.st.psnr_n += 1;
         let id = self.new_id();
@@ -752,7 +767,33 @@ impl MapUpdate {
     /// Applies an optimiser reply; sends the next iteration of a batch (not [`Self::pump`]).
     fn apply_adam(&mut self, r: &MapAdamReply, ctx: &mut Ctx) -> Result<(), ActorError> {
         let n = self.st.map.gaussians.len();
-        let step = step_from_params(&r.step, n).map_err(|e| self.fail(e))?;
+        let mut step = step_from_params(&r.step, n).map_err(|e| self.fail(e))?;
+        let bad = [
+            step.means.as_flattened(),
+            step.rotations.as_flattened(),
+            step.log_scales.as_flattened(),
+            &step.opacity_logits,
+            step.colors.as_flattened(),
+        ]
+        .iter()
+        .map(|v| v.iter().filter(|x| !x.is_finite()).count())
+        .sum::<usize>();
+        if bad > 0 {
+            // Rejected: the parameters stay; the iteration still counts (schedule unchanged).
+            ctx.warn(format!(
+                "map: iteration {} (keyframe {}): optimiser step with {bad} non-finite values \
+                 rejected",
+                self.st.map.iteration,
+                self.st.map.window.front().copied().unwrap_or(0)
+            ));
+            step = hislam_splat::GaussianStep {
+                means: vec![[0.0; 3]; n],
+                rotations: vec![[0.0; 4]; n],
+                log_scales: vec![[0.0; 3]; n],
+                opacity_logits: vec![0.0; n],
+                colors: vec![[0.0; 3]; n],
+            };
+        }
         match self.st.phase {
             Phase::Iterate { id, left, initial } if id == r.id => {
                 self.st
@@ -905,6 +946,20 @@ impl MapUpdate {
         self.st.phase = Phase::Done;
         Ok(())
     }
+}
+
+/// Non-finite values among the per-Gaussian gradients.
+fn nonfinite(g: &hislam_splat::GaussianGrads) -> usize {
+    [
+        g.means.as_flattened(),
+        g.rotations.as_flattened(),
+        g.log_scales.as_flattened(),
+        &g.opacity_logits,
+        g.colors.as_flattened(),
+    ]
+    .iter()
+    .map(|v| v.iter().filter(|x| !x.is_finite()).count())
+    .sum()
 }
 
 fn layout_msgs(v: Vec<adam::LayoutChange>) -> Vec<LayoutChange> {

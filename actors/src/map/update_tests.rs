@@ -324,3 +324,91 @@ fn a_late_new_keyframe_does_not_hold_up_the_others() {
     assert!(w.iter().any(|w| w.contains("keyframe 2")), "{w:?}");
     assert!(w.iter().any(|w| w.starts_with("map: 6 keyframes")), "{w:?}");
 }
+
+fn without_depth(k: u64) -> Message {
+    let Payload::Keyframe(kf) = keyframe(k, 0, KeyframeStatus::Active).payload else {
+        unreachable!()
+    };
+    let mut kf = (*kf).clone();
+    kf.inv_depth.data = vec![0.0; kf.inv_depth.data.len()].into();
+    Message {
+        meta: meta(k),
+        payload: Payload::Keyframe(Arc::new(kf)),
+    }
+}
+
+#[test]
+fn a_keyframe_without_depth_is_named() {
+    let mut inputs: Vec<(&str, Message)> = (0..12).map(|k| ("frames", frame(k))).collect();
+    inputs.push(("keyframes", keyframe(0, 0, KeyframeStatus::Active)));
+    inputs.push(("keyframes", without_depth(2)));
+    for k in [4, 6, 8] {
+        inputs.push(("keyframes", keyframe(k, 0, KeyframeStatus::Active)));
+    }
+    let (_, w) = drive(inputs, false);
+    assert!(
+        w.iter()
+            .any(|w| w.contains("keyframe 2 has no valid tracked depth")),
+        "{w:?}"
+    );
+    assert!(w.iter().any(|w| w.starts_with("map: 5 keyframes")), "{w:?}");
+}
+
+#[test]
+fn a_non_finite_step_is_rejected_and_named() {
+    let mut map = MapUpdate::new(params());
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let mut warnings = Vec::new();
+    let mut em = Vec::new();
+    let mut inputs: Vec<(&str, Message)> = (0..8).map(|k| ("frames", frame(k))).collect();
+    for k in [0, 2, 4, 6] {
+        inputs.push(("keyframes", keyframe(k, 0, KeyframeStatus::Active)));
+    }
+    for (port, m) in inputs {
+        let mut ctx = Ctx::new("map", OUTPUTS, &mut em, &mut rng, &mut warnings);
+        map.step(port, &m, &mut ctx).unwrap();
+    }
+    // Keyframe 0 joined: its first iteration waits for a step; answer it with a NaN.
+    let Phase::Iterate { id, .. } = map.st.phase else {
+        panic!("no iteration outstanding: {:?}", map.st.phase)
+    };
+    let n = map.st.map.gaussians.len();
+    assert!(n > 0);
+    let before = map.st.map.gaussians.clone();
+    let mut bad = hislam_splat::GaussianStep {
+        means: vec![[0.0; 3]; n],
+        rotations: vec![[0.0; 4]; n],
+        log_scales: vec![[0.0; 3]; n],
+        opacity_logits: vec![0.0; n],
+        colors: vec![[0.0; 3]; n],
+    };
+    bad.means[0][1] = f32::NAN;
+    bad.colors[1][0] = 0.25;
+    let reply = MapAdamReply {
+        id,
+        step: crate::map::params_from_step(&bad),
+        camera: None,
+    };
+    let mut ctx = Ctx::new("map", OUTPUTS, &mut em, &mut rng, &mut warnings);
+    let msg = Message {
+        meta: meta(6),
+        payload: Payload::MapAdamReply(Arc::new(reply)),
+    };
+    map.step("adam_replies", &msg, &mut ctx).unwrap();
+    assert!(
+        warnings
+            .iter()
+            .any(|w| w.contains("iteration 0 (keyframe 0)")
+                && w.contains("1 non-finite values rejected")),
+        "{warnings:?}"
+    );
+    assert_eq!(
+        map.st.map.gaussians.means, before.means,
+        "the whole step is rejected"
+    );
+    assert_eq!(map.st.map.gaussians.colors, before.colors);
+    assert!(
+        matches!(map.st.phase, Phase::Iterate { .. }),
+        "the run goes on"
+    );
+}
