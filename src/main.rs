@@ -301,6 +301,34 @@ fn write_summary(out: &Path, graph: &Graph, r: &RunReport) -> anyhow::Result<()>
     let p = out.join("summary.json");
     let text = serde_json::to_string_pretty(&hislam_runtime::summary::summary(graph, r))?;
     std::fs::write(&p, text + "\n").with_context(|| format!("{}: cannot write", p.display()))?;
+    add_map_timing(out, r)
+}
+
+/// Adds the map's wall times to `OUT/map_metrics.json` (written by `sink.renders`) when the run
+/// has a `map.update` actor: time inside it before the end of the input (the online part) and
+/// from then on (the last keyframes' mapping and the refinement). Timing lives here, not in the
+/// sink: actors never read clocks.
+fn add_map_timing(out: &Path, r: &RunReport) -> anyhow::Result<()> {
+    let p = out.join("map_metrics.json");
+    let Some(a) = r.actors.iter().find(|a| a.type_name == "map.update") else {
+        return Ok(());
+    };
+    let Ok(text) = std::fs::read_to_string(&p) else {
+        return Ok(());
+    };
+    let mut v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{}: not JSON", p.display()))?;
+    if let Some(o) = v.as_object_mut() {
+        let s = |ns: u64| ns as f64 * 1e-9;
+        o.insert(
+            "online_s".into(),
+            s(a.step_ns - a.end_ns.min(a.step_ns)).into(),
+        );
+        o.insert("end_of_stream_s".into(), s(a.end_ns).into());
+        o.insert("run_wall_s".into(), r.wall.as_secs_f64().into());
+    }
+    let text = serde_json::to_string_pretty(&v)?;
+    std::fs::write(&p, text + "\n").with_context(|| format!("{}: cannot write", p.display()))?;
     Ok(())
 }
 

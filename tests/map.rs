@@ -33,8 +33,8 @@ fn scratch(tag: &str) -> PathBuf {
 fn graph(extra: &str) -> String {
     let base = std::fs::read_to_string(root().join("graph.toml")).unwrap();
     let g = base.replace(
-        "type = \"source.dataset\"\n",
-        "type = \"source.dataset\"\nparams = { max_frames = 90 }\n",
+        "type = \"source.dataset\"\nparams = { depth = true }\n",
+        "type = \"source.dataset\"\nparams = { depth = true, max_frames = 90 }\n",
     );
     let head = "type = \"map.update\"\nparams = { ";
     let start = g.find(head).expect("graph.toml has map.update params") + head.len();
@@ -138,6 +138,25 @@ fn every_run_writes_a_trained_map_its_renders_and_replays_bit_identically() {
     assert_eq!(r["width"], 80);
     let trained = r["keyframes_mean_psnr"].as_f64().unwrap();
 
+    // map_metrics.json: the summary figures, depth L1 in metres (TUM has depth and ground
+    // truth), the map's wall times (added by the binary).
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("map_metrics.json")).unwrap())
+            .unwrap();
+    assert_eq!(m["frames_evaluated"].as_u64().unwrap() as usize, ids.len());
+    assert_eq!(m["keyframes"].as_u64().unwrap() as usize, keyframes);
+    assert_eq!(m["gaussians"].as_u64().unwrap() as usize, g_map.len());
+    assert_eq!(m["psnr"], r["mean_psnr"]);
+    let dl1 = m["depth_l1_m"]
+        .as_f64()
+        .expect("depth_l1_m with sensor depth");
+    // (fr1/rpy is nearly pure rotation: the trajectory's Sim3 scale, and so this figure, is
+    // poorly determined on 90 frames; the computation itself is unit-tested in the sink.)
+    assert!(dl1.is_finite() && dl1 > 0.0, "depth L1 {dl1} m");
+    assert!(m["metres_per_unit"].as_f64().unwrap() > 0.0);
+    assert!(m["end_of_stream_s"].as_f64().unwrap() > 0.0);
+    assert!(m["online_s"].as_f64().is_some());
+
     // The same run without any mapping or refinement iteration: the seeded map only.
     run(
         &d,
@@ -206,6 +225,8 @@ fn the_tracking_graph_is_the_default_graph_without_the_map() {
             })
             .collect()
     };
+    // The full graph's source also reads sensor depth (for the evaluation sink only).
+    let full = full.replacen("params = { depth = true }\n", "", 1);
     let (f, t) = (actors(&full), actors(&track));
     for a in &t {
         assert!(

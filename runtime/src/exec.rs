@@ -65,6 +65,10 @@ pub struct ActorStats {
     /// Total time inside the actor's calls, in nanoseconds (measured by the executor).
     #[serde(skip)]
     pub step_ns: u64,
+    /// The part of `step_ns` from the end-of-input call on (the work an actor does at the end
+    /// of the stream, e.g. the map's refinement).
+    #[serde(skip)]
+    pub end_ns: u64,
     pub messages_in: u64,
     pub messages_out: u64,
     pub warnings: Vec<String>,
@@ -317,6 +321,8 @@ pub struct Slot {
     handled: u64,
     polls: u64,
     frame: Option<u64>,
+    /// The end-of-input call has been made (timing from then on also goes to `end_ns`).
+    flushed: bool,
     pub stats: ActorStats,
 }
 
@@ -361,6 +367,7 @@ impl Slot {
             handled: 0,
             polls: 0,
             frame: None,
+            flushed: false,
             stats: ActorStats {
                 id: spec.id.clone(),
                 type_name: spec.type_name.clone(),
@@ -398,7 +405,14 @@ impl Slot {
             IN_ACTOR.with(|f| f.set(false));
             r
         };
-        self.stats.step_ns += t0.elapsed().as_nanos() as u64;
+        let dt = t0.elapsed().as_nanos() as u64;
+        self.stats.step_ns += dt;
+        if matches!(call, Call::Flush) {
+            self.flushed = true;
+        }
+        if self.flushed {
+            self.stats.end_ns += dt;
+        }
         self.stats.calls += 1;
         match call {
             Call::Step(_, m) => {

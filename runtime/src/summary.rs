@@ -36,6 +36,7 @@ pub fn summary(graph: &Graph, r: &RunReport) -> Value {
             json!({
                 "id": a.id,
                 "step_total_s": total,
+                "end_of_input_s": a.end_ns as f64 * 1e-9,
                 "step_mean_us": if a.calls > 0 { total * 1e6 / a.calls as f64 } else { 0.0 },
             })
         })

@@ -129,6 +129,13 @@ pub struct RendersParams {
     /// Write the PNGs (the JSON with the metrics is always written).
     #[serde(default = "default_true")]
     pub images: bool,
+    /// The summary metrics file, relative to the run's output directory.
+    #[serde(default = "default_metrics")]
+    pub metrics: PathBuf,
+}
+
+fn default_metrics() -> PathBuf {
+    PathBuf::from("map_metrics.json")
 }
 
 fn default_renders() -> PathBuf {
@@ -148,6 +155,10 @@ const RENDERS_INPUTS: &[PortSpec] = &[
     PortSpec::required("map", MsgType::GaussianMap),
     PortSpec::required("poses", MsgType::Pose),
     PortSpec::required("frames", MsgType::Frame),
+    // Evaluation only: ground-truth poses (for the Sim3 scale of the trajectory) and sensor
+    // depth (metres, aligned with the frames) give `depth_l1_m` in map_metrics.json.
+    PortSpec::optional("gt", MsgType::GtPose),
+    PortSpec::optional("depth", MsgType::Depth),
 ];
 
 /// The `sink.renders` actor type.
@@ -167,6 +178,7 @@ pub const RENDERS_FACTORY: ActorFactory = ActorFactory {
         }
         Ok(Box::new(RendersSink {
             dir: resolve(ctx, &p.dir),
+            metrics_path: resolve(ctx, &p.metrics),
             p,
             st: RendersState::default(),
         }))
@@ -180,12 +192,16 @@ struct RendersState {
     /// Frames that may be evaluated, by input index (every frame until the map says which are
     /// keyframes).
     frames: BTreeMap<u64, Arc<Frame>>,
+    /// Ground-truth camera-to-world poses and sensor depths by frame index.
+    gt: BTreeMap<u64, Pose>,
+    depth: BTreeMap<u64, Arc<hislam_msgs::ImageF32>>,
 }
 
 /// The `sink.renders` actor.
 #[derive(Debug)]
 pub struct RendersSink {
     dir: PathBuf,
+    metrics_path: PathBuf,
     p: RendersParams,
     st: RendersState,
 }
@@ -225,6 +241,12 @@ impl Actor for RendersSink {
             Payload::Frame(f) => {
                 self.st.frames.insert(msg.meta.frame, f.clone());
             }
+            Payload::GtPose(p) => {
+                self.st.gt.insert(msg.meta.frame, p.pose);
+            }
+            Payload::Depth(d) => {
+                self.st.depth.insert(msg.meta.frame, d.clone());
+            }
             p => {
                 return Err(ActorError::input(
                     port,
@@ -249,6 +271,9 @@ impl Actor for RendersSink {
         let last = self.st.poses.keys().next_back().copied();
         let (mw, mh) = (m.camera.width as usize, m.camera.height as usize);
         let mut rows = Vec::new();
+        // Metres per SLAM unit: the Sim3 alignment of the trajectory to the ground truth.
+        let scale = self.sim3_scale();
+        let mut depth_errs: Vec<f64> = Vec::new();
         for (&f, pose) in &self.st.poses {
             if !(f % self.p.every == 0 || keyframes.contains(&f) || Some(f) == last) {
                 continue;
@@ -282,6 +307,11 @@ impl Actor for RendersSink {
             let ssim = loss::ssim(&clamped, &gt, mw, mh)
                 .map_err(|e| ActorError::failed(format!("renders: frame {f}: {e}")))?
                 .0;
+            if let (Some(s), Some(d)) = (scale, self.st.depth.get(&f)) {
+                if let Some(e) = depth_l1(&out.depth, mw, mh, d, s) {
+                    depth_errs.push(e);
+                }
+            }
             rows.push(FrameMetrics {
                 frame: f,
                 keyframe: keyframes.contains(&f),
@@ -337,9 +367,25 @@ impl Actor for RendersSink {
             json.mean_ssim,
             json.keyframes_mean_psnr
         ));
+        let metrics = serde_json::json!({
+            "psnr": json.mean_psnr,
+            "ssim": json.mean_ssim,
+            "frames_evaluated": json.frames.len(),
+            "keyframes": m.keyframes.len(),
+            "gaussians": m.gaussians.anchors.len(),
+            "keyframes_psnr": json.keyframes_mean_psnr,
+            "depth_l1_m": (!depth_errs.is_empty())
+                .then(|| depth_errs.iter().sum::<f64>() / depth_errs.len() as f64),
+            "depth_frames": depth_errs.len(),
+            "metres_per_unit": scale,
+            "render_size": [mw, mh],
+        });
         let text = serde_json::to_string_pretty(&json)
             .map_err(|e| ActorError::failed(format!("renders.json: {e}")))?;
-        write_atomic_bytes(&self.dir.join("renders.json"), (text + "\n").as_bytes())
+        write_atomic_bytes(&self.dir.join("renders.json"), (text + "\n").as_bytes())?;
+        let mtext = serde_json::to_string_pretty(&metrics)
+            .map_err(|e| ActorError::failed(format!("map_metrics.json: {e}")))?;
+        write_atomic_bytes(&self.metrics_path, (mtext + "\n").as_bytes())
     }
 
     fn snapshot(&self) -> Result<Vec<u8>, ActorError> {
@@ -352,7 +398,56 @@ impl Actor for RendersSink {
     }
 }
 
+/// Mean `|s z_render - z_gt|` (metres) over the render's pixels where both depths are valid;
+/// `gt` is at the frame's size, sampled at each render pixel's centre (half-pixel-centred
+/// scaling, nearest pixel). `None` without a valid pair.
+fn depth_l1(
+    render: &[f32],
+    mw: usize,
+    mh: usize,
+    gt: &hislam_msgs::ImageF32,
+    s: f64,
+) -> Option<f64> {
+    let (gw, gh) = (gt.width as usize, gt.height as usize);
+    if gt.data.len() != gw * gh || gw == 0 || gh == 0 {
+        return None;
+    }
+    let (sx, sy) = (gw as f64 / mw as f64, gh as f64 / mh as f64);
+    let (mut sum, mut n) = (0.0f64, 0usize);
+    for y in 0..mh {
+        let gy = (((y as f64 + 0.5) * sy - 0.5).round().max(0.0) as usize).min(gh - 1);
+        for x in 0..mw {
+            let gx = (((x as f64 + 0.5) * sx - 0.5).round().max(0.0) as usize).min(gw - 1);
+            let (r, g) = (render[y * mw + x] as f64, gt.data[gy * gw + gx] as f64);
+            if r > 0.0 && g > 0.0 && r.is_finite() && g.is_finite() {
+                sum += (s * r - g).abs();
+                n += 1;
+            }
+        }
+    }
+    (n > 0).then(|| sum / n as f64)
+}
+
 impl RendersSink {
+    /// Metres per SLAM unit from the Sim3 (Umeyama) alignment of the trajectory's positions to
+    /// the ground truth at the same frames; `None` without ground truth or depth.
+    fn sim3_scale(&self) -> Option<f64> {
+        if self.st.depth.is_empty() {
+            return None;
+        }
+        let (mut x, mut y) = (Vec::new(), Vec::new());
+        for (f, p) in &self.st.poses {
+            if let Some(g) = self.st.gt.get(f) {
+                x.push(hislam_geom::Vec3::new(p.t[0], p.t[1], p.t[2]));
+                y.push(hislam_geom::Vec3::new(g.t[0], g.t[1], g.t[2]));
+            }
+        }
+        hislam_geom::umeyama::umeyama(&x, &y, true)
+            .ok()
+            .map(|s| s.s)
+            .filter(|s| s.is_finite() && *s > 0.0)
+    }
+
     fn write_png(
         &self,
         name: &str,
@@ -368,5 +463,32 @@ impl RendersSink {
                 path.display()
             ))),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn depth_l1_scales_the_render_and_samples_the_sensor_depth_at_render_pixels() {
+        // A 4x2 render of depth 1 unit against an 8x4 sensor depth of 2 m with one hole.
+        let render = vec![1.0f32; 8];
+        let mut gt = vec![2.0f32; 32];
+        gt[0] = 0.0;
+        gt[1] = 0.0;
+        gt[8] = 0.0;
+        gt[9] = 0.0;
+        let img = hislam_msgs::ImageF32 {
+            width: 8,
+            height: 4,
+            data: gt.into(),
+        };
+        // At 2 m per unit the error is 0; at 1.5 m per unit it is 0.5 m on the 7 valid pixels.
+        assert_eq!(depth_l1(&render, 4, 2, &img, 2.0), Some(0.0));
+        let e = depth_l1(&render, 4, 2, &img, 1.5).unwrap();
+        assert!((e - 0.5).abs() < 1e-12, "{e}");
+        // Nothing valid: no figure.
+        assert_eq!(depth_l1(&[0.0; 8], 4, 2, &img, 1.0), None);
     }
 }
