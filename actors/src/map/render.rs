@@ -307,10 +307,10 @@ impl Actor for RendersSink {
             let ssim = loss::ssim(&clamped, &gt, mw, mh)
                 .map_err(|e| ActorError::failed(format!("renders: frame {f}: {e}")))?
                 .0;
-            if let (Some(s), Some(d)) = (scale, self.st.depth.get(&f)) {
-                if let Some(e) = depth_l1(&out.depth, mw, mh, d, s) {
-                    depth_errs.push(e);
-                }
+            if let (Some(s), Some(d)) = (scale, self.st.depth.get(&f))
+                && let Some(e) = depth_l1(&out.depth, mw, mh, d, s)
+            {
+                depth_errs.push(e);
             }
             rows.push(FrameMetrics {
                 frame: f,
