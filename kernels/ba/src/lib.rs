@@ -289,6 +289,15 @@ impl BaProblem {
 
     /// Weighted cost `Σ_edges Σ_p Σ_c ω_c r_c²` at the current state (`ω = weight_scale · w`).
     pub fn cost(&self, weight_scale: f64) -> f64 {
+        self.robust_cost(weight_scale, 0.0)
+    }
+
+    /// Robust cost at the current state: each pixel's weighted squared residual `Σ_c ω_c r_c²`
+    /// scaled by `ρ(n) / n²`, with `n` the pixel's residual norm (coarse px) and `ρ` the Huber
+    /// loss of threshold `huber` (`n²` up to it, `2·huber·n − huber²` beyond): the objective whose
+    /// iteratively reweighted least squares [`ba_step`] runs with [`BaOptions::huber`] (IRLS
+    /// weight [`huber_weight`]). `huber <= 0`: [`BaProblem::cost`].
+    pub fn robust_cost(&self, weight_scale: f64, huber: f64) -> f64 {
         let k = &self.intrinsics;
         let mut total = 0.0;
         for e in &self.edges {
@@ -311,12 +320,28 @@ impl BaProblem {
                 }
                 let uv = reproject::project(k, &x);
                 let (t, w) = (e.target[p], e.weight[p]);
+                // Without Huber each coordinate is added on its own (the summation order of
+                // `cost`, which the frontend's statistics have always used).
+                let r = [t[0] as f64 - uv[0], t[1] as f64 - uv[1]];
+                let n = (r[0] * r[0] + r[1] * r[1]).sqrt();
+                let scale = if huber > 0.0 && n > huber {
+                    Some((2.0 * huber * n - huber * huber) / (n * n))
+                } else {
+                    None
+                };
+                let mut px_cost = 0.0;
                 for c in 0..2 {
                     let wc = w[c] as f64;
-                    let r = t[c] as f64 - uv[c];
-                    if wc > 0.0 && r.is_finite() {
-                        total += weight_scale * wc * r * r;
+                    if wc > 0.0 && r[c].is_finite() {
+                        let v = weight_scale * wc * r[c] * r[c];
+                        match scale {
+                            None => total += v,
+                            Some(_) => px_cost += v,
+                        }
                     }
+                }
+                if let Some(s) = scale {
+                    total += px_cost * s;
                 }
             }
         }

@@ -649,3 +649,76 @@ fn huber_loss_resists_confident_outliers() {
         "worst pose error: least squares {ls}, Huber {hub}"
     );
 }
+
+/// Motion-only linearisation (the trajectory filler's solve: depths fixed, one free pose that is
+/// only ever an edge target): its gradient `g = Σ Jᵀ Ω r` is `−½ ∇cost` by central finite
+/// differences of the cost under the left update `Exp(ξ)·T_cw`, and no depth blocks are built.
+#[test]
+fn motion_only_gradient_matches_finite_differences() {
+    let (n, h, w) = (4, 6, 8);
+    let (mut p, _, _) = small_problem(31, n, h, w, 0.3);
+    // Only edges into the last pose, as the filler builds them (keyframes -> frame).
+    p.edges.retain(|e| e.j == n - 1);
+    perturb(&mut p, 32, n - 1, 0.02, 0.02, 0.0);
+    let lin = hislam_ba::linearize(&p, n - 1, n, 0.001, true).expect("valid");
+    assert!(lin.sources.is_empty());
+    assert_eq!(lin.g.len(), 6);
+    let base = p.poses[n - 1];
+    let eps = 1e-6;
+    for a in 0..6 {
+        let mut xi = Vec6::zeros();
+        xi[a] = eps;
+        let mut q = p.clone();
+        q.poses[n - 1] = base.retract(&xi);
+        let cp = q.cost(0.001);
+        q.poses[n - 1] = base.retract(&(-xi));
+        let cm = q.cost(0.001);
+        let fd = -0.25 * (cp - cm) / eps;
+        let tol = 1e-5 * (1.0 + fd.abs());
+        assert!(
+            (lin.g[a] - fd).abs() < tol,
+            "component {a}: analytic {} vs finite difference {fd}",
+            lin.g[a]
+        );
+    }
+    // The Hessian is symmetric positive definite (6 dof observed by two edges).
+    for a in 0..6 {
+        for b in 0..6 {
+            assert!((lin.h[6 * a + b] - lin.h[6 * b + a]).abs() < 1e-12);
+        }
+        assert!(lin.h[6 * a + a] > 0.0);
+    }
+}
+
+/// The robust cost is the Huber loss of each pixel's residual norm applied to its weighted
+/// squares (computed here from the geometry crate), and equals the plain cost without Huber.
+#[test]
+fn robust_cost_is_the_huber_loss() {
+    let (n, h, w) = (3, 5, 6);
+    let (mut p, _, _) = small_problem(41, n, h, w, 0.8);
+    perturb(&mut p, 42, 1, 0.01, 0.01, 0.0);
+    assert_eq!(p.robust_cost(0.001, 0.0), p.cost(0.001));
+    let delta = 0.5;
+    let res = residuals(&p);
+    let mut expected = 0.0;
+    let mut beyond = 0;
+    for px in res.chunks_exact(2) {
+        let (r0, w0) = px[0];
+        let (r1, w1) = px[1];
+        let nrm = (r0 * r0 + r1 * r1).sqrt();
+        let sq = w0 * r0 * r0 + w1 * r1 * r1;
+        if nrm > delta {
+            beyond += 1;
+            expected += sq * (2.0 * delta * nrm - delta * delta) / (nrm * nrm);
+        } else {
+            expected += sq;
+        }
+    }
+    assert!(beyond > 10, "{beyond} pixels beyond the threshold");
+    let got = p.robust_cost(0.001, delta);
+    assert!(
+        (got - expected).abs() < 1e-9 * expected,
+        "{got} vs {expected}"
+    );
+    assert!(got < p.cost(0.001));
+}
