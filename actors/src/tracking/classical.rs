@@ -151,6 +151,23 @@ impl Correspondence for ClassicalFlow {
         self.cache.remove(&frame);
         self.templates.remove(&frame);
     }
+
+    fn cache_gray8(
+        &mut self,
+        frame: u64,
+        width: usize,
+        height: usize,
+        gray: &[u8],
+    ) -> Result<(), FlowError> {
+        if self.cache.contains_key(&frame) {
+            return Ok(());
+        }
+        let g = GrayImage::from_gray8(width, height, gray)
+            .map_err(|e| FlowError::Failed(format!("frame {frame}: {e}")))?;
+        let p = Pyramid::new(&g).map_err(|e| FlowError::Failed(format!("frame {frame}: {e}")))?;
+        self.cache.insert(frame, p);
+        Ok(())
+    }
 }
 
 #[cfg(test)]

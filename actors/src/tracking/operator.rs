@@ -58,4 +58,18 @@ pub trait Correspondence: Send {
 
     /// Forgets any cache for the keyframe of input frame `frame` (removed or out of the window).
     fn forget(&mut self, _frame: u64) {}
+
+    /// Caches the image of input frame `frame` as 8-bit grey (`width * height` row-major, the
+    /// preprocessed resolution), so that later calls may pass views of it with `image: None`
+    /// (the trajectory filler keeps frames in this compact form). Operators that do not read
+    /// pixels ignore it.
+    fn cache_gray8(
+        &mut self,
+        _frame: u64,
+        _width: usize,
+        _height: usize,
+        _gray: &[u8],
+    ) -> Result<(), FlowError> {
+        Ok(())
+    }
 }
