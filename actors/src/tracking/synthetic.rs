@@ -140,6 +140,27 @@ fn depth(wc: &Se3, dir_c: &Vector3<f64>, street: bool) -> f64 {
     t
 }
 
+/// True inverse depth (1 / camera z, world units) of the scene on a coarse grid of `h * w`
+/// pixels with coarse intrinsics `intr` (fx, fy, cx, cy), seen from frame `k`'s true pose.
+pub fn true_inverse_depth(
+    k: u64,
+    speed: f64,
+    street: bool,
+    intr: [f64; 4],
+    h: usize,
+    w: usize,
+) -> Vec<f32> {
+    let wc = scene_wc(k, speed, street);
+    let [fx, fy, cx, cy] = intr;
+    (0..h * w)
+        .map(|p| {
+            let (u, v) = ((p % w) as f64, (p / w) as f64);
+            let dir = Vector3::new((u - cx) / fx, (v - cy) / fy, 1.0);
+            (1.0 / depth(&wc, &dir, street)) as f32
+        })
+        .collect()
+}
+
 /// Oracle operator: exact reprojections of the true geometry.
 pub struct Oracle {
     pub speed: f64,
