@@ -179,6 +179,7 @@ struct RefineCounts {
 }
 
 /// The filler actor.
+#[derive(Default)]
 pub struct Filler {
     p: FillerParams,
     st: FillerState,
@@ -194,17 +195,6 @@ impl std::fmt::Debug for Filler {
             .field("frames", &self.st.frames.len())
             .field("keyframes", &self.st.keyframes.len())
             .finish()
-    }
-}
-
-impl Default for Filler {
-    fn default() -> Self {
-        Filler {
-            p: FillerParams::default(),
-            st: FillerState::default(),
-            rs: RefineState::default(),
-            op: None,
-        }
     }
 }
 
@@ -355,7 +345,7 @@ impl Filler {
                 .map(|(&f, _)| f);
             let after = self.st.keyframes.range(frame..).next().map(|(&f, _)| f);
             let since = before.map_or(frame, |b| frame - b);
-            if since % self.p.refine_every != 0 {
+            if !since.is_multiple_of(self.p.refine_every) {
                 continue;
             }
             let sources: Vec<u64> = match (before, after) {
