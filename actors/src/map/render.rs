@@ -93,10 +93,20 @@ impl Actor for PlySink {
         }
     }
 
-    fn stop(&mut self, _ctx: &mut Ctx) -> Result<(), ActorError> {
+    fn stop(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
         let Some(m) = &self.map else {
             return Ok(());
         };
+        if m.gaussians.anchors.is_empty() {
+            // The trajectory and the recording are written as usual; only the map is missing.
+            ctx.warn(format!(
+                "{}: not written: the map is empty ({} keyframes joined it; see the tracking \
+                 warnings: tracking may never have initialised)",
+                self.path.display(),
+                m.keyframes.len()
+            ));
+            return Ok(());
+        }
         let g = gaussians_from_set(&m.gaussians).map_err(|e| ActorError::input("map", e))?;
         let bytes = hislam_splat::ply::encode_ply(&g, self.anchors)
             .map_err(|e| ActorError::failed(format!("{}: {e}", self.path.display())))?;
@@ -469,6 +479,46 @@ impl RendersSink {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn an_empty_map_writes_no_ply_and_says_why() {
+        let dir = std::env::temp_dir().join(format!("hislam-ply-empty-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let ctx = BuildCtx {
+            out_dir: Some(dir.clone()),
+            ..BuildCtx::default()
+        };
+        let mut sink = (PLY_FACTORY.build)(&toml::Table::new(), &ctx).unwrap();
+        let map = GaussianMap {
+            gaussians: hislam_msgs::GaussianSet::default(),
+            keyframes: vec![],
+            camera: hislam_msgs::Camera {
+                width: 0,
+                height: 0,
+                fx: 0.0,
+                fy: 0.0,
+                cx: 0.0,
+                cy: 0.0,
+                distortion: vec![],
+            },
+        };
+        let msg = Message {
+            meta: hislam_msgs::Meta::default(),
+            payload: Payload::GaussianMap(Arc::new(map)),
+        };
+        let (mut em, mut w) = (Vec::new(), Vec::new());
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let mut c = Ctx::new("ply", &[], &mut em, &mut rng, &mut w);
+        sink.step("map", &msg, &mut c).unwrap();
+        sink.stop(&mut c).unwrap();
+        assert!(!dir.join("map.ply").exists());
+        assert!(
+            w.iter()
+                .any(|w| w.contains("not written: the map is empty")),
+            "{w:?}"
+        );
+    }
 
     #[test]
     fn depth_l1_scales_the_render_and_samples_the_sensor_depth_at_render_pixels() {

@@ -22,7 +22,7 @@ use crate::cpu::{Par, backward_with, forward_with};
 use crate::error::{Result, SplatError};
 use crate::init::{InitOptions, init_from_rgbd};
 use crate::loss;
-use crate::train::{DensifyConfig, TrainConfig, TrainView, clone_and_split};
+use crate::train::{DensifyConfig, PruneRule, TrainConfig, TrainView, clone_and_split, prune_mask};
 use crate::types::{GaussianGrads, GaussianStep, Gaussians, OutputGrads};
 
 /// The mapping schedule. `Default` is the reference's (spec 10.8, 14 "Training"); a CPU
@@ -438,19 +438,15 @@ impl OnlineMap {
         }
         self.counts.cloned_or_split += added as u64;
         let g = &self.gaussians;
-        let keep: Vec<bool> = (0..g.len())
-            .map(|i| {
-                let o = 1.0 / (1.0 + (-g.opacity_logits[i]).exp());
-                let ls = g.log_scales[i];
-                let smax = ls[0].max(ls[1]).max(ls[2]).exp();
-                let spared = exempt.is_some_and(|e| g.anchors[i] == e);
-                let big = i < n && self.max_radius.get(i).is_some_and(|r| *r > max_radius);
-                !(i < n && split[i])
-                    && (o >= cfg.min_opacity || spared)
-                    && !big
-                    && smax <= cfg.max_scale
-            })
-            .collect();
+        let keep = prune_mask(g, n, &split, cfg, |i| {
+            if i < n && self.max_radius.get(i).is_some_and(|r| *r > max_radius) {
+                PruneRule::Prune
+            } else if exempt.is_some_and(|e| g.anchors[i] == e) {
+                PruneRule::SpareOpacity
+            } else {
+                PruneRule::Normal
+            }
+        });
         let removed = keep.iter().filter(|k| !**k).count();
         if removed > 0 {
             self.gaussians.retain(&keep);

@@ -294,14 +294,7 @@ impl Trainer {
         self.adam.push(added);
         self.grad2d_sum = vec![0.0; g.len()];
         self.grad2d_count = vec![0; g.len()];
-        let keep: Vec<bool> = (0..g.len())
-            .map(|i| {
-                let o = 1.0 / (1.0 + (-g.opacity_logits[i]).exp());
-                let ls = g.log_scales[i];
-                let smax = ls[0].max(ls[1]).max(ls[2]).exp();
-                !(i < n && split[i]) && o >= cfg.min_opacity && smax <= cfg.max_scale
-            })
-            .collect();
+        let keep = prune_mask(g, n, &split, cfg, |_| PruneRule::Normal);
         let removed = self.retain(&keep);
         (added, removed)
     }
@@ -376,6 +369,42 @@ impl Default for DensifyConfig {
             max_scale: 0.6,
         }
     }
+}
+
+/// Which Gaussians survive the prune half of densification (spec 10.8): not a split original
+/// (index `< n` with `split[i]`), opacity at least `cfg.min_opacity` unless `spared(i)`, largest
+/// scale at most `cfg.max_scale`, and not `extra_prune(i)` (e.g. too large on screen). The
+/// caller spares what its schedule spares (the online map: the newest keyframe's Gaussians).
+pub fn prune_mask(
+    g: &Gaussians,
+    n: usize,
+    split: &[bool],
+    cfg: &DensifyConfig,
+    rule: impl Fn(usize) -> PruneRule,
+) -> Vec<bool> {
+    (0..g.len())
+        .map(|i| {
+            let o = 1.0 / (1.0 + (-g.opacity_logits[i]).exp());
+            let ls = g.log_scales[i];
+            let smax = ls[0].max(ls[1]).max(ls[2]).exp();
+            let r = rule(i);
+            !(i < n && split.get(i).copied().unwrap_or(false))
+                && (o >= cfg.min_opacity || r == PruneRule::SpareOpacity)
+                && r != PruneRule::Prune
+                && smax <= cfg.max_scale
+        })
+        .collect()
+}
+
+/// A caller's rule for one Gaussian in [`prune_mask`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PruneRule {
+    /// The usual tests.
+    Normal,
+    /// Exempt from the opacity test.
+    SpareOpacity,
+    /// Pruned whatever the tests say.
+    Prune,
 }
 
 /// The clone/split half of 3DGS densification (spec 10.8): every Gaussian whose mean
