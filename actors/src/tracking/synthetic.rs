@@ -253,35 +253,16 @@ pub fn drive(
     Ok(Run { emitted, warnings })
 }
 
-/// Sim(3) Umeyama alignment of `est` onto `gt` (camera centres); returns the RMSE after alignment
-/// and the scale.
+/// Sim(3) Umeyama alignment of `est` onto `gt` (camera centres; `hislam_geom::umeyama`);
+/// returns the RMSE after alignment and the scale. Panics on degenerate input (test helper).
 pub fn ate_sim3(est: &[Vector3<f64>], gt: &[Vector3<f64>]) -> (f64, f64) {
-    let n = est.len() as f64;
-    let me = est.iter().sum::<Vector3<f64>>() / n;
-    let mg = gt.iter().sum::<Vector3<f64>>() / n;
-    let mut cov = Matrix3::zeros();
-    let mut var = 0.0;
-    for (e, g) in est.iter().zip(gt) {
-        cov += (g - mg) * (e - me).transpose();
-        var += (e - me).norm_squared();
-    }
-    cov /= n;
-    var /= n;
-    let svd = cov.svd(true, true);
-    let (u, vt) = (svd.u.unwrap(), svd.v_t.unwrap());
-    let mut s = Matrix3::identity();
-    if (u * vt).determinant() < 0.0 {
-        s[(2, 2)] = -1.0;
-    }
-    let r = u * s * vt;
-    let scale = (svd.singular_values.component_mul(&s.diagonal())).sum() / var;
-    let t = mg - r * me * scale;
+    let a = hislam_geom::umeyama::umeyama(est, gt, true).expect("Sim3 alignment");
     let rmse = (est
         .iter()
         .zip(gt)
-        .map(|(e, g)| (r * e * scale + t - g).norm_squared())
+        .map(|(e, g)| (a.s * (a.rot * e) + a.t - g).norm_squared())
         .sum::<f64>()
-        / n)
+        / est.len() as f64)
         .sqrt();
-    (rmse, scale)
+    (rmse, a.s)
 }
