@@ -236,6 +236,19 @@ pub trait Actor: Send {
     fn restore(&mut self, state: &[u8]) -> Result<(), ActorError>;
 }
 
+/// [`Actor::restore`] of an actor that holds no state between calls: only the empty snapshot
+/// (what its `snapshot` returns) is accepted; `type_name` names it in the error.
+pub fn restore_stateless(type_name: &str, state: &[u8]) -> Result<(), ActorError> {
+    if state.is_empty() {
+        Ok(())
+    } else {
+        Err(ActorError::Snapshot(format!(
+            "{type_name} holds no state, got {} bytes",
+            state.len()
+        )))
+    }
+}
+
 /// What a factory may know when building an actor.
 #[derive(Clone, Debug, Default)]
 pub struct BuildCtx {

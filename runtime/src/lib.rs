@@ -17,7 +17,7 @@ pub mod summary;
 
 pub use actor::{
     Actor, ActorError, ActorFactory, BuildCtx, BuildFn, Ctx, Emitted, ParamError, PortSpec,
-    Registry, RemoteHost, RemoteSpawn, parse_params,
+    Registry, RemoteHost, RemoteSpawn, parse_params, restore_stateless,
 };
 pub use hislam_msgs as msgs;
 pub use rng::actor_rng;

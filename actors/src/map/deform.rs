@@ -83,14 +83,7 @@ impl Actor for MapDeform {
     }
 
     fn restore(&mut self, state: &[u8]) -> Result<(), ActorError> {
-        if state.is_empty() {
-            Ok(())
-        } else {
-            Err(ActorError::Snapshot(format!(
-                "map.deform holds no state, got {} bytes",
-                state.len()
-            )))
-        }
+        hislam_runtime::restore_stateless("map.deform", state)
     }
 }
 

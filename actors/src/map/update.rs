@@ -280,8 +280,8 @@ enum Phase {
     Deform { id: u64 },
     /// Waiting for step `id` of a batch of mapping iterations, `left` more after it.
     Iterate { id: u64, left: u32, initial: bool },
-    /// Waiting for refinement step `id` (iteration `it`, keyframe `kf`).
-    Refine { id: u64, it: u32, kf: u32 },
+    /// Waiting for refinement step `id` on keyframe `kf`.
+    Refine { id: u64, kf: u32 },
     /// The outputs are out.
     Done,
 }
@@ -638,6 +638,7 @@ impl MapUpdate {
             .map
             .gradients(&ids, initial, Par::SERIAL)
             .map_err(|e| self.fail(e))?;
+        let grads = params_from_grads(&grads);
         let bad = nonfinite(&grads);
         if bad > 0 {
             ctx.warn(format!(
@@ -652,7 +653,7 @@ impl MapUpdate {
         let req = MapAdamRequest {
             id,
             layout: layout_msgs(self.st.map.take_layout()),
-            grads: params_from_grads(&grads),
+            grads,
             lr_means_factor: 1.0,
             camera: None,
         };
@@ -698,7 +699,7 @@ impl MapUpdate {
             camera: Some((kf as u64, g.camera)),
         };
         self.request_step(req, ctx)?;
-        self.st.phase = Phase::Refine { id, it, kf };
+        self.st.phase = Phase::Refine { id, kf };
         Ok(())
     }
 
@@ -768,16 +769,7 @@ impl MapUpdate {
     fn apply_adam(&mut self, r: &MapAdamReply, ctx: &mut Ctx) -> Result<(), ActorError> {
         let n = self.st.map.gaussians.len();
         let mut step = step_from_params(&r.step, n).map_err(|e| self.fail(e))?;
-        let bad = [
-            step.means.as_flattened(),
-            step.rotations.as_flattened(),
-            step.log_scales.as_flattened(),
-            &step.opacity_logits,
-            step.colors.as_flattened(),
-        ]
-        .iter()
-        .map(|v| v.iter().filter(|x| !x.is_finite()).count())
-        .sum::<usize>();
+        let bad = nonfinite(&r.step);
         if bad > 0 {
             // Rejected: the parameters stay; the iteration still counts (schedule unchanged).
             ctx.warn(format!(
@@ -786,13 +778,7 @@ impl MapUpdate {
                 self.st.map.iteration,
                 self.st.map.window.front().copied().unwrap_or(0)
             ));
-            step = hislam_splat::GaussianStep {
-                means: vec![[0.0; 3]; n],
-                rotations: vec![[0.0; 4]; n],
-                log_scales: vec![[0.0; 3]; n],
-                opacity_logits: vec![0.0; n],
-                colors: vec![[0.0; 3]; n],
-            };
+            step = hislam_splat::GaussianStep::zeros(n);
         }
         match self.st.phase {
             Phase::Iterate { id, left, initial } if id == r.id => {
@@ -805,7 +791,7 @@ impl MapUpdate {
                     self.send_iteration(left - 1, initial, ctx)?;
                 }
             }
-            Phase::Refine { id, it, kf } if id == r.id => {
+            Phase::Refine { id, kf } if id == r.id => {
                 self.st
                     .map
                     .gaussians
@@ -827,7 +813,6 @@ impl MapUpdate {
                     }
                 }
                 self.st.phase = Phase::Idle;
-                let _ = it;
             }
             _ => {
                 return Err(self.fail(format!(
@@ -948,14 +933,14 @@ impl MapUpdate {
     }
 }
 
-/// Non-finite values among the per-Gaussian gradients.
-fn nonfinite(g: &hislam_splat::GaussianGrads) -> usize {
+/// Non-finite values among a message's per-Gaussian arrays (gradients or a step).
+fn nonfinite(p: &hislam_msgs::GaussianParams) -> usize {
     [
-        g.means.as_flattened(),
-        g.rotations.as_flattened(),
-        g.log_scales.as_flattened(),
-        &g.opacity_logits,
-        g.colors.as_flattened(),
+        &p.means,
+        &p.rotations,
+        &p.log_scales,
+        &p.opacity_logits,
+        &p.colors,
     ]
     .iter()
     .map(|v| v.iter().filter(|x| !x.is_finite()).count())

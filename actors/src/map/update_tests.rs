@@ -375,13 +375,7 @@ fn a_non_finite_step_is_rejected_and_named() {
     let n = map.st.map.gaussians.len();
     assert!(n > 0);
     let before = map.st.map.gaussians.clone();
-    let mut bad = hislam_splat::GaussianStep {
-        means: vec![[0.0; 3]; n],
-        rotations: vec![[0.0; 4]; n],
-        log_scales: vec![[0.0; 3]; n],
-        opacity_logits: vec![0.0; n],
-        colors: vec![[0.0; 3]; n],
-    };
+    let mut bad = hislam_splat::GaussianStep::zeros(n);
     bad.means[0][1] = f32::NAN;
     bad.colors[1][0] = 0.25;
     let reply = MapAdamReply {

@@ -229,14 +229,7 @@ impl Actor for BaActor {
     }
 
     fn restore(&mut self, state: &[u8]) -> Result<(), ActorError> {
-        if state.is_empty() {
-            Ok(())
-        } else {
-            Err(ActorError::Snapshot(format!(
-                "tracking.ba holds no state, got {} bytes",
-                state.len()
-            )))
-        }
+        hislam_runtime::restore_stateless("tracking.ba", state)
     }
 }
 

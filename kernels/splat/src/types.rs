@@ -91,6 +91,19 @@ pub struct GaussianStep {
     pub colors: Vec<[f32; 3]>,
 }
 
+impl GaussianStep {
+    /// The zero step for `n` Gaussians.
+    pub fn zeros(n: usize) -> Self {
+        Self {
+            means: vec![[0.0; 3]; n],
+            rotations: vec![[0.0; 4]; n],
+            log_scales: vec![[0.0; 3]; n],
+            opacity_logits: vec![0.0; n],
+            colors: vec![[0.0; 3]; n],
+        }
+    }
+}
+
 /// A pinhole camera for rendering.
 ///
 /// Pixel convention (both CPU and WGSL kernels): the pixel with integer index `(x, y)` is the
