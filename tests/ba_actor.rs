@@ -110,8 +110,8 @@ fn run_30(d: &Path, graph: &str, name: &str, executor: &str, record: bool) -> (O
     }
     let graph = edit(
         graph,
-        "type = \"source.dataset\"\nparams = { depth = true }\n",
-        "type = \"source.dataset\"\nparams = { depth = true, max_frames = 30 }\n",
+        "type = \"source.dataset\"\nparams = { depth = true, depth_optional = true }\n",
+        "type = \"source.dataset\"\nparams = { depth = true, depth_optional = true, max_frames = 30 }\n",
     );
     std::fs::write(d.join(format!("{name}.toml")), graph).unwrap();
     let (g, rec) = (format!("{name}.toml"), format!("{name}.mcap"));

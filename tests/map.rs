@@ -33,8 +33,8 @@ fn scratch(tag: &str) -> PathBuf {
 fn graph(extra: &str) -> String {
     let base = std::fs::read_to_string(root().join("graph.toml")).unwrap();
     let g = base.replace(
-        "type = \"source.dataset\"\nparams = { depth = true }\n",
-        "type = \"source.dataset\"\nparams = { depth = true, max_frames = 90 }\n",
+        "type = \"source.dataset\"\nparams = { depth = true, depth_optional = true }\n",
+        "type = \"source.dataset\"\nparams = { depth = true, depth_optional = true, max_frames = 90 }\n",
     );
     let head = "type = \"map.update\"\nparams = { ";
     let start = g.find(head).expect("graph.toml has map.update params") + head.len();
@@ -226,7 +226,7 @@ fn the_tracking_graph_is_the_default_graph_without_the_map() {
             .collect()
     };
     // The full graph's source also reads sensor depth (for the evaluation sink only).
-    let full = full.replacen("params = { depth = true }\n", "", 1);
+    let full = full.replacen("params = { depth = true, depth_optional = true }\n", "", 1);
     let (f, t) = (actors(&full), actors(&track));
     for a in &t {
         assert!(

@@ -1020,8 +1020,8 @@ fn tum_data() -> PathBuf {
 fn default_graph_30_frames() -> String {
     let base = std::fs::read_to_string(root().join("graph.toml")).unwrap();
     let g = base.replace(
-        "type = \"source.dataset\"\nparams = { depth = true }\n",
-        "type = \"source.dataset\"\nparams = { depth = true, max_frames = 30 }\n",
+        "type = \"source.dataset\"\nparams = { depth = true, depth_optional = true }\n",
+        "type = \"source.dataset\"\nparams = { depth = true, depth_optional = true, max_frames = 30 }\n",
     );
     assert_ne!(base, g, "graph.toml has no `source.dataset` actor");
     g

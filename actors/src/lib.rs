@@ -72,7 +72,7 @@ mod registry_tests {
         assert_eq!(
             ports("source.dataset"),
             " -> frames:EncodedFrame,gt:GtPose?,depth:Depth? \
-             [calib depth fps max_frames path poses start stride]"
+             [calib depth depth_optional fps max_frames path poses start stride]"
         );
         assert_eq!(ports("decode"), "frames:EncodedFrame -> frames:Frame []");
         assert_eq!(

@@ -310,6 +310,8 @@ struct State {
     work_meta: Meta,
     /// The newest frame seen.
     last_frame: Meta,
+    /// Keyframe poses `T_cw` moved by the refinement, in f64 (the render cameras hold f32).
+    refined: BTreeMap<u32, Se3Data>,
     /// Sums for the summary line: online iterations' loss and PSNR.
     psnr_sum: f64,
     psnr_n: u64,
@@ -361,6 +363,7 @@ impl MapUpdate {
                 ended: false,
                 work_meta: Meta::default(),
                 last_frame: Meta::default(),
+                refined: BTreeMap::new(),
                 psnr_sum: 0.0,
                 psnr_n: 0,
                 refine_psnr: Vec::new(),
@@ -802,12 +805,23 @@ impl MapUpdate {
                         return Err(self.fail(format!("camera step for {k}, asked for {kf}")));
                     }
                     if d.iter().all(|v| v.is_finite()) {
+                        // The refinement moves the f64 pose (from the tracker's, first time).
+                        let base = match self.st.refined.get(&kf) {
+                            Some((t, q)) => super::se3_of_parts(*t, *q),
+                            None => self
+                                .st
+                                .in_map
+                                .get(&(kf as u64))
+                                .and_then(|(_, k)| se3_cw_of_pose(&k.pose)),
+                        }
+                        .ok_or_else(|| self.fail(format!("keyframe {kf}: no pose to refine")))?;
                         let v = self.st.map.views.get_mut(&kf).ok_or_else(|| {
                             ActorError::failed(format!("map.update: keyframe {kf} vanished"))
                         })?;
                         let xi = Vector6::from_fn(|i, _| d[i] as f64);
-                        let t = Se3::exp(&xi).compose(&se3_of_camera(&v.view.camera));
+                        let t = Se3::exp(&xi).compose(&base);
                         set_pose(&mut v.view.camera, &t);
+                        self.st.refined.insert(kf, parts_of_se3(&t));
                         v.exposure[0] += d[6];
                         v.exposure[1] += d[7];
                     }
@@ -857,7 +871,13 @@ impl MapUpdate {
             let Some((stamp, kf)) = self.st.in_map.get(&f) else {
                 continue;
             };
-            let pose = pose_of_se3_cw(&se3_of_camera(&mv.view.camera));
+            // The tracker's pose exactly, or the refined one.
+            let pose = match self.st.refined.get(id) {
+                Some((t, q)) => super::se3_of_parts(*t, *q)
+                    .map(|p| pose_of_se3_cw(&p))
+                    .unwrap_or(kf.pose),
+                None => kf.pose,
+            };
             let refined = Keyframe {
                 pose,
                 ..(**kf).clone()

@@ -75,8 +75,11 @@ pub struct OpenOptions {
     pub fps: f64,
     /// KITTI ground-truth poses file (12 values per line).
     pub poses: Option<PathBuf>,
-    /// Index sensor depth (TUM, Replica); an error for layouts without depth.
+    /// Index sensor depth (TUM, Replica); an error for layouts without depth unless
+    /// `depth_optional`.
     pub depth: bool,
+    /// With `depth`: a layout without sensor depth is not an error (no depth is emitted).
+    pub depth_optional: bool,
 }
 
 impl Default for OpenOptions {
@@ -86,6 +89,7 @@ impl Default for OpenOptions {
             fps: 30.0,
             poses: None,
             depth: false,
+            depth_optional: false,
         }
     }
 }
@@ -142,7 +146,7 @@ pub fn open(root: &Path, opts: &OpenOptions) -> Result<Dataset, ActorError> {
         Layout::Kitti => kitti(root, opts)?,
         Layout::Folder => folder(root, opts)?,
     };
-    if opts.depth && depth_scale.is_none() {
+    if opts.depth && depth_scale.is_none() && !opts.depth_optional {
         return Err(ActorError::data(
             root,
             None,

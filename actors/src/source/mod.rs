@@ -46,6 +46,10 @@ pub struct DatasetParams {
     /// Emit sensor depth (TUM, Replica) on the `depth` port.
     #[serde(default)]
     pub depth: bool,
+    /// With `depth = true`: a dataset without sensor depth (KITTI, EuRoC, an image folder) is
+    /// not an error; it emits no depth (the default graph reads depth this way, for evaluation).
+    #[serde(default)]
+    pub depth_optional: bool,
     /// A `calib.txt` (`fx fy cx cy [k1 k2 p1 p2 [k3]]`) overriding the dataset's calibration.
     #[serde(default)]
     pub calib: Option<PathBuf>,
@@ -133,6 +137,7 @@ impl DatasetSource {
             fps: params.fps,
             poses: params.poses.as_ref().map(|p| resolve(&ctx.graph_dir, p)),
             depth: params.depth,
+            depth_optional: params.depth_optional,
         };
         Ok(DatasetSource {
             root,
