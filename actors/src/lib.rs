@@ -9,6 +9,7 @@ pub mod keyframe_sink;
 // Gaussian map: update, optimiser, deformation, PLY and render sinks.
 pub mod map;
 pub mod preprocess;
+pub mod prior;
 pub mod sinks;
 pub mod source;
 pub mod testing;
@@ -38,6 +39,7 @@ pub fn register(registry: &mut Registry) {
     tracking::register(registry);
     // Gaussian map.
     map::register(registry);
+    prior::register(registry);
 }
 
 #[cfg(test)]

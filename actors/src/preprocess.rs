@@ -191,6 +191,10 @@ impl Preprocess {
             ));
         };
         let (w0, h0) = (plan.input.width, plan.input.height);
+        if d.width == 0 && d.height == 0 {
+            // "No depth for this frame" (source.dataset) passes on as it is.
+            return ctx.emit("depth", &msg.meta, msg.payload.clone());
+        }
         if (d.width, d.height) != (w0, h0) || d.data.len() != w0 as usize * h0 as usize {
             return Err(ActorError::input(
                 "depth",
@@ -654,6 +658,9 @@ mod tests {
             .step("depth", &depth_msg(3, 64, 48, depth.clone()))
             .unwrap();
         assert_eq!(again[0].payload, out[1].payload);
+        // "No depth for this frame" (0x0) passes on as it is.
+        let none = p.step("depth", &depth_msg(5, 0, 0, vec![])).unwrap();
+        assert_eq!(none[0].payload, depth_msg(5, 0, 0, vec![]).payload);
         // A restored actor still holds the waiting depth map.
         let mut p2 = pre("crop = 2\ntarget_pixels = 1000");
         p2.actor.restore(&snap).unwrap();

@@ -238,6 +238,12 @@ pub struct BaKeyframe {
     /// The flow operator's raw depth damping `eta > 0` per coarse pixel (`h * w`); the solver
     /// uses `0.2 * eta + 1e-7`.
     pub eta: F32s,
+    /// The keyframe's depth prior on the coarse grid, `h * w` raw prior inverse depth `ď` in
+    /// the prior's units (`<= 0` or non-finite: no prior at that pixel), or empty when the
+    /// keyframe has none ([`BaPrior`]).
+    pub prior: F32s,
+    /// Alignment coefficients `θ` of the prior (4 values, meaning per [`PriorAlign`]), or empty.
+    pub align: Vec<f64>,
 }
 
 /// One dense BA call (spec §6.4-6.7) from the tracking frontend to a `tracking.ba` actor: a local
@@ -273,6 +279,76 @@ pub struct BaRequest {
     pub min_disp: f32,
     /// Huber threshold on each pixel's reprojection residual (coarse px; `0`: least squares).
     pub huber: f64,
+    /// How the keyframes' depth priors enter this call (`BaPrior::default()`: not at all).
+    pub prior: BaPrior,
+}
+
+/// How a prior inverse depth `ď` is aligned to the map's inverse depth: `a = φ(p)·θ`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum PriorAlign {
+    /// `a = θ₀ ď`, `θ₀` held fixed (metric priors such as sensor depth).
+    #[default]
+    Fixed,
+    /// `a = θ₀ ď`, one free scale per keyframe.
+    Scale,
+    /// `a = θ₀ ď + θ₁`, free scale and shift per keyframe.
+    ScaleShift,
+    /// JDSA's 2x2 grid of scales at the image corners, bilinear in between (spec §7.1):
+    /// `θ = (s00, s01, s10, s11)`, row (v) then column (u).
+    Grid2x2,
+}
+
+/// The depth-prior part of a [`BaRequest`] (spec §7): with `in_ba` the BA iterations include
+/// the term `alpha * (d - a)^2` (RGB-D mode); with `jdsa` one JDSA step (poses fixed, `θ` and
+/// depths free, spec §7.2) follows the BA iterations and the reply carries the updated `θ`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct BaPrior {
+    pub align: PriorAlign,
+    /// Weight `α` against the reprojection weights `weight_scale * w`.
+    pub alpha: f64,
+    pub in_ba: bool,
+    pub jdsa: bool,
+}
+
+/// What a prior actor is asked for: the depth (and normals) of one keyframe. The message's
+/// [`Meta`] carries the keyframe's frame index and stamp.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PriorRequest {
+    /// The keyframe's frame index (its stable id); the reply names it.
+    pub frame: u64,
+    /// The keyframe image as the tracker sees it (after undistortion and resize).
+    pub image: ImageRgb8,
+    /// The intrinsics and size of `image` (no distortion).
+    pub camera: Camera,
+}
+
+/// What a [`PriorReply`]'s `depth` holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum PriorKind {
+    /// Depth along the optical axis in metres (sensor depth, metric networks).
+    MetricDepth,
+    /// Depth up to an unknown scale (monocular networks such as Omnidata).
+    RelativeDepth,
+    /// Inverse depth (disparity) up to an unknown scale (and possibly a shift: Depth Anything).
+    RelativeInverseDepth,
+}
+
+/// A prior actor's answer to a [`PriorRequest`], at any resolution covering the whole image
+/// (the consumer resamples; pixel centres at integer coordinates scale with the image size).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PriorReply {
+    /// The request's frame.
+    pub frame: u64,
+    pub kind: PriorKind,
+    /// Row-major depth or inverse depth per `kind`; `<= 0` or non-finite: unknown there.
+    /// Width and height 0: no prior for this keyframe (the keyframe proceeds without one).
+    pub depth: ImageF32,
+    /// Optional unit normals (`3 * width * height`, xyz interleaved, same grid as `depth`),
+    /// camera frame (x right, y down, z forward), pointing towards the camera (`z < 0` on a
+    /// fronto-parallel wall); empty when the prior has none.
+    pub normals: F32s,
+    /// Optional confidence in `[0, 1]` per depth pixel (same grid); empty: all 1.
+    pub confidence: F32s,
 }
 
 /// One keyframe of a [`BaReply`], in the request's order.
@@ -283,6 +359,8 @@ pub struct BaKeyframeUpdate {
     pub q_cw: [f64; 4],
     /// Updated inverse depth (`h * w`).
     pub disp: F32s,
+    /// Updated alignment coefficients `θ` (after JDSA), or the request's (empty if it had none).
+    pub align: Vec<f64>,
 }
 
 /// A `tracking.ba` actor's answer to a [`BaRequest`]. Values may be non-finite if the solve
@@ -453,6 +531,10 @@ pub enum Payload {
     MapDeformReply(Arc<MapDeformReply>),
     /// The final Gaussian map.
     GaussianMap(Arc<GaussianMap>),
+    /// A depth-prior request for one keyframe.
+    PriorRequest(Arc<PriorRequest>),
+    /// A prior actor's depth (and normals) for a keyframe.
+    PriorReply(Arc<PriorReply>),
 }
 
 /// The type of a payload, as named in port declarations and in `graph.toml` diagnostics.
@@ -475,6 +557,8 @@ pub enum MsgType {
     MapDeformRequest,
     MapDeformReply,
     GaussianMap,
+    PriorRequest,
+    PriorReply,
 }
 
 impl MsgType {
@@ -497,6 +581,8 @@ impl MsgType {
         MsgType::MapDeformRequest,
         MsgType::MapDeformReply,
         MsgType::GaussianMap,
+        MsgType::PriorRequest,
+        MsgType::PriorReply,
     ];
 
     /// The type's name (same as the [`Payload`] variant).
@@ -519,6 +605,8 @@ impl MsgType {
             MsgType::MapDeformRequest => "MapDeformRequest",
             MsgType::MapDeformReply => "MapDeformReply",
             MsgType::GaussianMap => "GaussianMap",
+            MsgType::PriorRequest => "PriorRequest",
+            MsgType::PriorReply => "PriorReply",
         }
     }
 }
@@ -559,6 +647,8 @@ impl Payload {
             Payload::MapDeformRequest(_) => MsgType::MapDeformRequest,
             Payload::MapDeformReply(_) => MsgType::MapDeformReply,
             Payload::GaussianMap(_) => MsgType::GaussianMap,
+            Payload::PriorRequest(_) => MsgType::PriorRequest,
+            Payload::PriorReply(_) => MsgType::PriorReply,
         }
     }
 
@@ -653,6 +743,8 @@ mod tests {
                 fixed: true,
                 disp: vec![0.5, 0.25].into(),
                 eta: vec![1e-6, 2e-6].into(),
+                prior: vec![0.4, 0.0].into(),
+                align: vec![1.0, 1.0, 1.0, 1.0],
             }],
             edges: vec![(0, 0)],
             targets: vec![0.0, 0.0, 1.0, 0.0].into(),
@@ -664,6 +756,12 @@ mod tests {
             weight_scale: 0.001,
             min_disp: 0.001,
             huber: 0.0,
+            prior: BaPrior {
+                align: PriorAlign::Grid2x2,
+                alpha: 0.01,
+                in_ba: false,
+                jdsa: true,
+            },
         }));
         let rep = Payload::BaReply(Arc::new(BaReply {
             id: 3,
@@ -671,6 +769,7 @@ mod tests {
                 t_cw: [0.0, 0.1, 0.2],
                 q_cw: [0.0, 0.0, 0.0, 1.0],
                 disp: vec![f32::NAN, 0.25].into(),
+                align: vec![0.9, 1.1, 1.0, 1.0],
             }],
             cost_before: 2.0,
             cost_after: 1.0,
@@ -689,5 +788,45 @@ mod tests {
         };
         assert!(r.keyframes[0].disp[0].is_nan());
         assert_eq!(Payload::BaReply(r).encode().unwrap(), b);
+    }
+
+    #[test]
+    fn prior_messages_roundtrip_with_their_wire_tags() {
+        let req = Payload::PriorRequest(Arc::new(PriorRequest {
+            frame: 12,
+            image: ImageRgb8 {
+                width: 1,
+                height: 1,
+                data: vec![1, 2, 3].into(),
+            },
+            camera: Camera {
+                width: 1,
+                height: 1,
+                fx: 1.0,
+                fy: 1.0,
+                cx: 0.0,
+                cy: 0.0,
+                distortion: vec![],
+            },
+        }));
+        let rep = Payload::PriorReply(Arc::new(PriorReply {
+            frame: 12,
+            kind: PriorKind::RelativeInverseDepth,
+            depth: ImageF32 {
+                width: 1,
+                height: 1,
+                data: vec![0.5].into(),
+            },
+            normals: vec![0.0, 0.0, -1.0].into(),
+            confidence: F32s::new(),
+        }));
+        // Tags 17 and 18 (docs/wire-protocol.md), then the frame.
+        let (a, b) = (req.encode().unwrap(), rep.encode().unwrap());
+        assert_eq!(&a[..2], &[17, 12]);
+        assert_eq!(&b[..3], &[18, 12, 2]);
+        assert_eq!(Payload::decode(&a).unwrap(), req);
+        assert_eq!(Payload::decode(&b).unwrap(), rep);
+        assert_eq!(rep.msg_type(), MsgType::PriorReply);
+        assert_eq!(MsgType::PriorRequest.name(), "PriorRequest");
     }
 }

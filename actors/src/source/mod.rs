@@ -2,7 +2,8 @@
 //! sensor depth on their own ports.
 //!
 //! Outputs: `frames: EncodedFrame` (every frame), `gt: GtPose` (frames with ground truth only),
-//! `depth: Depth` (metres, 0 = invalid; only with `depth = true`). Ground truth is a distinct
+//! `depth: Depth` (metres, 0 = invalid; only with `depth = true`; one per frame, 0x0 when no
+//! depth image is associated with the frame). Ground truth is a distinct
 //! message type so that it can only reach evaluation sinks.
 //!
 //! Message metadata: `frame` is the 0-based index of the emitted frame (after `start`/`stride`),
@@ -279,9 +280,20 @@ impl Actor for DatasetSource {
             };
             ctx.emit_at("gt", frame, stamp, Payload::GtPose(gt))?;
         }
-        if let (Some(d), Some(scale)) = (&entry.depth, ds.depth_scale) {
-            let dpath = ds.root.join(d);
-            let depth = decode_depth(&dpath, &read_bytes(&dpath)?, scale)?;
+        if let Some(scale) = ds.depth_scale {
+            // A frame without an associated depth image gets an empty (0x0) one, so that
+            // consumers waiting for a frame's depth (a depth prior) learn that there is none.
+            let depth = match &entry.depth {
+                Some(d) => {
+                    let dpath = ds.root.join(d);
+                    decode_depth(&dpath, &read_bytes(&dpath)?, scale)?
+                }
+                None => ImageF32 {
+                    width: 0,
+                    height: 0,
+                    data: Default::default(),
+                },
+            };
             ctx.emit_at("depth", frame, stamp, Payload::Depth(Arc::new(depth)))?;
         }
         self.next += 1;

@@ -645,12 +645,18 @@ fn tum_depth_association() {
     );
     let out = run(&format!("{}\ndepth = true", p(dir.path()))).unwrap();
     let depth = on(&out, 2);
-    assert_eq!(depth.len(), 1);
-    assert_eq!(depth[0].frame, 0);
+    // One depth message per frame: frame 1 has none associated, so it gets an empty one (the
+    // depth prior's signal that there is no depth for it).
+    assert_eq!(depth.len(), 2);
+    assert_eq!((depth[0].frame, depth[1].frame), (0, 1));
     let Payload::Depth(d) = &depth[0].payload else {
         panic!()
     };
     assert!(d.data.iter().all(|&v| v == 2.0));
+    let Payload::Depth(d) = &depth[1].payload else {
+        panic!()
+    };
+    assert_eq!((d.width, d.height, d.data.len()), (0, 0, 0));
     // An 8-bit depth image is refused (its values would be rescaled by 257).
     write_png(&dir.path().join("depth/1.005.png"), 4, 3, 7);
     let e = run(&format!("{}\ndepth = true", p(dir.path()))).unwrap_err();

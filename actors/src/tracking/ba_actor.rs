@@ -10,8 +10,11 @@
 
 use std::sync::Arc;
 
+use hislam_ba::prior::AlignModel;
+use hislam_ba::reference::PriorUse;
 use hislam_msgs::{
-    BaKeyframe, BaKeyframeUpdate, BaReply, BaRequest, F32s, Message, MsgType, Payload,
+    BaKeyframe, BaKeyframeUpdate, BaPrior, BaReply, BaRequest, F32s, Message, MsgType, Payload,
+    PriorAlign,
 };
 use hislam_runtime::{Actor, ActorError, BuildCtx, Ctx, ParamError, PortSpec, parse_params};
 use schemars::JsonSchema;
@@ -68,6 +71,8 @@ pub fn request_from_problem(
                 fixed: p.fixed.get(k).copied().unwrap_or(false),
                 disp: grid(&p.disps, k, hw),
                 eta: grid(&p.eta, k, hw),
+                prior: grid(&p.prior, k, hw),
+                align: p.align.get(4 * k..4 * k + 4).unwrap_or(&[]).to_vec(),
             }
         })
         .collect();
@@ -87,6 +92,32 @@ pub fn request_from_problem(
         weight_scale: params.weight_scale,
         min_disp: params.min_disp,
         huber: params.huber,
+        prior: BaPrior {
+            align: align_to_msg(params.prior.model),
+            alpha: params.prior.alpha,
+            in_ba: params.prior.in_ba,
+            jdsa: params.prior.jdsa,
+        },
+    }
+}
+
+/// The message form of an alignment model.
+pub fn align_to_msg(m: AlignModel) -> PriorAlign {
+    match m {
+        AlignModel::Fixed => PriorAlign::Fixed,
+        AlignModel::Scale => PriorAlign::Scale,
+        AlignModel::ScaleShift => PriorAlign::ScaleShift,
+        AlignModel::Grid2x2 => PriorAlign::Grid2x2,
+    }
+}
+
+/// The kernel form of a message's alignment model.
+pub fn align_from_msg(m: PriorAlign) -> AlignModel {
+    match m {
+        PriorAlign::Fixed => AlignModel::Fixed,
+        PriorAlign::Scale => AlignModel::Scale,
+        PriorAlign::ScaleShift => AlignModel::ScaleShift,
+        PriorAlign::Grid2x2 => AlignModel::Grid2x2,
     }
 }
 
@@ -122,6 +153,19 @@ pub fn problem_from_request(r: &BaRequest) -> Result<(BaProblem, BaParams), Stri
     {
         return Err(format!("an edge index is not below {n}"));
     }
+    let with_prior = r.keyframes.iter().any(|k| !k.prior.is_empty());
+    if let Some(k) = r
+        .keyframes
+        .iter()
+        .find(|k| with_prior && (k.prior.len() != hw || k.align.len() != 4))
+    {
+        return Err(format!(
+            "keyframe of frame {}: {} prior values and {} alignment coefficients (the {w}x{h} grid needs {hw} and 4, for every keyframe once one has a prior)",
+            k.frame,
+            k.prior.len(),
+            k.align.len()
+        ));
+    }
     let mut p = BaProblem {
         intr: r.intr,
         h,
@@ -137,12 +181,18 @@ pub fn problem_from_request(r: &BaRequest) -> Result<(BaProblem, BaParams), Stri
             .collect(),
         targets: r.targets.to_vec(),
         weights: r.weights.to_vec(),
+        prior: Vec::new(),
+        align: Vec::new(),
     };
     for k in &r.keyframes {
         p.poses.push(pose::from_parts(k.t_cw, k.q_cw));
         p.fixed.push(k.fixed);
         p.disps.extend_from_slice(&k.disp);
         p.eta.extend_from_slice(&k.eta);
+        if with_prior {
+            p.prior.extend_from_slice(&k.prior);
+            p.align.extend_from_slice(&k.align);
+        }
     }
     let params = BaParams {
         iters: r.iters as usize,
@@ -152,6 +202,12 @@ pub fn problem_from_request(r: &BaRequest) -> Result<(BaProblem, BaParams), Stri
         weight_scale: r.weight_scale,
         min_disp: r.min_disp,
         huber: r.huber,
+        prior: PriorUse {
+            model: align_from_msg(r.prior.align),
+            alpha: r.prior.alpha,
+            in_ba: r.prior.in_ba,
+            jdsa: r.prior.jdsa,
+        },
     };
     Ok((p, params))
 }
@@ -171,6 +227,7 @@ pub fn reply_from_problem(id: u64, p: &BaProblem, st: &BaStats) -> BaReply {
                     t_cw,
                     q_cw,
                     disp: grid(&p.disps, k, hw),
+                    align: p.align.get(4 * k..4 * k + 4).unwrap_or(&[]).to_vec(),
                 }
             })
             .collect(),
@@ -401,8 +458,21 @@ mod tests {
             edges: vec![(0, 1), (1, 0)],
             targets: (0..2 * hw * 2).map(|k| (k % 5) as f32 * 0.7).collect(),
             weights: vec![0.5; 2 * hw * 2],
+            // A prior on keyframe 1 only (0 elsewhere), aligned by JDSA after the BA.
+            prior: (0..2 * hw)
+                .map(|k| if k < hw { 0.0 } else { 0.3 + 0.02 * k as f32 })
+                .collect(),
+            align: vec![1.0, 1.0, 1.0, 1.0, 1.5, 1.4, 1.6, 1.5],
         };
-        let params = BaParams::FRONTEND;
+        let params = BaParams {
+            prior: PriorUse {
+                model: AlignModel::Grid2x2,
+                alpha: 0.01,
+                in_ba: false,
+                jdsa: true,
+            },
+            ..BaParams::FRONTEND
+        };
         let r = request_from_problem(9, &p, &params, &[4, 8]);
         let wire = Payload::BaRequest(Arc::new(r)).encode().unwrap();
         let Payload::BaRequest(r) = Payload::decode(&wire).unwrap() else {
@@ -416,6 +486,7 @@ mod tests {
             (&p.poses, &p.fixed, &p.disps, &p.eta, &p.edges)
         );
         assert_eq!((&q.targets, &q.weights), (&p.targets, &p.weights));
+        assert_eq!((&q.prior, &q.align), (&p.prior, &p.align));
         let mut a = p.clone();
         KernelBa.solve(&mut a, &params).unwrap();
         let reply = BaActor::with_solver(kernel()).answer(&r).unwrap();
@@ -423,7 +494,18 @@ mod tests {
         for (k, u) in reply.keyframes.iter().enumerate() {
             assert_eq!((u.t_cw, u.q_cw), pose::parts(&a.poses[k]));
             assert_eq!(u.disp[..], a.disps[k * hw..(k + 1) * hw]);
+            assert_eq!(u.align[..], a.align[4 * k..4 * k + 4]);
         }
+        assert_ne!(
+            reply.keyframes[1].align,
+            p.align[4..8],
+            "JDSA did not move the grid"
+        );
+        assert_eq!(
+            reply.keyframes[0].align,
+            p.align[..4],
+            "no prior, no alignment step"
+        );
         assert_ne!(
             reply.keyframes[1].t_cw,
             pose::parts(&p.poses[1]).0,
@@ -456,6 +538,8 @@ mod tests {
                 fixed: true,
                 disp: vec![1.0; 4].into(),
                 eta: vec![1e-6; 4].into(),
+                prior: F32s::new(),
+                align: vec![],
             }],
             edges: vec![(0, 1)],
             targets: vec![0.0; 8].into(),
@@ -467,6 +551,7 @@ mod tests {
             weight_scale: 0.001,
             min_disp: 0.001,
             huber: 0.0,
+            prior: BaPrior::default(),
         };
         let mut a = BaActor::with_solver(kernel());
         let e = a.answer(&r).err().unwrap().to_string();

@@ -531,6 +531,7 @@ fn refine_frame(
             .collect(),
         eta: vec![vec![0.0; hw]; n + 1],
         edges: Vec::new(),
+        prior: Vec::new(),
     };
     let opts = BaOptions {
         t0: t,

@@ -17,20 +17,23 @@
 //! coarse pixel (1/8 resolution) in the run's normalised scale (mean inverse depth
 //! `1 / scale_multiplier` right after initialisation).
 
-use std::collections::{BTreeSet, VecDeque};
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::sync::Arc;
 
+use hislam_ba::prior::AlignModel;
+use hislam_ba::reference::PriorUse;
 use hislam_geom::Se3;
 use hislam_msgs::{
     BaReply, BaRequest, Camera, FlowKeyframe, FlowReply, FlowRequest, Frame, ImageF32, Keyframe,
-    KeyframeStatus, Message, Meta, MsgType, Payload, PoseStamped,
+    KeyframeStatus, Message, Meta, MsgType, Payload, PoseStamped, PriorAlign, PriorReply,
+    PriorRequest,
 };
 use hislam_runtime::{Actor, ActorError, BuildCtx, Ctx, ParamError, PortSpec, parse_params};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use super::ba::{BaParams, BaProblem, BundleAdjuster};
-use super::ba_actor::request_from_problem;
+use super::ba_actor::{align_from_msg, align_to_msg, request_from_problem};
 use super::graph::{
     Edge, Grid, ProximitySettings, Slot, covisibility, frame_distance, mean, proximity_edges,
     reproject,
@@ -133,6 +136,20 @@ pub struct FrontendParams {
     pub init_min_translated: f64,
     /// ... at most this many times (then it initialises on what it has).
     pub init_max_deferrals: u32,
+    /// Depth priors (docs/priors.md): `"none"`, or `"actor"`: one request per keyframe to a prior
+    /// actor wired to `prior_requests` / `prior_replies`; the keyframe waits for its reply.
+    pub prior: String,
+    /// How priors are aligned to the map (spec §7): `"auto"` (`"fixed"` for metric depth, the
+    /// RGB-D mode, in which the prior is a term of every BA call and fixes the scale; `"grid"`,
+    /// JDSA's 2x2 scale grid, for relative priors), `"scale"`, `"scale_shift"`, `"fixed"`,
+    /// `"grid"` (the last four per keyframe after every BA call but the first of an update,
+    /// spec §7.3, except `"fixed"`).
+    pub prior_align: String,
+    /// Weight `α` of the prior residual against the reprojection weights `0.001·w` (spec
+    /// `mono_depth_alpha`: 0.001 Replica, 0.01 other data).
+    pub prior_alpha: f64,
+    /// Prior pixels whose confidence is below this are unknown.
+    pub prior_min_confidence: f64,
 }
 
 impl Default for FrontendParams {
@@ -173,6 +190,10 @@ impl Default for FrontendParams {
             init_bootstrap: "none".into(),
             init_min_translated: 0.5,
             init_max_deferrals: 8,
+            prior: "none".into(),
+            prior_align: "auto".into(),
+            prior_alpha: 0.01,
+            prior_min_confidence: 0.5,
         }
     }
 }
@@ -218,6 +239,15 @@ pub struct FrontendState {
     /// Initialisation attempts deferred for too little parallax, and the frames dropped then.
     pub deferrals: u32,
     pub deferred: Option<(u64, u64)>,
+    /// Frames whose prior was requested and not answered yet, and replies not yet attached to
+    /// their keyframe (`prior = "actor"`).
+    pub prior_pending: BTreeSet<u64>,
+    pub prior_ready: BTreeMap<u64, Arc<PriorReply>>,
+    /// The alignment model in use, fixed by the first usable prior.
+    pub prior_align: Option<PriorAlign>,
+    /// Keyframes with a usable prior, and those without (the reasons were warned).
+    pub prior_used: u64,
+    pub prior_unusable: u64,
 }
 
 /// What follows an operator-call loop (the steps of spec §6.8 / §6.9 between BA blocks).
@@ -244,6 +274,8 @@ pub enum Then {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Loop {
     pub left: usize,
+    /// Calls of the loop in all (`calls - left` is the index of the next).
+    pub calls: usize,
     pub t0: usize,
     pub use_inactive: bool,
     pub then: Then,
@@ -284,12 +316,14 @@ pub const INPUTS: &[PortSpec] = &[
     PortSpec::required("keyframes", MsgType::Frame),
     PortSpec::optional("flow_replies", MsgType::FlowReply),
     PortSpec::optional("ba_replies", MsgType::BaReply),
+    PortSpec::optional("prior_replies", MsgType::PriorReply),
 ];
 pub const OUTPUTS: &[PortSpec] = &[
     PortSpec::optional("poses", MsgType::Pose),
     PortSpec::optional("keyframes", MsgType::Keyframe),
     PortSpec::optional("flow_requests", MsgType::FlowRequest),
     PortSpec::optional("ba_requests", MsgType::BaRequest),
+    PortSpec::optional("prior_requests", MsgType::PriorRequest),
 ];
 
 /// The frontend actor.
@@ -356,6 +390,8 @@ impl Frontend {
                 &p.init_bootstrap,
                 &["two_view", "none"][..],
             ),
+            ("prior", &p.prior, &["none", "actor"][..]),
+            ("prior_align", &p.prior_align, super::prior::ALIGN_NAMES),
         ] {
             if !known.contains(&value.as_str()) {
                 return Err(ParamError::new(
@@ -374,6 +410,18 @@ impl Frontend {
             return Err(ParamError::new(
                 Some("huber"),
                 "must be a finite value >= 0 (coarse px; 0 turns it off)",
+            ));
+        }
+        if !(p.prior_alpha.is_finite() && p.prior_alpha > 0.0) {
+            return Err(ParamError::new(
+                Some("prior_alpha"),
+                "must be a finite value > 0",
+            ));
+        }
+        if !(0.0..=1.0).contains(&p.prior_min_confidence) {
+            return Err(ParamError::new(
+                Some("prior_min_confidence"),
+                "must be in [0, 1]",
             ));
         }
         if !(p.max_extrapolation.is_finite() && p.max_extrapolation >= 0.0) {
@@ -502,6 +550,8 @@ impl Frontend {
             pose,
             disp,
             eta: vec![1e-6; hw],
+            prior: Vec::new(),
+            align: [0.0; 4],
         });
         self.st.received += 1;
         Ok(())
@@ -985,22 +1035,43 @@ impl Frontend {
         p.edges.clear();
         p.targets.clear();
         p.weights.clear();
+        p.prior.clear();
+        p.align.clear();
+        let with_prior = slots_l.iter().any(|&k| !self.st.slots[k].prior.is_empty());
         for &k in &slots_l {
             let s = &self.st.slots[k];
             p.poses.push(s.pose);
             p.fixed.push(k < t0);
             p.disps.extend_from_slice(&s.disp);
             p.eta.extend_from_slice(&s.eta);
+            if with_prior {
+                if s.prior.is_empty() {
+                    p.prior.extend(std::iter::repeat_n(0.0, s.disp.len()));
+                } else {
+                    p.prior.extend_from_slice(&s.prior);
+                }
+                p.align.extend_from_slice(&s.align);
+            }
         }
         for e in &edges {
             p.edges.push((local[e.i], local[e.j]));
             p.targets.extend_from_slice(&e.target);
             p.weights.extend_from_slice(&e.weight);
         }
+        let prior = match self.st.prior_align.map(align_from_msg) {
+            Some(model) if with_prior => PriorUse {
+                model,
+                alpha: self.p.prior_alpha,
+                in_ba: model == AlignModel::Fixed,
+                jdsa: model != AlignModel::Fixed && self.st.iter.is_some_and(jdsa_now),
+            },
+            _ => PriorUse::OFF,
+        };
         let params = BaParams {
             eps: self.p.eps,
             lambda: self.p.lambda,
             huber: self.p.huber,
+            prior,
             ..BaParams::FRONTEND
         };
         match &mut self.ba {
@@ -1008,7 +1079,7 @@ impl Frontend {
                 ba.solve(p, &params)
                     .map_err(|e| ActorError::failed(e.to_string()))?;
                 let p = std::mem::take(&mut self.prob);
-                let applied = self.apply_ba(&slots_l, &p.poses, &p.disps);
+                let applied = self.apply_ba(&slots_l, &p.poses, &p.disps, &p.align);
                 self.prob = p;
                 applied?;
                 Ok(false)
@@ -1077,7 +1148,16 @@ impl Frontend {
             .iter()
             .flat_map(|k| k.disp.iter().copied())
             .collect();
-        self.apply_ba(&out.slots, &poses, &disps)
+        let align: Vec<f64> = if reply.keyframes.iter().all(|k| k.align.len() == 4) {
+            reply
+                .keyframes
+                .iter()
+                .flat_map(|k| k.align.iter().copied())
+                .collect()
+        } else {
+            Vec::new()
+        };
+        self.apply_ba(&out.slots, &poses, &disps, &align)
     }
 
     /// Writes a solved problem (local keyframe `l` = slot `slots_l[l]`, `disps` keyframe-major)
@@ -1087,6 +1167,7 @@ impl Frontend {
         slots_l: &[usize],
         poses: &[Se3],
         disps: &[f32],
+        align: &[f64],
     ) -> Result<(), ActorError> {
         let hw = self.grid()?.hw();
         if poses.len() != slots_l.len()
@@ -1097,7 +1178,10 @@ impl Frontend {
                 "BA results do not match the problem's keyframes",
             ));
         }
-        if !poses.iter().all(Se3::is_finite) || !disps.iter().all(|d| d.is_finite()) {
+        if !poses.iter().all(Se3::is_finite)
+            || !disps.iter().all(|d| d.is_finite())
+            || !align.iter().all(|a| a.is_finite())
+        {
             // Not applied; the caller undoes the update (or fails initialisation).
             self.st.diverged = true;
             return Ok(());
@@ -1106,6 +1190,11 @@ impl Frontend {
             let s = &mut self.st.slots[k];
             s.pose = poses[l];
             s.disp.copy_from_slice(&disps[l * hw..(l + 1) * hw]);
+            if !s.prior.is_empty()
+                && let Some(a) = align.get(4 * l..4 * l + 4)
+            {
+                s.align.copy_from_slice(a);
+            }
         }
         Ok(())
     }
@@ -1132,6 +1221,7 @@ impl Frontend {
     fn iterate(&mut self, calls: usize, t0: usize, use_inactive: bool, then: Then) {
         self.st.iter = Some(Loop {
             left: calls,
+            calls,
             t0,
             use_inactive,
             then,
@@ -1153,6 +1243,12 @@ impl Frontend {
                     self.finish_call(ctx)?;
                 }
                 continue;
+            }
+            if let Some(front) = self.st.queue.front()
+                && self.st.prior_pending.contains(&front.meta.frame)
+            {
+                // The keyframe waits for its prior (bit-identical runs whatever the timing).
+                return Ok(());
             }
             if let Some(msg) = self.st.queue.pop_front() {
                 self.begin_keyframe(&msg, ctx)?;
@@ -1205,6 +1301,7 @@ impl Frontend {
             ctx.warn("tracking.frontend: frames carry lens distortion; the pinhole model ignores it (undistort in preprocessing)");
         }
         self.push_slot(msg, frame)?;
+        self.attach_prior(ctx)?;
         if !self.st.initialized {
             if self.st.slots.len() >= self.p.warmup {
                 self.begin_init()?;
@@ -1258,6 +1355,11 @@ impl Frontend {
                 };
             }
         }
+        // Sensor depth (a metric prior) gives every warm-up keyframe its depth: no two-view
+        // bootstrap, no wait for parallax.
+        if self.take_prior_depths() {
+            return self.init_blocks();
+        }
         if self.p.init_bootstrap == "two_view" && n >= 2 {
             let consecutive: Vec<(usize, usize)> = (1..n).map(|k| (k - 1, k)).collect();
             self.add_edges(&consecutive, false)?;
@@ -1269,6 +1371,7 @@ impl Frontend {
 
     /// The first block of the reference initialisation: edges within `init_radius`.
     fn init_blocks(&mut self) -> Result<(), ActorError> {
+        self.init_alignment();
         let n = self.st.slots.len();
         let mut pairs = Vec::new();
         for i in 0..n {
@@ -1440,7 +1543,12 @@ impl Frontend {
             .iter()
             .flat_map(|s| s.disp.iter().copied())
             .collect();
-        let s = mean(&all) * self.p.scale_multiplier;
+        // A metric prior (RGB-D mode) has fixed the scale already.
+        let s = if self.metric_prior() {
+            1.0
+        } else {
+            mean(&all) * self.p.scale_multiplier
+        };
         if !(s.is_finite() && s > 0.0) {
             return Err(ActorError::failed(format!(
                 "initialisation failed: mean inverse depth {s}"
@@ -1451,6 +1559,7 @@ impl Frontend {
             for d in &mut slot.disp {
                 *d = (*d as f64 / s) as f32;
             }
+            slot.align = slot.align.map(|t| t / s);
         }
         self.st.initialized = true;
         let t1 = self.st.slots.len();
@@ -1496,6 +1605,8 @@ impl Frontend {
                 self.st.end_started = cur.end_started;
                 self.st.flow_sent = cur.flow_sent;
                 self.st.flow_forget = cur.flow_forget;
+                self.st.prior_pending = cur.prior_pending;
+                self.st.prior_ready = cur.prior_ready;
             }
             let mut slot = self.remove_slot(newest);
             let prev = &self.st.slots[newest - 1];
@@ -1606,11 +1717,208 @@ impl Frontend {
     }
 }
 
+/// Whether the BA call of loop `lp` runs JDSA (spec §7.3, with this frontend's call counts):
+/// initialisation blocks 2 and 3 from their third call, a keyframe update from its second call.
+fn jdsa_now(lp: Loop) -> bool {
+    let idx = lp.calls - lp.left;
+    match lp.then {
+        Then::Boot | Then::Init1 => false,
+        Then::Init2 | Then::Init3 => (2..7).contains(&idx),
+        Then::Update1 { .. } => idx >= 1,
+        Then::Update2 { .. } => true,
+    }
+}
+
+/// The depth-prior side of the frontend (docs/priors.md); numerics in `tracking::prior` and
+/// `hislam_ba::prior`.
+impl Frontend {
+    /// Sends the prior request of a keyframe when it arrives (the prior actor works while the
+    /// keyframe waits in the queue).
+    fn request_prior(
+        &mut self,
+        msg: &Message,
+        f: &Arc<Frame>,
+        ctx: &mut Ctx,
+    ) -> Result<(), ActorError> {
+        let mut camera = f.camera.clone();
+        camera.distortion.clear();
+        let request = PriorRequest {
+            frame: msg.meta.frame,
+            image: f.image.clone(),
+            camera,
+        };
+        self.st.prior_pending.insert(msg.meta.frame);
+        ctx.emit_at(
+            "prior_requests",
+            msg.meta.frame,
+            msg.meta.stamp_ns,
+            Payload::PriorRequest(Arc::new(request)),
+        )
+    }
+
+    /// Whether priors are metric and fix the scale (alignment `Fixed`).
+    fn metric_prior(&self) -> bool {
+        self.st.prior_align == Some(PriorAlign::Fixed)
+            && self.st.slots.iter().any(|s| !s.prior.is_empty())
+    }
+
+    /// Attaches the newest slot's prior reply (resampled to the coarse grid), or warns why it
+    /// has none; after initialisation its alignment starts from the median ratio (spec §7.4).
+    fn attach_prior(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
+        if self.p.prior != "actor" {
+            return Ok(());
+        }
+        let grid = self.grid()?;
+        let Some(slot) = self.st.slots.last() else {
+            return Ok(());
+        };
+        let frame = slot.frame;
+        let (iw, ih) = slot.image.as_ref().map_or((0, 0), |f| {
+            (f.image.width as usize, f.image.height as usize)
+        });
+        let Some(reply) = self.st.prior_ready.remove(&frame) else {
+            self.st.prior_unusable += 1;
+            ctx.warn(format!("tracking.frontend: frame {frame}: no prior reply; keyframe proceeds without a prior"));
+            return Ok(());
+        };
+        let coarse =
+            super::prior::coarse_prior(&reply, iw, ih, &grid, self.p.prior_min_confidence as f32);
+        let d = match coarse {
+            Ok(d) => d,
+            Err(why) => {
+                self.st.prior_unusable += 1;
+                ctx.warn(format!(
+                    "tracking.frontend: frame {frame}: prior unusable ({why}); keyframe proceeds without a prior"
+                ));
+                return Ok(());
+            }
+        };
+        let model = match self.st.prior_align {
+            Some(a) => align_from_msg(a),
+            None => {
+                let m = super::prior::align_model(&self.p.prior_align, reply.kind)
+                    .ok_or_else(|| ActorError::failed("unknown prior_align"))?;
+                self.st.prior_align = Some(align_to_msg(m));
+                m
+            }
+        };
+        let initialized = self.st.initialized;
+        let Some(slot) = self.st.slots.last_mut() else {
+            return Ok(());
+        };
+        slot.prior = d;
+        self.st.prior_used += 1;
+        if initialized {
+            match model {
+                AlignModel::Fixed => {
+                    // A metric prior is a better start than the warped depth where it is known.
+                    slot.align = [1.0, 0.0, 0.0, 0.0];
+                    for (d, &pr) in slot.disp.iter_mut().zip(&slot.prior) {
+                        if hislam_ba::prior::valid(pr) {
+                            *d = pr;
+                        }
+                    }
+                }
+                m => match m.initial(&slot.disp, &slot.prior) {
+                    Some(t) => slot.align = t,
+                    None => {
+                        slot.prior.clear();
+                        self.st.prior_used -= 1;
+                        self.st.prior_unusable += 1;
+                        ctx.warn(format!("tracking.frontend: frame {frame}: too few pixels with both a prior and a depth estimate to align the prior; keyframe proceeds without it"));
+                    }
+                },
+            }
+        }
+        Ok(())
+    }
+
+    /// With a metric prior: every warm-up slot's inverse depth from its prior (unknown pixels:
+    /// the median of the known ones); `false` (nothing changed) without one, or when a warm-up
+    /// keyframe has no prior.
+    fn take_prior_depths(&mut self) -> bool {
+        if self.st.prior_align != Some(PriorAlign::Fixed)
+            || self.st.slots.iter().any(|s| s.prior.is_empty())
+        {
+            return false;
+        }
+        for slot in &mut self.st.slots {
+            let mut known: Vec<f32> = slot
+                .prior
+                .iter()
+                .copied()
+                .filter(|&v| hislam_ba::prior::valid(v))
+                .collect();
+            known.sort_by(f32::total_cmp);
+            let fill = known[known.len() / 2];
+            for (d, &pr) in slot.disp.iter_mut().zip(&slot.prior) {
+                *d = if hislam_ba::prior::valid(pr) {
+                    pr
+                } else {
+                    fill
+                };
+            }
+        }
+        true
+    }
+
+    /// Alignment at initialisation (spec §7.4): per keyframe `θ` from the median ratio; for a
+    /// metric prior the whole warm-up map is scaled once so that its median inverse depth
+    /// matches the prior's (`θ = 1`, the scale is then metric).
+    fn init_alignment(&mut self) {
+        let Some(model) = self.st.prior_align.map(align_from_msg) else {
+            return;
+        };
+        if model == AlignModel::Fixed {
+            let (d, pr): (Vec<f32>, Vec<f32>) = self
+                .st
+                .slots
+                .iter()
+                .filter(|s| !s.prior.is_empty())
+                .flat_map(|s| s.disp.iter().copied().zip(s.prior.iter().copied()))
+                .unzip();
+            let Some(r) = AlignModel::Scale.initial(&d, &pr).map(|t| t[0]) else {
+                return;
+            };
+            for slot in &mut self.st.slots {
+                slot.pose.t = slot.pose.t.map(|v| v * r);
+                for x in &mut slot.disp {
+                    *x = (*x as f64 / r) as f32;
+                }
+                slot.align = [1.0, 0.0, 0.0, 0.0];
+            }
+            return;
+        }
+        for slot in &mut self.st.slots {
+            if slot.prior.is_empty() {
+                continue;
+            }
+            match model.initial(&slot.disp, &slot.prior) {
+                Some(t) => slot.align = t,
+                None => slot.prior.clear(),
+            }
+        }
+    }
+}
+
 impl Actor for Frontend {
     fn step(&mut self, port: &str, msg: &Message, ctx: &mut Ctx) -> Result<(), ActorError> {
         match (port, &msg.payload) {
-            ("keyframes", Payload::Frame(_)) => {
+            ("keyframes", Payload::Frame(f)) => {
+                if self.p.prior == "actor" {
+                    self.request_prior(msg, f, ctx)?;
+                }
                 self.st.queue.push_back(msg.clone());
+            }
+            ("prior_replies", Payload::PriorReply(r)) => {
+                if self.st.prior_pending.remove(&r.frame) {
+                    self.st.prior_ready.insert(r.frame, r.clone());
+                } else {
+                    ctx.warn(format!(
+                        "tracking.frontend: prior reply for frame {}, which is no keyframe awaiting a prior: ignored",
+                        r.frame
+                    ));
+                }
             }
             ("flow_replies", Payload::FlowReply(r)) => {
                 if self.take_reply(r)? {
@@ -1637,7 +1945,7 @@ impl Actor for Frontend {
     }
 
     fn awaiting_feedback(&self) -> bool {
-        self.waiting()
+        self.waiting() || !self.st.prior_pending.is_empty()
     }
 
     fn stop(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
@@ -1653,6 +1961,22 @@ impl Actor for Frontend {
         if self.st.ba_outstanding.is_some() {
             return Err(ActorError::failed(
                 "stopped while a BA request awaits its reply (is `ba_requests` wired to a tracking.ba actor and its `replies` back to `ba_replies`?)",
+            ));
+        }
+        if !self.st.prior_pending.is_empty() {
+            return Err(ActorError::failed(format!(
+                "stopped while {} prior requests await their replies (is `prior_requests` wired to a prior actor and its `replies` back to `prior_replies`?)",
+                self.st.prior_pending.len()
+            )));
+        }
+        if self.p.prior == "actor" {
+            ctx.warn(format!(
+                "tracking.frontend: depth priors ({}): {} keyframes with a usable prior, {} without",
+                self.st
+                    .prior_align
+                    .map_or("none arrived".to_string(), |a| format!("{a:?}")),
+                self.st.prior_used,
+                self.st.prior_unusable
             ));
         }
         if !self.st.initialized {

@@ -43,6 +43,13 @@ pub struct Slot {
     pub disp: Vec<f32>,
     /// Latest operator damping `η` for this keyframe's depths, `h * w`.
     pub eta: Vec<f32>,
+    /// The keyframe's depth prior as raw inverse depth `ď` on the coarse grid (`h * w`, 0 where
+    /// unknown), or empty when it has none (docs/priors.md).
+    #[serde(default)]
+    pub prior: Vec<f32>,
+    /// Its alignment coefficients `θ` (`hislam_ba::prior::AlignModel`).
+    #[serde(default)]
+    pub align: [f64; 4],
 }
 
 /// A directed edge `i → j` (source `i`'s pixels observed in `j`) with the operator's latest output.
@@ -287,6 +294,8 @@ mod tests {
             pose,
             disp: vec![0.5; 120],
             eta: vec![1e-3; 120],
+            prior: Vec::new(),
+            align: [0.0; 4],
         }
     }
 

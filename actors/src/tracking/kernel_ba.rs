@@ -1,5 +1,6 @@
 //! Adapter from the frontend's [`BundleAdjuster`] trait to `kernels/ba` ([`hislam_ba::ba_step`]).
 
+use hislam_ba::prior::{self, JdsaOptions, KeyframePrior, jdsa_step};
 use hislam_ba::{BaOptions, Intrinsics, ba_step};
 use hislam_geom::Se3;
 
@@ -71,7 +72,27 @@ impl BundleAdjuster for KernelBa {
                     weight: pair(&p.weights[e * hw * 2..(e + 1) * hw * 2]),
                 })
                 .collect(),
+            prior: Vec::new(),
         };
+        let use_prior = params.prior.active() && !p.prior.is_empty();
+        if use_prior && (p.prior.len() != n * hw || p.align.len() != n * 4) {
+            return Err(BaError::Shape(format!(
+                "{} prior values and {} alignment coefficients for {n} keyframes of {hw} pixels",
+                p.prior.len(),
+                p.align.len()
+            )));
+        }
+        let theta = |k: usize| -> [f64; 4] {
+            let mut t = [0.0; 4];
+            t.copy_from_slice(&p.align[4 * k..4 * k + 4]);
+            t
+        };
+        let model = params.prior.model;
+        if use_prior && params.prior.in_ba {
+            kp.prior = (0..n)
+                .map(|k| prior::aligned(model, &theta(k), &p.prior[k * hw..(k + 1) * hw], p.w, p.h))
+                .collect();
+        }
         let opts = BaOptions {
             t0,
             t1: None,
@@ -81,9 +102,40 @@ impl BundleAdjuster for KernelBa {
             weight_scale: params.weight_scale,
             disp_min: params.min_disp,
             huber: params.huber,
+            prior_weight: if use_prior && params.prior.in_ba {
+                params.prior.alpha
+            } else {
+                0.0
+            },
             ..BaOptions::default()
         };
         let st = ba_step(&mut kp, &opts).map_err(|e| BaError::Shape(e.to_string()))?;
+        if use_prior && params.prior.jdsa {
+            let mut priors: Vec<KeyframePrior> = (0..n)
+                .filter(|&k| {
+                    p.prior[k * hw..(k + 1) * hw]
+                        .iter()
+                        .any(|&v| prior::valid(v))
+                })
+                .map(|k| KeyframePrior {
+                    keyframe: k,
+                    prior: p.prior[k * hw..(k + 1) * hw].to_vec(),
+                    theta: theta(k),
+                })
+                .collect();
+            let jopts = JdsaOptions {
+                model,
+                alpha: params.prior.alpha,
+                weight_scale: params.weight_scale,
+                huber: params.huber,
+                disp_min: params.min_disp,
+                ..JdsaOptions::default()
+            };
+            jdsa_step(&mut kp, &mut priors, &jopts).map_err(|e| BaError::Shape(e.to_string()))?;
+            for kpr in &priors {
+                p.align[4 * kpr.keyframe..4 * kpr.keyframe + 4].copy_from_slice(&kpr.theta);
+            }
+        }
         p.poses.copy_from_slice(&kp.poses);
         for (k, d) in kp.disps.iter().enumerate() {
             p.disps[k * hw..(k + 1) * hw].copy_from_slice(d);
@@ -140,6 +192,7 @@ mod tests {
             weights: vec![0.8; targets.len()],
             targets,
             edges,
+            ..BaProblem::default()
         };
         let params = BaParams::FRONTEND;
         let (mut a, mut b) = (p0.clone(), p0.clone());

@@ -25,6 +25,9 @@ pub mod motion_filter;
 pub mod operator;
 pub mod pose;
 pub mod predict;
+pub mod prior;
+#[cfg(test)]
+mod prior_tests;
 pub mod quality;
 pub mod robust;
 #[cfg(test)]

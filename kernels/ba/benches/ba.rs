@@ -95,6 +95,7 @@ fn problem() -> BaProblem {
         poses,
         disps,
         edges,
+        prior: Vec::new(),
     }
 }
 

@@ -13,6 +13,7 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod distance;
+pub mod prior;
 pub mod reference;
 pub mod reproject;
 mod solve;
@@ -83,6 +84,11 @@ pub struct BaProblem {
     pub eta: Vec<Vec<f32>>,
     /// Reprojection factors.
     pub edges: Vec<Edge>,
+    /// Optional aligned prior inverse depth per keyframe (same units as `disps`; empty, or one
+    /// entry per keyframe that is empty or `h·w`; invalid values: no prior at that pixel), used
+    /// as the target of the prior term `α (d − a)²` when [`BaOptions::prior_weight`] `> 0`
+    /// (sensor depth: the RGB-D mode). Monocular priors go through [`prior::jdsa_step`] instead.
+    pub prior: Vec<Vec<f32>>,
 }
 
 /// Depth damping `η = 0.2·η_net + 1e-7` from the flow operator's damping output (spec §6.5).
@@ -121,6 +127,8 @@ pub struct BaOptions {
     /// Reproduce the reference's back-substitution quirk (spec §6.5 [BUG?]): the first free pose's
     /// update is left out of `Eᵀ Δξ`. Off by default; only for comparisons with the reference.
     pub compat_skip_first_pose_backsub: bool,
+    /// Weight `α` of the prior term (against `ω = weight_scale·w`); 0: no prior term.
+    pub prior_weight: f64,
 }
 
 impl Default for BaOptions {
@@ -137,6 +145,7 @@ impl Default for BaOptions {
             disp_max: None,
             motion_only: false,
             compat_skip_first_pose_backsub: false,
+            prior_weight: 0.0,
         }
     }
 }
@@ -214,6 +223,23 @@ impl BaProblem {
                     what,
                     got,
                     poses: n,
+                });
+            }
+        }
+        if !self.prior.is_empty() && self.prior.len() != n {
+            return Err(BaError::KeyframeCount {
+                what: "prior",
+                got: self.prior.len(),
+                poses: n,
+            });
+        }
+        for (kf, a) in self.prior.iter().enumerate() {
+            if !a.is_empty() && a.len() != hw {
+                return Err(BaError::PixelCount {
+                    what: "prior",
+                    whose: format!("keyframe {kf}"),
+                    got: a.len(),
+                    expected: hw,
                 });
             }
         }
@@ -366,6 +392,7 @@ pub fn ba_step(problem: &mut BaProblem, opts: &BaOptions) -> Result<BaStats, BaE
             opts.weight_scale,
             opts.huber,
             opts.motion_only,
+            opts.prior_weight,
         );
         if it == 0 {
             stats.initial_cost = lin.cost;

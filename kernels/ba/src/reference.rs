@@ -41,6 +41,38 @@ pub struct Problem {
     pub targets: Vec<f32>,
     /// Confidence in `[0, 1]` per target coordinate (same layout as `targets`).
     pub weights: Vec<f32>,
+    /// Raw prior inverse depth `ď` per depth (same layout as `disps`; invalid values: no prior
+    /// there), or empty when no keyframe has a prior ([`PriorUse`]).
+    pub prior: Vec<f32>,
+    /// Alignment coefficients `θ`, 4 per keyframe ([`crate::prior::AlignModel`]), or empty.
+    pub align: Vec<f64>,
+}
+
+/// How the problem's priors enter a BA call (spec §7.3): in the BA iterations as the term
+/// `α (d − φ·θ)²` with `θ` fixed (`in_ba`, the RGB-D mode), and/or by one JDSA step after them
+/// (`jdsa`, poses fixed, `θ` free; [`crate::prior::jdsa_step`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PriorUse {
+    pub model: crate::prior::AlignModel,
+    /// `α`, against the reprojection weights `weight_scale · w`.
+    pub alpha: f64,
+    pub in_ba: bool,
+    pub jdsa: bool,
+}
+
+impl PriorUse {
+    /// No prior term.
+    pub const OFF: PriorUse = PriorUse {
+        model: crate::prior::AlignModel::Fixed,
+        alpha: 0.0,
+        in_ba: false,
+        jdsa: false,
+    };
+
+    /// Whether the call uses the priors at all.
+    pub fn active(&self) -> bool {
+        (self.in_ba || self.jdsa) && self.alpha > 0.0
+    }
 }
 
 /// Solver settings of one BA call (spec §6.6).
@@ -60,6 +92,8 @@ pub struct Params {
     pub min_disp: f32,
     /// Huber threshold on each pixel's reprojection residual (coarse px); 0: least squares.
     pub huber: f64,
+    /// The depth priors' part in this call.
+    pub prior: PriorUse,
 }
 
 impl Params {
@@ -72,6 +106,7 @@ impl Params {
         weight_scale: 0.001,
         min_disp: 0.001,
         huber: 0.0,
+        prior: PriorUse::OFF,
     };
 }
 
@@ -502,6 +537,11 @@ impl SchurBa {
     /// request's may be off unit length by rounding); non-finite input gives non-finite output.
     pub fn solve(&mut self, p: &mut Problem, params: &Params) -> Result<Stats, ShapeError> {
         Self::check(p)?;
+        if params.prior.active() {
+            return Err(ShapeError(
+                "the reference solver has no depth-prior term (use solver = \"kernel\")".into(),
+            ));
+        }
         for pose in &mut p.poses {
             pose.rot = UnitQuaternion::new_normalize(pose.rot.into_inner());
         }
@@ -640,6 +680,7 @@ mod tests {
                 targets,
                 weights: vec![1.0; n * h * w * 2],
                 edges,
+                ..Problem::default()
             },
             truth,
             disp_true,

@@ -80,6 +80,7 @@ pub fn linearize(
         weight_scale,
         0.0,
         motion_only,
+        0.0,
     ))
 }
 
@@ -103,6 +104,7 @@ pub(crate) fn linearize_unchecked(
     weight_scale: f64,
     huber: f64,
     motion_only: bool,
+    prior_weight: f64,
 ) -> Linearization {
     let hw = p.h * p.w;
     let free = t1.saturating_sub(t0);
@@ -267,6 +269,19 @@ pub(crate) fn linearize_unchecked(
                 let hij = -(adt * hj);
                 add_block(&mut lin.h, n, 6 * a, 6 * bl, &to_arr(&hij));
                 add_block(&mut lin.h, n, 6 * bl, 6 * a, &to_arr(&hij.transpose()));
+            }
+        }
+        // The prior term `α (d − a)²` of an aligned prior `a` (sensor depth in BA): not part of
+        // the reprojection cost reported in `lin.cost`.
+        if with_depth
+            && prior_weight > 0.0
+            && let Some(a) = p.prior.get(src).filter(|a| a.len() == hw)
+        {
+            for px in 0..hw {
+                if crate::prior::valid(a[px]) {
+                    c[px] += prior_weight;
+                    b[px] -= prior_weight * (disp[px] as f64 - a[px] as f64);
+                }
             }
         }
         if with_depth {

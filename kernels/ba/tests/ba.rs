@@ -152,6 +152,7 @@ fn small_problem(
             .map(|_| (0..h * w).map(|_| r.random_range(1e-4..1e-3)).collect())
             .collect(),
         edges,
+        prior: Vec::new(),
     };
     (problem, gt, gt_disp)
 }

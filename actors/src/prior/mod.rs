@@ -1,0 +1,65 @@
+//! Depth-prior actors (spec §4; docs/priors.md): each answers the frontend's [`PriorRequest`]s
+//! (one per keyframe) with a [`PriorReply`]: a depth or inverse-depth map of stated kind, at any
+//! resolution, optionally with normals and a confidence. The frontend aligns the prior to its
+//! map (JDSA, spec §7, or a fixed metric scale: the RGB-D mode) inside its BA calls.
+//!
+//! - `prior.sensor_depth`: the dataset's depth images (after preprocessing: `pre.depth`) as a
+//!   metric prior, or, with `distort`, turned into a stand-in with the errors of a monocular
+//!   prior (relative scale, a smooth scale field, noise, holes) for tests and benchmarks of JDSA.
+//! - `prior.files`: depth maps from a folder (float32 `.npy`, 16-bit PNG with a stated scale)
+//!   named by frame index: priors computed offline by any network.
+//!
+//! Any other implementation (another process, another language) only needs the contract in
+//! docs/priors.md and docs/wire-protocol.md.
+
+use hislam_msgs::{F32s, ImageF32, PriorKind, PriorReply};
+use hislam_runtime::{ActorFactory, Registry};
+
+pub mod files;
+pub mod sensor_depth;
+
+/// Registers the prior actor types.
+pub fn register(r: &mut Registry) {
+    r.register(ActorFactory {
+        type_name: "prior.sensor_depth",
+        doc: "sensor depth (pre.depth) as a metric depth prior (RGB-D mode); `distort` makes it a stand-in for a monocular prior",
+        inputs: sensor_depth::INPUTS,
+        outputs: sensor_depth::OUTPUTS,
+        params_schema: || schemars::schema_for!(sensor_depth::SensorDepthParams),
+        build: sensor_depth::SensorDepth::build,
+    });
+    r.register(ActorFactory {
+        type_name: "prior.files",
+        doc: "depth priors from a folder (float32 .npy or 16-bit PNG), one file per keyframe named by frame index",
+        inputs: files::INPUTS,
+        outputs: files::OUTPUTS,
+        params_schema: || schemars::schema_for!(files::FilesParams),
+        build: files::PriorFiles::build,
+    });
+}
+
+/// A reply saying that there is no prior for `frame` (the keyframe proceeds without one).
+pub fn no_prior(frame: u64) -> PriorReply {
+    PriorReply {
+        frame,
+        kind: PriorKind::MetricDepth,
+        depth: ImageF32 {
+            width: 0,
+            height: 0,
+            data: F32s::new(),
+        },
+        normals: F32s::new(),
+        confidence: F32s::new(),
+    }
+}
+
+/// Parses a prior kind name of the params (`metric_depth`, `relative_depth`,
+/// `relative_inverse_depth`).
+pub fn parse_kind(s: &str) -> Option<PriorKind> {
+    match s {
+        "metric_depth" => Some(PriorKind::MetricDepth),
+        "relative_depth" => Some(PriorKind::RelativeDepth),
+        "relative_inverse_depth" => Some(PriorKind::RelativeInverseDepth),
+        _ => None,
+    }
+}
