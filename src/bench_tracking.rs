@@ -80,6 +80,10 @@ pub struct GraphRun {
     /// Keyframes the frontend kept (active at the end of the run), from the `sink.keyframes` the
     /// bench adds to the graph; None when the graph has no `tracking.frontend` to attach it to.
     pub keyframes: Option<usize>,
+    /// The final keyframes' depth accuracy against sensor depth (median-scaled, spec §12.5),
+    /// when the graph's preprocessing gets depth: (Abs Rel, Abs Diff m, δ<1.25, scale, Abs Rel
+    /// with each keyframe median-scaled on its own).
+    pub depth: Option<[f64; 5]>,
 }
 
 impl GraphRun {
@@ -137,16 +141,52 @@ fn with_keyframe_sink(g: Graph, reg: &Registry) -> (Graph, bool) {
     }) else {
         return (g, false);
     };
-    let text = format!(
+    let mut text = format!(
         "{}\n\n# Added by `hislam bench tracking`: the keyframes the frontend kept.\n\
          [[actor]]\nid = \"{KF_SINK}\"\ntype = \"sink.keyframes\"\nparams = {{ path = \"{KF_FILE}\" }}\n\n\
          [[edge]]\nfrom = \"{}.keyframes\"\nto = \"{KF_SINK}.keyframes\"\nqueue = 1024\n",
         g.text, fe.id
     );
+    // Sensor depth for the keyframes' depth accuracy, where preprocessing gets some.
+    let pre_with_depth = g.actors.iter().enumerate().find(|(i, a)| {
+        a.type_name == "preprocess"
+            && g.edges.iter().any(|e| {
+                e.to.0 == *i
+                    && a.factory
+                        .inputs
+                        .get(e.to.1)
+                        .is_some_and(|p| p.name == "depth")
+            })
+    });
+    if let Some((_, pre)) = pre_with_depth {
+        text.push_str(&format!(
+            "\n[[edge]]\nfrom = \"{}.depth\"\nto = \"{KF_SINK}.depth\"\nqueue = 1024\n",
+            pre.id
+        ));
+    }
     match graph::load_str(&g.file, &g.dir, &text, reg) {
         Ok(g2) => (g2, true),
         Err(_) => (g, false),
     }
+}
+
+/// The `# depth ...` header line of a `sink.keyframes` file: (Abs Rel, Abs Diff, δ<1.25, scale,
+/// per-keyframe-scaled Abs Rel).
+fn keyframe_depth(path: &Path) -> Option<[f64; 5]> {
+    let text = std::fs::read_to_string(path).ok()?;
+    let line = text.lines().find(|l| l.starts_with("# depth "))?;
+    let f: Vec<&str> = line.split_whitespace().collect();
+    let get = |key: &str| -> Option<f64> {
+        let i = f.iter().position(|w| *w == key)?;
+        f.get(i + 1)?.parse().ok()
+    };
+    Some([
+        get("abs_rel")?,
+        get("abs_diff_m")?,
+        get("delta_1.25")?,
+        get("scale")?,
+        get("kf_abs_rel")?,
+    ])
 }
 
 /// Keyframes listed in a `sink.keyframes` file (one line per keyframe, `#` comments).
@@ -216,6 +256,11 @@ pub fn run_graph(
         report,
         keyframes: if kf_sink {
             count_keyframes(&out.join(KF_FILE))
+        } else {
+            None
+        },
+        depth: if kf_sink {
+            keyframe_depth(&out.join(KF_FILE))
         } else {
             None
         },

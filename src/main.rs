@@ -1,5 +1,6 @@
 //! The `hislam` command line.
 
+mod bench_priors;
 mod bench_splat;
 mod bench_tracking;
 mod bench_variants;
@@ -50,6 +51,9 @@ enum BenchWhat {
     Recorder(BenchArgs),
     /// Tracking end to end (ATE, frames/s, per-actor time, repeatability) with DSO side by side.
     Tracking(bench_tracking::TrackingArgs),
+    /// Depth priors and their alignment side by side (no prior, sensor depth, distorted depth
+    /// aligned by one scale / scale + shift / JDSA's 2x2 grid): ATE and keyframe depth Abs Rel.
+    Priors(bench_priors::PriorsArgs),
     /// The CPU splatting kernels (forward + backward) on a fitted map's training views, against
     /// the synthetic benchmark scene of the same size, 1 thread and every core.
     Splat(bench_splat::SplatArgs),
@@ -563,6 +567,7 @@ fn real_main() -> anyhow::Result<()> {
             bench_recorder(&reg, args.count, args.synthetic_reps, args.bytes)?;
         }
         Cmd::Bench(BenchWhat::Tracking(tracking)) => bench_tracking::run(&reg, &tracking)?,
+        Cmd::Bench(BenchWhat::Priors(priors)) => bench_priors::run(&reg, &priors)?,
         Cmd::Bench(BenchWhat::Splat(splat)) => bench_splat::run(&splat)?,
     }
     Ok(())

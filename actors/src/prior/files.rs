@@ -93,7 +93,7 @@ pub fn read_npy(path: &Path) -> Result<ImageF32, String> {
         _ => return Err(format!("shape {shape:?} is not [height, width]")),
     };
     let dtype = npy.dtype().descr();
-    let vals: Vec<f32> = match dtype.as_str() {
+    let vals: Vec<f32> = match dtype.trim_matches(|c| c == '\'' || c == '"') {
         "<f4" => npy.into_vec::<f32>().map_err(|e| e.to_string())?,
         "<f8" => npy
             .into_vec::<f64>()
