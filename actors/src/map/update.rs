@@ -102,6 +102,10 @@ pub struct MapUpdateParams {
     /// Seed scales: `"reference"` (`sqrt(point_size · knn_d²)`, about a fifth of the seed
     /// spacing) or `"paper"` (the mean distance to the 3 nearest seeds: no holes to grow out of).
     pub seed_scale: String,
+    /// Target of the normal loss (spec 10.6): `"none"` (no normal term), or `"depth"`: normals
+    /// of the keyframe's tracked depth (camera frame, `normals_from_depth` of the view's depth),
+    /// so the normal term has a target when no prior gives normals (issue 13, item 5).
+    pub normal_target: String,
     /// Loss weights (spec 10.7): colour L1 0.95, inverse-depth L1 0.25, normal 0.01, scale 10.
     pub lambda_color: f32,
     pub lambda_depth: f32,
@@ -124,6 +128,7 @@ impl Default for MapUpdateParams {
             optimizer: "actor".into(),
             deform: "actor".into(),
             downscale: 2.0,
+            normal_target: "none".into(),
             delay: 3,
             window: m.window,
             random_views: m.random_views,
@@ -212,6 +217,9 @@ impl MapUpdateParams {
             if v != "actor" && v != "kernel" {
                 return bad(k, "must be \"actor\" or \"kernel\"");
             }
+        }
+        if self.normal_target != "none" && self.normal_target != "depth" {
+            return bad("normal_target", "must be \"none\" or \"depth\"");
         }
         if self.seed_scale != "reference" && self.seed_scale != "paper" {
             return bad("seed_scale", "must be \"reference\" or \"paper\"");
@@ -404,11 +412,13 @@ impl MapUpdate {
             t_cw: [t_cw.t.x as f32, t_cw.t.y as f32, t_cw.t.z as f32],
         };
         let depth = self.resample_depth(kf, &camera, id)?;
+        let normal_prior = (self.p.normal_target == "depth")
+            .then(|| hislam_splat::cpu::normals_from_depth(&depth, &camera));
         Ok(TrainView {
             camera,
             rgb,
             depth: Some(depth),
-            normal_prior: None,
+            normal_prior,
         })
     }
 

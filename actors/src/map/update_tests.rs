@@ -277,6 +277,7 @@ fn bad_params_are_refused_with_their_key() {
         ("densify_offset", "200"),
         ("optimizer", "\"sgd\""),
         ("lambda_depth", "-1.0"),
+        ("normal_target", "\"prior\""),
     ] {
         let t: toml::Table = toml::from_str(&format!("{k} = {v}")).unwrap();
         let Err(e) = MapUpdate::build(&t, &BuildCtx::default()) else {
@@ -284,6 +285,34 @@ fn bad_params_are_refused_with_their_key() {
         };
         assert_eq!(e.key.as_deref(), Some(k), "{e}");
     }
+}
+
+/// `normal_target = "depth"`: the view's normal target is its tracked depth's normals (a
+/// fronto-parallel plane: `(0, 0, -1)` inside the border); `"none"`: no target.
+#[test]
+fn normal_target_from_the_tracked_depth() {
+    let Payload::Keyframe(kf) = keyframe(0, 0, KeyframeStatus::Active).payload else {
+        unreachable!()
+    };
+    let Payload::Frame(fr) = frame(0).payload else {
+        unreachable!()
+    };
+    let m = MapUpdate::new(params());
+    assert!(m.view_of(&kf, &fr, 0).unwrap().normal_prior.is_none());
+    let m = MapUpdate::new(MapUpdateParams {
+        normal_target: "depth".into(),
+        ..params()
+    });
+    let v = m.view_of(&kf, &fr, 0).unwrap();
+    let n = v.normal_prior.expect("a normal target");
+    let (w, h) = (v.camera.width as usize, v.camera.height as usize);
+    assert_eq!(n.len(), 3 * w * h);
+    let c = 3 * ((h / 2) * w + w / 2);
+    assert!(
+        n[c].abs() < 1e-3 && n[c + 1].abs() < 1e-3 && (n[c + 2] + 1.0).abs() < 1e-3,
+        "{:?}",
+        &n[c..c + 3]
+    );
 }
 
 #[test]
