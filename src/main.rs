@@ -93,8 +93,10 @@ enum Cmd {
         /// Record every message to this MCAP file.
         #[arg(long)]
         record: Option<PathBuf>,
-        /// Foxglove image mirror channels in the recording: off, compressed (CompressedImage of
-        /// every encoded frame) or all (also RawImage of every decoded frame: large).
+        /// Foxglove mirror channels in the recording (docs/viewing.md): off, compressed
+        /// (CompressedImage of every encoded frame, FrameTransform world -> camera of every
+        /// estimated pose, PointCloud of every keyframe estimate) or all (also RawImage of every
+        /// decoded frame: large).
         #[arg(long, default_value = "compressed")]
         foxglove: String,
         /// Chunk compression of the recording: none (default), lz4 or zstd-N (level N). The
@@ -399,6 +401,7 @@ fn real_main() -> anyhow::Result<()> {
                 &compression,
                 &RecordOptions {
                     foxglove: foxglove.parse().map_err(|e| anyhow!("--foxglove: {e}"))?,
+                    view: Some(hislam_actors::view::KeyframeClouds::boxed),
                     snapshot_every,
                     ..RecordOptions::default()
                 },
@@ -650,6 +653,7 @@ fn bench_recorder_real(reg: &Registry, args: &BenchArgs) -> anyhow::Result<()> {
             .foxglove
             .parse()
             .map_err(|e| anyhow!("--foxglove: {e}"))?,
+        view: Some(hislam_actors::view::KeyframeClouds::boxed),
         ..RecordOptions::default()
     };
     let settings: Vec<(String, RecordOptions)> = args

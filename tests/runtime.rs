@@ -845,30 +845,15 @@ fn foxglove_image_channels_are_readable_and_ignored_by_replay() {
     assert!(o.status.success(), "{out}\n{err}");
     assert!(out.contains("0 divergences ("), "{out}");
     // Another reader: the reference Python `mcap` package, when installed.
-    let py = Command::new("python3")
-        .arg(root().join("tools/check_foxglove.py"))
-        .arg(d.join("r.mcap"))
-        .output();
-    match py {
-        Ok(p) if p.status.code() == Some(77) => {
-            eprintln!(
-                "skipped the Python check: {}",
-                String::from_utf8_lossy(&p.stdout)
-            );
-        }
-        Ok(p) => {
-            let out = String::from_utf8_lossy(&p.stdout);
-            assert!(p.status.success(), "tools/check_foxglove.py: {out}");
-            assert!(
-                out.contains(&format!(
-                    "ok: {} CompressedImage, {} RawImage",
-                    frames.len(),
-                    decoded.len()
-                )),
-                "{out}"
-            );
-        }
-        Err(e) => eprintln!("skipped the Python check: no python3 ({e})"),
+    if let Some(out) = foxglove_python_check(&d.join("r.mcap")) {
+        assert!(
+            out.contains(&format!(
+                "ok: {} CompressedImage, {} RawImage, 0 FrameTransform, 0 PointCloud",
+                frames.len(),
+                decoded.len()
+            )),
+            "{out}"
+        );
     }
     // Off: no mirror channels.
     let o = hislam(
@@ -893,6 +878,224 @@ fn foxglove_image_channels_are_readable_and_ignored_by_replay() {
             .values()
             .all(|c| !c.topic.starts_with("/foxglove/"))
     );
+}
+
+/// `tools/check_foxglove.py` on `path` with the Python of `HISLAM_FOXGLOVE_CHECK_PYTHON` (a venv
+/// made by `tools/check_foxglove.py --setup VENV`; default `python3`): its output, or `None` when
+/// it reports that its packages or the Foxglove schemas are missing (a failure with
+/// `HISLAM_TEST_FOXGLOVE_CHECK=1`).
+fn foxglove_python_check(path: &Path) -> Option<String> {
+    let required = std::env::var("HISLAM_TEST_FOXGLOVE_CHECK").as_deref() == Ok("1");
+    let py = std::env::var_os("HISLAM_FOXGLOVE_CHECK_PYTHON").unwrap_or("python3".into());
+    let p = Command::new(&py)
+        .arg(root().join("tools/check_foxglove.py"))
+        .arg(path)
+        .output();
+    let out = match &p {
+        Ok(p) => String::from_utf8_lossy(&p.stdout).into_owned(),
+        Err(e) => format!("cannot start {}: {e}", Path::new(&py).display()),
+    };
+    match p {
+        Ok(p) if p.status.success() => {
+            eprintln!("tools/check_foxglove.py: {out}");
+            Some(out)
+        }
+        Ok(p) if p.status.code() == Some(77) && !required => {
+            eprintln!("skipped the Python check: {out}");
+            None
+        }
+        Err(_) if !required => {
+            eprintln!("skipped the Python check: {out}");
+            None
+        }
+        _ => panic!(
+            "tools/check_foxglove.py failed (HISLAM_TEST_FOXGLOVE_CHECK={}): {out}",
+            u8::from(required)
+        ),
+    }
+}
+
+/// The 3D mirrors on the tracking pipeline (in-process flow and BA: a smaller recording):
+/// `foxglove.FrameTransform` world -> camera of every estimated pose (the filler's; the
+/// frontend's unconnected `poses` port gets none), `foxglove.PointCloud` of every keyframe
+/// message, equal to the keyframe's back-projected inverse depth coloured by its frame; replay
+/// ignores them; the reference Python reader validates them against Foxglove's schemas.
+#[test]
+fn foxglove_pose_and_keyframe_mirrors_match_the_recorded_messages() {
+    use hislam_runtime::msgs::{KeyframeStatus, Payload};
+    let d = scratch("foxglove3d");
+    std::fs::copy(sample(), d.join("in.mcap")).unwrap();
+    let mut g = String::from(
+        "version = 1\n\
+         [[actor]]\nid = \"source\"\ntype = \"source.mcap\"\nparams = { path = \"in.mcap\" }\n\
+         [[actor]]\nid = \"decode\"\ntype = \"decode\"\n\
+         [[actor]]\nid = \"pre\"\ntype = \"preprocess\"\nparams = { target_pixels = 76800 }\n\
+         [[actor]]\nid = \"motion\"\ntype = \"tracking.motion_filter\"\n\
+         params = { thresh = 2.4, min_overlap = 0.2 }\n\
+         [[actor]]\nid = \"frontend\"\ntype = \"tracking.frontend\"\n\
+         params = { flow = \"classical\", ba = \"kernel\", max_factors = 16, iters1 = 2, iters2 = 1 }\n\
+         [[actor]]\nid = \"filler\"\ntype = \"tracking.filler\"\n\
+         [[actor]]\nid = \"traj\"\ntype = \"sink.trajectory_tum\"\n",
+    );
+    for (from, to) in [
+        ("source.frames", "decode.frames"),
+        ("decode.frames", "pre.frames"),
+        ("pre.frames", "motion.frames"),
+        ("pre.frames", "filler.frames"),
+        ("motion.keyframes", "frontend.keyframes"),
+        ("frontend.keyframes", "filler.keyframes"),
+        ("filler.poses", "traj.poses"),
+    ] {
+        g.push_str(&format!(
+            "[[edge]]\nfrom = \"{from}\"\nto = \"{to}\"\nqueue = 1024\n"
+        ));
+    }
+    std::fs::write(d.join("g.toml"), g).unwrap();
+    let o = hislam(
+        &[
+            "run",
+            "--graph",
+            "g.toml",
+            "--record",
+            "r.mcap",
+            "--executor",
+            "deterministic",
+            "--out",
+            "out",
+            "--quiet",
+        ],
+        &d,
+    );
+    assert!(o.status.success(), "{:?}", text(&o));
+    let rec = record::read(&d.join("r.mcap")).unwrap();
+    assert!(rec.topics.keys().all(|t| !t.starts_with("/foxglove/")));
+    let bytes = std::fs::read(d.join("r.mcap")).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+    let mirrors: std::collections::BTreeMap<String, (u16, String)> = summary
+        .channels
+        .values()
+        .filter(|c| c.topic.starts_with("/foxglove/"))
+        .map(|c| {
+            let s = c.schema.as_ref().unwrap();
+            assert_eq!(
+                (s.encoding.as_str(), c.message_encoding.as_str()),
+                ("jsonschema", "json")
+            );
+            (c.topic.clone(), (c.id, s.name.clone()))
+        })
+        .collect();
+    let names: Vec<(&str, &str)> = mirrors
+        .iter()
+        .map(|(t, (_, n))| (t.as_str(), n.as_str()))
+        .collect();
+    assert_eq!(
+        names,
+        [
+            ("/foxglove/filler.poses", "foxglove.FrameTransform"),
+            ("/foxglove/frontend.keyframes", "foxglove.PointCloud"),
+            ("/foxglove/source.frames", "foxglove.CompressedImage"),
+        ]
+    );
+    let poses = &rec.topics["filler.poses"];
+    let keyframes = &rec.topics["frontend.keyframes"];
+    let frames = &rec.topics["pre.frames"];
+    let (tf_ch, pc_ch) = (
+        mirrors["/foxglove/filler.poses"].0,
+        mirrors["/foxglove/frontend.keyframes"].0,
+    );
+    let (mut n_tf, mut n_pc, mut n_removed) = (0, 0, 0);
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        let v: serde_json::Value = if m.channel.id == tf_ch || m.channel.id == pc_ch {
+            serde_json::from_slice(&m.data).unwrap()
+        } else {
+            continue;
+        };
+        let f = |v: &serde_json::Value| v.as_f64().unwrap();
+        if m.channel.id == tf_ch {
+            let Payload::Pose(p) = &poses[n_tf].msg.payload else {
+                panic!("not a pose")
+            };
+            assert_eq!(m.log_time, poses[n_tf].msg.meta.stamp_ns as u64);
+            assert_eq!(
+                (&v["parent_frame_id"], &v["child_frame_id"]),
+                (&"world".into(), &"camera".into())
+            );
+            let t = &v["translation"];
+            let q = &v["rotation"];
+            assert_eq!([f(&t["x"]), f(&t["y"]), f(&t["z"])], p.pose.t);
+            assert_eq!([f(&q["x"]), f(&q["y"]), f(&q["z"]), f(&q["w"])], p.pose.q);
+            n_tf += 1;
+        } else {
+            let km = &keyframes[n_pc].msg;
+            let Payload::Keyframe(kf) = &km.payload else {
+                panic!("not a keyframe")
+            };
+            let p = &v["pose"];
+            assert_eq!(
+                [
+                    f(&p["position"]["x"]),
+                    f(&p["position"]["y"]),
+                    f(&p["position"]["z"])
+                ],
+                kf.pose.t
+            );
+            assert_eq!(f(&p["orientation"]["w"]), kf.pose.q[3]);
+            let data = b64_decode(v["data"].as_str().unwrap());
+            if kf.status == KeyframeStatus::Removed {
+                assert!(data.is_empty());
+                n_removed += 1;
+            } else {
+                // The keyframe's points, coloured by its frame at the tracker's resolution.
+                let frame = frames
+                    .iter()
+                    .find(|r| r.msg.meta.frame == km.meta.frame)
+                    .unwrap();
+                let Payload::Frame(fr) = &frame.msg.payload else {
+                    panic!("not a frame")
+                };
+                let (_, _, colours) = hislam_actors::view::coarse_colours(&fr.image);
+                let want = hislam_actors::view::keyframe_points(kf, Some(&colours));
+                assert!(!want.xyz.is_empty() && want.rgb.len() == want.xyz.len());
+                assert_eq!(v["point_stride"], 16);
+                let mut expect = Vec::new();
+                for (x, c) in want.xyz.iter().zip(&want.rgb) {
+                    for k in x {
+                        expect.extend_from_slice(&k.to_le_bytes());
+                    }
+                    expect.extend_from_slice(&[c[0], c[1], c[2], 255]);
+                }
+                assert!(
+                    data == expect,
+                    "cloud {n_pc} differs from the keyframe's points"
+                );
+            }
+            n_pc += 1;
+        }
+    }
+    assert_eq!((n_tf, n_pc), (poses.len(), keyframes.len()));
+    assert!(
+        n_removed < n_pc && n_tf == 150,
+        "{n_tf} poses, {n_pc} clouds"
+    );
+    // Replay ignores the mirrors.
+    let o = hislam(&["replay", "--verify", "r.mcap"], &d);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}\n{err}");
+    assert!(out.contains("0 divergences ("), "{out}");
+    if let Some(out) = foxglove_python_check(&d.join("r.mcap")) {
+        assert!(
+            out.contains(&format!(
+                "ok: 150 CompressedImage, 0 RawImage, {n_tf} FrameTransform, {n_pc} PointCloud"
+            )),
+            "{out}"
+        );
+        assert!(
+            !out.contains(" 0 keyframe poses on the trajectory"),
+            "{out}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&d);
 }
 
 #[test]

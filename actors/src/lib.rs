@@ -17,6 +17,8 @@ pub mod testing;
 pub(crate) mod testutil;
 // Tracking front end: motion filter, frontend (factor graph + BA), trajectory filler.
 pub mod tracking;
+// Viewer geometry (keyframe point clouds) for the recorder's Foxglove mirrors and viewer sinks.
+pub mod view;
 
 /// A registry holding every actor type of this crate.
 pub fn registry() -> Registry {

@@ -12,9 +12,12 @@
 //!   `{"port":..,"topic":..,"seq":..}`: the order in which the actor consumed its inputs;
 //! - optional snapshot channels `/hislam/snapshots/<actor>` (postcard [`crate::exec::SlotState`],
 //!   publish time = the global counter after the call it follows), added at the first snapshot;
-//! - optional Foxglove mirror channels `/foxglove/actor.port` (`foxglove.CompressedImage` of
-//!   encoded frames, `foxglove.RawImage` of decoded ones, JSON), for viewers only: [`read`]
-//!   skips them;
+//! - optional Foxglove mirror channels `/foxglove/actor.port` (JSON with the `foxglove.*` JSON
+//!   schemas), for viewers only: [`read`] skips them. `foxglove.CompressedImage` of encoded
+//!   frames, `foxglove.RawImage` of decoded ones, `foxglove.FrameTransform` (`world` ->
+//!   `camera`) of every connected `Pose` port, and `foxglove.PointCloud` of every connected
+//!   `Keyframe` port when the recorder has a [`ViewGeometry`] (the runtime knows no maths: the
+//!   points come from that hook, which the binary takes from the actors crate);
 //! - a metadata record `hislam.end` when the run finished (`failure` set if it failed).
 //!
 //! Events come from the actor threads through a bounded queue (back-pressure, never a drop);
@@ -44,7 +47,7 @@ pub const INPUTS_PREFIX: &str = "/hislam/inputs/";
 /// Topic prefix of the per-actor snapshot channels (`/hislam/snapshots/frontend`), written when
 /// the run records snapshots (`hislam run --snapshot-every N`).
 pub const SNAPSHOTS_PREFIX: &str = "/hislam/snapshots/";
-/// Topic prefix of the Foxglove image mirror channels (`/foxglove/source.frames`).
+/// Topic prefix of the Foxglove mirror channels (`/foxglove/source.frames`).
 pub const FOXGLOVE_PREFIX: &str = "/foxglove/";
 
 /// Errors of recording and reading recordings.
@@ -105,8 +108,12 @@ pub struct RecordOptions {
     /// Events the recorder queue holds before emitting actors wait (back-pressure; nothing is
     /// ever dropped).
     pub queue: usize,
-    /// Foxglove mirror channels of the camera frames, see [`FoxgloveImages`].
+    /// Foxglove mirror channels of the camera frames, see [`FoxgloveImages`]; unless `Off`, also
+    /// the pose and keyframe mirrors (`foxglove.FrameTransform`, `foxglove.PointCloud`).
     pub foxglove: FoxgloveImages,
+    /// Makes the hook that computes the keyframes' points for their `foxglove.PointCloud`
+    /// mirrors; `None`: no point-cloud mirrors.
+    pub view: Option<fn() -> Box<dyn ViewGeometry>>,
     /// Record each actor's state every this many steps (sources: polls), so that replay can
     /// start mid-recording ([`crate::replay::verify_from`]); 0 = no snapshots.
     pub snapshot_every: u64,
@@ -152,9 +159,33 @@ impl Default for RecordOptions {
             flush_bytes: 4 << 20,
             queue: 4096,
             foxglove: FoxgloveImages::Compressed,
+            view: None,
             snapshot_every: 0,
         }
     }
+}
+
+/// Points of one `foxglove.PointCloud` mirror message, computed by a [`ViewGeometry`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct ViewPoints {
+    /// Pose of the points' frame in the world (`T_wc`: for a keyframe, its camera-to-world pose).
+    pub pose: hislam_msgs::Pose,
+    /// Points in that frame (a camera frame: x right, y down, z forward), world units.
+    pub xyz: Vec<[f32; 3]>,
+    /// One RGB colour per point, or empty when no colour is known.
+    pub rgb: Vec<[u8; 3]>,
+}
+
+/// The geometry behind the recorder's point-cloud mirrors. The runtime knows no maths: the
+/// binary passes an implementation built from the actors' helpers
+/// (`hislam_actors::view::KeyframeClouds`). It runs on the recorder thread.
+pub trait ViewGeometry: Send {
+    /// Sees every recorded message in recording order (before its own mirror is made), to keep
+    /// what later mirrors need (the colours of frames).
+    fn observe(&mut self, msg: &Message);
+    /// The points of a `Keyframe` message (none for a removed keyframe); `None`: no mirror
+    /// message for it.
+    fn keyframe_points(&mut self, msg: &Message) -> Option<ViewPoints>;
 }
 
 /// What the run metadata record holds.
@@ -302,17 +333,42 @@ impl Recorder {
                 in_ch.push(Some(c));
             }
         }
-        // Foxglove mirrors of the camera frames.
+        // Foxglove mirrors of the camera frames, poses and keyframes.
         let mut mirror: Vec<Vec<Option<(u16, MirrorKind)>>> = Vec::new();
         let mut fox_schemas: BTreeMap<&'static str, u16> = BTreeMap::new();
+        let connected = |ai: usize, pi: usize| graph.edges.iter().any(|e| e.from == (ai, pi));
+        // The camera pose's child frame: `camera`, or the topic when several ports carry poses.
+        let pose_ports = graph
+            .actors
+            .iter()
+            .enumerate()
+            .flat_map(|(ai, a)| {
+                a.factory
+                    .outputs
+                    .iter()
+                    .enumerate()
+                    .filter(move |(pi, p)| p.msg == MsgType::Pose && connected(ai, *pi))
+            })
+            .count();
         for (ai, a) in graph.actors.iter().enumerate() {
             let mut m = Vec::new();
             for (pi, p) in a.factory.outputs.iter().enumerate() {
+                let on = opts.foxglove != FoxgloveImages::Off;
                 let kind = match (p.msg, opts.foxglove) {
                     (MsgType::EncodedFrame, FoxgloveImages::Compressed | FoxgloveImages::All) => {
                         Some(MirrorKind::Compressed)
                     }
                     (MsgType::Frame, FoxgloveImages::All) => Some(MirrorKind::Raw),
+                    (MsgType::Pose, _) if on && connected(ai, pi) => {
+                        Some(MirrorKind::Transform(if pose_ports == 1 {
+                            "camera".into()
+                        } else {
+                            graph.topic(ai, pi)
+                        }))
+                    }
+                    (MsgType::Keyframe, _) if on && opts.view.is_some() && connected(ai, pi) => {
+                        Some(MirrorKind::Points)
+                    }
                     _ => None,
                 };
                 let Some(kind) = kind else {
@@ -373,7 +429,8 @@ impl Recorder {
                     topics,
                     ids,
                 };
-                writer_loop(w, &p, rx, end_rx, chans, opts)
+                let view = opts.view.map(|make| make());
+                writer_loop(w, &p, rx, end_rx, chans, view, opts)
             })
             .map_err(|e| RecordError::Io {
                 path: path.to_path_buf(),
@@ -424,13 +481,22 @@ struct Chans {
 }
 
 /// What a Foxglove mirror channel carries.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq, Eq)]
 enum MirrorKind {
     /// `foxglove.CompressedImage` of an `EncodedFrame`.
     Compressed,
     /// `foxglove.RawImage` (`rgb8`) of a `Frame`.
     Raw,
+    /// `foxglove.FrameTransform` of a `Pose` (`T_wc`): parent `world`, this child frame.
+    Transform(String),
+    /// `foxglove.PointCloud` of a `Keyframe` (points from the [`ViewGeometry`]), in `world`.
+    Points,
 }
+
+/// The JSON Schema of a `foxglove.Vector3` (`position`, `translation`).
+const FOX_VEC3: &str = r#"{"type":"object","title":"foxglove.Vector3","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"}}}"#;
+/// The JSON Schema of a `foxglove.Quaternion`.
+const FOX_QUAT: &str = r#"{"type":"object","title":"foxglove.Quaternion","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"},"w":{"type":"number"}}}"#;
 
 /// JSON Schema of the `timestamp` field of Foxglove messages.
 const FOX_TIME: &str = r#""timestamp":{"type":"object","title":"time","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}}"#;
@@ -438,7 +504,7 @@ const FOX_TIME: &str = r#""timestamp":{"type":"object","title":"time","propertie
 impl MirrorKind {
     /// Schema name and JSON Schema text (the fields of Foxglove's published schemas that the
     /// mirrors fill; `bytes` fields are base64 strings, as Foxglove's JSON encoding wants).
-    fn schema(self) -> (&'static str, String) {
+    fn schema(&self) -> (&'static str, String) {
         match self {
             MirrorKind::Compressed => (
                 "foxglove.CompressedImage",
@@ -452,13 +518,25 @@ impl MirrorKind {
                     r#"{{"title":"foxglove.RawImage","type":"object","properties":{{{FOX_TIME},"frame_id":{{"type":"string"}},"width":{{"type":"integer","minimum":0}},"height":{{"type":"integer","minimum":0}},"encoding":{{"type":"string"}},"step":{{"type":"integer","minimum":0}},"data":{{"type":"string","contentEncoding":"base64"}}}}}}"#
                 ),
             ),
+            MirrorKind::Transform(_) => (
+                "foxglove.FrameTransform",
+                format!(
+                    r#"{{"title":"foxglove.FrameTransform","type":"object","properties":{{{FOX_TIME},"parent_frame_id":{{"type":"string"}},"child_frame_id":{{"type":"string"}},"translation":{FOX_VEC3},"rotation":{FOX_QUAT}}}}}"#
+                ),
+            ),
+            MirrorKind::Points => (
+                "foxglove.PointCloud",
+                format!(
+                    r#"{{"title":"foxglove.PointCloud","type":"object","properties":{{{FOX_TIME},"frame_id":{{"type":"string"}},"pose":{{"type":"object","title":"foxglove.Pose","properties":{{"position":{FOX_VEC3},"orientation":{FOX_QUAT}}}}},"point_stride":{{"type":"integer","minimum":0}},"fields":{{"type":"array","items":{{"type":"object","title":"foxglove.PackedElementField","properties":{{"name":{{"type":"string"}},"offset":{{"type":"integer","minimum":0}},"type":{{"type":"integer","description":"foxglove.NumericType: 1 UINT8, 7 FLOAT32"}}}}}}}},"data":{{"type":"string","contentEncoding":"base64"}}}}}}"#
+                ),
+            ),
         }
     }
 }
 
 /// Appends the JSON text of a Foxglove mirror message of `msg` to `out` (cleared first); false
 /// when the payload is not the kind's image type.
-fn mirror_json(kind: MirrorKind, frame_id: &str, msg: &Message, out: &mut String) -> bool {
+fn mirror_json(kind: &MirrorKind, frame_id: &str, msg: &Message, out: &mut String) -> bool {
     use std::fmt::Write;
     out.clear();
     let ns = msg.meta.stamp_ns.max(0);
@@ -489,8 +567,67 @@ fn mirror_json(kind: MirrorKind, frame_id: &str, msg: &Message, out: &mut String
             out.push_str("\"}");
             true
         }
+        (MirrorKind::Transform(child), hislam_msgs::Payload::Pose(p)) => {
+            let (t, q) = (p.pose.t, p.pose.q);
+            if !t.iter().chain(&q).all(|x| x.is_finite()) {
+                return false;
+            }
+            let _ = write!(
+                out,
+                r#"{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"parent_frame_id":"world","child_frame_id":{},"translation":{{"x":{},"y":{},"z":{}}},"rotation":{{"x":{},"y":{},"z":{},"w":{}}}}}"#,
+                json_str(child),
+                t[0],
+                t[1],
+                t[2],
+                q[0],
+                q[1],
+                q[2],
+                q[3]
+            );
+            true
+        }
         _ => false,
     }
+}
+
+/// Appends the JSON text of a `foxglove.PointCloud` of `points` (stamped like `msg`, in frame
+/// `world`) to `out` (cleared first): x, y, z as FLOAT32 and, with colours, red, green, blue,
+/// alpha as UINT8, packed little-endian; false when the pose is not finite. `buf` is scratch.
+fn points_json(msg: &Message, points: &ViewPoints, buf: &mut Vec<u8>, out: &mut String) -> bool {
+    use std::fmt::Write;
+    out.clear();
+    let (t, q) = (points.pose.t, points.pose.q);
+    if !t.iter().chain(&q).all(|x| x.is_finite()) {
+        return false;
+    }
+    let ns = msg.meta.stamp_ns.max(0);
+    let (sec, nsec) = (ns / 1_000_000_000, ns % 1_000_000_000);
+    let colour = !points.rgb.is_empty() && points.rgb.len() == points.xyz.len();
+    let stride = if colour { 16 } else { 12 };
+    let _ = write!(
+        out,
+        r#"{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"frame_id":"world","pose":{{"position":{{"x":{},"y":{},"z":{}}},"orientation":{{"x":{},"y":{},"z":{},"w":{}}}}},"point_stride":{stride},"fields":[{{"name":"x","offset":0,"type":7}},{{"name":"y","offset":4,"type":7}},{{"name":"z","offset":8,"type":7}}"#,
+        t[0], t[1], t[2], q[0], q[1], q[2], q[3]
+    );
+    if colour {
+        for (k, c) in ["red", "green", "blue", "alpha"].iter().enumerate() {
+            let _ = write!(out, r#",{{"name":"{c}","offset":{},"type":1}}"#, 12 + k);
+        }
+    }
+    out.push_str(r#"],"data":""#);
+    buf.clear();
+    for (i, p) in points.xyz.iter().enumerate() {
+        for x in p {
+            buf.extend_from_slice(&x.to_le_bytes());
+        }
+        if colour {
+            buf.extend_from_slice(&points.rgb[i]);
+            buf.push(255);
+        }
+    }
+    base64_into(buf, out);
+    out.push_str("\"}");
+    true
 }
 
 fn json_str(s: &str) -> String {
@@ -549,6 +686,7 @@ fn writer_loop(
     rx: Receiver<Event>,
     end_rx: Receiver<Option<String>>,
     chans: Chans,
+    mut view: Option<Box<dyn ViewGeometry>>,
     opts: RecordOptions,
 ) -> Result<RecordStats, RecordError> {
     let mut stats = RecordStats::default();
@@ -557,6 +695,7 @@ fn writer_loop(
     // Reused buffers: one allocation for the whole run, not one per message.
     let mut buf: Vec<u8> = Vec::new();
     let mut text = String::new();
+    let mut scratch: Vec<u8> = Vec::new();
     // Snapshot channels, added at each actor's first snapshot.
     let mut snap_schema: Option<u16> = None;
     let mut snap_ch: BTreeMap<usize, u16> = BTreeMap::new();
@@ -590,9 +729,22 @@ fn writer_loop(
                     .map_err(|e| mcap_err(path, e))?;
                 bytes_since += buf.len();
                 stats.bytes += buf.len() as u64;
-                if let Some((ch, kind)) = chans.mirror[actor][port]
-                    && mirror_json(kind, &chans.topics[actor][port], &msg, &mut text)
-                {
+                if let Some(v) = view.as_mut() {
+                    v.observe(&msg);
+                }
+                let written = match &chans.mirror[actor][port] {
+                    Some((ch, MirrorKind::Points)) => view
+                        .as_mut()
+                        .and_then(|v| v.keyframe_points(&msg))
+                        .filter(|pts| points_json(&msg, pts, &mut scratch, &mut text))
+                        .map(|_| *ch),
+                    Some((ch, kind)) => {
+                        mirror_json(kind, &chans.topics[actor][port], &msg, &mut text)
+                            .then_some(*ch)
+                    }
+                    None => None,
+                };
+                if let Some(ch) = written {
                     let header = mcap::records::MessageHeader {
                         channel_id: ch,
                         ..header

@@ -1,4 +1,5 @@
-//! Geometry kernels: SE(3)/Sim(3) Lie groups, Umeyama alignment, trajectory error.
+//! Geometry kernels: SE(3)/Sim(3) Lie groups, Umeyama alignment, trajectory error,
+//! back-projection of inverse-depth grids.
 //!
 //! Conventions (spec §0):
 //! * Tangent vectors are ordered translation first, rotation second: `ξ = (τ, φ)` for SE(3) and
@@ -12,6 +13,7 @@
 
 pub mod ate;
 pub mod epipolar;
+pub mod points;
 pub mod se3;
 pub mod sim3;
 pub mod so3;
@@ -20,6 +22,7 @@ pub mod umeyama;
 
 pub use ate::{Align, AteError, AteReport, EvalError, associate, evaluate, evaluate_tum};
 pub use epipolar::{TwoView, TwoViewModel, TwoViewParams, relative_pose};
+pub use points::backproject_inverse_depth;
 pub use se3::Se3;
 pub use sim3::Sim3;
 pub use tum::{StampedPose, TumError};
