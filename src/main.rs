@@ -99,6 +99,17 @@ enum Cmd {
         /// decoded frame: large).
         #[arg(long, default_value = "compressed")]
         foxglove: String,
+        /// Log the run to rerun into this .rrd file (build with `--features rerun`): camera poses
+        /// and images, keyframe point clouds, trajectory, map, scalars (docs/viewing.md).
+        #[arg(long)]
+        rrd: Option<PathBuf>,
+        /// Stream the run to a running rerun viewer (build with `--features rerun`); without one
+        /// listening, the run goes on without streaming and says so.
+        #[arg(long)]
+        viewer: bool,
+        /// The viewer's gRPC proxy URL, for --viewer.
+        #[arg(long, default_value = "rerun+http://127.0.0.1:9876/proxy")]
+        viewer_url: String,
         /// Chunk compression of the recording: none (default), lz4 or zstd-N (level N). The
         /// recorder thread's CPU time on the default graph is about 3 % (none), 10 % (lz4) and
         /// 30 % (zstd-1) of the run's wall time on 2 cores, for files of 102 %, 80 % and 72 % of
@@ -225,6 +236,107 @@ fn load_graph(path: &Path, reg: &Registry) -> anyhow::Result<Graph> {
             if e.0.len() == 1 { "" } else { "s" }
         )
     })
+}
+
+/// With `--rrd` or a reachable `--viewer`: the graph plus a `sink.rerun` actor (id `rerun`)
+/// fed, for each of its inputs, by the last port of that message type that the graph consumes
+/// (so `pre.frames`, `filler.poses`, `map.keyframes`, `source.gt`, `map.map`, `ba.replies` in
+/// the default graph). A viewer URL where nothing listens is dropped with a note.
+fn with_rerun_sink(
+    g: Graph,
+    reg: &Registry,
+    rrd: Option<PathBuf>,
+    viewer: Option<String>,
+    quiet: bool,
+) -> anyhow::Result<Graph> {
+    if rrd.is_none() && viewer.is_none() {
+        return Ok(g);
+    }
+    let Some(factory) = reg.get("sink.rerun") else {
+        bail!(
+            "--rrd and --viewer need a hislam built with the rerun feature \
+             (cargo build --release --features rerun)"
+        );
+    };
+    let viewer = viewer.filter(|url| match viewer_reachable(url) {
+        Ok(()) => true,
+        Err(e) => {
+            eprintln!(
+                "note: no rerun viewer at {url} ({e}); the run goes on without streaming \
+                 (start a viewer with `rerun`, from `pip install rerun-sdk==0.36.3`)"
+            );
+            false
+        }
+    });
+    if rrd.is_none() && viewer.is_none() {
+        return Ok(g);
+    }
+    let id = (0..)
+        .map(|k| {
+            if k == 0 {
+                "rerun".to_string()
+            } else {
+                format!("rerun{k}")
+            }
+        })
+        .find(|id| g.actor_index(id).is_none())
+        .unwrap_or_default();
+    let mut params = Vec::new();
+    if let Some(p) = rrd {
+        let p = std::path::absolute(&p).with_context(|| format!("--rrd {}", p.display()))?;
+        params.push(format!(
+            "rrd = {}",
+            toml::Value::from(p.display().to_string())
+        ));
+    }
+    if let Some(u) = viewer {
+        params.push(format!("viewer = {}", toml::Value::from(u)));
+    }
+    let mut text = g.text.clone();
+    text.push_str(&format!(
+        "\n# Added by `hislam run --rrd/--viewer`.\n[[actor]]\nid = \"{id}\"\ntype = \"sink.rerun\"\nparams = {{ {} }}\n",
+        params.join(", ")
+    ));
+    for input in factory.inputs {
+        let from = g
+            .actors
+            .iter()
+            .enumerate()
+            .flat_map(|(ai, a)| (0..a.factory.outputs.len()).map(move |pi| (ai, pi)))
+            .filter(|&(ai, pi)| {
+                g.actors[ai].factory.outputs[pi].msg == input.msg
+                    && g.edges.iter().any(|e| e.from == (ai, pi))
+            })
+            .last();
+        if let Some((ai, pi)) = from {
+            text.push_str(&format!(
+                "[[edge]]\nfrom = \"{}\"\nto = \"{id}.{}\"\nqueue = 1024\n",
+                g.topic(ai, pi),
+                input.name
+            ));
+            if !quiet {
+                eprintln!("rerun: {} <- {}", input.name, g.topic(ai, pi));
+            }
+        }
+    }
+    graph::load_str(&g.file, &g.dir, &text, reg).map_err(|e| {
+        eprintln!("{e}");
+        anyhow!("{}: the graph with the rerun sink does not check", g.file)
+    })
+}
+
+/// Whether something listens at the host and port of a `rerun+http://HOST:PORT/...` URL.
+fn viewer_reachable(url: &str) -> anyhow::Result<()> {
+    use std::net::ToSocketAddrs;
+    let rest = url.split_once("://").map(|(_, r)| r).unwrap_or(url);
+    let host_port = rest.split('/').next().unwrap_or(rest);
+    let addr = host_port
+        .to_socket_addrs()
+        .with_context(|| format!("cannot resolve `{host_port}`"))?
+        .next()
+        .ok_or_else(|| anyhow!("no address for `{host_port}`"))?;
+    std::net::TcpStream::connect_timeout(&addr, std::time::Duration::from_millis(500))?;
+    Ok(())
 }
 
 fn is_mcap(p: &Path) -> bool {
@@ -381,6 +493,9 @@ fn real_main() -> anyhow::Result<()> {
         Cmd::Run {
             graph,
             record,
+            rrd,
+            viewer,
+            viewer_url,
             foxglove,
             compression,
             snapshot_every,
@@ -396,6 +511,7 @@ fn real_main() -> anyhow::Result<()> {
                 );
             }
             let g = load_graph(&graph, &reg)?;
+            let g = with_rerun_sink(g, &reg, rrd, viewer.then_some(viewer_url), quiet)?;
             let seed = seed.unwrap_or(g.seed);
             let rec_opts = record_setting(
                 &compression,

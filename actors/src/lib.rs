@@ -19,6 +19,9 @@ pub(crate) mod testutil;
 pub mod tracking;
 // Viewer geometry (keyframe point clouds) for the recorder's Foxglove mirrors and viewer sinks.
 pub mod view;
+// The rerun viewer sink (cargo feature `rerun`).
+#[cfg(feature = "rerun")]
+pub mod rerun_sink;
 
 /// A registry holding every actor type of this crate.
 pub fn registry() -> Registry {
@@ -36,6 +39,8 @@ pub fn register(registry: &mut Registry) {
     registry.register(preprocess::FACTORY);
     registry.register(sinks::TRAJECTORY_TUM);
     registry.register(keyframe_sink::FACTORY);
+    #[cfg(feature = "rerun")]
+    registry.register(rerun_sink::FACTORY);
     testing::register(registry);
     // Tracking front end.
     tracking::register(registry);
