@@ -878,6 +878,7 @@ fn foxglove_image_channels_are_readable_and_ignored_by_replay() {
             .values()
             .all(|c| !c.topic.starts_with("/foxglove/"))
     );
+    let _ = std::fs::remove_dir_all(&d);
 }
 
 /// `tools/check_foxglove.py` on `path` with the Python of `HISLAM_FOXGLOVE_CHECK_PYTHON` (a venv
