@@ -303,11 +303,10 @@ fn with_rerun_sink(
             .iter()
             .enumerate()
             .flat_map(|(ai, a)| (0..a.factory.outputs.len()).map(move |pi| (ai, pi)))
-            .filter(|&(ai, pi)| {
+            .rfind(|&(ai, pi)| {
                 g.actors[ai].factory.outputs[pi].msg == input.msg
                     && g.edges.iter().any(|e| e.from == (ai, pi))
-            })
-            .last();
+            });
         if let Some((ai, pi)) = from {
             text.push_str(&format!(
                 "[[edge]]\nfrom = \"{}\"\nto = \"{id}.{}\"\nqueue = 1024\n",
