@@ -626,7 +626,19 @@ fn real_main() -> anyhow::Result<()> {
             }
             if verify {
                 let t0 = Instant::now();
-                let rep = replay::verify_from(&g, &rec, &build, actor.as_deref(), from_frame)?;
+                // Actors of another program (`host = "..."`) are started again in it.
+                let host = match g.actors.iter().any(|a| a.host.is_some()) {
+                    true => Some(remote_host()?),
+                    false => None,
+                };
+                let rep = replay::verify_with(
+                    &g,
+                    &rec,
+                    &build,
+                    actor.as_deref(),
+                    from_frame,
+                    host.as_ref().map(|h| h as &dyn hislam_runtime::RemoteHost),
+                )?;
                 for s in &rep.skipped {
                     println!("skipped {s}");
                 }

@@ -337,6 +337,7 @@ fn bench_iceoryx(
             actor_id: "echo",
             type_name: f.type_name,
             process: "bench",
+            host: None,
             params: &params,
             factory: &f,
             seed: 0,

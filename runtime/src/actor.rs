@@ -375,6 +375,9 @@ pub struct RemoteSpawn<'a> {
     pub type_name: &'a str,
     /// The process name from `graph.toml`; actors with the same name share one OS process.
     pub process: &'a str,
+    /// The program to start for that process when it is not running yet (`host = "..."` in
+    /// `graph.toml`, resolved against the graph directory); `None`: the remote host's default.
+    pub host: Option<&'a std::path::Path>,
     /// The actor's params table, as written in `graph.toml`.
     pub params: &'a toml::Table,
     /// The factory of the type in this binary (for its port declarations).

@@ -284,16 +284,7 @@ pub fn instantiate(
                         a.id
                     )));
                 };
-                host.spawn(&RemoteSpawn {
-                    actor_id: &a.id,
-                    type_name: &a.type_name,
-                    process: p,
-                    params: &a.params,
-                    factory: &a.factory,
-                    seed,
-                    build,
-                })
-                .map_err(|e| {
+                spawn_remote(a, p, seed, build, host).map_err(|e| {
                     RunError::Build(format!(
                         "actor `{}`: cannot start it in process `{p}`: {e}",
                         a.id
@@ -304,6 +295,35 @@ pub fn instantiate(
         out.push(actor);
     }
     Ok(out)
+}
+
+/// Builds actor `a`, placed in process `p`, through `host`; a `host = "..."` program is resolved
+/// against the graph directory (`./` keeps a bare name from a `PATH` search).
+pub(crate) fn spawn_remote(
+    a: &crate::graph::ActorSpec,
+    p: &str,
+    seed: u64,
+    build: &BuildCtx,
+    host: &dyn RemoteHost,
+) -> Result<Box<dyn Actor>, crate::ActorError> {
+    let exe = a.host.as_deref().map(|h| {
+        let dir = &build.graph_dir;
+        if dir.as_os_str().is_empty() {
+            std::path::Path::new(".").join(h)
+        } else {
+            dir.join(h)
+        }
+    });
+    host.spawn(&RemoteSpawn {
+        actor_id: &a.id,
+        type_name: &a.type_name,
+        process: p,
+        host: exe.as_deref(),
+        params: &a.params,
+        factory: &a.factory,
+        seed,
+        build,
+    })
 }
 
 /// One actor with what the executor keeps for it.

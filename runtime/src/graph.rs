@@ -71,6 +71,10 @@ pub struct ActorSpec {
     pub type_name: String,
     /// `Some(name)`: built in the named separate process through a `RemoteHost`.
     pub process: Option<String>,
+    /// The program that hosts that process (`host = "..."`, as written: relative to the graph
+    /// file's directory); `None`: the runner's own host program (`hislam actor-host`). Every
+    /// actor of one process names the same host (checked).
+    pub host: Option<String>,
     pub params: toml::Table,
     pub factory: ActorFactory,
     /// Byte span of the `[[actor]]` entry, for diagnostics raised later (build errors).
@@ -513,6 +517,39 @@ pub fn load_str(
         }
     }
 
+    // One host program per process: the process is started once, by its first actor.
+    let mut hosts: BTreeMap<&str, (&str, Option<&str>, usize)> = BTreeMap::new();
+    for spec in raw_actors.iter().filter_map(|r| r.spec.as_ref()) {
+        let Some(p) = spec.process.as_deref() else {
+            continue;
+        };
+        let h = spec.host.as_deref();
+        match hosts.get(p) {
+            None => {
+                hosts.insert(p, (spec.id.as_str(), h, spec.span.start));
+            }
+            Some(&(first, fh, at)) if fh != h => {
+                let (l, c) = line_col(text, at);
+                let name = |h: Option<&str>| {
+                    h.map_or("the runner's own host program".to_string(), |h| {
+                        format!("`{h}`")
+                    })
+                };
+                ck.err(
+                    spec.span.start,
+                    format!(
+                        "actor `{}`: process `{p}` is hosted by {} (actor `{first}` at {l}:{c}), \
+                         this actor names {}: every actor of a process names the same `host`",
+                        spec.id,
+                        name(fh),
+                        name(h)
+                    ),
+                );
+            }
+            Some(_) => {}
+        }
+    }
+
     if !ck.diags.is_empty() {
         // By position; problems at the same position keep the order of the checks.
         ck.diags.sort_by_key(|d| (d.line, d.col));
@@ -549,6 +586,7 @@ fn parse_actor(
     };
     let mut type_name: Option<String> = None;
     let mut process: Option<String> = None;
+    let mut host: Option<(String, Span)> = None;
     let mut param_spans = BTreeMap::new();
     let mut params_span: Option<Span> = None;
     for (key, kspan, v) in entries(t) {
@@ -587,6 +625,15 @@ fn parse_actor(
                     "`process` must be a string of lower-case letters, digits and `_`".into(),
                 ),
             },
+            "host" => match value_str(v) {
+                Some(s) if !s.trim().is_empty() => host = Some((s.to_string(), v.span())),
+                _ => ck.err(
+                    v.span().start,
+                    "`host` must be a non-empty string: the path of the program hosting the \
+                     actor's process, relative to the graph file"
+                        .into(),
+                ),
+            },
             "params" => match v.get_ref().as_table() {
                 Some(pt) => {
                     params_span = Some(v.span());
@@ -599,8 +646,8 @@ fn parse_actor(
             other => ck.err(
                 kspan.start,
                 format!(
-                    "unknown key `{other}` in [[actor]]{} (expected id, type, process, params)",
-                    suggest(other, ["id", "type", "process", "params"].into_iter())
+                    "unknown key `{other}` in [[actor]]{} (expected id, type, process, host, params)",
+                    suggest(other, ["id", "type", "process", "host", "params"].into_iter())
                 ),
             ),
         }
@@ -610,6 +657,12 @@ fn parse_actor(
     }
     if type_name.is_none() && !t.iter().any(|(k, _)| k.get_ref() == "type") {
         ck.err(span.start, "[[actor]] without `type`".into());
+    }
+    if let (Some((_, hs)), None) = (&host, &process) {
+        ck.err(
+            hs.start,
+            "`host` needs `process`: the host program runs the actor's separate process".into(),
+        );
     }
     if let Some(f) = out.factory {
         let id = out.id.as_ref().map(|x| x.0.as_str()).unwrap_or("?");
@@ -627,6 +680,7 @@ fn parse_actor(
             id: id.clone(),
             type_name: tn,
             process,
+            host: host.map(|h| h.0),
             params,
             factory: f,
             span: span.clone(),
@@ -970,5 +1024,49 @@ mod tests {
             " (did you mean `test.counter`?)"
         );
         assert_eq!(suggest("colour", ["actor", "edge"].into_iter()), "");
+    }
+
+    #[test]
+    fn host_needs_a_process_and_one_program_per_process() {
+        let mut reg = Registry::new();
+        reg.register(ActorFactory {
+            type_name: "t.src",
+            doc: "",
+            inputs: &[],
+            outputs: &[],
+            params_schema: || schemars::json_schema!({"type": "object"}),
+            build: |_, _| Err(ParamError::new(None, "not built in this test")),
+        });
+        let graph = |actors: &[&str]| {
+            let mut t = String::from("version = 1\n");
+            for (i, a) in actors.iter().enumerate() {
+                t.push_str(&format!(
+                    "[[actor]]\nid = \"a{i}\"\ntype = \"t.src\"\n{a}\n"
+                ));
+            }
+            load_str("g.toml", Path::new(""), &t, &reg)
+        };
+        let g = graph(&[
+            "process = \"p\"\nhost = \"x.py\"",
+            "process = \"p\"\nhost = \"x.py\"",
+        ])
+        .expect("consistent hosts");
+        assert_eq!(g.actors[1].host.as_deref(), Some("x.py"));
+        assert_eq!(
+            graph(&["process = \"p\""]).expect("no host").actors[0].host,
+            None
+        );
+        let e = graph(&["host = \"x.py\""]).expect_err("host without process");
+        assert!(e.to_string().contains("`host` needs `process`"), "{e}");
+        let e =
+            graph(&["process = \"p\"\nhost = \"x.py\"", "process = \"p\""]).expect_err("two hosts");
+        let msg = e.to_string();
+        assert!(
+            msg.contains("actor `a1`: process `p` is hosted by `x.py` (actor `a0` at ")
+                && msg.contains("the runner's own host program"),
+            "{msg}"
+        );
+        let e = graph(&["process = \"p\"\nhost = \"\""]).expect_err("empty host");
+        assert!(e.to_string().contains("non-empty string"), "{e}");
     }
 }

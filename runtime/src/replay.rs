@@ -246,6 +246,22 @@ pub fn verify_from(
     only: Option<&str>,
     from: Option<u64>,
 ) -> Result<VerifyReport, ReplayError> {
+    verify_with(graph, rec, build, only, from, None)
+}
+
+/// [`verify_from`], with the actors that another program implements (`host = "..."` in the
+/// graph: e.g. a `prior.external` in Python) started again in that program through `remote`,
+/// so that their outputs are verified too. Every other actor is rebuilt in this process, as is
+/// every actor without `remote` (those of another program are then skipped: this binary cannot
+/// build them).
+pub fn verify_with(
+    graph: &Graph,
+    rec: &Recording,
+    build: &BuildCtx,
+    only: Option<&str>,
+    from: Option<u64>,
+    remote: Option<&dyn crate::RemoteHost>,
+) -> Result<VerifyReport, ReplayError> {
     if from.is_some() && rec.snapshots.is_empty() {
         return Err(ReplayError::Source(
             "the recording holds no snapshots (record the run with `--snapshot-every N`)".into(),
@@ -295,16 +311,32 @@ pub fn verify_from(
             ));
             continue;
         }
-        let actor = match (spec.factory.build)(&spec.params, build) {
-            Ok(a) => a,
-            Err(e) => {
-                report.skipped.push(format!(
-                    "{}: cannot rebuild it here: {}",
-                    spec.id,
-                    graph.param_diagnostic(ai, &e)
-                ));
+        let external = match (&spec.process, &spec.host, remote) {
+            (Some(p), Some(_), Some(host)) => Some(
+                crate::exec::spawn_remote(spec, p, seed, build, host)
+                    .map_err(|e| format!("cannot start it in process `{p}`: {e}")),
+            ),
+            _ => None,
+        };
+        let actor = match external {
+            Some(Ok(a)) => a,
+            Some(Err(e)) => {
+                report
+                    .skipped
+                    .push(format!("{}: cannot rebuild it here: {e}", spec.id));
                 continue;
             }
+            None => match (spec.factory.build)(&spec.params, build) {
+                Ok(a) => a,
+                Err(e) => {
+                    report.skipped.push(format!(
+                        "{}: cannot rebuild it here: {}",
+                        spec.id,
+                        graph.param_diagnostic(ai, &e)
+                    ));
+                    continue;
+                }
+            },
         };
         let mut slot = Slot::new(graph, ai, actor, seed);
         let nports = spec.factory.outputs.len();

@@ -65,6 +65,7 @@ pub fn graph_schema(registry: &Registry) -> Value {
                         "id": {"type": "string", "pattern": "^[a-z0-9_]+$", "description": "Unique actor id."},
                         "type": {"enum": types, "description": "A registered actor type."},
                         "process": {"type": "string", "pattern": "^[a-z0-9_]+$", "description": "Separate OS process to run the actor in; absent: the main process."},
+                        "host": {"type": "string", "minLength": 1, "description": "Program hosting the actor's process (needs `process`; relative to the graph file; the same for every actor of that process); absent: `hislam actor-host`. docs/wire-protocol.md."},
                         "params": {"type": "object", "description": "Parameters of the actor type."}
                     },
                     "allOf": cases

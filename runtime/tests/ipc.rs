@@ -325,6 +325,7 @@ fn spawn(
         actor_id: id,
         type_name: factory.type_name,
         process,
+        host: None,
         params,
         factory,
         seed: 42,

@@ -121,12 +121,20 @@ impl IceoryxHost {
         procs.get(process)?.upgrade().map(|p| p.pid)
     }
 
-    fn process(&self, name: &str, actor: &str) -> Result<Arc<HostProcess>, IpcError> {
+    /// The child hosting process `name`, started on first use with `exe` (`None`: this host's
+    /// `host_exe`); a running child is shared whatever `exe` later spawns name.
+    fn process(
+        &self,
+        name: &str,
+        actor: &str,
+        exe: Option<&Path>,
+    ) -> Result<Arc<HostProcess>, IpcError> {
         let mut procs = self.processes.lock().map_err(|_| IpcError::Poisoned)?;
         if let Some(p) = procs.get(name).and_then(Weak::upgrade) {
             return Ok(p);
         }
-        let p = Arc::new(HostProcess::start(self, name, actor)?);
+        let exe = exe.unwrap_or(&self.host_exe);
+        let p = Arc::new(HostProcess::start(self, exe, name, actor)?);
         procs.insert(name.to_string(), Arc::downgrade(&p));
         Ok(p)
     }
@@ -149,7 +157,7 @@ fn path_str(p: &Path, what: &str) -> Result<String, ActorError> {
 
 impl RemoteHost for IceoryxHost {
     fn spawn(&self, request: &RemoteSpawn) -> Result<Box<dyn Actor>, ActorError> {
-        let process = self.process(request.process, request.actor_id)?;
+        let process = self.process(request.process, request.actor_id, request.host)?;
         let spec = BuildSpec {
             actor_id: request.actor_id.to_string(),
             type_name: request.type_name.to_string(),
@@ -233,7 +241,12 @@ fn describe(status: ExitStatus) -> String {
 
 impl HostProcess {
     /// Starts the child for process `name` (on behalf of actor `actor`, for error messages).
-    fn start(host: &IceoryxHost, name: &str, actor: &str) -> Result<HostProcess, IpcError> {
+    fn start(
+        host: &IceoryxHost,
+        exe: &Path,
+        name: &str,
+        actor: &str,
+    ) -> Result<HostProcess, IpcError> {
         let node = node()?;
         // Remove what crashed or killed runs left behind (their nodes are dead).
         let _ = node.try_cleanup_dead_nodes();
@@ -250,7 +263,7 @@ impl HostProcess {
             service: host.prefix.clone(),
             parent: Some(std::process::id()),
         };
-        let mut cmd = Command::new(&host.host_exe);
+        let mut cmd = Command::new(exe);
         cmd.arg("actor-host")
             .args(args.to_args())
             .env(SPIN_ENV, spin().as_micros().to_string())
@@ -272,7 +285,7 @@ impl HostProcess {
             cmd.env_remove(ARENA_ENV);
         }
         let child = cmd.spawn().map_err(|source| IpcError::Spawn {
-            exe: host.host_exe.clone(),
+            exe: exe.to_path_buf(),
             source,
         })?;
         let mut p = HostProcess {
