@@ -8,6 +8,8 @@
 //!   prior (relative scale, a smooth scale field, noise, holes) for tests and benchmarks of JDSA.
 //! - `prior.files`: depth maps from a folder (float32 `.npy`, 16-bit PNG with a stated scale)
 //!   named by frame index: priors computed offline by any network.
+//! - `prior.external`: a prior served by a program in another process (another language), e.g.
+//!   `examples/prior_external.py` wrapping a numpy function; this binary declares its ports only.
 //!
 //! Any other implementation (another process, another language) only needs the contract in
 //! docs/priors.md and docs/wire-protocol.md.
@@ -15,6 +17,7 @@
 use hislam_msgs::{F32s, ImageF32, PriorKind, PriorReply};
 use hislam_runtime::{ActorFactory, Registry};
 
+pub mod external;
 pub mod files;
 pub mod sensor_depth;
 
@@ -35,6 +38,14 @@ pub fn register(r: &mut Registry) {
         outputs: files::OUTPUTS,
         params_schema: || schemars::schema_for!(files::FilesParams),
         build: files::PriorFiles::build,
+    });
+    r.register(ActorFactory {
+        type_name: "prior.external",
+        doc: "a depth prior served by another program (`process` + `host`, e.g. examples/prior_external.py); params go to that program",
+        inputs: external::INPUTS,
+        outputs: external::OUTPUTS,
+        params_schema: external::params_schema,
+        build: external::build,
     });
 }
 
