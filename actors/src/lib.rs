@@ -8,6 +8,7 @@ pub mod decode;
 pub mod keyframe_sink;
 // Gaussian map: update, optimiser, deformation, PLY and render sinks.
 pub mod map;
+pub mod points_sink;
 pub mod preprocess;
 pub mod prior;
 pub mod sinks;
@@ -41,6 +42,7 @@ pub fn register(registry: &mut Registry) {
     registry.register(keyframe_sink::FACTORY);
     #[cfg(feature = "rerun")]
     registry.register(rerun_sink::FACTORY);
+    registry.register(points_sink::FACTORY);
     testing::register(registry);
     // Tracking front end.
     tracking::register(registry);

@@ -142,6 +142,57 @@ pub struct RendersParams {
     /// The summary metrics file, relative to the run's output directory.
     #[serde(default = "default_metrics")]
     pub metrics: PathBuf,
+    /// Fuse the rendered depth and colour into a TSDF mesh (spec 12.2): `mesh_path` and a JSON
+    /// beside it (same name, `.json`) with the units, parameters and counts.
+    #[serde(default = "default_true")]
+    pub mesh: bool,
+    /// The mesh file, relative to the run's output directory.
+    #[serde(default = "default_mesh_path")]
+    pub mesh_path: PathBuf,
+    /// Voxel edge length, in `mesh_units` (spec 12.2: 0.01 in the reference's demo, 0.006 for
+    /// its Replica evaluation).
+    #[serde(default = "default_mesh_voxel")]
+    pub mesh_voxel: f64,
+    /// Truncation distance in voxels (spec 12.2: 8, Open3D's default).
+    #[serde(default = "default_mesh_trunc")]
+    pub mesh_trunc_voxels: f64,
+    /// Observations a voxel needs to be meshed (spec 12.2: 2 for Replica).
+    #[serde(default = "default_mesh_weight")]
+    pub mesh_min_weight: f64,
+    /// Depths beyond this, in `mesh_units`, are not fused (spec 12.2: 5).
+    #[serde(default = "default_mesh_depth_max")]
+    pub mesh_depth_max: f64,
+    /// `"auto"`: voxel and depth limit in metres when ground truth fixes the scale of the
+    /// trajectory (the Sim3 alignment's metres per unit), in SLAM units otherwise; `"metric"`
+    /// requires ground truth; `"slam"`: always SLAM units (the reference's choice).
+    #[serde(default)]
+    pub mesh_units: MeshUnits,
+}
+
+/// The units of `sink.renders`' mesh parameters.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum MeshUnits {
+    #[default]
+    Auto,
+    Metric,
+    Slam,
+}
+
+fn default_mesh_path() -> PathBuf {
+    PathBuf::from("mesh.ply")
+}
+fn default_mesh_voxel() -> f64 {
+    0.01
+}
+fn default_mesh_trunc() -> f64 {
+    8.0
+}
+fn default_mesh_weight() -> f64 {
+    2.0
+}
+fn default_mesh_depth_max() -> f64 {
+    5.0
 }
 
 fn default_metrics() -> PathBuf {
@@ -186,9 +237,20 @@ pub const RENDERS_FACTORY: ActorFactory = ActorFactory {
         if !(p.depth_scale.is_finite() && p.depth_scale > 0.0) {
             return Err(ParamError::new(Some("depth_scale"), "must be > 0"));
         }
+        for (name, v) in [
+            ("mesh_voxel", p.mesh_voxel),
+            ("mesh_trunc_voxels", p.mesh_trunc_voxels),
+            ("mesh_min_weight", p.mesh_min_weight),
+            ("mesh_depth_max", p.mesh_depth_max),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(ParamError::new(Some(name), "must be > 0"));
+            }
+        }
         Ok(Box::new(RendersSink {
             dir: resolve(ctx, &p.dir),
             metrics_path: resolve(ctx, &p.metrics),
+            mesh_path: resolve(ctx, &p.mesh_path),
             p,
             st: RendersState::default(),
         }))
@@ -212,6 +274,7 @@ struct RendersState {
 pub struct RendersSink {
     dir: PathBuf,
     metrics_path: PathBuf,
+    mesh_path: PathBuf,
     p: RendersParams,
     st: RendersState,
 }
@@ -281,8 +344,15 @@ impl Actor for RendersSink {
         let last = self.st.poses.keys().next_back().copied();
         let (mw, mh) = (m.camera.width as usize, m.camera.height as usize);
         let mut rows = Vec::new();
-        // Metres per SLAM unit: the Sim3 alignment of the trajectory to the ground truth.
-        let scale = self.sim3_scale();
+        // Metres per SLAM unit: the Sim3 alignment of the trajectory to the ground truth (the
+        // depth error is reported only where the dataset has depth).
+        let gt_scale = self.gt_scale();
+        let scale = gt_scale.filter(|_| !self.st.depth.is_empty());
+        let mut fusion = if self.p.mesh {
+            Some(MeshFusion::new(&self.p, gt_scale, &m.camera)?)
+        } else {
+            None
+        };
         let mut depth_errs: Vec<f64> = Vec::new();
         for (&f, pose) in &self.st.poses {
             if !(f % self.p.every == 0 || keyframes.contains(&f) || Some(f) == last) {
@@ -328,13 +398,19 @@ impl Actor for RendersSink {
                 psnr,
                 ssim,
             });
+            let rgb: Vec<u8> = clamped.iter().map(|v| (v * 255.0).round() as u8).collect();
+            let depth: Vec<u16> = out
+                .depth
+                .iter()
+                .map(|d| (*d as f64 * self.p.depth_scale).round().clamp(0.0, 65535.0) as u16)
+                .collect();
+            if let Some(fu) = &mut fusion {
+                // The saved images exactly (8-bit colour, 16-bit depth), as the reference
+                // fuses its saved renders.
+                fu.integrate(&t_cw, &rgb, &depth)
+                    .map_err(|e| ActorError::failed(format!("renders: mesh, frame {f}: {e}")))?;
+            }
             if self.p.images {
-                let rgb: Vec<u8> = clamped.iter().map(|v| (v * 255.0).round() as u8).collect();
-                let depth: Vec<u16> = out
-                    .depth
-                    .iter()
-                    .map(|d| (*d as f64 * self.p.depth_scale).round().clamp(0.0, 65535.0) as u16)
-                    .collect();
                 self.write_png(&format!("{f:06}.png"), |buf| {
                     image::RgbImage::from_raw(mw as u32, mh as u32, rgb)
                         .map(|im| im.write_to(buf, image::ImageFormat::Png))
@@ -344,6 +420,9 @@ impl Actor for RendersSink {
                         .map(|im| im.write_to(buf, image::ImageFormat::Png))
                 })?;
             }
+        }
+        if let Some(fu) = fusion {
+            fu.write(&self.mesh_path, ctx)?;
         }
         let mean = |it: &mut dyn Iterator<Item = f64>| {
             let v: Vec<f64> = it.collect();
@@ -408,6 +487,128 @@ impl Actor for RendersSink {
     }
 }
 
+/// The TSDF fusion of the evaluation renders into `mesh.ply` (spec 12.2).
+struct MeshFusion {
+    vol: hislam_recon::TsdfVolume,
+    camera: hislam_recon::Pinhole,
+    depth_scale: f64,
+    min_weight: f64,
+    /// Metres per world unit when the parameters are metric.
+    metric: Option<f64>,
+    frames: usize,
+    voxel: f64,
+    depth_max: f64,
+    trunc_voxels: f64,
+}
+
+impl MeshFusion {
+    fn new(
+        p: &RendersParams,
+        gt_scale: Option<f64>,
+        cam: &hislam_msgs::Camera,
+    ) -> Result<MeshFusion, ActorError> {
+        let metric = match p.mesh_units {
+            MeshUnits::Slam => None,
+            MeshUnits::Auto => gt_scale,
+            MeshUnits::Metric => Some(gt_scale.ok_or_else(|| {
+                ActorError::failed(
+                    "renders: mesh_units = \"metric\" needs ground truth to fix the scale, and \
+                     this run has none (use \"auto\" or \"slam\")",
+                )
+            })?),
+        };
+        let per_unit = metric.unwrap_or(1.0);
+        let voxel = p.mesh_voxel / per_unit;
+        let params = hislam_recon::TsdfParams {
+            voxel,
+            trunc: p.mesh_trunc_voxels * voxel,
+            depth_max: p.mesh_depth_max / per_unit,
+        };
+        let vol = hislam_recon::TsdfVolume::new(params)
+            .map_err(|e| ActorError::failed(format!("renders: mesh: {e}")))?;
+        Ok(MeshFusion {
+            vol,
+            camera: hislam_recon::Pinhole {
+                width: cam.width,
+                height: cam.height,
+                fx: cam.fx,
+                fy: cam.fy,
+                cx: cam.cx,
+                cy: cam.cy,
+            },
+            depth_scale: p.depth_scale,
+            min_weight: p.mesh_min_weight,
+            metric,
+            frames: 0,
+            voxel: p.mesh_voxel,
+            depth_max: p.mesh_depth_max,
+            trunc_voxels: p.mesh_trunc_voxels,
+        })
+    }
+
+    fn integrate(
+        &mut self,
+        t_cw: &hislam_geom::Se3,
+        rgb: &[u8],
+        depth: &[u16],
+    ) -> Result<(), hislam_recon::ReconError> {
+        let d: Vec<f32> = depth
+            .iter()
+            .map(|&v| (v as f64 / self.depth_scale) as f32)
+            .collect();
+        let c: Vec<f32> = rgb.iter().map(|&v| v as f32 / 255.0).collect();
+        self.vol.integrate(&hislam_recon::DepthView {
+            camera: self.camera,
+            t_cw: *t_cw,
+            depth: &d,
+            color: &c,
+        })?;
+        self.frames += 1;
+        Ok(())
+    }
+
+    /// Writes the mesh and the JSON beside it.
+    fn write(self, path: &std::path::Path, ctx: &mut Ctx) -> Result<(), ActorError> {
+        let mesh = self.vol.extract_mesh(self.min_weight as f32);
+        let bytes = hislam_recon::ply::encode_mesh(&mesh)
+            .map_err(|e| ActorError::failed(format!("{}: {e}", path.display())))?;
+        write_atomic_bytes(path, &bytes)?;
+        let tp = self.vol.params();
+        let units = if self.metric.is_some() { "metres" } else { "slam" };
+        let json = serde_json::json!({
+            "mesh": path.file_name().map(|n| n.to_string_lossy().into_owned()),
+            "frame": "world frame of trajectory.tum (camera-to-world poses, OpenCV camera axes), \
+                      vertex coordinates in its SLAM units",
+            "param_units": units,
+            "metres_per_unit": self.metric,
+            "voxel": self.voxel,
+            "trunc_voxels": self.trunc_voxels,
+            "min_weight": self.min_weight,
+            "depth_max": self.depth_max,
+            "voxel_slam": tp.voxel,
+            "trunc_slam": tp.trunc,
+            "depth_max_slam": tp.depth_max,
+            "depth_scale": self.depth_scale,
+            "frames_fused": self.frames,
+            "blocks": self.vol.blocks(),
+            "vertices": mesh.vertices.len(),
+            "faces": mesh.faces.len(),
+        });
+        let text = serde_json::to_string_pretty(&json)
+            .map_err(|e| ActorError::failed(format!("mesh.json: {e}")))?;
+        write_atomic_bytes(&path.with_extension("json"), (text + "\n").as_bytes())?;
+        ctx.warn(format!(
+            "mesh: {} vertices, {} faces from {} rendered frames (voxel {} {units}, weight >= {})",
+            mesh.vertices.len(),
+            mesh.faces.len(),
+            self.frames,
+            self.voxel,
+            self.min_weight
+        ));
+        Ok(())
+    }
+}
+
 /// Mean `|s z_render - z_gt|` (metres) over the render's pixels where both depths are valid;
 /// `gt` is at the frame's size, sampled at each render pixel's centre (half-pixel-centred
 /// scaling, nearest pixel). `None` without a valid pair.
@@ -440,11 +641,8 @@ fn depth_l1(
 
 impl RendersSink {
     /// Metres per SLAM unit from the Sim3 (Umeyama) alignment of the trajectory's positions to
-    /// the ground truth at the same frames; `None` without ground truth or depth.
-    fn sim3_scale(&self) -> Option<f64> {
-        if self.st.depth.is_empty() {
-            return None;
-        }
+    /// the ground truth at the same frames; `None` without ground truth.
+    fn gt_scale(&self) -> Option<f64> {
         let (mut x, mut y) = (Vec::new(), Vec::new());
         for (f, p) in &self.st.poses {
             if let Some(g) = self.st.gt.get(f) {

@@ -1,0 +1,239 @@
+//! `sink.points`: writes the keyframes' coloured point cloud, `points.ply` (the cloud HI-SLAM2
+//! users open in a point-cloud viewer).
+//!
+//! Inputs: `keyframes: Keyframe` (the stream whose final poses `trajectory.tum` carries: in the
+//! default graph the map's, in the tracking graph the frontend's; later messages for a frame
+//! replace earlier ones, `Removed` withdraws it) and `frames: Frame` (the images the keyframes
+//! were made from, for the colours). At `stop`, every coarse pixel of every active keyframe
+//! with an inverse depth becomes a world point `T_wc ((u - cx) / fx, (v - cy) / fy, 1) / d`,
+//! coloured by its frame's pixel `(8u, 8v)`, and is kept when at least `min_consistent` of the
+//! `neighbours` keyframes on each side see the same depth there within `rel_depth`
+//! (`hislam_recon::points`). `path` (default `points.ply`, relative to the run's output
+//! directory) is a binary little-endian PLY, `float x y z, uchar red green blue`, in the world
+//! frame of `trajectory.tum` (camera-to-world, OpenCV camera axes, the run's SLAM units).
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use hislam_msgs::{Frame, Keyframe, KeyframeStatus, Message, MsgType, Payload};
+use hislam_recon::{ConsistencyParams, KeyframeDepth, Pinhole, Se3};
+use hislam_runtime::{
+    Actor, ActorError, ActorFactory, BuildCtx, Ctx, ParamError, PortSpec, parse_params,
+};
+use serde::{Deserialize, Serialize};
+
+use crate::sinks::write_atomic_bytes;
+
+/// Parameters of `sink.points`.
+#[derive(Clone, Debug, PartialEq, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PointsParams {
+    /// Output file, relative to the run's output directory.
+    #[serde(default = "default_path")]
+    pub path: PathBuf,
+    /// Keyframes compared on each side (in frame order).
+    #[serde(default = "default_neighbours")]
+    pub neighbours: usize,
+    /// Largest relative depth difference of a consistent view.
+    #[serde(default = "default_rel_depth")]
+    pub rel_depth: f64,
+    /// Consistent views a point needs (0 keeps every point with a depth).
+    #[serde(default = "default_min_consistent")]
+    pub min_consistent: usize,
+}
+
+fn default_path() -> PathBuf {
+    PathBuf::from("points.ply")
+}
+fn default_neighbours() -> usize {
+    ConsistencyParams::default().neighbours
+}
+fn default_rel_depth() -> f64 {
+    ConsistencyParams::default().rel_depth
+}
+fn default_min_consistent() -> usize {
+    ConsistencyParams::default().min_consistent
+}
+
+const INPUTS: &[PortSpec] = &[
+    PortSpec::required("keyframes", MsgType::Keyframe),
+    PortSpec::required("frames", MsgType::Frame),
+];
+
+/// The `sink.points` actor type.
+pub const FACTORY: ActorFactory = ActorFactory {
+    type_name: "sink.points",
+    doc: "Writes points.ply: the keyframes' coloured points filtered by multi-view depth consistency, in the frame of trajectory.tum",
+    inputs: INPUTS,
+    outputs: &[],
+    params_schema: || schemars::schema_for!(PointsParams),
+    build: |table, ctx| Ok(Box::new(PointsSink::from_params(table, ctx)?)),
+};
+
+#[derive(Debug, Default, Serialize, Deserialize)]
+struct State {
+    /// Active keyframes by frame index (latest message).
+    keyframes: BTreeMap<u64, Arc<Keyframe>>,
+    /// Frames that are or may become keyframes: every frame that was ever a keyframe, and those
+    /// after the newest keyframe (keyframes are made in frame order, so older frames that are
+    /// not keyframes never will be).
+    frames: BTreeMap<u64, Arc<Frame>>,
+    ever: std::collections::BTreeSet<u64>,
+}
+
+impl State {
+    fn newest(&self) -> u64 {
+        self.ever.last().copied().unwrap_or(0)
+    }
+}
+
+/// The `sink.points` actor.
+#[derive(Debug)]
+pub struct PointsSink {
+    path: PathBuf,
+    params: ConsistencyParams,
+    st: State,
+}
+
+impl PointsSink {
+    pub fn from_params(table: &toml::Table, ctx: &BuildCtx) -> Result<PointsSink, ParamError> {
+        let p: PointsParams = parse_params(table)?;
+        if !(p.rel_depth.is_finite() && p.rel_depth >= 0.0) {
+            return Err(ParamError::new(Some("rel_depth"), "must be >= 0"));
+        }
+        let path = if p.path.is_absolute() {
+            p.path
+        } else {
+            ctx.out_dir
+                .clone()
+                .unwrap_or_else(|| PathBuf::from("."))
+                .join(p.path)
+        };
+        Ok(PointsSink {
+            path,
+            params: ConsistencyParams {
+                neighbours: p.neighbours,
+                rel_depth: p.rel_depth,
+                min_consistent: p.min_consistent,
+            },
+            st: State::default(),
+        })
+    }
+}
+
+impl Actor for PointsSink {
+    fn step(&mut self, port: &str, msg: &Message, _ctx: &mut Ctx) -> Result<(), ActorError> {
+        match &msg.payload {
+            Payload::Keyframe(k) => match k.status {
+                KeyframeStatus::Active => {
+                    let f = msg.meta.frame;
+                    self.st.keyframes.insert(f, k.clone());
+                    if self.st.ever.insert(f) && f == self.st.newest() {
+                        let ever = &self.st.ever;
+                        self.st.frames.retain(|g, _| *g >= f || ever.contains(g));
+                    }
+                }
+                KeyframeStatus::Removed => {
+                    self.st.keyframes.remove(&msg.meta.frame);
+                }
+            },
+            Payload::Frame(f) => {
+                let g = msg.meta.frame;
+                if g >= self.st.newest() || self.st.ever.contains(&g) {
+                    self.st.frames.insert(g, f.clone());
+                }
+            }
+            p => {
+                return Err(ActorError::input(
+                    port,
+                    format!("unexpected {} message", p.msg_type()),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    fn stop(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
+        let mut colors = Vec::new();
+        let mut used = Vec::new();
+        for (f, k) in &self.st.keyframes {
+            let Some(frame) = self.st.frames.get(f) else {
+                ctx.warn(format!("points: keyframe {f} has no frame; left out"));
+                continue;
+            };
+            let Some(t_wc) = Se3::from_data(&[
+                k.pose.t[0],
+                k.pose.t[1],
+                k.pose.t[2],
+                k.pose.q[0],
+                k.pose.q[1],
+                k.pose.q[2],
+                k.pose.q[3],
+            ]) else {
+                ctx.warn(format!("points: keyframe {f} has a non-finite pose; left out"));
+                continue;
+            };
+            let im = &frame.image;
+            let c = hislam_recon::points::grid_colors(
+                &im.data,
+                im.width as usize,
+                im.height as usize,
+                k.camera.width as usize,
+                k.camera.height as usize,
+            )
+            .map_err(|e| ActorError::input("frames", format!("frame {f}: {e}")))?;
+            colors.push(c);
+            used.push((t_wc, k));
+        }
+        if used.is_empty() {
+            ctx.warn(format!(
+                "{}: not written: no keyframes (tracking may never have initialised)",
+                self.path.display()
+            ));
+            return Ok(());
+        }
+        let kfs: Vec<KeyframeDepth> = used
+            .iter()
+            .zip(&colors)
+            .map(|((t_wc, k), c)| KeyframeDepth {
+                t_wc: *t_wc,
+                camera: Pinhole {
+                    width: k.camera.width,
+                    height: k.camera.height,
+                    fx: k.camera.fx,
+                    fy: k.camera.fy,
+                    cx: k.camera.cx,
+                    cy: k.camera.cy,
+                },
+                inv_depth: &k.inv_depth.data,
+                colors: c,
+            })
+            .collect();
+        let pc = hislam_recon::consistent_points(&kfs, &self.params)
+            .map_err(|e| ActorError::input("keyframes", e))?;
+        let bytes = hislam_recon::ply::encode_points(&pc.points, &pc.colors)
+            .map_err(|e| ActorError::failed(format!("{}: {e}", self.path.display())))?;
+        write_atomic_bytes(&self.path, &bytes)?;
+        ctx.warn(format!(
+            "points: {} of {} keyframe depths from {} keyframes (consistent in >= {} of the {} \
+             keyframes on each side within {} %)",
+            pc.points.len(),
+            pc.candidates,
+            kfs.len(),
+            self.params.min_consistent,
+            self.params.neighbours,
+            self.params.rel_depth * 100.0
+        ));
+        Ok(())
+    }
+
+    fn snapshot(&self) -> Result<Vec<u8>, ActorError> {
+        postcard::to_stdvec(&self.st).map_err(|e| ActorError::Snapshot(e.to_string()))
+    }
+
+    fn restore(&mut self, state: &[u8]) -> Result<(), ActorError> {
+        self.st = postcard::from_bytes(state).map_err(|e| ActorError::Snapshot(e.to_string()))?;
+        Ok(())
+    }
+}
