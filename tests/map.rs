@@ -157,6 +157,37 @@ fn every_run_writes_a_trained_map_its_renders_and_replays_bit_identically() {
     assert!(m["end_of_stream_s"].as_f64().unwrap() > 0.0);
     assert!(m["online_s"].as_f64().is_some());
 
+    // points.ply and mesh.ply: coloured binary PLYs in the frame of trajectory.tum; mesh.json
+    // says the units (metres here: TUM has ground truth) and the counts.
+    let vertices = |f: &str| -> (usize, usize) {
+        let b = std::fs::read(out.join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
+        let end = b
+            .windows(11)
+            .position(|w| w == b"end_header\n")
+            .expect("PLY header")
+            + 11;
+        let head = String::from_utf8_lossy(&b[..end]).to_string();
+        assert!(head.contains("format binary_little_endian 1.0") && head.contains("uchar red"));
+        let count = |el: &str| {
+            head.lines()
+                .find_map(|l| l.strip_prefix(&format!("element {el} ")))
+                .map_or(0, |n| n.parse::<usize>().unwrap())
+        };
+        let (v, fc) = (count("vertex"), count("face"));
+        assert_eq!(b.len() - end, 15 * v + 13 * fc, "{f}: body size");
+        (v, fc)
+    };
+    let (pts, _) = vertices("points.ply");
+    assert!(pts > 500, "{pts} points");
+    let (mv, mf) = vertices("mesh.ply");
+    let mj: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("mesh.json")).unwrap()).unwrap();
+    assert_eq!(mj["param_units"], "metres");
+    assert_eq!(mj["vertices"].as_u64().unwrap() as usize, mv);
+    assert_eq!(mj["faces"].as_u64().unwrap() as usize, mf);
+    assert_eq!(mj["frames_fused"].as_u64().unwrap() as usize, ids.len());
+    assert!(mv > 1000 && mf > mv, "{mv} vertices, {mf} faces");
+
     // The same run without any mapping or refinement iteration: the seeded map only.
     run(
         &d,
@@ -177,7 +208,14 @@ fn every_run_writes_a_trained_map_its_renders_and_replays_bit_identically() {
     // Bit-identical: again with the threaded executor, and with the deterministic one.
     run(&d, "b", &g, &[]);
     run(&d, "c", &g, &["--executor", "deterministic"]);
-    for f in ["map.ply", "trajectory.tum", "renders/renders.json"] {
+    for f in [
+        "map.ply",
+        "trajectory.tum",
+        "renders/renders.json",
+        "points.ply",
+        "mesh.ply",
+        "mesh.json",
+    ] {
         let a = std::fs::read(out.join(f)).unwrap();
         assert_eq!(
             a,

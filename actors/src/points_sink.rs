@@ -171,7 +171,9 @@ impl Actor for PointsSink {
                 k.pose.q[2],
                 k.pose.q[3],
             ]) else {
-                ctx.warn(format!("points: keyframe {f} has a non-finite pose; left out"));
+                ctx.warn(format!(
+                    "points: keyframe {f} has a non-finite pose; left out"
+                ));
                 continue;
             };
             let im = &frame.image;

@@ -285,6 +285,9 @@ struct FrameMetrics {
     keyframe: bool,
     psnr: f64,
     ssim: f64,
+    /// The camera-to-world pose the frame was rendered at, `[tx, ty, tz, qx, qy, qz, qw]` (its
+    /// line of trajectory.tum).
+    t_wc: [f64; 7],
 }
 
 #[derive(Serialize)]
@@ -397,6 +400,9 @@ impl Actor for RendersSink {
                 keyframe: keyframes.contains(&f),
                 psnr,
                 ssim,
+                t_wc: [
+                    pose.t[0], pose.t[1], pose.t[2], pose.q[0], pose.q[1], pose.q[2], pose.q[3],
+                ],
             });
             let rgb: Vec<u8> = clamped.iter().map(|v| (v * 255.0).round() as u8).collect();
             let depth: Vec<u16> = out
@@ -574,7 +580,11 @@ impl MeshFusion {
             .map_err(|e| ActorError::failed(format!("{}: {e}", path.display())))?;
         write_atomic_bytes(path, &bytes)?;
         let tp = self.vol.params();
-        let units = if self.metric.is_some() { "metres" } else { "slam" };
+        let units = if self.metric.is_some() {
+            "metres"
+        } else {
+            "slam"
+        };
         let json = serde_json::json!({
             "mesh": path.file_name().map(|n| n.to_string_lossy().into_owned()),
             "frame": "world frame of trajectory.tum (camera-to-world poses, OpenCV camera axes), \

@@ -4,8 +4,9 @@
 //!
 //! Voxel `(i, j, k)` (integers, any sign) has its centre at `((i, j, k) + 0.5) voxel` in world
 //! units. Voxels live in cubic blocks of [`BLOCK`]³, allocated where a view's depth points fall
-//! (each valid pixel's world point ± `trunc` on every axis, as Open3D's scalable volume
-//! touches its units). Integrating a view updates every voxel of the blocks it touched:
+//! (the blocks along each valid pixel's ray between depths `d - trunc` and `d + trunc`, as
+//! `VoxelBlockGrid` touches them). Integrating a view updates every voxel of the blocks it
+//! touched:
 //!
 //! * the voxel centre goes to the camera, `x_c = T_cw x_w`; it is skipped unless `z > 0`;
 //! * it projects to the nearest pixel `(round(fx x/z + cx), round(fy y/z + cy))`; skipped outside
@@ -171,22 +172,22 @@ impl TsdfVolume {
                 if !(d > 0.0 && d <= p.depth_max) {
                     continue;
                 }
-                let xc = [
-                    (u as f64 - cam.cx) / cam.fx * d,
-                    (v as f64 - cam.cy) / cam.fy * d,
-                    d,
+                // The blocks along the ray between depths d - trunc and d + trunc, sampled every
+                // half block side (and at both ends).
+                let (t0, t1) = ((d - p.trunc).max(0.0), d + p.trunc);
+                let steps = ((t1 - t0) / (0.5 * bl)).ceil().max(1.0) as usize;
+                let ray = [
+                    (u as f64 - cam.cx) / cam.fx,
+                    (v as f64 - cam.cy) / cam.fy,
+                    1.0,
                 ];
-                let xw: [f64; 3] = std::array::from_fn(|r| {
-                    rw[(r, 0)] * xc[0] + rw[(r, 1)] * xc[1] + rw[(r, 2)] * xc[2] + tw[r]
-                });
-                let lo: [i32; 3] = std::array::from_fn(|a| ((xw[a] - p.trunc) / bl).floor() as i32);
-                let hi: [i32; 3] = std::array::from_fn(|a| ((xw[a] + p.trunc) / bl).floor() as i32);
-                for bz in lo[2]..=hi[2] {
-                    for by in lo[1]..=hi[1] {
-                        for bx in lo[0]..=hi[0] {
-                            keys.push([bx, by, bz]);
-                        }
-                    }
+                for s in 0..=steps {
+                    let t = t0 + (t1 - t0) * s as f64 / steps as f64;
+                    let xw: [f64; 3] = std::array::from_fn(|r| {
+                        t * (rw[(r, 0)] * ray[0] + rw[(r, 1)] * ray[1] + rw[(r, 2)] * ray[2])
+                            + tw[r]
+                    });
+                    keys.push(std::array::from_fn(|a| (xw[a] / bl).floor() as i32));
                 }
             }
         }
