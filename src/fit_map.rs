@@ -106,7 +106,9 @@ pub struct FitMapArgs {
     /// `tools/ply_check.py`.
     #[arg(long)]
     pub views: bool,
-    /// Output directory (map.ply, metrics.json).
+    /// Output directory: map.ply (the fitted Gaussians, INRIA 3DGS layout with anchors, in the
+    /// poses' world frame), metrics.json (PSNR/SSIM, depth L1, timings) and, with --views,
+    /// views/ (per view the target and hislam's render as float32 .npy, views.json).
     #[arg(long)]
     pub out: PathBuf,
     /// No progress bar.

@@ -18,11 +18,33 @@ use hislam_runtime::ipc::{HostArgs, IceoryxHost};
 use hislam_runtime::record::{self, Compression, RecordOptions, Recorder, RunInfo};
 use hislam_runtime::{BuildCtx, Registry, replay};
 
+/// What a run of the default graph writes in its output directory (`hislam run --out DIR`).
+const OUTPUTS: &str = "\
+Files a run of the default graph writes in --out DIR (poses and points in one world frame: \
+camera-to-world, OpenCV camera axes x right / y down / z forward, the run's SLAM units):
+  trajectory.tum     camera-to-world pose of every input frame: stamp tx ty tz qx qy qz qw
+  groundtruth.tum    the dataset's ground truth at the same frames (when it has one)
+  summary.json       frames, warnings of every actor, time per actor and per edge
+  map.ply            the Gaussian map, INRIA 3DGS layout (opens in 3DGS viewers)
+  points.ply         the keyframes' coloured points (x y z red green blue), kept where a
+                     neighbouring keyframe sees the same depth within 5 %
+  mesh.ply           coloured triangle mesh: TSDF fusion of the renders (spec 12.2)
+  mesh.json          the mesh's voxel, truncation, weight and depth limit, their units (metres
+                     when ground truth fixes the scale, SLAM units otherwise), counts
+  renders/           every 5th frame, every keyframe and the last rendered from the map at the
+                     trajectory's poses: NNNNNN.png (RGB), NNNNNN_depth.png (16-bit z-depth x
+                     depth_scale), renders.json (depth scale, intrinsics, pose and PSNR/SSIM
+                     per frame)
+  map_metrics.json   PSNR, SSIM, keyframes, Gaussians, depth L1 in metres, the map's wall times
+graphs/tracking.toml (tracking only) writes trajectory.tum, groundtruth.tum, points.ply and
+summary.json. docs/map.md and docs/exports.md describe each file.";
+
 #[derive(Parser)]
 #[command(
     name = "hislam",
     version,
-    about = "Monocular dense SLAM (HI-SLAM2) as a dataflow graph of deterministic actors"
+    about = "Monocular dense SLAM (HI-SLAM2) as a dataflow graph of deterministic actors",
+    after_help = OUTPUTS
 )]
 struct Cli {
     #[command(subcommand)]
@@ -86,6 +108,7 @@ enum EvalWhat {
 enum Cmd {
     /// Runs a graph on a dataset directory or a recording (.mcap: the graph's source actors are
     /// replaced by replayers of the recorded source topics).
+    #[command(after_help = OUTPUTS)]
     Run {
         /// The graph file.
         #[arg(long, default_value = "graph.toml")]
@@ -120,11 +143,8 @@ enum Cmd {
         /// so that `replay --verify --from-frame F` can start mid-recording. 0 = never.
         #[arg(long, default_value_t = 0)]
         snapshot_every: u64,
-        /// Output directory. With the default graph: trajectory.tum (camera-to-world pose of every
-        /// frame, TUM format), groundtruth.tum (when the dataset has it), map.ply (the Gaussian
-        /// map, INRIA 3DGS layout, frame of trajectory.tum), renders/ (evaluation renders: RGB and
-        /// 16-bit depth PNGs, renders.json with depth scale, intrinsics, PSNR/SSIM) and
-        /// summary.json (frames, warnings, time per actor); docs/map.md.
+        /// Output directory (its files: below). Without ./graph.toml the built-in default graph
+        /// runs.
         #[arg(long, default_value = "out")]
         out: PathBuf,
         /// Run seed (default: the graph's `seed`).
@@ -152,7 +172,8 @@ enum Cmd {
         /// frame (a run recorded with --snapshot-every N) instead of from the start.
         #[arg(long)]
         from_frame: Option<u64>,
-        /// Output directory for a plain replay.
+        /// Output directory for a plain replay: the files a run of the recorded graph writes
+        /// (`hislam run --help`).
         #[arg(long, default_value = "out")]
         out: PathBuf,
         #[arg(long, value_enum, default_value = "deterministic")]
@@ -226,8 +247,25 @@ fn registry() -> Registry {
     hislam_actors::registry()
 }
 
+/// The graphs of the repository built into the binary, for an installed `hislam` run outside
+/// a checkout: used when the path given is one of these and no such file exists.
+const BUILT_IN: &[(&str, &str)] = &[
+    ("graph.toml", include_str!("../graph.toml")),
+    (
+        "graphs/tracking.toml",
+        include_str!("../graphs/tracking.toml"),
+    ),
+];
+
 fn load_graph(path: &Path, reg: &Registry) -> anyhow::Result<Graph> {
-    graph::load(path, reg).map_err(|e| {
+    let built_in = BUILT_IN
+        .iter()
+        .find(|(p, _)| Path::new(p) == path && !path.exists());
+    let loaded = match built_in {
+        Some((p, text)) => graph::load_str(&format!("{p} (built in)"), Path::new("."), text, reg),
+        None => graph::load(path, reg),
+    };
+    loaded.map_err(|e| {
         eprintln!("{e}");
         anyhow!(
             "{}: {} error{} in the graph",
