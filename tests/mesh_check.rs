@@ -67,12 +67,22 @@ fn mesh_ply_lies_on_open3d_s_tsdf_mesh_of_the_same_renders() {
     let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
     let x = &v["voxel_block_grid"];
     let f = |k: &str| x[k].as_f64().unwrap();
-    // Open3D's surface is on hislam's: its vertices lie within half a voxel of hislam's mesh.
-    let back = f("open3d_to_hislam_mean_voxels");
-    assert!(back <= 0.5, "open3d -> hislam {back:.3} voxel");
-    // hislam meshes more than Open3D at the same weight threshold (docs/exports.md), so the mean
-    // the other way counts those surfaces; the median is the surface agreement.
-    let med = f("hislam_to_open3d_median_voxels");
-    assert!(med <= 0.6, "hislam -> open3d median {med:.3} voxel");
+    // Each mesh's vertices lie within half a voxel of the other's surface, on average (0.33 and
+    // 0.30 voxel measured, docs/benchmarks.md).
+    for k in [
+        "hislam_to_open3d_mean_voxels",
+        "open3d_to_hislam_mean_voxels",
+    ] {
+        assert!(f(k) <= 0.5, "{k} = {:.3}", f(k));
+    }
+    // The same surfaces: vertex counts within 10 %.
+    let (ours, theirs) = (
+        v["hislam_vertices"].as_f64().unwrap(),
+        x["vertices"].as_f64().unwrap(),
+    );
+    assert!(
+        (ours / theirs - 1.0).abs() < 0.1,
+        "{ours} vs {theirs} vertices"
+    );
     let _ = std::fs::remove_dir_all(&out);
 }

@@ -7,7 +7,16 @@ pose) and mesh.ply with mesh.json (the voxel, truncation, depth limit and weight
 run's SLAM units). This script fuses the same PNGs with the same intrinsics, poses and parameters
 in Open3D's `VoxelBlockGrid` (the reference's fusion, spec 12.2: block resolution 16, the same
 truncation and weight threshold), and prints the mean distance from each mesh's vertices to the
-other mesh's surface, in voxels. (The legacy `ScalableTSDFVolume` of open3d 0.20.0 returns an
+other mesh's surface, in voxels.
+
+Two of VoxelBlockGrid's shortcuts are undone so that both fuse the same samples: its
+`compute_unique_block_coordinates(depth, ...)` allocates blocks from every 4th pixel of every
+4th row only (at the renders' low resolution whole strips of surface then stay unallocated),
+so the blocks come from the point cloud of every pixel instead (`--depth-touch` keeps the
+shortcut); and it reads a voxel's depth at pixel (int(u), int(v)), truncating, where hislam
+(and Open3D's own pinhole convention, pixel centres at integers) takes the nearest pixel
+(round(u), round(v)), so Open3D's integration gets the principal point moved by half a pixel
+(`--no-half-pixel` keeps the truncation). (The legacy `ScalableTSDFVolume` of open3d 0.20.0 returns an
 empty mesh here even for a single fronto-parallel plane, while `UniformTSDFVolume` meshes it, so
 it is not used.)
 
@@ -75,6 +84,7 @@ def main() -> int:
     ap.add_argument("--setup", metavar="VENV", help="create VENV with the pinned packages and exit")
     ap.add_argument("--json", help="write the figures as JSON here")
     ap.add_argument("--no-half-pixel", action="store_true", help="give Open3D the intrinsics as they are")
+    ap.add_argument("--depth-touch", action="store_true", help="Open3D's block allocation from every 4th pixel")
     a = ap.parse_args()
     if a.setup:
         setup(a.setup)
@@ -89,11 +99,8 @@ def main() -> int:
     voxel, trunc, dmax = m["voxel_slam"], m["trunc_slam"], m["depth_max_slam"]
     w, h = r["width"], r["height"]
     intr = o3d.camera.PinholeCameraIntrinsic(w, h, r["fx"], r["fy"], r["cx"], r["cy"])
-    # VoxelBlockGrid looks a voxel's depth up at the pixel (int(u), int(v)), truncating, while
-    # hislam (and Open3D's own pinhole convention, pixel centres at integers) takes the nearest
-    # pixel (round(u), round(v)): the principal point moved by half a pixel makes Open3D's
-    # lookup the nearest pixel too. Without it the meshes differ by about a voxel (half a pixel
-    # at these depths and resolutions).
+    # The nearest pixel in Open3D's integration too (module docstring).
+    k_touch = o3d.core.Tensor(intr.intrinsic_matrix, o3d.core.Dtype.Float64)
     shift = 0.0 if a.no_half_pixel else 0.5
     kk = intr.intrinsic_matrix.copy()
     kk[0, 2] += shift
@@ -116,12 +123,16 @@ def main() -> int:
         dt = o3d.t.geometry.Image.from_legacy(depth)
         ct = o3d.t.geometry.Image.from_legacy(color)
         e = o3d.core.Tensor(ext, o3d.core.Dtype.Float64)
-        blocks = vbg.compute_unique_block_coordinates(dt, k, e, r["depth_scale"], dmax, trunc / voxel)
+        if a.depth_touch:
+            blocks = vbg.compute_unique_block_coordinates(dt, k, e, r["depth_scale"], dmax, trunc / voxel)
+        else:
+            pcd = o3d.t.geometry.PointCloud.create_from_depth_image(dt, k_touch, e, r["depth_scale"], dmax, 1)
+            blocks = vbg.compute_unique_block_coordinates(pcd, trunc / voxel)
         vbg.integrate(blocks, dt, ct, k, k, e, r["depth_scale"], dmax, trunc / voxel)
     ours = o3d.io.read_triangle_mesh(os.path.join(a.out, "mesh.ply"))
     result = {"voxel_slam": voxel, "frames": len(r["frames"]), "hislam_vertices": len(ours.vertices)}
     for tag, theirs in [
-        ("voxel_block_grid", vbg.extract_triangle_mesh(weight_threshold=m["min_weight"]).to_legacy()),
+        ("voxel_block_grid", vbg.extract_triangle_mesh(weight_threshold=m["weight_threshold"]).to_legacy()),
     ]:
         d_ours = distances(ours, theirs) / voxel
         d_theirs = distances(theirs, ours) / voxel

@@ -239,3 +239,129 @@ impl Actor for PointsSink {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use hislam_msgs::{
+        Camera, Frame, ImageF32, ImageRgb8, Keyframe, KeyframeStatus, Payload, Pose,
+    };
+    use hislam_runtime::{BuildCtx, Emitted};
+
+    use super::FACTORY;
+    use crate::testutil::{Harness, TempDir, build, build_err};
+
+    fn camera(w: u32, h: u32, f: f64) -> Camera {
+        Camera {
+            width: w,
+            height: h,
+            fx: f,
+            fy: f,
+            cx: (w as f64 - 1.0) / 2.0,
+            cy: (h as f64 - 1.0) / 2.0,
+            distortion: vec![],
+        }
+    }
+
+    fn frame(i: u64) -> Emitted {
+        let data: Vec<u8> = (0..64 * 48).flat_map(|_| [10 * i as u8, 20, 30]).collect();
+        Emitted {
+            port: 0,
+            frame: i,
+            stamp_ns: i as i64,
+            payload: Payload::Frame(Arc::new(Frame {
+                image: ImageRgb8 {
+                    width: 64,
+                    height: 48,
+                    data: data.into(),
+                },
+                camera: camera(64, 48, 64.0),
+            })),
+        }
+    }
+
+    /// A keyframe at x = `x` seeing the plane z = 2 (inverse depth 0.5 everywhere).
+    fn keyframe(i: u64, x: f64, status: KeyframeStatus) -> Emitted {
+        Emitted {
+            port: 0,
+            frame: i,
+            stamp_ns: i as i64,
+            payload: Payload::Keyframe(Arc::new(Keyframe {
+                pose: Pose {
+                    t: [x, 0.0, 0.0],
+                    q: [0.0, 0.0, 0.0, 1.0],
+                },
+                inv_depth: ImageF32 {
+                    width: 8,
+                    height: 6,
+                    data: vec![0.5f32; 48].into(),
+                },
+                camera: camera(8, 6, 8.0),
+                status,
+            })),
+        }
+    }
+
+    fn sink(dir: &TempDir) -> Harness {
+        let ctx = BuildCtx {
+            out_dir: Some(dir.path().to_path_buf()),
+            ..Default::default()
+        };
+        Harness::new(FACTORY, build(&FACTORY, "", &ctx).unwrap())
+    }
+
+    fn run(dir: &TempDir, order: &[(&str, Emitted)]) -> Vec<u8> {
+        let mut s = sink(dir);
+        for (port, e) in order {
+            s.step(port, e).unwrap();
+        }
+        s.stop().unwrap();
+        std::fs::read(dir.path().join("points.ply")).unwrap()
+    }
+
+    #[test]
+    fn points_of_the_final_keyframes_whatever_the_arrival_order() {
+        use KeyframeStatus::{Active, Removed};
+        let dir = TempDir::new("points");
+        // Frames 0..6, keyframes 0, 3 and 5; keyframe 5 is withdrawn, keyframe 3 re-estimated.
+        let mut a: Vec<(&str, Emitted)> = (0..6).map(|i| ("frames", frame(i))).collect();
+        a.extend([
+            ("keyframes", keyframe(0, 0.0, Active)),
+            ("keyframes", keyframe(3, 0.5, Active)),
+            ("keyframes", keyframe(5, 0.2, Active)),
+            ("keyframes", keyframe(5, 0.2, Removed)),
+            ("keyframes", keyframe(3, 0.1, Active)),
+        ]);
+        let one = run(&dir, &a);
+        // Keyframe messages first, frames after (another executor's interleaving).
+        let mut b: Vec<(&str, Emitted)> = a[6..].to_vec();
+        b.extend(a[..6].iter().cloned());
+        assert_eq!(run(&dir, &b), one);
+        let text = String::from_utf8_lossy(&one);
+        let end = text.find("end_header\n").unwrap() + "end_header\n".len();
+        let n = (one.len() - end) / 15;
+        assert!(text.contains(&format!("element vertex {n}\n")));
+        // Two keyframes 0.1 apart on a plane 2 away agree on nearly every pixel.
+        assert!(n > 80 && n <= 96, "{n} points");
+        // Every point on the plane, coloured by its own keyframe's frame (red 0 or 30).
+        for k in 0..n {
+            let p = &one[end + 15 * k..end + 15 * (k + 1)];
+            let z = f32::from_le_bytes([p[8], p[9], p[10], p[11]]);
+            assert!((z - 2.0).abs() < 1e-5, "z {z}");
+            assert!(p[12] == 0 || p[12] == 30, "red {}", p[12]);
+        }
+    }
+
+    #[test]
+    fn no_keyframes_no_file_and_bad_params_are_refused() {
+        let dir = TempDir::new("points-none");
+        let mut s = sink(&dir);
+        s.step("frames", &frame(0)).unwrap();
+        s.stop().unwrap();
+        assert!(!dir.path().join("points.ply").exists());
+        assert!(s.warnings.iter().any(|w| w.contains("not written")));
+        let e = build_err(&FACTORY, "rel_depth = -1.0", &BuildCtx::default());
+        assert!(e.contains("rel_depth"), "{e}");
+    }
+}

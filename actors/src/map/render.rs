@@ -156,9 +156,10 @@ pub struct RendersParams {
     /// Truncation distance in voxels (spec 12.2: 8, Open3D's default).
     #[serde(default = "default_mesh_trunc")]
     pub mesh_trunc_voxels: f64,
-    /// Observations a voxel needs to be meshed (spec 12.2: 2 for Replica).
+    /// A cube is meshed when each of its voxels was observed more than this often (Open3D's
+    /// `weight_threshold`; spec 12.2: 2 for Replica).
     #[serde(default = "default_mesh_weight")]
-    pub mesh_min_weight: f64,
+    pub mesh_weight_threshold: f64,
     /// Depths beyond this, in `mesh_units`, are not fused (spec 12.2: 5).
     #[serde(default = "default_mesh_depth_max")]
     pub mesh_depth_max: f64,
@@ -240,12 +241,17 @@ pub const RENDERS_FACTORY: ActorFactory = ActorFactory {
         for (name, v) in [
             ("mesh_voxel", p.mesh_voxel),
             ("mesh_trunc_voxels", p.mesh_trunc_voxels),
-            ("mesh_min_weight", p.mesh_min_weight),
             ("mesh_depth_max", p.mesh_depth_max),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(ParamError::new(Some(name), "must be > 0"));
             }
+        }
+        if !(p.mesh_weight_threshold.is_finite() && p.mesh_weight_threshold >= 0.0) {
+            return Err(ParamError::new(
+                Some("mesh_weight_threshold"),
+                "must be >= 0",
+            ));
         }
         Ok(Box::new(RendersSink {
             dir: resolve(ctx, &p.dir),
@@ -498,7 +504,7 @@ struct MeshFusion {
     vol: hislam_recon::TsdfVolume,
     camera: hislam_recon::Pinhole,
     depth_scale: f64,
-    min_weight: f64,
+    weight_threshold: f64,
     /// Metres per world unit when the parameters are metric.
     metric: Option<f64>,
     frames: usize,
@@ -543,7 +549,7 @@ impl MeshFusion {
                 cy: cam.cy,
             },
             depth_scale: p.depth_scale,
-            min_weight: p.mesh_min_weight,
+            weight_threshold: p.mesh_weight_threshold,
             metric,
             frames: 0,
             voxel: p.mesh_voxel,
@@ -575,7 +581,7 @@ impl MeshFusion {
 
     /// Writes the mesh and the JSON beside it.
     fn write(self, path: &std::path::Path, ctx: &mut Ctx) -> Result<(), ActorError> {
-        let mesh = self.vol.extract_mesh(self.min_weight as f32);
+        let mesh = self.vol.extract_mesh(self.weight_threshold as f32);
         let bytes = hislam_recon::ply::encode_mesh(&mesh)
             .map_err(|e| ActorError::failed(format!("{}: {e}", path.display())))?;
         write_atomic_bytes(path, &bytes)?;
@@ -593,7 +599,7 @@ impl MeshFusion {
             "metres_per_unit": self.metric,
             "voxel": self.voxel,
             "trunc_voxels": self.trunc_voxels,
-            "min_weight": self.min_weight,
+            "weight_threshold": self.weight_threshold,
             "depth_max": self.depth_max,
             "voxel_slam": tp.voxel,
             "trunc_slam": tp.trunc,
@@ -608,12 +614,12 @@ impl MeshFusion {
             .map_err(|e| ActorError::failed(format!("mesh.json: {e}")))?;
         write_atomic_bytes(&path.with_extension("json"), (text + "\n").as_bytes())?;
         ctx.warn(format!(
-            "mesh: {} vertices, {} faces from {} rendered frames (voxel {} {units}, weight >= {})",
+            "mesh: {} vertices, {} faces from {} rendered frames (voxel {} {units}, weight > {})",
             mesh.vertices.len(),
             mesh.faces.len(),
             self.frames,
             self.voxel,
-            self.min_weight
+            self.weight_threshold
         ));
         Ok(())
     }

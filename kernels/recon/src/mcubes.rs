@@ -2,8 +2,8 @@
 //! triangle mesh.
 //!
 //! A cube joins the 8 voxel centres `(i..=i+1, j..=j+1, k..=k+1)`; it is meshed when all 8 have
-//! a weight `>= min_weight` (observed at least that often) and their signs differ (inside:
-//! `tsdf < 0`). Vertices lie on the cube edges that change sign, at the linear zero crossing
+//! a weight `> weight_threshold` (observed more often than that: Open3D's `weight_threshold`,
+//! so the spec's values mean the same) and their signs differ (inside: `tsdf < 0`). Vertices lie on the cube edges that change sign, at the linear zero crossing
 //! `t = f0 / (f0 - f1)`, colour interpolated the same way; each edge's vertex is shared by the
 //! cubes around it, so the mesh is connected.
 //!
@@ -138,12 +138,14 @@ pub(crate) fn case_table() -> Vec<Vec<Vec<usize>>> {
     table
 }
 
-/// The mesh of the volume's zero level set over cubes observed at least `min_weight` times.
-pub fn extract_mesh(vol: &TsdfVolume, min_weight: f32) -> Mesh {
+/// The mesh of the volume's zero level set over cubes whose voxels were all observed more than
+/// `weight_threshold` times.
+pub fn extract_mesh(vol: &TsdfVolume, weight_threshold: f32) -> Mesh {
     let table = case_table();
     let edges = edges();
     let voxel = vol.params.voxel;
-    let min_weight = min_weight.max(f32::MIN_POSITIVE);
+    // Unobserved voxels (weight 0) never join a cube, whatever the threshold.
+    let weight_threshold = weight_threshold.max(0.0);
     let mut mesh = Mesh::default();
     let mut ids: HashMap<([i64; 3], usize), u32> = HashMap::new();
     const P: usize = BLOCK + 1;
@@ -189,7 +191,7 @@ pub fn extract_mesh(vol: &TsdfVolume, min_weight: f32) -> Mesh {
                     let mut ok = true;
                     for c in 0..8 {
                         let i = idx(c);
-                        if weight[i] < min_weight {
+                        if weight[i] <= weight_threshold {
                             ok = false;
                             break;
                         }
@@ -241,8 +243,8 @@ pub fn extract_mesh(vol: &TsdfVolume, min_weight: f32) -> Mesh {
 
 impl TsdfVolume {
     /// [`extract_mesh`] of this volume.
-    pub fn extract_mesh(&self, min_weight: f32) -> Mesh {
-        extract_mesh(self, min_weight)
+    pub fn extract_mesh(&self, weight_threshold: f32) -> Mesh {
+        extract_mesh(self, weight_threshold)
     }
 }
 

@@ -105,8 +105,8 @@ fn fuse(voxel: f64) -> TsdfVolume {
 fn a_sphere_fused_from_its_depth_images_meshes_onto_its_surface_closed_and_outward() {
     let voxel = 0.05;
     let vol = fuse(voxel);
-    // Weight 1: every cube seen at all (with 2, the few cubes only one view saw leave holes).
-    let mesh = vol.extract_mesh(1.0);
+    // Threshold 0: every cube seen at all (with 1, the few cubes only one view saw leave holes).
+    let mesh = vol.extract_mesh(0.0);
     assert!(
         mesh.vertices.len() > 2000,
         "{} vertices",
@@ -171,7 +171,7 @@ fn a_sphere_fused_from_its_depth_images_meshes_onto_its_surface_closed_and_outwa
 #[test]
 fn a_plane_seen_from_five_views_meshes_onto_the_plane_with_the_spec_parameters() {
     // The plane z = 0 (normal +z, the free side), cameras 1.5 to 2 units above it looking down
-    // at angles up to 30 degrees; voxel 0.02, truncation 8 voxels, weight 2 (spec 12.2).
+    // at angles up to 30 degrees; voxel 0.02, truncation 8 voxels, seen by at least 2 views.
     let voxel = 0.02;
     let mut vol = TsdfVolume::new(TsdfParams::with_voxel(voxel)).unwrap();
     let cam = camera();
@@ -205,7 +205,7 @@ fn a_plane_seen_from_five_views_meshes_onto_the_plane_with_the_spec_parameters()
         };
         vol.integrate(&view).unwrap();
     }
-    let mesh = vol.extract_mesh(2.0);
+    let mesh = vol.extract_mesh(1.0);
     assert!(mesh.vertices.len() > 1000, "{}", mesh.vertices.len());
     let mean = mesh
         .vertices
@@ -244,8 +244,8 @@ fn a_plane_seen_from_five_views_meshes_onto_the_plane_with_the_spec_parameters()
 #[test]
 fn more_weight_needed_means_fewer_cubes_and_the_result_is_deterministic() {
     let vol = fuse(0.1);
-    let a = vol.extract_mesh(1.0);
-    let b = fuse(0.1).extract_mesh(1.0);
+    let a = vol.extract_mesh(0.0);
+    let b = fuse(0.1).extract_mesh(0.0);
     assert_eq!(a, b);
     let strict = vol.extract_mesh(1000.0);
     assert!(strict.vertices.is_empty() && !a.vertices.is_empty());
