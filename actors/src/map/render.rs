@@ -8,7 +8,12 @@
 //! units of the run: metres with sensor scale, the SLAM scale in monocular runs), 0 where
 //! nothing was hit; `renders/renders.json` the depth scale, the intrinsics and size the renders
 //! were made at (the map's), and per frame PSNR and SSIM against the input frame at that size,
-//! with their means over the evaluated frames and over the keyframes.
+//! with their means over the evaluated frames and over the keyframes, and each frame's pose.
+//!
+//! With `mesh = true` (the default) the same saved images (8-bit colour, 16-bit depth) are fused
+//! into a TSDF and meshed (spec 12.2, `hislam_recon`): `OUT/mesh.ply` (coloured triangles, in
+//! the frame of `trajectory.tum`, SLAM units) and `OUT/mesh.json` (the parameters, in metres when
+//! ground truth fixes the scale and in SLAM units otherwise, said there, and the counts).
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -732,6 +737,21 @@ mod tests {
                 .any(|w| w.contains("not written: the map is empty")),
             "{w:?}"
         );
+    }
+
+    #[test]
+    fn mesh_params_are_checked() {
+        let ctx = BuildCtx::default();
+        for (bad, name) in [
+            ("mesh_voxel = 0.0", "mesh_voxel"),
+            ("mesh_trunc_voxels = -1.0", "mesh_trunc_voxels"),
+            ("mesh_weight_threshold = -0.5", "mesh_weight_threshold"),
+            ("mesh_units = \"feet\"", "mesh_units"),
+        ] {
+            let e = crate::testutil::build_err(&RENDERS_FACTORY, bad, &ctx);
+            assert!(e.contains(name), "{bad}: {e}");
+        }
+        assert!(crate::testutil::build(&RENDERS_FACTORY, "mesh_units = \"slam\"", &ctx).is_ok());
     }
 
     #[test]

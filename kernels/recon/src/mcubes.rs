@@ -91,9 +91,9 @@ pub(crate) fn case_table() -> Vec<Vec<Vec<usize>>> {
                         segs.push((face_edge(crossing[0]), face_edge(crossing[1]), ref_c));
                     }
                     4 => {
-                        for i in 0..4 {
-                            if inside(cyc[i]) {
-                                segs.push((face_edge((i + 3) % 4), face_edge(i), cyc[i]));
+                        for (i, &k) in cyc.iter().enumerate() {
+                            if inside(k) {
+                                segs.push((face_edge((i + 3) % 4), face_edge(i), k));
                             }
                         }
                     }

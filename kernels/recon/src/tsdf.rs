@@ -22,7 +22,7 @@ use hislam_geom::Se3;
 use crate::{ReconError, check_size};
 
 /// Voxels per block side.
-pub const BLOCK: usize = 16;
+pub const BLOCK: usize = 8;
 const BLOCK_VOXELS: usize = BLOCK * BLOCK * BLOCK;
 
 /// A pinhole camera (OpenCV axes, pixel centres at integer coordinates), in pixels.
