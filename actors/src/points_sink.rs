@@ -176,15 +176,15 @@ impl Actor for PointsSink {
                 ));
                 continue;
             };
-            let im = &frame.image;
-            let c = hislam_recon::points::grid_colors(
-                &im.data,
-                im.width as usize,
-                im.height as usize,
-                k.camera.width as usize,
-                k.camera.height as usize,
-            )
-            .map_err(|e| ActorError::input("frames", format!("frame {f}: {e}")))?;
+            // One home for the coarse grid's colours: the viewers' (pixel (8u, 8v)).
+            let (gw, gh, c) = crate::view::coarse_colours(&frame.image);
+            if (gw, gh) != (k.camera.width, k.camera.height) {
+                ctx.warn(format!(
+                    "points: keyframe {f}: a {gw}x{gh} colour grid for a {}x{} depth grid; left out",
+                    k.camera.width, k.camera.height
+                ));
+                continue;
+            }
             colors.push(c);
             used.push((t_wc, k));
         }

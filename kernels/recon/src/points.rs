@@ -122,32 +122,6 @@ pub fn consistent_points(
     Ok(out)
 }
 
-/// The colour of each pixel of a `gw x gh` grid over an RGB image of `w x h`: grid pixel
-/// `(u, v)` takes image pixel `(round(u w / gw), round(v h / gh))` (clamped), so the coarse
-/// pixel `u` of a 1/8 grid takes image pixel `8u`, the pixel its depth belongs to.
-pub fn grid_colors(
-    rgb: &[u8],
-    w: usize,
-    h: usize,
-    gw: usize,
-    gh: usize,
-) -> Result<Vec<[u8; 3]>, ReconError> {
-    check_size("rgb", rgb.len(), 3 * w * h)?;
-    if w == 0 || h == 0 {
-        return Ok(vec![[0; 3]; gw * gh]);
-    }
-    let mut out = Vec::with_capacity(gw * gh);
-    for v in 0..gh {
-        let y = ((v * h) as f64 / gh as f64).round().min((h - 1) as f64) as usize;
-        for u in 0..gw {
-            let x = ((u * w) as f64 / gw as f64).round().min((w - 1) as f64) as usize;
-            let i = 3 * (y * w + x);
-            out.push([rgb[i], rgb[i + 1], rgb[i + 2]]);
-        }
-    }
-    Ok(out)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -209,14 +183,5 @@ mod tests {
             ..Default::default()
         };
         assert_eq!(consistent_points(&kfs, &all).unwrap().points.len(), 96);
-    }
-
-    #[test]
-    fn grid_colours_take_the_pixel_the_depth_belongs_to() {
-        let (w, h) = (16usize, 8usize);
-        let rgb: Vec<u8> = (0..w * h).flat_map(|i| [i as u8, 0, 0]).collect();
-        let g = grid_colors(&rgb, w, h, 2, 1).unwrap();
-        assert_eq!(g, vec![[0, 0, 0], [8, 0, 0]]);
-        assert!(grid_colors(&rgb[1..], w, h, 2, 1).is_err());
     }
 }
