@@ -259,3 +259,29 @@ fn priors_swap_by_one_actor_and_bad_files_are_warned() {
     );
     assert!(w.iter().any(|w| w.contains(", 1 without")), "{w:?}");
 }
+
+/// A recording without sensor depth (the bundled sample) cannot feed the RGB-D graph's prior:
+/// a clear error naming the topic and the actor, not a run that waits forever.
+#[test]
+fn rgbd_graph_on_a_recording_without_depth_is_refused() {
+    let d = Scratch::new("nodepth");
+    let sample = root().join("recordings/tum_fr1_rpy_150.mcap");
+    let graph = root().join("graphs/rgbd.toml");
+    let (ok, text) = hislam(
+        &d.0,
+        &[
+            "run",
+            "--graph",
+            &graph.display().to_string(),
+            "--out",
+            "o",
+            "--quiet",
+            &sample.display().to_string(),
+        ],
+    );
+    assert!(!ok, "{text}");
+    assert!(
+        text.contains("`source.depth`") && text.contains("actor `prior` (prior.sensor_depth)"),
+        "{text}"
+    );
+}

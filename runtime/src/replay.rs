@@ -124,6 +124,9 @@ pub fn swap_sources(
     actors: &mut [Box<dyn Actor>],
     rec: &Recording,
 ) -> Result<usize, ReplayError> {
+    if let Some(why) = starved_inputs(graph, rec).into_iter().next() {
+        return Err(ReplayError::Source(why));
+    }
     let mut n = 0;
     for (i, a) in graph.actors.iter().enumerate() {
         if a.is_source() {
@@ -132,6 +135,89 @@ pub fn swap_sources(
         }
     }
     Ok(n)
+}
+
+/// Required inputs that the recorded sources can never feed: following one message type from a
+/// recorded source topic with no messages (e.g. `source.depth` of a recording made without
+/// depth), through every actor whose inputs of that type are all so fed (it cannot emit that
+/// type either: `pre.depth`), to a required input fed only by such ports (`prior.depth` of the
+/// RGB-D graph). Such a run would wait for those messages forever; each entry says why, naming
+/// the topic and the actor. Optional inputs (evaluation depth) are not reported.
+pub fn starved_inputs(graph: &Graph, rec: &Recording) -> Vec<String> {
+    let n = graph.actors.len();
+    // dead[a][q]: output q of actor a never emits (root: the empty recorded topic).
+    let mut dead: Vec<Vec<Option<String>>> = graph
+        .actors
+        .iter()
+        .map(|a| vec![None; a.factory.outputs.len()])
+        .collect();
+    for (i, a) in graph.actors.iter().enumerate() {
+        if !a.is_source() {
+            continue;
+        }
+        for q in 0..a.factory.outputs.len() {
+            let topic = graph.topic(i, q);
+            if rec.topics.get(&topic).is_none_or(|m| m.is_empty()) {
+                dead[i][q] = Some(topic);
+            }
+        }
+    }
+    let feeds = |b: usize, r: usize| graph.edges.iter().filter(move |e| e.to == (b, r));
+    // An input is starved when it has edges and all come from dead outputs.
+    let starved = |dead: &Vec<Vec<Option<String>>>, b: usize, r: usize| -> Option<String> {
+        let mut root = None;
+        for e in feeds(b, r) {
+            match &dead[e.from.0][e.from.1] {
+                Some(t) => root = Some(t.clone()),
+                None => return None,
+            }
+        }
+        root
+    };
+    loop {
+        let mut changed = false;
+        for b in 0..n {
+            let a = &graph.actors[b];
+            if a.is_source() {
+                continue;
+            }
+            for (q, out) in a.factory.outputs.iter().enumerate() {
+                if dead[b][q].is_some() {
+                    continue;
+                }
+                let same: Vec<usize> = (0..a.factory.inputs.len())
+                    .filter(|&r| a.factory.inputs[r].msg == out.msg)
+                    .collect();
+                if same.is_empty() {
+                    continue;
+                }
+                let roots: Vec<Option<String>> =
+                    same.iter().map(|&r| starved(&dead, b, r)).collect();
+                let has_edges = same.iter().any(|&r| feeds(b, r).next().is_some());
+                if has_edges && roots.iter().all(|x| x.is_some()) {
+                    dead[b][q] = roots.into_iter().flatten().next();
+                    changed = true;
+                }
+            }
+        }
+        if !changed {
+            break;
+        }
+    }
+    let mut out = Vec::new();
+    for (b, a) in graph.actors.iter().enumerate() {
+        for (r, p) in a.factory.inputs.iter().enumerate() {
+            if p.required
+                && let Some(topic) = starved(&dead, b, r)
+            {
+                out.push(format!(
+                    "the recording has no `{topic}` messages, and actor `{}` ({}) needs them on its required input `{}`: record the run with them (e.g. a dataset source with `depth = true`) or use a graph without that actor",
+                    a.id, a.type_name, p.name
+                ));
+            }
+        }
+    }
+    out
 }
 
 /// Outcome of [`verify`].
