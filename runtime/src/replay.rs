@@ -155,10 +155,10 @@ pub fn starved_inputs(graph: &Graph, rec: &Recording) -> Vec<String> {
         if !a.is_source() {
             continue;
         }
-        for q in 0..a.factory.outputs.len() {
+        for (q, d) in dead[i].iter_mut().enumerate() {
             let topic = graph.topic(i, q);
             if rec.topics.get(&topic).is_none_or(|m| m.is_empty()) {
-                dead[i][q] = Some(topic);
+                *d = Some(topic);
             }
         }
     }
