@@ -313,6 +313,7 @@ mod tests {
             blind: vec![17],
             street: false,
             capture: f32::INFINITY,
+            bias: 0.0,
         })
     }
 

@@ -319,6 +319,7 @@ mod tests {
             blind: vec![],
             street: false,
             capture: f32::INFINITY,
+            bias: 0.0,
         })
     }
 

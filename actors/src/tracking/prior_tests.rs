@@ -42,6 +42,7 @@ fn frontend(p: FrontendParams, blind_left: bool) -> Frontend {
             blind: vec![],
             street: false,
             capture: f32::INFINITY,
+            bias: 0.0,
         }),
         Box::new(KernelBa),
     )

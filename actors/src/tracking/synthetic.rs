@@ -175,6 +175,25 @@ pub struct Oracle {
     /// (it matched the structure it was shown, the failure mode of a local search). Infinite:
     /// exact targets everywhere.
     pub capture: f32,
+    /// A systematic error of each edge (coarse px): every target of edge `i → j` is shifted by
+    /// one offset of up to `bias` per coordinate, a fixed pseudo-random function of the two
+    /// frames (a matcher's consistent mistake on that pair). Chained edges then drift, as a
+    /// real front end does; 0: none.
+    pub bias: f32,
+}
+
+/// The offset of edge `fi → fj` in `[-1, 1]²` (SplitMix64 of the pair: fixed, no state).
+fn edge_offset(fi: u64, fj: u64) -> [f32; 2] {
+    let mut z = fi.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ fj.wrapping_add(0xD1B5_4A32_D192_ED03);
+    let mut next = || {
+        z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut x = z;
+        x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        x ^= x >> 31;
+        (x >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+    };
+    [next(), next()]
 }
 
 impl Correspondence for Oracle {
@@ -186,6 +205,7 @@ impl Correspondence for Oracle {
             let wci = scene_wc(fi, self.speed, self.street);
             let cwj = scene_wc(fj, self.speed, self.street).inverse();
             let blind = self.blind.contains(&fi) || self.blind.contains(&fj);
+            let off = edge_offset(fi, fj).map(|o| o * self.bias);
             let rot: Matrix3<f64> = Matrix3::identity();
             for k in 0..hw {
                 let o = (e * hw + k) * 2;
@@ -207,8 +227,9 @@ impl Correspondence for Oracle {
                     c.weights[o] = 1.0;
                     c.weights[o + 1] = 1.0;
                 } else if inside && !blind {
-                    c.targets[o] = c0 + (pu as f32 - c0).clamp(-self.clamp, self.clamp);
-                    c.targets[o + 1] = c1 + (pv as f32 - c1).clamp(-self.clamp, self.clamp);
+                    let (pu, pv) = (pu as f32 + off[0], pv as f32 + off[1]);
+                    c.targets[o] = c0 + (pu - c0).clamp(-self.clamp, self.clamp);
+                    c.targets[o + 1] = c1 + (pv - c1).clamp(-self.clamp, self.clamp);
                     c.weights[o] = 1.0;
                     c.weights[o + 1] = 1.0;
                 } else {
@@ -251,6 +272,21 @@ pub fn drive(
         }
     }
     Ok(Run { emitted, warnings })
+}
+
+/// Latest Active keyframe pose per frame of a frontend's `keyframes` output, removed ones
+/// dropped.
+pub fn final_keyframes(run: &Run) -> std::collections::BTreeMap<u64, hislam_msgs::Pose> {
+    let mut m = std::collections::BTreeMap::new();
+    for e in &run.emitted {
+        if let Payload::Keyframe(k) = &e.payload {
+            match k.status {
+                hislam_msgs::KeyframeStatus::Active => m.insert(e.frame, k.pose),
+                hislam_msgs::KeyframeStatus::Removed => m.remove(&e.frame),
+            };
+        }
+    }
+    m
 }
 
 /// Sim(3) Umeyama alignment of `est` onto `gt` (camera centres; `hislam_geom::umeyama`);
