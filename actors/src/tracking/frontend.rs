@@ -43,6 +43,8 @@ use super::operator::{Correspondence, FlowCall, KeyframeView};
 use super::pose;
 use super::robust::{edge_health, ranges_text};
 
+mod global_ba;
+
 /// Params of `tracking.frontend` (defaults: spec §14 and its hard-coded constants).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields, default)]
@@ -150,6 +152,30 @@ pub struct FrontendParams {
     pub prior_alpha: f64,
     /// Prior pixels whose confidence is below this are unknown.
     pub prior_min_confidence: f64,
+    /// End-of-stream global BA (spec §11.2, `global_ba`): `"none"` or `"end"`: once the last
+    /// keyframe is tracked, two fresh factor graphs over all keyframes (proximity edges by frame
+    /// distance), each run for its number of (operator call, BA) steps; the moved keyframes are
+    /// emitted before the end of stream. Keyframe images are kept for it (flow actors still
+    /// forget them meanwhile and get them again).
+    pub global_ba: String,
+    /// Most frame distance of a global-BA edge (coarse px; `backend_thresh`).
+    pub global_thresh: f64,
+    /// Forced temporal edges (`backend_radius`) and NMS radius (`backend_nms`) of its graphs.
+    pub global_radius: usize,
+    pub global_nms: usize,
+    /// Operator + BA steps on the first and on the second graph.
+    pub global_steps: [usize; 2],
+    /// Keyframes (oldest first) whose poses stay fixed (the gauge; `t0` of the reference).
+    pub global_fixed: usize,
+    /// Damping of its BA calls (reference: `ε = 1e-2`, `λ = 1e-5`).
+    pub global_eps: f64,
+    pub global_lambda: f64,
+    /// Most edges per keyframe (reference: `min(10⁴, 20·N)`), and at most 10⁴ in all.
+    pub global_edges_per_keyframe: usize,
+    /// After each graph's first step, edges whose mean confidence is below this are dropped
+    /// (the operator found nothing there: they would only cost time); 0 keeps every edge, the
+    /// reference.
+    pub global_prune: f64,
 }
 
 impl Default for FrontendParams {
@@ -194,6 +220,16 @@ impl Default for FrontendParams {
             prior_align: "auto".into(),
             prior_alpha: 0.01,
             prior_min_confidence: 0.5,
+            global_ba: "none".into(),
+            global_thresh: 22.0,
+            global_radius: 2,
+            global_nms: 3,
+            global_steps: [4, 8],
+            global_fixed: 10,
+            global_eps: 1e-2,
+            global_lambda: 1e-5,
+            global_edges_per_keyframe: 20,
+            global_prune: 0.0,
         }
     }
 }
@@ -267,6 +303,12 @@ pub enum Then {
     /// After the `iters2` block.
     Update2 {
         t0: usize,
+    },
+    /// End-of-stream global BA (`global_ba`): after the first step on graph 0 or 1 (`first`:
+    /// weak edges are dropped), then after its remaining steps.
+    Global {
+        graph: u8,
+        first: bool,
     },
 }
 
@@ -392,6 +434,7 @@ impl Frontend {
             ),
             ("prior", &p.prior, &["none", "actor"][..]),
             ("prior_align", &p.prior_align, super::prior::ALIGN_NAMES),
+            ("global_ba", &p.global_ba, &["none", "end"][..]),
         ] {
             if !known.contains(&value.as_str()) {
                 return Err(ParamError::new(
@@ -1067,9 +1110,18 @@ impl Frontend {
             },
             _ => PriorUse::OFF,
         };
+        let global = self
+            .st
+            .iter
+            .is_some_and(|l| matches!(l.then, Then::Global { .. }));
+        let (eps, lambda) = if global {
+            (self.p.global_eps, self.p.global_lambda)
+        } else {
+            (self.p.eps, self.p.lambda)
+        };
         let params = BaParams {
-            eps: self.p.eps,
-            lambda: self.p.lambda,
+            eps,
+            lambda,
             huber: self.p.huber,
             prior,
             ..BaParams::FRONTEND
@@ -1314,7 +1366,7 @@ impl Frontend {
     /// End of input: initialise on a short stream.
     fn begin_end(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
         if self.st.initialized {
-            return Ok(());
+            return self.begin_global(ctx);
         }
         if self.st.slots.len() >= self.p.min_init_keyframes.max(2) {
             let (n, first, last) = (
@@ -1515,8 +1567,11 @@ impl Frontend {
             }
             Then::Init3 => {
                 self.finish_init()?;
-                // An initialisation at the end of input is emitted by `stop`.
-                if !self.st.end_started {
+                // An initialisation at the end of input is emitted by `stop` (after the global
+                // BA, when that is on).
+                if self.st.end_started {
+                    self.begin_global(ctx)?;
+                } else {
                     self.emit_from(ctx, 0)?;
                 }
             }
@@ -1525,6 +1580,7 @@ impl Frontend {
                 self.forget_old();
                 self.emit_from(ctx, self.update_from(t0))?;
             }
+            Then::Global { graph, first } => self.after_global(graph, first, ctx)?,
         }
         Ok(())
     }
@@ -1661,9 +1717,16 @@ impl Frontend {
         for k in 0..keep_from {
             let in_use = self.st.active.iter().any(|e| e.i == k || e.j == k);
             if !in_use && self.st.slots[k].image.is_some() {
-                self.st.slots[k].image = None;
                 let f = self.st.slots[k].frame;
-                self.forget_frame(f);
+                if self.keeps_images() {
+                    // The global BA needs it again at the end; the operator may forget it.
+                    if self.flow_holds(f) {
+                        self.forget_frame(f);
+                    }
+                } else {
+                    self.st.slots[k].image = None;
+                    self.forget_frame(f);
+                }
             }
         }
     }
@@ -1726,6 +1789,7 @@ fn jdsa_now(lp: Loop) -> bool {
         Then::Init2 | Then::Init3 => (2..7).contains(&idx),
         Then::Update1 { .. } => idx >= 1,
         Then::Update2 { .. } => true,
+        Then::Global { .. } => false,
     }
 }
 
@@ -2012,7 +2076,9 @@ mod tests {
     use super::*;
     use crate::tracking::ba::SchurBa;
     use crate::tracking::kernel_ba::KernelBa;
-    use crate::tracking::synthetic::{Oracle, Run, ate_sim3, drive, frame_msg, true_wc};
+    use crate::tracking::synthetic::{
+        Oracle, ate_sim3, drive, final_keyframes, frame_msg, true_wc,
+    };
 
     fn frontend(speed: f64, blind: Vec<u64>) -> Frontend {
         Frontend::with_parts(
@@ -2023,23 +2089,10 @@ mod tests {
                 blind,
                 street: false,
                 capture: f32::INFINITY,
+                bias: 0.0,
             }),
             Box::new(SchurBa::default()),
         )
-    }
-
-    /// Latest Active keyframe pose per frame, removed ones dropped.
-    fn final_keyframes(run: &Run) -> BTreeMap<u64, Pose> {
-        let mut m = BTreeMap::new();
-        for e in &run.emitted {
-            if let Payload::Keyframe(k) = &e.payload {
-                match k.status {
-                    KeyframeStatus::Active => m.insert(e.frame, k.pose),
-                    KeyframeStatus::Removed => m.remove(&e.frame),
-                };
-            }
-        }
-        m
     }
 
     fn ate(kfs: &BTreeMap<u64, Pose>, speed: f64) -> (f64, f64) {
@@ -2127,6 +2180,7 @@ mod tests {
                 blind: vec![],
                 street: true,
                 capture,
+                bias: 0.0,
             }),
             Box::new(KernelBa),
         );
@@ -2182,6 +2236,7 @@ mod tests {
                 blind: vec![],
                 street: false,
                 capture: f32::INFINITY,
+                bias: 0.0,
             }),
             Box::new(KernelBa),
         );
