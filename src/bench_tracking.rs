@@ -202,7 +202,51 @@ pub fn run_graph(
     input: &Path,
     out: &Path,
 ) -> anyhow::Result<GraphRun> {
-    let (g, kf_sink) = with_keyframe_sink(crate::load_graph(graph, reg)?, reg);
+    run_loaded(reg, crate::load_graph(graph, reg)?, input, out)
+}
+
+/// The frontend params that switch the back end on, and the value that switches each off.
+const BACKEND_PARAMS: &[(&str, &str)] = &[("global_ba", "none")];
+
+/// The graph with its back end switched off: every `tracking.frontend`'s back-end params
+/// ([`BACKEND_PARAMS`]) set to their off value; None when no back end is on.
+fn backend_off(g: &Graph, reg: &Registry) -> anyhow::Result<Option<Graph>> {
+    let mut doc: toml::Table =
+        toml::from_str(&g.text).with_context(|| format!("{}: cannot re-read the graph", g.file))?;
+    let mut changed = false;
+    if let Some(actors) = doc.get_mut("actor").and_then(|a| a.as_array_mut()) {
+        for a in actors.iter_mut().filter_map(|a| a.as_table_mut()) {
+            if a.get("type").and_then(|t| t.as_str()) != Some("tracking.frontend") {
+                continue;
+            }
+            let Some(params) = a.get_mut("params").and_then(|p| p.as_table_mut()) else {
+                continue;
+            };
+            for (key, off) in BACKEND_PARAMS {
+                if params
+                    .get(*key)
+                    .and_then(|v| v.as_str())
+                    .is_some_and(|v| v != *off)
+                {
+                    params.insert((*key).into(), toml::Value::String((*off).into()));
+                    changed = true;
+                }
+            }
+        }
+    }
+    if !changed {
+        return Ok(None);
+    }
+    let text = toml::to_string(&doc)?;
+    let name = format!("{} (back end off)", g.file);
+    graph::load_str(&name, &g.dir, &text, reg)
+        .map(Some)
+        .map_err(|e| anyhow::anyhow!("{name}: {e}"))
+}
+
+/// [`run_graph`] on a loaded graph.
+fn run_loaded(reg: &Registry, g: Graph, input: &Path, out: &Path) -> anyhow::Result<GraphRun> {
+    let (g, kf_sink) = with_keyframe_sink(g, reg);
     let seed = g.seed;
     let _ = std::fs::remove_dir_all(out);
     std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
@@ -491,6 +535,8 @@ struct Row {
     posed: Option<f64>,
     fps: Option<f64>,
     keyframes: Option<f64>,
+    /// One run with the back end off (ATE, frames/s), when the graph has one on.
+    backend_off: Option<(Option<f64>, f64)>,
     dso: DsoCell,
 }
 
@@ -536,6 +582,8 @@ impl Row {
             "hislam_posed_median": self.posed,
             "hislam_frames_per_s_median": self.fps,
             "keyframes_median": self.keyframes,
+            "backend_off_ate_m": self.backend_off.and_then(|b| b.0),
+            "backend_off_frames_per_s": self.backend_off.map(|b| b.1),
             "dso_ate_median_m": dso_ate,
             "dso_crashed": crashed,
             "dso_incomplete": match &self.dso {
@@ -573,8 +621,8 @@ fn opt(v: Option<f64>, digits: usize) -> String {
 /// The compact markdown table (one row per sequence) and its notes.
 fn table(rows: &[Row], runs: usize) -> String {
     let mut t = String::from(
-        "| sequence | frames | hislam ATE (m) | DSO ATE (m) | DSO crashed | posed hislam / DSO | frames/s hislam / DSO | keyframes | ATE hislam / DSO |\n\
-         |---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "| sequence | frames | hislam ATE (m) | back end off: ATE (m), frames/s | DSO ATE (m) | DSO crashed | posed hislam / DSO | frames/s hislam / DSO | keyframes | ATE hislam / DSO |\n\
+         |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
     );
     let mut notes = Vec::new();
     for r in rows {
@@ -642,8 +690,12 @@ fn table(rows: &[Row], runs: usize) -> String {
             ));
         }
         t.push_str(&format!(
-            "| {} | {frames} | {ate} | {dso_ate} | {crashed} | {} / {dso_posed} | {} / {dso_fps} | {} | {} |\n",
+            "| {} | {frames} | {ate} | {} | {dso_ate} | {crashed} | {} / {dso_posed} | {} / {dso_fps} | {} | {} |\n",
             r.name,
+            r.backend_off.map_or_else(
+                || "-".into(),
+                |(a, f)| format!("{}, {f:.1}", opt(a, 4))
+            ),
             opt(r.posed, 0),
             opt(r.fps, 1),
             opt(r.keyframes, 0),
@@ -653,7 +705,8 @@ fn table(rows: &[Row], runs: usize) -> String {
     t.push_str(&format!(
         "\nATE: Sim3-aligned RMSE over all posed frames (hislam_geom, the same code for both), median over \
          {runs} hislam run(s) and over the complete DSO runs (no crash, track never lost, at least half the frames posed); posed, frames/s, keyframes: medians; \
-         keyframes: those the hislam frontend kept at the end of the run.\n"
+         keyframes: those the hislam frontend kept at the end of the run; back end off: one run of the same graph with the frontend's back end \
+         (the end-of-stream global BA) switched off, whose frames/s is the speed of the online part (the same computation up to the end of stream).\n"
     ));
     for n in notes {
         t.push_str(&format!("- {n}\n"));
@@ -735,6 +788,27 @@ fn bench_input(
             println!("  ... {} more warnings in summary.json", warned.len() - 10);
         }
     }
+
+    // The back end off, once: the comparison, and the online part's speed.
+    let backend_off = match backend_off(&crate::load_graph(&args.graph, reg)?, reg)? {
+        None => None,
+        Some(g) => match run_loaded(reg, g, &input.path, &scratch.join(format!("{name}-off"))) {
+            Ok(r) => {
+                println!(
+                    "  back end off: {} posed; Sim3 ATE {}; {:.1} s wall, {:.1} frames/s (the online part)",
+                    r.poses,
+                    fmt_ate(&r.ate),
+                    r.report.wall.as_secs_f64(),
+                    r.fps()
+                );
+                Some((r.ate.as_ref().ok().map(|a| a.rmse), r.fps()))
+            }
+            Err(e) => {
+                println!("  back end off: FAILED: {e:#}");
+                None
+            }
+        },
+    };
 
     let dso_cell;
     // What DSO reads: nothing (why), the folder itself, or a TUM-style copy made here.
@@ -852,6 +926,7 @@ fn bench_input(
                 .filter_map(|r| r.keyframes.map(|k| k as f64))
                 .collect::<Vec<_>>(),
         ),
+        backend_off,
         dso: dso_cell,
     };
     let v = json!({

@@ -327,7 +327,9 @@ fn all_only_kitti_prints_its_table_row() {
         String::from_utf8_lossy(&o.stderr)
     );
     assert!(
-        out.contains("| sequence | frames | hislam ATE (m) | DSO ATE (m) |"),
+        out.contains(
+            "| sequence | frames | hislam ATE (m) | back end off: ATE (m), frames/s | DSO ATE (m) |"
+        ),
         "{out}"
     );
     let rows: Vec<&str> = out.lines().filter(|l| l.starts_with("| kitti")).collect();
@@ -348,6 +350,13 @@ fn all_only_kitti_prints_its_table_row() {
     assert_eq!(row["frames"], 51);
     assert_eq!(row["hislam_posed_median"], 51.0);
     assert!(row["hislam_ate_median_m"].as_f64().unwrap() > 0.0, "{row}");
+    // The graph's back end (global BA) is on: one more run with it off, side by side.
+    assert!(row["backend_off_ate_m"].as_f64().unwrap() > 0.0, "{row}");
+    assert!(
+        row["backend_off_frames_per_s"].as_f64().unwrap() > 0.0,
+        "{row}"
+    );
+    assert!(out.contains("  back end off: 51 posed; Sim3 ATE"), "{out}");
     let kf = row["keyframes_median"].as_f64().unwrap();
     assert!((2.0..=51.0).contains(&kf), "{row}");
     assert_eq!(v["inputs"][0]["hislam"][0]["keyframes"].as_f64(), Some(kf));
