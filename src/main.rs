@@ -771,11 +771,21 @@ fn eval_ate(gt: &Path, est: &Path, align: &str, max_dt: f64, json: bool) -> anyh
             "pairs": report.pairs,
             "scale": report.transform.s,
         });
-        println!("{}", serde_json::to_string_pretty(&v)?);
+        print_stdout(&serde_json::to_string_pretty(&v)?)
     } else {
-        println!("{report}");
+        print_stdout(&report.to_string())
     }
-    Ok(())
+}
+
+/// Writes `text` and a newline to stdout; a reader that closed the pipe early (`| head`) is not
+/// an error (`println!` would panic).
+fn print_stdout(text: &str) -> anyhow::Result<()> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    match writeln!(out, "{text}").and_then(|()| out.flush()) {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(e.into()),
+        _ => Ok(()),
+    }
 }
 
 fn median(v: &mut [f64]) -> f64 {

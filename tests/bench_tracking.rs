@@ -75,6 +75,20 @@ fn bench_tracking_reports_ate_and_repeatability_on_the_sample() {
     assert!(e.status.success(), "{}", String::from_utf8_lossy(&e.stderr));
     let ev: serde_json::Value = serde_json::from_slice(&e.stdout).unwrap();
     assert_eq!(ev["rmse"], runs[0]["ate"]["rmse_m"]);
+    // A reader that goes away (`hislam eval ate ... | head -1`) is no error and no panic.
+    let mut child = Command::new(BIN)
+        .args(["eval", "ate", "--gt"])
+        .arg(dir.join("runs/tum_fr1_rpy_150-run1/groundtruth.tum"))
+        .arg("--est")
+        .arg(dir.join("runs/tum_fr1_rpy_150-run1/trajectory.tum"))
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let o = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success() && !err.contains("panicked"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
