@@ -284,6 +284,9 @@ pub struct FrontendState {
     /// Keyframes with a usable prior, and those without (the reasons were warned).
     pub prior_used: u64,
     pub prior_unusable: u64,
+    /// The end-of-stream global BA's summary so far, one entry per graph.
+    #[serde(default)]
+    pub global_log: Vec<String>,
 }
 
 /// What follows an operator-call loop (the steps of spec §6.8 / §6.9 between BA blocks).

@@ -87,16 +87,14 @@ impl Frontend {
             )));
         }
         let steps = self.p.global_steps[graph as usize];
+        self.st.global_log.push(format!(
+            "graph {}: {} edges",
+            graph + 1,
+            self.st.active.len()
+        ));
         if steps == 0 {
             return self.after_global(graph, false, ctx);
         }
-        ctx.warn(format!(
-            "tracking.frontend: global BA, graph {}: {} keyframes, {} edges, {steps} steps, first {} poses fixed",
-            graph + 1,
-            n,
-            self.st.active.len(),
-            self.p.global_fixed
-        ));
         self.iterate(
             1,
             self.p.global_fixed,
@@ -107,7 +105,7 @@ impl Frontend {
     }
 
     /// After the first step on graph `graph` (`first`): weak edges dropped, its other steps;
-    /// after those: the second graph, or the end (emit every keyframe).
+    /// after those: the second graph, or the end (one summary line, every keyframe emitted).
     pub(super) fn after_global(
         &mut self,
         graph: u8,
@@ -115,24 +113,21 @@ impl Frontend {
         ctx: &mut Ctx,
     ) -> Result<(), ActorError> {
         if std::mem::take(&mut self.st.diverged) {
-            ctx.warn(
-                "tracking.frontend: global BA produced non-finite values in a step; that step was not applied",
-            );
+            ctx.warn(format!(
+                "tracking.frontend: global BA, graph {}: a BA step produced non-finite values and was not applied",
+                graph + 1
+            ));
         }
+        let steps = self.p.global_steps[graph as usize];
         if first {
-            let before = self.st.active.len();
             let prune = self.p.global_prune;
-            self.st.active.retain(|e| mean(&e.weight) >= prune);
-            let steps = self.p.global_steps[graph as usize] - 1;
             if prune > 0.0 {
-                ctx.warn(format!(
-                    "tracking.frontend: global BA, graph {}: {} of {before} edges kept after the first step (mean confidence >= {prune})",
-                    graph + 1,
-                    self.st.active.len()
-                ));
+                self.st.active.retain(|e| mean(&e.weight) >= prune);
+                let kept = self.st.active.len();
+                self.log(format!(", {kept} kept after the first step"));
             }
             self.iterate(
-                steps,
+                steps - 1,
                 self.p.global_fixed,
                 false,
                 Then::Global {
@@ -152,19 +147,31 @@ impl Frontend {
             .filter(|(e, _)| e.i.abs_diff(e.j) > self.p.global_radius)
             .map(|(_, &w)| w)
             .collect();
-        ctx.warn(format!(
-            "tracking.frontend: global BA, graph {} done: mean confidence {:.3} over {} edges ({weak} under {WEAK_EDGE}), {:.3} over the {} proximity edges",
-            graph + 1,
-            weights.iter().sum::<f64>() / weights.len().max(1) as f64,
-            weights.len(),
-            far.iter().sum::<f64>() / far.len().max(1) as f64,
+        let mean_of = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+        self.log(format!(
+            ", {steps} steps, then mean confidence {:.3} ({weak} edges under {WEAK_EDGE}; {:.3} over its {} proximity edges)",
+            mean_of(&weights),
+            mean_of(&far),
             far.len()
         ));
         if graph == 0 {
             return self.global_graph(1, ctx);
         }
+        ctx.warn(format!(
+            "tracking.frontend: global BA over {} keyframes, the first {} fixed: {}",
+            self.st.slots.len(),
+            self.p.global_fixed,
+            std::mem::take(&mut self.st.global_log).join("; ")
+        ));
         self.st.active.clear();
         self.emit_from(ctx, 0)
+    }
+
+    /// Appends to the current graph's summary entry.
+    fn log(&mut self, text: String) {
+        if let Some(l) = self.st.global_log.last_mut() {
+            l.push_str(&text);
+        }
     }
 }
 
@@ -232,11 +239,18 @@ mod tests {
             global < 0.7 * local,
             "global BA: ATE {global} against {local} without"
         );
-        for g in ["graph 1:", "graph 2:", "graph 2 done"] {
-            assert!(
-                warnings.iter().any(|w| w.contains(g)),
-                "no `{g}` line in {warnings:?}"
-            );
+        let line: Vec<&String> = warnings
+            .iter()
+            .filter(|w| w.contains("global BA"))
+            .collect();
+        assert_eq!(line.len(), 1, "{warnings:?}");
+        for g in [
+            "graph 1: ",
+            "kept after the first step",
+            "; graph 2: ",
+            "8 steps, then",
+        ] {
+            assert!(line[0].contains(g), "no `{g}` in {line:?}");
         }
     }
 
