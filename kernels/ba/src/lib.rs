@@ -13,12 +13,17 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod distance;
+pub mod pgba;
 pub mod prior;
 pub mod reference;
 pub mod reproject;
 mod solve;
 
 pub use distance::{frame_distance, frame_distance_directed};
+pub use pgba::{
+    LoopDetectParams, PgbaError, PgbaOptions, PgbaProblem, PgbaStats, RelPoseFactor,
+    loop_candidates, pgba_step, relative_pose_factor, sim3_to_se3,
+};
 pub use reproject::{
     EdgeGeometry, MIN_DEPTH, PixelJacobian, Sim3PixelJacobian, induced_coords, pixel_jacobian,
     sim3_pixel_jacobian, warp_inverse_depth,
