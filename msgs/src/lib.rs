@@ -494,6 +494,136 @@ pub struct GaussianMap {
     pub camera: Camera,
 }
 
+/// One keyframe of a [`LoopQuery`]: its current estimate.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LoopKeyframe {
+    /// The keyframe's input frame index (its stable id; loop pairs name it).
+    pub frame: u64,
+    /// **World-to-camera** pose `T_cw` (translation in the run's scale, unit quaternion xyzw).
+    pub t_cw: [f64; 3],
+    pub q_cw: [f64; 4],
+    /// Inverse depth on the coarse grid (`h * w`, row-major, inverse world units).
+    pub disp: F32s,
+}
+
+/// A loop-detection query of the tracking frontend to `loop.detect` (spec 8), sent after each
+/// keyframe update: every keyframe in index order with its current estimate; `query` is the
+/// keyframe to test against the older ones. Exactly one [`LoopCandidates`] answers it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LoopQuery {
+    /// Query id (from 0); the answer carries it back.
+    pub id: u64,
+    /// Coarse grid size.
+    pub h: u32,
+    pub w: u32,
+    /// Coarse intrinsics `K/8`: `fx, fy, cx, cy` in coarse pixels.
+    pub intr: [f64; 4],
+    /// All keyframes, oldest first.
+    pub keyframes: Vec<LoopKeyframe>,
+    /// Index into `keyframes` of the keyframe to test.
+    pub query: u32,
+    /// The stream ended: emit whatever is pending (spec 8 step 7).
+    pub flush: bool,
+}
+
+/// `loop.detect`'s answer to a [`LoopQuery`]: a loop job (the pending pairs, when the batching
+/// rule of spec 8 step 6 released them), or no pairs.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LoopCandidates {
+    /// The query's id.
+    pub id: u64,
+    /// Loop pairs `(old, new)` by keyframe frame index; empty: nothing to do now.
+    pub pairs: Vec<(u64, u64)>,
+    /// Candidates found for this query (before batching; for the summary).
+    pub found: u32,
+}
+
+/// One keyframe of a [`PgbaRequest`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PgbaKeyframe {
+    /// Input frame index of the keyframe (diagnostics).
+    pub frame: u64,
+    /// **World-to-camera** pose `T_cw` (the Sim(3) pose starts at scale 1, spec 9.4).
+    pub t_cw: [f64; 3],
+    pub q_cw: [f64; 4],
+    /// Inverse depth on the coarse grid (`h * w`).
+    pub disp: F32s,
+    /// The flow operator's raw depth damping per pixel (`h * w`); the solver uses
+    /// `0.2 * eta + 1e-7`.
+    pub eta: F32s,
+}
+
+/// A relative-pose factor of a [`PgbaRequest`] (spec 9.1): measured `T_ij` (camera i to camera
+/// j, world-to-camera convention: `T_ij ~ T_j T_i^-1`) and the diagonal of its covariance,
+/// `(tau, phi)` order.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PgbaRelPose {
+    /// Indices into the request's `keyframes`.
+    pub i: u32,
+    pub j: u32,
+    pub t: [f64; 3],
+    pub q: [f64; 4],
+    pub var: [f64; 6],
+}
+
+/// One Sim(3) pose-graph BA call (spec 9.2) to `loop.pgba`: keyframes, reprojection edges with
+/// their flow targets and weights (`h * w * 2` per edge, `(u, v)` interleaved, coarse pixels),
+/// relative-pose factors, and the solver settings. Keyframes `< t0` are fixed.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PgbaRequest {
+    /// Request id (from 0); the reply carries it back.
+    pub id: u64,
+    pub h: u32,
+    pub w: u32,
+    /// Coarse intrinsics `K/8`.
+    pub intr: [f64; 4],
+    pub keyframes: Vec<PgbaKeyframe>,
+    /// First free keyframe (indices into `keyframes`).
+    pub t0: u32,
+    /// Directed edges `(i, j)` into `keyframes`.
+    pub edges: Vec<(u32, u32)>,
+    pub targets: F32s,
+    pub weights: F32s,
+    pub rel: Vec<PgbaRelPose>,
+    /// Calls of the Gauss-Newton step (each `iters` iterations) with the same targets.
+    pub steps: u32,
+    pub iters: u32,
+    /// Damping of the reduced system (spec: 1e-3 added, 1e-5 relative).
+    pub eps: f64,
+    pub lambda: f64,
+    /// Reprojection weight scale (0.001) and relative-pose information scale `pw` (1e-3).
+    pub weight_scale: f64,
+    pub pose_weight: f64,
+    /// Inverse-depth bounds after each step (spec: 0.001 and 10).
+    pub min_disp: f32,
+    pub max_disp: f32,
+}
+
+/// One keyframe of a [`PgbaReply`]: the optimised Sim(3) world-to-camera pose `x -> s R x + t`
+/// and inverse depth in that Sim(3) frame (the caller converts, spec 9.4: `T = (R, t / s)`,
+/// `d <- s d`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PgbaKeyframeUpdate {
+    pub t_cw: [f64; 3],
+    pub q_cw: [f64; 4],
+    pub scale: f64,
+    pub disp: F32s,
+}
+
+/// `loop.pgba`'s answer: every keyframe of the request in order, or, when the solve failed
+/// (non-finite values, a rising cost, a singular system), `rejected` with the reason and no
+/// keyframes: the caller keeps its state.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PgbaReply {
+    pub id: u64,
+    pub keyframes: Vec<PgbaKeyframeUpdate>,
+    /// Total cost (reprojection + relative pose) before the first and after the last step.
+    pub cost_before: f64,
+    pub cost_after: f64,
+    /// Why the result must not be applied (which step, iteration and keyframe), or `None`.
+    pub rejected: Option<String>,
+}
+
 /// Message payloads. The variant name is the message type name used in port declarations.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum Payload {
@@ -535,6 +665,14 @@ pub enum Payload {
     PriorRequest(Arc<PriorRequest>),
     /// A prior actor's depth (and normals) for a keyframe.
     PriorReply(Arc<PriorReply>),
+    /// A loop-detection query (spec 8).
+    LoopQuery(Arc<LoopQuery>),
+    /// Loop pairs released for a query.
+    LoopCandidates(Arc<LoopCandidates>),
+    /// A Sim(3) pose-graph BA call (spec 9.2).
+    PgbaRequest(Arc<PgbaRequest>),
+    /// Its result or rejection.
+    PgbaReply(Arc<PgbaReply>),
 }
 
 /// The type of a payload, as named in port declarations and in `graph.toml` diagnostics.
@@ -559,6 +697,10 @@ pub enum MsgType {
     GaussianMap,
     PriorRequest,
     PriorReply,
+    LoopQuery,
+    LoopCandidates,
+    PgbaRequest,
+    PgbaReply,
 }
 
 impl MsgType {
@@ -583,6 +725,10 @@ impl MsgType {
         MsgType::GaussianMap,
         MsgType::PriorRequest,
         MsgType::PriorReply,
+        MsgType::LoopQuery,
+        MsgType::LoopCandidates,
+        MsgType::PgbaRequest,
+        MsgType::PgbaReply,
     ];
 
     /// The type's name (same as the [`Payload`] variant).
@@ -607,6 +753,10 @@ impl MsgType {
             MsgType::GaussianMap => "GaussianMap",
             MsgType::PriorRequest => "PriorRequest",
             MsgType::PriorReply => "PriorReply",
+            MsgType::LoopQuery => "LoopQuery",
+            MsgType::LoopCandidates => "LoopCandidates",
+            MsgType::PgbaRequest => "PgbaRequest",
+            MsgType::PgbaReply => "PgbaReply",
         }
     }
 }
@@ -649,6 +799,10 @@ impl Payload {
             Payload::GaussianMap(_) => MsgType::GaussianMap,
             Payload::PriorRequest(_) => MsgType::PriorRequest,
             Payload::PriorReply(_) => MsgType::PriorReply,
+            Payload::LoopQuery(_) => MsgType::LoopQuery,
+            Payload::LoopCandidates(_) => MsgType::LoopCandidates,
+            Payload::PgbaRequest(_) => MsgType::PgbaRequest,
+            Payload::PgbaReply(_) => MsgType::PgbaReply,
         }
     }
 
@@ -828,5 +982,67 @@ mod tests {
         assert_eq!(Payload::decode(&b).unwrap(), rep);
         assert_eq!(rep.msg_type(), MsgType::PriorReply);
         assert_eq!(MsgType::PriorRequest.name(), "PriorRequest");
+    }
+
+    #[test]
+    fn loop_messages_roundtrip_with_their_wire_tags() {
+        let q = Payload::LoopQuery(Arc::new(LoopQuery {
+            id: 3,
+            h: 1,
+            w: 1,
+            intr: [1.0, 1.0, 0.0, 0.0],
+            keyframes: vec![LoopKeyframe {
+                frame: 5,
+                t_cw: [0.0; 3],
+                q_cw: [0.0, 0.0, 0.0, 1.0],
+                disp: vec![0.5].into(),
+            }],
+            query: 0,
+            flush: false,
+        }));
+        let c = Payload::LoopCandidates(Arc::new(LoopCandidates {
+            id: 3,
+            pairs: vec![(1, 5)],
+            found: 1,
+        }));
+        let r = Payload::PgbaRequest(Arc::new(PgbaRequest {
+            id: 4,
+            h: 1,
+            w: 1,
+            intr: [1.0, 1.0, 0.0, 0.0],
+            keyframes: vec![],
+            t0: 0,
+            edges: vec![],
+            targets: F32s::new(),
+            weights: F32s::new(),
+            rel: vec![],
+            steps: 1,
+            iters: 2,
+            eps: 1e-3,
+            lambda: 1e-5,
+            weight_scale: 1e-3,
+            pose_weight: 1e-3,
+            min_disp: 1e-3,
+            max_disp: 10.0,
+        }));
+        let a = Payload::PgbaReply(Arc::new(PgbaReply {
+            id: 4,
+            keyframes: vec![],
+            cost_before: 1.0,
+            cost_after: 0.5,
+            rejected: Some("x".into()),
+        }));
+        // Tags 19-22 (docs/wire-protocol.md), then the id.
+        for (p, tag, ty) in [
+            (&q, 19u8, MsgType::LoopQuery),
+            (&c, 20, MsgType::LoopCandidates),
+            (&r, 21, MsgType::PgbaRequest),
+            (&a, 22, MsgType::PgbaReply),
+        ] {
+            let b = p.encode().unwrap();
+            assert_eq!(b[0], tag);
+            assert_eq!(&Payload::decode(&b).unwrap(), p);
+            assert_eq!(p.msg_type(), ty);
+        }
     }
 }

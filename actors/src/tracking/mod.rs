@@ -21,6 +21,8 @@ pub mod flow;
 pub mod frontend;
 pub mod graph;
 pub mod kernel_ba;
+pub mod loop_detect;
+pub mod loop_pgba;
 pub mod motion_filter;
 pub mod operator;
 pub mod pose;
@@ -91,6 +93,22 @@ pub fn register(r: &mut Registry) {
         outputs: ba_actor::OUTPUTS,
         params_schema: || schemars::schema_for!(ba_actor::BaActorParams),
         build: ba_actor::BaActor::build,
+    });
+    r.register(ActorFactory {
+        type_name: "loop.detect",
+        doc: "loop-closure candidates (spec 8): frame distance, orientation and age checks against older keyframes, batched into loop jobs",
+        inputs: loop_detect::INPUTS,
+        outputs: loop_detect::OUTPUTS,
+        params_schema: || schemars::schema_for!(loop_detect::LoopDetectActorParams),
+        build: loop_detect::LoopDetect::build,
+    });
+    r.register(ActorFactory {
+        type_name: "loop.pgba",
+        doc: "Sim(3) pose-graph BA (spec 9.2): optimised Sim(3) poses and inverse depths, or a rejection with the reason",
+        inputs: loop_pgba::INPUTS,
+        outputs: loop_pgba::OUTPUTS,
+        params_schema: || schemars::schema_for!(loop_pgba::LoopPgbaParams),
+        build: loop_pgba::LoopPgba::build,
     });
     r.register(ActorFactory {
         type_name: "tracking.filler",
