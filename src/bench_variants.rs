@@ -48,14 +48,20 @@ pub enum Variant {
     Dark,
     /// Simulated auto-exposure change: `I' = clamp(I * gain(t), 0, 255)`, JPEG q95.
     Exposure,
+    /// A **constructed** loop: the even frames played forward, then the odd frames played
+    /// backward (no frame appears twice), restamped at the even frames' 15 Hz spacing, with the
+    /// ground truth re-indexed to the new stamps; images symlinked. The camera returns to its
+    /// start, so loop closure has something to close (issue 14).
+    Loop,
 }
 
 /// The variants in the order the bench runs them.
-pub const VARIANTS: [Variant; 4] = [
+pub const VARIANTS: [Variant; 5] = [
     Variant::Hz10,
     Variant::Grey,
     Variant::Dark,
     Variant::Exposure,
+    Variant::Loop,
 ];
 
 impl Variant {
@@ -65,6 +71,7 @@ impl Variant {
             Variant::Grey => "grey",
             Variant::Dark => "dark",
             Variant::Exposure => "exposure",
+            Variant::Loop => "loop",
         }
     }
 
@@ -85,6 +92,7 @@ impl Variant {
                 "exposure: I' = clamp(round(I * gain(t)), 0, 255) per channel, gain(t) = (1 + {EXPOSURE_AMPLITUDE} sin(2 pi t / {EXPOSURE_PERIOD_S} s)) x m(t), m = 1, then x {} from t = {} s, then x {} more from t = {} s (t: seconds since the first frame), JPEG q{JPEG_QUALITY}",
                 EXPOSURE_STEPS[0].1, EXPOSURE_STEPS[0].0, EXPOSURE_STEPS[1].1, EXPOSURE_STEPS[1].0
             ),
+            Variant::Loop => "constructed loop: frames 0, 2, 4, ... forward, then the odd frames backward (..., 5, 3, 1); no frame twice; restamped every 1/15 s from the first stamp; groundtruth.txt re-indexed (the pose nearest each original stamp, at the new stamp); images symlinked".into(),
         }
     }
 }
@@ -271,6 +279,9 @@ struct Job {
 /// `rgb.txt` (filtered for 10 Hz; a header says what was done), `rgb/` images, `calib.txt` and
 /// `groundtruth.txt` copied. Returns the note for the cache.
 fn write_variant(src: &Path, v: Variant, out: &Path) -> anyhow::Result<String> {
+    if v == Variant::Loop {
+        return write_loop(src, out);
+    }
     let frames = read_rgb_txt(src)?;
     let stamp = |s: &str, i: usize| {
         s.parse::<f64>()
@@ -303,7 +314,7 @@ fn write_variant(src: &Path, v: Variant, out: &Path) -> anyhow::Result<String> {
             .and_then(|s| s.to_str())
             .ok_or_else(|| anyhow!("{}: frame {i}: no file name in `{rel}`", src.display()))?;
         let ext = match v {
-            Variant::Hz10 => Path::new(rel)
+            Variant::Hz10 | Variant::Loop => Path::new(rel)
                 .extension()
                 .and_then(|e| e.to_str())
                 .unwrap_or("png"),
@@ -321,7 +332,7 @@ fn write_variant(src: &Path, v: Variant, out: &Path) -> anyhow::Result<String> {
     std::fs::write(out.join("rgb.txt"), &list)?;
     let dark = dark_lut();
     par_each(&jobs, |j| match v {
-        Variant::Hz10 => {
+        Variant::Hz10 | Variant::Loop => {
             let target = j
                 .src
                 .canonicalize()
@@ -350,6 +361,94 @@ fn write_variant(src: &Path, v: Variant, out: &Path) -> anyhow::Result<String> {
             }
             save_jpeg(&rgb, &j.dst)
         }
+    })?;
+    Ok(format!("{} frames; {}", jobs.len(), v.describe()))
+}
+
+/// The order of the constructed loop: even indices forward, then odd indices backward.
+pub fn loop_order(n: usize) -> Vec<usize> {
+    let mut v: Vec<usize> = (0..n).step_by(2).collect();
+    let mut odd: Vec<usize> = (1..n).step_by(2).collect();
+    odd.reverse();
+    v.extend(odd);
+    v
+}
+
+/// Writes the constructed loop of `src` into `out` ([`Variant::Loop`]).
+fn write_loop(src: &Path, out: &Path) -> anyhow::Result<String> {
+    let frames = read_rgb_txt(src)?;
+    let stamp = |s: &str, i: usize| {
+        s.parse::<f64>()
+            .map_err(|_| anyhow!("{}: frame {i}: bad time stamp `{s}`", src.display()))
+    };
+    let t0 = stamp(&frames[0].0, 0)?;
+    let calib = src.join("calib.txt");
+    std::fs::copy(&calib, out.join("calib.txt"))
+        .with_context(|| format!("{}: cannot copy", calib.display()))?;
+    // Ground truth: (stamp, rest of the line), sorted by stamp.
+    let gt_path = src.join("groundtruth.txt");
+    let gt_text = std::fs::read_to_string(&gt_path)
+        .with_context(|| format!("{}: cannot read", gt_path.display()))?;
+    let mut gt: Vec<(f64, String)> = Vec::new();
+    for l in gt_text.lines() {
+        let l = l.trim();
+        if l.is_empty() || l.starts_with('#') {
+            continue;
+        }
+        let (ts, rest) = l.split_once(char::is_whitespace).unwrap_or((l, ""));
+        if let Ok(t) = ts.parse::<f64>() {
+            gt.push((t, rest.trim().to_string()));
+        }
+    }
+    if gt.is_empty() {
+        bail!("{}: no poses", gt_path.display());
+    }
+    gt.sort_by(|a, b| a.0.total_cmp(&b.0));
+    std::fs::create_dir_all(out.join("rgb"))?;
+    let v = Variant::Loop;
+    let mut list = format!(
+        "# made by `hislam bench tracking` from {} (content version {VERSION})\n# {}\n# timestamp filename\n",
+        src.display(),
+        v.describe()
+    );
+    let mut gt_out = format!(
+        "# constructed loop from {} (see rgb.txt); timestamp tx ty tz qx qy qz qw\n",
+        src.display()
+    );
+    let mut jobs = Vec::new();
+    for (k, &i) in loop_order(frames.len()).iter().enumerate() {
+        let (ts, rel) = &frames[i];
+        let t = stamp(ts, i)?;
+        let new_t = t0 + k as f64 * (2.0 / 30.0);
+        let name = Path::new(rel)
+            .file_name()
+            .and_then(|s| s.to_str())
+            .ok_or_else(|| anyhow!("{}: frame {i}: no file name in `{rel}`", src.display()))?;
+        let dst_rel = format!("rgb/{k:05}_{name}");
+        writeln!(list, "{new_t:.6} {dst_rel}")?;
+        let g = gt.partition_point(|g| g.0 < t);
+        let near = [g.saturating_sub(1), g.min(gt.len() - 1)]
+            .into_iter()
+            .min_by(|&a, &b| (gt[a].0 - t).abs().total_cmp(&(gt[b].0 - t).abs()))
+            .unwrap_or(0);
+        if (gt[near].0 - t).abs() < 0.02 {
+            writeln!(gt_out, "{new_t:.6} {}", gt[near].1)?;
+        }
+        jobs.push(Job {
+            src: src.join(rel),
+            dst: out.join(&dst_rel),
+            t: new_t - t0,
+        });
+    }
+    std::fs::write(out.join("rgb.txt"), &list)?;
+    std::fs::write(out.join("groundtruth.txt"), &gt_out)?;
+    par_each(&jobs, |j| {
+        let target = j
+            .src
+            .canonicalize()
+            .with_context(|| format!("{}: not found", j.src.display()))?;
+        std::os::unix::fs::symlink(&target, &j.dst)
+            .with_context(|| format!("{}: cannot link", j.dst.display()))
     })?;
     Ok(format!("{} frames; {}", jobs.len(), v.describe()))
 }
@@ -523,6 +622,12 @@ pub fn tum_for_dso(src: &Path, name: &str, cache: &Path) -> anyhow::Result<Made>
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn loop_order_visits_every_frame_once() {
+        assert_eq!(loop_order(7), vec![0, 2, 4, 6, 5, 3, 1]);
+        assert_eq!(loop_order(6), vec![0, 2, 4, 5, 3, 1]);
+    }
 
     #[test]
     fn formulas() {

@@ -43,6 +43,9 @@ use super::operator::{Correspondence, FlowCall, KeyframeView};
 use super::pose;
 use super::robust::{edge_health, ranges_text};
 
+#[path = "loop_closure.rs"]
+pub mod loop_closure;
+
 /// Params of `tracking.frontend` (defaults: spec §14 and its hard-coded constants).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields, default)]
@@ -150,6 +153,18 @@ pub struct FrontendParams {
     pub prior_alpha: f64,
     /// Prior pixels whose confidence is below this are unknown.
     pub prior_min_confidence: f64,
+    /// Loop closure (issue 14, `loop_closure.rs`): `"none"`, or `"actor"`: a `LoopQuery` after
+    /// every keyframe update to a `loop.detect` actor (`loop_queries` / `loop_candidates`), the
+    /// flow check of its pairs, and a `PgbaRequest` to a `loop.pgba` actor (`pgba_requests` /
+    /// `pgba_replies`). Keeps every keyframe's image.
+    pub loop_closure: String,
+    /// Flow check: a loop pair is accepted when the operator's mean confidence over both of its
+    /// edges is at least this.
+    pub loop_min_weight: f64,
+    /// Gauss-Newton steps (2 iterations each) of one PGBA call.
+    pub loop_pgba_steps: usize,
+    /// Operator + BA calls that re-settle the window after a PGBA.
+    pub loop_settle_calls: usize,
 }
 
 impl Default for FrontendParams {
@@ -194,6 +209,10 @@ impl Default for FrontendParams {
             prior_align: "auto".into(),
             prior_alpha: 0.01,
             prior_min_confidence: 0.5,
+            loop_closure: "none".into(),
+            loop_min_weight: 0.05,
+            loop_pgba_steps: 3,
+            loop_settle_calls: 2,
         }
     }
 }
@@ -248,6 +267,9 @@ pub struct FrontendState {
     /// Keyframes with a usable prior, and those without (the reasons were warned).
     pub prior_used: u64,
     pub prior_unusable: u64,
+    /// Loop closure (`loop_closure.rs`).
+    #[serde(default)]
+    pub lc: loop_closure::LoopClosureState,
 }
 
 /// What follows an operator-call loop (the steps of spec §6.8 / §6.9 between BA blocks).
@@ -268,6 +290,10 @@ pub enum Then {
     Update2 {
         t0: usize,
     },
+    /// Loop closure: after the flow check of loop edges (no BA), and after the re-settling
+    /// calls that follow a PGBA.
+    LoopCheck,
+    LoopSettle,
 }
 
 /// `left` more (operator call, BA on poses `[t0, n)`) pairs, then `then`.
@@ -317,6 +343,8 @@ pub const INPUTS: &[PortSpec] = &[
     PortSpec::optional("flow_replies", MsgType::FlowReply),
     PortSpec::optional("ba_replies", MsgType::BaReply),
     PortSpec::optional("prior_replies", MsgType::PriorReply),
+    PortSpec::optional("loop_candidates", MsgType::LoopCandidates),
+    PortSpec::optional("pgba_replies", MsgType::PgbaReply),
 ];
 pub const OUTPUTS: &[PortSpec] = &[
     PortSpec::optional("poses", MsgType::Pose),
@@ -324,6 +352,8 @@ pub const OUTPUTS: &[PortSpec] = &[
     PortSpec::optional("flow_requests", MsgType::FlowRequest),
     PortSpec::optional("ba_requests", MsgType::BaRequest),
     PortSpec::optional("prior_requests", MsgType::PriorRequest),
+    PortSpec::optional("loop_queries", MsgType::LoopQuery),
+    PortSpec::optional("pgba_requests", MsgType::PgbaRequest),
 ];
 
 /// The frontend actor.
@@ -391,6 +421,7 @@ impl Frontend {
                 &["two_view", "none"][..],
             ),
             ("prior", &p.prior, &["none", "actor"][..]),
+            ("loop_closure", &p.loop_closure, &["none", "actor"][..]),
             ("prior_align", &p.prior_align, super::prior::ALIGN_NAMES),
         ] {
             if !known.contains(&value.as_str()) {
@@ -1270,7 +1301,9 @@ impl Frontend {
             return Err(ActorError::failed("flow results outside an iteration"));
         };
         // The bootstrap's operator call is followed by the two-view fit, not BA.
-        if lp.then == Then::Boot || !self.bundle_adjust(lp.t0, lp.use_inactive, ctx)? {
+        if matches!(lp.then, Then::Boot | Then::LoopCheck)
+            || !self.bundle_adjust(lp.t0, lp.use_inactive, ctx)?
+        {
             self.end_call();
         }
         Ok(())
@@ -1285,7 +1318,7 @@ impl Frontend {
 
     /// Whether a flow or BA request awaits its reply.
     fn waiting(&self) -> bool {
-        self.st.outstanding.is_some() || self.st.ba_outstanding.is_some()
+        self.st.outstanding.is_some() || self.st.ba_outstanding.is_some() || self.st.lc.waiting()
     }
 
     /// A new keyframe: a slot, then initialisation (once `warmup` are collected) or the local
@@ -1524,7 +1557,10 @@ impl Frontend {
             Then::Update2 { t0 } => {
                 self.forget_old();
                 self.emit_from(ctx, self.update_from(t0))?;
+                self.loop_after_update(ctx)?;
             }
+            Then::LoopCheck => self.loop_after_check(ctx)?,
+            Then::LoopSettle => self.loop_after_settle(ctx)?,
         }
         Ok(())
     }
@@ -1646,7 +1682,8 @@ impl Frontend {
             self.st.removed += 1;
             self.emit_slot(ctx, &slot, KeyframeStatus::Removed)?;
             self.forget_old();
-            self.emit_from(ctx, self.update_from(t0))
+            self.emit_from(ctx, self.update_from(t0))?;
+            self.loop_after_update(ctx)
         } else {
             self.iterate(self.p.iters2, t0, true, Then::Update2 { t0 });
             Ok(())
@@ -1658,7 +1695,7 @@ impl Frontend {
         let n = self.st.slots.len();
         let keep_from = n.saturating_sub(self.p.frontend_window + 5);
         self.st.inactive.retain(|e| e.i.max(e.j) >= keep_from);
-        for k in 0..keep_from {
+        for k in 0..if self.keeps_images() { 0 } else { keep_from } {
             let in_use = self.st.active.iter().any(|e| e.i == k || e.j == k);
             if !in_use && self.st.slots[k].image.is_some() {
                 self.st.slots[k].image = None;
@@ -1726,6 +1763,7 @@ fn jdsa_now(lp: Loop) -> bool {
         Then::Init2 | Then::Init3 => (2..7).contains(&idx),
         Then::Update1 { .. } => idx >= 1,
         Then::Update2 { .. } => true,
+        Then::LoopCheck | Then::LoopSettle => false,
     }
 }
 
@@ -1925,6 +1963,8 @@ impl Actor for Frontend {
                     self.finish_call(ctx)?;
                 }
             }
+            ("loop_candidates", Payload::LoopCandidates(c)) => self.loop_take_candidates(c)?,
+            ("pgba_replies", Payload::PgbaReply(r)) => self.loop_take_pgba(r, ctx)?,
             ("ba_replies", Payload::BaReply(r)) => {
                 self.take_ba_reply(r)?;
                 self.end_call();
@@ -1979,6 +2019,12 @@ impl Actor for Frontend {
                 self.st.prior_unusable
             ));
         }
+        if self.st.lc.waiting() {
+            return Err(ActorError::failed(
+                "stopped while a loop query or PGBA request awaits its reply (are `loop_queries` / `loop_candidates` wired to a loop.detect actor and `pgba_requests` / `pgba_replies` to a loop.pgba actor?)",
+            ));
+        }
+        self.loop_summary(ctx);
         if !self.st.initialized {
             return Ok(());
         }
