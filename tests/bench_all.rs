@@ -144,7 +144,8 @@ fn made_inputs_follow_the_formulas_and_are_cached() {
             "tum_fr1_rpy_10hz",
             "tum_fr1_rpy_grey",
             "tum_fr1_rpy_dark",
-            "tum_fr1_rpy_exposure"
+            "tum_fr1_rpy_exposure",
+            "tum_fr1_rpy_loop"
         ],
         "{out}"
     );
@@ -155,6 +156,30 @@ fn made_inputs_follow_the_formulas_and_are_cached() {
         .map(|s| s.to_string())
         .collect();
     let t0: f64 = nums(src_lines[0].split(' ').next().unwrap())[0];
+    // The constructed loop: even frames forward, odd frames backward, restamped every 1/15 s,
+    // images symlinked, ground truth re-indexed to the new stamps.
+    {
+        let p = path("tum_fr1_rpy_loop");
+        let text = std::fs::read_to_string(p.join("rgb.txt")).unwrap();
+        let lines = data_lines(&text);
+        assert_eq!(lines.len(), 5, "{text}");
+        let gt = std::fs::read_to_string(p.join("groundtruth.txt")).unwrap();
+        let gt_lines = data_lines(&gt);
+        for (k, (l, si)) in lines.iter().zip([0usize, 2, 4, 3, 1]).enumerate() {
+            let (ts, rel) = l.split_once(' ').unwrap();
+            let t = ts.parse::<f64>().unwrap();
+            assert!((t - (t0 + k as f64 * 2.0 / 30.0)).abs() < 1e-5, "{l}");
+            let img = p.join(rel);
+            assert!(img.symlink_metadata().unwrap().file_type().is_symlink());
+            let (_, srel) = src_lines[si].split_once(' ').unwrap();
+            assert_eq!(rgb8(&img), rgb8(&src.join(srel)));
+        }
+        for g in &gt_lines {
+            let t = nums(g.split(' ').next().unwrap())[0];
+            let k = ((t - t0) * 15.0).round();
+            assert!((t - (t0 + k / 15.0)).abs() < 1e-5, "gt at a new stamp: {g}");
+        }
+    }
     for v in ["10hz", "grey", "dark", "exposure"] {
         let p = path(&format!("tum_fr1_rpy_{v}"));
         assert_eq!(
