@@ -498,3 +498,142 @@ fn intrinsics(k: &[f64; 4]) -> Intrinsics {
         cy: k[3],
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::collections::VecDeque;
+
+    use hislam_msgs::{Message, Meta};
+    use hislam_runtime::{Actor, Emitted};
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    use crate::tracking::frontend::{self, Frontend, FrontendParams};
+    use crate::tracking::kernel_ba::KernelBa;
+    use crate::tracking::loop_detect::{LoopDetect, LoopDetectActorParams};
+    use crate::tracking::loop_pgba;
+    use crate::tracking::synthetic::{Oracle, frame_msg};
+    use hislam_runtime::Ctx;
+
+    fn msg(e: &Emitted) -> Message {
+        Message {
+            meta: Meta {
+                seq: 0,
+                frame: e.frame,
+                stamp_ns: e.stamp_ns,
+            },
+            payload: e.payload.clone(),
+        }
+    }
+
+    fn port(name: &str) -> usize {
+        frontend::OUTPUTS
+            .iter()
+            .position(|p| p.name == name)
+            .unwrap()
+    }
+
+    /// The frontend with loop closure on, its queries answered by an in-process `loop.detect`
+    /// (short ages, so the synthetic run finds pairs) and its PGBA requests by `loop.pgba`:
+    /// returns the keyframe outputs and the warnings.
+    fn run(n: u64) -> (Vec<Emitted>, Vec<String>) {
+        let p = FrontendParams {
+            loop_closure: "actor".into(),
+            ..FrontendParams::default()
+        };
+        let oracle = Box::new(Oracle {
+            speed: 1.0,
+            clamp: 4.0,
+            blind: vec![],
+            street: false,
+            capture: f32::INFINITY,
+        });
+        let mut fe = Frontend::with_parts(p, oracle, Box::new(KernelBa));
+        let mut det = LoopDetect::new(LoopDetectActorParams {
+            min_query: 8,
+            min_age: 6,
+            lag: 1,
+            ..LoopDetectActorParams::default()
+        });
+        let (mut out, mut warnings) = (Vec::new(), Vec::new());
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let mut inbox: VecDeque<(&str, Message)> =
+            (0..n).map(|k| ("keyframes", frame_msg(k))).collect();
+        let mut stage = 0;
+        loop {
+            let mut em = Vec::new();
+            {
+                let mut ctx = Ctx::new("fe", frontend::OUTPUTS, &mut em, &mut rng, &mut warnings);
+                match (inbox.pop_front(), stage) {
+                    (Some((port, m)), _) => fe.step(port, &m, &mut ctx).unwrap(),
+                    (None, 0) => {
+                        fe.flush(&mut ctx).unwrap();
+                        stage = 1;
+                    }
+                    (None, _) => {
+                        fe.stop(&mut ctx).unwrap();
+                        stage = 2;
+                    }
+                }
+            }
+            for e in em {
+                if e.port == port("loop_queries") {
+                    let hislam_msgs::Payload::LoopQuery(q) = &e.payload else {
+                        panic!("not a query")
+                    };
+                    let a = det.answer(q).unwrap();
+                    inbox.push_back((
+                        "loop_candidates",
+                        Message {
+                            meta: msg(&e).meta,
+                            payload: hislam_msgs::Payload::LoopCandidates(std::sync::Arc::new(a)),
+                        },
+                    ));
+                } else if e.port == port("pgba_requests") {
+                    let hislam_msgs::Payload::PgbaRequest(r) = &e.payload else {
+                        panic!("not a request")
+                    };
+                    inbox.push_back((
+                        "pgba_replies",
+                        Message {
+                            meta: msg(&e).meta,
+                            payload: hislam_msgs::Payload::PgbaReply(std::sync::Arc::new(
+                                loop_pgba::solve(r),
+                            )),
+                        },
+                    ));
+                } else if e.port == port("keyframes") {
+                    out.push(e);
+                }
+            }
+            if stage == 2 {
+                break;
+            }
+        }
+        (out, warnings)
+    }
+
+    /// A run with loop closure on completes (every query answered before the next keyframe),
+    /// accepts pairs and applies PGBA, reports its counts, and is deterministic.
+    #[test]
+    fn loop_closure_runs_and_is_deterministic() {
+        let (a, wa) = run(40);
+        let summary = wa
+            .iter()
+            .find(|w| w.contains("loop closure:"))
+            .expect("summary line");
+        assert!(summary.contains("loop pairs detected"), "{summary}");
+        // The synthetic run finds pairs and applies PGBA (48 pairs, 2 PGBAs when written).
+        assert!(
+            !summary.contains(" 0 accepted") && !summary.contains(" 0 PGBA applied"),
+            "{summary}"
+        );
+        assert!(!a.is_empty());
+        let (b, wb) = run(40);
+        assert_eq!(wa, wb);
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(&b) {
+            assert_eq!(x.payload, y.payload);
+        }
+    }
+}
