@@ -44,6 +44,8 @@ use super::pose;
 use super::robust::{edge_health, ranges_text};
 
 mod global_ba;
+#[path = "loop_closure.rs"]
+pub mod loop_closure;
 
 /// Params of `tracking.frontend` (defaults: spec §14 and its hard-coded constants).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
@@ -176,6 +178,18 @@ pub struct FrontendParams {
     /// (the operator found nothing there: they would only cost time); 0 keeps every edge, the
     /// reference.
     pub global_prune: f64,
+    /// Loop closure (issue 14, `loop_closure.rs`): `"none"`, or `"actor"`: a `LoopQuery` after
+    /// every keyframe update to a `loop.detect` actor (`loop_queries` / `loop_candidates`), the
+    /// flow check of its pairs, and a `PgbaRequest` to a `loop.pgba` actor (`pgba_requests` /
+    /// `pgba_replies`). Keeps every keyframe's image.
+    pub loop_closure: String,
+    /// Flow check: a loop pair is accepted when the operator's mean confidence over both of its
+    /// edges is at least this.
+    pub loop_min_weight: f64,
+    /// Gauss-Newton steps (2 iterations each) of one PGBA call.
+    pub loop_pgba_steps: usize,
+    /// Operator + BA calls that re-settle the window after a PGBA.
+    pub loop_settle_calls: usize,
 }
 
 impl Default for FrontendParams {
@@ -230,6 +244,10 @@ impl Default for FrontendParams {
             global_lambda: 1e-5,
             global_edges_per_keyframe: 20,
             global_prune: 0.0,
+            loop_closure: "none".into(),
+            loop_min_weight: 0.05,
+            loop_pgba_steps: 3,
+            loop_settle_calls: 2,
         }
     }
 }
@@ -287,6 +305,9 @@ pub struct FrontendState {
     /// The end-of-stream global BA's summary so far, one entry per graph.
     #[serde(default)]
     pub global_log: Vec<String>,
+    /// Loop closure (`loop_closure.rs`).
+    #[serde(default)]
+    pub lc: loop_closure::LoopClosureState,
 }
 
 /// What follows an operator-call loop (the steps of spec §6.8 / §6.9 between BA blocks).
@@ -313,6 +334,10 @@ pub enum Then {
         graph: u8,
         first: bool,
     },
+    /// Loop closure: after the flow check of loop edges (no BA), and after the re-settling
+    /// calls that follow a PGBA.
+    LoopCheck,
+    LoopSettle,
 }
 
 /// `left` more (operator call, BA on poses `[t0, n)`) pairs, then `then`.
@@ -362,6 +387,8 @@ pub const INPUTS: &[PortSpec] = &[
     PortSpec::optional("flow_replies", MsgType::FlowReply),
     PortSpec::optional("ba_replies", MsgType::BaReply),
     PortSpec::optional("prior_replies", MsgType::PriorReply),
+    PortSpec::optional("loop_candidates", MsgType::LoopCandidates),
+    PortSpec::optional("pgba_replies", MsgType::PgbaReply),
 ];
 pub const OUTPUTS: &[PortSpec] = &[
     PortSpec::optional("poses", MsgType::Pose),
@@ -369,6 +396,8 @@ pub const OUTPUTS: &[PortSpec] = &[
     PortSpec::optional("flow_requests", MsgType::FlowRequest),
     PortSpec::optional("ba_requests", MsgType::BaRequest),
     PortSpec::optional("prior_requests", MsgType::PriorRequest),
+    PortSpec::optional("loop_queries", MsgType::LoopQuery),
+    PortSpec::optional("pgba_requests", MsgType::PgbaRequest),
 ];
 
 /// The frontend actor.
@@ -436,6 +465,7 @@ impl Frontend {
                 &["two_view", "none"][..],
             ),
             ("prior", &p.prior, &["none", "actor"][..]),
+            ("loop_closure", &p.loop_closure, &["none", "actor"][..]),
             ("prior_align", &p.prior_align, super::prior::ALIGN_NAMES),
             ("global_ba", &p.global_ba, &["none", "end"][..]),
         ] {
@@ -1325,7 +1355,9 @@ impl Frontend {
             return Err(ActorError::failed("flow results outside an iteration"));
         };
         // The bootstrap's operator call is followed by the two-view fit, not BA.
-        if lp.then == Then::Boot || !self.bundle_adjust(lp.t0, lp.use_inactive, ctx)? {
+        if matches!(lp.then, Then::Boot | Then::LoopCheck)
+            || !self.bundle_adjust(lp.t0, lp.use_inactive, ctx)?
+        {
             self.end_call();
         }
         Ok(())
@@ -1340,7 +1372,7 @@ impl Frontend {
 
     /// Whether a flow or BA request awaits its reply.
     fn waiting(&self) -> bool {
-        self.st.outstanding.is_some() || self.st.ba_outstanding.is_some()
+        self.st.outstanding.is_some() || self.st.ba_outstanding.is_some() || self.st.lc.waiting()
     }
 
     /// A new keyframe: a slot, then initialisation (once `warmup` are collected) or the local
@@ -1582,8 +1614,11 @@ impl Frontend {
             Then::Update2 { t0 } => {
                 self.forget_old();
                 self.emit_from(ctx, self.update_from(t0))?;
+                self.loop_after_update(ctx)?;
             }
             Then::Global { graph, first } => self.after_global(graph, first, ctx)?,
+            Then::LoopCheck => self.loop_after_check(ctx)?,
+            Then::LoopSettle => self.loop_after_settle(ctx)?,
         }
         Ok(())
     }
@@ -1705,7 +1740,8 @@ impl Frontend {
             self.st.removed += 1;
             self.emit_slot(ctx, &slot, KeyframeStatus::Removed)?;
             self.forget_old();
-            self.emit_from(ctx, self.update_from(t0))
+            self.emit_from(ctx, self.update_from(t0))?;
+            self.loop_after_update(ctx)
         } else {
             self.iterate(self.p.iters2, t0, true, Then::Update2 { t0 });
             Ok(())
@@ -1717,7 +1753,9 @@ impl Frontend {
         let n = self.st.slots.len();
         let keep_from = n.saturating_sub(self.p.frontend_window + 5);
         self.st.inactive.retain(|e| e.i.max(e.j) >= keep_from);
-        for k in 0..keep_from {
+        // Loop closure checks edges to any old keyframe: the operator keeps every image then.
+        let forget_upto = if self.loop_closure_on() { 0 } else { keep_from };
+        for k in 0..forget_upto {
             let in_use = self.st.active.iter().any(|e| e.i == k || e.j == k);
             if !in_use && self.st.slots[k].image.is_some() {
                 let f = self.st.slots[k].frame;
@@ -1793,6 +1831,7 @@ fn jdsa_now(lp: Loop) -> bool {
         Then::Update1 { .. } => idx >= 1,
         Then::Update2 { .. } => true,
         Then::Global { .. } => false,
+        Then::LoopCheck | Then::LoopSettle => false,
     }
 }
 
@@ -1992,6 +2031,8 @@ impl Actor for Frontend {
                     self.finish_call(ctx)?;
                 }
             }
+            ("loop_candidates", Payload::LoopCandidates(c)) => self.loop_take_candidates(c)?,
+            ("pgba_replies", Payload::PgbaReply(r)) => self.loop_take_pgba(r, ctx)?,
             ("ba_replies", Payload::BaReply(r)) => {
                 self.take_ba_reply(r)?;
                 self.end_call();
@@ -2046,6 +2087,12 @@ impl Actor for Frontend {
                 self.st.prior_unusable
             ));
         }
+        if self.st.lc.waiting() {
+            return Err(ActorError::failed(
+                "stopped while a loop query or PGBA request awaits its reply (are `loop_queries` / `loop_candidates` wired to a loop.detect actor and `pgba_requests` / `pgba_replies` to a loop.pgba actor?)",
+            ));
+        }
+        self.loop_summary(ctx);
         if !self.st.initialized {
             return Ok(());
         }

@@ -27,9 +27,10 @@ const MAX_EDGES: usize = 10_000;
 const WEAK_EDGE: f64 = 0.05;
 
 impl Frontend {
-    /// Whether keyframe images must outlive the local window (the global BA reads them again).
+    /// Whether keyframe images must outlive the local window (the global BA and loop closure
+    /// read them again).
     pub(super) fn keeps_images(&self) -> bool {
-        self.p.global_ba != "none"
+        self.p.global_ba != "none" || self.loop_closure_on()
     }
 
     /// Whether the operator may still hold frame `frame`'s image (so forgetting it frees
