@@ -344,6 +344,8 @@ impl std::fmt::Debug for ActorFactory {
 #[derive(Clone, Debug, Default)]
 pub struct Registry {
     factories: BTreeMap<&'static str, ActorFactory>,
+    /// Types this binary was built without, with what would enable them (a cargo feature).
+    unavailable: BTreeMap<&'static str, &'static str>,
 }
 
 impl Registry {
@@ -358,6 +360,21 @@ impl Registry {
 
     pub fn get(&self, type_name: &str) -> Option<&ActorFactory> {
         self.factories.get(type_name)
+    }
+
+    /// Declares a type that this build leaves out, with how to get it (e.g. "build with
+    /// `--features depth-anything`"): a graph naming it gets that message instead of "unknown
+    /// actor type". A later [`Registry::register`] of the type wins.
+    pub fn register_unavailable(&mut self, type_name: &'static str, how_to_enable: &'static str) {
+        self.unavailable.insert(type_name, how_to_enable);
+    }
+
+    /// How to enable a type declared with [`Registry::register_unavailable`] and not registered.
+    pub fn unavailable(&self, type_name: &str) -> Option<&'static str> {
+        if self.factories.contains_key(type_name) {
+            return None;
+        }
+        self.unavailable.get(type_name).copied()
     }
 
     /// All factories, sorted by type name.

@@ -608,13 +608,19 @@ fn parse_actor(
                         out.factory = Some(*f);
                         type_name = Some(s.to_string());
                     }
-                    None => ck.err(
-                        v.span().start,
-                        format!(
-                            "unknown actor type `{s}`{}",
-                            suggest(s, registry.iter().map(|f| f.type_name))
+                    None => match registry.unavailable(s) {
+                        Some(how) => ck.err(
+                            v.span().start,
+                            format!("actor type `{s}` is not in this build: {how}"),
                         ),
-                    ),
+                        None => ck.err(
+                            v.span().start,
+                            format!(
+                                "unknown actor type `{s}`{}",
+                                suggest(s, registry.iter().map(|f| f.type_name))
+                            ),
+                        ),
+                    },
                 },
                 None => ck.err(v.span().start, "`type` must be a string".into()),
             },
@@ -1024,6 +1030,23 @@ mod tests {
             " (did you mean `test.counter`?)"
         );
         assert_eq!(suggest("colour", ["actor", "edge"].into_iter()), "");
+    }
+
+    #[test]
+    fn a_type_left_out_of_the_build_says_how_to_enable_it() {
+        let mut reg = Registry::new();
+        reg.register_unavailable("t.heavy", "it needs the cargo feature `heavy`");
+        let t = "version = 1\n[[actor]]\nid = \"a\"\ntype = \"t.heavy\"\n";
+        let e = load_str("g.toml", Path::new(""), t, &reg)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains(
+                "actor type `t.heavy` is not in this build: it needs the cargo feature `heavy`"
+            ),
+            "{e}"
+        );
+        assert!(reg.unavailable("t.heavy").is_some() && reg.unavailable("t.other").is_none());
     }
 
     #[test]

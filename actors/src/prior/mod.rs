@@ -10,6 +10,8 @@
 //!   named by frame index: priors computed offline by any network.
 //! - `prior.external`: a prior served by a program in another process (another language), e.g.
 //!   `examples/prior_external.py` wrapping a numpy function; this binary declares its ports only.
+//! - `prior.depth_anything_v2` (cargo feature `depth-anything`): Depth Anything V2 in Rust
+//!   (kernels/depth_anything on candle, CPU) from the user's weights file.
 //!
 //! Any other implementation (another process, another language) only needs the contract in
 //! docs/priors.md and docs/wire-protocol.md.
@@ -17,9 +19,16 @@
 use hislam_msgs::{F32s, ImageF32, PriorKind, PriorReply};
 use hislam_runtime::{ActorFactory, Registry};
 
+// Depth Anything V2 on candle (cargo feature `depth-anything`).
+#[cfg(feature = "depth-anything")]
+pub mod depth_anything;
 pub mod external;
 pub mod files;
 pub mod sensor_depth;
+
+/// How to get `prior.depth_anything_v2` in a build without it.
+pub const DEPTH_ANYTHING_FEATURE: &str = "it needs the cargo feature `depth-anything` (e.g. \
+    `cargo run --release --features depth-anything --bin hislam`; docs/priors.md)";
 
 /// Registers the prior actor types.
 pub fn register(r: &mut Registry) {
@@ -47,6 +56,17 @@ pub fn register(r: &mut Registry) {
         params_schema: external::params_schema,
         build: external::build,
     });
+    #[cfg(feature = "depth-anything")]
+    r.register(ActorFactory {
+        type_name: depth_anything::TYPE,
+        doc: "Depth Anything V2 (candle, CPU) from a weights file: relative inverse depth per keyframe",
+        inputs: depth_anything::INPUTS,
+        outputs: depth_anything::OUTPUTS,
+        params_schema: || schemars::schema_for!(depth_anything::DepthAnythingParams),
+        build: depth_anything::DepthAnything::build,
+    });
+    #[cfg(not(feature = "depth-anything"))]
+    r.register_unavailable("prior.depth_anything_v2", DEPTH_ANYTHING_FEATURE);
 }
 
 /// A reply saying that there is no prior for `frame` (the keyframe proceeds without one).

@@ -580,7 +580,9 @@ impl DepthAnythingV2 {
         }
         let get = |k: &str| -> Result<Tensor> {
             let t = &tensors[k];
-            Ok(t.to_dtype(DType::F32)?.to_device(&Device::Cpu)?)
+            Ok(t.to_dtype(DType::F32)?
+                .to_device(&Device::Cpu)?
+                .contiguous()?)
         };
         let conv_p = |p: &str, padding: usize, stride: usize| -> Result<Conv2d> {
             let b = if shapes.contains_key(&format!("{p}.bias")) {
