@@ -134,6 +134,11 @@ fn mono_prior_graph_runs_with_random_weights() {
         20,
         "{txt}"
     );
+    // Every keyframe got a usable prior (aligned by JDSA's 2x2 grid: relative inverse depth).
+    assert!(
+        txt.contains("depth priors (Grid2x2): ") && txt.contains("with a usable prior, 0 without"),
+        "{txt}"
+    );
     let _ = std::fs::remove_dir_all(&d);
 }
 

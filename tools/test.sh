@@ -15,3 +15,7 @@ cargo test --workspace
 cargo test -p hislam-splat --features gpu
 # `hislam fit-map --backend gpu` (root feature `gpu`): GPU vs CPU fit and GPU determinism.
 cargo test -p hislam --features gpu --test fit_map
+# `prior.depth_anything_v2` (feature `depth-anything`; the model's PyTorch comparison runs in the
+# workspace tests above): the actor (params, errors, replies) and graphs/mono_prior.toml with
+# random weights.
+cargo test -p hislam --features depth-anything --test depth_anything
