@@ -234,7 +234,7 @@ mod actor {
             &d,
             "weights = \"incomplete.safetensors\"\nencoder = \"vitb\"",
         );
-        assert!(e.contains("looks like encoder `vits`"), "{e}");
+        assert!(e.contains("look like encoder `vits`"), "{e}");
         let e = build_err(
             &d,
             "weights = \"incomplete.safetensors\"\nencoder = \"vitg\"",
