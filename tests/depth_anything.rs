@@ -47,10 +47,11 @@ fn mono_prior_graph_is_the_tracking_graph_plus_the_prior() {
     let track = std::fs::read_to_string(root().join("graphs/tracking.toml")).unwrap();
     let mono = std::fs::read_to_string(root().join("graphs/mono_prior.toml")).unwrap();
     let with_prior = track.replacen(
-        "init_bootstrap = \"two_view\" }",
-        "init_bootstrap = \"two_view\", prior = \"actor\" }",
+        "global_prune = 0.02 }",
+        "global_prune = 0.02, prior = \"actor\" }",
         1,
     );
+    assert_ne!(with_prior, track, "the tracking graph's frontend params changed");
     let m = actors(&mono);
     for a in actors(&with_prior) {
         assert!(
