@@ -542,6 +542,7 @@ mod tests {
             blind: vec![],
             street: false,
             capture: f32::INFINITY,
+            bias: 0.0,
         });
         let mut fe = Frontend::with_parts(p, oracle, Box::new(KernelBa));
         let mut det = LoopDetect::new(LoopDetectActorParams {
