@@ -161,6 +161,8 @@ fn ba_actor_tracks_the_sample_like_the_in_frontend_solver() {
         assert!(o.status.success(), "{ex}: {}", text(&o));
         assert!(text(&o).contains("0 divergences"), "{ex}: {}", text(&o));
     }
+    // Two recordings of ~1 GB each: kept only when the test fails.
+    let _ = std::fs::remove_dir_all(&d);
 }
 
 /// Mistakes `hislam check` cannot see (it checks params against their schema but does not build

@@ -51,7 +51,10 @@ fn mono_prior_graph_is_the_tracking_graph_plus_the_prior() {
         "global_prune = 0.02, prior = \"actor\" }",
         1,
     );
-    assert_ne!(with_prior, track, "the tracking graph's frontend params changed");
+    assert_ne!(
+        with_prior, track,
+        "the tracking graph's frontend params changed"
+    );
     let m = actors(&mono);
     for a in actors(&with_prior) {
         assert!(

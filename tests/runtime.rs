@@ -1274,6 +1274,8 @@ fn flow_actor_in_another_process_tracks_the_sample_identically() {
     let o = hislam(&["replay", "--verify", "remote.mcap"], &d);
     assert!(o.status.success(), "{:?}", text(&o));
     assert!(text(&o).0.contains("0 divergences"), "{:?}", text(&o));
+    // A recording of ~2 GB: kept only when the test fails.
+    let _ = std::fs::remove_dir_all(&d);
 }
 
 /// The number `N` of "0 divergences (N messages, ...)".
