@@ -222,15 +222,7 @@ impl BaProblem {
     pub fn validate(&self, opts: &BaOptions) -> Result<(), BaError> {
         let n = self.poses.len();
         let hw = self.h * self.w;
-        for (what, got) in [("disps", self.disps.len()), ("eta", self.eta.len())] {
-            if got != n {
-                return Err(BaError::KeyframeCount {
-                    what,
-                    got,
-                    poses: n,
-                });
-            }
-        }
+        check_keyframe_counts(n, self.disps.len(), self.eta.len())?;
         if !self.prior.is_empty() && self.prior.len() != n {
             return Err(BaError::KeyframeCount {
                 what: "prior",
@@ -248,10 +240,7 @@ impl BaProblem {
                 });
             }
         }
-        let k = &self.intrinsics;
-        if ![k.fx, k.fy, k.cx, k.cy].iter().all(|v| v.is_finite()) || k.fx <= 0.0 || k.fy <= 0.0 {
-            return Err(BaError::Intrinsics(*k));
-        }
+        check_intrinsics(&self.intrinsics)?;
         let t1 = opts.t1.unwrap_or(n);
         if opts.t0 > t1 || t1 > n {
             return Err(BaError::Range {
@@ -269,53 +258,7 @@ impl BaProblem {
                 });
             }
         }
-        for kf in 0..n {
-            for (what, arr) in [("disparity", &self.disps[kf]), ("eta", &self.eta[kf])] {
-                if arr.len() != hw {
-                    return Err(BaError::PixelCount {
-                        what,
-                        whose: format!("keyframe {kf}"),
-                        got: arr.len(),
-                        expected: hw,
-                    });
-                }
-            }
-            if self.disps[kf].iter().any(|d| !d.is_finite()) {
-                return Err(BaError::NonFinite {
-                    what: "inverse depth",
-                    keyframe: kf,
-                    extra: "",
-                });
-            }
-            if self.eta[kf].iter().any(|e| !(e.is_finite() && *e >= 0.0)) {
-                return Err(BaError::NonFinite {
-                    what: "depth damping eta",
-                    keyframe: kf,
-                    extra: " or negative",
-                });
-            }
-        }
-        for (e, edge) in self.edges.iter().enumerate() {
-            if edge.i >= n || edge.j >= n {
-                return Err(BaError::EdgeIndex {
-                    edge: e,
-                    i: edge.i,
-                    j: edge.j,
-                    poses: n,
-                });
-            }
-            for (what, got) in [("target", edge.target.len()), ("weight", edge.weight.len())] {
-                if got != hw {
-                    return Err(BaError::PixelCount {
-                        what,
-                        whose: format!("edge {e} ({} → {})", edge.i, edge.j),
-                        got,
-                        expected: hw,
-                    });
-                }
-            }
-        }
-        Ok(())
+        check_dense(hw, &self.disps, &self.eta, &self.edges)
     }
 
     /// Weighted cost `Σ_edges Σ_p Σ_c ω_c r_c²` at the current state (`ω = weight_scale · w`).
@@ -438,4 +381,85 @@ pub fn ba_step(problem: &mut BaProblem, opts: &BaOptions) -> Result<BaStats, BaE
         stats.initial_cost = stats.final_cost;
     }
     Ok(stats)
+}
+
+/// Both problems' keyframe counts: one inverse-depth map and one damping map per pose.
+pub(crate) fn check_keyframe_counts(n: usize, disps: usize, eta: usize) -> Result<(), BaError> {
+    for (what, got) in [("disps", disps), ("eta", eta)] {
+        if got != n {
+            return Err(BaError::KeyframeCount {
+                what,
+                got,
+                poses: n,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Finite coarse intrinsics with positive focal lengths.
+pub(crate) fn check_intrinsics(k: &Intrinsics) -> Result<(), BaError> {
+    if ![k.fx, k.fy, k.cx, k.cy].iter().all(|v| v.is_finite()) || k.fx <= 0.0 || k.fy <= 0.0 {
+        return Err(BaError::Intrinsics(*k));
+    }
+    Ok(())
+}
+
+/// The dense part shared by BA and PGBA: per keyframe `hw` finite inverse depths and finite,
+/// non-negative damping values; per edge valid keyframe indices and `hw` targets and weights.
+/// `disps.len()` is the keyframe count ([`check_keyframe_counts`] first).
+pub(crate) fn check_dense(
+    hw: usize,
+    disps: &[Vec<f32>],
+    eta: &[Vec<f32>],
+    edges: &[Edge],
+) -> Result<(), BaError> {
+    let n = disps.len();
+    for kf in 0..n {
+        for (what, arr) in [("disparity", &disps[kf]), ("eta", &eta[kf])] {
+            if arr.len() != hw {
+                return Err(BaError::PixelCount {
+                    what,
+                    whose: format!("keyframe {kf}"),
+                    got: arr.len(),
+                    expected: hw,
+                });
+            }
+        }
+        if disps[kf].iter().any(|d| !d.is_finite()) {
+            return Err(BaError::NonFinite {
+                what: "inverse depth",
+                keyframe: kf,
+                extra: "",
+            });
+        }
+        if eta[kf].iter().any(|e| !(e.is_finite() && *e >= 0.0)) {
+            return Err(BaError::NonFinite {
+                what: "depth damping eta",
+                keyframe: kf,
+                extra: " or negative",
+            });
+        }
+    }
+    for (e, edge) in edges.iter().enumerate() {
+        if edge.i >= n || edge.j >= n {
+            return Err(BaError::EdgeIndex {
+                edge: e,
+                i: edge.i,
+                j: edge.j,
+                poses: n,
+            });
+        }
+        for (what, got) in [("target", edge.target.len()), ("weight", edge.weight.len())] {
+            if got != hw {
+                return Err(BaError::PixelCount {
+                    what,
+                    whose: format!("edge {e} ({} → {})", edge.i, edge.j),
+                    got,
+                    expected: hw,
+                });
+            }
+        }
+    }
+    Ok(())
 }

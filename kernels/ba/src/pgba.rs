@@ -322,20 +322,8 @@ impl PgbaProblem {
     pub fn validate(&self, opts: &PgbaOptions) -> Result<(), PgbaError> {
         let n = self.poses.len();
         let hw = self.h * self.w;
-        for (what, got) in [("disps", self.disps.len()), ("eta", self.eta.len())] {
-            if got != n {
-                return Err(BaError::KeyframeCount {
-                    what,
-                    got,
-                    poses: n,
-                }
-                .into());
-            }
-        }
-        let k = &self.intrinsics;
-        if ![k.fx, k.fy, k.cx, k.cy].iter().all(|v| v.is_finite()) || k.fx <= 0.0 || k.fy <= 0.0 {
-            return Err(BaError::Intrinsics(*k).into());
-        }
+        crate::check_keyframe_counts(n, self.disps.len(), self.eta.len())?;
+        crate::check_intrinsics(&self.intrinsics)?;
         if opts.t0 > n {
             return Err(BaError::Range {
                 t0: opts.t0,
@@ -354,57 +342,7 @@ impl PgbaProblem {
                 .into());
             }
         }
-        for kf in 0..n {
-            for (what, arr) in [("disparity", &self.disps[kf]), ("eta", &self.eta[kf])] {
-                if arr.len() != hw {
-                    return Err(BaError::PixelCount {
-                        what,
-                        whose: format!("keyframe {kf}"),
-                        got: arr.len(),
-                        expected: hw,
-                    }
-                    .into());
-                }
-            }
-            if self.disps[kf].iter().any(|d| !d.is_finite()) {
-                return Err(BaError::NonFinite {
-                    what: "inverse depth",
-                    keyframe: kf,
-                    extra: "",
-                }
-                .into());
-            }
-            if self.eta[kf].iter().any(|e| !(e.is_finite() && *e >= 0.0)) {
-                return Err(BaError::NonFinite {
-                    what: "depth damping eta",
-                    keyframe: kf,
-                    extra: " or negative",
-                }
-                .into());
-            }
-        }
-        for (e, edge) in self.edges.iter().enumerate() {
-            if edge.i >= n || edge.j >= n {
-                return Err(BaError::EdgeIndex {
-                    edge: e,
-                    i: edge.i,
-                    j: edge.j,
-                    poses: n,
-                }
-                .into());
-            }
-            for (what, got) in [("target", edge.target.len()), ("weight", edge.weight.len())] {
-                if got != hw {
-                    return Err(BaError::PixelCount {
-                        what,
-                        whose: format!("edge {e} ({} → {})", edge.i, edge.j),
-                        got,
-                        expected: hw,
-                    }
-                    .into());
-                }
-            }
-        }
+        crate::check_dense(hw, &self.disps, &self.eta, &self.edges)?;
         for (f, r) in self.rel.iter().enumerate() {
             if r.i >= n || r.j >= n {
                 return Err(PgbaError::FactorIndex {
