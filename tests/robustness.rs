@@ -109,6 +109,13 @@ impl Drop for Scratch {
 
 /// Writes a TUM-layout dataset of the first `N` frames into `dir/data`, bad frames as PNG.
 fn make_dataset(dir: &Path, bad_of: &dyn Fn(usize) -> Option<Bad>) {
+    make_dataset_of(dir, &(0..N).collect::<Vec<_>>(), bad_of)
+}
+
+/// Writes a TUM-layout dataset of the source frames `frames` (indices, in that order; their
+/// own stamps, so the ground truth still matches) into `dir/data`, bad frames (by position in
+/// `frames`) as PNG.
+fn make_dataset_of(dir: &Path, frames: &[usize], bad_of: &dyn Fn(usize) -> Option<Bad>) {
     let src = data();
     let list = std::fs::read_to_string(src.join("rgb.txt"))
         .unwrap_or_else(|e| panic!("{}: {e} (set HISLAM_DATA)", src.display()));
@@ -117,12 +124,8 @@ fn make_dataset(dir: &Path, bad_of: &dyn Fn(usize) -> Option<Bad>) {
         std::fs::copy(src.join(f), out.join(f)).unwrap();
     }
     let mut rgb = String::from("# timestamp filename\n");
-    for (k, line) in list
-        .lines()
-        .filter(|l| !l.starts_with('#'))
-        .take(N)
-        .enumerate()
-    {
+    let lines: Vec<&str> = list.lines().filter(|l| !l.starts_with('#')).collect();
+    for (k, line) in frames.iter().map(|&i| lines[i]).enumerate() {
         let mut it = line.split_whitespace();
         let (t, f) = (it.next().unwrap(), it.next().unwrap());
         match bad_of(k) {
@@ -231,9 +234,7 @@ fn finite(p: &Se3) -> bool {
 /// Checks the common properties of a run with bad frames `bad` (a set of frame indices), whose
 /// maximal runs are `ranges` (inclusive).
 fn check_bad_run(o: &Outcome, bad: &BTreeSet<usize>, ranges: &[(usize, usize)]) {
-    assert_eq!(o.est.len(), N, "a pose for every frame");
-    assert!(o.est.iter().all(|p| finite(&p.pose)), "finite poses");
-    assert_eq!(o.nonfinite_depths, 0, "non-finite keyframe depths");
+    check_posed(o, N);
     for &k in &o.keyframes {
         assert!(
             !bad.contains(&(k as usize)),
@@ -250,6 +251,13 @@ fn check_bad_run(o: &Outcome, bad: &BTreeSet<usize>, ranges: &[(usize, usize)]) 
             o.warnings
         );
     }
+}
+
+/// A finite pose for each of the `n` frames, finite keyframe depths.
+fn check_posed(o: &Outcome, n: usize) {
+    assert_eq!(o.est.len(), n, "a pose for every frame");
+    assert!(o.est.iter().all(|p| finite(&p.pose)), "finite poses");
+    assert_eq!(o.nonfinite_depths, 0, "non-finite keyframe depths");
 }
 
 fn ranges_of(bad: &BTreeSet<usize>) -> Vec<(usize, usize)> {
@@ -319,5 +327,57 @@ fn bad_frames_are_skipped_reported_and_do_not_corrupt_the_trajectory() {
     assert!(
         a_bad < a_clean + 0.01,
         "ATE on the good frames {a_bad:.4} m vs clean run {a_clean:.4} m"
+    );
+}
+
+/// A cut in the video (frames 0-119, then 420-599 of fr1/rpy: the camera "jumps" to a view the
+/// last good keyframe does not overlap enough): relocalisation fails on keyframe after keyframe
+/// and, after `reinit_after` of them, a second map segment is initialised on the new view
+/// (`actors/src/tracking/frontend/segments.rs`). Without it, every frame after the cut held the
+/// last good pose. Checked: every frame posed, the summary names both segments, and the
+/// second segment's frames (from its initialisation on) have a Sim3 ATE within 1 cm of a clean
+/// run on frames 420-599 alone, on the same frames.
+#[test]
+fn a_cut_in_the_video_starts_a_new_map_segment() {
+    const CUT: usize = 120;
+    let frames: Vec<usize> = (0..CUT).chain(420..600).collect();
+    let d = Scratch::new("cut");
+    make_dataset_of(&d.0, &frames, &|_| None);
+    let o = run(&d.0);
+    check_posed(&o, frames.len());
+    let started = o
+        .warnings
+        .iter()
+        .find(|w| w.contains("map segment 2 starts"))
+        .unwrap_or_else(|| panic!("no new segment: {:#?}", o.warnings));
+    assert!(
+        o.warnings
+            .iter()
+            .any(|w| w.contains("2 map segments after lost tracking: frames ")),
+        "{:#?}",
+        o.warnings
+    );
+    // "map segment 2 initialised on frames A..=B": tracked from A on.
+    let init = o
+        .warnings
+        .iter()
+        .find_map(|w| {
+            let rest = w.split("map segment 2 initialised on frames ").nth(1)?;
+            rest.split("..=").next()?.parse::<usize>().ok()
+        })
+        .unwrap_or_else(|| panic!("segment 2 not initialised: {:#?}", o.warnings));
+    assert!(init >= CUT, "{started}; initialised at {init}");
+
+    let clean_dir = Scratch::new("cut-clean");
+    make_dataset_of(&clean_dir.0, &frames[CUT..], &|_| None);
+    let clean = run(&clean_dir.0);
+    let (a_seg, a_clean) = (ate(&o, &|k| k >= init), ate(&clean, &|k| k + CUT >= init));
+    println!(
+        "cut: second segment from frame {init}: ATE {a_seg:.4} m vs clean {a_clean:.4} m; warnings {:#?}",
+        o.warnings
+    );
+    assert!(
+        a_seg < a_clean + 0.01,
+        "ATE of the second segment {a_seg:.4} m vs clean run {a_clean:.4} m"
     );
 }

@@ -314,6 +314,7 @@ mod tests {
             street: false,
             capture: f32::INFINITY,
             bias: 0.0,
+            cut: None,
         })
     }
 

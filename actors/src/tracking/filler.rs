@@ -876,6 +876,7 @@ mod tests {
                 street: false,
                 capture: f32::INFINITY,
                 bias: 0.0,
+                cut: None,
             })
         };
         let refine = FillerParams {

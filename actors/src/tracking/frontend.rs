@@ -40,6 +40,7 @@ pub mod loop_closure;
 mod params;
 mod priors;
 mod requests;
+mod segments;
 mod slots;
 mod state;
 #[cfg(test)]
@@ -380,6 +381,14 @@ impl Frontend {
                 self.p.warmup
             ));
             self.begin_init()
+        } else if !self.st.seg.done.is_empty() {
+            ctx.warn(format!(
+                "tracking.frontend: map segment {}: only {} keyframe(s) before the end, fewer than min_init_keyframes = {}: not initialised, its frames hold the last pose",
+                self.st.seg.done.len() + 1,
+                self.st.slots.len(),
+                self.p.min_init_keyframes.max(2)
+            ));
+            self.begin_global(ctx)
         } else {
             ctx.warn(format!(
                 "tracking.frontend: only {} keyframe(s), fewer than min_init_keyframes = {}: no trajectory",
@@ -568,6 +577,9 @@ impl Frontend {
             }
             Then::Init3 => {
                 self.finish_init()?;
+                if let Some(line) = self.place_segment() {
+                    ctx.warn(line);
+                }
                 // An initialisation at the end of input is emitted by `stop` (after the global
                 // BA, when that is on).
                 if self.st.end_started {
@@ -686,8 +698,10 @@ impl Frontend {
                 prev.frame
             ));
             self.emit_slot(ctx, &slot, KeyframeStatus::Removed)?;
-            return self.emit_from(ctx, newest);
+            self.emit_from(ctx, newest)?;
+            return self.after_lost(ctx);
         }
+        self.st.seg.lost_in_row = 0;
         if std::mem::take(&mut self.st.last_lost) {
             ctx.warn(format!(
                 "frame {}: tracking recovered (relocalised against the last good keyframe, frame {})",
@@ -873,15 +887,16 @@ impl Actor for Frontend {
             ));
         }
         self.loop_summary(ctx);
-        if !self.st.initialized {
-            return Ok(());
-        }
+        self.segments_summary(ctx);
         if self.st.lost > 0 {
             ctx.warn(format!(
                 "tracking.frontend: tracking lost on {} keyframes (frames {})",
                 self.st.lost,
                 ranges_text(&self.st.lost_runs)
             ));
+        }
+        if !self.st.initialized {
+            return Ok(());
         }
         self.emit_from(ctx, 0)
     }

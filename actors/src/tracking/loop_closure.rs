@@ -543,6 +543,7 @@ mod tests {
             street: false,
             capture: f32::INFINITY,
             bias: 0.0,
+            cut: None,
         });
         let mut fe = Frontend::with_parts(p, oracle, Box::new(KernelBa));
         let mut det = LoopDetect::new(LoopDetectActorParams {

@@ -43,6 +43,7 @@ fn frontend(p: FrontendParams, blind_left: bool) -> Frontend {
             street: false,
             capture: f32::INFINITY,
             bias: 0.0,
+            cut: None,
         }),
         Box::new(KernelBa),
     )

@@ -180,6 +180,9 @@ pub struct Oracle {
     /// frames (a matcher's consistent mistake on that pair). Chained edges then drift, as a
     /// real front end does; 0: none.
     pub bias: f32,
+    /// A scene cut before this frame (a fast motion the matcher cannot follow): edges between a
+    /// frame before it and one at or after it get zero weight, as if the views did not overlap.
+    pub cut: Option<u64>,
 }
 
 /// The offset of edge `fi → fj` in `[-1, 1]²` (SplitMix64 of the pair: fixed, no state).
@@ -204,7 +207,8 @@ impl Correspondence for Oracle {
             let (fi, fj) = (kfs[i].frame, kfs[j].frame);
             let wci = scene_wc(fi, self.speed, self.street);
             let cwj = scene_wc(fj, self.speed, self.street).inverse();
-            let blind = self.blind.contains(&fi) || self.blind.contains(&fj);
+            let cut = self.cut.is_some_and(|c| (fi < c) != (fj < c));
+            let blind = cut || self.blind.contains(&fi) || self.blind.contains(&fj);
             let off = edge_offset(fi, fj).map(|o| o * self.bias);
             let rot: Matrix3<f64> = Matrix3::identity();
             for k in 0..hw {

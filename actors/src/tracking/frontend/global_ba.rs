@@ -44,16 +44,22 @@ impl Frontend {
 
     /// Starts the global BA at the end of input, when it is on and there are poses to move.
     pub(super) fn begin_global(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
-        if self.p.global_ba == "none" {
+        if self.p.global_ba == "none" || self.begin_global_segments(ctx)? {
             return Ok(());
         }
+        self.global_segment(ctx)
+    }
+
+    /// The global BA of the keyframes in the window (one map segment).
+    pub(super) fn global_segment(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
         let n = self.st.slots.len();
         if n <= self.p.global_fixed.max(1) {
             ctx.warn(format!(
-                "tracking.frontend: global BA skipped: {n} keyframes, of which the first {} are fixed",
+                "tracking.frontend: {}global BA skipped: {n} keyframes, of which the first {} are fixed",
+                self.segment_label(),
                 self.p.global_fixed.max(1)
             ));
-            return Ok(());
+            return self.next_global_segment(ctx);
         }
         self.global_graph(0, ctx)
     }
@@ -159,13 +165,15 @@ impl Frontend {
             return self.global_graph(1, ctx);
         }
         ctx.warn(format!(
-            "tracking.frontend: global BA over {} keyframes, the first {} fixed: {}",
+            "tracking.frontend: {}global BA over {} keyframes, the first {} fixed: {}",
+            self.segment_label(),
             self.st.slots.len(),
             self.p.global_fixed,
             std::mem::take(&mut self.st.global_log).join("; ")
         ));
         self.st.active.clear();
-        self.emit_from(ctx, 0)
+        self.emit_from(ctx, 0)?;
+        self.next_global_segment(ctx)
     }
 
     /// Appends to the current graph's summary entry.
@@ -212,6 +220,7 @@ mod tests {
                 street: false,
                 capture: f32::INFINITY,
                 bias,
+                cut: None,
             }),
             Box::new(KernelBa),
         );
@@ -274,6 +283,7 @@ mod tests {
                 street: false,
                 capture: f32::INFINITY,
                 bias: 0.0,
+                cut: None,
             }),
             Box::new(KernelBa),
         );

@@ -62,6 +62,10 @@ pub struct FrontendParams {
     pub lost_weight: f64,
     /// ... or whose confidence-weighted residual (coarse px) is above this after `iters1` calls.
     pub lost_residual: f64,
+    /// After this many keyframes lost in a row, relocalisation against the last good keyframe
+    /// is given up and a new map segment is initialised (`segments.rs`); 0: never (the pose
+    /// stays propagated until a keyframe relocalises).
+    pub reinit_after: usize,
     /// Pose prediction of a new keyframe (the start of its flow search and BA):
     /// `"constant_velocity"` (the motion between the last two keyframes, per unit of time,
     /// continued to the new keyframe's stamp) or `"constant_position"` (the last keyframe's pose,
@@ -177,6 +181,7 @@ impl Default for FrontendParams {
             lambda: 1e-4,
             lost_weight: 0.02,
             lost_residual: 4.0,
+            reinit_after: 4,
             motion_model: "constant_position".into(),
             max_extrapolation: 2.0,
             depth_init: "mean".into(),

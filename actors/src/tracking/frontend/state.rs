@@ -64,6 +64,9 @@ pub struct FrontendState {
     /// Loop closure (`loop_closure.rs`).
     #[serde(default)]
     pub lc: super::loop_closure::LoopClosureState,
+    /// Map segments after lost tracking (`segments.rs`).
+    #[serde(default)]
+    pub seg: super::segments::SegmentsState,
 }
 
 /// What follows an operator-call loop (the steps of spec §6.8 / §6.9 between BA blocks).

@@ -20,6 +20,7 @@ fn frontend(speed: f64, blind: Vec<u64>) -> Frontend {
             street: false,
             capture: f32::INFINITY,
             bias: 0.0,
+            cut: None,
         }),
         Box::new(SchurBa::default()),
     )
@@ -111,6 +112,7 @@ fn street_run(p: FrontendParams, capture: f32, n: u64) -> (f64, usize) {
             street: true,
             capture,
             bias: 0.0,
+            cut: None,
         }),
         Box::new(KernelBa),
     );
@@ -167,6 +169,7 @@ fn kernel_ba_recovers_the_trajectory_too() {
             street: false,
             capture: f32::INFINITY,
             bias: 0.0,
+            cut: None,
         }),
         Box::new(KernelBa),
     );
@@ -332,4 +335,90 @@ fn params_defaults_and_unknown_flow() {
     assert!(Frontend::build(&toml::Table::new(), &BuildCtx::default()).is_ok());
     let t: toml::Table = "ba = \"reference\"".parse().unwrap();
     assert!(Frontend::build(&t, &BuildCtx::default()).is_ok());
+}
+
+/// Keyframes, warnings and finished segments of a room run whose views before frame `cut` do
+/// not overlap those from it on (a fast motion no matcher follows).
+fn segment_run(
+    reinit_after: usize,
+    global_ba: &str,
+    cut: u64,
+    n: u64,
+) -> (BTreeMap<u64, Pose>, Vec<String>, usize) {
+    let p = FrontendParams {
+        reinit_after,
+        global_ba: global_ba.into(),
+        global_fixed: 1,
+        ..FrontendParams::default()
+    };
+    let mut f = Frontend::with_parts(
+        p,
+        Box::new(Oracle {
+            speed: 1.0,
+            clamp: 4.0,
+            blind: vec![],
+            street: false,
+            capture: f32::INFINITY,
+            bias: 0.0,
+            cut: Some(cut),
+        }),
+        Box::new(SchurBa::default()),
+    );
+    let run = drive(&mut f, OUTPUTS, &inputs(n), true).unwrap();
+    (
+        final_keyframes(&run),
+        run.warnings,
+        f.state().seg.done.len(),
+    )
+}
+
+fn keyframes_from(kfs: &BTreeMap<u64, Pose>, from: u64) -> BTreeMap<u64, Pose> {
+    kfs.range(from..).map(|(f, p)| (*f, *p)).collect()
+}
+
+/// After a cut, relocalisation against the last good keyframe can never succeed: without
+/// re-initialisation every later keyframe is lost and the rest of the run holds one pose. With
+/// it, a second segment is initialised on the keyframes after the cut, tracks the rest exactly
+/// (up to its own Sim3), is placed at the last good keyframe, and the summary says so.
+#[test]
+fn lost_tracking_starts_a_new_map_segment_that_tracks_the_rest() {
+    let (kfs0, w0, done0) = segment_run(0, "none", 20, 60);
+    assert_eq!(done0, 0);
+    assert!(keyframes_from(&kfs0, 20).is_empty(), "{kfs0:?}");
+    assert!(
+        w0.iter()
+            .any(|w| w.contains("tracking lost on 40 keyframes")),
+        "{w0:?}"
+    );
+
+    let (kfs, w, done) = segment_run(4, "none", 20, 60);
+    assert_eq!(done, 1, "{w:?}");
+    let seg2 = keyframes_from(&kfs, 20);
+    assert!(seg2.len() >= 10, "{seg2:?}");
+    assert!(*seg2.keys().next().unwrap() >= 24, "{seg2:?}");
+    let (rmse, _) = ate(&seg2, 1.0);
+    assert!(rmse < 1e-3, "second segment ATE {rmse}");
+    let first = kfs.range(..20).next_back().unwrap().1;
+    let placed = seg2.values().next().unwrap();
+    assert_eq!(first.t, placed.t, "placed at the last good keyframe's pose");
+    for line in [
+        "frame 23: tracking lost on 4 keyframes in a row: map segment 2 starts (segment 1 ends at frame 19",
+        "map segment 2 initialised on frames 24..=",
+        "2 map segments after lost tracking: frames 0-19 (",
+    ] {
+        assert!(w.iter().any(|x| x.contains(line)), "no `{line}` in {w:?}");
+    }
+}
+
+/// The global BA adjusts each segment on its own and emits both.
+#[test]
+fn global_ba_adjusts_each_segment_on_its_own() {
+    let (kfs, w, done) = segment_run(4, "end", 20, 60);
+    assert_eq!(done, 1);
+    for line in ["segment 1: global BA over", "segment 2: global BA over"] {
+        assert!(w.iter().any(|x| x.contains(line)), "no `{line}` in {w:?}");
+    }
+    let (before, _) = ate(&kfs.range(..20).map(|(f, p)| (*f, *p)).collect(), 1.0);
+    let (after, _) = ate(&keyframes_from(&kfs, 20), 1.0);
+    assert!(before < 1e-3 && after < 1e-3, "ATE {before} / {after}");
 }
