@@ -13,9 +13,10 @@ export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-/tmp/xdg-runtime}"
 mkdir -p "$XDG_RUNTIME_DIR" && chmod 0700 "$XDG_RUNTIME_DIR"
 cargo test --workspace
 cargo test -p hislam-splat --features gpu
-# `hislam fit-map --backend gpu` (root feature `gpu`): GPU vs CPU fit and GPU determinism.
-cargo test -p hislam --features gpu --test fit_map
-# `prior.depth_anything_v2` (feature `depth-anything`; the model's PyTorch comparison runs in the
-# workspace tests above): the actor (params, errors, replies) and graphs/mono_prior.toml with
-# random weights.
-cargo test -p hislam --features depth-anything --test depth_anything
+# One build of the binary with its optional features but rerun (each feature set re-builds the
+# actor crates and the binary):
+# - `gpu`: `hislam fit-map --backend gpu` (GPU vs CPU fit and GPU determinism);
+# - `depth-anything`: `prior.depth_anything_v2` (the model's PyTorch comparison runs in the
+#   workspace tests above): the actor (params, errors, replies) and graphs/mono_prior.toml with
+#   random weights.
+cargo test -p hislam --features gpu,depth-anything --test fit_map --test depth_anything
