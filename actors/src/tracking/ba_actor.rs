@@ -308,13 +308,8 @@ mod tests {
 
     fn oracle() -> Box<Oracle> {
         Box::new(Oracle {
-            speed: 1.0,
-            clamp: 4.0,
             blind: vec![17],
-            street: false,
-            capture: f32::INFINITY,
-            bias: 0.0,
-            cut: None,
+            ..Oracle::room(1.0)
         })
     }
 

@@ -870,13 +870,8 @@ mod tests {
         inputs.push(("keyframes", kf_msg(8)));
         let oracle = || -> Box<dyn Correspondence> {
             Box::new(Oracle {
-                speed,
                 clamp: 100.0,
-                blind: vec![],
-                street: false,
-                capture: f32::INFINITY,
-                bias: 0.0,
-                cut: None,
+                ..Oracle::room(speed)
             })
         };
         let refine = FillerParams {

@@ -313,15 +313,7 @@ mod tests {
     use crate::tracking::synthetic::{Oracle, drive, frame_msg};
 
     fn oracle() -> Box<dyn Correspondence> {
-        Box::new(Oracle {
-            speed: 1.0,
-            clamp: 4.0,
-            blind: vec![],
-            street: false,
-            capture: f32::INFINITY,
-            bias: 0.0,
-            cut: None,
-        })
+        Box::new(Oracle::room(1.0))
     }
 
     fn msg(e: &Emitted, seq: u64) -> Message {

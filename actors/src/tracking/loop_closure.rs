@@ -536,15 +536,7 @@ mod tests {
             loop_closure: "actor".into(),
             ..FrontendParams::default()
         };
-        let oracle = Box::new(Oracle {
-            speed: 1.0,
-            clamp: 4.0,
-            blind: vec![],
-            street: false,
-            capture: f32::INFINITY,
-            bias: 0.0,
-            cut: None,
-        });
+        let oracle = Box::new(Oracle::room(1.0));
         let mut fe = Frontend::with_parts(p, oracle, Box::new(KernelBa));
         let mut det = LoopDetect::new(LoopDetectActorParams {
             min_query: 8,

@@ -34,19 +34,7 @@ fn true_depth(k: u64) -> Vec<f32> {
 
 fn frontend(p: FrontendParams, blind_left: bool) -> Frontend {
     let _ = blind_left;
-    Frontend::with_parts(
-        p,
-        Box::new(Oracle {
-            speed: SPEED,
-            clamp: 4.0,
-            blind: vec![],
-            street: false,
-            capture: f32::INFINITY,
-            bias: 0.0,
-            cut: None,
-        }),
-        Box::new(KernelBa),
-    )
+    Frontend::with_parts(p, Box::new(Oracle::room(SPEED)), Box::new(KernelBa))
 }
 
 struct PriorRun {

@@ -185,6 +185,23 @@ pub struct Oracle {
     pub cut: Option<u64>,
 }
 
+impl Oracle {
+    /// The box room at `speed`: exact targets everywhere (no clamp beyond 4 coarse px per call,
+    /// no blind frame, infinite capture, no bias, no cut); tests change single fields with
+    /// `Oracle { bias: 0.6, ..Oracle::room(1.0) }`.
+    pub fn room(speed: f64) -> Oracle {
+        Oracle {
+            speed,
+            clamp: 4.0,
+            blind: vec![],
+            street: false,
+            capture: f32::INFINITY,
+            bias: 0.0,
+            cut: None,
+        }
+    }
+}
+
 /// The offset of edge `fi → fj` in `[-1, 1]²` (SplitMix64 of the pair: fixed, no state).
 fn edge_offset(fi: u64, fj: u64) -> [f32; 2] {
     let mut z = fi.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ fj.wrapping_add(0xD1B5_4A32_D192_ED03);

@@ -214,13 +214,8 @@ mod tests {
         let mut f = Frontend::with_parts(
             p,
             Box::new(Oracle {
-                speed: 1.0,
-                clamp: 4.0,
-                blind: vec![],
-                street: false,
-                capture: f32::INFINITY,
                 bias,
-                cut: None,
+                ..Oracle::room(1.0)
             }),
             Box::new(KernelBa),
         );
@@ -274,19 +269,7 @@ mod tests {
             global_fixed: 50,
             ..FrontendParams::default()
         };
-        let mut f = Frontend::with_parts(
-            p,
-            Box::new(Oracle {
-                speed: 1.0,
-                clamp: 4.0,
-                blind: vec![],
-                street: false,
-                capture: f32::INFINITY,
-                bias: 0.0,
-                cut: None,
-            }),
-            Box::new(KernelBa),
-        );
+        let mut f = Frontend::with_parts(p, Box::new(Oracle::room(1.0)), Box::new(KernelBa));
         let inputs: Vec<_> = (0..20).map(|k| ("keyframes", frame_msg(k))).collect();
         let run = drive(&mut f, OUTPUTS, &inputs, true).expect("run");
         assert!(

@@ -14,13 +14,8 @@ fn frontend(speed: f64, blind: Vec<u64>) -> Frontend {
     Frontend::with_parts(
         FrontendParams::default(),
         Box::new(Oracle {
-            speed,
-            clamp: 4.0,
             blind,
-            street: false,
-            capture: f32::INFINITY,
-            bias: 0.0,
-            cut: None,
+            ..Oracle::room(speed)
         }),
         Box::new(SchurBa::default()),
     )
@@ -106,13 +101,9 @@ fn street_run(p: FrontendParams, capture: f32, n: u64) -> (f64, usize) {
     let mut f = Frontend::with_parts(
         p,
         Box::new(Oracle {
-            speed: 1.0,
-            clamp: 4.0,
-            blind: vec![],
             street: true,
             capture,
-            bias: 0.0,
-            cut: None,
+            ..Oracle::room(1.0)
         }),
         Box::new(KernelBa),
     );
@@ -162,15 +153,7 @@ fn unknown_prediction_rules_are_refused() {
 fn kernel_ba_recovers_the_trajectory_too() {
     let mut f = Frontend::with_parts(
         FrontendParams::default(),
-        Box::new(Oracle {
-            speed: 1.0,
-            clamp: 4.0,
-            blind: vec![],
-            street: false,
-            capture: f32::INFINITY,
-            bias: 0.0,
-            cut: None,
-        }),
+        Box::new(Oracle::room(1.0)),
         Box::new(KernelBa),
     );
     let run = drive(&mut f, OUTPUTS, &inputs(24), true).unwrap();
@@ -354,13 +337,8 @@ fn segment_run(
     let mut f = Frontend::with_parts(
         p,
         Box::new(Oracle {
-            speed: 1.0,
-            clamp: 4.0,
-            blind: vec![],
-            street: false,
-            capture: f32::INFINITY,
-            bias: 0.0,
             cut: Some(cut),
+            ..Oracle::room(1.0)
         }),
         Box::new(SchurBa::default()),
     );
