@@ -281,6 +281,7 @@ pub fn run(a: &FitMapArgs) -> anyhow::Result<FitMetrics> {
     let seconds = started.elapsed().as_secs_f64();
     let json = serde_json::json!({
         "psnr": m.psnr,
+        "psnr_reference": m.psnr_reference,
         "ssim": m.ssim,
         "depth_l1_m": m.depth_l1_m,
         "iterations": m.iterations,

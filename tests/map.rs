@@ -147,6 +147,7 @@ fn every_run_writes_a_trained_map_its_renders_and_replays_bit_identically() {
     assert_eq!(m["keyframes"].as_u64().unwrap() as usize, keyframes);
     assert_eq!(m["gaussians"].as_u64().unwrap() as usize, g_map.len());
     assert_eq!(m["psnr"], r["mean_psnr"]);
+    assert_eq!(m["psnr_reference"], r["mean_psnr_reference"]);
     let dl1 = m["depth_l1_m"]
         .as_f64()
         .expect("depth_l1_m with sensor depth");

@@ -294,7 +294,11 @@ pub struct RendersSink {
 struct FrameMetrics {
     frame: u64,
     keyframe: bool,
+    /// PSNR over every pixel-channel, dB.
     psnr: f64,
+    /// PSNR as the reference evaluates it (spec 12.1): over the pixel-channels where the frame
+    /// is > 0 (undistortion's black border left out), dB.
+    psnr_reference: f64,
     ssim: f64,
     /// The camera-to-world pose the frame was rendered at, `[tx, ty, tz, qx, qy, qz, qw]` (its
     /// line of trajectory.tum).
@@ -313,8 +317,10 @@ struct RendersJson {
     depth_units: &'static str,
     frames: Vec<FrameMetrics>,
     mean_psnr: f64,
+    mean_psnr_reference: f64,
     mean_ssim: f64,
     keyframes_mean_psnr: f64,
+    keyframes_mean_psnr_reference: f64,
     keyframes_mean_ssim: f64,
 }
 
@@ -398,6 +404,7 @@ impl Actor for RendersSink {
             let gt: Vec<f32> = gt8.iter().map(|v| *v as f32 / 255.0).collect();
             let clamped: Vec<f32> = out.color.iter().map(|v| v.clamp(0.0, 1.0)).collect();
             let psnr = loss::psnr(&clamped, &gt);
+            let psnr_reference = loss::psnr_reference(&clamped, &gt);
             let ssim = loss::ssim(&clamped, &gt, mw, mh)
                 .map_err(|e| ActorError::failed(format!("renders: frame {f}: {e}")))?
                 .0;
@@ -410,6 +417,7 @@ impl Actor for RendersSink {
                 frame: f,
                 keyframe: keyframes.contains(&f),
                 psnr,
+                psnr_reference,
                 ssim,
                 t_wc: [
                     pose.t[0], pose.t[1], pose.t[2], pose.q[0], pose.q[1], pose.q[2], pose.q[3],
@@ -459,19 +467,25 @@ impl Actor for RendersSink {
             cy: m.camera.cy as f32,
             depth_units: "z-depth in the run's world units (the SLAM scale of trajectory.tum)",
             mean_psnr: mean(&mut rows.iter().map(|r| r.psnr)),
+            mean_psnr_reference: mean(&mut rows.iter().map(|r| r.psnr_reference)),
             mean_ssim: mean(&mut rows.iter().map(|r| r.ssim)),
             keyframes_mean_psnr: mean(&mut rows.iter().filter(|r| r.keyframe).map(|r| r.psnr)),
+            keyframes_mean_psnr_reference: mean(
+                &mut rows.iter().filter(|r| r.keyframe).map(|r| r.psnr_reference),
+            ),
             keyframes_mean_ssim: mean(&mut rows.iter().filter(|r| r.keyframe).map(|r| r.ssim)),
             frames: rows,
         };
         ctx.warn(format!(
-            "renders: {} frames at {}x{}, mean PSNR {:.2} dB, SSIM {:.3} (keyframes {:.2} dB)",
+            "renders: {} frames at {}x{}, mean PSNR {:.2} dB, SSIM {:.3} (keyframes {:.2} dB); the reference's PSNR (lit pixels) {:.2} dB (keyframes {:.2} dB)",
             json.frames.len(),
             mw,
             mh,
             json.mean_psnr,
             json.mean_ssim,
-            json.keyframes_mean_psnr
+            json.keyframes_mean_psnr,
+            json.mean_psnr_reference,
+            json.keyframes_mean_psnr_reference
         ));
         let metrics = serde_json::json!({
             "psnr": json.mean_psnr,
@@ -480,6 +494,8 @@ impl Actor for RendersSink {
             "keyframes": m.keyframes.len(),
             "gaussians": m.gaussians.anchors.len(),
             "keyframes_psnr": json.keyframes_mean_psnr,
+            "psnr_reference": json.mean_psnr_reference,
+            "keyframes_psnr_reference": json.keyframes_mean_psnr_reference,
             "depth_l1_m": (!depth_errs.is_empty())
                 .then(|| depth_errs.iter().sum::<f64>() / depth_errs.len() as f64),
             "depth_frames": depth_errs.len(),

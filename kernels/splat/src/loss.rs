@@ -325,6 +325,26 @@ pub fn ssim(rendered: &[f32], gt: &[f32], width: usize, height: usize) -> Result
     Ok((total / (3 * n).max(1) as f64, grad))
 }
 
+/// PSNR in dB of the render `a` against the target `b` as HI-SLAM2 evaluates it (spec 12.1):
+/// `10 log10(1 / MSE)` with `a` clamped to [0, 1] and the MSE over the values where the target
+/// is > 0 only. Pure-black target values, such as the border that undistortion leaves (5 % of a
+/// TUM fr1 frame at 160x120), are left out; [`psnr`] counts every value. With no target value
+/// > 0, every value counts.
+pub fn psnr_reference(a: &[f32], b: &[f32]) -> f64 {
+    let (mut sum, mut n) = (0.0f64, 0usize);
+    for (x, &y) in a.iter().zip(b) {
+        if y > 0.0 {
+            sum += ((x.clamp(0.0, 1.0) - y) as f64).powi(2);
+            n += 1;
+        }
+    }
+    if n == 0 {
+        let c: Vec<f32> = a.iter().map(|x| x.clamp(0.0, 1.0)).collect();
+        return psnr(&c, b);
+    }
+    10.0 * (1.0 / (sum / n as f64).max(1e-20)).log10()
+}
+
 /// PSNR in dB of `a` against `b` (values in [0, 1]) over all values: `10 log10(1 / MSE)`.
 pub fn psnr(a: &[f32], b: &[f32]) -> f64 {
     let n = a.len().min(b.len()).max(1);

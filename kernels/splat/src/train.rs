@@ -319,10 +319,11 @@ impl Trainer {
 
     /// Renders every view and averages PSNR, SSIM and depth L1 (over views with depth).
     pub fn evaluate(&self) -> Result<FitMetrics> {
-        let (mut p, mut s, mut d, mut nd) = (0.0, 0.0, 0.0, 0usize);
+        let (mut p, mut pr, mut s, mut d, mut nd) = (0.0, 0.0, 0.0, 0.0, 0usize);
         for v in &self.views {
             let (out, _) = forward_with(&self.gaussians, &v.camera, &self.config.render, self.par)?;
             p += loss::psnr(&out.color, &v.rgb);
+            pr += loss::psnr_reference(&out.color, &v.rgb);
             s += loss::ssim(
                 &out.color,
                 &v.rgb,
@@ -338,6 +339,7 @@ impl Trainer {
         let n = self.views.len().max(1) as f64;
         Ok(FitMetrics {
             psnr: p / n,
+            psnr_reference: pr / n,
             ssim: s / n,
             depth_l1_m: (nd > 0).then(|| d / nd as f64),
             iterations: self.iteration,
@@ -474,6 +476,8 @@ fn std_normal<R: Rng + ?Sized>(rng: &mut R) -> f32 {
 pub struct FitMetrics {
     /// Mean PSNR over views, dB.
     pub psnr: f64,
+    /// Mean PSNR over views as the reference evaluates it ([`loss::psnr_reference`]), dB.
+    pub psnr_reference: f64,
     /// Mean SSIM over views.
     pub ssim: f64,
     /// Mean rendered-depth L1 against the views' depth, world units (None without depth).
