@@ -37,6 +37,13 @@ pub struct PreprocessParams {
     /// Pixels cropped from every border after undistortion.
     #[serde(default)]
     pub crop: usize,
+    /// Crop every border by the undistortion's valid margin instead, when that is larger: the
+    /// smallest equal margin that leaves no pixel sampled (even in part) from outside the source
+    /// (`UndistortMap::valid_margin`; 20 px for TUM fr1 at 640x480, 0 without distortion or with
+    /// barrel distortion). The black border it removes is static in the image: the flow matches
+    /// its edges at zero motion and the map cannot fit it.
+    #[serde(default)]
+    pub crop_invalid: bool,
     /// Target pixel count of the HI-SLAM2 resize rule.
     #[serde(default = "res")]
     pub target_pixels: usize,
@@ -77,6 +84,8 @@ pub const FACTORY: ActorFactory = ActorFactory {
 struct Plan {
     input: Camera,
     map: Option<UndistortMap>,
+    /// Pixels cropped from every border (`crop`, or the valid margin with `crop_invalid`).
+    crop: usize,
     cropped: (usize, usize),
     out: Camera,
 }
@@ -143,7 +152,16 @@ impl Preprocess {
             }
             None
         };
-        let c = self.params.crop;
+        let margin = match &map {
+            Some(m) if self.params.crop_invalid => m.valid_margin(),
+            _ => 0,
+        };
+        let c = self.params.crop.max(margin);
+        if margin > self.params.crop {
+            ctx.warn(format!(
+                "preprocess: {c} pixels cropped from every border of the {w0}x{h0} undistorted frames (crop_invalid: the border sampled outside the source)"
+            ));
+        }
         if c.saturating_mul(2) >= w0 || c.saturating_mul(2) >= h0 {
             return Err(bad(format!(
                 "crop of {c} pixels per side leaves nothing of a {w0}x{h0} image"
@@ -167,6 +185,7 @@ impl Preprocess {
         Ok(Plan {
             input: cam.clone(),
             map,
+            crop: c,
             cropped,
             out: Camera {
                 width: to_u32(out_size.0)?,
@@ -217,8 +236,8 @@ impl Preprocess {
             }
             None => &d.data,
         };
-        let (cropped, cw, ch) = if self.params.crop > 0 {
-            crop_border(src, w0, h0, 1, self.params.crop).map_err(err)?
+        let (cropped, cw, ch) = if plan.crop > 0 {
+            crop_border(src, w0, h0, 1, plan.crop).map_err(err)?
         } else {
             (src.to_vec(), w0, h0)
         };
@@ -286,8 +305,8 @@ impl Actor for Preprocess {
         };
         // No copy of the (undistorted) image when nothing is cropped.
         let owned;
-        let (cropped, cw, ch): (&[u8], usize, usize) = if self.params.crop > 0 {
-            owned = crop_border(src, w0, h0, 3, self.params.crop).map_err(err)?;
+        let (cropped, cw, ch): (&[u8], usize, usize) = if plan.crop > 0 {
+            owned = crop_border(src, w0, h0, 3, plan.crop).map_err(err)?;
             (&owned.0, owned.1, owned.2)
         } else {
             (src, w0, h0)
@@ -727,5 +746,68 @@ mod tests {
             let centre = (200 * 536 + 268) * 3;
             assert!(f.image.data[centre..centre + 3].iter().any(|&v| v > 0));
         }
+    }
+
+    /// `crop_invalid` on real TUM frames: the valid margin is cropped (the intrinsics move with
+    /// it), the frame is lit to its border, the summary says so; without distortion nothing is
+    /// cropped.
+    #[test]
+    fn crop_invalid_removes_the_undistortion_border() {
+        let root = data_dir("tum_fr1_rpy");
+        let src = build(
+            &crate::source::FACTORY,
+            &format!("path = '{}'\nmax_frames = 1", root.display()),
+            &BuildCtx::default(),
+        )
+        .unwrap();
+        let mut s = Harness::new(crate::source::FACTORY, src);
+        s.start().unwrap();
+        let frames: Vec<Emitted> = s
+            .drain(10)
+            .unwrap()
+            .into_iter()
+            .filter(|e| e.port == 0)
+            .collect();
+        let mut d = Harness::new(
+            crate::decode::FACTORY,
+            build(&crate::decode::FACTORY, "", &BuildCtx::default()).unwrap(),
+        );
+        let dec = d.step("frames", &frames[0]).unwrap();
+        let mut p = pre("crop_invalid = true");
+        let f = out_frame(&p.step("frames", &dec[0]).unwrap());
+        let w = p
+            .warnings
+            .iter()
+            .find_map(|w| w.strip_prefix("preprocess: "))
+            .unwrap_or_else(|| panic!("{:?}", p.warnings))
+            .to_string();
+        let c: f64 = w.split(' ').next().unwrap().parse().unwrap();
+        assert!(
+            w.ends_with("(crop_invalid: the border sampled outside the source)"),
+            "{w}"
+        );
+        let (cw, ch) = (640.0 - 2.0 * c, 480.0 - 2.0 * c);
+        let (ow, oh) = (f.camera.width as f64, f.camera.height as f64);
+        assert!((f.camera.cx - (318.643040 - c) * ow / cw).abs() < 1e-9);
+        assert!((f.camera.fy - 516.469215 * oh / ch).abs() < 1e-9);
+        // Lit to the border: no black pixel (the uncropped frame starts with one).
+        let black = f
+            .image
+            .data
+            .chunks_exact(3)
+            .filter(|p| p == &[0, 0, 0])
+            .count();
+        assert_eq!(black, 0);
+        // No distortion: nothing to crop, no warning.
+        let mut q = pre("crop_invalid = true");
+        let mut plain = pre("");
+        let cam = cam(64, 48, vec![]);
+        let out = out_frame(
+            &q.step("frames", &frame(pattern(64, 48), cam.clone()))
+                .unwrap(),
+        );
+        let want = out_frame(&plain.step("frames", &frame(pattern(64, 48), cam)).unwrap());
+        assert_eq!(out, want);
+        assert!(q.warnings.is_empty(), "{:?}", q.warnings);
     }
 }

@@ -236,6 +236,29 @@ impl UndistortMap {
         })
     }
 
+    /// The smallest margin `c` (pixels, the same on every side) such that every output pixel of
+    /// `[c, width - c) x [c, height - c)` is interpolated from four source pixels: none of them
+    /// is blended with the black outside the source. 0 when the map never samples outside (no
+    /// distortion, or barrel distortion that pulls the corners inwards); at least half the
+    /// smaller side when nothing is valid.
+    pub fn valid_margin(&self) -> usize {
+        // A pixel is blended only from source pixels when its sample point lies within the
+        // source's pixel centres, `[0, w - 1] x [0, h - 1]` (half a 1/32-px step of tolerance for
+        // the fixed-point taps).
+        let (w, h) = (self.width, self.height);
+        let tol = 0.5 / TAB as f32;
+        let (wmax, hmax) = ((w - 1) as f32 + tol, (h - 1) as f32 + tol);
+        let mut c = 0;
+        for (i, &[su, sv]) in self.map.iter().enumerate() {
+            let valid = su >= -tol && sv >= -tol && su <= wmax && sv <= hmax;
+            if !valid {
+                let (u, v) = (i % w, i / w);
+                c = c.max(u.min(v).min(w - 1 - u).min(h - 1 - v) + 1);
+            }
+        }
+        c
+    }
+
     /// Undistorts an interleaved 8-bit image of the map's size with `c` channels (bilinear,
     /// black outside the source, rounded to nearest).
     /// Undistorts an interleaved `f32` map (e.g. depth in metres, 0 = invalid) of the map's size
@@ -659,5 +682,44 @@ mod tests {
         let out = m.apply_u8(&src, 1).unwrap();
         assert_eq!(out[0], 0);
         assert_eq!(out[10 * 21 + 10], 200);
+    }
+
+    /// The valid margin: 0 without distortion and for barrel distortion (the corners sample
+    /// inside the source); for TUM fr1's pincushion-like coefficients at 640x480 the smallest
+    /// margin whose inner image never blends in the black outside, and the image it leaves is
+    /// lit to its border.
+    #[test]
+    fn valid_margin_removes_the_black_border_and_nothing_else() {
+        let k = Intrinsics {
+            fx: 517.306408,
+            fy: 516.469215,
+            cx: 318.643040,
+            cy: 255.313989,
+        };
+        let none = UndistortMap::new(k, &Distortion::default(), 640, 480).unwrap();
+        assert_eq!(none.valid_margin(), 0);
+        let barrel = Distortion {
+            k1: -0.28,
+            k2: 0.07,
+            ..Default::default()
+        };
+        assert_eq!(
+            UndistortMap::new(k, &barrel, 640, 480)
+                .unwrap()
+                .valid_margin(),
+            0
+        );
+        let d =
+            Distortion::from_coeffs(&[0.262383, -0.953104, -0.005358, 0.002628, 1.163314]).unwrap();
+        let m = UndistortMap::new(k, &d, 640, 480).unwrap();
+        let c = m.valid_margin();
+        assert!((10..=30).contains(&c), "margin {c}");
+        let out = m.apply_u8(&vec![200u8; 640 * 480], 1).unwrap();
+        let lit = |c: usize| (c..480 - c).all(|v| (c..640 - c).all(|u| out[v * 640 + u] == 200));
+        assert!(
+            lit(c),
+            "a pixel inside the margin {c} is blended with black"
+        );
+        assert!(!lit(c - 1), "margin {c} is not the smallest");
     }
 }
