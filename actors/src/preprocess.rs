@@ -709,32 +709,35 @@ mod tests {
         );
     }
 
-    /// source.dataset -> decode -> preprocess on real TUM frames (distorted, 640x480).
-    #[test]
-    fn tum_chain() {
+    /// The first `n` frames of `../shared/data/tum_fr1_rpy` from `source.dataset`, decoded.
+    fn tum_frames(n: usize) -> Vec<Emitted> {
         let root = data_dir("tum_fr1_rpy");
         let src = build(
             &crate::source::FACTORY,
-            &format!("path = '{}'\nmax_frames = 2", root.display()),
+            &format!("path = '{}'\nmax_frames = {n}", root.display()),
             &BuildCtx::default(),
         )
         .unwrap();
         let mut s = Harness::new(crate::source::FACTORY, src);
         s.start().unwrap();
-        let frames: Vec<Emitted> = s
-            .drain(10)
-            .unwrap()
-            .into_iter()
-            .filter(|e| e.port == 0)
-            .collect();
         let mut d = Harness::new(
             crate::decode::FACTORY,
             build(&crate::decode::FACTORY, "", &BuildCtx::default()).unwrap(),
         );
+        s.drain(10)
+            .unwrap()
+            .into_iter()
+            .filter(|e| e.port == 0)
+            .map(|e| d.step("frames", &e).unwrap().remove(0))
+            .collect()
+    }
+
+    /// source.dataset -> decode -> preprocess on real TUM frames (distorted, 640x480).
+    #[test]
+    fn tum_chain() {
         let mut p = pre("");
-        for e in &frames {
-            let dec = d.step("frames", e).unwrap();
-            let out = p.step("frames", &dec[0]).unwrap();
+        for e in &tum_frames(2) {
+            let out = p.step("frames", e).unwrap();
             assert_eq!((out[0].frame, out[0].stamp_ns), (e.frame, e.stamp_ns));
             let f = out_frame(&out);
             assert_eq!((f.camera.width, f.camera.height), (536, 400));
@@ -753,28 +756,8 @@ mod tests {
     /// cropped.
     #[test]
     fn crop_invalid_removes_the_undistortion_border() {
-        let root = data_dir("tum_fr1_rpy");
-        let src = build(
-            &crate::source::FACTORY,
-            &format!("path = '{}'\nmax_frames = 1", root.display()),
-            &BuildCtx::default(),
-        )
-        .unwrap();
-        let mut s = Harness::new(crate::source::FACTORY, src);
-        s.start().unwrap();
-        let frames: Vec<Emitted> = s
-            .drain(10)
-            .unwrap()
-            .into_iter()
-            .filter(|e| e.port == 0)
-            .collect();
-        let mut d = Harness::new(
-            crate::decode::FACTORY,
-            build(&crate::decode::FACTORY, "", &BuildCtx::default()).unwrap(),
-        );
-        let dec = d.step("frames", &frames[0]).unwrap();
         let mut p = pre("crop_invalid = true");
-        let f = out_frame(&p.step("frames", &dec[0]).unwrap());
+        let f = out_frame(&p.step("frames", &tum_frames(1)[0]).unwrap());
         let w = p
             .warnings
             .iter()
