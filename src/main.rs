@@ -34,8 +34,9 @@ camera-to-world, OpenCV camera axes x right / y down / z forward, the run's SLAM
   renders/           every 5th frame, every keyframe and the last rendered from the map at the
                      trajectory's poses: NNNNNN.png (RGB), NNNNNN_depth.png (16-bit z-depth x
                      depth_scale), renders.json (depth scale, intrinsics, pose and PSNR/SSIM
-                     per frame)
-  map_metrics.json   PSNR, SSIM, keyframes, Gaussians, depth L1 in metres, the map's wall times
+                     per frame; PSNR over every pixel and, as the reference, over pixels > 0)
+  map_metrics.json   PSNR (both), SSIM, keyframes, Gaussians, depth L1 in metres, the map's
+                     wall times
 graphs/tracking.toml (tracking only) writes trajectory.tum, groundtruth.tum, points.ply and
 summary.json. docs/map.md and docs/exports.md describe each file.";
 

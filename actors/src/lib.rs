@@ -89,7 +89,7 @@ mod registry_tests {
         assert_eq!(
             ports("preprocess"),
             "frames:Frame,depth:Depth? -> frames:Frame,depth:Depth? \
-             [crop height target_pixels undistort width]"
+             [crop crop_invalid height target_pixels undistort width]"
         );
         assert_eq!(
             ports("sink.trajectory_tum"),

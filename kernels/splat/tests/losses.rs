@@ -189,8 +189,8 @@ fn reference_psnr_leaves_out_black_target_values() {
     let target = [0.0, 0.0, 0.5, 0.5, 0.25, 0.75];
     let render = [0.9, 0.4, 0.5, 0.6, 0.25, 1.3];
     // Lit values: errors 0, 0.1, 0, 0.25 (1.3 clamped to 1).
-    let mse = (0.01 + 0.0625) / 4.0;
-    let want = 10.0 * (1.0 / mse as f64).log10();
+    let mse: f64 = (0.01 + 0.0625) / 4.0;
+    let want = 10.0 * (1.0 / mse).log10();
     assert!((loss::psnr_reference(&render, &target) - want).abs() < 1e-4);
     assert!(loss::psnr(&render, &target) < want - 3.0);
     // No lit value: every value counts.
