@@ -73,23 +73,24 @@ impl Frontend {
     pub(super) fn after_lost(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
         self.st.seg.lost_in_row += 1;
         let after = self.p.reinit_after;
-        if after == 0 || self.st.seg.lost_in_row < after || self.st.slots.is_empty() {
-            return Ok(());
-        }
-        let slots = std::mem::take(&mut self.st.slots);
-        let Some(last) = slots.last() else {
+        let (Some(first), Some(last)) = (self.st.slots.first(), self.st.slots.last()) else {
             return Ok(());
         };
-        self.st.seg.anchor = Some(Anchor {
+        if after == 0 || self.st.seg.lost_in_row < after {
+            return Ok(());
+        }
+        let anchor = Anchor {
             frame: last.frame,
             pose: last.pose,
             mean_disp: mean(&last.disp),
-        });
-        let info = SegmentInfo {
-            first: slots.first().map_or(0, |s| s.frame),
-            last: last.frame,
-            keyframes: slots.len(),
         };
+        let info = SegmentInfo {
+            first: first.frame,
+            last: last.frame,
+            keyframes: self.st.slots.len(),
+        };
+        self.st.seg.anchor = Some(anchor);
+        let slots = std::mem::take(&mut self.st.slots);
         for s in &slots {
             self.forget_frame(s.frame);
         }
@@ -99,7 +100,7 @@ impl Frontend {
             self.st.lost_runs.last().map_or(0, |r| r.1),
             self.st.seg.lost_in_row,
             n - 1,
-            last.frame
+            info.last
         ));
         self.st.seg.done.push(info);
         if self.p.global_ba != "none" {
