@@ -280,7 +280,9 @@ fn load_graph(path: &Path, reg: &Registry) -> anyhow::Result<Graph> {
 /// With `--rrd` or a reachable `--viewer`: the graph plus a `sink.rerun` actor (id `rerun`)
 /// fed, for each of its inputs, by the last port of that message type that the graph consumes
 /// (so `pre.frames`, `filler.poses`, `map.keyframes`, `source.gt`, `map.map`, `ba.replies` in
-/// the default graph). A viewer URL where nothing listens is dropped with a note.
+/// the default graph; `loopdet.candidates` and `pgba.replies` with loop closure), and for
+/// `map_progress` by the port of that name (`map.map_progress`, which nothing else consumes).
+/// A viewer URL where nothing listens is dropped with a note.
 fn with_rerun_sink(
     g: Graph,
     reg: &Registry,
@@ -343,8 +345,13 @@ fn with_rerun_sink(
             .enumerate()
             .flat_map(|(ai, a)| (0..a.factory.outputs.len()).map(move |pi| (ai, pi)))
             .rfind(|&(ai, pi)| {
-                g.actors[ai].factory.outputs[pi].msg == input.msg
-                    && g.edges.iter().any(|e| e.from == (ai, pi))
+                let out = &g.actors[ai].factory.outputs[pi];
+                out.msg == input.msg
+                    && if input.name == "map_progress" {
+                        out.name == input.name
+                    } else {
+                        g.edges.iter().any(|e| e.from == (ai, pi))
+                    }
             });
         if let Some((ai, pi)) = from {
             text.push_str(&format!(

@@ -1,6 +1,7 @@
-//! `hislam run --rrd` (cargo feature `rerun`): the tracking graph on the bundled sample logs to
-//! an .rrd that rerun's own CLI verifies (`rerun rrd verify`) and whose entities it lists
-//! (`rerun rrd stats`/`print`); `--viewer` without a viewer is a note, not an error.
+//! `hislam run --rrd` (cargo feature `rerun`): the default graph (tracking and map) on the bundled
+//! sample logs to an .rrd that rerun's own CLI verifies (`rerun rrd verify`) and whose entities
+//! it lists (`rerun rrd print`); `--viewer` without a viewer is a note, not an error. The loop
+//! and PGBA entities are checked by the sink's unit test (the sample has no loop).
 //!
 //! Needs the `rerun` CLI of PyPI `rerun-sdk==0.36.3` (the SDK version): `HISLAM_RERUN_CLI=PATH`
 //! (`.ci/run` installs it into a venv). Without it the test says that it was skipped; with
@@ -51,7 +52,7 @@ fn rrd_of_the_sample_verifies_and_holds_the_entities() {
     std::fs::create_dir_all(&d).unwrap();
     let rrd = d.join("run.rrd");
     let o = Command::new(env!("CARGO_BIN_EXE_hislam"))
-        .args(["run", "--graph", "graphs/tracking.toml", "--quiet", "--out"])
+        .args(["run", "--quiet", "--out"])
         .arg(d.join("out"))
         .arg("--rrd")
         .arg(&rrd)
@@ -65,7 +66,7 @@ fn rrd_of_the_sample_verifies_and_holds_the_entities() {
     // No viewer listens on port 9: a note, and the file is still written.
     assert!(err.contains("no rerun viewer at"), "{err}");
     assert!(std::fs::metadata(&rrd).unwrap().len() > 1 << 20);
-    // The trajectory is the tracking graph's, whatever the sink does.
+    // The trajectory is the graph's, whatever the sink does.
     let traj = std::fs::read_to_string(d.join("out/trajectory.tum")).unwrap();
     assert_eq!(traj.lines().filter(|l| !l.starts_with('#')).count(), 150);
     rerun(&cli, &["rrd", "verify"], &rrd);
@@ -84,6 +85,11 @@ fn rrd_of_the_sample_verifies_and_holds_the_entities() {
         "/plot/ba/cost_before@Scalars:scalars",
         "/plot/ba/cost_after@Scalars:scalars",
         "/plot/path_length@Scalars:scalars",
+        "/world/map@Points3D:positions",
+        "/world/map@Points3D:colors",
+        "/plot/map/gaussians@Scalars:scalars",
+        "/timing/frontend@Scalars:scalars",
+        "/timing/map@Scalars:scalars",
     ] {
         assert!(
             listing.contains(what),
@@ -91,6 +97,21 @@ fn rrd_of_the_sample_verifies_and_holds_the_entities() {
             &listing[..listing.len().min(4000)]
         );
     }
+    // The map after each keyframe's mapping (`map.map_progress`) and at the end: one row per
+    // log in the chunks of `/world/map` (`Chunk(..) with N rows (..) - /world/map - ...`).
+    let map_logs: usize = listing
+        .lines()
+        .filter(|l| l.contains(" - /world/map - "))
+        .filter_map(|l| {
+            l.split(" with ")
+                .nth(1)?
+                .split(' ')
+                .next()?
+                .parse::<usize>()
+                .ok()
+        })
+        .sum();
+    assert!(map_logs > 10, "the map was logged {map_logs} times");
     // One entity per keyframe, and the removed ones cleared.
     let keyframes: std::collections::BTreeSet<&str> = listing
         .split("/world/keyframes/")

@@ -109,6 +109,47 @@ pub struct Emitted {
     pub payload: Payload,
 }
 
+/// Wall-clock time spent in each actor's calls so far, shared by the executor's threads: what a
+/// viewer shows as per-actor timings. It differs from run to run, so nothing that reaches a
+/// message may depend on it (only sinks that draw it read it: [`Ctx::live_timings`]).
+#[derive(Debug)]
+pub struct LiveTimings {
+    ids: Vec<String>,
+    call_ns: Vec<std::sync::atomic::AtomicU64>,
+    calls: Vec<std::sync::atomic::AtomicU64>,
+}
+
+impl LiveTimings {
+    /// Counters for the actors `ids` (graph order), all zero.
+    pub fn new(ids: Vec<String>) -> LiveTimings {
+        let n = ids.len();
+        LiveTimings {
+            ids,
+            call_ns: (0..n).map(|_| Default::default()).collect(),
+            calls: (0..n).map(|_| Default::default()).collect(),
+        }
+    }
+
+    /// Adds one call of `dt_ns` nanoseconds to actor `index` (no-op for an unknown index).
+    pub fn add(&self, index: usize, dt_ns: u64) {
+        use std::sync::atomic::Ordering::Relaxed;
+        if let (Some(t), Some(c)) = (self.call_ns.get(index), self.calls.get(index)) {
+            t.fetch_add(dt_ns, Relaxed);
+            c.fetch_add(1, Relaxed);
+        }
+    }
+
+    /// `(actor id, total call time in ns, calls)` per actor, in graph order.
+    pub fn read(&self) -> Vec<(&str, u64, u64)> {
+        use std::sync::atomic::Ordering::Relaxed;
+        self.ids
+            .iter()
+            .zip(self.call_ns.iter().zip(&self.calls))
+            .map(|(id, (t, c))| (id.as_str(), t.load(Relaxed), c.load(Relaxed)))
+            .collect()
+    }
+}
+
 /// What an actor sees of the runtime during a call.
 pub struct Ctx<'a> {
     actor_id: &'a str,
@@ -116,6 +157,9 @@ pub struct Ctx<'a> {
     emitted: &'a mut Vec<Emitted>,
     rng: &'a mut ChaCha8Rng,
     warnings: &'a mut Vec<String>,
+    /// Per output port: whether an edge of the graph leaves it (`None`: not known, all are).
+    connected: Option<&'a [bool]>,
+    live: Option<&'a LiveTimings>,
 }
 
 impl<'a> Ctx<'a> {
@@ -133,7 +177,43 @@ impl<'a> Ctx<'a> {
             emitted,
             rng,
             warnings,
+            connected: None,
+            live: None,
         }
+    }
+
+    /// Tells the actor which of its outputs the graph consumes (executors and replay, from the
+    /// graph; a context without it reports every output consumed).
+    pub fn with_connected(mut self, connected: &'a [bool]) -> Ctx<'a> {
+        self.connected = Some(connected);
+        self
+    }
+
+    /// Gives the actor the run's live per-actor timings ([`Ctx::live_timings`]).
+    pub fn with_live_timings(mut self, live: &'a LiveTimings) -> Ctx<'a> {
+        self.live = Some(live);
+        self
+    }
+
+    /// Whether an edge of the graph leaves output `port` (true when the runtime does not say, as
+    /// for an actor in another process). Deterministic: it depends on the graph only, so an
+    /// actor may skip building a message that nothing reads (`map.update`'s `map_progress`).
+    pub fn is_connected(&self, port: &str) -> bool {
+        match (
+            self.connected,
+            self.outputs.iter().position(|p| p.name == port),
+        ) {
+            (Some(c), Some(i)) => c.get(i).copied().unwrap_or(true),
+            (Some(_), None) => false,
+            (None, _) => true,
+        }
+    }
+
+    /// The wall-clock time each actor of the run has spent in its calls so far, where the
+    /// executor keeps it. **Not deterministic**: for sinks that show it (`sink.rerun`'s
+    /// `timing/...` series); an actor whose messages depend on it breaks replay.
+    pub fn live_timings(&self) -> Option<&LiveTimings> {
+        self.live
     }
 
     /// The actor's id in the graph.

@@ -15,7 +15,9 @@ use crossbeam_channel::{Receiver, Select, Sender, TryRecvError, TrySendError};
 use hislam_msgs::{Message, Meta};
 use rand_chacha::ChaCha8Rng;
 
-use crate::actor::{Actor, ActorError, BuildCtx, Ctx, Emitted, PortSpec, RemoteHost, RemoteSpawn};
+use crate::actor::{
+    Actor, ActorError, BuildCtx, Ctx, Emitted, LiveTimings, PortSpec, RemoteHost, RemoteSpawn,
+};
 use crate::graph::{Graph, Policy};
 
 /// Which executor ran a graph.
@@ -344,6 +346,11 @@ pub struct Slot {
     /// The end-of-input call has been made (timing from then on also goes to `end_ns`).
     flushed: bool,
     pub stats: ActorStats,
+    /// Per output port: whether an edge leaves it (all true for an actor in another process,
+    /// which is not told; replay computes the same from the recorded graph).
+    connected: Vec<bool>,
+    /// The run's live per-actor timings (shared by all slots of a run).
+    live: Arc<LiveTimings>,
 }
 
 thread_local! {
@@ -374,7 +381,24 @@ pub enum Call<'m> {
 impl Slot {
     /// Wraps a built actor (graph actor `index`) with its seeded generator.
     pub fn new(graph: &Graph, index: usize, actor: Box<dyn Actor>, seed: u64) -> Slot {
+        let live = Arc::new(LiveTimings::new(
+            graph.actors.iter().map(|a| a.id.clone()).collect(),
+        ));
+        Slot::with_live(graph, index, actor, seed, live)
+    }
+
+    /// [`Slot::new`] sharing the run's live timings `live` (built for the graph's actors).
+    pub fn with_live(
+        graph: &Graph,
+        index: usize,
+        actor: Box<dyn Actor>,
+        seed: u64,
+        live: Arc<LiveTimings>,
+    ) -> Slot {
         let spec = &graph.actors[index];
+        let connected = (0..spec.factory.outputs.len())
+            .map(|p| spec.process.is_some() || graph.edges.iter().any(|e| e.from == (index, p)))
+            .collect();
         Slot {
             index,
             id: spec.id.clone(),
@@ -393,6 +417,8 @@ impl Slot {
                 type_name: spec.type_name.clone(),
                 ..ActorStats::default()
             },
+            connected,
+            live,
         }
     }
 
@@ -409,7 +435,9 @@ impl Slot {
                 &mut self.emitted,
                 &mut self.rng,
                 &mut warnings,
-            );
+            )
+            .with_connected(&self.connected)
+            .with_live_timings(&self.live);
             let actor = &mut self.actor;
             IN_ACTOR.with(|f| f.set(true));
             let r = catch_unwind(AssertUnwindSafe(|| match call {
@@ -427,6 +455,7 @@ impl Slot {
         };
         let dt = t0.elapsed().as_nanos() as u64;
         self.stats.step_ns += dt;
+        self.live.add(self.index, dt);
         if matches!(call, Call::Flush) {
             self.flushed = true;
         }
@@ -541,10 +570,13 @@ impl Slot {
 
 /// Builds the slots of a graph.
 pub fn slots(graph: &Graph, actors: Vec<Box<dyn Actor>>, seed: u64) -> Vec<Slot> {
+    let live = Arc::new(LiveTimings::new(
+        graph.actors.iter().map(|a| a.id.clone()).collect(),
+    ));
     actors
         .into_iter()
         .enumerate()
-        .map(|(i, a)| Slot::new(graph, i, a, seed))
+        .map(|(i, a)| Slot::with_live(graph, i, a, seed, live.clone()))
         .collect()
 }
 
@@ -1072,4 +1104,141 @@ fn step_one(
     let sent = send_all(out);
     obs.after_call(slot);
     Ok(sent)
+}
+
+#[cfg(test)]
+mod tests {
+    use std::path::Path;
+
+    use hislam_msgs::{MsgType, Payload};
+
+    use super::*;
+    use crate::actor::{ActorFactory, Registry};
+    use crate::graph::load_str;
+
+    /// Emits three scalars on `out`, and on `extra` only while the graph consumes `extra`;
+    /// `seen` counts what the live timings showed it about the other actors.
+    struct Src {
+        left: u32,
+        seen_sink_calls: Arc<AtomicU64>,
+    }
+    impl Actor for Src {
+        fn step(&mut self, _: &str, _: &Message, _: &mut Ctx) -> Result<(), ActorError> {
+            Ok(())
+        }
+        fn poll(&mut self, ctx: &mut Ctx) -> Result<bool, ActorError> {
+            if self.left == 0 {
+                return Ok(false);
+            }
+            self.left -= 1;
+            let f = u64::from(3 - self.left);
+            ctx.emit_at("out", f, 0, Payload::Scalar(f as f64))?;
+            if ctx.is_connected("extra") {
+                ctx.emit_at("extra", f, 0, Payload::Scalar(f as f64))?;
+            }
+            if let Some(live) = ctx.live_timings() {
+                let calls = live
+                    .read()
+                    .iter()
+                    .find(|(id, _, _)| *id == "b")
+                    .map_or(0, |t| t.2);
+                self.seen_sink_calls.store(calls, Ordering::SeqCst);
+            }
+            Ok(true)
+        }
+        fn snapshot(&self) -> Result<Vec<u8>, ActorError> {
+            Ok(Vec::new())
+        }
+        fn restore(&mut self, _: &[u8]) -> Result<(), ActorError> {
+            Ok(())
+        }
+    }
+    struct Sink;
+    impl Actor for Sink {
+        fn step(&mut self, _: &str, _: &Message, _: &mut Ctx) -> Result<(), ActorError> {
+            Ok(())
+        }
+        fn snapshot(&self) -> Result<Vec<u8>, ActorError> {
+            Ok(Vec::new())
+        }
+        fn restore(&mut self, _: &[u8]) -> Result<(), ActorError> {
+            Ok(())
+        }
+    }
+    const SRC_OUT: &[PortSpec] = &[
+        PortSpec::optional("out", MsgType::Scalar),
+        PortSpec::optional("extra", MsgType::Scalar),
+    ];
+    const SINK_IN: &[PortSpec] = &[
+        PortSpec::optional("x", MsgType::Scalar),
+        PortSpec::optional("y", MsgType::Scalar),
+    ];
+
+    fn graph(extra: bool) -> Graph {
+        let mut reg = Registry::new();
+        reg.register(ActorFactory {
+            type_name: "t.src",
+            doc: "",
+            inputs: &[],
+            outputs: SRC_OUT,
+            params_schema: || schemars::schema_for!(()),
+            build: |_, _| Ok(Box::new(Sink)),
+        });
+        reg.register(ActorFactory {
+            type_name: "t.sink",
+            doc: "",
+            inputs: SINK_IN,
+            outputs: &[],
+            params_schema: || schemars::schema_for!(()),
+            build: |_, _| Ok(Box::new(Sink)),
+        });
+        let mut t = String::from(
+            "version = 1\n[[actor]]\nid = \"a\"\ntype = \"t.src\"\n[[actor]]\nid = \"b\"\n\
+             type = \"t.sink\"\n[[edge]]\nfrom = \"a.out\"\nto = \"b.x\"\n",
+        );
+        if extra {
+            t.push_str("[[edge]]\nfrom = \"a.extra\"\nto = \"b.y\"\n");
+        }
+        load_str("g.toml", Path::new(""), &t, &reg).unwrap()
+    }
+
+    fn run(extra: bool) -> (RunReport, u64) {
+        let g = graph(extra);
+        let seen = Arc::new(AtomicU64::new(0));
+        let actors: Vec<Box<dyn Actor>> = vec![
+            Box::new(Src {
+                left: 3,
+                seen_sink_calls: seen.clone(),
+            }),
+            Box::new(Sink),
+        ];
+        let r = run_deterministic(&g, actors, 0, &Observer::default());
+        (r, seen.load(Ordering::SeqCst))
+    }
+
+    #[test]
+    fn actors_see_which_outputs_the_graph_consumes_and_the_live_timings() {
+        let (with, seen) = run(true);
+        assert_eq!(with.actors[0].messages_out, 6);
+        assert_eq!(with.actors[1].messages_in, 6);
+        // The sink's start and the two scalars of each earlier poll had been counted when the
+        // source's third poll read the live timings.
+        assert!(seen >= 3, "{seen}");
+        let (without, _) = run(false);
+        assert_eq!(without.actors[0].messages_out, 3);
+        assert_eq!(without.actors[1].messages_in, 3);
+    }
+
+    #[test]
+    fn a_context_without_the_graph_reports_every_output_consumed() {
+        let mut emitted = Vec::new();
+        let mut rng = crate::rng::actor_rng(0, "a");
+        let mut warnings = Vec::new();
+        let ctx = Ctx::new("a", SRC_OUT, &mut emitted, &mut rng, &mut warnings);
+        assert!(ctx.is_connected("extra") && ctx.live_timings().is_none());
+        let c = [true, false];
+        let ctx = ctx.with_connected(&c);
+        assert!(ctx.is_connected("out") && !ctx.is_connected("extra"));
+        assert!(!ctx.is_connected("no such port"));
+    }
 }

@@ -16,8 +16,8 @@ pub mod schema;
 pub mod summary;
 
 pub use actor::{
-    Actor, ActorError, ActorFactory, BuildCtx, BuildFn, Ctx, Emitted, ParamError, PortSpec,
-    Registry, RemoteHost, RemoteSpawn, parse_params, restore_stateless,
+    Actor, ActorError, ActorFactory, BuildCtx, BuildFn, Ctx, Emitted, LiveTimings, ParamError,
+    PortSpec, Registry, RemoteHost, RemoteSpawn, parse_params, restore_stateless,
 };
 pub use hislam_msgs as msgs;
 pub use rng::actor_rng;

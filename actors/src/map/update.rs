@@ -6,7 +6,9 @@
 //! (feedback edges). Outputs: `keyframes: Keyframe` (every input keyframe message passed on
 //! unchanged, then at the end the refined keyframe poses, which supersede them: the trajectory
 //! filler reads this stream, so `trajectory.tum` and the map share one frame), `adam_requests`,
-//! `deform_requests`, and `map: GaussianMap` once at the end.
+//! `deform_requests`, `map: GaussianMap` once at the end, and, only where an edge consumes it
+//! (`hislam run --rrd` wires it to `sink.rerun`), `map_progress: GaussianMap`: the map after
+//! each keyframe's mapping iterations.
 //!
 //! What happens, in input order (never in arrival-time order, so every run is bit-identical):
 //! - A keyframe joins the map once `delay` newer keyframes have come (the frontend may still
@@ -29,9 +31,8 @@ use std::sync::Arc;
 use hislam_geom::Se3;
 use hislam_image::{Border, resize_bilinear_u8, sample_bilinear};
 use hislam_msgs::{
-    Camera, Frame, GaussianMap, Keyframe, KeyframeMotion, KeyframeStatus, LayoutChange,
-    MapAdamReply, MapAdamRequest, MapDeformReply, MapDeformRequest, MapKeyframe, Message, Meta,
-    MsgType, Payload,
+    Frame, Keyframe, KeyframeMotion, KeyframeStatus, LayoutChange, MapAdamReply, MapAdamRequest,
+    MapDeformReply, MapDeformRequest, Message, Meta, MsgType, Payload,
 };
 use hislam_runtime::{Actor, ActorError, BuildCtx, Ctx, ParamError, PortSpec, parse_params};
 use hislam_splat::RenderCamera;
@@ -47,8 +48,8 @@ use serde::{Deserialize, Serialize};
 use super::adam::{MapAdam, MapAdamParams};
 use super::deform::MapDeform;
 use super::{
-    gaussians_from_set, params_from_grads, parts_of_se3, pose_of_se3_cw, se3_cw_of_pose,
-    set_from_gaussians, step_from_params,
+    gaussians_from_set, params_from_grads, parts_of_se3, se3_cw_of_pose, set_from_gaussians,
+    step_from_params,
 };
 
 /// Params of `map.update`. Defaults are the reference schedule (spec 10.8, 11.3) at half the
@@ -267,6 +268,7 @@ pub const OUTPUTS: &[PortSpec] = &[
     PortSpec::optional("adam_requests", MsgType::MapAdamRequest),
     PortSpec::optional("deform_requests", MsgType::MapDeformRequest),
     PortSpec::optional("map", MsgType::GaussianMap),
+    PortSpec::optional("map_progress", MsgType::GaussianMap),
 ];
 
 /// A keyframe waiting to join the map.
@@ -802,6 +804,10 @@ impl MapUpdate {
                 self.st.phase = Phase::Idle;
                 if left > 0 {
                     self.send_iteration(left - 1, initial, ctx)?;
+                } else if ctx.is_connected("map_progress") {
+                    let map = self.map_message();
+                    let meta = self.st.work_meta;
+                    ctx.emit("map_progress", &meta, Payload::GaussianMap(Arc::new(map)))?;
                 }
             }
             Phase::Refine { id, kf } if id == r.id => {
@@ -871,95 +877,6 @@ impl MapUpdate {
                 r.id, self.st.phase
             ))),
         }
-    }
-
-    /// The refined keyframes, the map and the summary line.
-    fn finish(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
-        let mut keyframes = Vec::new();
-        for (id, mv) in &self.st.map.views {
-            let f = *id as u64;
-            let Some((stamp, kf)) = self.st.in_map.get(&f) else {
-                continue;
-            };
-            // The tracker's pose exactly, or the refined one.
-            let pose = match self.st.refined.get(id) {
-                Some((t, q)) => super::se3_of_parts(*t, *q)
-                    .map(|p| pose_of_se3_cw(&p))
-                    .unwrap_or(kf.pose),
-                None => kf.pose,
-            };
-            let refined = Keyframe {
-                pose,
-                ..(**kf).clone()
-            };
-            ctx.emit_at("keyframes", f, *stamp, Payload::Keyframe(Arc::new(refined)))?;
-            keyframes.push(MapKeyframe {
-                frame: f,
-                stamp_ns: *stamp,
-                pose,
-                exposure: mv.exposure,
-            });
-        }
-        let cam = self.st.map.views.values().next().map(|v| v.view.camera);
-        let camera = cam.map_or(
-            Camera {
-                width: 0,
-                height: 0,
-                fx: 0.0,
-                fy: 0.0,
-                cx: 0.0,
-                cy: 0.0,
-                distortion: vec![],
-            },
-            |c| Camera {
-                width: c.width,
-                height: c.height,
-                fx: c.fx as f64,
-                fy: c.fy as f64,
-                cx: c.cx as f64,
-                cy: c.cy as f64,
-                distortion: vec![],
-            },
-        );
-        let map = GaussianMap {
-            gaussians: set_from_gaussians(&self.st.map.gaussians),
-            keyframes,
-            camera,
-        };
-        let meta = self.st.work_meta;
-        ctx.emit("map", &meta, Payload::GaussianMap(Arc::new(map)))?;
-        let c = self.st.map.counts;
-        let online = if self.st.psnr_n > 0 {
-            self.st.psnr_sum / self.st.psnr_n as f64
-        } else {
-            0.0
-        };
-        let tail = self.st.refine_psnr.len().min(100);
-        let refined = if tail > 0 {
-            let s = &self.st.refine_psnr[self.st.refine_psnr.len() - tail..];
-            s.iter().sum::<f64>() / tail as f64
-        } else {
-            0.0
-        };
-        ctx.warn(format!(
-            "map: {} keyframes, {} Gaussians ({} seeded, {} cloned or split, {} pruned), {} \
-             mapping iterations (mean training PSNR {online:.2} dB), {} refinement iterations \
-             (last {tail}: {refined:.2} dB){}",
-            self.st.map.views.len(),
-            self.st.map.gaussians.len(),
-            c.added,
-            c.cloned_or_split,
-            c.pruned,
-            c.iterations,
-            self.st.refine_psnr.len(),
-            if self.st.dropped > 0 {
-                format!(", {} keyframes not mapped (no frame)", self.st.dropped)
-            } else {
-                String::new()
-            }
-        ));
-        self.st.phase = Phase::Done;
-        Ok(())
     }
 }
 
@@ -1062,6 +979,9 @@ impl Actor for MapUpdate {
         Ok(())
     }
 }
+
+#[path = "update_out.rs"]
+mod out;
 
 #[cfg(test)]
 #[path = "update_tests.rs"]

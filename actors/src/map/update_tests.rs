@@ -1,7 +1,7 @@
 //! Tests of `map.update`: input-order independence, missing frames, params.
 use std::collections::VecDeque;
 
-use hislam_msgs::{ImageF32, Pose};
+use hislam_msgs::{Camera, GaussianMap, ImageF32, Pose};
 use hislam_runtime::Emitted;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -84,6 +84,16 @@ fn drive_with(
     inputs: Vec<(&'static str, Message)>,
     late: bool,
 ) -> (Vec<Emitted>, Vec<String>) {
+    drive_connected(p, inputs, late, None)
+}
+
+/// [`drive_with`] with `map.update`'s outputs consumed as `connected` says (`None`: all).
+fn drive_connected(
+    p: MapUpdateParams,
+    inputs: Vec<(&'static str, Message)>,
+    late: bool,
+    connected: Option<&[bool]>,
+) -> (Vec<Emitted>, Vec<String>) {
     let mut map = MapUpdate::new(p);
     let mut adam = MapAdam::new(MapAdamParams::default());
     let mut deform = MapDeform;
@@ -104,6 +114,9 @@ fn drive_with(
         let mut em = Vec::new();
         {
             let mut ctx = Ctx::new("map", OUTPUTS, &mut em, &mut rng, &mut warnings);
+            if let Some(c) = connected {
+                ctx = ctx.with_connected(c);
+            }
             if p == "<flush>" {
                 map.flush(&mut ctx).unwrap();
             } else {
@@ -253,6 +266,43 @@ fn outputs_do_not_depend_on_how_keyframes_and_frames_interleave() {
         wa.iter().any(|w| w.starts_with("map: 6 keyframes")),
         "{wa:?}"
     );
+    // Where `map_progress` is consumed: the map after each keyframe's mapping iterations, one
+    // more keyframe each time, before the end's refinement.
+    let progress_port = OUTPUTS
+        .iter()
+        .position(|p| p.name == "map_progress")
+        .unwrap();
+    let progress: Vec<&GaussianMap> = oa
+        .iter()
+        .filter(|e| e.port == progress_port)
+        .map(|e| match &e.payload {
+            Payload::GaussianMap(m) => &**m,
+            _ => panic!("not a map"),
+        })
+        .collect();
+    let sizes: Vec<usize> = progress.iter().map(|m| m.keyframes.len()).collect();
+    assert_eq!(sizes, [1, 2, 3, 4, 5, 6]);
+    assert!(progress.iter().all(|m| !m.gaussians.anchors.is_empty()));
+    assert_ne!(
+        progress[5].gaussians, m.gaussians,
+        "the refinement moved nothing"
+    );
+    // Where nothing consumes it, it is not built, and nothing else changes.
+    let mut connected = vec![true; OUTPUTS.len()];
+    connected[progress_port] = false;
+    let (oc, wc) = drive_connected(
+        params(),
+        frames
+            .iter()
+            .map(|f| ("frames", f.clone()))
+            .chain(keyframe_stream().into_iter().map(|k| ("keyframes", k)))
+            .collect(),
+        false,
+        Some(&connected),
+    );
+    let without: Vec<&Emitted> = oa.iter().filter(|e| e.port != progress_port).collect();
+    assert_eq!(oc.iter().collect::<Vec<_>>(), without);
+    assert_eq!(wc, wa);
 }
 
 #[test]
