@@ -381,10 +381,7 @@ pub enum Call<'m> {
 impl Slot {
     /// Wraps a built actor (graph actor `index`) with its seeded generator.
     pub fn new(graph: &Graph, index: usize, actor: Box<dyn Actor>, seed: u64) -> Slot {
-        let live = Arc::new(LiveTimings::new(
-            graph.actors.iter().map(|a| a.id.clone()).collect(),
-        ));
-        Slot::with_live(graph, index, actor, seed, live)
+        Slot::with_live(graph, index, actor, seed, live_timings_of(graph))
     }
 
     /// [`Slot::new`] sharing the run's live timings `live` (built for the graph's actors).
@@ -568,11 +565,16 @@ impl Slot {
     }
 }
 
+/// Zeroed live timings for the actors of `graph`, in graph order.
+fn live_timings_of(graph: &Graph) -> Arc<LiveTimings> {
+    Arc::new(LiveTimings::new(
+        graph.actors.iter().map(|a| a.id.clone()).collect(),
+    ))
+}
+
 /// Builds the slots of a graph.
 pub fn slots(graph: &Graph, actors: Vec<Box<dyn Actor>>, seed: u64) -> Vec<Slot> {
-    let live = Arc::new(LiveTimings::new(
-        graph.actors.iter().map(|a| a.id.clone()).collect(),
-    ));
+    let live = live_timings_of(graph);
     actors
         .into_iter()
         .enumerate()

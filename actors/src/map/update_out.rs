@@ -10,8 +10,9 @@ use super::super::{pose_of_se3_cw, set_from_gaussians};
 use super::{MapUpdate, Phase};
 
 impl MapUpdate {
-    /// Each mapped keyframe with its pose: the tracker's exactly, or the refined one.
-    fn mapped_keyframes(&self) -> Vec<(i64, Keyframe, MapKeyframe)> {
+    /// Each mapped keyframe, in view order, with its pose: the tracker's exactly, or the refined
+    /// one.
+    fn mapped_keyframes(&self) -> Vec<MapKeyframe> {
         let mut out = Vec::new();
         for (id, mv) in &self.st.map.views {
             let f = *id as u64;
@@ -24,49 +25,34 @@ impl MapUpdate {
                     .unwrap_or(kf.pose),
                 None => kf.pose,
             };
-            let refined = Keyframe {
-                pose,
-                ..(**kf).clone()
-            };
-            let mk = MapKeyframe {
+            out.push(MapKeyframe {
                 frame: f,
                 stamp_ns: *stamp,
                 pose,
                 exposure: mv.exposure,
-            };
-            out.push((*stamp, refined, mk));
+            });
         }
         out
     }
 
-    /// The map as a message: the Gaussians, the mapped keyframes and the render camera.
+    /// The map as a message: the Gaussians, the mapped keyframes and the render camera (all
+    /// zero for an empty map).
     pub(super) fn map_message(&self) -> GaussianMap {
-        let keyframes = self
-            .mapped_keyframes()
-            .into_iter()
-            .map(|(_, _, mk)| mk)
-            .collect();
+        self.map_message_with(self.mapped_keyframes())
+    }
+
+    fn map_message_with(&self, keyframes: Vec<MapKeyframe>) -> GaussianMap {
         let cam = self.st.map.views.values().next().map(|v| v.view.camera);
-        let camera = cam.map_or(
-            Camera {
-                width: 0,
-                height: 0,
-                fx: 0.0,
-                fy: 0.0,
-                cx: 0.0,
-                cy: 0.0,
-                distortion: vec![],
-            },
-            |c| Camera {
-                width: c.width,
-                height: c.height,
-                fx: c.fx as f64,
-                fy: c.fy as f64,
-                cx: c.cx as f64,
-                cy: c.cy as f64,
-                distortion: vec![],
-            },
-        );
+        let f = |v: Option<f32>| v.map_or(0.0, f64::from);
+        let camera = Camera {
+            width: cam.map_or(0, |c| c.width),
+            height: cam.map_or(0, |c| c.height),
+            fx: f(cam.map(|c| c.fx)),
+            fy: f(cam.map(|c| c.fy)),
+            cx: f(cam.map(|c| c.cx)),
+            cy: f(cam.map(|c| c.cy)),
+            distortion: vec![],
+        };
         GaussianMap {
             gaussians: set_from_gaussians(&self.st.map.gaussians),
             keyframes,
@@ -76,15 +62,22 @@ impl MapUpdate {
 
     /// The refined keyframes, the map and the summary line.
     pub(super) fn finish(&mut self, ctx: &mut Ctx) -> Result<(), ActorError> {
-        for (stamp, refined, mk) in self.mapped_keyframes() {
-            ctx.emit_at(
-                "keyframes",
-                mk.frame,
-                stamp,
-                Payload::Keyframe(Arc::new(refined)),
-            )?;
+        let keyframes = self.mapped_keyframes();
+        for mk in &keyframes {
+            if let Some((_, kf)) = self.st.in_map.get(&mk.frame) {
+                let refined = Keyframe {
+                    pose: mk.pose,
+                    ..(**kf).clone()
+                };
+                ctx.emit_at(
+                    "keyframes",
+                    mk.frame,
+                    mk.stamp_ns,
+                    Payload::Keyframe(Arc::new(refined)),
+                )?;
+            }
         }
-        let map = self.map_message();
+        let map = self.map_message_with(keyframes);
         let meta = self.st.work_meta;
         ctx.emit("map", &meta, Payload::GaussianMap(Arc::new(map)))?;
         let c = self.st.map.counts;
