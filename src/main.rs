@@ -278,11 +278,12 @@ fn load_graph(path: &Path, reg: &Registry) -> anyhow::Result<Graph> {
 }
 
 /// With `--rrd` or a reachable `--viewer`: the graph plus a `sink.rerun` actor (id `rerun`)
-/// fed, for each of its inputs, by the last port of that message type that the graph consumes
-/// (so `pre.frames`, `filler.poses`, `map.keyframes`, `source.gt`, `map.map`, `ba.replies` in
-/// the default graph; `loopdet.candidates` and `pgba.replies` with loop closure), and for
-/// `map_progress` by the port of that name (`map.map_progress`, which nothing else consumes).
-/// A viewer URL where nothing listens is dropped with a note.
+/// fed, for each of its inputs, by the last output of that message type and the input's name
+/// (consumed or not: `map.map_progress` is read by nothing else), else by the last output of
+/// that type that the graph consumes. In the default graph: `pre.frames`, `filler.poses`,
+/// `map.keyframes`, `source.gt`, `map.map`, `map.map_progress`, `ba.replies`; with loop closure
+/// also `loopdet.candidates` and `pgba.replies`. A viewer URL where nothing listens is dropped
+/// with a note.
 fn with_rerun_sink(
     g: Graph,
     reg: &Registry,
@@ -338,21 +339,24 @@ fn with_rerun_sink(
         "\n# Added by `hislam run --rrd/--viewer`.\n[[actor]]\nid = \"{id}\"\ntype = \"sink.rerun\"\nparams = {{ {} }}\n",
         params.join(", ")
     ));
+    let outputs: Vec<(usize, usize)> = g
+        .actors
+        .iter()
+        .enumerate()
+        .flat_map(|(ai, a)| (0..a.factory.outputs.len()).map(move |pi| (ai, pi)))
+        .collect();
     for input in factory.inputs {
-        let from = g
-            .actors
+        let port = |&(ai, pi): &(usize, usize)| &g.actors[ai].factory.outputs[pi];
+        let named = outputs
             .iter()
-            .enumerate()
-            .flat_map(|(ai, a)| (0..a.factory.outputs.len()).map(move |pi| (ai, pi)))
-            .rfind(|&(ai, pi)| {
-                let out = &g.actors[ai].factory.outputs[pi];
-                out.msg == input.msg
-                    && if input.name == "map_progress" {
-                        out.name == input.name
-                    } else {
-                        g.edges.iter().any(|e| e.from == (ai, pi))
-                    }
-            });
+            .rfind(|o| port(o).msg == input.msg && port(o).name == input.name);
+        let from = named
+            .or_else(|| {
+                outputs
+                    .iter()
+                    .rfind(|&&o| port(&o).msg == input.msg && g.edges.iter().any(|e| e.from == o))
+            })
+            .copied();
         if let Some((ai, pi)) = from {
             text.push_str(&format!(
                 "[[edge]]\nfrom = \"{}\"\nto = \"{id}.{}\"\nqueue = 1024\n",

@@ -44,6 +44,23 @@ fn rerun(cli: &Path, args: &[&str], rrd: &Path) -> String {
     out
 }
 
+/// Rows logged to the chunks that hold `column` (`Chunk(..) with N rows (..) - ENTITY - data
+/// columns: [.. COLUMN ..]` in `rerun rrd print --verbose`).
+fn rows(listing: &str, column: &str) -> usize {
+    listing
+        .lines()
+        .filter(|l| l.contains(&format!("{column} ")) || l.contains(&format!("{column}]")))
+        .filter_map(|l| {
+            l.split(" with ")
+                .nth(1)?
+                .split(' ')
+                .next()?
+                .parse::<usize>()
+                .ok()
+        })
+        .sum()
+}
+
 #[test]
 fn rrd_of_the_sample_verifies_and_holds_the_entities() {
     let Some(cli) = rerun_cli() else { return };
@@ -97,21 +114,12 @@ fn rrd_of_the_sample_verifies_and_holds_the_entities() {
             &listing[..listing.len().min(4000)]
         );
     }
-    // The map after each keyframe's mapping (`map.map_progress`) and at the end: one row per
-    // log in the chunks of `/world/map` (`Chunk(..) with N rows (..) - /world/map - ...`).
-    let map_logs: usize = listing
-        .lines()
-        .filter(|l| l.contains(" - /world/map - "))
-        .filter_map(|l| {
-            l.split(" with ")
-                .nth(1)?
-                .split(' ')
-                .next()?
-                .parse::<usize>()
-                .ok()
-        })
-        .sum();
+    // The map after each keyframe's mapping (`map.map_progress`) and at the end.
+    let map_logs = rows(&listing, "/world/map@Points3D:positions");
     assert!(map_logs > 10, "the map was logged {map_logs} times");
+    // Every frame's image (`pre.frames`), not only the keyframe candidates'.
+    let images = rows(&listing, "/world/camera/image@Image:buffer");
+    assert_eq!(images, 150, "images logged");
     // One entity per keyframe, and the removed ones cleared.
     let keyframes: std::collections::BTreeSet<&str> = listing
         .split("/world/keyframes/")
