@@ -207,7 +207,11 @@ pub fn run_graph(
 
 /// The frontend params that switch the back end on (end-of-stream global BA, loop closure),
 /// and the value that switches each off.
-const BACKEND_PARAMS: &[(&str, &str)] = &[("global_ba", "none"), ("loop_closure", "none")];
+const BACKEND_PARAMS: &[(&str, &str)] = &[
+    ("global_ba", "none"),
+    ("loop_closure", "none"),
+    ("post_keyframes", "none"),
+];
 
 /// The graph with its back end switched off: every `tracking.frontend`'s back-end params
 /// ([`BACKEND_PARAMS`]) set to their off value; None when no back end is on.

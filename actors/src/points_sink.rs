@@ -4,7 +4,8 @@
 //! Inputs: `keyframes: Keyframe` (the stream whose final poses `trajectory.tum` carries: in the
 //! default graph the map's, in the tracking graph the frontend's; later messages for a frame
 //! replace earlier ones, `Removed` withdraws it) and `frames: Frame` (the images the keyframes
-//! were made from, for the colours). At `stop`, every coarse pixel of every active keyframe
+//! were made from, for the colours; optional `post_frames: Frame`, the frontend's images of the
+//! keyframes it inserts at the end of stream, older than the newest keyframe). At `stop`, every coarse pixel of every active keyframe
 //! with an inverse depth becomes a world point `T_wc ((u - cx) / fx, (v - cy) / fy, 1) / d`,
 //! coloured by its frame's pixel `(8u, 8v)`, and is kept when at least `min_consistent` of the
 //! `neighbours` keyframes on each side see the same depth there within `rel_depth`
@@ -59,6 +60,7 @@ fn default_min_consistent() -> usize {
 const INPUTS: &[PortSpec] = &[
     PortSpec::required("keyframes", MsgType::Keyframe),
     PortSpec::required("frames", MsgType::Frame),
+    PortSpec::optional("post_frames", MsgType::Frame),
 ];
 
 /// The `sink.points` actor type.
@@ -80,6 +82,9 @@ struct State {
     /// not keyframes never will be).
     frames: BTreeMap<u64, Arc<Frame>>,
     ever: std::collections::BTreeSet<u64>,
+    /// Images from `post_frames` (kept to the end: their keyframe message may come later).
+    #[serde(default)]
+    post: BTreeMap<u64, Arc<Frame>>,
 }
 
 impl State {
@@ -138,6 +143,10 @@ impl Actor for PointsSink {
                     self.st.keyframes.remove(&msg.meta.frame);
                 }
             },
+            Payload::Frame(f) if port == "post_frames" => {
+                // The image of a keyframe inserted at the end (older than the newest keyframe).
+                self.st.post.insert(msg.meta.frame, f.clone());
+            }
             Payload::Frame(f) => {
                 let g = msg.meta.frame;
                 if g >= self.st.newest() || self.st.ever.contains(&g) {
@@ -158,7 +167,7 @@ impl Actor for PointsSink {
         let mut colors = Vec::new();
         let mut used = Vec::new();
         for (f, k) in &self.st.keyframes {
-            let Some(frame) = self.st.frames.get(f) else {
+            let Some(frame) = self.st.frames.get(f).or_else(|| self.st.post.get(f)) else {
                 ctx.warn(format!("points: keyframe {f} has no frame; left out"));
                 continue;
             };

@@ -1,7 +1,9 @@
 //! `map.update`: the online Gaussian map (spec 10.2, 10.7-10.9, 11.3).
 //!
 //! Inputs: `keyframes: Keyframe` (the frontend's estimates, re-emitted as they change),
-//! `frames: Frame` (every preprocessed frame: the keyframes' images), and the replies of its two
+//! `frames: Frame` (every preprocessed frame: the keyframes' images), optional `post_frames:
+//! Frame` (the frontend's images of the keyframes it inserts at the end of stream, spec 11.1),
+//! and the replies of its two
 //! request/reply cycles, `adam_replies: MapAdamReply` and `deform_replies: MapDeformReply`
 //! (feedback edges). Outputs: `keyframes: Keyframe` (every input keyframe message passed on
 //! unchanged, then at the end the refined keyframe poses, which supersede them: the trajectory
@@ -13,6 +15,9 @@
 //! What happens, in input order (never in arrival-time order, so every run is bit-identical):
 //! - A keyframe joins the map once `delay` newer keyframes have come (the frontend may still
 //!   remove its newest keyframes); at the end of the stream every remaining one joins. Joining
+//!   A keyframe older than the newest one when it first comes (a post-keyframe) waits for the
+//!   end of input and joins then with its `post_frames` image (without one it is named in a
+//!   warning and not mapped). Joining
 //!   seeds its Gaussians from its image and the tracked depth (the coarse inverse depth sampled
 //!   bilinearly at the map's resolution), then runs the mapping iterations: `init_iters` on the
 //!   first keyframe alone, `iters` per later keyframe over the window (spec 10.8), each one a
@@ -259,6 +264,7 @@ impl MapUpdateParams {
 pub const INPUTS: &[PortSpec] = &[
     PortSpec::required("keyframes", MsgType::Keyframe),
     PortSpec::required("frames", MsgType::Frame),
+    PortSpec::optional("post_frames", MsgType::Frame),
     // Optional: with `optimizer` / `deform = "kernel"` nothing is requested.
     PortSpec::optional("adam_replies", MsgType::MapAdamReply),
     PortSpec::optional("deform_replies", MsgType::MapDeformReply),
@@ -327,6 +333,14 @@ struct State {
     psnr_n: u64,
     refine_psnr: Vec<f64>,
     dropped: u64,
+    /// Keyframes older than the newest one when they first came (the frontend's post-keyframes,
+    /// inserted at the end of stream): their latest estimate, decided at the end of input, when
+    /// their image (`post_frames`) is certainly in.
+    #[serde(default)]
+    late: BTreeMap<u64, Arc<Keyframe>>,
+    /// Images of those keyframes from `post_frames`.
+    #[serde(default)]
+    post_frames: BTreeMap<u64, (i64, Arc<Frame>)>,
 }
 
 /// A `T_cw` as plain data (translation, xyzw quaternion) for snapshots.
@@ -378,6 +392,8 @@ impl MapUpdate {
                 psnr_n: 0,
                 refine_psnr: Vec::new(),
                 dropped: 0,
+                late: BTreeMap::new(),
+                post_frames: BTreeMap::new(),
             },
         }
     }
@@ -475,15 +491,10 @@ impl MapUpdate {
             }
             return Ok(true);
         }
-        if kf.status == KeyframeStatus::Removed {
+        if self.take_late(f, kf) {
             return Ok(true);
         }
-        // A new keyframe older than the newest one: its frame is no longer kept.
-        if self.st.newest_frame.is_some_and(|n| f <= n) {
-            self.st.dropped += 1;
-            ctx.warn(format!(
-                "map: keyframe {f} came after newer keyframes (frame no longer kept); not mapped"
-            ));
+        if kf.status == KeyframeStatus::Removed {
             return Ok(true);
         }
         // A new keyframe: it needs its frame.
@@ -754,6 +765,7 @@ impl MapUpdate {
                 return Ok(());
             }
             self.st.work_meta = self.st.last_frame;
+            self.late_to_candidates(ctx);
             if let Some(k) = self.st.candidates.keys().next().copied() {
                 self.join(k, ctx)?;
                 continue;
@@ -940,6 +952,12 @@ impl Actor for MapUpdate {
                 }
                 self.pump(ctx)
             }
+            ("post_frames", Payload::Frame(f)) => {
+                self.st
+                    .post_frames
+                    .insert(msg.meta.frame, (msg.meta.stamp_ns, f.clone()));
+                self.pump(ctx)
+            }
             ("adam_replies", Payload::MapAdamReply(r)) => self.on_adam(r, ctx),
             ("deform_replies", Payload::MapDeformReply(r)) => self.on_deform(r, ctx),
             _ => Err(ActorError::input(
@@ -980,6 +998,8 @@ impl Actor for MapUpdate {
     }
 }
 
+#[path = "update_late.rs"]
+mod late;
 #[path = "update_out.rs"]
 mod out;
 

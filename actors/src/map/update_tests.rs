@@ -485,3 +485,49 @@ fn a_non_finite_step_is_rejected_and_named() {
         "the run goes on"
     );
 }
+
+/// A keyframe older than the newest one (the frontend's post-keyframe, inserted at the end of
+/// stream) joins the map with its `post_frames` image, whether that image comes before or after
+/// its keyframe message; without it the keyframe is named and not mapped.
+#[test]
+fn a_late_keyframe_joins_with_its_post_frame_in_either_order() {
+    let base = || {
+        let mut v: Vec<(&str, Message)> = (0..10).map(|k| ("frames", frame(k))).collect();
+        for k in [0, 3, 6, 9] {
+            v.push(("keyframes", keyframe(k, 0, KeyframeStatus::Active)));
+        }
+        v
+    };
+    let mut image_first = base();
+    image_first.push(("post_frames", frame(4)));
+    image_first.push(("keyframes", keyframe(4, 0, KeyframeStatus::Active)));
+    let mut image_after = base();
+    image_after.push(("keyframes", keyframe(4, 0, KeyframeStatus::Active)));
+    image_after.push(("post_frames", frame(4)));
+    let (oa, wa) = drive(image_first, true);
+    let (ob, wb) = drive(image_after, true);
+    assert!(
+        wa.iter().any(|w| w.starts_with("map: 5 keyframes")),
+        "{wa:?}"
+    );
+    // The keyframes pass-through follows the input order; everything else is the same.
+    let kf_port = OUTPUTS.iter().position(|p| p.name == "keyframes").unwrap();
+    let strip = |o: &[Emitted]| -> Vec<String> {
+        o.iter()
+            .filter(|e| e.port != kf_port)
+            .map(|e| format!("{} {} {:?}", e.port, e.frame, e.payload))
+            .collect()
+    };
+    assert_eq!(strip(&oa), strip(&ob));
+    assert_eq!(wa, wb);
+
+    let mut no_image = base();
+    no_image.push(("keyframes", keyframe(4, 0, KeyframeStatus::Active)));
+    let (_, w) = drive(no_image, true);
+    assert!(
+        w.iter()
+            .any(|w| w.contains("keyframe 4 came after newer keyframes")),
+        "{w:?}"
+    );
+    assert!(w.iter().any(|w| w.starts_with("map: 4 keyframes")), "{w:?}");
+}

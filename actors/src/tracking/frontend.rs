@@ -38,6 +38,7 @@ mod global_ba;
 #[path = "loop_closure.rs"]
 pub mod loop_closure;
 mod params;
+pub mod post_keyframes;
 mod priors;
 mod requests;
 mod segments;
@@ -73,6 +74,7 @@ pub const INPUTS: &[PortSpec] = &[
     PortSpec::optional("prior_replies", MsgType::PriorReply),
     PortSpec::optional("loop_candidates", MsgType::LoopCandidates),
     PortSpec::optional("pgba_replies", MsgType::PgbaReply),
+    PortSpec::optional("frames", MsgType::Frame),
 ];
 pub const OUTPUTS: &[PortSpec] = &[
     PortSpec::optional("poses", MsgType::Pose),
@@ -82,6 +84,7 @@ pub const OUTPUTS: &[PortSpec] = &[
     PortSpec::optional("prior_requests", MsgType::PriorRequest),
     PortSpec::optional("loop_queries", MsgType::LoopQuery),
     PortSpec::optional("pgba_requests", MsgType::PgbaRequest),
+    PortSpec::optional("post_frames", MsgType::Frame),
 ];
 
 /// The frontend actor.
@@ -152,6 +155,7 @@ impl Frontend {
             ("loop_closure", &p.loop_closure, &["none", "actor"][..]),
             ("prior_align", &p.prior_align, super::prior::ALIGN_NAMES),
             ("global_ba", &p.global_ba, &["none", "end"][..]),
+            ("post_keyframes", &p.post_keyframes, &["none", "end"][..]),
         ] {
             if !known.contains(&value.as_str()) {
                 return Err(ParamError::new(
@@ -164,6 +168,24 @@ impl Frontend {
             return Err(ParamError::new(
                 Some("init_min_translated"),
                 "must be a fraction in [0, 1]",
+            ));
+        }
+        if p.post_keyframes != "none" && p.global_ba == "none" {
+            return Err(ParamError::new(
+                Some("post_keyframes"),
+                "needs `global_ba = \"end\"` (the inserted keyframes' poses and depths come from it)",
+            ));
+        }
+        if !(p.post_covis.is_finite() && p.post_covis > 0.0 && p.post_covis < 1.0) {
+            return Err(ParamError::new(
+                Some("post_covis"),
+                "must be a fraction of the image in (0, 1)",
+            ));
+        }
+        if !(p.post_max_fraction.is_finite() && p.post_max_fraction >= 0.0) {
+            return Err(ParamError::new(
+                Some("post_max_fraction"),
+                "must be a finite value >= 0",
             ));
         }
         if !(p.huber.is_finite() && p.huber >= 0.0) {
@@ -355,6 +377,7 @@ impl Frontend {
             ctx.warn("tracking.frontend: frames carry lens distortion; the pinhole model ignores it (undistort in preprocessing)");
         }
         self.push_slot(msg, frame)?;
+        self.settle_post_pairs()?;
         self.attach_prior(ctx)?;
         if !self.st.initialized {
             if self.st.slots.len() >= self.p.warmup {
@@ -679,6 +702,8 @@ impl Frontend {
                 self.st.flow_forget = cur.flow_forget;
                 self.st.prior_pending = cur.prior_pending;
                 self.st.prior_ready = cur.prior_ready;
+                self.st.post = cur.post;
+                self.st.post_pairs = cur.post_pairs;
             }
             let mut slot = self.remove_slot(newest);
             let prev = &self.st.slots[newest - 1];
@@ -825,6 +850,7 @@ impl Actor for Frontend {
                     self.finish_call(ctx)?;
                 }
             }
+            ("frames", _) => self.take_post_frame(msg)?,
             ("loop_candidates", Payload::LoopCandidates(c)) => self.loop_take_candidates(c)?,
             ("pgba_replies", Payload::PgbaReply(r)) => self.loop_take_pgba(r, ctx)?,
             ("ba_replies", Payload::BaReply(r)) => {

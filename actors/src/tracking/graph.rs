@@ -86,6 +86,27 @@ pub fn reproject(grid: &Grid, ti: &Se3, tj: &Se3, disp_i: &[f32], out: &mut [f32
     }
 }
 
+/// Fraction of `i`'s coarse pixels (pose `ti`, inverse depth `disp_i`) that `j` (pose `tj`) does
+/// not see: behind its camera or reprojected outside its coarse image `[0, w-1] x [0, h-1]`.
+/// The view-overlap test of post-keyframe insertion (spec §6.3 without its depth factor).
+pub fn outside_fraction(grid: &Grid, ti: &Se3, tj: &Se3, disp_i: &[f32]) -> f64 {
+    let g = tj.compose(&ti.inverse());
+    let (r, t) = (g.rotation_matrix(), g.t);
+    let [fx, fy, cx, cy] = grid.intr;
+    let (wmax, hmax) = ((grid.w - 1) as f64, (grid.h - 1) as f64);
+    let mut outside = 0usize;
+    for (k, &d) in disp_i.iter().enumerate().take(grid.hw()) {
+        let (u, v) = ((k % grid.w) as f64, (k / grid.w) as f64);
+        let x = r * Vector3::new((u - cx) / fx, (v - cy) / fy, 1.0) + t * d as f64;
+        let seen = x.z > 1e-9 && {
+            let (pu, pv) = (fx * x.x / x.z + cx, fy * x.y / x.z + cy);
+            (0.0..=wmax).contains(&pu) && (0.0..=hmax).contains(&pv)
+        };
+        outside += usize::from(!seen);
+    }
+    outside as f64 / grid.hw().max(1) as f64
+}
+
 /// Directed frame distance `D(i→j)` (spec §6.2), coarse pixels; 1000 when too few pixels project
 /// in front of `j`.
 pub fn frame_distance_dir(grid: &Grid, ti: &Se3, tj: &Se3, disp_i: &[f32], beta: f64) -> f64 {

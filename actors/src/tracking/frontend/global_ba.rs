@@ -61,6 +61,7 @@ impl Frontend {
             ));
             return self.next_global_segment(ctx);
         }
+        self.insert_post_keyframes(ctx)?;
         self.global_graph(0, ctx)
     }
 

@@ -138,6 +138,21 @@ pub struct FrontendParams {
     /// (the operator found nothing there: they would only cost time); 0 keeps every edge, the
     /// reference.
     pub global_prune: f64,
+    /// Post-keyframe insertion at the end of stream (spec §11.1, `frontend/post_keyframes.rs`):
+    /// `"none"` or `"end"`: before the global BA, every pair of consecutive keyframes whose views
+    /// overlap too little (`post_covis`) gets frames between them as new keyframes, taken from
+    /// the `frames` input (every preprocessed frame) and sent on `post_frames` (the map's images
+    /// of them). Needs `global_ba = "end"` (the new keyframes' poses and depths come from it).
+    pub post_keyframes: String,
+    /// A pair of consecutive keyframes `(a, b)` gets `min(post_max_per_gap, ceil(F /
+    /// post_covis) - 1)` new keyframes, evenly spaced in frame index, when `F` (the mean of the
+    /// fraction of `a`'s coarse pixels that reproject outside `b` and the reverse, at the
+    /// current poses and depths) exceeds `post_covis` (a fraction of the image).
+    pub post_covis: f64,
+    pub post_max_per_gap: usize,
+    /// At most this fraction of a segment's keyframes are inserted (the pairs that share least
+    /// first): it bounds what the insertion adds to the global BA and the map.
+    pub post_max_fraction: f64,
     /// Loop closure (issue 14, `loop_closure.rs`): `"none"`, or `"actor"`: a `LoopQuery` after
     /// every keyframe update to a `loop.detect` actor (`loop_queries` / `loop_candidates`), the
     /// flow check of its pairs, and a `PgbaRequest` to a `loop.pgba` actor (`pgba_requests` /
@@ -205,6 +220,10 @@ impl Default for FrontendParams {
             global_lambda: 1e-5,
             global_edges_per_keyframe: 20,
             global_prune: 0.0,
+            post_keyframes: "none".into(),
+            post_covis: 0.2,
+            post_max_per_gap: 3,
+            post_max_fraction: 0.5,
             loop_closure: "none".into(),
             loop_min_weight: 0.05,
             loop_pgba_steps: 3,

@@ -123,28 +123,10 @@ impl Frontend {
                 pose = p;
             }
         }
-        let fallback = mean(&last.disp) as f32;
         let disp = if self.p.depth_init == "warp" {
-            let k = hislam_ba::Intrinsics {
-                fx: grid.intr[0],
-                fy: grid.intr[1],
-                cx: grid.intr[2],
-                cy: grid.intr[3],
-            };
-            let g = renormalized(&last.pose).and_then(|ti| Ok((ti, renormalized(&pose)?)));
-            match g {
-                Ok((ti, tj)) => {
-                    let mut out = vec![0.0f32; hw];
-                    let e = hislam_ba::EdgeGeometry::new(&ti, &tj);
-                    hislam_ba::warp_inverse_depth(
-                        &e, &k, grid.h, grid.w, &last.disp, fallback, &mut out,
-                    );
-                    out
-                }
-                Err(_) => vec![fallback; hw],
-            }
+            warped_disp(grid, &last.pose, &last.disp, &pose)
         } else {
-            vec![fallback; hw]
+            vec![mean(&last.disp) as f32; hw]
         };
         (pose, disp)
     }
@@ -250,5 +232,26 @@ impl Frontend {
         };
         let pairs = proximity_edges(&grid, &self.st.slots, &existing, &s);
         self.add_edges(&pairs, remove)
+    }
+}
+
+/// Inverse depth `disp` of a keyframe at `from` carried to the pose `to` (coarse grid; holes
+/// filled from their neighbours, the mean of `disp` where the warp fails).
+pub(super) fn warped_disp(grid: &Grid, from: &Se3, disp: &[f32], to: &Se3) -> Vec<f32> {
+    let fallback = mean(disp) as f32;
+    let k = hislam_ba::Intrinsics {
+        fx: grid.intr[0],
+        fy: grid.intr[1],
+        cx: grid.intr[2],
+        cy: grid.intr[3],
+    };
+    match renormalized(from).and_then(|ti| Ok((ti, renormalized(to)?))) {
+        Ok((ti, tj)) => {
+            let mut out = vec![0.0f32; grid.hw()];
+            let e = hislam_ba::EdgeGeometry::new(&ti, &tj);
+            hislam_ba::warp_inverse_depth(&e, &k, grid.h, grid.w, disp, fallback, &mut out);
+            out
+        }
+        Err(_) => vec![fallback; grid.hw()],
     }
 }

@@ -67,6 +67,13 @@ pub struct FrontendState {
     /// Map segments after lost tracking (`segments.rs`).
     #[serde(default)]
     pub seg: super::segments::SegmentsState,
+    /// Frames from the `frames` input that post-keyframe insertion may still use, by frame
+    /// index (`post_keyframes.rs`).
+    #[serde(default)]
+    pub post: BTreeMap<u64, Message>,
+    /// Pairs of keyframes decided once they settled, by the first one's frame.
+    #[serde(default)]
+    pub post_pairs: BTreeMap<u64, super::post_keyframes::PostPair>,
 }
 
 /// What follows an operator-call loop (the steps of spec §6.8 / §6.9 between BA blocks).
