@@ -259,6 +259,7 @@ fn run_loaded(reg: &Registry, g: Graph, input: &Path, out: &Path) -> anyhow::Res
         graph_dir: g.dir.clone(),
         input: Some(input.to_path_buf()),
         out_dir: Some(out.to_path_buf()),
+        replay: false,
     };
     let host = crate::remote_host()?;
     let mut actors = exec::instantiate(&g, seed, &build, Some(&host))?;

@@ -575,6 +575,7 @@ fn real_main() -> anyhow::Result<()> {
                 graph_dir: g.dir.clone(),
                 input: input.clone(),
                 out_dir: Some(out.clone()),
+                replay: false,
             };
             let recording = match &input {
                 Some(i) if is_mcap(i) => Some(replay::read_sources(i, &g)?),
@@ -666,6 +667,7 @@ fn real_main() -> anyhow::Result<()> {
                 graph_dir,
                 input: rec.run.get("input").map(PathBuf::from),
                 out_dir: Some(out.clone()),
+                replay: true,
             };
             if let Some(t) = &rec.truncated {
                 println!(
@@ -859,6 +861,7 @@ fn bench_recorder_real(reg: &Registry, args: &BenchArgs) -> anyhow::Result<()> {
         graph_dir: g.dir.clone(),
         input: Some(args.input.clone()),
         out_dir: Some(dir.join("out")),
+        replay: false,
     };
     let host = remote_host()?;
     println!(

@@ -172,6 +172,7 @@ mod actor {
             graph_dir: dir.to_path_buf(),
             input: None,
             out_dir: None,
+            replay: false,
         };
         (factory().build)(&t, &ctx).map_err(|e| e.to_string())
     }

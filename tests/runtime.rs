@@ -1206,8 +1206,6 @@ fn feedback_cycle_with_the_requester_in_another_process_completes() {
     );
 }
 
-/// The default graph with one flow shard in another process (iceoryx2) on the first 30 frames of
-/// TUM fr1/rpy: the same trajectory bytes as in-process, and the recording verifies.
 /// The shared TUM fr1/rpy folder (`HISLAM_DATA` or `../shared/data`); panics when it is absent.
 fn tum_data() -> PathBuf {
     let data = std::env::var_os("HISLAM_DATA")
@@ -1231,6 +1229,8 @@ fn default_graph_30_frames() -> String {
     g
 }
 
+/// The default graph with one flow shard in another process (iceoryx2) on the first 30 frames of
+/// TUM fr1/rpy: the same trajectory bytes as in-process, and the recording verifies.
 #[test]
 fn flow_actor_in_another_process_tracks_the_sample_identically() {
     let data = tum_data();
@@ -1507,4 +1507,63 @@ fn tracking_graph_resumes_from_snapshots_bit_identically() {
     }
     assert!(types.len() >= 6, "payload types covered: {types:?}");
     let _ = std::fs::remove_dir_all(&d);
+}
+
+/// `hislam replay` never rewrites what the recorded run wrote: a sink's absolute output path
+/// (as `hislam run --rrd` records one) goes into the replay's `--out` directory instead.
+#[test]
+fn replay_writes_absolute_sink_paths_into_its_own_output_directory() {
+    let d = scratch("replaypaths");
+    let abs = d.join("kept");
+    std::fs::create_dir_all(&abs).unwrap();
+    let track = std::fs::read_to_string(root().join("graphs/tracking.toml")).unwrap();
+    let g = track
+        .replacen(
+            "type = \"source.dataset\"\n",
+            "type = \"source.dataset\"\nparams = { max_frames = 40 }\n",
+            1,
+        )
+        .replacen(
+            "id = \"traj\"\ntype = \"sink.trajectory_tum\"\n",
+            &format!(
+                "id = \"traj\"\ntype = \"sink.trajectory_tum\"\nparams = {{ path = \"{}\" }}\n",
+                abs.join("run.tum").display()
+            ),
+            1,
+        );
+    assert_ne!(
+        g, track,
+        "graphs/tracking.toml changed: the test's edit found nothing"
+    );
+    std::fs::write(d.join("g.toml"), g).unwrap();
+    let o = hislam(
+        &[
+            "run",
+            "--graph",
+            "g.toml",
+            "--record",
+            "r.mcap",
+            "--out",
+            "out",
+            "--quiet",
+            tum_data().to_str().unwrap(),
+        ],
+        &d,
+    );
+    assert!(o.status.success(), "{:?}", text(&o));
+    let written = std::fs::read(abs.join("run.tum")).expect("the run wrote its trajectory");
+    // Make any rewrite visible even if its bytes were equal.
+    std::fs::write(abs.join("run.tum"), b"the recorded run's file\n").unwrap();
+    let o = hislam(&["replay", "--verify", "r.mcap", "--out", "rep"], &d);
+    let (out, err) = text(&o);
+    assert!(
+        o.status.success() && out.contains("0 divergences ("),
+        "{out}\n{err}"
+    );
+    assert_eq!(
+        std::fs::read(abs.join("run.tum")).unwrap(),
+        b"the recorded run's file\n",
+        "replay rewrote the recorded run's file"
+    );
+    assert_eq!(std::fs::read(d.join("rep/run.tum")).unwrap(), written);
 }

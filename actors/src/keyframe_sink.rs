@@ -80,14 +80,7 @@ pub struct KeyframeSink {
 impl KeyframeSink {
     pub fn from_params(table: &toml::Table, ctx: &BuildCtx) -> Result<KeyframeSink, ParamError> {
         let p: KeyframeSinkParams = parse_params(table)?;
-        let path = if p.path.is_absolute() {
-            p.path
-        } else {
-            ctx.out_dir
-                .clone()
-                .unwrap_or_else(|| PathBuf::from("."))
-                .join(p.path)
-        };
+        let path = ctx.output_path(&p.path);
         Ok(KeyframeSink {
             path,
             st: State::default(),

@@ -107,14 +107,7 @@ impl PointsSink {
         if !(p.rel_depth.is_finite() && p.rel_depth >= 0.0) {
             return Err(ParamError::new(Some("rel_depth"), "must be >= 0"));
         }
-        let path = if p.path.is_absolute() {
-            p.path
-        } else {
-            ctx.out_dir
-                .clone()
-                .unwrap_or_else(|| PathBuf::from("."))
-                .join(p.path)
-        };
+        let path = ctx.output_path(&p.path);
         Ok(PointsSink {
             path,
             params: ConsistencyParams {

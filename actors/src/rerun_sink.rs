@@ -125,14 +125,7 @@ impl RerunSink {
         rec.set_log_tick_enabled(false);
         let mut sinks: Vec<Box<dyn LogSink>> = Vec::new();
         if let Some(path) = p.rrd {
-            let path = if path.is_absolute() {
-                path
-            } else {
-                ctx.out_dir
-                    .clone()
-                    .unwrap_or_else(|| PathBuf::from("."))
-                    .join(path)
-            };
+            let path = ctx.output_path(&path);
             if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
                 std::fs::create_dir_all(dir)
                     .map_err(|e| ParamError::new(Some("rrd"), format!("{}: {e}", dir.display())))?;
@@ -511,6 +504,7 @@ mod tests {
             graph_dir: dir.clone(),
             input: None,
             out_dir: None,
+            replay: false,
         };
         let mut sink = RerunSink::from_params(&table, &build).unwrap();
         let live = LiveTimings::new(vec!["frontend".into(), "map".into()]);

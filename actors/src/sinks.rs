@@ -72,17 +72,9 @@ struct SinkState {
 impl TrajectorySink {
     pub fn from_params(table: &toml::Table, ctx: &BuildCtx) -> Result<TrajectorySink, ParamError> {
         let p: TrajectoryParams = parse_params(table)?;
-        let base = ctx.out_dir.clone().unwrap_or_else(|| PathBuf::from("."));
-        let at = |q: &Path| {
-            if q.is_absolute() {
-                q.to_path_buf()
-            } else {
-                base.join(q)
-            }
-        };
         Ok(TrajectorySink {
-            path: at(&p.path),
-            gt_path: at(&p.gt_path),
+            path: ctx.output_path(&p.path),
+            gt_path: ctx.output_path(&p.gt_path),
             state: SinkState::default(),
         })
     }

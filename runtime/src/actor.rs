@@ -338,6 +338,25 @@ pub struct BuildCtx {
     pub input: Option<PathBuf>,
     /// The run's output directory (`--out`), for sinks; relative sink paths resolve against it.
     pub out_dir: Option<PathBuf>,
+    /// The actors are built to replay a recording (`hislam replay`): sinks must not overwrite
+    /// the files of the run that was recorded ([`BuildCtx::output_path`]).
+    pub replay: bool,
+}
+
+impl BuildCtx {
+    /// Where a sink writes its output file `p` (a param): a relative path resolves against
+    /// [`BuildCtx::out_dir`] (`.` without one); an absolute path is used as it is, except in a
+    /// replay, where it is moved into the replay's output directory (same file name), so that
+    /// `hislam replay` never rewrites what the recorded run wrote (`hislam run --rrd` records
+    /// an absolute path).
+    pub fn output_path(&self, p: &std::path::Path) -> PathBuf {
+        let base = || self.out_dir.clone().unwrap_or_else(|| PathBuf::from("."));
+        match (p.is_absolute(), self.replay, p.file_name()) {
+            (false, _, _) => base().join(p),
+            (true, true, Some(name)) => base().join(name),
+            (true, _, _) => p.to_path_buf(),
+        }
+    }
 }
 
 /// A problem with an actor's `[params]`.
@@ -506,6 +525,27 @@ mod tests {
 
     fn table(s: &str) -> toml::Table {
         s.parse().unwrap()
+    }
+
+    #[test]
+    fn output_paths_resolve_against_the_output_directory_and_stay_there_in_a_replay() {
+        let mut b = BuildCtx {
+            out_dir: Some(PathBuf::from("/o")),
+            ..BuildCtx::default()
+        };
+        let abs = std::path::Path::new("/elsewhere/run.rrd");
+        assert_eq!(
+            b.output_path("a/t.tum".as_ref()),
+            PathBuf::from("/o/a/t.tum")
+        );
+        assert_eq!(b.output_path(abs), abs);
+        b.replay = true;
+        assert_eq!(b.output_path(abs), PathBuf::from("/o/run.rrd"));
+        assert_eq!(b.output_path("t.tum".as_ref()), PathBuf::from("/o/t.tum"));
+        assert_eq!(
+            BuildCtx::default().output_path("t".as_ref()),
+            PathBuf::from("./t")
+        );
     }
 
     #[test]

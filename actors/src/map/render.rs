@@ -31,14 +31,7 @@ use super::{gaussians_from_set, se3_cw_of_pose};
 use crate::sinks::write_atomic_bytes;
 
 fn resolve(ctx: &BuildCtx, p: &std::path::Path) -> PathBuf {
-    if p.is_absolute() {
-        p.to_path_buf()
-    } else {
-        ctx.out_dir
-            .clone()
-            .unwrap_or_else(|| PathBuf::from("."))
-            .join(p)
-    }
+    ctx.output_path(p)
 }
 
 /// Params of `sink.map_ply`.

@@ -288,6 +288,7 @@ fn build(
         graph_dir: PathBuf::from(&spec.graph_dir),
         input: spec.input.as_ref().map(PathBuf::from),
         out_dir: spec.out_dir.as_ref().map(PathBuf::from),
+        replay: spec.replay,
     };
     let actor =
         (factory.build)(&params, &ctx).map_err(|e| format!("actor `{}`: {e}", spec.actor_id))?;

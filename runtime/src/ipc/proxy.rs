@@ -177,6 +177,7 @@ impl RemoteHost for IceoryxHost {
                 .as_deref()
                 .map(|p| path_str(p, "output directory"))
                 .transpose()?,
+            replay: request.build.replay,
         };
         let chan = {
             let node = process.node.lock().map_err(|_| IpcError::Poisoned)?;

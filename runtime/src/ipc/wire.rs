@@ -122,6 +122,8 @@ pub struct BuildSpec {
     pub input: Option<String>,
     /// `BuildCtx::out_dir`.
     pub out_dir: Option<String>,
+    /// `BuildCtx::replay`.
+    pub replay: bool,
 }
 
 /// The service names of one run (see `docs/wire-protocol.md`, "Service names").
