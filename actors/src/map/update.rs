@@ -3,25 +3,23 @@
 //! Inputs: `keyframes: Keyframe` (the frontend's estimates, re-emitted as they change),
 //! `frames: Frame` (every preprocessed frame: the keyframes' images), optional `post_frames:
 //! Frame` (the frontend's images of the keyframes it inserts at the end of stream, spec 11.1),
-//! and the replies of its two
-//! request/reply cycles, `adam_replies: MapAdamReply` and `deform_replies: MapDeformReply`
-//! (feedback edges). Outputs: `keyframes: Keyframe` (every input keyframe message passed on
-//! unchanged, then at the end the refined keyframe poses, which supersede them: the trajectory
-//! filler reads this stream, so `trajectory.tum` and the map share one frame), `adam_requests`,
-//! `deform_requests`, `map: GaussianMap` once at the end, and, only where an edge consumes it
-//! (`hislam run --rrd` wires it to `sink.rerun`), `map_progress: GaussianMap`: the map after
-//! each keyframe's mapping iterations.
+//! and the replies of its two request/reply cycles, `adam_replies: MapAdamReply` and
+//! `deform_replies: MapDeformReply` (feedback edges). Outputs: `keyframes: Keyframe` (every
+//! input keyframe message passed on unchanged, then at the end the refined keyframe poses, which
+//! supersede them: the trajectory filler reads this stream, so `trajectory.tum` and the map
+//! share one frame), `adam_requests`, `deform_requests`, `map: GaussianMap` once at the end,
+//! and, only where an edge consumes it (`hislam run --rrd` wires it to `sink.rerun`),
+//! `map_progress: GaussianMap`: the map after each keyframe's mapping iterations.
 //!
 //! What happens, in input order (never in arrival-time order, so every run is bit-identical):
 //! - A keyframe joins the map once `delay` newer keyframes have come (the frontend may still
-//!   remove its newest keyframes); at the end of the stream every remaining one joins. Joining
-//!   A keyframe older than the newest one when it first comes (a post-keyframe) waits for the
-//!   end of input and joins then with its `post_frames` image (without one it is named in a
-//!   warning and not mapped). Joining
-//!   seeds its Gaussians from its image and the tracked depth (the coarse inverse depth sampled
-//!   bilinearly at the map's resolution), then runs the mapping iterations: `init_iters` on the
-//!   first keyframe alone, `iters` per later keyframe over the window (spec 10.8), each one a
-//!   [`MapAdamRequest`] answered by `map.adam`.
+//!   remove its newest keyframes); at the end of the stream every remaining one joins. A
+//!   keyframe older than the newest one when it first comes (a post-keyframe) waits for the end
+//!   of input and joins then with its `post_frames` image (without one it is named in a warning
+//!   and not mapped). Joining seeds its Gaussians from its image and the tracked depth (the
+//!   coarse inverse depth sampled bilinearly at the map's resolution), then runs the mapping
+//!   iterations: `init_iters` on the first keyframe alone, `iters` per later keyframe over the
+//!   window (spec 10.8), each one a [`MapAdamRequest`] answered by `map.adam`.
 //! - A pose update of a keyframe in the map replaces its view's pose and depth; before the next
 //!   iteration the Gaussians anchored to every moved keyframe are moved by `map.deform`.
 //! - At the end: the joint pose + map refinement (`refine_iters` iterations, one random keyframe
