@@ -205,8 +205,8 @@ pub fn run_graph(
     run_loaded(reg, crate::load_graph(graph, reg)?, input, out)
 }
 
-/// The frontend params that switch the back end on (end-of-stream global BA, loop closure),
-/// and the value that switches each off.
+/// The frontend params that switch the back end on (end-of-stream global BA, loop closure,
+/// post-keyframe insertion), and the value that switches each off.
 const BACKEND_PARAMS: &[(&str, &str)] = &[
     ("global_ba", "none"),
     ("loop_closure", "none"),
@@ -712,7 +712,7 @@ fn table(rows: &[Row], runs: usize) -> String {
         "\nATE: Sim3-aligned RMSE over all posed frames (hislam_geom, the same code for both), median over \
          {runs} hislam run(s) and over the complete DSO runs (no crash, track never lost, at least half the frames posed); posed, frames/s, keyframes: medians; \
          keyframes: those the hislam frontend kept at the end of the run; back end off: one run of the same graph with the frontend's back end \
-         (the end-of-stream global BA and loop closure) switched off, whose frames/s is the speed of the online part (the same computation up to the end of stream).\n"
+         (the end-of-stream global BA, loop closure and post-keyframe insertion) switched off, whose frames/s is the speed of the online part (the same computation up to the end of stream).\n"
     ));
     for n in notes {
         t.push_str(&format!("- {n}\n"));

@@ -21,18 +21,12 @@ use std::sync::Arc;
 
 use hislam_image::resize_bilinear_u8;
 use hislam_msgs::{Frame, GaussianMap, Message, MsgType, Payload, Pose};
-use hislam_runtime::{
-    Actor, ActorError, ActorFactory, BuildCtx, Ctx, ParamError, PortSpec, parse_params,
-};
+use hislam_runtime::{Actor, ActorError, ActorFactory, Ctx, ParamError, PortSpec, parse_params};
 use hislam_splat::{RenderCamera, RenderOptions, cpu, loss};
 use serde::{Deserialize, Serialize};
 
 use super::{gaussians_from_set, se3_cw_of_pose};
 use crate::sinks::write_atomic_bytes;
-
-fn resolve(ctx: &BuildCtx, p: &std::path::Path) -> PathBuf {
-    ctx.output_path(p)
-}
 
 /// Params of `sink.map_ply`.
 #[derive(Clone, Debug, PartialEq, Deserialize, schemars::JsonSchema)]
@@ -62,7 +56,7 @@ pub const PLY_FACTORY: ActorFactory = ActorFactory {
     build: |table, ctx| {
         let p: PlyParams = parse_params(table)?;
         Ok(Box::new(PlySink {
-            path: resolve(ctx, &p.path),
+            path: ctx.output_path(&p.path),
             anchors: p.anchors,
             map: None,
         }))
@@ -252,9 +246,9 @@ pub const RENDERS_FACTORY: ActorFactory = ActorFactory {
             ));
         }
         Ok(Box::new(RendersSink {
-            dir: resolve(ctx, &p.dir),
-            metrics_path: resolve(ctx, &p.metrics),
-            mesh_path: resolve(ctx, &p.mesh_path),
+            dir: ctx.output_path(&p.dir),
+            metrics_path: ctx.output_path(&p.metrics),
+            mesh_path: ctx.output_path(&p.mesh_path),
             p,
             st: RendersState::default(),
         }))
@@ -707,6 +701,7 @@ impl RendersSink {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use hislam_runtime::BuildCtx;
     use rand::SeedableRng;
 
     #[test]
