@@ -243,6 +243,41 @@ impl SourceTemplates {
         })
     }
 
+    /// Hints the CPU to load coarse pixel `k`'s templates of every set into the cache (no effect on
+    /// any result). The sets of a keyframe take ~20 MB at 640x480, far more than the caches, and
+    /// each pixel's templates are read once per edge: without the hint the first read of each
+    /// template waits for memory.
+    #[inline]
+    fn prefetch(&self, k: usize) {
+        #[cfg(target_arch = "x86_64")]
+        for (_, _, tpls) in &self.sets {
+            if let Some(t) = tpls.get(k) {
+                // The cache lines that the patch's samples use (radius 2 and 3 fill a fraction of
+                // the fixed-size buffers), and the scalar fields.
+                let bytes = 4 * t.n().div_ceil(8) * 8;
+                let fields = [
+                    (t.t.as_ptr().cast::<i8>(), bytes),
+                    (t.gx.as_ptr().cast::<i8>(), bytes),
+                    (t.gy.as_ptr().cast::<i8>(), bytes),
+                    (t.hinv.as_ptr().cast::<i8>(), 1),
+                    ((&t.ok as *const bool).cast::<i8>(), 1),
+                ];
+                for (p, len) in fields {
+                    for o in (0..len).step_by(64).chain(std::iter::once(len - 1)) {
+                        // SAFETY: prefetching never faults and reads nothing into the program;
+                        // the address stays inside the template (SSE is part of the x86-64
+                        // baseline).
+                        unsafe {
+                            std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+                                p.wrapping_add(o),
+                            )
+                        };
+                    }
+                }
+            }
+        }
+    }
+
     /// The cached template of coarse pixel `k` at level `l`, radius `r`, if built.
     #[inline]
     fn get(&self, l: usize, r: usize, k: usize) -> Option<&Template> {
@@ -372,6 +407,10 @@ pub fn flow_update_edge(
     flow_update_strided(src, Some(tpls), dst, coords1, params, 1, &hints)
 }
 
+/// How many pixels ahead [`flow_update_strided`] asks for the source templates
+/// ([`SourceTemplates::prefetch`]).
+const PREFETCH_AHEAD: usize = 2;
+
 /// The per-pixel shortcuts as [`flow_update_strided`] applies them.
 struct Hints<'a> {
     skip_unweighted: bool,
@@ -422,6 +461,9 @@ fn flow_update_strided(
         ss: SearchScratch::default(),
     };
     for (k, c1) in coords1.iter().enumerate() {
+        if let Some(t) = tpls {
+            t.prefetch(k + PREFETCH_AHEAD);
+        }
         let (u, v) = (k % w, k / w);
         let (t, wt) = if u % stride == stride / 2 && v % stride == stride / 2 {
             let skip = hints.skip.is_some_and(|s| s[k]);
