@@ -205,29 +205,30 @@ pub fn run_graph(
     run_loaded(reg, crate::load_graph(graph, reg)?, input, out)
 }
 
-/// The frontend params that switch the back end on (end-of-stream global BA, loop closure,
-/// post-keyframe insertion), and the value that switches each off.
-const BACKEND_PARAMS: &[(&str, &str)] = &[
-    ("global_ba", "none"),
-    ("loop_closure", "none"),
-    ("post_keyframes", "none"),
+/// The params that switch the back end on (the frontend's end-of-stream global BA, loop closure
+/// and post-keyframe insertion, the filler's end-of-stream motion-only BA), as (actor type,
+/// param, the value that switches it off).
+const BACKEND_PARAMS: &[(&str, &str, &str)] = &[
+    ("tracking.frontend", "global_ba", "none"),
+    ("tracking.frontend", "loop_closure", "none"),
+    ("tracking.frontend", "post_keyframes", "none"),
+    ("tracking.filler", "refine", "none"),
 ];
 
-/// The graph with its back end switched off: every `tracking.frontend`'s back-end params
-/// ([`BACKEND_PARAMS`]) set to their off value; None when no back end is on.
+/// The graph with its back end switched off: every back-end param ([`BACKEND_PARAMS`]) of an
+/// actor of its type set to its off value; None when no back end is on.
 fn backend_off(g: &Graph, reg: &Registry) -> anyhow::Result<Option<Graph>> {
     let mut doc: toml::Table =
         toml::from_str(&g.text).with_context(|| format!("{}: cannot re-read the graph", g.file))?;
     let mut changed = false;
     if let Some(actors) = doc.get_mut("actor").and_then(|a| a.as_array_mut()) {
         for a in actors.iter_mut().filter_map(|a| a.as_table_mut()) {
-            if a.get("type").and_then(|t| t.as_str()) != Some("tracking.frontend") {
-                continue;
-            }
+            let ty = a.get("type").and_then(|t| t.as_str()).unwrap_or_default();
+            let keys: Vec<_> = BACKEND_PARAMS.iter().filter(|b| b.0 == ty).collect();
             let Some(params) = a.get_mut("params").and_then(|p| p.as_table_mut()) else {
                 continue;
             };
-            for (key, off) in BACKEND_PARAMS {
+            for (_, key, off) in keys {
                 if params
                     .get(*key)
                     .and_then(|v| v.as_str())
@@ -711,8 +712,8 @@ fn table(rows: &[Row], runs: usize) -> String {
     t.push_str(&format!(
         "\nATE: Sim3-aligned RMSE over all posed frames (hislam_geom, the same code for both), median over \
          {runs} hislam run(s) and over the complete DSO runs (no crash, track never lost, at least half the frames posed); posed, frames/s, keyframes: medians; \
-         keyframes: those the hislam frontend kept at the end of the run; back end off: one run of the same graph with the frontend's back end \
-         (the end-of-stream global BA, loop closure and post-keyframe insertion) switched off, whose frames/s is the speed of the online part (the same computation up to the end of stream).\n"
+         keyframes: those the hislam frontend kept at the end of the run; back end off: one run of the same graph with the back end \
+         (the frontend's end-of-stream global BA, loop closure and post-keyframe insertion, the filler's motion-only BA) switched off, whose frames/s is the speed of the online part (the same computation up to the end of stream).\n"
     ));
     for n in notes {
         t.push_str(&format!("- {n}\n"));
@@ -1190,4 +1191,38 @@ pub fn run(reg: &Registry, args: &TrackingArgs) -> anyhow::Result<()> {
         bail!("hislam runs failed on: {}", failed.join(", "));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The back-end-off graph of the tracking graph switches off every back-end param, the
+    /// filler's end-of-stream refinement included, and leaves a graph without a back end alone.
+    #[test]
+    fn backend_off_switches_the_frontend_and_filler_back_end_off() {
+        let reg = hislam_actors::registry();
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let on = std::fs::read_to_string(dir.join("graphs/tracking.toml")).unwrap();
+        let g = graph::load_str("on.toml", dir, &on, &reg).unwrap();
+        let off = backend_off(&g, &reg).unwrap().expect("a back end is on");
+        let doc: toml::Table = toml::from_str(&off.text).unwrap();
+        let params = |ty: &str| {
+            doc["actor"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|a| a["type"].as_str() == Some(ty))
+                .unwrap()["params"]
+                .clone()
+        };
+        assert_eq!(
+            params("tracking.frontend")["global_ba"].as_str(),
+            Some("none")
+        );
+        assert_eq!(params("tracking.filler")["refine"].as_str(), Some("none"));
+        let off_text = off.text.clone();
+        let g_off = graph::load_str("off.toml", dir, &off_text, &reg).unwrap();
+        assert!(backend_off(&g_off, &reg).unwrap().is_none());
+    }
 }

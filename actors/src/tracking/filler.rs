@@ -6,9 +6,10 @@
 //! `refine = "motion_ba"` each non-keyframe frame is then refined as in the reference: a few
 //! rounds of [flow operator on the edges keyframe → frame from its bracketing keyframes (their
 //! coarse inverse depths and poses fixed), then a motion-only Gauss-Newton solve of the frame's
-//! pose alone (6 dof, `kernels/ba` with `motion_only`, Huber IRLS)]. A refinement whose robust
-//! cost (the Huber loss on the last round's flow) is higher than the interpolated pose's, or that
-//! is not finite, is dropped (the interpolated pose stays) and counted in the summary line.
+//! pose alone (6 dof, `kernels/ba` with `motion_only`, Huber IRLS)]. A refinement that does not
+//! lower the robust cost (the Huber loss on the last round's flow) of the interpolated pose by
+//! the factor `refine_min_gain`, or that is not finite, is dropped (the interpolated pose stays)
+//! and counted in the summary line.
 //!
 //! Everything is computed and emitted at `stop()`, in input-frame order, once all keyframe
 //! estimates are final, so the result does not depend on how the two input streams interleaved.
@@ -61,6 +62,15 @@ pub struct FillerParams {
     /// Edges from the nearer bracketing keyframe only (by frame index; the earlier on a tie)
     /// instead of from both (spec).
     pub refine_nearest_only: bool,
+    /// A refinement is kept only if it lowers the robust cost of the last round's flow by at
+    /// least this factor (cost at the interpolated pose / cost at the refined pose; 1: kept
+    /// whenever the cost does not rise, the reference has no test at all). The interpolation
+    /// is often the better pose: where the motion is smooth (forward driving) the motion-only BA
+    /// fits the errors of the fixed keyframe depths and still lowers the cost by 1-25 %; where
+    /// the interpolation is wrong (a hand-held camera) it lowers it 3-40 times
+    /// (docs/tracking.md, "Trajectory filler").
+    #[schemars(range(min = 1.0))]
+    pub refine_min_gain: f64,
 }
 
 impl Default for FillerParams {
@@ -74,6 +84,7 @@ impl Default for FillerParams {
             refine_fb_match: false,
             refine_every: 1,
             refine_nearest_only: false,
+            refine_min_gain: 2.0,
         }
     }
 }
@@ -153,12 +164,13 @@ enum Outcome {
     NonFinite,
 }
 
-/// Accepts a refinement only if its pose and robust cost are finite and the cost is not above
-/// the interpolated pose's (both on the last round's flow).
-fn judge(pose: &Se3, before: f64, after: f64) -> Outcome {
+/// Accepts a refinement only if its pose and robust cost are finite and the cost `after` at the
+/// refined pose is at most the interpolated pose's `before` divided by `min_gain` (both on the
+/// last round's flow; `min_gain >= 1`).
+fn judge(pose: &Se3, before: f64, after: f64, min_gain: f64) -> Outcome {
     if !(pose.is_finite() && before.is_finite() && after.is_finite()) {
         Outcome::NonFinite
-    } else if after > before {
+    } else if after * min_gain > before {
         Outcome::Worse
     } else {
         Outcome::Accepted(*pose)
@@ -229,6 +241,12 @@ impl Filler {
             return Err(ParamError::new(
                 Some("refine_calls"),
                 "refine_calls, refine_gn_iters and refine_every must be at least 1",
+            ));
+        }
+        if !(p.refine_min_gain.is_finite() && p.refine_min_gain >= 1.0) {
+            return Err(ParamError::new(
+                Some("refine_min_gain"),
+                "must be finite and >= 1",
             ));
         }
         if !(p.refine_huber.is_finite() && p.refine_huber >= 0.0) {
@@ -617,7 +635,7 @@ fn refine_frame(
     let after = problem.robust_cost(opts.weight_scale, opts.huber);
     problem.poses[t] = *init;
     let before = problem.robust_cost(opts.weight_scale, opts.huber);
-    Ok(judge(&refined, before, after))
+    Ok(judge(&refined, before, after, p.refine_min_gain))
 }
 
 impl Actor for Filler {
@@ -685,7 +703,7 @@ impl Actor for Filler {
         let poses: Vec<(u64, i64, Pose)> = if self.refining() {
             let (poses, c) = self.poses_refined();
             let mut line = format!(
-                "{}; motion-only BA: {} frames refined, {} kept the interpolated pose ({} residual rose, {} non-finite, {} operator failures, {} without image or keyframe depth)",
+                "{}; motion-only BA: {} frames refined, {} kept the interpolated pose ({} gained less than refine_min_gain, {} non-finite, {} operator failures, {} without image or keyframe depth)",
                 self.coverage(),
                 c.refined,
                 c.worse + c.nonfinite + c.failed + c.missing,

@@ -164,7 +164,7 @@ fn motion_ba_fixes_wrong_interpolated_poses() {
     }
     assert!(
         run.warnings[0].ends_with(
-            "motion-only BA: 7 frames refined, 0 kept the interpolated pose (0 residual rose, 0 non-finite, 0 operator failures, 0 without image or keyframe depth)"
+            "motion-only BA: 7 frames refined, 0 kept the interpolated pose (0 gained less than refine_min_gain, 0 non-finite, 0 operator failures, 0 without image or keyframe depth)"
         ),
         "{:?}",
         run.warnings
@@ -188,14 +188,17 @@ fn motion_ba_fixes_wrong_interpolated_poses() {
 #[test]
 fn refinement_judged_by_its_robust_cost() {
     let p = Se3::identity();
-    assert_eq!(judge(&p, 2.0, 1.0), Outcome::Accepted(p));
-    assert_eq!(judge(&p, 1.0, 1.0), Outcome::Accepted(p));
-    assert_eq!(judge(&p, 1.0, 1.5), Outcome::Worse);
-    assert_eq!(judge(&p, 1.0, f64::NAN), Outcome::NonFinite);
-    assert_eq!(judge(&p, f64::INFINITY, 1.0), Outcome::NonFinite);
+    assert_eq!(judge(&p, 2.0, 1.0, 1.0), Outcome::Accepted(p));
+    assert_eq!(judge(&p, 1.0, 1.0, 1.0), Outcome::Accepted(p));
+    assert_eq!(judge(&p, 1.0, 1.5, 1.0), Outcome::Worse);
+    // The gain test: a cost halved passes at 2, a cost lowered by a fifth does not.
+    assert_eq!(judge(&p, 2.0, 1.0, 2.0), Outcome::Accepted(p));
+    assert_eq!(judge(&p, 1.25, 1.0, 2.0), Outcome::Worse);
+    assert_eq!(judge(&p, 1.0, f64::NAN, 1.0), Outcome::NonFinite);
+    assert_eq!(judge(&p, f64::INFINITY, 1.0, 1.0), Outcome::NonFinite);
     let mut bad = p;
     bad.t.x = f64::NAN;
-    assert_eq!(judge(&bad, 2.0, 1.0), Outcome::NonFinite);
+    assert_eq!(judge(&bad, 2.0, 1.0, 1.0), Outcome::NonFinite);
 }
 
 /// An operator that reports the interpolated pose's projections as targets in the last
@@ -271,7 +274,9 @@ fn refinement_that_raises_the_cost_is_dropped() {
     let run = drive(&mut f, OUTPUTS, &inputs, true).unwrap();
     assert_eq!(run.emitted[1].payload, want.emitted[1].payload);
     assert!(
-        run.warnings[0].contains("0 frames refined, 1 kept the interpolated pose (1 residual rose"),
+        run.warnings[0].contains(
+            "0 frames refined, 1 kept the interpolated pose (1 gained less than refine_min_gain"
+        ),
         "{:?}",
         run.warnings
     );
