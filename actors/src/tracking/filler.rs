@@ -350,14 +350,7 @@ impl Filler {
             .map(|(&f, (_, p))| (f, from_pose_wc(p)))
             .collect();
         let mut cached: BTreeSet<u64> = BTreeSet::new();
-        // Frames before the first keyframe go from it backwards, so that each can start from its
-        // refined neighbour (they hold the keyframe's pose, which drifts away from theirs with
-        // every frame); the others in frame order (after the last keyframe: the same, forwards).
-        let first_kf = self.st.keyframes.keys().next().copied();
-        let last_kf = self.st.keyframes.keys().next_back().copied();
-        let mut frames: Vec<(u64, i64)> = self.st.frames.iter().map(|(&f, &s)| (f, s)).collect();
-        let n_before = first_kf.map_or(0, |k| frames.partition_point(|&(f, _)| f < k));
-        frames[..n_before].reverse();
+        let frames: Vec<(u64, i64)> = self.st.frames.iter().map(|(&f, &s)| (f, s)).collect();
         for (frame, stamp_ns) in frames {
             if self.st.keyframes.contains_key(&frame) {
                 continue;
@@ -382,14 +375,6 @@ impl Filler {
             let Some(init) = self.pose_at(frame, stamp_ns).map(|p| from_pose_wc(&p)) else {
                 continue;
             };
-            // Outside the keyframes' range: start from the nearest refined frame between this
-            // one and the keyframe, if any (the acceptance test still compares with `init`).
-            let start = match (first_kf, last_kf) {
-                (Some(k), _) if frame < k => out.range(frame + 1..k).next().map(|(_, p)| *p),
-                (_, Some(k)) if frame > k => out.range(k + 1..frame).next_back().map(|(_, p)| *p),
-                _ => None,
-            }
-            .unwrap_or(init);
             // The operator keeps pyramids of this frame's keyframes only.
             for f in cached.iter().copied().collect::<Vec<_>>() {
                 if !sources.contains(&f) {
@@ -419,7 +404,7 @@ impl Filler {
                     .iter()
                     .filter_map(|f| Some((*f, kf_cw.get(f)?, self.rs.depth.get(f)?)))
                     .collect();
-                refine_frame(op.as_mut(), &self.p, frame, &init, &start, &kfs)
+                refine_frame(op.as_mut(), &self.p, frame, &init, &kfs)
             });
             op.forget(frame);
             cached.remove(&frame);
@@ -521,18 +506,16 @@ fn interpolate(anchors: &BTreeMap<u64, (i64, Se3)>, frame: u64, stamp_ns: i64) -
     }
 }
 
-/// Motion-only BA of frame `frame` (interpolated `T_cw` `init`, the solve starting at `start`)
-/// against keyframes `kfs` (frame id, `T_cw`, coarse inverse depth; all on the same coarse
-/// grid): `refine_calls` rounds of one operator call on the edges keyframe → frame and
-/// `refine_gn_iters` Gauss-Newton iterations on the frame's pose (spec §11.4: ε = 0.1,
-/// λ = 1e-4), then [`judge`] on the Huber cost of the last round's flow at the refined pose and
-/// at `init`. `Err`: the operator failed (its message).
+/// Motion-only BA of frame `frame` (initial `T_cw` `init`) against keyframes `kfs` (frame id,
+/// `T_cw`, coarse inverse depth; all on the same coarse grid): `refine_calls` rounds of one
+/// operator call on the edges keyframe → frame and `refine_gn_iters` Gauss-Newton iterations on
+/// the frame's pose (spec §11.4: ε = 0.1, λ = 1e-4), then [`judge`] on the Huber cost of the
+/// last round's flow. `Err`: the operator failed (its message).
 fn refine_frame(
     op: &mut dyn Correspondence,
     p: &FillerParams,
     frame: u64,
     init: &Se3,
-    start: &Se3,
     kfs: &[(u64, &Se3, &CoarseDepth)],
 ) -> Result<Outcome, String> {
     let Some(&(_, _, first)) = kfs.first() else {
@@ -558,7 +541,7 @@ fn refine_frame(
         h,
         w,
         intrinsics: k,
-        poses: kfs.iter().map(|(_, p, _)| **p).chain([*start]).collect(),
+        poses: kfs.iter().map(|(_, p, _)| **p).chain([*init]).collect(),
         disps: kfs
             .iter()
             .map(|(_, _, d)| d.disp.clone())

@@ -83,50 +83,6 @@ fn every_frame_gets_an_interpolated_pose() {
     );
 }
 
-/// A keyframe of the oracle scene at frame `k`: its true pose and inverse depth on the 40x30
-/// coarse grid.
-fn oracle_keyframe(k: u64, speed: f64) -> Message {
-    use crate::tracking::synthetic::{scene_wc, true_inverse_depth};
-    let (h, w) = (30usize, 40usize);
-    let cam = crate::tracking::synthetic::camera();
-    let intr = [cam.fx / 8.0, cam.fy / 8.0, cam.cx / 8.0, cam.cy / 8.0];
-    let (t, q) = crate::tracking::pose::parts(&scene_wc(k, speed, false));
-    let mut m = kf(k, [0.0; 3], 0.0, KeyframeStatus::Active);
-    m.payload = Payload::Keyframe(Arc::new(Keyframe {
-        pose: Pose { t, q },
-        inv_depth: ImageF32 {
-            width: w as u32,
-            height: h as u32,
-            data: true_inverse_depth(k, speed, false, intr, h, w).into(),
-        },
-        camera: Camera {
-            width: w as u32,
-            height: h as u32,
-            fx: intr[0],
-            fy: intr[1],
-            cx: intr[2],
-            cy: intr[3],
-            distortion: vec![],
-        },
-        status: KeyframeStatus::Active,
-    }));
-    m
-}
-
-/// Camera-centre error of every emitted pose against the oracle scene's truth.
-fn oracle_centre_errors(run: &crate::tracking::synthetic::Run, speed: f64) -> Vec<f64> {
-    run.emitted
-        .iter()
-        .map(|e| match &e.payload {
-            Payload::Pose(p) => {
-                let truth = crate::tracking::synthetic::scene_wc(e.frame, speed, false).t;
-                (nalgebra::Vector3::from(p.pose.t) - truth).norm()
-            }
-            _ => f64::NAN,
-        })
-        .collect()
-}
-
 /// The oracle scene (a curved trajectory in a box room): keyframes 0 and 8 at their true
 /// poses and inverse depths, frames between them far from the straight interpolation. The
 /// motion-only BA brings every frame to its true pose (the oracle's exact flow); without
@@ -134,9 +90,34 @@ fn oracle_centre_errors(run: &crate::tracking::synthetic::Run, speed: f64) -> Ve
 /// gives the same poses.
 #[test]
 fn motion_ba_fixes_wrong_interpolated_poses() {
-    use crate::tracking::synthetic::Oracle;
+    use crate::tracking::synthetic::{Oracle, scene_wc, true_inverse_depth};
     let speed = 1.0;
-    let kf_msg = |k: u64| oracle_keyframe(k, speed);
+    let (h, w) = (30usize, 40usize);
+    let cam = crate::tracking::synthetic::camera();
+    let intr = [cam.fx / 8.0, cam.fy / 8.0, cam.cx / 8.0, cam.cy / 8.0];
+    let kf_msg = |k: u64| -> Message {
+        let (t, q) = crate::tracking::pose::parts(&scene_wc(k, speed, false));
+        let mut m = kf(k, [0.0; 3], 0.0, KeyframeStatus::Active);
+        m.payload = Payload::Keyframe(Arc::new(Keyframe {
+            pose: Pose { t, q },
+            inv_depth: ImageF32 {
+                width: w as u32,
+                height: h as u32,
+                data: true_inverse_depth(k, speed, false, intr, h, w).into(),
+            },
+            camera: Camera {
+                width: w as u32,
+                height: h as u32,
+                fx: intr[0],
+                fy: intr[1],
+                cx: intr[2],
+                cy: intr[3],
+                distortion: vec![],
+            },
+            status: KeyframeStatus::Active,
+        }));
+        m
+    };
     let mut inputs: Vec<(&str, Message)> = vec![("keyframes", kf_msg(0))];
     inputs.extend((0..9).map(|k| ("frames", frame_msg(k))));
     inputs.push(("keyframes", kf_msg(8)));
@@ -150,7 +131,18 @@ fn motion_ba_fixes_wrong_interpolated_poses() {
         refine: "motion_ba".into(),
         ..FillerParams::default()
     };
-    let centre_errors = |run: &crate::tracking::synthetic::Run| oracle_centre_errors(run, speed);
+    let centre_errors = |run: &crate::tracking::synthetic::Run| -> Vec<f64> {
+        run.emitted
+            .iter()
+            .map(|e| match &e.payload {
+                Payload::Pose(p) => {
+                    let truth = scene_wc(e.frame, speed, false).t;
+                    (nalgebra::Vector3::from(p.pose.t) - truth).norm()
+                }
+                _ => f64::NAN,
+            })
+            .collect()
+    };
     let mut plain = Filler::with_operator(FillerParams::default(), None);
     let interp = centre_errors(&drive(&mut plain, OUTPUTS, &inputs, true).unwrap());
     let mut f = Filler::with_operator(refine.clone(), Some(oracle()));
@@ -189,48 +181,6 @@ fn motion_ba_fixes_wrong_interpolated_poses() {
         r.emitted.iter().map(|e| e.payload.clone()).collect()
     };
     assert_eq!(poses(&again), poses(&run));
-}
-
-/// Frames before the first keyframe hold its pose, which drifts further from theirs with every
-/// frame; a matcher with a small capture range (the oracle's `capture`, 2 coarse px) cannot
-/// bring the farther ones back from there. The refinement runs from the first keyframe
-/// backwards and starts each frame at its refined neighbour, so every frame reaches its true
-/// pose.
-#[test]
-fn frames_before_the_first_keyframe_start_from_their_refined_neighbour() {
-    use crate::tracking::synthetic::Oracle;
-    let speed = 0.5;
-    let mut inputs: Vec<(&str, Message)> = vec![("keyframes", oracle_keyframe(6, speed))];
-    inputs.extend((0..=9).map(|k| ("frames", frame_msg(k))));
-    inputs.push(("keyframes", oracle_keyframe(9, speed)));
-    let refine = FillerParams {
-        refine: "motion_ba".into(),
-        refine_min_gain: 1.0,
-        ..FillerParams::default()
-    };
-    let op = Oracle {
-        clamp: 100.0,
-        capture: 2.0,
-        ..Oracle::room(speed)
-    };
-    let mut plain = Filler::with_operator(FillerParams::default(), None);
-    let held = oracle_centre_errors(&drive(&mut plain, OUTPUTS, &inputs, true).unwrap(), speed);
-    let mut f = Filler::with_operator(refine, Some(Box::new(op)));
-    let run = drive(&mut f, OUTPUTS, &inputs, true).unwrap();
-    let refined = oracle_centre_errors(&run, speed);
-    assert!(
-        held[0] > 0.2,
-        "frame 0 holds frame 6's pose: error {}",
-        held[0]
-    );
-    for k in 0..6 {
-        assert!(
-            refined[k] < 1e-3,
-            "frame {k}: refined error {} (held {})",
-            refined[k],
-            held[k]
-        );
-    }
 }
 
 /// The acceptance rule: a finite refinement is kept unless its robust cost rose; anything
