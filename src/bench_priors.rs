@@ -13,7 +13,7 @@ use anyhow::{Context, anyhow};
 use hislam_runtime::Registry;
 use serde_json::{Value, json};
 
-use crate::bench_tracking::{GraphRun, run_graph};
+use crate::bench_tracking::{GraphRun, keyframe_depth, run_graph};
 
 /// Options of `hislam bench priors`.
 #[derive(clap::Args, Debug, Clone)]
@@ -95,6 +95,10 @@ const VARIANTS: &[VariantSpec] = &[
     },
 ];
 
+/// Id and output file of the `sink.keyframes` on the frontend's `aligned_priors`.
+const PRIOR_SINK: &str = "bench_priors";
+const PRIOR_FILE: &str = "bench-priors.txt";
+
 /// The graph text of a variant: `base` with the frontend's prior params and the prior actor's
 /// `distort` set.
 fn variant_graph(
@@ -110,6 +114,7 @@ fn variant_graph(
         .and_then(|a| a.as_array_mut())
         .ok_or_else(|| anyhow!("the graph has no [[actor]]"))?;
     let mut found = (false, false);
+    let (mut frontend, mut pre) = (None, None);
     for a in actors.iter_mut() {
         let Some(tab) = a.as_table_mut() else {
             continue;
@@ -119,13 +124,18 @@ fn variant_graph(
             .and_then(|v| v.as_str())
             .unwrap_or("")
             .to_string();
+        let id = tab.get("id").and_then(|v| v.as_str()).map(str::to_string);
         let params = tab
             .entry("params")
             .or_insert_with(|| toml::Value::Table(toml::Table::new()));
         let Some(params) = params.as_table_mut() else {
             continue;
         };
+        if ty == "preprocess" {
+            pre = id.clone();
+        }
         if ty == "tracking.frontend" {
+            frontend = id;
             params.insert("prior".into(), prior.into());
             params.insert("prior_align".into(), align.into());
             if let Some(a) = alpha {
@@ -141,6 +151,23 @@ fn variant_graph(
         return Err(anyhow!(
             "the graph needs a tracking.frontend and a prior.sensor_depth actor"
         ));
+    }
+    // The aligned priors against sensor depth, like the keyframes' depth (the paper's "prior,
+    // one scale" / "prior, 2x2 grid" rows): a second `sink.keyframes`.
+    if let (true, Some(fe), Some(pre)) = (prior != "none", frontend, pre) {
+        let extra: toml::Table = format!(
+            "[[actor]]\nid = \"{PRIOR_SINK}\"\ntype = \"sink.keyframes\"\nparams = {{ path = \"{PRIOR_FILE}\" }}\n\n\
+             [[edge]]\nfrom = \"{fe}.aligned_priors\"\nto = \"{PRIOR_SINK}.keyframes\"\nqueue = 1024\n\n\
+             [[edge]]\nfrom = \"{pre}.depth\"\nto = \"{PRIOR_SINK}.depth\"\nqueue = 1024\n"
+        )
+        .parse()
+        .context("the aligned-prior sink")?;
+        for key in ["actor", "edge"] {
+            let add = extra.get(key).and_then(|v| v.as_array()).cloned();
+            if let (Some(add), Some(to)) = (add, t.get_mut(key).and_then(|v| v.as_array_mut())) {
+                to.extend(add);
+            }
+        }
     }
     Ok(toml::to_string(&t)?)
 }
@@ -171,9 +198,9 @@ pub fn run(reg: &Registry, args: &PriorsArgs) -> anyhow::Result<()> {
         .with_context(|| format!("{}: cannot create", scratch.display()))?;
     let mut rows: Vec<Value> = Vec::new();
     println!(
-        "| sequence | variant | ATE [m] | keyframe depth Abs Rel [%], one scale per run | δ<1.25 [%] | scale | Abs Rel [%], per keyframe | keyframes | frames/s |"
+        "| sequence | variant | ATE [m] | keyframe depth Abs Rel [%], one scale per run | δ<1.25 [%] | scale | Abs Rel [%], per keyframe | median rel. error [%], per keyframe | aligned prior: Abs Rel [%], per keyframe | aligned prior: median rel. error [%], per keyframe | keyframes | frames/s |"
     );
-    println!("|---|---|---:|---:|---:|---:|---:|---:|---:|");
+    println!("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for input in &inputs {
         let name = input
             .file_name()
@@ -192,13 +219,20 @@ pub fn run(reg: &Registry, args: &PriorsArgs) -> anyhow::Result<()> {
             let r: GraphRun = run_graph(reg, &gfile, input, &out)?;
             let ate = r.ate.as_ref().map(|a| a.rmse).ok();
             let d = r.depth;
+            let a = keyframe_depth(&out.join(PRIOR_FILE));
+            let pct = |v: Option<[f64; 6]>, i: usize| {
+                v.map_or("-".to_string(), |v| format!("{:.2}", 100.0 * v[i]))
+            };
             println!(
-                "| {name} | {what} | {} | {} | {} | {} | {} | {} | {:.1} |",
+                "| {name} | {what} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1} |",
                 ate.map_or("-".into(), |a| format!("{a:.4}")),
-                d.map_or("-".into(), |d| format!("{:.2}", 100.0 * d[0])),
+                pct(d, 0),
                 d.map_or("-".into(), |d| format!("{:.1}", 100.0 * d[2])),
                 d.map_or("-".into(), |d| format!("{:.3}", d[3])),
-                d.map_or("-".into(), |d| format!("{:.2}", 100.0 * d[4])),
+                pct(d, 4),
+                pct(d, 5),
+                pct(a, 4),
+                pct(a, 5),
                 r.keyframes.map_or("-".into(), |k| k.to_string()),
                 r.fps()
             );
@@ -212,6 +246,9 @@ pub fn run(reg: &Registry, args: &PriorsArgs) -> anyhow::Result<()> {
                 "depth_delta_1_25": d.map(|d| d[2]),
                 "depth_scale": d.map(|d| d[3]),
                 "depth_abs_rel_per_keyframe": d.map(|d| d[4]),
+                "depth_median_rel_per_keyframe": d.map(|d| d[5]),
+                "aligned_prior_abs_rel_per_keyframe": a.map(|a| a[4]),
+                "aligned_prior_median_rel_per_keyframe": a.map(|a| a[5]),
                 "keyframes": r.keyframes,
                 "frames_per_s": r.fps(),
                 "poses": r.poses,

@@ -82,8 +82,8 @@ pub struct GraphRun {
     pub keyframes: Option<usize>,
     /// The final keyframes' depth accuracy against sensor depth (median-scaled, spec §12.5),
     /// when the graph's preprocessing gets depth: (Abs Rel, Abs Diff m, δ<1.25, scale, Abs Rel
-    /// with each keyframe median-scaled on its own).
-    pub depth: Option<[f64; 5]>,
+    /// with each keyframe median-scaled on its own, the median of those relative errors).
+    pub depth: Option<[f64; 6]>,
 }
 
 impl GraphRun {
@@ -171,8 +171,8 @@ fn with_keyframe_sink(g: Graph, reg: &Registry) -> (Graph, bool) {
 }
 
 /// The `# depth ...` header line of a `sink.keyframes` file: (Abs Rel, Abs Diff, δ<1.25, scale,
-/// per-keyframe-scaled Abs Rel).
-fn keyframe_depth(path: &Path) -> Option<[f64; 5]> {
+/// per-keyframe-scaled Abs Rel, the median of the per-keyframe-scaled relative errors).
+pub(crate) fn keyframe_depth(path: &Path) -> Option<[f64; 6]> {
     let text = std::fs::read_to_string(path).ok()?;
     let line = text.lines().find(|l| l.starts_with("# depth "))?;
     let f: Vec<&str> = line.split_whitespace().collect();
@@ -186,6 +186,7 @@ fn keyframe_depth(path: &Path) -> Option<[f64; 5]> {
         get("delta_1.25")?,
         get("scale")?,
         get("kf_abs_rel")?,
+        get("kf_median_rel")?,
     ])
 }
 

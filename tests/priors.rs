@@ -107,16 +107,30 @@ fn with_keyframe_sink(graph: &str) -> String {
     )
 }
 
-/// The median scale from the final keyframes' depth to the sensor depth (`keyframes.txt`).
-fn depth_scale(dir: &Path, name: &str) -> f64 {
-    let t = std::fs::read_to_string(dir.join(name).join("keyframes.txt")).expect("keyframes.txt");
+/// `graph` with a second `sink.keyframes` (`priors.txt`) on the frontend's `aligned_priors`.
+fn with_aligned_prior_sink(graph: &str) -> String {
+    format!(
+        "{graph}\n[[actor]]\nid = \"aps\"\ntype = \"sink.keyframes\"\nparams = {{ path = \"priors.txt\" }}\n\n\
+         [[edge]]\nfrom = \"frontend.aligned_priors\"\nto = \"aps.keyframes\"\nqueue = 1024\n\n\
+         [[edge]]\nfrom = \"pre.depth\"\nto = \"aps.depth\"\nqueue = 1024\n"
+    )
+}
+
+/// A value of the `# depth ...` line of a `sink.keyframes` file of run `name`.
+fn depth_stat(dir: &Path, name: &str, file: &str, key: &str) -> f64 {
+    let t = std::fs::read_to_string(dir.join(name).join(file)).expect(file);
     let line = t
         .lines()
         .find(|l| l.starts_with("# depth "))
         .expect("depth line");
     let f: Vec<&str> = line.split_whitespace().collect();
-    let i = f.iter().position(|w| *w == "scale").unwrap();
+    let i = f.iter().position(|w| *w == key).unwrap();
     f[i + 1].parse().unwrap()
+}
+
+/// The median scale from the final keyframes' depth to the sensor depth (`keyframes.txt`).
+fn depth_scale(dir: &Path, name: &str) -> f64 {
+    depth_stat(dir, name, "keyframes.txt", "scale")
 }
 
 fn with_frames(graph: &str, n: u32) -> String {
@@ -130,10 +144,10 @@ fn with_frames(graph: &str, n: u32) -> String {
 fn rgbd_graph_tracks_in_metres_and_replays_bit_identically() {
     let d = Scratch::new("rgbd");
     let tum = data("tum_fr1_rpy");
-    let rgbd = with_keyframe_sink(&with_frames(
+    let rgbd = with_aligned_prior_sink(&with_keyframe_sink(&with_frames(
         &std::fs::read_to_string(root().join("graphs/rgbd.toml")).unwrap(),
         150,
-    ));
+    )));
     assert_ne!(
         rgbd,
         std::fs::read_to_string(root().join("graphs/rgbd.toml")).unwrap()
@@ -153,6 +167,12 @@ fn rgbd_graph_tracks_in_metres_and_replays_bit_identically() {
         (0.95..1.05).contains(&s),
         "RGB-D depth scale {s}: not metric"
     );
+    // The aligned prior of a metric prior is the sensor depth itself (θ = 1): metric, and off
+    // the sensor depth only by the coarse grid's resampling.
+    let ps = depth_stat(&d.0, "a", "priors.txt", "scale");
+    let pm = depth_stat(&d.0, "a", "priors.txt", "kf_median_rel");
+    assert!((0.98..1.02).contains(&ps), "aligned prior scale {ps}");
+    assert!(pm < 0.02, "aligned prior median relative error {pm}");
     // No waiting for parallax at the start (the monocular graph defers its initialisation).
     assert!(
         !w.iter().any(|w| w.contains("too little parallax")),

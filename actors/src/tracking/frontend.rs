@@ -85,6 +85,7 @@ pub const OUTPUTS: &[PortSpec] = &[
     PortSpec::optional("loop_queries", MsgType::LoopQuery),
     PortSpec::optional("pgba_requests", MsgType::PgbaRequest),
     PortSpec::optional("post_frames", MsgType::Frame),
+    PortSpec::optional("aligned_priors", MsgType::Keyframe),
 ];
 
 /// The frontend actor.
@@ -799,6 +800,14 @@ impl Frontend {
             status,
         };
         if status == KeyframeStatus::Active || self.st.initialized {
+            if let Some(aligned) = self.aligned_prior_of(ctx, s, &kf) {
+                ctx.emit_at(
+                    "aligned_priors",
+                    s.frame,
+                    s.stamp_ns,
+                    Payload::Keyframe(Arc::new(aligned)),
+                )?;
+            }
             ctx.emit_at(
                 "keyframes",
                 s.frame,

@@ -3,11 +3,12 @@
 use std::sync::Arc;
 
 use hislam_ba::prior::AlignModel;
-use hislam_msgs::{Frame, Message, Payload, PriorAlign, PriorRequest};
+use hislam_msgs::{Frame, ImageF32, Keyframe, Message, Payload, PriorAlign, PriorRequest};
 use hislam_runtime::{ActorError, Ctx};
 
 use super::Frontend;
 use crate::tracking::ba_actor::{align_from_msg, align_to_msg};
+use crate::tracking::graph::Slot;
 use crate::tracking::prior;
 
 /// The depth-prior side of the frontend (docs/priors.md); numerics in `tracking::prior` and
@@ -35,6 +36,27 @@ impl Frontend {
             msg.meta.stamp_ns,
             Payload::PriorRequest(Arc::new(request)),
         )
+    }
+
+    /// `kf` with its inverse depth replaced by the slot's aligned prior `φ(p)·θ` on the coarse
+    /// grid (0 where the keyframe has no prior value), for the optional `aligned_priors` output
+    /// (the paper's "prior, one scale" / "prior, 2x2 grid" depth rows: `hislam bench priors`).
+    /// `None` when that output is not wired or the slot has no prior.
+    pub(super) fn aligned_prior_of(&self, ctx: &Ctx, s: &Slot, kf: &Keyframe) -> Option<Keyframe> {
+        if s.prior.is_empty() || !ctx.is_connected("aligned_priors") {
+            return None;
+        }
+        let model = align_from_msg(self.st.prior_align?);
+        let (w, h) = (kf.inv_depth.width as usize, kf.inv_depth.height as usize);
+        let a = hislam_ba::prior::aligned(model, &s.align, &s.prior, w, h);
+        Some(Keyframe {
+            inv_depth: ImageF32 {
+                width: kf.inv_depth.width,
+                height: kf.inv_depth.height,
+                data: a.into(),
+            },
+            ..kf.clone()
+        })
     }
 
     /// Whether priors are metric and fix the scale (alignment `Fixed`).
