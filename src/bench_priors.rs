@@ -262,3 +262,39 @@ pub fn run(reg: &Registry, args: &PriorsArgs) -> anyhow::Result<()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use hislam_runtime::graph;
+    use std::path::Path;
+
+    /// Every variant of the RGB-D graph loads; the ones with a prior get the aligned-prior sink
+    /// on the frontend's `aligned_priors` (with the sensor depth to compare against), the
+    /// monocular one does not.
+    #[test]
+    fn variants_load_and_the_prior_variants_get_the_aligned_prior_sink() {
+        let reg = hislam_actors::registry();
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let base = std::fs::read_to_string(dir.join("graphs/rgbd.toml")).unwrap();
+        for v in VARIANTS {
+            let text = variant_graph(&base, v.prior, v.align, v.distort, v.alpha).unwrap();
+            let g = graph::load_str("variant.toml", dir, &text, &reg)
+                .unwrap_or_else(|e| panic!("{}: {e}", v.key));
+            let sink = g.actors.iter().position(|a| a.id == PRIOR_SINK);
+            assert_eq!(sink.is_some(), v.prior != "none", "{}", v.key);
+            if let Some(i) = sink {
+                let from: Vec<String> = g
+                    .edges
+                    .iter()
+                    .filter(|e| e.to.0 == i)
+                    .map(|e| {
+                        let a = &g.actors[e.from.0];
+                        format!("{}.{}", a.id, a.factory.outputs[e.from.1].name)
+                    })
+                    .collect();
+                assert_eq!(from, ["frontend.aligned_priors", "pre.depth"], "{}", v.key);
+            }
+        }
+    }
+}

@@ -268,8 +268,9 @@ fn the_tracking_graph_is_the_default_graph_without_the_map() {
     // frontend inserts post-keyframes, which serve the map (docs/tracking.md, "Post-keyframe
     // insertion"): the tracking graph, and with it the tracking benchmarks, leaves them off.
     let full = full.replacen("params = { depth = true, depth_optional = true }\n", "", 1);
-    assert_eq!(full.matches(", post_keyframes = \"end\" }").count(), 1);
-    let full = full.replacen(", post_keyframes = \"end\" }", " }", 1);
+    let post = ", post_keyframes = \"end\", post_covis = 0.05 }";
+    assert_eq!(full.matches(post).count(), 1);
+    let full = full.replacen(post, " }", 1);
     let (f, t) = (actors(&full), actors(&track));
     for a in &t {
         assert!(
