@@ -16,7 +16,7 @@ use hislam_splat::cpu::{Par, backward_with, forward_with};
 use hislam_splat::synthetic::{at_origin, bench_camera, random_output_grads, random_scene};
 use hislam_splat::{Gaussians, OutputGrads, RenderCamera, RenderOptions};
 
-use crate::fit_map::{Backend, PoseSource, SCOPED_THREADS, camera_of, frame_poses, spread};
+use crate::fit_map::{Backend, PoseSource, camera_of, frame_poses, spread};
 
 /// Options of `hislam bench splat`.
 #[derive(Args, Clone, Debug)]
@@ -316,7 +316,7 @@ pub fn run(a: &SplatArgs) -> anyhow::Result<()> {
                 if cores > 1 {
                     kernels.push((
                         format!("cpu, {cores} threads"),
-                        Kernel::Cpu(Par::new(cores, &SCOPED_THREADS)),
+                        Kernel::Cpu(hislam_actors::map::par(cores)),
                     ));
                 }
             }

@@ -236,10 +236,7 @@ pub fn run(a: &FitMapArgs) -> anyhow::Result<FitMetrics> {
             adaptive_point_size: false,
             ..InitOptions::default()
         },
-        par: hislam_splat::cpu::Par::new(
-            std::thread::available_parallelism().map_or(1, |n| n.get()),
-            &SCOPED_THREADS,
-        ),
+        par: hislam_actors::map::par(std::thread::available_parallelism().map_or(1, |n| n.get())),
         ..FitConfig::default()
     };
     let show = !a.quiet && std::io::stderr().is_terminal();
@@ -648,24 +645,6 @@ fn resize_depth(src: &[f32], (w0, h0): (usize, usize), (w1, h1): (usize, usize))
     }
     out
 }
-
-/// Runs the CPU splatting kernels' workers on scoped threads (the kernel crate creates none).
-pub(crate) struct ScopedThreads;
-
-impl hislam_splat::cpu::Spawn for ScopedThreads {
-    fn run(&self, workers: usize, job: &(dyn Fn(usize) + Sync)) {
-        std::thread::scope(|s| {
-            let handles: Vec<_> = (0..workers).map(|w| s.spawn(move || job(w))).collect();
-            for h in handles {
-                if let Err(e) = h.join() {
-                    std::panic::resume_unwind(e);
-                }
-            }
-        });
-    }
-}
-
-pub(crate) static SCOPED_THREADS: ScopedThreads = ScopedThreads;
 
 #[cfg(test)]
 mod tests {

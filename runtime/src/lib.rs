@@ -3,7 +3,8 @@
 //! The runtime is the only part of hislam that knows about threads, processes, channels
 //! (crossbeam, iceoryx2) and recordings (MCAP). Actors implement [`Actor`] and are registered in a
 //! [`Registry`]; the runtime builds them from `graph.toml` ([`graph`]), wires them and runs them
-//! ([`exec`]), records runs ([`record`]) and replays or verifies them ([`replay`]).
+//! ([`exec`]), records runs ([`record`]) and replays or verifies them ([`replay`]); an actor that
+//! splits one call's work across cores gets its worker threads from [`workers`].
 
 pub mod actor;
 pub mod exec;
@@ -14,6 +15,7 @@ pub mod replay;
 pub mod rng;
 pub mod schema;
 pub mod summary;
+pub mod workers;
 
 pub use actor::{
     Actor, ActorError, ActorFactory, BuildCtx, BuildFn, Ctx, Emitted, LiveTimings, ParamError,

@@ -20,6 +20,29 @@ pub mod deform;
 pub mod render;
 pub mod update;
 
+/// The CPU splatting kernels' spawner over the runtime's worker threads (the kernels create
+/// none, and neither do actors).
+struct RuntimeWorkers;
+
+impl hislam_splat::cpu::Spawn for RuntimeWorkers {
+    fn run(&self, workers: usize, job: &(dyn Fn(usize) + Sync)) {
+        hislam_runtime::workers::run(workers, job);
+    }
+}
+
+static RUNTIME_WORKERS: RuntimeWorkers = RuntimeWorkers;
+
+/// `threads` workers for the CPU splatting kernels (1 or 0: the calling thread alone), for the
+/// map actors and the binary's own commands (`hislam fit-map`, `hislam bench splat`). Their
+/// results do not depend on the count (`hislam_splat::cpu::par`).
+pub fn par(threads: usize) -> hislam_splat::cpu::Par {
+    if threads <= 1 {
+        hislam_splat::cpu::Par::SERIAL
+    } else {
+        hislam_splat::cpu::Par::new(threads, &RUNTIME_WORKERS)
+    }
+}
+
 /// Registers the map actor types.
 pub fn register(r: &mut Registry) {
     r.register(ActorFactory {

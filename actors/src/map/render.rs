@@ -160,6 +160,14 @@ pub struct RendersParams {
     /// requires ground truth; `"slam"`: always SLAM units (the reference's choice).
     #[serde(default)]
     pub mesh_units: MeshUnits,
+    /// Worker threads (the runtime's) that each render splits its tiles and Gaussians over;
+    /// the renders are bit-identical for any count (1: the actor's own thread alone).
+    #[serde(default = "default_threads")]
+    pub threads: usize,
+}
+
+fn default_threads() -> usize {
+    1
 }
 
 /// The units of `sink.renders`' mesh parameters.
@@ -383,8 +391,13 @@ impl Actor for RendersSink {
                 rot_cw: std::array::from_fn(|i| std::array::from_fn(|j| r[(i, j)] as f32)),
                 t_cw: [t_cw.t.x as f32, t_cw.t.y as f32, t_cw.t.z as f32],
             };
-            let (out, _) = cpu::forward(&g, &cam, &RenderOptions::default())
-                .map_err(|e| ActorError::failed(format!("renders: frame {f}: {e}")))?;
+            let (out, _) = cpu::forward_with(
+                &g,
+                &cam,
+                &RenderOptions::default(),
+                super::par(self.p.threads),
+            )
+            .map_err(|e| ActorError::failed(format!("renders: frame {f}: {e}")))?;
             let (w, h) = (frame.image.width as usize, frame.image.height as usize);
             let gt8 = resize_bilinear_u8(&frame.image.data, w, h, 3, mw, mh)
                 .map_err(|e| ActorError::failed(format!("renders: frame {f}: {e}")))?;

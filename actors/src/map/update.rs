@@ -40,7 +40,6 @@ use hislam_msgs::{
 use hislam_runtime::{Actor, ActorError, BuildCtx, Ctx, ParamError, PortSpec, parse_params};
 use hislam_splat::RenderCamera;
 use hislam_splat::adam;
-use hislam_splat::cpu::Par;
 use hislam_splat::online::{MapConfig, OnlineMap, RefineConfig};
 use hislam_splat::train::TrainView;
 use nalgebra::Vector6;
@@ -122,6 +121,11 @@ pub struct MapUpdateParams {
     pub refine_poses: bool,
     pub refine_exposure: bool,
     pub refine_lr_final: f32,
+    /// Worker threads (from the runtime, `hislam_runtime::workers`) that the rendering kernels
+    /// of each mapping and refinement iteration split their tiles and Gaussians over. The CPU
+    /// kernels' results are bit-identical for any count, so this changes the speed only
+    /// (1: the actor's own thread alone).
+    pub threads: usize,
 }
 
 impl Default for MapUpdateParams {
@@ -162,6 +166,7 @@ impl Default for MapUpdateParams {
             refine_poses: r.poses,
             refine_exposure: r.exposure,
             refine_lr_final: r.lr_final_factor,
+            threads: 1,
         }
     }
 }
@@ -660,7 +665,7 @@ impl MapUpdate {
         let (grads, stats) = self
             .st
             .map
-            .gradients(&ids, initial, Par::SERIAL)
+            .gradients(&ids, initial, super::par(self.p.threads))
             .map_err(|e| self.fail(e))?;
         let grads = params_from_grads(&grads);
         let bad = nonfinite(&grads);
@@ -711,7 +716,7 @@ impl MapUpdate {
         let g = self
             .st
             .map
-            .refine_gradients(kf, &cfg, Par::SERIAL)
+            .refine_gradients(kf, &cfg, super::par(self.p.threads))
             .map_err(|e| self.fail(e))?;
         self.st.refine_psnr.push(g.psnr);
         let id = self.new_id();

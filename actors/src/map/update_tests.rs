@@ -388,6 +388,24 @@ fn in_process_optimiser_and_deformation_give_the_actors_results() {
     assert_eq!(wa, wi);
 }
 
+/// `threads` only changes the speed: the map, its keyframes and every request are the same bytes
+/// with the kernels' work split over 3 runtime workers as on the actor's thread alone.
+#[test]
+fn worker_threads_do_not_change_the_map() {
+    let mut inputs: Vec<(&str, Message)> = (0..20).map(|k| ("frames", frame(k))).collect();
+    inputs.extend(keyframe_stream().into_iter().map(|k| ("keyframes", k)));
+    let (one, w1) = drive(inputs.clone(), false);
+    let three = MapUpdateParams {
+        threads: 3,
+        ..params()
+    };
+    let (many, w3) = drive_with(three, inputs, false);
+    let port = |n: &str| OUTPUTS.iter().position(|p| p.name == n).unwrap();
+    assert!(one.iter().any(|e| e.port == port("map")));
+    assert!(one == many, "the outputs differ between 1 and 3 threads");
+    assert_eq!(w1, w3);
+}
+
 #[test]
 fn a_late_new_keyframe_does_not_hold_up_the_others() {
     // Keyframe 2 comes after keyframe 6: its frame is gone; it is named, the rest is mapped.
