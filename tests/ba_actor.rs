@@ -40,6 +40,20 @@ fn default_graph() -> String {
     std::fs::read_to_string(root().join("graph.toml")).unwrap()
 }
 
+/// `graphs/tracking.toml`: the default graph's tracking actors (the same `frontend` and `ba`
+/// params and edges) without the map, which the BA actor never talks to; the runs below use it
+/// so that they cost seconds, not minutes, in a debug build.
+fn tracking_graph() -> String {
+    let g = std::fs::read_to_string(root().join("graphs/tracking.toml")).unwrap();
+    for piece in [REPLY_EDGE, REQUEST_EDGE, "ba = \"actor\", max_factors"] {
+        assert!(
+            g.contains(piece) && default_graph().contains(piece),
+            "graph.toml and graphs/tracking.toml differ in `{piece}`"
+        );
+    }
+    g
+}
+
 /// `graph.toml` with `from` replaced by `to` (which must occur exactly once).
 fn edit(g: &str, from: &str, to: &str) -> String {
     assert_eq!(g.matches(from).count(), 1, "`{from}` in graph.toml");
@@ -99,7 +113,8 @@ fn check_accepts_the_default_graph_and_rejects_miswired_ba() {
     }
 }
 
-/// Runs `graph` on the first 30 frames of TUM fr1/rpy; returns the trajectory bytes.
+/// Runs `graph` (a tracking graph: its source has no params) on the first 30 frames of TUM
+/// fr1/rpy; returns the trajectory bytes.
 fn run_30(d: &Path, graph: &str, name: &str, executor: &str, record: bool) -> (Output, Vec<u8>) {
     let data = std::env::var_os("HISLAM_DATA")
         .map(PathBuf::from)
@@ -110,8 +125,8 @@ fn run_30(d: &Path, graph: &str, name: &str, executor: &str, record: bool) -> (O
     }
     let graph = edit(
         graph,
-        "type = \"source.dataset\"\nparams = { depth = true, depth_optional = true }\n",
-        "type = \"source.dataset\"\nparams = { depth = true, depth_optional = true, max_frames = 30 }\n",
+        "type = \"source.dataset\"\n",
+        "type = \"source.dataset\"\nparams = { max_frames = 30 }\n",
     );
     std::fs::write(d.join(format!("{name}.toml")), graph).unwrap();
     let (g, rec) = (format!("{name}.toml"), format!("{name}.mcap"));
@@ -137,7 +152,7 @@ fn run_30(d: &Path, graph: &str, name: &str, executor: &str, record: bool) -> (O
 #[test]
 fn ba_actor_tracks_the_sample_like_the_in_frontend_solver() {
     let d = scratch("same");
-    let actor = default_graph();
+    let actor = tracking_graph();
     let inline = edit(
         &actor,
         "ba = \"actor\", max_factors",
@@ -161,7 +176,7 @@ fn ba_actor_tracks_the_sample_like_the_in_frontend_solver() {
         assert!(o.status.success(), "{ex}: {}", text(&o));
         assert!(text(&o).contains("0 divergences"), "{ex}: {}", text(&o));
     }
-    // Two recordings of ~1 GB each: kept only when the test fails.
+    // Two recordings: kept only when the test fails.
     let _ = std::fs::remove_dir_all(&d);
 }
 
@@ -172,7 +187,7 @@ fn ba_actor_tracks_the_sample_like_the_in_frontend_solver() {
 #[test]
 fn ba_mistakes_the_check_cannot_see_fail_the_run() {
     let d = scratch("missing");
-    let g = default_graph();
+    let g = tracking_graph();
     let bad = edit(
         &g,
         "params = { solver = \"kernel\" }",
