@@ -365,10 +365,16 @@ fn normal_target_from_the_tracked_depth() {
     );
 }
 
-#[test]
-fn in_process_optimiser_and_deformation_give_the_actors_results() {
+/// The 20 frames, then [`keyframe_stream`].
+fn frames_then_keyframes() -> Vec<(&'static str, Message)> {
     let mut inputs: Vec<(&str, Message)> = (0..20).map(|k| ("frames", frame(k))).collect();
     inputs.extend(keyframe_stream().into_iter().map(|k| ("keyframes", k)));
+    inputs
+}
+
+#[test]
+fn in_process_optimiser_and_deformation_give_the_actors_results() {
+    let inputs = frames_then_keyframes();
     let (actors, wa) = drive(inputs.clone(), false);
     let kernel = MapUpdateParams {
         optimizer: "kernel".into(),
@@ -392,8 +398,7 @@ fn in_process_optimiser_and_deformation_give_the_actors_results() {
 /// with the kernels' work split over 3 runtime workers as on the actor's thread alone.
 #[test]
 fn worker_threads_do_not_change_the_map() {
-    let mut inputs: Vec<(&str, Message)> = (0..20).map(|k| ("frames", frame(k))).collect();
-    inputs.extend(keyframe_stream().into_iter().map(|k| ("keyframes", k)));
+    let inputs = frames_then_keyframes();
     let (one, w1) = drive(inputs.clone(), false);
     let three = MapUpdateParams {
         threads: 3,
