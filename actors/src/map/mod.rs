@@ -32,6 +32,21 @@ impl hislam_splat::cpu::Spawn for RuntimeWorkers {
 
 static RUNTIME_WORKERS: RuntimeWorkers = RuntimeWorkers;
 
+/// The most worker threads a map actor's `threads` param may ask for.
+pub const MAX_THREADS: usize = 64;
+
+/// Checks a map actor's `threads` param: 1 to [`MAX_THREADS`].
+pub(crate) fn check_threads(threads: usize) -> Result<(), hislam_runtime::ParamError> {
+    if (1..=MAX_THREADS).contains(&threads) {
+        Ok(())
+    } else {
+        Err(hislam_runtime::ParamError::new(
+            Some("threads"),
+            format!("must be in 1..={MAX_THREADS}, got {threads}"),
+        ))
+    }
+}
+
 /// `threads` workers for the CPU splatting kernels (1 or 0: the calling thread alone), for the
 /// map actors and the binary's own commands (`hislam fit-map`, `hislam bench splat`). Their
 /// results do not depend on the count (`hislam_splat::cpu::par`).

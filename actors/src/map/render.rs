@@ -161,7 +161,8 @@ pub struct RendersParams {
     #[serde(default)]
     pub mesh_units: MeshUnits,
     /// Worker threads (the runtime's) that each render splits its tiles and Gaussians over;
-    /// the renders are bit-identical for any count (1: the actor's own thread alone).
+    /// the renders are bit-identical for any count (1: the actor's own thread alone; at
+    /// most 64).
     #[serde(default = "default_threads")]
     pub threads: usize,
 }
@@ -235,6 +236,7 @@ pub const RENDERS_FACTORY: ActorFactory = ActorFactory {
         if p.every == 0 {
             return Err(ParamError::new(Some("every"), "must be >= 1"));
         }
+        super::check_threads(p.threads)?;
         if !(p.depth_scale.is_finite() && p.depth_scale > 0.0) {
             return Err(ParamError::new(Some("depth_scale"), "must be > 0"));
         }
@@ -764,6 +766,8 @@ mod tests {
             ("mesh_trunc_voxels = -1.0", "mesh_trunc_voxels"),
             ("mesh_weight_threshold = -0.5", "mesh_weight_threshold"),
             ("mesh_units = \"feet\"", "mesh_units"),
+            ("threads = 0", "threads"),
+            ("threads = 1000", "threads"),
         ] {
             let e = crate::testutil::build_err(&RENDERS_FACTORY, bad, &ctx);
             assert!(e.contains(name), "{bad}: {e}");

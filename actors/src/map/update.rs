@@ -124,7 +124,7 @@ pub struct MapUpdateParams {
     /// Worker threads (from the runtime, `hislam_runtime::workers`) that the rendering kernels
     /// of each mapping and refinement iteration split their tiles and Gaussians over. The CPU
     /// kernels' results are bit-identical for any count, so this changes the speed only
-    /// (1: the actor's own thread alone).
+    /// (1: the actor's own thread alone; at most `MAX_THREADS`, 64).
     pub threads: usize,
 }
 
@@ -236,6 +236,7 @@ impl MapUpdateParams {
         if self.window == 0 {
             return bad("window", "must be >= 1");
         }
+        super::check_threads(self.threads)?;
         if self.downsample == 0 || self.downsample_first == 0 {
             return bad("downsample", "must be >= 1");
         }

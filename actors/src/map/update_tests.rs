@@ -328,6 +328,8 @@ fn bad_params_are_refused_with_their_key() {
         ("optimizer", "\"sgd\""),
         ("lambda_depth", "-1.0"),
         ("normal_target", "\"prior\""),
+        ("threads", "0"),
+        ("threads", "65"),
     ] {
         let t: toml::Table = toml::from_str(&format!("{k} = {v}")).unwrap();
         let Err(e) = MapUpdate::build(&t, &BuildCtx::default()) else {
