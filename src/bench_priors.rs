@@ -267,16 +267,13 @@ pub fn run(reg: &Registry, args: &PriorsArgs) -> anyhow::Result<()> {
 mod tests {
     use super::*;
     use hislam_runtime::graph;
-    use std::path::Path;
 
     /// Every variant of the RGB-D graph loads; the ones with a prior get the aligned-prior sink
     /// on the frontend's `aligned_priors` (with the sensor depth to compare against), the
     /// monocular one does not.
     #[test]
     fn variants_load_and_the_prior_variants_get_the_aligned_prior_sink() {
-        let reg = hislam_actors::registry();
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR"));
-        let base = std::fs::read_to_string(dir.join("graphs/rgbd.toml")).unwrap();
+        let (reg, dir, base) = crate::shipped_graph("graphs/rgbd.toml");
         for v in VARIANTS {
             let text = variant_graph(&base, v.prior, v.align, v.distort, v.alpha).unwrap();
             let g = graph::load_str("variant.toml", dir, &text, &reg)

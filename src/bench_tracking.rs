@@ -1202,9 +1202,7 @@ mod tests {
     /// filler's end-of-stream refinement included, and leaves a graph without a back end alone.
     #[test]
     fn backend_off_switches_the_frontend_and_filler_back_end_off() {
-        let reg = hislam_actors::registry();
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR"));
-        let on = std::fs::read_to_string(dir.join("graphs/tracking.toml")).unwrap();
+        let (reg, dir, on) = crate::shipped_graph("graphs/tracking.toml");
         let g = graph::load_str("on.toml", dir, &on, &reg).unwrap();
         let off = backend_off(&g, &reg).unwrap().expect("a back end is on");
         let doc: toml::Table = toml::from_str(&off.text).unwrap();

@@ -6,6 +6,17 @@ mod bench_tracking;
 mod bench_variants;
 mod fit_map;
 
+/// Test helper: the actor registry, the repository root and the text of a shipped graph
+/// (`rel`, relative to the root).
+#[cfg(test)]
+pub(crate) fn shipped_graph(
+    rel: &str,
+) -> (hislam_runtime::Registry, &'static std::path::Path, String) {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let text = std::fs::read_to_string(dir.join(rel)).unwrap();
+    (hislam_actors::registry(), dir, text)
+}
+
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
