@@ -740,7 +740,13 @@ impl Frontend {
         let removable = t1 >= 4
             && frame_distance(&grid, &self.st.slots, t1 - 3, r, self.p.beta)
                 < self.p.keyframe_thresh
-            && covisibility(&grid, &self.st.slots, r, &mut self.coords) < self.p.covis_thresh;
+            && covisibility(
+                &grid,
+                &self.st.slots,
+                r,
+                self.st.lc.log_scale,
+                &mut self.coords,
+            ) < self.p.covis_thresh;
         if removable {
             let slot = self.remove_slot(r);
             self.st.removed += 1;

@@ -157,8 +157,18 @@ pub fn frame_distance(grid: &Grid, slots: &[Slot], i: usize, j: usize, beta: f64
 }
 
 /// Covisibility distance of slot `i` against `i-1` and `i+1` (spec §6.3): the fraction of `i`'s
-/// pixels that leave the image in both neighbours, times `1 / median(d_i)`.
-pub fn covisibility(grid: &Grid, slots: &[Slot], i: usize, scratch: &mut Vec<f32>) -> f64 {
+/// pixels that leave the image in both neighbours, times `1 / median(d_i)` in the run's own
+/// scale: `median(d_i)` divided by `exp(log_scale)`, the scale that loop closure's Sim(3)
+/// corrections gave the window's inverse depths (0 without them). The reference divides by the
+/// median of the current depths, so each loop correction that rescales the window changes what
+/// the threshold means (fr1/rpy with loop closure lost 45 of 119 keyframes that way).
+pub fn covisibility(
+    grid: &Grid,
+    slots: &[Slot],
+    i: usize,
+    log_scale: f64,
+    scratch: &mut Vec<f32>,
+) -> f64 {
     let hw = grid.hw();
     if i == 0 || i + 1 >= slots.len() {
         return f64::INFINITY;
@@ -180,7 +190,7 @@ pub fn covisibility(grid: &Grid, slots: &[Slot], i: usize, scratch: &mut Vec<f32
         }
     }
     let frac = outside.iter().filter(|&&o| o).count() as f64 / hw as f64;
-    frac / median(&slots[i].disp).max(1e-6)
+    frac * log_scale.exp() / median(&slots[i].disp).max(1e-6)
 }
 
 /// The median (lower middle element) of finite values; 0 when empty.
@@ -339,6 +349,47 @@ mod tests {
         assert_eq!(
             frame_distance_dir(&g, &s2[0].pose, &s2[1].pose, &s2[0].disp, 0.3),
             1000.0
+        );
+    }
+
+    /// A Sim(3) correction that rescales the keyframes (`t / s`, inverse depth `× s`, spec 9.4)
+    /// changes the reference's covisibility distance by `1 / s`; with the correction's
+    /// `log_scale` it is unchanged, so keyframe removal means the same after a loop correction.
+    #[test]
+    fn covisibility_is_unchanged_by_a_loop_rescale_given_its_log_scale() {
+        let g = grid();
+        let slots: Vec<Slot> = (0..3)
+            .map(|k| {
+                slot(
+                    k,
+                    Se3::exp(&Vec6::new(1.5 * k as f64, 0.0, 0.0, 0.0, 0.0, 0.0)),
+                )
+            })
+            .collect();
+        let mut scratch = Vec::new();
+        let before = covisibility(&g, &slots, 1, 0.0, &mut scratch);
+        assert!(
+            before > 0.1,
+            "part of the middle view leaves both neighbours: {before}"
+        );
+        let s = 1.6f64;
+        let rescaled: Vec<Slot> = slots
+            .iter()
+            .map(|k| Slot {
+                pose: Se3::new(k.pose.rot, k.pose.t / s),
+                disp: k.disp.iter().map(|d| (*d as f64 * s) as f32).collect(),
+                ..k.clone()
+            })
+            .collect();
+        let reference = covisibility(&g, &rescaled, 1, 0.0, &mut scratch);
+        assert!(
+            (reference * s / before - 1.0).abs() < 1e-6,
+            "{reference} {before}"
+        );
+        let run_scale = covisibility(&g, &rescaled, 1, s.ln(), &mut scratch);
+        assert!(
+            (run_scale / before - 1.0).abs() < 1e-6,
+            "{run_scale} {before}"
         );
     }
 

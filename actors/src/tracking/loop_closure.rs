@@ -35,7 +35,7 @@ use hislam_runtime::{ActorError, Ctx};
 use serde::{Deserialize, Serialize};
 
 use super::{Frontend, Then};
-use crate::tracking::graph::{Edge, reproject};
+use crate::tracking::graph::{Edge, Grid, reproject};
 use crate::tracking::pose;
 
 /// A stored relative-pose factor, by the keyframes' frame indices (slot indices change when
@@ -87,6 +87,11 @@ pub struct LoopClosureState {
     pub rejected_flow: u64,
     pub applied: u64,
     pub rolled_back: u64,
+    /// The sum of `ln s` over the PGBAs applied, `s` the Sim(3) scale each gave the newest
+    /// keyframe: the window's inverse depths are `exp(log_scale)` times what they were in the
+    /// run's own scale, and scale-dependent tests (the covisibility of keyframe removal, spec
+    /// 6.3) divide it out. 0 without loop closure.
+    pub log_scale: f64,
 }
 
 impl LoopClosureState {
@@ -312,7 +317,7 @@ impl Frontend {
             .enumerate()
             .map(|(k, s)| (s.frame, k))
             .collect();
-        let rel = self
+        let mut rel: Vec<PgbaRelPose> = self
             .st
             .lc
             .rel
@@ -329,6 +334,9 @@ impl Frontend {
                 })
             })
             .collect();
+        if self.p.loop_window_factors {
+            rel.extend(self.window_factors(&grid));
+        }
         let keyframes = self
             .st
             .slots
@@ -384,6 +392,39 @@ impl Frontend {
             pairs,
         });
         Ok(())
+    }
+
+    /// Relative-pose factors (spec 9.1) of the active edges at the current estimate, for one
+    /// PGBA request (`loop_window_factors`); not stored: those edges get their own stored
+    /// factor when they go inactive. Without them the keyframes of the local window are tied to
+    /// each other by reprojection edges only, which hardly see a keyframe's Sim(3) scale when
+    /// the camera mostly rotates, and their scales jump in the PGBA.
+    fn window_factors(&self, grid: &Grid) -> Vec<PgbaRelPose> {
+        let (h, w) = (grid.h, grid.w);
+        let k = intrinsics(&grid.intr);
+        let hw = grid.hw();
+        let mut out = Vec::new();
+        for e in &self.st.active {
+            let (si, sj) = (&self.st.slots[e.i], &self.st.slots[e.j]);
+            let target: Vec<[f32; 2]> = e.target.chunks_exact(2).map(|c| [c[0], c[1]]).collect();
+            let weight: Vec<[f32; 2]> = e.weight.chunks_exact(2).map(|c| [c[0], c[1]]).collect();
+            if target.len() != hw {
+                continue;
+            }
+            if let Some(f) = relative_pose_factor(
+                e.i, e.j, &si.pose, &sj.pose, &si.disp, &target, &weight, &k, h, w,
+            ) {
+                let (t, q) = pose::parts(&f.rel);
+                out.push(PgbaRelPose {
+                    i: e.i as u32,
+                    j: e.j as u32,
+                    t,
+                    q,
+                    var: f.var,
+                });
+            }
+        }
+        out
     }
 
     /// The PGBA result: applied per spec 9.4 and followed by the re-settling calls, or counted
@@ -443,6 +484,9 @@ impl Frontend {
             }
             slot.align = slot.align.map(|a| a * s);
             scale_of.insert(slot.frame, s);
+        }
+        if let Some(&s) = self.st.slots.last().and_then(|k| scale_of.get(&k.frame)) {
+            self.st.lc.log_scale += s.ln();
         }
         for f in &mut self.st.lc.rel {
             if let Some(&s) = scale_of.get(&f.fi) {

@@ -527,3 +527,104 @@ fn pgba_recovers_ground_truth_from_exact_edges() {
         assert!(e < 1e-6, "keyframe {k}: {e}");
     }
 }
+
+/// A camera turning on the spot (1 cm of translation per keyframe, 0.06 rad of yaw): the loop
+/// PGBA of `tracking.frontend` (`loop_closure.rs`) with stored relative-pose factors on the old
+/// keyframes only, and the local window (the last four) tied by reprojection edges alone.
+/// Reprojection hardly sees a keyframe's Sim(3) scale when the baseline is tiny, so a slightly
+/// inconsistent loop edge moves the window's scales freely; relative-pose factors extracted from
+/// the window's own edges (what `loop_window_factors` adds to the request) tie them to their
+/// neighbours.
+#[test]
+fn window_factors_keep_the_scales_of_a_turning_window_together() {
+    let n = 10;
+    let gt: Vec<Se3> = (0..n)
+        .map(|k| {
+            let a = 0.06 * k as f64;
+            let rot = UnitQuaternion::from_euler_angles(0.0, a, 0.0);
+            let c = Vec3::new(0.003 * k as f64, 0.0, 0.0);
+            Se3::new(rot, -(rot * c))
+        })
+        .collect();
+    let gd: Vec<Vec<f32>> = gt.iter().map(wall_disp).collect();
+    let window = n - 4..n;
+    let solve = |with_window_factors: bool| -> Vec<f64> {
+        let mut edges = Vec::new();
+        let mut rel = Vec::new();
+        let mut r = ChaCha8Rng::seed_from_u64(11);
+        let mut noisy = |mut e: Edge| {
+            for t in e.target.iter_mut() {
+                t[0] += r.random_range(-0.3..0.3);
+                t[1] += r.random_range(-0.3..0.3);
+            }
+            e
+        };
+        for k in 0..n - 1 {
+            let (a, b) = (
+                noisy(exact_edge(&gt, &gd, k, k + 1)),
+                noisy(exact_edge(&gt, &gd, k + 1, k)),
+            );
+            if window.contains(&k) {
+                edges.push(a);
+                edges.push(b);
+            } else {
+                rel.push(RelPoseFactor {
+                    i: k,
+                    j: k + 1,
+                    rel: gt[k + 1].compose(&gt[k].inverse()),
+                    var: [1e-4, 1e-4, 1e-4, 1e-5, 1e-5, 1e-5],
+                    valid: 1.0,
+                });
+            }
+        }
+        if with_window_factors {
+            for e in &edges {
+                let f = relative_pose_factor(
+                    e.i, e.j, &gt[e.i], &gt[e.j], &gd[e.i], &e.target, &e.weight, &K, H, W,
+                )
+                .expect("valid edge");
+                rel.push(f);
+            }
+        }
+        // The loop: the last keyframe against the first, measured with a yaw 0.01 rad off.
+        let off = Se3::new(
+            UnitQuaternion::from_euler_angles(0.0, 0.03, 0.0),
+            Vec3::zeros(),
+        )
+        .compose(&gt[n - 1]);
+        let mut offset = gt.clone();
+        offset[n - 1] = off;
+        edges.push(exact_edge(&offset, &gd, 0, n - 1));
+        edges.push(exact_edge(&gt, &gd, n - 1, 0));
+        let mut p = PgbaProblem {
+            h: H,
+            w: W,
+            intrinsics: K,
+            poses: gt.iter().map(Sim3::from_se3).collect(),
+            disps: gd.clone(),
+            eta: vec![vec![1e-7; H * W]; n],
+            edges,
+            rel,
+        };
+        let opts = PgbaOptions {
+            t0: 1,
+            ..PgbaOptions::default()
+        };
+        for _ in 0..3 {
+            pgba_step(&mut p, &opts).expect("converges");
+        }
+        let mut d = p.disps.clone();
+        sim3_to_se3(&p.poses, &mut d).1
+    };
+    let jump = |s: &[f64]| {
+        (n - 4..n)
+            .map(|k| (s[k] / s[k - 1]).ln().abs())
+            .fold(0.0, f64::max)
+    };
+    let (without, with) = (solve(false), solve(true));
+    assert!(jump(&with) < 0.01, "with window factors: {with:?}");
+    assert!(
+        jump(&without) > 10.0 * jump(&with),
+        "without: {without:?}, with: {with:?}"
+    );
+}

@@ -165,6 +165,9 @@ pub struct FrontendParams {
     pub loop_pgba_steps: usize,
     /// Operator + BA calls that re-settle the window after a PGBA.
     pub loop_settle_calls: usize,
+    /// Each PGBA request also carries relative-pose factors of the active edges at the current
+    /// estimate (the reference has factors of inactive edges only; `loop_closure.rs`).
+    pub loop_window_factors: bool,
 }
 
 impl Default for FrontendParams {
@@ -228,6 +231,7 @@ impl Default for FrontendParams {
             loop_min_weight: 0.05,
             loop_pgba_steps: 3,
             loop_settle_calls: 2,
+            loop_window_factors: true,
         }
     }
 }
