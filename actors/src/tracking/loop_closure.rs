@@ -25,7 +25,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::sync::Arc;
 
-use hislam_ba::{Intrinsics, relative_pose_factor};
+use hislam_ba::{Intrinsics, RelPoseFactor, relative_pose_factor};
 use hislam_geom::Se3;
 use hislam_msgs::{
     LoopCandidates, LoopKeyframe, LoopQuery, Payload, PgbaKeyframe, PgbaRelPose, PgbaReply,
@@ -115,21 +115,12 @@ impl Frontend {
         }
         let grid = self.grid()?;
         let (h, w) = (grid.h, grid.w);
-        let k = intrinsics(&grid.intr);
-        let hw = grid.hw();
         for e in &self.st.inactive {
             let (si, sj) = (&self.st.slots[e.i], &self.st.slots[e.j]);
             if !self.st.lc.rel_seen.insert((si.frame, sj.frame)) {
                 continue;
             }
-            let target: Vec<[f32; 2]> = e.target.chunks_exact(2).map(|c| [c[0], c[1]]).collect();
-            let weight: Vec<[f32; 2]> = e.weight.chunks_exact(2).map(|c| [c[0], c[1]]).collect();
-            if target.len() != hw {
-                continue;
-            }
-            if let Some(f) = relative_pose_factor(
-                e.i, e.j, &si.pose, &sj.pose, &si.disp, &target, &weight, &k, h, w,
-            ) {
+            if let Some(f) = self.edge_factor(&grid, e) {
                 self.st.lc.rel.push(StoredRel {
                     fi: si.frame,
                     fj: sj.frame,
@@ -400,31 +391,37 @@ impl Frontend {
     /// each other by reprojection edges only, which hardly see a keyframe's Sim(3) scale when
     /// the camera mostly rotates, and their scales jump in the PGBA.
     fn window_factors(&self, grid: &Grid) -> Vec<PgbaRelPose> {
-        let (h, w) = (grid.h, grid.w);
-        let k = intrinsics(&grid.intr);
-        let hw = grid.hw();
-        let mut out = Vec::new();
-        for e in &self.st.active {
-            let (si, sj) = (&self.st.slots[e.i], &self.st.slots[e.j]);
-            let target: Vec<[f32; 2]> = e.target.chunks_exact(2).map(|c| [c[0], c[1]]).collect();
-            let weight: Vec<[f32; 2]> = e.weight.chunks_exact(2).map(|c| [c[0], c[1]]).collect();
-            if target.len() != hw {
-                continue;
-            }
-            if let Some(f) = relative_pose_factor(
-                e.i, e.j, &si.pose, &sj.pose, &si.disp, &target, &weight, &k, h, w,
-            ) {
+        self.st
+            .active
+            .iter()
+            .filter_map(|e| {
+                let f = self.edge_factor(grid, e)?;
                 let (t, q) = pose::parts(&f.rel);
-                out.push(PgbaRelPose {
+                Some(PgbaRelPose {
                     i: e.i as u32,
                     j: e.j as u32,
                     t,
                     q,
                     var: f.var,
-                });
-            }
+                })
+            })
+            .collect()
+    }
+
+    /// The relative-pose factor (spec 9.1) of edge `e` from its targets and weights at the
+    /// current poses and inverse depths; `None` for an edge of the wrong size or too few valid
+    /// weights.
+    fn edge_factor(&self, grid: &Grid, e: &Edge) -> Option<RelPoseFactor> {
+        let (si, sj) = (&self.st.slots[e.i], &self.st.slots[e.j]);
+        let target: Vec<[f32; 2]> = e.target.chunks_exact(2).map(|c| [c[0], c[1]]).collect();
+        let weight: Vec<[f32; 2]> = e.weight.chunks_exact(2).map(|c| [c[0], c[1]]).collect();
+        if target.len() != grid.hw() {
+            return None;
         }
-        out
+        let k = intrinsics(&grid.intr);
+        relative_pose_factor(
+            e.i, e.j, &si.pose, &sj.pose, &si.disp, &target, &weight, &k, grid.h, grid.w,
+        )
     }
 
     /// The PGBA result: applied per spec 9.4 and followed by the re-settling calls, or counted
