@@ -161,7 +161,8 @@ pub fn frame_distance(grid: &Grid, slots: &[Slot], i: usize, j: usize, beta: f64
 /// scale: `median(d_i)` divided by `exp(log_scale)`, the scale that loop closure's Sim(3)
 /// corrections gave the window's inverse depths (0 without them). The reference divides by the
 /// median of the current depths, so each loop correction that rescales the window changes what
-/// the threshold means (fr1/rpy with loop closure lost 45 of 119 keyframes that way).
+/// the threshold means (docs/tracking.md, "Loop closure": with the window's jumping scales, fr1/rpy
+/// kept 74 keyframes against 119 without loop closure).
 pub fn covisibility(
     grid: &Grid,
     slots: &[Slot],
