@@ -296,6 +296,11 @@ struct FrameMetrics {
     /// PSNR as the reference evaluates it (spec 12.1): over the pixel-channels where the frame
     /// is > 0 (undistortion's black border left out), dB.
     psnr_reference: f64,
+    /// PSNR over every pixel-channel of the render with the frame's exposure `e^a I + b`
+    /// applied (`exposure`: a keyframe's own, for other frames interpolated linearly in the
+    /// frame index between the keyframes before and after it), dB.
+    psnr_exposure: f64,
+    exposure: [f32; 2],
     ssim: f64,
     /// The camera-to-world pose the frame was rendered at, `[tx, ty, tz, qx, qy, qz, qw]` (its
     /// line of trajectory.tum).
@@ -315,9 +320,11 @@ struct RendersJson {
     frames: Vec<FrameMetrics>,
     mean_psnr: f64,
     mean_psnr_reference: f64,
+    mean_psnr_exposure: f64,
     mean_ssim: f64,
     keyframes_mean_psnr: f64,
     keyframes_mean_psnr_reference: f64,
+    keyframes_mean_psnr_exposure: f64,
     keyframes_mean_ssim: f64,
 }
 
@@ -406,6 +413,15 @@ impl Actor for RendersSink {
             let gt: Vec<f32> = gt8.iter().map(|v| *v as f32 / 255.0).collect();
             let clamped: Vec<f32> = out.color.iter().map(|v| v.clamp(0.0, 1.0)).collect();
             let psnr = loss::psnr(&clamped, &gt);
+            // The frame's exposure: a keyframe's own, interpolated between keyframes otherwise.
+            let exposure = exposure_at(&m.keyframes, f);
+            let gain = exposure[0].exp();
+            let exposed: Vec<f32> = out
+                .color
+                .iter()
+                .map(|v| (gain * v + exposure[1]).clamp(0.0, 1.0))
+                .collect();
+            let psnr_exposure = loss::psnr(&exposed, &gt);
             let psnr_reference = loss::psnr_reference(&clamped, &gt);
             let ssim = loss::ssim(&clamped, &gt, mw, mh)
                 .map_err(|e| ActorError::failed(format!("renders: frame {f}: {e}")))?
@@ -420,6 +436,8 @@ impl Actor for RendersSink {
                 keyframe: keyframes.contains(&f),
                 psnr,
                 psnr_reference,
+                psnr_exposure,
+                exposure,
                 ssim,
                 t_wc: [
                     pose.t[0], pose.t[1], pose.t[2], pose.q[0], pose.q[1], pose.q[2], pose.q[3],
@@ -470,16 +488,20 @@ impl Actor for RendersSink {
             depth_units: "z-depth in the run's world units (the SLAM scale of trajectory.tum)",
             mean_psnr: mean(&mut rows.iter().map(|r| r.psnr)),
             mean_psnr_reference: mean(&mut rows.iter().map(|r| r.psnr_reference)),
+            mean_psnr_exposure: mean(&mut rows.iter().map(|r| r.psnr_exposure)),
             mean_ssim: mean(&mut rows.iter().map(|r| r.ssim)),
             keyframes_mean_psnr: mean(&mut rows.iter().filter(|r| r.keyframe).map(|r| r.psnr)),
             keyframes_mean_psnr_reference: mean(
                 &mut rows.iter().filter(|r| r.keyframe).map(|r| r.psnr_reference),
             ),
+            keyframes_mean_psnr_exposure: mean(
+                &mut rows.iter().filter(|r| r.keyframe).map(|r| r.psnr_exposure),
+            ),
             keyframes_mean_ssim: mean(&mut rows.iter().filter(|r| r.keyframe).map(|r| r.ssim)),
             frames: rows,
         };
         ctx.warn(format!(
-            "renders: {} frames at {}x{}, mean PSNR {:.2} dB, SSIM {:.3} (keyframes {:.2} dB); the reference's PSNR (lit pixels) {:.2} dB (keyframes {:.2} dB)",
+            "renders: {} frames at {}x{}, mean PSNR {:.2} dB, SSIM {:.3} (keyframes {:.2} dB); the reference's PSNR (lit pixels) {:.2} dB (keyframes {:.2} dB); with each frame's exposure {:.2} dB (keyframes {:.2} dB)",
             json.frames.len(),
             mw,
             mh,
@@ -487,7 +509,9 @@ impl Actor for RendersSink {
             json.mean_ssim,
             json.keyframes_mean_psnr,
             json.mean_psnr_reference,
-            json.keyframes_mean_psnr_reference
+            json.keyframes_mean_psnr_reference,
+            json.mean_psnr_exposure,
+            json.keyframes_mean_psnr_exposure
         ));
         let metrics = serde_json::json!({
             "psnr": json.mean_psnr,
@@ -498,6 +522,8 @@ impl Actor for RendersSink {
             "keyframes_psnr": json.keyframes_mean_psnr,
             "psnr_reference": json.mean_psnr_reference,
             "keyframes_psnr_reference": json.keyframes_mean_psnr_reference,
+            "psnr_exposure": json.mean_psnr_exposure,
+            "keyframes_psnr_exposure": json.keyframes_mean_psnr_exposure,
             "depth_l1_m": (!depth_errs.is_empty())
                 .then(|| depth_errs.iter().sum::<f64>() / depth_errs.len() as f64),
             "depth_frames": depth_errs.len(),
@@ -519,6 +545,28 @@ impl Actor for RendersSink {
     fn restore(&mut self, state: &[u8]) -> Result<(), ActorError> {
         self.st = postcard::from_bytes(state).map_err(|e| ActorError::Snapshot(e.to_string()))?;
         Ok(())
+    }
+}
+
+/// The exposure `[a, b]` of frame `f`: a keyframe's own; between two keyframes, linear in the
+/// frame index; before the first or after the last keyframe, the nearest one's; zero without
+/// keyframes.
+fn exposure_at(keyframes: &[hislam_msgs::MapKeyframe], f: u64) -> [f32; 2] {
+    let before = keyframes
+        .iter()
+        .filter(|k| k.frame <= f)
+        .max_by_key(|k| k.frame);
+    let after = keyframes
+        .iter()
+        .filter(|k| k.frame >= f)
+        .min_by_key(|k| k.frame);
+    match (before, after) {
+        (Some(b), Some(a)) if a.frame > b.frame => {
+            let t = (f - b.frame) as f32 / (a.frame - b.frame) as f32;
+            std::array::from_fn(|i| b.exposure[i] + t * (a.exposure[i] - b.exposure[i]))
+        }
+        (Some(k), _) | (None, Some(k)) => k.exposure,
+        (None, None) => [0.0; 2],
     }
 }
 
@@ -718,6 +766,38 @@ mod tests {
     use super::*;
     use hislam_runtime::BuildCtx;
     use rand::SeedableRng;
+
+    #[test]
+    fn a_frames_exposure_is_its_keyframes_or_interpolated_between_them() {
+        let kf = |frame: u64, exposure: [f32; 2]| hislam_msgs::MapKeyframe {
+            frame,
+            stamp_ns: 0,
+            pose: Pose {
+                t: [0.0; 3],
+                q: [0.0, 0.0, 0.0, 1.0],
+            },
+            exposure,
+        };
+        assert_eq!(exposure_at(&[], 3), [0.0; 2]);
+        let ks = [kf(10, [0.2, -0.1]), kf(20, [0.4, 0.1])];
+        assert_eq!(exposure_at(&ks, 10), [0.2, -0.1]);
+        assert_eq!(exposure_at(&ks, 20), [0.4, 0.1]);
+        let mid = exposure_at(&ks, 15);
+        assert!(
+            (mid[0] - 0.3).abs() < 1e-6 && mid[1].abs() < 1e-6,
+            "{mid:?}"
+        );
+        assert_eq!(
+            exposure_at(&ks, 2),
+            [0.2, -0.1],
+            "before the first: the first's"
+        );
+        assert_eq!(
+            exposure_at(&ks, 30),
+            [0.4, 0.1],
+            "after the last: the last's"
+        );
+    }
 
     #[test]
     fn an_empty_map_writes_no_ply_and_says_why() {

@@ -121,6 +121,12 @@ pub struct MapUpdateParams {
     pub refine_poses: bool,
     pub refine_exposure: bool,
     pub refine_lr_final: f32,
+    /// Estimate each keyframe's exposure `e^a I + b` online as well (the reference: only in
+    /// the refinement): fitted in closed form to the map's render when the keyframe joins (its
+    /// Gaussians are seeded with it undone) and at each of its renders, the map's first
+    /// keyframe fixing the colour scale (`hislam_splat::online::MapConfig::online_exposure`).
+    /// For cameras with automatic exposure (TUM); docs/map.md, "Exposure".
+    pub online_exposure: bool,
     /// Worker threads (from the runtime, `hislam_runtime::workers`) that the rendering kernels
     /// of each mapping and refinement iteration split their tiles and Gaussians over. The CPU
     /// kernels' results are bit-identical for any count, so this changes the speed only
@@ -166,6 +172,7 @@ impl Default for MapUpdateParams {
             refine_poses: r.poses,
             refine_exposure: r.exposure,
             refine_lr_final: r.lr_final_factor,
+            online_exposure: m.online_exposure,
             threads: 1,
         }
     }
@@ -204,6 +211,8 @@ impl MapUpdateParams {
             downsample_first: self.downsample_first,
             downsample: self.downsample,
             adaptive_point_size: self.seed_scale != "paper",
+            online_exposure: self.online_exposure,
+            exposure_fit: d.exposure_fit,
         }
     }
 
@@ -579,7 +588,7 @@ impl MapUpdate {
         let seeded = self
             .st
             .map
-            .add_keyframe(id, view, ctx.rng())
+            .add_keyframe_with(id, view, super::par(self.p.threads), ctx.rng())
             .map_err(|e| self.fail(format!("keyframe {k}: {e}")))?;
         if seeded == 0 {
             ctx.warn(format!(
@@ -785,6 +794,20 @@ impl MapUpdate {
                 }
             }
             if self.st.phase == Phase::Idle {
+                if self.p.online_exposure {
+                    // After the refinement: the map's colours in the median exposure.
+                    let m = self.st.map.normalise_exposure();
+                    if m != 0.0 {
+                        ctx.warn(format!(
+                            "map: colours moved from the first keyframe's exposure to the \
+                             median keyframe's (gain {:.4}; the {} keyframes' exposure gains \
+                             now {})",
+                            m.exp(),
+                            self.st.map.views.len(),
+                            exposure_range(&self.st.map)
+                        ));
+                    }
+                }
                 self.finish(ctx)?;
             }
             return Ok(());
@@ -897,6 +920,14 @@ impl MapUpdate {
 }
 
 /// Non-finite values among a message's per-Gaussian arrays (gradients or a step).
+/// `min .. max` of the keyframes' exposure gains `e^a`, after the median's move.
+fn exposure_range(map: &OnlineMap) -> String {
+    let a = map.views.values().map(|v| v.exposure[0]);
+    let lo = a.clone().fold(f32::INFINITY, f32::min);
+    let hi = a.fold(f32::NEG_INFINITY, f32::max);
+    format!("{:.3} .. {:.3}", lo.exp(), hi.exp())
+}
+
 fn nonfinite(p: &hislam_msgs::GaussianParams) -> usize {
     [
         &p.means,

@@ -127,6 +127,84 @@ pub fn l1_color(
     })
 }
 
+/// The exposure `[a, 0]` (`I ≈ e^a Î`: a gain, no bias) that maps a render `rendered` onto
+/// the image `gt` (RGB interleaved, colours in [0, 1]): `e^a = Σ I / Σ Î`, the ratio of the
+/// image's sum to the render's, over the pixels whose image channel sum is above
+/// `fit.mask_threshold` (the colour L1's mask) and that the render covers, accumulated alpha
+/// (`alpha` per pixel; `None`: every pixel) at least `fit.min_alpha`.
+///
+/// Why a ratio of sums and no bias: the render's errors (blur, misplaced edges, noise) have
+/// about zero mean, so the ratio is unbiased, where a least-squares gain and bias is
+/// flattened by them (regression dilution: on fr1/rpy's 22 dB renders the fitted gains came
+/// out 10-40 % low and the map's colours drifted brighter keyframe after keyframe; docs/map.md,
+/// "Exposure"). A camera's automatic exposure is a gain (exposure time, analogue gain). The
+/// render is not divided by its alpha: the colour loss is on the blended colour, so a map
+/// fitted to its images already matches them where it is not fully opaque.
+///
+/// `None` when fewer than `fit.min_pixels` pixels qualify or the gain comes out outside
+/// `[1/max_gain, max_gain]`: a view the map does not cover yet, or a render that does not
+/// resemble its image, says nothing about the exposure.
+pub fn fit_exposure(
+    rendered: &[f32],
+    gt: &[f32],
+    alpha: Option<&[f32]>,
+    fit: &ExposureFit,
+) -> Result<Option<[f32; 2]>> {
+    check_len("fit_exposure gt", rendered.len(), gt.len())?;
+    if let Some(a) = alpha {
+        check_len("fit_exposure alpha", rendered.len(), 3 * a.len())?;
+    }
+    let (mut sx, mut sy, mut pixels) = (0.0f64, 0.0f64, 0usize);
+    for (k, (r, t)) in rendered.chunks_exact(3).zip(gt.chunks_exact(3)).enumerate() {
+        if !(t[0] + t[1] + t[2] > fit.mask_threshold && alpha.is_none_or(|a| a[k] >= fit.min_alpha))
+        {
+            continue;
+        }
+        if !r.iter().chain(t).all(|v| v.is_finite()) {
+            continue;
+        }
+        pixels += 1;
+        for c in 0..3 {
+            sx += r[c] as f64;
+            sy += t[c] as f64;
+        }
+    }
+    if pixels < fit.min_pixels.max(1) || !(sx > 1e-6 * pixels as f64) {
+        return Ok(None);
+    }
+    let gain = sy / sx;
+    let max_gain = fit.max_gain as f64;
+    if !(gain >= 1.0 / max_gain && gain <= max_gain) {
+        return Ok(None);
+    }
+    Ok(Some([gain.ln() as f32, 0.0]))
+}
+
+/// Limits of [`fit_exposure`].
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ExposureFit {
+    /// Pixels whose image channel sum is at most this are left out (the colour L1's mask).
+    pub mask_threshold: f32,
+    /// Pixels the render covers with less accumulated alpha are left out.
+    pub min_alpha: f32,
+    /// Fewer qualifying pixels give no fit.
+    pub min_pixels: usize,
+    /// Gains outside `[1/max_gain, max_gain]` give no fit.
+    pub max_gain: f32,
+}
+
+impl Default for ExposureFit {
+    fn default() -> Self {
+        Self {
+            mask_threshold: 0.01,
+            min_alpha: 0.8,
+            min_pixels: 200,
+            max_gain: 2.0,
+        }
+    }
+}
+
 /// `weight * mean(|1/rendered - 1/target| * M_d)` over all pixels, with `M_d` = both depths
 /// `> min_depth` (reference 0.01). Depths in world units (z-depth).
 pub fn inverse_depth_l1(

@@ -70,6 +70,15 @@ pub struct MapConfig {
     /// Seed scales by the reference's rule `sqrt(point_size · knn_d²)` (true) or the paper's
     /// mean distance to the 3 nearest neighbours (false); see [`InitOptions`].
     pub adaptive_point_size: bool,
+    /// Estimate each keyframe's exposure `e^a I + b` online (the reference: only in the
+    /// refinement, spec 10.7): a joining keyframe's exposure is fitted to the map's render at
+    /// its pose and its Gaussians are seeded from its image with that exposure undone; in each
+    /// iteration every view but the map's first keyframe (the gauge: the map's colours are
+    /// in its exposure) refits its exposure to the current render and its colour loss is taken
+    /// after it. A gain in closed form ([`loss::fit_exposure`]), no optimiser state.
+    pub online_exposure: bool,
+    /// The fit's pixel mask and limits.
+    pub exposure_fit: loss::ExposureFit,
 }
 
 impl Default for MapConfig {
@@ -101,6 +110,8 @@ impl Default for MapConfig {
             downsample_first: 32,
             downsample: 64,
             adaptive_point_size: true,
+            online_exposure: false,
+            exposure_fit: loss::ExposureFit::default(),
         }
     }
 }
@@ -111,7 +122,8 @@ impl Default for MapConfig {
 pub struct MapView {
     /// Pose, intrinsics, colour and the tracked depth (z, world units, 0 = invalid).
     pub view: TrainView,
-    /// Exposure of the refinement, `I' = e^a I + b`: `[a, b]` (spec 11.3; zero online).
+    /// Exposure `I' = e^a I + b`, `[a, b]`: of the refinement (spec 11.3), and online with
+    /// [`MapConfig::online_exposure`] (zero otherwise).
     pub exposure: [f32; 2],
 }
 
@@ -198,6 +210,18 @@ impl OnlineMap {
         view: TrainView,
         rng: &mut R,
     ) -> Result<usize> {
+        self.add_keyframe_with(id, view, Par::SERIAL, rng)
+    }
+
+    /// [`OnlineMap::add_keyframe`], with the render of the exposure fit
+    /// ([`MapConfig::online_exposure`]) split over `par`'s workers.
+    pub fn add_keyframe_with<R: Rng + ?Sized>(
+        &mut self,
+        id: u32,
+        view: TrainView,
+        par: Par,
+        rng: &mut R,
+    ) -> Result<usize> {
         view.check(id as usize)?;
         if self.views.contains_key(&id) {
             self.set_view(id, view)?;
@@ -207,6 +231,31 @@ impl OnlineMap {
             .depth
             .clone()
             .ok_or_else(|| SplatError::Invalid(format!("keyframe {id}: no depth to seed from")))?;
+        // The exposure of a joining keyframe against the map's colours: its Gaussians are
+        // seeded in the map's colour space (its image with that exposure undone).
+        let exposure = if self.config.online_exposure && !self.views.is_empty() {
+            let (out, _) = forward_with(
+                &self.gaussians,
+                &view.camera,
+                &self.config.train.render,
+                par,
+            )?;
+            let fit = &self.config.exposure_fit;
+            loss::fit_exposure(&out.color, &view.rgb, Some(&out.alpha), fit)?.unwrap_or([0.0; 2])
+        } else {
+            [0.0; 2]
+        };
+        let seed_rgb: std::borrow::Cow<'_, [f32]> = if exposure == [0.0; 2] {
+            std::borrow::Cow::Borrowed(&view.rgb)
+        } else {
+            let gain = exposure[0].exp();
+            std::borrow::Cow::Owned(
+                view.rgb
+                    .iter()
+                    .map(|v| ((v - exposure[1]) / gain).clamp(0.0, 1.0))
+                    .collect(),
+            )
+        };
         let opts = InitOptions {
             downsample: if self.views.is_empty() {
                 self.config.downsample_first
@@ -216,20 +265,15 @@ impl OnlineMap {
             adaptive_point_size: self.config.adaptive_point_size,
             ..InitOptions::default()
         };
-        let g = init_from_rgbd(&view.rgb, &depth, &view.camera, &opts, id, rng)?;
+        let g = init_from_rgbd(&seed_rgb, &depth, &view.camera, &opts, id, rng)?;
+        drop(seed_rgb);
         let n = g.len();
         self.gaussians.extend(g);
         self.layout.push(LayoutChange::Append(n));
         self.counts.added += n as u64;
         // The reference resets the densification statistics of every Gaussian on an append.
         self.reset_stats();
-        self.views.insert(
-            id,
-            MapView {
-                view,
-                exposure: [0.0; 2],
-            },
-        );
+        self.views.insert(id, MapView { view, exposure });
         self.window.retain(|k| *k != id);
         self.window.push_front(id);
         self.window.truncate(self.config.window.max(1));
@@ -247,6 +291,34 @@ impl OnlineMap {
             .ok_or_else(|| SplatError::Invalid(format!("keyframe {id} is not in the map")))?;
         v.view = view;
         Ok(())
+    }
+
+    /// Moves the map's colours into the median keyframe exposure (the lower median of the
+    /// keyframes' `a`; with [`MapConfig::online_exposure`] they are in the first keyframe's):
+    /// every colour times `e^m`, every keyframe's `a` minus `m`. Renders are linear in the
+    /// colours, so every render with its keyframe's exposure applied stays the same; the
+    /// colours of `map.ply` and of renders without exposure are then those of a typical
+    /// keyframe. Returns `m`; a second call returns 0 and changes nothing.
+    pub fn normalise_exposure(&mut self) -> f32 {
+        let mut a: Vec<f32> = self.views.values().map(|v| v.exposure[0]).collect();
+        if a.is_empty() {
+            return 0.0;
+        }
+        a.sort_by(f32::total_cmp);
+        let m = a[(a.len() - 1) / 2];
+        if m == 0.0 || !m.is_finite() {
+            return 0.0;
+        }
+        let g = m.exp();
+        for c in &mut self.gaussians.colors {
+            for v in c {
+                *v *= g;
+            }
+        }
+        for v in self.views.values_mut() {
+            v.exposure[0] -= m;
+        }
+        m
     }
 
     /// Drops keyframe `id`'s view (the tracker removed it). Its Gaussians stay and are
@@ -315,17 +387,42 @@ impl OnlineMap {
         let mut total = GaussianGrads::zeros(n);
         let mut stats = IterStats::default();
         let c = self.config.train;
+        let gauge = self.views.keys().next().copied();
         for id in ids {
+            let online_exposure = self.config.online_exposure && Some(*id) != gauge;
+            let fit = self.config.exposure_fit;
             let mv = self
                 .views
-                .get(id)
+                .get_mut(id)
                 .ok_or_else(|| SplatError::Invalid(format!("keyframe {id} is not in the map")))?;
+            let (out, state) = forward_with(&self.gaussians, &mv.view.camera, &c.render, par)?;
+            if online_exposure
+                && let Some(e) =
+                    loss::fit_exposure(&out.color, &mv.view.rgb, Some(&out.alpha), &fit)?
+            {
+                mv.exposure = e;
+            }
+            let mv = &*mv;
             let v = &mv.view;
-            let (out, state) = forward_with(&self.gaussians, &v.camera, &c.render, par)?;
-            let l1 = loss::l1_color(&out.color, &v.rgb, c.rgb_mask_threshold, c.lambda_color)?;
+            // The colour loss after the view's exposure (none unless `online_exposure`).
+            let exposure = (mv.exposure != [0.0; 2]).then(|| {
+                let gain = mv.exposure[0].exp();
+                loss::Exposure {
+                    matrix: [[gain, 0.0, 0.0], [0.0, gain, 0.0], [0.0, 0.0, gain]],
+                    bias: [mv.exposure[1]; 3],
+                }
+            });
+            let img = exposure.map(|e| e.apply(&out.color));
+            let shown = img.as_deref().unwrap_or(&out.color);
+            let l1 = loss::l1_color(shown, &v.rgb, c.rgb_mask_threshold, c.lambda_color)?;
             let mut value = l1.value;
+            let d_color = match &exposure {
+                Some(e) => e.backward(&out.color, &l1.grad).0,
+                None => l1.grad,
+            };
+            let psnr = loss::psnr(shown, &v.rgb);
             let mut grads = OutputGrads {
-                color: l1.grad,
+                color: d_color,
                 ..OutputGrads::default()
             };
             if let (Some(target), true) = (&v.depth, c.lambda_depth > 0.0) {
@@ -349,7 +446,7 @@ impl OnlineMap {
             }
             add_grads(&mut total, &g);
             stats.loss += value;
-            stats.psnr += loss::psnr(&out.color, &v.rgb);
+            stats.psnr += psnr;
             stats.views += 1;
         }
         if !initial && c.lambda_scale > 0.0 {
@@ -701,6 +798,104 @@ mod tests {
                 .iter()
                 .all(|a| map.views.contains_key(a))
         );
+    }
+
+    /// `view(x)` as a camera with another exposure would see it: `e^a I + b`.
+    fn exposed(x: f32, a: f32, b: f32) -> TrainView {
+        let mut v = view(x);
+        for c in &mut v.rgb {
+            *c = a.exp() * *c + b;
+        }
+        v
+    }
+
+    /// Maps keyframes at x = 0, 0.1, 0.2, 0.3 whose exposures alternate, and returns the map
+    /// and the PSNR of the first keyframe's render against its image.
+    fn map_with_exposures(online_exposure: bool) -> (OnlineMap, f64) {
+        let mut map = OnlineMap::new(MapConfig {
+            online_exposure,
+            ..small_config()
+        });
+        let mut adam = Adam::new(AdamConfig::default(), 0);
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        map.add_keyframe(0, view(0.0), &mut rng).unwrap();
+        run(&mut map, &mut adam, &mut rng, 30, true);
+        for k in 1..4 {
+            let v = if k % 2 == 1 {
+                exposed(0.1 * k as f32, 0.25, 0.0)
+            } else {
+                view(0.1 * k as f32)
+            };
+            map.add_keyframe(k, v, &mut rng).unwrap();
+            run(&mut map, &mut adam, &mut rng, 20, false);
+        }
+        let v = &map.views[&0].view;
+        let (out, _) = forward_with(
+            &map.gaussians,
+            &v.camera,
+            &map.config.train.render,
+            Par::SERIAL,
+        )
+        .unwrap();
+        let psnr = loss::psnr(&out.color, &v.rgb);
+        (map, psnr)
+    }
+
+    #[test]
+    fn online_exposure_recovers_each_keyframes_exposure_and_keeps_the_colours() {
+        let (plain, psnr_plain) = map_with_exposures(false);
+        let (map, psnr) = map_with_exposures(true);
+        assert!(plain.views.values().all(|v| v.exposure == [0.0; 2]));
+        assert_eq!(
+            map.views[&0].exposure, [0.0; 2],
+            "the first keyframe is the gauge"
+        );
+        // Gain and bias trade off a little; what counts is the colours they give over the
+        // image's range.
+        let off = |e: [f32; 2], truth: [f32; 2]| {
+            [0.1f32, 0.5, 0.9]
+                .iter()
+                .map(|x| ((e[0].exp() * x + e[1]) - (truth[0].exp() * x + truth[1])).abs())
+                .fold(0.0f32, f32::max)
+        };
+        for (k, truth) in [(1, [0.25, 0.0]), (2, [0.0, 0.0]), (3, [0.25, 0.0])] {
+            let e = map.views[&k].exposure;
+            assert!(off(e, truth) < 0.03, "{k}: {e:?} against {truth:?}");
+        }
+        // Without it, the brighter keyframes' colours leak into the map.
+        assert!(psnr > psnr_plain + 3.0, "{psnr_plain} -> {psnr}");
+        // The median exposure as the map's: renders with each keyframe's exposure unchanged.
+        let render = |m: &OnlineMap, k: u32| {
+            let v = &m.views[&k];
+            let (out, _) = forward_with(
+                &m.gaussians,
+                &v.view.camera,
+                &m.config.train.render,
+                Par::SERIAL,
+            )
+            .unwrap();
+            let g = v.exposure[0].exp();
+            out.color.iter().map(|c| g * c).collect::<Vec<f32>>()
+        };
+        let before: Vec<Vec<f32>> = (0..4).map(|k| render(&map, k)).collect();
+        let mut moved = map.clone();
+        let m = moved.normalise_exposure();
+        assert_eq!(
+            m, map.views[&2].exposure[0],
+            "the lower median of 0, ~0, ~0.25, ~0.25"
+        );
+        assert_eq!(moved.views[&2].exposure[0], 0.0);
+        assert_eq!(moved.views[&0].exposure[0], -m);
+        for k in 0..4 {
+            let after = render(&moved, k);
+            let d = after
+                .iter()
+                .zip(&before[k as usize])
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f32::max);
+            assert!(d < 1e-5, "{k}: {d}");
+        }
+        assert_eq!(moved.normalise_exposure(), 0.0, "idempotent");
     }
 
     #[test]

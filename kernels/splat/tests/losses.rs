@@ -197,3 +197,63 @@ fn reference_psnr_leaves_out_black_target_values() {
     let dark = [0.0; 3];
     assert!((loss::psnr_reference(&[0.1, 0.1, 0.1], &dark) - 20.0).abs() < 1e-4);
 }
+
+#[test]
+fn exposure_fit_recovers_the_gain_through_render_noise() {
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let n = 40 * 32;
+    let clean = rand_vec(&mut rng, 3 * n, 0.05, 0.8);
+    let a = 0.2f32;
+    let mut gt: Vec<f32> = clean.iter().map(|v| a.exp() * v).collect();
+    // The render: zero-mean pixel noise.
+    let render: Vec<f32> = clean
+        .iter()
+        .map(|v| v + rng.random_range(-0.15f32..0.15))
+        .collect();
+    let mut alpha = vec![1.0f32; n];
+    // The first 300 pixels are not covered: their image content is unrelated and must not
+    // enter the fit.
+    for k in 0..300 {
+        alpha[k] = 0.2;
+        for c in 0..3 {
+            gt[3 * k + c] = 0.9;
+        }
+    }
+    let fit = loss::ExposureFit::default();
+    let e = loss::fit_exposure(&render, &gt, Some(&alpha), &fit)
+        .unwrap()
+        .unwrap();
+    assert!((e[0] - a).abs() < 0.01 && e[1] == 0.0, "{e:?}");
+    // A least-squares gain and bias is flattened by the same noise (regression dilution).
+    let m = |v: &[f32]| v.iter().map(|x| *x as f64).sum::<f64>() / v.len() as f64;
+    let (x, y) = (&render[900..], &gt[900..]);
+    let (mx, my) = (m(x), m(y));
+    let cov: f64 = x
+        .iter()
+        .zip(y)
+        .map(|(p, q)| (*p as f64 - mx) * (*q as f64 - my))
+        .sum();
+    let var: f64 = x.iter().map(|p| (*p as f64 - mx).powi(2)).sum();
+    assert!((a as f64) - (cov / var).ln() > 0.05, "{}", (cov / var).ln());
+    // Counting the uncovered pixels biases the fit.
+    let all = loss::fit_exposure(&render, &gt, None, &fit)
+        .unwrap()
+        .unwrap();
+    assert!((all[0] - a).abs() > 0.02, "{all:?}");
+    // No fit: too few covered pixels, a black render, a gain beyond the limit.
+    let sparse = vec![0.0f32; n];
+    assert_eq!(
+        loss::fit_exposure(&render, &gt, Some(&sparse), &fit).unwrap(),
+        None
+    );
+    let black = vec![0.0f32; 3 * n];
+    assert_eq!(loss::fit_exposure(&black, &gt, None, &fit).unwrap(), None);
+    let bright: Vec<f32> = clean.iter().map(|v| 3.0 * v).collect();
+    assert_eq!(
+        loss::fit_exposure(&clean, &bright, None, &fit).unwrap(),
+        None
+    );
+    // Wrong sizes are an error, not a panic.
+    assert!(loss::fit_exposure(&render, &gt[..30], None, &fit).is_err());
+    assert!(loss::fit_exposure(&render, &gt, Some(&alpha[..10]), &fit).is_err());
+}
