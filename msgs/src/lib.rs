@@ -480,7 +480,8 @@ pub struct MapKeyframe {
     pub stamp_ns: i64,
     /// Camera-to-world pose `T_wc` after the refinement.
     pub pose: Pose,
-    /// Exposure `[a, b]` of the refinement (`I' = e^a I + b`).
+    /// Exposure `[a, b]` (`I' = e^a I + b`): estimated online with `map.update`'s
+    /// `online_exposure`, then by the refinement; the map's colours are in the exposure `[0, 0]`.
     pub exposure: [f32; 2],
 }
 
