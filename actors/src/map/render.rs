@@ -415,11 +415,10 @@ impl Actor for RendersSink {
             let psnr = loss::psnr(&clamped, &gt);
             // The frame's exposure: a keyframe's own, interpolated between keyframes otherwise.
             let exposure = exposure_at(&m.keyframes, f);
-            let gain = exposure[0].exp();
-            let exposed: Vec<f32> = out
-                .color
-                .iter()
-                .map(|v| (gain * v + exposure[1]).clamp(0.0, 1.0))
+            let exposed: Vec<f32> = loss::Exposure::gain_bias(exposure)
+                .apply(&out.color)
+                .into_iter()
+                .map(|v| v.clamp(0.0, 1.0))
                 .collect();
             let psnr_exposure = loss::psnr(&exposed, &gt);
             let psnr_reference = loss::psnr_reference(&clamped, &gt);

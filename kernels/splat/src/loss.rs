@@ -52,6 +52,16 @@ pub struct ExposureGrad {
 }
 
 impl Exposure {
+    /// The reference code's exposure `e^a I + b` from `[a, b]`: one gain and one bias for all
+    /// channels.
+    pub fn gain_bias(ab: [f32; 2]) -> Self {
+        let g = ab[0].exp();
+        Self {
+            matrix: [[g, 0.0, 0.0], [0.0, g, 0.0], [0.0, 0.0, g]],
+            bias: [ab[1]; 3],
+        }
+    }
+
     /// Applies the transform to an interleaved RGB image.
     pub fn apply(&self, img: &[f32]) -> Vec<f32> {
         let mut out = vec![0.0; img.len()];

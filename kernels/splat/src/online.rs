@@ -405,13 +405,8 @@ impl OnlineMap {
             let mv = &*mv;
             let v = &mv.view;
             // The colour loss after the view's exposure (none unless `online_exposure`).
-            let exposure = (mv.exposure != [0.0; 2]).then(|| {
-                let gain = mv.exposure[0].exp();
-                loss::Exposure {
-                    matrix: [[gain, 0.0, 0.0], [0.0, gain, 0.0], [0.0, 0.0, gain]],
-                    bias: [mv.exposure[1]; 3],
-                }
-            });
+            let exposure =
+                (mv.exposure != [0.0; 2]).then(|| loss::Exposure::gain_bias(mv.exposure));
             let img = exposure.map(|e| e.apply(&out.color));
             let shown = img.as_deref().unwrap_or(&out.color);
             let l1 = loss::l1_color(shown, &v.rgb, c.rgb_mask_threshold, c.lambda_color)?;
@@ -643,10 +638,7 @@ impl OnlineMap {
         let c = self.config.train;
         let (out, state) = forward_with(&self.gaussians, &v.camera, &c.render, par)?;
         let gain = mv.exposure[0].exp();
-        let exposure = loss::Exposure {
-            matrix: [[gain, 0.0, 0.0], [0.0, gain, 0.0], [0.0, 0.0, gain]],
-            bias: [mv.exposure[1]; 3],
-        };
+        let exposure = loss::Exposure::gain_bias(mv.exposure);
         let img = exposure.apply(&out.color);
         let (w, h) = (v.camera.width as usize, v.camera.height as usize);
         let lam = cfg.lambda_ssim;
